@@ -1,0 +1,40 @@
+# Every target bootstraps .venv itself, so a fresh clone needs nothing but python3 (>= 3.11).
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+STAMP_TEST := $(VENV)/.installed-test
+OUT    ?= out
+
+.PHONY: run test bench lint clean example
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+
+$(STAMP): pyproject.toml | $(PY)
+	$(PY) -m pip install --quiet -e .
+	touch $@
+
+$(STAMP_TEST): pyproject.toml | $(PY)
+	$(PY) -m pip install --quiet -e '.[test]'
+	touch $@ $(STAMP)
+
+run: $(STAMP)
+	MPLBACKEND=Agg $(VENV)/bin/fes run datasets/example --out $(OUT)
+	@echo "Reports: $(OUT)/reports/index.html   Rerun recordings: $(OUT)/rerun/"
+
+test: $(STAMP_TEST)
+	MPLBACKEND=Agg $(PY) -m pytest -q -W error::pipeline.errors.PipelineWarning tests
+
+bench: $(STAMP_TEST)
+	MPLBACKEND=Agg $(PY) -m pytest -q -s tests/benchmarks -p no:cacheprovider -o testpaths=tests/benchmarks -o norecursedirs=
+
+lint: $(STAMP_TEST)
+	$(VENV)/bin/ruff check pipeline tests
+
+example: $(STAMP)
+	$(VENV)/bin/fes simulate --cohort example --out datasets/example --seed 1
+
+clean:
+	rm -rf $(OUT) .pytest_cache
