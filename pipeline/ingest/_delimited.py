@@ -1,0 +1,362 @@
+"""The one parser core for delimited text files (controller logs and oscilloscope CSVs).
+
+What every format shares lives here: the UTF-8 BOM, CRLF or LF line ends, ``#`` comment lines,
+blank lines, separator (``,`` ``;`` tab) and decimal mark (``.`` ``,``) sniffing, trailing empty
+columns, 1-based line numbers, and the number conversion itself.
+
+Numbers are converted by ``pyarrow.csv`` (C++, multi-threaded, correctly rounded, so a value is
+the float64 nearest to its text, exactly as Python's ``float`` gives it). When that fast path
+fails, a line-by-line diagnostic pass over the same block finds the first bad line and says what
+was expected there; it is never used to produce values, so the two paths cannot disagree about a
+file that parses.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.csv as pacsv
+
+from pipeline.errors import FormatError
+
+BOM = b"\xef\xbb\xbf"
+SEPARATORS = ("\t", ";", ",")  # sniffing preference: a tab or ';' file may hold ',' decimals
+DECIMALS = (".", ",")
+_SEP_NAMES = {"\t": "tab", ";": "';'", ",": "','"}
+_SNIFF_LINES = 50
+
+
+def sep_name(sep: str) -> str:
+    """Human name of a separator for messages (``tab``, ``';'``)."""
+    return _SEP_NAMES.get(sep, repr(sep))
+
+
+@dataclass(frozen=True)
+class Dialect:
+    """Separator and decimal mark of a file, and where each came from.
+
+    Attributes
+    ----------
+    sep : str
+        ``","``, ``";"`` or ``"\\t"``.
+    decimal : str
+        ``"."`` or ``","``.
+    origin : str
+        ``"sniffed"`` or where an explicit setting came from (``"[log_format]"``), for messages.
+    """
+
+    sep: str
+    decimal: str
+    origin: str = "sniffed"
+
+    def __post_init__(self):
+        if self.sep not in SEPARATORS:
+            raise ValueError(f"sep must be one of {SEPARATORS}, got {self.sep!r}")
+        if self.decimal not in DECIMALS:
+            raise ValueError(f"decimal must be one of {DECIMALS}, got {self.decimal!r}")
+        if self.sep == self.decimal:
+            raise ValueError(f"decimal mark {self.decimal!r} cannot equal the separator")
+
+
+@dataclass
+class TextFile:
+    """The bytes of one file (BOM removed) with lazily built indices of its lines.
+
+    Line ``i`` (0-based index) is line ``i + 1`` of the file. Looking at the first lines (header,
+    sniffing) indexes only the file's head; the full index (one vectorised pass over the bytes)
+    is built only when a reader asks for every row's line number or an error needs it.
+    """
+
+    path: Path
+    data: bytes
+    _spans: dict = field(default_factory=dict, repr=False)
+
+    HEAD_BYTES = 1 << 18
+
+    @classmethod
+    def open(cls, path) -> TextFile:
+        """Read ``path``; an empty file is an error."""
+        path = Path(path)
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            raise FormatError(path, None, "file not found") from None
+        except OSError as exc:
+            raise FormatError(path, None, f"cannot read: {exc.strerror}") from None
+        if data.startswith(BOM):
+            data = data[len(BOM):]
+        if not data.strip():
+            raise FormatError(path, 1, "empty file; expected a header row and data rows")
+        return cls(path, data)
+
+    def _index(self, full: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """(starts, ends) of each line, ends excluding CR/LF; the head index holds only lines
+        that end inside the first ``HEAD_BYTES`` bytes."""
+        key = "full" if full or len(self.data) <= self.HEAD_BYTES else "head"
+        if key not in self._spans:
+            data = self.data
+            if key == "head":
+                data = data[: data.rfind(b"\n", 0, self.HEAD_BYTES) + 1]
+            buf = np.frombuffer(data, dtype=np.uint8)
+            nl = np.flatnonzero(buf == 10)
+            starts = np.concatenate(([0], nl + 1))
+            ends = np.concatenate((nl, [buf.size]))
+            if starts[-1] == buf.size:  # ends with a newline: no empty line after it
+                starts, ends = starts[:-1], ends[:-1]
+            has_cr = (ends > starts) & (buf[np.maximum(ends - 1, 0)] == 13)
+            self._spans[key] = (starts, ends - has_cr)
+        return self._spans[key]
+
+    def _for(self, index: int) -> tuple[np.ndarray, np.ndarray]:
+        head = self._index(full=False)
+        return head if index < head[0].size else self._index()
+
+    @property
+    def n_lines(self) -> int:
+        return int(self._index()[0].size)
+
+    def line(self, index: int) -> str:
+        """Text of line ``index`` (0-based), without its line end."""
+        starts, ends = self._for(index)
+        return self.data[starts[index]:ends[index]].decode("utf-8", errors="replace")
+
+    def offset(self, index: int) -> int:
+        """Byte offset where line ``index`` (0-based) starts (``len(data)`` past the end)."""
+        starts, _ = self._for(index)
+        return int(starts[index]) if index < starts.size else len(self.data)
+
+    def kinds(self, first: int = 0, full: bool = True) -> np.ndarray:
+        """Per line from ``first``: 0 data, 1 blank, 2 ``#`` comment."""
+        starts, ends = self._index(full)
+        starts, ends = starts[first:], ends[first:]
+        buf = np.frombuffer(self.data, dtype=np.uint8)
+        blank = ends == starts
+        first_byte = buf[np.minimum(starts, max(buf.size - 1, 0))]
+        comment = ~blank & (first_byte == ord("#"))
+        return blank.astype(np.int8) + 2 * comment.astype(np.int8)
+
+    def content_lines(self, first: int = 0, limit: int | None = None) -> list[int]:
+        """Indices of non-blank, non-comment lines from ``first`` (at most ``limit``)."""
+        idx = np.flatnonzero(self.kinds(first, full=False) == 0) + first
+        if limit is None or idx.size < limit:
+            idx = np.flatnonzero(self.kinds(first) == 0) + first
+        return [int(i) for i in (idx if limit is None else idx[:limit])]
+
+
+def split_fields(line: str, sep: str) -> list[str]:
+    """Split a line and strip blanks and double quotes around each field."""
+    return [f.strip().strip('"').strip() for f in line.split(sep)]
+
+
+def strip_trailing_empty(fields: list[str]) -> list[str]:
+    """Drop empty fields at the end of a row (spreadsheet exports pad rows with separators)."""
+    n = len(fields)
+    while n and fields[n - 1] == "":
+        n -= 1
+    return fields[:n]
+
+
+_NUMBER = {d: re.compile(rf"^[+-]?(?:\d+(?:{re.escape(d)}\d*)?|{re.escape(d)}\d+)(?:[eE][+-]?\d+)?$")
+           for d in DECIMALS}
+
+
+def is_number(text: str, decimal: str) -> bool:
+    """True when ``text`` (stripped) is a decimal number written with ``decimal``."""
+    return bool(_NUMBER[decimal].match(text))
+
+
+def sniff_dialect(src: TextFile, header: int, *, sep: str | None = None,
+                  decimal: str | None = None, origin: str = "[log_format]") -> Dialect:
+    """Choose separator and decimal mark from the header line and the first data lines.
+
+    The separator is the first of tab, ``;``, ``,`` that splits the header and the first data
+    lines into at least two fields each. The decimal mark is ``.`` with a ``,`` separator;
+    otherwise it is the mark that numeric-looking cells use (``.`` when no cell has a fraction).
+    An explicit ``sep`` or ``decimal`` is checked, not trusted: a setting that contradicts the
+    file raises a FormatError saying what the file looks like instead.
+
+    Parameters
+    ----------
+    src : TextFile
+    header : int
+        0-based index of the header line (or first line, for files without one).
+    sep, decimal : str or None
+        Explicit settings, or None to sniff.
+    origin : str
+        Where explicit settings came from, quoted in messages.
+    """
+    lines = [src.line(i) for i in src.content_lines(header, _SNIFF_LINES)]
+    line_no = header + 1
+
+    def splits(s: str) -> bool:
+        return all(len(strip_trailing_empty(split_fields(ln, s))) >= 2 for ln in lines)
+
+    sniffed_sep = next((s for s in SEPARATORS if splits(s)), None)
+    if sep is None:
+        if sniffed_sep is None:
+            raise FormatError(src.path, line_no, "cannot tell the separator: expected ',', ';' or "
+                                                 f"tab between at least two columns, got {lines[0]!r}")
+        sep, sep_origin = sniffed_sep, "sniffed"
+    else:
+        sep_origin = origin
+        if not splits(sep):
+            hint = f"; the file looks {sep_name(sniffed_sep)}-separated" if sniffed_sep else ""
+            raise FormatError(src.path, line_no, f"separator {sep_name(sep)} (from {origin}) does not "
+                                                 f"split this line into columns{hint}: {lines[0]!r}")
+    cells = [c for ln in lines[1:] for c in split_fields(ln, sep)]
+    uses = {d for d in DECIMALS if d != sep and any(d in c and is_number(c, d) for c in cells)}
+    if decimal is None:
+        if len(uses) > 1:
+            raise FormatError(src.path, line_no + 1, "numbers use both '.' and ',' as decimal mark; "
+                                                     "set [log_format].decimal")
+        decimal = uses.pop() if uses else "."
+        dec_origin = "sniffed"
+    else:
+        dec_origin = origin
+        if decimal == sep:
+            raise FormatError(src.path, line_no, f"decimal mark {decimal!r} (from {origin}) cannot be "
+                                                 f"the separator {sep_name(sep)} as well")
+        if uses and decimal not in uses:
+            other = uses.pop()
+            raise FormatError(src.path, line_no + 1, f"decimal mark {decimal!r} (from {origin}) does not "
+                                                     f"match the file, whose numbers use {other!r}")
+    origin_text = "sniffed" if sep_origin == dec_origin == "sniffed" else origin
+    return Dialect(sep, decimal, origin_text)
+
+
+@dataclass(frozen=True)
+class Block:
+    """A parsed run of data rows.
+
+    Attributes
+    ----------
+    columns : dict of str to ndarray
+        float64 arrays for the numeric columns, object arrays of str for the text columns.
+    n_rows : int
+    line : ndarray of int or None
+        1-based line number of each row, when asked for.
+    """
+
+    columns: dict[str, np.ndarray]
+    n_rows: int
+    line: np.ndarray | None
+
+
+def read_block(src: TextFile, first: int, names: list[str], dialect: Dialect, *,
+               numeric: list[str], text: tuple[str, ...] = (), with_lines: bool = False,
+               expect: str = "") -> Block:
+    """Convert every data row from line index ``first`` to the end of the file.
+
+    Blank lines and ``#`` comment lines are skipped (they are not data rows); every other line
+    must have exactly ``len(names)`` fields, and the ``numeric`` ones must be finite numbers.
+
+    Parameters
+    ----------
+    src : TextFile
+    first : int
+        0-based index of the first line after the header.
+    names : list of str
+        One unique name per field of a row (trailing empty columns included).
+    dialect : Dialect
+    numeric : list of str
+        Names converted to float64.
+    text : tuple of str
+        Names kept as text.
+    with_lines : bool
+        Also return the 1-based line of each row.
+    expect : str
+        How the rows should look, for error messages (``"t_s;angle_deg;command_vpp"``).
+
+    Raises
+    ------
+    FormatError
+        At the first bad line: wrong number of fields, or a cell that is not a number.
+    """
+    offset = src.offset(first) if first > 0 else 0
+    buf = pa.py_buffer(src.data).slice(offset)
+    has_comments = src.data.startswith(b"#", offset) or src.data.find(b"\n#", offset) >= 0
+    if has_comments:
+        buf = pa.py_buffer(_drop_comment_lines(src, first))
+    types = {n: pa.float64() for n in numeric} | {n: pa.string() for n in text}
+    try:
+        table = pacsv.read_csv(
+            pa.BufferReader(buf),
+            read_options=pacsv.ReadOptions(column_names=names, block_size=1 << 22),
+            parse_options=pacsv.ParseOptions(delimiter=dialect.sep, newlines_in_values=False,
+                                             ignore_empty_lines=True),
+            convert_options=pacsv.ConvertOptions(
+                column_types=types, include_columns=list(numeric) + list(text),
+                decimal_point=dialect.decimal, null_values=[], strings_can_be_null=False,
+                quoted_strings_can_be_null=False),
+        )
+    except (pa.ArrowInvalid, pa.ArrowTypeError) as exc:
+        _diagnose(src, first, names, dialect, numeric, expect)
+        raise FormatError(src.path, None, f"unreadable table ({exc})") from None
+    except pa.ArrowException as exc:
+        raise FormatError(src.path, None, f"unreadable table ({exc})") from None
+    columns = {n: table.column(n).to_numpy() for n in numeric}
+    columns |= {n: np.asarray(table.column(n).to_pylist(), dtype=object) for n in text}
+    n_rows = table.num_rows
+    lines = None
+    if with_lines or has_comments:
+        lines = np.flatnonzero(src.kinds(first) == 0) + first + 1
+    for n in numeric:
+        bad = np.flatnonzero(~np.isfinite(columns[n]))
+        if bad.size:
+            row = int(bad[0])
+            line = int(lines[row]) if lines is not None else row_line(src, first, row)
+            cell = split_fields(src.line(line - 1), dialect.sep)[names.index(n)]
+            raise FormatError(src.path, line, f"column {n!r}: {cell!r} is not a finite number")
+    return Block(columns, n_rows, lines if with_lines else None)
+
+
+def row_line(src: TextFile, first: int, row: int) -> int:
+    """1-based line of data row ``row`` (0-based) of the block starting at line index ``first``."""
+    return int(np.flatnonzero(src.kinds(first) == 0)[row]) + first + 1
+
+
+def _drop_comment_lines(src: TextFile, first: int) -> bytes:
+    """The block from line ``first`` with its ``#`` lines removed (vectorised)."""
+    starts, _ = src._index()
+    kinds = src.kinds(first)
+    n = starts.size
+    line_end = np.concatenate((starts[1:], [len(src.data)]))  # next line start: keeps the newline
+    comment = np.flatnonzero(kinds == 2) + first
+    delta = np.zeros(len(src.data) + 1, dtype=np.int32)
+    np.add.at(delta, starts[comment], 1)
+    np.add.at(delta, line_end[comment], -1)
+    keep = np.cumsum(delta)[:-1] == 0
+    keep[: src.offset(first) if first < n else len(src.data)] = False
+    return np.frombuffer(src.data, dtype=np.uint8)[keep].tobytes()
+
+
+def _diagnose(src: TextFile, first: int, names: list[str], dialect: Dialect, numeric: list[str],
+              expect: str) -> None:
+    """Find the first line the fast path rejected and raise a FormatError naming it."""
+    n_fields = len(names)
+    index = {n: names.index(n) for n in numeric}
+    shape = f" like {expect!r}" if expect else ""
+    for i in range(first, src.n_lines):
+        text = src.line(i)
+        if not text or text.startswith("#"):
+            continue
+        fields = split_fields(text, dialect.sep)
+        if len(fields) != n_fields:
+            what = "truncated row? " if len(fields) < n_fields else ""
+            raise FormatError(src.path, i + 1, f"{what}expected {n_fields} fields separated by "
+                                               f"{sep_name(dialect.sep)}{shape}, got {len(fields)}")
+        for name, j in index.items():
+            cell = fields[j]
+            if not is_number(cell, dialect.decimal):
+                other = next((d for d in DECIMALS if d != dialect.decimal and d != dialect.sep), None)
+                hint = ""
+                if other and is_number(cell, other):
+                    hint = (f" with decimal mark {dialect.decimal!r} ({dialect.origin}); the cell "
+                            f"uses {other!r}")
+                shown = "empty cell" if cell == "" else f"{cell!r}"
+                raise FormatError(src.path, i + 1, f"column {name!r}: {shown} is not a number{hint}; "
+                                                   f"expected a number in every {name!r} cell")
