@@ -360,3 +360,19 @@ def _diagnose(src: TextFile, first: int, names: list[str], dialect: Dialect, num
                 shown = "empty cell" if cell == "" else f"{cell!r}"
                 raise FormatError(src.path, i + 1, f"column {name!r}: {shown} is not a number{hint}; "
                                                    f"expected a number in every {name!r} cell")
+
+
+def min_max_pairs(samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-timestamp (min, max) of a peak-detect channel holding two values per timestamp.
+
+    Parameters
+    ----------
+    samples : ndarray of shape (2 * n_times,)
+        Values in file order; each consecutive pair belongs to one timestamp, in either order.
+
+    Returns
+    -------
+    vmin, vmax : ndarray of shape (n_times,)
+    """
+    first, second = samples[0::2], samples[1::2]
+    return np.minimum(first, second), np.maximum(first, second)

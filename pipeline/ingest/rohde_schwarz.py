@@ -1,0 +1,116 @@
+"""Rohde & Schwarz RTB/RTM oscilloscope CSV exports (ecosystem.md section 3.3).
+
+One header line naming the unit of each column (``in s,C1 in V,C2 in V``), then numeric rows;
+no metadata block. Peak-detect (envelope) acquisitions write two rows per timestamp, min and
+max in either order. Times are printed with about six significant digits, so the interval is
+rebuilt from the first and last time, ``dt = (t_last - t_first) / (n_times - 1)``, never from
+rounded differences.
+"""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+from pipeline.errors import FormatError
+from pipeline.ingest._delimited import (
+    TextFile,
+    min_max_pairs,
+    read_block,
+    row_line,
+    sniff_dialect,
+    split_fields,
+    strip_trailing_empty,
+)
+from pipeline.ingest.model import ScopeCapture, ScopeChannel
+
+__all__ = ["read_rohde_schwarz_csv"]
+
+_TIME = re.compile(r"^in s$")
+_CHANNEL = re.compile(r"^(\S+) in (\S+)$")
+# A file whose first rows share timestamps but whose pairing later breaks is a damaged
+# peak-detect file (reported at the break) when at least this share of pairs match; below it,
+# equal neighbours are taken for rounding collisions of a normal capture.
+_PAIRED_SHARE = 0.9
+
+
+def read_rohde_schwarz_csv(path) -> ScopeCapture:
+    """Read a Rohde & Schwarz RTB/RTM CSV export.
+
+    Parameters
+    ----------
+    path : path-like
+
+    Returns
+    -------
+    ScopeCapture
+        ``format="rohde_schwarz"``; one channel per ``<name> in <unit>`` column. For peak-detect
+        files (every timestamp written twice) ``peak_detect=True``, ``samples`` keeps both rows
+        per timestamp in file order and ``vmin``/``vmax`` hold each pair's min and max.
+
+    Raises
+    ------
+    FormatError
+        Naming the file and 1-based line: wrong header, truncated row, non-numeric cell, time
+        going backwards, an unpaired row in a peak-detect file, fewer than two timestamps.
+    """
+    src = TextFile.open(path)
+    header = src.content_lines(0, 1)[0]
+    dialect = sniff_dialect(src, header, origin="the file")
+    fields = split_fields(src.line(header), dialect.sep)
+    named = strip_trailing_empty(fields)
+    matches = [_CHANNEL.match(f) for f in named[1:]]
+    if not named or not _TIME.match(named[0]) or len(named) < 2 or not all(matches):
+        raise FormatError(src.path, header + 1, "expected the Rohde & Schwarz header 'in s,C1 in V"
+                                                f"[,C2 in V...]', got {src.line(header)[:80]!r}")
+    channels = [m.group(1) for m in matches]
+    units = [m.group(2) for m in matches]
+    if len(set(channels)) != len(channels):
+        raise FormatError(src.path, header + 1, f"channel names repeat in the header: {channels}")
+    names = ["t_s"] + channels + [f"_empty{i}" for i in range(len(named), len(fields))]
+    first = header + 1
+    block = read_block(src, first, names, dialect, numeric=["t_s"] + channels,
+                       expect=dialect.sep.join(named))
+    t = block.columns["t_s"]
+    n = block.n_rows
+    if n < 2:
+        raise FormatError(src.path, first + 1, f"expected at least two data rows, got {n}")
+
+    peak = _is_peak_detect(src, first, t)
+    times = t[0::2] if peak else t
+    back = np.flatnonzero(np.diff(times) < 0)
+    if back.size:
+        row = (int(back[0]) + 1) * (2 if peak else 1)
+        raise FormatError(src.path, row_line(src, first, row), f"time {t[row]!r} s is earlier than "
+                                                               f"the previous row's {t[row - 1]!r} s")
+    n_times = times.size
+    if n_times < 2 or times[-1] == times[0]:
+        raise FormatError(src.path, first + 1, "expected at least two distinct timestamps")
+    dt_s = (float(times[-1]) - float(times[0])) / (n_times - 1)
+    out = {}
+    for name, unit in zip(channels, units, strict=True):
+        samples = block.columns[name]
+        vmin, vmax = min_max_pairs(samples) if peak else (samples, samples)
+        out[name] = ScopeChannel(name=name, unit=unit, samples=samples, vmin=vmin, vmax=vmax)
+    return ScopeCapture(path=src.path, format="rohde_schwarz", t0_s=float(times[0]), dt_s=dt_s,
+                        n_times=int(n_times), peak_detect=peak, channels=out)
+
+
+def _is_peak_detect(src: TextFile, first: int, t: np.ndarray) -> bool:
+    """True when every timestamp is written twice; raise where a peak-detect file breaks."""
+    if t[0] != t[1]:
+        return False
+    m = t.size // 2
+    same = t[0: 2 * m: 2] == t[1: 2 * m: 2]
+    if t.size % 2 == 0 and same.all():
+        return True
+    if same.mean() < _PAIRED_SHARE:
+        return False
+    if same.all():  # odd row count with every full pair intact: the last row lost its partner
+        row, what = t.size - 1, "the last row has no partner (truncated file?)"
+    else:
+        row = 2 * int(np.flatnonzero(~same)[0]) + 1
+        what = f"expected time {t[row - 1]!r} s again, got {t[row]!r} s"
+    raise FormatError(src.path, row_line(src, first, row),
+                      f"peak-detect capture (two rows per timestamp): {what}")

@@ -1,0 +1,233 @@
+"""Tektronix oscilloscope CSV exports (ecosystem.md section 3.1 and 3.2).
+
+Three layouts, told apart by their first cells:
+
+``legacy`` (TDS1000/TDS2000/TBS1000, one file per channel)
+    An 18-row key/value header in columns 0-1 beside the data in columns 3-4, every row ending
+    with a comma. The time column is rounded, so time is rebuilt from the header:
+    ``t_i = (i - Trigger Point) * Sample Interval`` (Trigger Point is the sample index of t = 0).
+``resaved`` (the legacy file after a spreadsheet round trip)
+    An extra first line ``,,,x,y``, numbers rewritten (``2.50E+03``), no trailing comma.
+``new`` (MSO/DPO3000 style, all channels in one file)
+    A key/value header block, then a ``TIME,CH1,CH2`` row and the data.
+
+Peak-detect captures (``Pt Fmt`` / ``Point Format`` = ``ENV``) alternate min and max samples:
+they give ``peak_detect=True`` with one (vmin, vmax) pair per timestamp.
+"""
+
+from __future__ import annotations
+
+import re
+import warnings
+
+import numpy as np
+
+from pipeline.errors import FormatError, PipelineWarning
+from pipeline.ingest._delimited import (
+    TextFile,
+    is_number,
+    min_max_pairs,
+    read_block,
+    row_line,
+    sniff_dialect,
+    split_fields,
+    strip_trailing_empty,
+)
+from pipeline.ingest.model import ScopeCapture, ScopeChannel
+
+__all__ = ["read_tektronix_csv"]
+
+_LEGACY_HEADER_ROWS = 18
+_LEGACY_REQUIRED = ("Record Length", "Sample Interval", "Trigger Point", "Source")
+
+
+def read_tektronix_csv(path) -> ScopeCapture:
+    """Read a Tektronix CSV export (legacy, spreadsheet re-saved, or new style).
+
+    Parameters
+    ----------
+    path : path-like
+
+    Returns
+    -------
+    ScopeCapture
+        ``format`` is ``tektronix_legacy``, ``tektronix_resaved`` or ``tektronix_new``. Channel
+        names come from ``Source`` (legacy) or the column header (new); samples are the values
+        exactly as written; ``header`` holds the key/value block as text.
+
+    Raises
+    ------
+    FormatError
+        Naming the file and 1-based line: unknown layout, missing or non-numeric header value,
+        truncated row, non-numeric cell, record length not matching the rows.
+    """
+    src = TextFile.open(path)
+    content = src.content_lines(0, 2)
+    first = [_first_cell(src.line(i)) for i in content]
+    if first[0] == "Record Length":
+        return _read_legacy(src, content[0], "tektronix_legacy")
+    if first[0] == "" and first[1:] == ["Record Length"]:
+        return _read_legacy(src, content[1], "tektronix_resaved")
+    if first[0] == "Model":
+        return _read_new(src)
+    raise FormatError(src.path, content[0] + 1,
+                      "not a Tektronix CSV: expected the first cell to be 'Record Length' (TDS/TBS "
+                      f"legacy), ',,,x,y' then 'Record Length' (re-saved) or 'Model' (new style), got "
+                      f"{src.line(content[0])[:60]!r}")
+
+
+def _first_cell(line: str) -> str:
+    """First cell under any separator: a spreadsheet re-save may use ';' instead of ','."""
+    return re.split(r"[,;\t]", line, maxsplit=1)[0].strip().strip('"')
+
+
+def _number(src: TextFile, header: dict, lines: dict, key: str, decimal: str) -> float:
+    text = header[key]
+    if not is_number(text, decimal):
+        raise FormatError(src.path, lines[key], f"header {key!r}: expected a number, got {text!r}")
+    return float(text.replace(decimal, "."))
+
+
+def _pair_dt(t_file: np.ndarray, interval_s: float) -> float:
+    """Interval between timestamps of an ENV capture (two rows per timestamp).
+
+    Files may advance the time column per row or per pair; the ratio of the time column's span
+    to the number of pairs tells which, as a whole multiple of the sample interval.
+    """
+    n_times = t_file.size // 2
+    if n_times < 2:
+        return 2 * interval_s
+    step = (t_file[2 * (n_times - 1)] - t_file[0]) / (n_times - 1)
+    return interval_s * max(1, round(step / interval_s))
+
+
+def _read_legacy(src: TextFile, start: int, fmt: str) -> ScopeCapture:
+    dialect = sniff_dialect(src, start, origin="the file")
+    row = strip_trailing_empty(split_fields(src.line(start), dialect.sep))
+    n_fields = len(split_fields(src.line(start), dialect.sep))
+    if len(row) != 5:
+        raise FormatError(src.path, start + 1, "expected 5 fields 'key,value,,time,value' (legacy "
+                                               f"Tektronix), got {len(row)}")
+    names = ["key", "value", "_blank", "time_s", "value_v"] + [f"_empty{i}" for i in range(5, n_fields)]
+    block = read_block(src, start, names, dialect, numeric=["time_s", "value_v"],
+                       text=("key", "value"), expect="key,value,,time,value")
+    keys, values = block.columns["key"], block.columns["value"]
+    header, lines = {}, {}
+    for i in np.flatnonzero(keys != ""):
+        if i >= _LEGACY_HEADER_ROWS:
+            raise FormatError(src.path, _line_of(src, start, int(i)), f"unexpected header key "
+                              f"{keys[i]!r}: the legacy header holds {_LEGACY_HEADER_ROWS} rows")
+        header[str(keys[i])] = str(values[i])
+        lines[str(keys[i])] = _line_of(src, start, int(i))
+    missing = [k for k in _LEGACY_REQUIRED if k not in header]
+    if missing:
+        raise FormatError(src.path, start + 1, f"legacy Tektronix header lacks {', '.join(map(repr, missing))} "
+                                               f"(expected key/value pairs in columns 0-1 of the first {_LEGACY_HEADER_ROWS} rows)")
+    n_record = _number(src, header, lines, "Record Length", dialect.decimal)
+    interval_s = _number(src, header, lines, "Sample Interval", dialect.decimal)
+    trigger = _number(src, header, lines, "Trigger Point", dialect.decimal)
+    if not interval_s > 0:
+        raise FormatError(src.path, lines["Sample Interval"], f"Sample Interval must be > 0 s, got {interval_s}")
+    if n_record != block.n_rows:
+        raise FormatError(src.path, _line_of(src, start, block.n_rows - 1),
+                          f"header Record Length is {n_record:g} but the file has {block.n_rows} data rows "
+                          "(truncated file?)")
+    t_file = block.columns["time_s"]
+    samples = block.columns["value_v"]
+    peak = header.get("Pt Fmt", "Y").upper() == "ENV"
+    rebuilt = (np.arange(block.n_rows) - trigger) * interval_s
+    warns = []
+    if peak:
+        _check_even(src, block.n_rows, start)
+        dt_s = _pair_dt(t_file, interval_s)
+    else:
+        dt_s = interval_s
+        worst = int(np.argmax(np.abs(t_file - rebuilt)))
+        if abs(t_file[worst] - rebuilt[worst]) > interval_s / 2:
+            warns.append(f"{src.path}:{_line_of(src, start, worst)}: time column {t_file[worst]!r} s differs "
+                         f"from (i - Trigger Point) * Sample Interval = {rebuilt[worst]!r} s by more than "
+                         "half a sample; using the header")
+    name = header["Source"]
+    unit = header.get("Vertical Units", "V")
+    channel = _channel(name, unit, samples, peak)
+    return _capture(src, fmt, float(rebuilt[0]), dt_s, channel.vmin.size, peak, {name: channel},
+                    header, warns)
+
+
+def _read_new(src: TextFile) -> ScopeCapture:
+    header, lines = {}, {}
+    table_line = None
+    for i in src.content_lines(0, 200):
+        fields = split_fields(src.line(i), ",")
+        if fields[0].upper() == "TIME":
+            table_line = i
+            break
+        if fields[0]:
+            header[fields[0]] = fields[1] if len(fields) > 1 else ""
+            lines[fields[0]] = i + 1
+    if table_line is None:
+        raise FormatError(src.path, None, "Tektronix new-style CSV without a 'TIME,CH1,...' row "
+                                          "after its header block")
+    dialect = sniff_dialect(src, table_line, origin="the file")
+    fields = split_fields(src.line(table_line), dialect.sep)
+    channels_named = strip_trailing_empty(fields)[1:]
+    if not channels_named or any(not c for c in channels_named):
+        raise FormatError(src.path, table_line + 1, "expected 'TIME' then one name per channel "
+                                                    f"(CH1, CH2...), got {src.line(table_line)!r}")
+    names = ["TIME"] + channels_named + [f"_empty{i}" for i in range(len(channels_named) + 1, len(fields))]
+    block = read_block(src, table_line + 1, names, dialect, numeric=["TIME"] + channels_named,
+                       expect=",".join(["TIME"] + channels_named))
+    if block.n_rows < 2:
+        raise FormatError(src.path, table_line + 2, "expected at least two data rows")
+    t_file = block.columns["TIME"]
+    if "Record Length" in header:
+        n_record = _number(src, header, lines, "Record Length", dialect.decimal)
+        if n_record != block.n_rows:
+            raise FormatError(src.path, _line_of(src, table_line + 1, block.n_rows - 1),
+                              f"header Record Length is {n_record:g} but the file has {block.n_rows} data "
+                              "rows (truncated file?)")
+    peak = header.get("Point Format", "Y").upper() == "ENV"
+    interval_s = None
+    if "Sample Interval" in header:
+        interval_s = _number(src, header, lines, "Sample Interval", dialect.decimal)
+    if peak:
+        _check_even(src, block.n_rows, table_line + 1)
+        n_times = block.n_rows // 2
+        dt_s = (_pair_dt(t_file, interval_s) if interval_s
+                else (t_file[2 * (n_times - 1)] - t_file[0]) / max(n_times - 1, 1))
+    else:
+        dt_s = interval_s or (t_file[-1] - t_file[0]) / (block.n_rows - 1)
+    if not dt_s > 0:
+        raise FormatError(src.path, table_line + 2, f"time does not increase (sample interval {dt_s!r} s)")
+    unit = header.get("Vertical Units", "V")
+    channels = {c: _channel(c, unit, block.columns[c], peak) for c in channels_named}
+    n_times = next(iter(channels.values())).vmin.size
+    return _capture(src, "tektronix_new", float(t_file[0]), float(dt_s), n_times, peak, channels,
+                    header, [])
+
+
+def _line_of(src: TextFile, first: int, row: int) -> int:
+    return row_line(src, first, row)
+
+
+def _check_even(src: TextFile, n_rows: int, first: int) -> None:
+    if n_rows % 2:
+        raise FormatError(src.path, _line_of(src, first, n_rows - 1),
+                          "peak-detect (ENV) capture with an odd number of samples: expected "
+                          "alternating min and max values, the last one is unpaired")
+
+
+def _channel(name: str, unit: str, samples: np.ndarray, peak: bool) -> ScopeChannel:
+    if peak:
+        vmin, vmax = min_max_pairs(samples)
+    else:
+        vmin = vmax = samples
+    return ScopeChannel(name=name, unit=unit, samples=samples, vmin=vmin, vmax=vmax)
+
+
+def _capture(src, fmt, t0_s, dt_s, n_times, peak, channels, header, warns) -> ScopeCapture:
+    for w in warns:
+        warnings.warn(w, PipelineWarning, stacklevel=3)
+    return ScopeCapture(path=src.path, format=fmt, t0_s=float(t0_s), dt_s=float(dt_s),
+                        n_times=int(n_times), peak_detect=peak, channels=channels,
+                        header=dict(header), warnings=tuple(warns))
