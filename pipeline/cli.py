@@ -1,0 +1,317 @@
+"""The ``fes`` command (DESIGN.md section 6): parses arguments and calls the runner or a stage.
+
+Logging is configured here and nowhere else: one stderr handler on the package logger
+``pipeline`` that writes through tqdm, so log lines do not break the progress bar. Results go to
+files (or, for ``fes design``, to stdout); progress, logs and the run summary go to stderr.
+
+Exit status: 0 success, 1 when a session (or a cohort stage) failed, 2 for usage errors (argparse,
+a nonexistent ROOT, a folder without sessions).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+
+
+class _TqdmHandler(logging.Handler):
+    def emit(self, record: logging.LogRecord) -> None:
+        from tqdm import tqdm
+
+        try:
+            tqdm.write(self.format(record), file=sys.stderr)
+        except Exception:
+            self.handleError(record)
+
+
+def _configure_logging(*, quiet: bool, verbose: int) -> None:
+    level = logging.ERROR if quiet else logging.INFO if verbose else logging.WARNING
+    logger = logging.getLogger("pipeline")
+    for handler in list(logger.handlers):
+        if isinstance(handler, _TqdmHandler):
+            logger.removeHandler(handler)
+    handler = _TqdmHandler()
+    handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    logger.addHandler(handler)
+    logger.setLevel(level)
+    logger.propagate = False
+
+
+def parse_range(text: str) -> list[float]:
+    """``"45:90:5"`` -> 45, 50, ..., 90 (end included); ``"60"`` -> [60]; ``"45,60"`` -> both.
+
+    Raises
+    ------
+    argparse.ArgumentTypeError
+        Not a number, a ``start:stop:step`` with step <= 0 or stop < start, or too many values.
+    """
+    try:
+        if ":" not in text:
+            values = [float(v) for v in text.replace(",", " ").split()]
+        else:
+            parts = [float(v) for v in text.split(":")]
+            if len(parts) != 3:
+                raise ValueError
+            start, stop, step = parts
+            if step <= 0 or stop < start:
+                raise argparse.ArgumentTypeError(
+                    f"range {text!r}: need start <= stop and step > 0 (start:stop:step)")
+            n = int(round((stop - start) / step))
+            if n > 10_000:
+                raise argparse.ArgumentTypeError(f"range {text!r} has more than 10000 values")
+            # Rounding to 12 digits keeps 1.5:4:0.5 from producing 3.5000000000000004.
+            values = [round(start + i * step, 12) for i in range(n + 1)
+                      if start + i * step <= stop + 1e-9 * max(1.0, abs(stop))]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a number, a list '45,60' or a range start:stop:step, got {text!r}") from None
+    if not values:
+        raise argparse.ArgumentTypeError(f"no value in {text!r}")
+    return values
+
+
+def _numbers(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.replace(",", " ").split()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected numbers separated by spaces, got {text!r}") from None
+    if not values:
+        raise argparse.ArgumentTypeError("expected at least one number")
+    return values
+
+
+def _complex_numbers(text: str) -> list[complex]:
+    try:
+        values = [complex(v.replace("i", "j")) for v in text.replace(",", " ").split()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected poles such as '0.8 0.7+0.2j 0.7-0.2j', got {text!r}") from None
+    if not values:
+        raise argparse.ArgumentTypeError("expected at least one pole")
+    return values
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("-q", "--quiet", action="store_true",
+                        help="no progress bar, no summary of successful sessions, errors only")
+    common.add_argument("-v", "--verbose", action="count", default=0,
+                        help="log why every stage ran or was skipped")
+
+    parser = argparse.ArgumentParser(
+        prog="fes", description="Batch analysis of FES sessions (DESIGN.md section 6).")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def add_exec(p):
+        p.add_argument("--jobs", type=_positive_int, default=None,
+                       help="worker processes (default: CPU count)")
+        p.add_argument("--executor", choices=("local", "dask"), default="local")
+        p.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                       help="Dask scheduler address (tcp://host:8786); default: a LocalCluster")
+        p.add_argument("--force", action="store_true", help="ignore the cache, recompute all")
+
+    p = sub.add_parser("run", parents=[common], help="the whole pipeline: ROOT -> OUT")
+    p.add_argument("root", metavar="ROOT", type=Path)
+    p.add_argument("--out", metavar="OUT", type=Path, required=True)
+    add_exec(p)
+
+    p = sub.add_parser("ingest", parents=[common], help="session folders -> OUT/mcap")
+    p.add_argument("root", metavar="ROOT", type=Path)
+    p.add_argument("--out", metavar="OUT", type=Path, required=True)
+    add_exec(p)
+
+    p = sub.add_parser("analyze", parents=[common], help="OUT/mcap -> OUT/analysis")
+    p.add_argument("out", metavar="OUT", type=Path)
+    add_exec(p)
+
+    p = sub.add_parser("report", parents=[common],
+                       help="OUT/analysis -> OUT/tables, OUT/reports, OUT/rerun")
+    p.add_argument("out", metavar="OUT", type=Path)
+    add_exec(p)
+
+    p = sub.add_parser("view", parents=[common], help="open a session MCAP in the Rerun viewer")
+    p.add_argument("mcap", metavar="MCAP", type=Path)
+    p.add_argument("--save", metavar="FILE.rrd", type=Path, default=None,
+                   help="write a recording instead of opening the viewer")
+
+    p = sub.add_parser("simulate", parents=[common], help="write a simulated cohort")
+    p.add_argument("--cohort", choices=("souza2019", "example"), required=True)
+    p.add_argument("--out", metavar="DIR", type=Path, required=True)
+    p.add_argument("--seed", type=int, default=None)
+
+    p = sub.add_parser("design", help="controller design")
+    design = p.add_subparsers(dest="design", required=True, metavar="METHOD")
+
+    p = design.add_parser("pi", parents=[common], help="PI by the frequency-response method")
+    p.add_argument("--kp", type=float, required=True, help="plant gain, deg/Vpp")
+    p.add_argument("--tp", type=float, required=True, help="plant time constant, s")
+    p.add_argument("--delay", type=float, default=None, help="plant dead time, s")
+    p.add_argument("--pm", type=parse_range, default=None, metavar="45:90:5",
+                   help="phase margins, degrees")
+    p.add_argument("--wc-tp", type=parse_range, default=None, metavar="1.5:4:0.5",
+                   help="crossover frequency times Tp")
+    p.add_argument("--kc-max", type=float, default=None, help="cap on Kc")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+    p = design.add_parser("rst", parents=[common], help="RST by pole placement")
+    p.add_argument("--a", type=_numbers, required=True, metavar='"1 -1.46 0.50"',
+                   help="A(q^-1), ascending powers")
+    p.add_argument("--b", type=_numbers, required=True, metavar='"0 -0.16 -0.17"',
+                   help="B(q^-1) with its delay as leading zeros, ascending powers")
+    closed = p.add_mutually_exclusive_group(required=True)
+    closed.add_argument("--poles", type=_complex_numbers, metavar='"0.8 0.7+0.2j 0.7-0.2j"',
+                        help="closed-loop poles (z-plane)")
+    closed.add_argument("--p", type=_numbers, metavar='"1 -1.88 0.97 -0.08"',
+                        help="closed-loop polynomial P(q^-1), ascending powers")
+    p.add_argument("--integrator", action=argparse.BooleanOptionalAction, default=None,
+                   help="impose an integrator in S (library default: yes)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+    p = sub.add_parser("validate", parents=[common],
+                       help="check manifests and files without writing anything")
+    p.add_argument("root", metavar="ROOT", type=Path)
+    p.add_argument("--jobs", type=_positive_int, default=None)
+    return parser
+
+
+def _run_command(args, *, root, out, stages, record_name) -> int:
+    from pipeline import runner
+
+    report = runner.run(root, out, stages=stages, jobs=args.jobs, executor=args.executor,
+                        scheduler=args.scheduler, force=args.force, progress=not args.quiet,
+                        record_name=record_name)
+    print(runner.format_summary(report, failures_only=args.quiet), file=sys.stderr)
+    return EXIT_FAILED if report.exit_code else EXIT_OK
+
+
+def _cmd_run(args) -> int:
+    from pipeline import runner
+
+    code = _run_command(args, root=args.root, out=args.out, stages=runner.ALL_STAGES,
+                        record_name="run.json")
+    if not args.quiet:
+        print(f"reports: {args.out / 'reports' / 'index.html'}", file=sys.stderr)
+    return code
+
+
+def _cmd_ingest(args) -> int:
+    return _run_command(args, root=args.root, out=args.out, stages=("ingest",),
+                        record_name="ingest.json")
+
+
+def _cmd_analyze(args) -> int:
+    return _run_command(args, root=None, out=args.out, stages=("analyze",),
+                        record_name="analyze.json")
+
+
+def _cmd_report(args) -> int:
+    return _run_command(args, root=None, out=args.out, stages=("rerun", "tables", "report"),
+                        record_name="report.json")
+
+
+def _cmd_validate(args) -> int:
+    from pipeline import runner
+
+    results = runner.validate(args.root, jobs=args.jobs, progress=not args.quiet)
+    for r in results:
+        for w in r.warnings:
+            print(f"{r.path}: warning: {w}", file=sys.stderr)
+        if r.status == "failed":
+            print(r.error, file=sys.stderr)
+        elif not args.quiet:
+            print(f"{r.path}: ok", file=sys.stderr)
+    failed = sum(r.status == "failed" for r in results)
+    print(f"{len(results)} session(s) checked, {failed} failed", file=sys.stderr)
+    return EXIT_FAILED if failed else EXIT_OK
+
+
+def _cmd_view(args) -> int:
+    from pipeline.viz.rerun import view_session
+
+    if not args.mcap.is_file():
+        raise _Usage(f"{args.mcap}: no such file")
+    view_session(args.mcap, save=args.save)
+    return EXIT_OK
+
+
+def _cmd_simulate(args) -> int:
+    from pipeline.simulate import simulate_cohort
+
+    kwargs = {} if args.seed is None else {"seed": args.seed}
+    simulate_cohort(args.cohort, args.out, **kwargs)
+    if not args.quiet:
+        print(f"cohort {args.cohort} written to {args.out}", file=sys.stderr)
+    return EXIT_OK
+
+
+def _cmd_design_pi(args) -> int:
+    from pipeline.design.pi import design_pi
+
+    kwargs = {k: v for k, v in (("pm_deg", args.pm), ("wc_tp", args.wc_tp),
+                                ("kc_max", args.kc_max), ("delay_s", args.delay))
+              if v is not None}
+    try:
+        result = design_pi(args.kp, args.tp, **kwargs)
+    except ValueError as exc:
+        raise _Usage(str(exc)) from exc
+    print(json.dumps(result.to_dict()) if args.json else result.to_text())
+    return EXIT_OK
+
+
+def _cmd_design_rst(args) -> int:
+    from pipeline.design.rst import design_rst, poly_from_poles
+
+    kwargs = {} if args.integrator is None else {"integrator": args.integrator}
+    try:
+        p = args.p if args.p is not None else poly_from_poles(args.poles)
+        result = design_rst(args.a, args.b, p, **kwargs)
+    except ValueError as exc:
+        raise _Usage(str(exc)) from exc
+    print(json.dumps(result.to_dict()) if args.json else result.to_text())
+    return EXIT_OK
+
+
+class _Usage(Exception):
+    """Bad values the parser cannot see (exit status 2)."""
+
+
+_COMMANDS = {"run": _cmd_run, "ingest": _cmd_ingest, "analyze": _cmd_analyze,
+             "report": _cmd_report, "validate": _cmd_validate, "view": _cmd_view,
+             "simulate": _cmd_simulate, "pi": _cmd_design_pi, "rst": _cmd_design_rst}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``fes`` console script; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _configure_logging(quiet=getattr(args, "quiet", False), verbose=getattr(args, "verbose", 0))
+    command = args.design if args.command == "design" else args.command
+    from pipeline.runner import UsageError
+
+    try:
+        return _COMMANDS[command](args)
+    except (UsageError, _Usage) as exc:
+        print(f"fes {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,303 @@
+"""Runner orchestration against small stand-in workers: caching, invalidation, failure isolation.
+
+The stand-ins keep the real stages' declared inputs and outputs (so the cache sees the real
+file lists) and replace only the workers with cheap deterministic ones; the real stages are
+exercised end to end in ``test_end_to_end.py``.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from pipeline import runner
+from pipeline.errors import FormatError
+
+MANIFEST = """schema = "fes-session/1"
+volunteer = "{volunteer}"
+date = 2019-05-03
+side = "right"
+joint = "knee"
+
+[[trials]]
+id = "ol"
+kind = "open_loop"
+muscles = "q"
+log = "ol_log.csv"
+
+[[trials]]
+id = "t01"
+kind = "closed_loop"
+muscles = "q"
+target_deg = 30.0
+controller = {{ type = "pi", kc = 2.11, tc = 3.2 }}
+log = "t01_log.csv"
+"""
+
+
+def make_cohort(root: Path, n: int) -> list[Path]:
+    folders = []
+    for i in range(n):
+        folder = root / f"V{i:02d}" / "2019-05-03_right"
+        folder.mkdir(parents=True)
+        (folder / "session.toml").write_text(MANIFEST.format(volunteer=f"V{i:02d}"))
+        for trial in ("ol", "t01"):
+            (folder / f"{trial}_log.csv").write_text(f"t_s,angle_deg,command_vpp\n0,{i},1\n")
+        folders.append(folder)
+    (root / "README.txt").write_text("loose file, ignored\n")
+    return folders
+
+
+def fake_ingest(*, ctx, in_files, out_files, config):
+    data = b""
+    for name in sorted(in_files):
+        path = in_files.pop(name)
+        if b"CORRUPT" in path.read_bytes():
+            raise FormatError(path, 3, "expected 3 numeric cells, found 1 (truncated row?)")
+        data += name.encode() + b"\n" + path.read_bytes()
+    out_files["mcap"].write_bytes(data)
+
+
+def fake_analyze(*, ctx, in_files, out_files, config):
+    data = in_files.pop("mcap").read_bytes()
+    if b"BUG" in data:
+        {}["missing"]  # noqa: B018 - an unexpected exception inside a stage
+    doc = {"volunteer": ctx.volunteer, "session": ctx.session, "bytes": len(data),
+           "gain": config["params"]["gain"] * 1.5}
+    out_files["analysis"].write_text(runner.dump_json(doc))
+
+
+def fake_rerun(*, ctx, in_files, out_files, config):
+    in_files.pop("mcap")
+    in_files.pop("analysis")
+    out_files["rrd"].write_bytes(b"rrd")
+
+
+def fake_tables(*, ctx, in_files, out_files, config):
+    docs = ctx.load_docs(in_files)
+    lines = ["volunteer,session,bytes,gain"] + [
+        f"{d['volunteer']},{d['session']},{d['bytes']},{d['gain']}" for d in docs]
+    for name in out_files:
+        out_files[name].write_text("\n".join(lines) + "\n")
+
+
+def fake_report(*, ctx, in_files, out_files, config):
+    docs = ctx.load_docs(in_files)
+    for name, path in out_files.items():
+        path.write_text(f"<html>{name} {len(docs)}</html>")
+
+
+def analyze_config(config):
+    return {"params": {"gain": 2.0, **config.get("analyze", {})}}
+
+
+FAKES = {
+    "ingest": replace(runner.STAGES["ingest"], worker=fake_ingest),
+    "analyze": replace(runner.STAGES["analyze"], worker=fake_analyze, stage_config=analyze_config),
+    "rerun": replace(runner.STAGES["rerun"], worker=fake_rerun),
+    "tables": replace(runner.STAGES["tables"], worker=fake_tables),
+    "report": replace(runner.STAGES["report"], worker=fake_report),
+}
+
+
+def run(root, out, **kwargs):
+    return runner.run(root, out, jobs=1, registry=FAKES, **kwargs)
+
+
+def actions(report) -> dict[tuple[str, str], str]:
+    return {(row["unit"], row["stage"]): row["action"] for row in report.stage_log()}
+
+
+@pytest.fixture()
+def cohort(tmp_path):
+    root = tmp_path / "root"
+    return root, make_cohort(root, 3), tmp_path / "out"
+
+
+def test_first_run_writes_every_output_and_run_json(cohort):
+    root, folders, out = cohort
+    report = run(root, out)
+    assert report.exit_code == 0
+    assert set(actions(report).values()) == {"ran"}
+    for v in ("V00", "V01", "V02"):
+        for path in (f"mcap/{v}/2019-05-03_right.mcap", f"analysis/{v}/2019-05-03_right.json",
+                     f"rerun/{v}/2019-05-03_right.rrd", f"reports/{v}.html"):
+            assert (out / path).is_file(), path
+    record = json.loads((out / "run.json").read_text())
+    assert {"version", "started", "finished", "sessions"} <= set(record)
+    entry = record["sessions"][0]
+    assert {"volunteer", "session", "path", "status", "error", "stages", "input_hash"} <= set(entry)
+    assert entry["status"] == "ok" and entry["error"] is None
+    assert set(entry["stages"]) == {"ingest", "analyze", "rerun"}
+    assert entry["path"] == str(folders[0])
+    assert len(entry["input_hash"]) == 64
+    assert (out / "tables" / "trials.csv").read_text().count("\n") == 4
+
+
+def test_unchanged_rerun_does_no_work(cohort):
+    root, _, out = cohort
+    run(root, out)
+    report = run(root, out)
+    assert set(actions(report).values()) == {"skipped"}
+    assert {s.status for s in report.sessions} == {"skipped"}
+    assert all("cache hit" in row["reason"] for row in report.stage_log())
+    assert report.exit_code == 0
+
+
+def test_changing_one_file_reruns_only_that_session_and_the_cohort(cohort):
+    root, folders, out = cohort
+    run(root, out)
+    with open(folders[1] / "t01_log.csv", "a") as fh:
+        fh.write("0.1,2,3\n")
+    report = run(root, out)
+    got = actions(report)
+    assert got[("V01/2019-05-03_right", "ingest")] == "ran"
+    assert got[("V01/2019-05-03_right", "analyze")] == "ran"
+    assert got[("V00/2019-05-03_right", "ingest")] == "skipped"
+    assert got[("V02/2019-05-03_right", "rerun")] == "skipped"
+    assert got[("cohort", "tables")] == "ran" and got[("cohort", "report")] == "ran"
+    reason = next(r["reason"] for r in report.stage_log()
+                  if r["unit"].startswith("V01") and r["stage"] == "ingest")
+    assert reason == "inputs changed (t01_log.csv)"
+
+
+def test_config_slice_and_force_invalidate(cohort):
+    root, _, out = cohort
+    run(root, out)
+    report = run(root, out, config={"analyze": {"gain": 3.0}})
+    got = actions(report)
+    assert got[("V00/2019-05-03_right", "ingest")] == "skipped"
+    assert got[("V00/2019-05-03_right", "analyze")] == "ran"
+    reason = next(r["reason"] for r in report.stage_log() if r["stage"] == "analyze")
+    assert reason == "config changed (params)"
+    report = run(root, out, config={"analyze": {"gain": 3.0}}, force=True)
+    assert set(actions(report).values()) == {"ran"}
+    assert all(r["reason"] == "forced (--force)" for r in report.stage_log())
+
+
+def test_config_with_a_global_key_is_refused(cohort):
+    root, _, out = cohort
+    with pytest.raises(runner.UsageError, match="not stage names"):
+        run(root, out, config={"jobs": 4})
+
+
+def test_missing_or_tampered_output_is_recomputed(cohort):
+    root, _, out = cohort
+    run(root, out)
+    (out / "analysis" / "V00" / "2019-05-03_right.json").unlink()
+    (out / "tables" / "correlations.csv").write_text("edited by hand\n")
+    report = run(root, out)
+    log = {(r["unit"], r["stage"]): r for r in report.stage_log()}
+    assert log[("V00/2019-05-03_right", "analyze")]["action"] == "ran"
+    assert log[("V00/2019-05-03_right", "analyze")]["reason"].startswith("output analysis missing")
+    assert log[("V00/2019-05-03_right", "ingest")]["action"] == "skipped"
+    assert log[("cohort", "tables")]["reason"].startswith("output correlations_csv changed")
+    assert (out / "tables" / "correlations.csv").read_text() != "edited by hand\n"
+
+
+def test_format_error_fails_one_session_verbatim_others_complete(cohort):
+    root, folders, out = cohort
+    run(root, out)
+    bad = folders[1] / "t01_log.csv"
+    bad.write_text("t_s,angle_deg,command_vpp\n0,1,1\nCORRUPT\n")
+    report = run(root, out)
+    assert report.exit_code == 1
+    by_vol = {s.volunteer: s for s in report.sessions}
+    assert by_vol["V01"].status == "failed"
+    assert by_vol["V01"].error == f"{bad}:3: expected 3 numeric cells, found 1 (truncated row?)"
+    assert by_vol["V00"].status == "skipped" and by_vol["V02"].status == "skipped"
+    # the failed session's stale outputs are gone; the cohort tables hold the two others only
+    assert not (out / "mcap" / "V01" / "2019-05-03_right.mcap").exists()
+    assert not (out / "analysis" / "V01" / "2019-05-03_right.json").exists()
+    table = (out / "tables" / "trials.csv").read_text()
+    assert "V00" in table and "V02" in table and "V01" not in table
+    record = json.loads((out / "run.json").read_text())
+    assert [s["status"] for s in record["sessions"]] == ["skipped", "failed", "skipped"]
+
+
+def test_unexpected_exception_names_type_and_project_frame(cohort, monkeypatch):
+    root, folders, out = cohort
+    (folders[0] / "ol_log.csv").write_text("BUG\n")
+    report = run(root, out)
+    failed = report.failed[0]
+    assert failed.volunteer == "V00"
+    assert failed.error.startswith("KeyError: 'missing'")
+    assert failed.log[-1]["stage"] == "analyze" and failed.log[-1]["action"] == "failed"
+    assert failed.traceback and any("pipeline/runner.py" in line for line in failed.traceback)
+    assert report.exit_code == 1
+
+
+def test_bad_manifest_fails_that_session_with_the_key(cohort):
+    root, folders, out = cohort
+    toml = folders[2] / "session.toml"
+    toml.write_text(toml.read_text().replace('side = "right"', 'side = "up"'))
+    report = run(root, out)
+    failed = report.failed
+    assert len(failed) == 1 and failed[0].path == str(folders[2])
+    assert failed[0].error.startswith(f"{toml}: side:")
+    assert report.exit_code == 1
+    assert len([s for s in report.sessions if s.status == "ok"]) == 2
+
+
+def test_duplicate_output_names_are_refused(cohort):
+    root, folders, out = cohort
+    twin = root / "elsewhere" / "2019-05-03_right"
+    twin.mkdir(parents=True)
+    for f in folders[0].iterdir():
+        (twin / f.name).write_bytes(f.read_bytes())
+    report = run(root, out)
+    assert len(report.failed) == 1
+    assert "also defined by" in report.failed[0].error
+
+
+def test_usage_errors(tmp_path):
+    with pytest.raises(runner.UsageError, match="no such folder"):
+        run(tmp_path / "nope", tmp_path / "out")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(runner.UsageError, match="no session folder"):
+        run(tmp_path / "empty", tmp_path / "out")
+    with pytest.raises(runner.UsageError, match="jobs"):
+        runner.run(tmp_path / "empty", tmp_path / "out", jobs=0)
+
+
+def test_stale_temporary_files_are_removed_and_never_final(cohort):
+    root, _, out = cohort
+    run(root, out)
+    stale = out / "analysis" / "V00" / ".2019-05-03_right.tmp999.json"
+    stale.write_text("{partial")
+    run(root, out)
+    assert not stale.exists()
+
+
+def test_starting_from_out_analyze_only(cohort):
+    root, _, out = cohort
+    run(root, out, stages=("ingest",))
+    assert not (out / "analysis").exists()
+    report = run(None, out, stages=("analyze",), record_name="analyze.json")
+    assert [s.status for s in report.sessions] == ["ok"] * 3
+    assert (out / "analyze.json").is_file()
+    with pytest.raises(runner.UsageError, match="needs ROOT"):
+        run(None, out, stages=("ingest",))
+
+
+def test_summary_names_failures(cohort):
+    root, folders, out = cohort
+    (folders[1] / "ol_log.csv").write_text("CORRUPT\n")
+    report = run(root, out)
+    text = runner.format_summary(report)
+    assert "failed" in text and "ol_log.csv:3" in text
+    assert "1 failed" in text.splitlines()[-1]
+    quiet = runner.format_summary(report, failures_only=True)
+    assert "V00" not in quiet and "V01" in quiet
+
+
+def test_dump_json_is_deterministic_and_strict():
+    import numpy as np
+
+    doc = {"b": np.float64(0.1) * 3, "a": [np.int64(2), float("nan"), np.array([1.5, np.inf])]}
+    text = runner.dump_json(doc)
+    assert text == runner.dump_json(dict(reversed(doc.items())))
+    assert json.loads(text) == {"a": [2, None, [1.5, None]], "b": 0.30000000000000004}
