@@ -1,0 +1,523 @@
+"""Kalman filter and Rauch-Tung-Striebel smoother for goniometer angles (DOMAIN.md section 4).
+
+Model
+-----
+The state is kinematic: ``x = (angle, velocity)`` for ``model="cv"`` (constant velocity, driven by
+white acceleration noise) or ``x = (angle, velocity, acceleration)`` for ``model="ca"`` (constant
+acceleration, driven by white jerk noise). Over a step ``dt`` the transition is the Taylor matrix
+``F[i, j] = dt**(j - i) / (j - i)!`` and the process noise the exact discretisation of continuous
+white noise of spectral density ``q`` on the highest derivative,
+``Q[i, j] = q dt**(2d - 1 - i - j) / ((d - 1 - i)! (d - 1 - j)! (2d - 1 - i - j))`` with ``d`` the
+state dimension (``q`` in deg^2/s^3 for "cv", deg^2/s^5 for "ca"). The angle is observed with
+white noise of variance ``r`` (deg^2).
+
+Conventions shared by both implementations (so that they agree to rounding):
+
+- step 0 is a pure update of the prior ``x0 = (first finite angle, 0[, 0])``,
+  ``P0 = diag(initial_sd)**2`` (a transition with ``dt = 0``); ``Fs[k]`` is the transition INTO
+  step ``k`` (filterpy's convention);
+- a NaN angle is a missing sample: the filter predicts through it without an update;
+- the innovations log-likelihood sums ``-(log(2 pi S_k) + nu_k**2 / S_k) / 2`` over the measured
+  samples, leaving out the first ``d`` of them (they only resolve the diffuse prior).
+
+``method="reference"`` runs filterpy's ``KalmanFilter.batch_filter`` and ``rts_smoother``.
+``method="fast"`` runs the same recursions but replaces every stretch of regularly sampled,
+measured samples on which the covariance has converged (to ``steady_rtol`` of the steady state
+from ``scipy.linalg.solve_discrete_are``) by the steady-state filter and smoother, evaluated as
+linear recursions with ``scipy.signal.lfilter``. Until convergence (record start, after every gap,
+around irregular steps) it runs the exact time-varying recursion sample by sample, so the two
+methods agree from the first sample, not only after the transient.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+import scipy.optimize
+import scipy.signal
+
+__all__ = ["SmoothedAngle", "smooth_angle", "estimate_measurement_noise"]
+
+logger = logging.getLogger("pipeline.analysis.smoothing")
+
+MODELS = {"cv": 2, "ca": 3}
+METHODS = ("auto", "fast", "reference")
+# Below this many regular samples a steady stretch is cheaper to run through the exact loop.
+_MIN_STEADY_RUN = 16
+
+
+@dataclass(frozen=True)
+class SmoothedAngle:
+    """Kalman/RTS-smoothed angle.
+
+    Attributes
+    ----------
+    t_s : ndarray of shape (n_samples,)
+        Sample times, seconds (as given).
+    angle : ndarray of shape (n_samples,)
+        Smoothed angle, degrees (same reference as the input). No NaN.
+    velocity : ndarray of shape (n_samples,)
+        Smoothed angular velocity, deg/s.
+    acceleration : ndarray of shape (n_samples,) or None
+        Smoothed angular acceleration, deg/s^2 (``model="ca"`` only).
+    q : float
+        Process noise spectral density used (deg^2/s^3 for "cv", deg^2/s^5 for "ca").
+    r : float
+        Measurement noise variance used, deg^2.
+    gaps : tuple of (float, float)
+        Runs of missing (NaN) samples as ``(start_s, end_s)``: times of the first and last missing
+        sample of each run.
+    loglik : float
+        Innovations log-likelihood of the data under ``(q, r)`` (see module docstring).
+    params : dict
+        Every setting used, including where ``q`` and ``r`` came from and the method that ran.
+    """
+
+    t_s: np.ndarray
+    angle: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray | None
+    q: float
+    r: float
+    gaps: tuple[tuple[float, float], ...]
+    loglik: float
+    params: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        n = self.t_s.shape
+        for name in ("angle", "velocity", "acceleration"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            if value.shape != n:
+                raise ValueError(f"SmoothedAngle.{name} has shape {value.shape}, expected {n}")
+            if not np.all(np.isfinite(value)):
+                raise ValueError(f"SmoothedAngle.{name} contains non-finite values")
+        if not (self.q > 0 and self.r > 0):
+            raise ValueError(f"SmoothedAngle needs q > 0 and r > 0, got q={self.q}, r={self.r}")
+        if (self.acceleration is None) != (self.params.get("model") == "cv"):
+            raise ValueError("SmoothedAngle.acceleration must be set exactly for model 'ca'")
+
+
+def _transition(dt: float, dim: int) -> np.ndarray:
+    F = np.eye(dim)
+    for i in range(dim):
+        for j in range(i + 1, dim):
+            F[i, j] = dt ** (j - i) / math.factorial(j - i)
+    return F
+
+
+def _process_noise(dt: float, dim: int, q: float) -> np.ndarray:
+    Q = np.empty((dim, dim))
+    for i in range(dim):
+        for j in range(dim):
+            p = 2 * dim - 1 - i - j
+            Q[i, j] = q * dt**p / (math.factorial(dim - 1 - i) * math.factorial(dim - 1 - j) * p)
+    return Q
+
+
+@dataclass(frozen=True)
+class _Steady:
+    """Steady-state filter and smoother for one sampling period."""
+
+    F: np.ndarray
+    Pp: np.ndarray  # prediction covariance (DARE solution)
+    Pf: np.ndarray  # filtered covariance
+    K: np.ndarray  # Kalman gain, shape (dim,)
+    S: float  # innovation variance
+    A: np.ndarray  # closed-loop filter matrix: xf[k] = A xf[k-1] + K z[k]
+    C: np.ndarray  # RTS gain: xs[k] = xf[k] + C (xs[k+1] - F xf[k])
+
+
+def _steady_state(dt: float, dim: int, q: float, r: float) -> _Steady | None:
+    F = _transition(dt, dim)
+    Q = _process_noise(dt, dim, q)
+    H = np.zeros((dim, 1))
+    H[0, 0] = 1.0
+    try:
+        # The filter Riccati equation is the control DARE of the dual system (F', H').
+        Pp = scipy.linalg.solve_discrete_are(F.T, H, Q, np.array([[r]]))
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        logger.debug("no steady state for dt=%g q=%g r=%g: %s", dt, q, r, exc)
+        return None
+    if not np.all(np.isfinite(Pp)):
+        return None
+    Pp = (Pp + Pp.T) / 2
+    S = Pp[0, 0] + r
+    K = Pp[:, 0] / S
+    Pf = Pp - np.outer(K, Pp[0])
+    A = (np.eye(dim) - np.outer(K, H[:, 0])) @ F
+    C = np.linalg.solve(Pp, F @ Pf).T
+    return _Steady(F=F, Pp=Pp, Pf=Pf, K=K, S=S, A=A, C=C)
+
+
+def _linear_recursion(M: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """``y[:, m] = M y[:, m-1] + u[:, m]`` with ``y[:, -1] = 0``, without a loop over m.
+
+    By Cayley-Hamilton, ``sum_i c_i y[m-i] = sum_l B_l u[m-l]`` where ``c`` is the characteristic
+    polynomial of M and ``B_l`` its Faddeev-LeVerrier matrices; the right side is a short FIR sum
+    and the left an all-pole filter that ``lfilter`` runs in C.
+    """
+    n = M.shape[0]
+    coef = [1.0]
+    B = []
+    Mk = np.zeros_like(M)
+    for k in range(1, n + 1):
+        Mk = M @ Mk + coef[-1] * np.eye(n)
+        B.append(Mk)
+        coef.append(-np.trace(M @ Mk) / k)
+    w = B[0] @ u
+    for lag in range(1, min(n, u.shape[1])):
+        w[:, lag:] += B[lag] @ u[:, :-lag]
+    for i in range(n):
+        w[i] = scipy.signal.lfilter([1.0], coef, w[i])
+    return w
+
+
+@dataclass
+class _Segment:
+    start: int
+    stop: int
+    Pf: np.ndarray | None  # (stop-start, d, d) for exact segments, None for steady ones
+    Pp: np.ndarray | None
+    steady: _Steady | None = None
+
+
+def _forward_fast(dt, z, measured, regular, dim, q, r, x0, P0, steady, steady_rtol):
+    """Kalman filter: exact recursion until converged, then steady-state stretches."""
+    n = z.size
+    xf = np.empty((dim, n))
+    segments: list[_Segment] = []
+    # Index of the next sample (>= k) that breaks a steady stretch (missing or irregular).
+    breaks = np.flatnonzero(~(measured & regular))
+    loglik = 0.0
+    n_measured = 0
+    x = x0.copy()
+    P = P0.copy()
+    ex_start, ex_Pf, ex_Pp = 0, [], []
+    F_cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+    if steady is not None:
+        scale = np.sqrt(np.outer(np.diag(steady.Pp), np.diag(steady.Pp)))
+    k = 0
+    while k < n:
+        FQ = F_cache.get(dt[k])
+        if FQ is None:
+            FQ = F_cache.setdefault(dt[k], (_transition(dt[k], dim), _process_noise(dt[k], dim, q)))
+        F, Q = FQ
+        xp = F @ x
+        Pp = F @ P @ F.T + Q
+        if measured[k]:
+            S = Pp[0, 0] + r
+            K = Pp[:, 0] / S
+            nu = z[k] - xp[0]
+            x = xp + K * nu
+            P = Pp - np.outer(K, Pp[0])
+            if n_measured >= dim:
+                loglik -= 0.5 * (math.log(2 * math.pi * S) + nu * nu / S)
+            n_measured += 1
+        else:
+            x, P = xp, Pp
+        xf[:, k] = x
+        ex_Pf.append(P)
+        ex_Pp.append(Pp)
+        k += 1
+        if (
+            steady is not None
+            and measured[k - 1]
+            and regular[k - 1]
+            and np.all(np.abs(Pp - steady.Pp) <= steady_rtol * scale)
+        ):
+            stop = breaks[np.searchsorted(breaks, k)] if breaks.size and breaks[-1] >= k else n
+            if stop - k >= _MIN_STEADY_RUN:
+                segments.append(_Segment(ex_start, k, np.array(ex_Pf), np.array(ex_Pp)))
+                u = np.outer(steady.K, z[k:stop])
+                u[:, 0] += steady.A @ x
+                xf[:, k:stop] = _linear_recursion(steady.A, u)
+                # Innovations of the steady stretch: nu[m] = z[m] - (F xf[m-1])[0].
+                nu = z[k:stop] - steady.F[0] @ xf[:, k - 1 : stop - 1]
+                count = stop - k - max(0, dim - n_measured)
+                loglik -= 0.5 * (
+                    count * math.log(2 * math.pi * steady.S)
+                    + float(nu[stop - k - count :] @ nu[stop - k - count :]) / steady.S
+                )
+                n_measured += stop - k
+                segments.append(_Segment(k, stop, None, None, steady))
+                x = xf[:, stop - 1].copy()
+                P = steady.Pf.copy()
+                ex_start, ex_Pf, ex_Pp = stop, [], []
+                k = stop
+    if ex_Pf:
+        segments.append(_Segment(ex_start, n, np.array(ex_Pf), np.array(ex_Pp)))
+    return xf, segments, loglik
+
+
+def _covariances(segment: _Segment, k: int) -> tuple[np.ndarray, np.ndarray]:
+    if segment.steady is not None:
+        return segment.steady.Pf, segment.steady.Pp
+    return segment.Pf[k - segment.start], segment.Pp[k - segment.start]
+
+
+def _backward_fast(xf, segments, dt, dim):
+    """RTS smoother over the forward pass; steady stretches as one backward linear recursion."""
+    n = xf.shape[1]
+    xs = np.empty_like(xf)
+    xs[:, n - 1] = xf[:, n - 1]
+    k = n - 2
+    si = len(segments) - 1
+    while k >= 0:
+        while segments[si].start > k:
+            si -= 1
+        seg = segments[si]
+        if seg.steady is not None and k + 1 < seg.stop:
+            st = seg.steady
+            s = seg.start
+            u = (np.eye(dim) - st.C @ st.F) @ xf[:, s : k + 1][:, ::-1]
+            u[:, 0] += st.C @ xs[:, k + 1]
+            xs[:, s : k + 1] = _linear_recursion(st.C, u)[:, ::-1]
+            k = s - 1
+            continue
+        Pf_k, _ = _covariances(seg, k)
+        nxt = seg if k + 1 < seg.stop else segments[si + 1]
+        _, Pp_next = _covariances(nxt, k + 1)
+        F = _transition(dt[k + 1], dim)
+        C = np.linalg.solve(Pp_next, F @ Pf_k).T
+        xs[:, k] = xf[:, k] + C @ (xs[:, k + 1] - F @ xf[:, k])
+        k -= 1
+    return xs
+
+
+def _run_reference(dt, z, measured, dim, q, r, x0, P0):
+    """filterpy batch_filter + rts_smoother; returns smoothed states (dim, n) and loglik."""
+    from filterpy.kalman import KalmanFilter
+
+    kf = KalmanFilter(dim_x=dim, dim_z=1)
+    kf.x = x0.reshape(dim, 1).copy()
+    kf.P = P0.copy()
+    kf.R = np.array([[r]])
+    kf.H = np.zeros((1, dim))
+    kf.H[0, 0] = 1.0
+    Fs = np.array([_transition(d, dim) for d in dt])
+    Qs = np.array([_process_noise(d, dim, q) for d in dt])
+    # filterpy skips the update for z=None; pass scalars (a column z silently broadcasts x).
+    zs = [float(v) if m else None for v, m in zip(z, measured, strict=True)]
+    means, covs, means_p, covs_p = kf.batch_filter(zs, Fs=Fs, Qs=Qs)
+    xs, _, _, _ = kf.rts_smoother(means, covs, Fs=Fs, Qs=Qs)
+    idx = np.flatnonzero(measured)[dim:]
+    nu = z[idx] - means_p[idx, 0, 0]
+    S = covs_p[idx, 0, 0] + r
+    loglik = -0.5 * float(np.sum(np.log(2 * np.pi * S) + nu * nu / S))
+    return xs[:, :, 0].T, loglik
+
+
+def estimate_measurement_noise(
+    t_s, angle_deg, *, baseline_window=None, quantisation_deg=0.0, r_min_deg2=1e-8
+) -> tuple[float, str]:
+    """Measurement-noise variance R of a goniometer angle, deg^2.
+
+    ``R = var(angle over baseline_window) + quantisation_deg**2 / 12`` (sample variance, ddof=1)
+    when the window ``(start_s, end_s)`` (half-open ``[start, end)``) holds at least 3 finite
+    samples. Otherwise the noise is estimated from the whole record by the robust
+    second-difference estimator ``(1.4826 MAD(diff(angle, 2)))**2 / 6`` (white noise of variance
+    s2 gives second differences of variance 6 s2; a smooth movement barely contributes), plus the
+    same quantisation term. The result is floored at ``r_min_deg2`` so that noise-free records
+    still give a proper filter.
+
+    Returns
+    -------
+    r_deg2 : float
+    source : str
+        "baseline" or "second_difference".
+    """
+    t = np.asarray(t_s, dtype=float)
+    y = np.asarray(angle_deg, dtype=float)
+    quant = quantisation_deg**2 / 12.0
+    if baseline_window is not None:
+        lo, hi = baseline_window
+        sel = (t >= lo) & (t < hi) & np.isfinite(y)
+        if np.count_nonzero(sel) >= 3:
+            return max(float(np.var(y[sel], ddof=1)) + quant, r_min_deg2), "baseline"
+    d2 = np.diff(y[np.isfinite(y)], 2)
+    if d2.size == 0:
+        return max(quant, r_min_deg2), "second_difference"
+    mad = float(np.median(np.abs(d2 - np.median(d2))))
+    return max((1.4826 * mad) ** 2 / 6.0 + quant, r_min_deg2), "second_difference"
+
+
+def _missing_runs(t: np.ndarray, measured: np.ndarray) -> tuple[tuple[float, float], ...]:
+    miss = (~measured).astype(np.int8)
+    edges = np.diff(np.concatenate(([0], miss, [0])))
+    starts = np.flatnonzero(edges == 1)
+    stops = np.flatnonzero(edges == -1) - 1
+    return tuple((float(t[a]), float(t[b])) for a, b in zip(starts, stops, strict=True))
+
+
+def smooth_angle(
+    t_s,
+    angle_deg,
+    *,
+    model: str = "cv",
+    r_deg2: float | None = None,
+    q: float | None = None,
+    quantisation_deg: float = 0.0,
+    baseline_window: tuple[float, float] | None = None,
+    method: str = "auto",
+    q_bounds_rel: tuple[float, float] = (1e-10, 1e6),
+    q_xatol: float = 0.01,
+    initial_sd: tuple[float, ...] = (10.0, 100.0, 1000.0),
+    regular_rtol: float = 1e-6,
+    steady_rtol: float = 1e-12,
+    r_min_deg2: float = 1e-8,
+) -> SmoothedAngle:
+    """Kalman filter + Rauch-Tung-Striebel smoother of an angle record.
+
+    Parameters
+    ----------
+    t_s : array_like of shape (n_samples,)
+        Sample times, seconds, strictly increasing (irregular spacing allowed).
+    angle_deg : array_like of shape (n_samples,)
+        Measured angle, degrees; NaN marks a missing sample.
+    model : {"cv", "ca"}
+        Constant-velocity or constant-acceleration kinematic model (module docstring).
+    r_deg2 : float, optional
+        Measurement-noise variance, deg^2. Default: :func:`estimate_measurement_noise` with
+        ``baseline_window`` and ``quantisation_deg``.
+    q : float, optional
+        Process-noise spectral density (deg^2/s^3 for "cv", deg^2/s^5 for "ca"). Default: the
+        maximiser of the innovations log-likelihood, found by a bounded scalar search over
+        ``log q`` (``scipy.optimize.minimize_scalar``, tolerance ``q_xatol`` in ``log q``).
+    quantisation_deg : float
+        ADC quantisation step, degrees; adds ``step**2 / 12`` to the estimated R.
+    baseline_window : (float, float), optional
+        Pre-stimulus window ``[start_s, end_s)`` whose variance estimates R.
+    method : {"auto", "fast", "reference"}
+        "reference" runs filterpy (``batch_filter`` + ``rts_smoother``); "fast" the steady-state
+        vectorised recursion with exact transients (module docstring); "auto" is "fast".
+    q_bounds_rel : (float, float)
+        Search bounds of the dimensionless ratio ``q dt**(2d-1) / r`` (``dt`` the median step).
+    initial_sd : tuple of float
+        Prior standard deviations of angle (deg), velocity (deg/s) and acceleration (deg/s^2).
+    regular_rtol : float
+        Steps within this relative tolerance of the median step count as regular; the fast method
+        uses the median step for them.
+    steady_rtol : float
+        The fast method switches to the steady state once every prediction-covariance entry is
+        within ``steady_rtol`` (relative to ``sqrt(P_ii P_jj)``) of the DARE solution.
+    r_min_deg2 : float
+        Floor of the estimated R, deg^2.
+
+    Returns
+    -------
+    SmoothedAngle
+    """
+    if model not in MODELS:
+        raise ValueError(f"model must be one of {sorted(MODELS)}, got {model!r}")
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    dim = MODELS[model]
+    t = np.asarray(t_s, dtype=float)
+    z = np.asarray(angle_deg, dtype=float)
+    if t.ndim != 1 or z.shape != t.shape:
+        raise ValueError(
+            f"t_s and angle_deg must be 1-D of equal length, got shapes {t.shape} and {z.shape}"
+        )
+    if not np.all(np.isfinite(t)):
+        raise ValueError("t_s contains non-finite times")
+    dt = np.diff(t, prepend=t[:1])
+    if t.size > 1 and np.any(dt[1:] <= 0):
+        k = int(np.flatnonzero(dt[1:] <= 0)[0]) + 1
+        raise ValueError(f"t_s must be strictly increasing; sample {k} at {t[k]} s is not")
+    measured = np.isfinite(z)
+    if np.count_nonzero(measured) < dim + 2:
+        raise ValueError(
+            f"need at least {dim + 2} finite angle samples for model {model!r}, "
+            f"got {np.count_nonzero(measured)}"
+        )
+    if len(initial_sd) < dim or min(initial_sd[:dim]) <= 0:
+        raise ValueError(f"initial_sd needs {dim} positive values, got {initial_sd!r}")
+    if q is not None and not q > 0:
+        raise ValueError(f"q must be > 0, got {q}")
+    if r_deg2 is not None and not r_deg2 > 0:
+        raise ValueError(f"r_deg2 must be > 0, got {r_deg2}")
+
+    if r_deg2 is None:
+        r, r_source = estimate_measurement_noise(
+            t,
+            z,
+            baseline_window=baseline_window,
+            quantisation_deg=quantisation_deg,
+            r_min_deg2=r_min_deg2,
+        )
+    else:
+        r, r_source = float(r_deg2), "given"
+
+    dt_ref = float(np.median(dt[1:]))
+    regular = np.abs(dt - dt_ref) <= regular_rtol * dt_ref
+    regular[0] = False
+    used = "reference" if method == "reference" else "fast"
+    dt_fast = np.where(regular, dt_ref, dt)
+    zf = np.where(measured, z, 0.0)
+    x0 = np.zeros(dim)
+    x0[0] = z[measured][0]
+    P0 = np.diag(np.asarray(initial_sd[:dim], dtype=float) ** 2)
+
+    def run(qv: float, smooth: bool):
+        if used == "reference":
+            xs, ll = _run_reference(dt, zf, measured, dim, qv, r, x0, P0)
+            return xs, ll
+        steady = _steady_state(dt_ref, dim, qv, r) if np.any(regular) else None
+        xf, segments, ll = _forward_fast(
+            dt_fast, zf, measured, regular, dim, qv, r, x0, P0, steady, steady_rtol
+        )
+        return (_backward_fast(xf, segments, dt_fast, dim) if smooth else None), ll
+
+    if q is None:
+        unit = dt_ref ** (2 * dim - 1) / r
+        lo, hi = (math.log(b / unit) for b in q_bounds_rel)
+
+        def negloglik(logq: float) -> float:
+            if used == "reference":
+                return -run(math.exp(logq), True)[1]
+            return -run(math.exp(logq), False)[1]
+
+        res = scipy.optimize.minimize_scalar(
+            negloglik, bounds=(lo, hi), method="bounded", options={"xatol": q_xatol}
+        )
+        qv, q_source = float(math.exp(res.x)), "max_loglik"
+        if min(res.x - lo, hi - res.x) < 10 * q_xatol:
+            logger.debug("q search ended at a bound (q=%g)", qv)
+            q_source = "max_loglik_at_bound"
+    else:
+        qv, q_source = float(q), "given"
+
+    xs, loglik = run(qv, True)
+    params = {
+        "model": model,
+        "method": method,
+        "method_used": used,
+        "q_source": q_source,
+        "r_source": r_source,
+        "quantisation_deg": quantisation_deg,
+        "baseline_window": None if baseline_window is None else tuple(baseline_window),
+        "q_bounds_rel": tuple(q_bounds_rel),
+        "q_xatol": q_xatol,
+        "initial_sd": tuple(initial_sd[:dim]),
+        "regular_rtol": regular_rtol,
+        "steady_rtol": steady_rtol,
+        "r_min_deg2": r_min_deg2,
+        "dt_s": dt_ref,
+    }
+    return SmoothedAngle(
+        t_s=t,
+        angle=xs[0].copy(),
+        velocity=xs[1].copy(),
+        acceleration=xs[2].copy() if dim == 3 else None,
+        q=qv,
+        r=r,
+        gaps=_missing_runs(t, measured),
+        loglik=float(loglik),
+        params=params,
+    )
