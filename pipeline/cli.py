@@ -269,8 +269,15 @@ def _cmd_design_pi(args) -> int:
         result = design_pi(args.kp, args.tp, **kwargs)
     except ValueError as exc:
         raise _Usage(str(exc)) from exc
-    print(json.dumps(result.to_dict()) if args.json else result.to_text())
+    _print_design(result, as_json=args.json)
     return EXIT_OK
+
+
+def _print_design(result, *, as_json: bool) -> None:
+    from pipeline.runner import to_jsonable
+
+    print(json.dumps(to_jsonable(result.to_dict()), allow_nan=False) if as_json
+          else result.to_text())
 
 
 def _cmd_design_rst(args) -> int:
@@ -282,7 +289,7 @@ def _cmd_design_rst(args) -> int:
         result = design_rst(args.a, args.b, p, **kwargs)
     except ValueError as exc:
         raise _Usage(str(exc)) from exc
-    print(json.dumps(result.to_dict()) if args.json else result.to_text())
+    _print_design(result, as_json=args.json)
     return EXIT_OK
 
 

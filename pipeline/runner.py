@@ -30,7 +30,7 @@ import traceback
 import warnings
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field, replace
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 from pipeline import __version__
@@ -349,18 +349,18 @@ STAGES: dict[str, Stage] = {
 # JSON helpers.
 
 
-def _jsonable(obj):
+def to_jsonable(obj):
     """Plain JSON types: numpy scalars/arrays to Python, NaN/inf to null (JSON has neither)."""
     if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
+        return [to_jsonable(v) for v in obj]
     if isinstance(obj, float):
         return float(obj) if math.isfinite(obj) else None
     if obj is None or isinstance(obj, str | bool | int):
         return obj
     if hasattr(obj, "tolist"):  # numpy arrays and scalars
-        return _jsonable(obj.tolist())
+        return to_jsonable(obj.tolist())
     if isinstance(obj, Path):
         return obj.as_posix()
     raise TypeError(f"cannot write a {type(obj).__name__} to JSON: {obj!r}")
@@ -368,7 +368,7 @@ def _jsonable(obj):
 
 def dump_json(doc) -> str:
     """Deterministic JSON text: sorted keys, shortest round-trip floats, one trailing newline."""
-    return json.dumps(_jsonable(doc), sort_keys=True, indent=1, ensure_ascii=False, allow_nan=False) + "\n"
+    return json.dumps(to_jsonable(doc), sort_keys=True, indent=1, ensure_ascii=False, allow_nan=False) + "\n"
 
 
 def _read_json(path: Path):
@@ -629,7 +629,7 @@ class RunReport:
 
 
 def _now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+    return datetime.now(UTC).isoformat(timespec="seconds")
 
 
 @contextlib.contextmanager

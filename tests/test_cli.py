@@ -1,0 +1,119 @@
+"""The ``fes`` command line (DESIGN.md section 6): parsing, exit statuses, ``fes design`` output."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from pipeline import cli
+from pipeline.design.pi import design_pi
+from pipeline.design.rst import design_rst, poly_from_poles
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [("45:90:5", [45.0 + 5 * i for i in range(10)]),
+     ("1.5:4:0.5", [1.5, 2.0, 2.5, 3.0, 3.5, 4.0]),
+     ("60", [60.0]),
+     ("45,60", [45.0, 60.0]),
+     ("0.1:0.3:0.1", [0.1, 0.2, 0.3])],
+    ids=["degrees", "wc-tp", "single", "list", "float-steps"],
+)
+def test_parse_range(text, expected):
+    assert cli.parse_range(text) == expected
+
+
+@pytest.mark.parametrize("text", ["45:90", "90:45:5", "45:90:0", "a:b:c", "", "1:2:3:4"])
+def test_parse_range_rejects(text):
+    with pytest.raises(argparse.ArgumentTypeError):
+        cli.parse_range(text)
+
+
+def test_design_pi_json_is_one_object_matching_the_library(capsys):
+    code = cli.main(["design", "pi", "--kp", "0.6", "--tp", "0.9", "--pm", "45:90:15",
+                     "--wc-tp", "1.5:4:0.5", "--kc-max", "4", "--json"])
+    assert code == 0
+    out = capsys.readouterr().out
+    doc = json.loads(out)  # exactly one JSON document, nothing else on stdout
+    expected = design_pi(0.6, 0.9, pm_deg=[45, 60, 75, 90], wc_tp=[1.5, 2, 2.5, 3, 3.5, 4],
+                         kc_max=4.0)
+    assert len(doc["rows"]) == len(expected.rows) > 0
+    for row, ref in zip(doc["rows"], expected.rows, strict=True):
+        assert {"pm_deg", "wc", "kc", "tc"} <= set(row)
+        assert row["pm_deg"] == ref.pm_deg and row["kc"] == pytest.approx(ref.kc)
+        assert row["tc"] == pytest.approx(ref.tc) and row["wc"] == pytest.approx(ref.wc)
+
+
+def test_design_pi_text(capsys):
+    assert cli.main(["design", "pi", "--kp", "0.6", "--tp", "0.9"]) == 0
+    assert capsys.readouterr().out.splitlines()[0].split()[:2] == ["pm_deg", "wc_tp"]
+
+
+def test_design_rst_json_poles_and_p(capsys):
+    a, b = [1, -1.46, 0.50], [0, -0.16, -0.17]
+    poles = [0.8, 0.7 + 0.2j, 0.7 - 0.2j]
+    assert cli.main(["design", "rst", "--a", "1 -1.46 0.50", "--b", "0 -0.16 -0.17",
+                     "--poles", "0.8 0.7+0.2j 0.7-0.2j", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    ref = design_rst(a, b, poly_from_poles(poles))
+    for key in ("r", "s", "t"):
+        np.testing.assert_allclose(doc[key], getattr(ref, key))
+    # A S + B R = P, checked on what was printed
+    ps = np.convolve(a, doc["s"])
+    br = np.convolve(b, doc["r"])
+    n = max(len(ps), len(br))
+    closed = np.pad(ps, (0, n - len(ps))) + np.pad(br, (0, n - len(br)))
+    p = poly_from_poles(poles)
+    np.testing.assert_allclose(closed[: len(p)], p, atol=1e-12)
+
+    assert cli.main(["design", "rst", "--a", "1 -1.46 0.50", "--b", "0 -0.16 -0.17",
+                     "--p", "1 -1.88 0.97 -0.08", "--no-integrator", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    ref = design_rst(a, b, [1, -1.88, 0.97, -0.08], integrator=False)
+    np.testing.assert_allclose(doc["r"], ref.r)
+    assert doc["integrator"] is False
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [["run", "ROOT"],  # --out is required
+     ["frobnicate"],
+     ["design", "pi", "--kp", "x", "--tp", "1"],
+     ["design", "rst", "--a", "1 -0.5", "--b", "0 1"],  # neither --poles nor --p
+     ["design", "rst", "--a", "1", "--b", "1", "--p", "1", "--poles", "0.5"],
+     ["run", "ROOT", "--out", "OUT", "--jobs", "0"],
+     ["run", "ROOT", "--out", "OUT", "--executor", "spark"]],
+    ids=["missing-out", "unknown-command", "bad-number", "no-poles", "poles-and-p", "jobs-0",
+         "bad-executor"],
+)
+def test_argparse_usage_errors_exit_2(argv, capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(argv)
+    assert exc.value.code == 2
+
+
+def test_value_errors_exit_2(tmp_path, capsys):
+    assert cli.main(["design", "pi", "--kp", "0.6", "--tp", "0.9", "--pm", "30"]) == 2
+    assert "pm_deg" in capsys.readouterr().err
+    assert cli.main(["run", str(tmp_path / "missing"), "--out", str(tmp_path / "out")]) == 2
+    assert "no such folder" in capsys.readouterr().err
+    assert cli.main(["validate", str(tmp_path / "missing")]) == 2
+    (tmp_path / "empty").mkdir()
+    assert cli.main(["ingest", str(tmp_path / "empty"), "--out", str(tmp_path / "o")]) == 2
+    assert cli.main(["analyze", str(tmp_path / "empty")]) == 2
+    assert cli.main(["run", str(tmp_path / "empty"), "--out", str(tmp_path / "o"),
+                     "--scheduler", "tcp://127.0.0.1:1"]) == 2
+
+
+def test_console_script_exit_status(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", str(tmp_path / "nope"),
+                           "--out", str(tmp_path / "out")], capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 2
+    assert proc.stdout == ""
+    assert "no such folder" in proc.stderr
