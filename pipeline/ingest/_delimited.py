@@ -28,6 +28,7 @@ SEPARATORS = ("\t", ";", ",")  # sniffing preference: a tab or ';' file may hold
 DECIMALS = (".", ",")
 _SEP_NAMES = {"\t": "tab", ";": "';'", ",": "','"}
 _SNIFF_LINES = 50
+_NON_BLANK = re.compile(rb"\S")
 
 
 def sep_name(sep: str) -> str:
@@ -89,7 +90,7 @@ class TextFile:
             raise FormatError(path, None, f"cannot read: {exc.strerror}") from None
         if data.startswith(BOM):
             data = data[len(BOM):]
-        if not data.strip():
+        if _NON_BLANK.search(data) is None:  # stops at the first non-blank byte
             raise FormatError(path, 1, "empty file; expected a header row and data rows")
         return cls(path, data)
 
@@ -278,7 +279,8 @@ def read_block(src: TextFile, first: int, names: list[str], dialect: Dialect, *,
     """
     offset = src.offset(first) if first > 0 else 0
     buf = pa.py_buffer(src.data).slice(offset)
-    has_comments = src.data.startswith(b"#", offset) or src.data.find(b"\n#", offset) >= 0
+    # A one-byte search runs at memchr speed; only files holding a '#' pay for the line index.
+    has_comments = src.data.find(b"#", offset) >= 0 and bool((src.kinds(first) == 2).any())
     if has_comments:
         buf = pa.py_buffer(_drop_comment_lines(src, first))
     types = {n: pa.float64() for n in numeric} | {n: pa.string() for n in text}
