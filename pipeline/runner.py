@@ -150,6 +150,11 @@ class CohortContext:
     def record_path(self, stage: str) -> Path:
         return self.out / ".cache" / "cohort" / f"{stage}.json"
 
+    @property
+    def summary_path(self) -> Path:
+        """Session statuses without timings (deterministic): an input of the report stage."""
+        return self.out / ".cache" / "cohort" / "sessions.json"
+
     def analysis_inputs(self) -> dict[str, Path]:
         return {
             f"analysis:{v}/{s}": self.out / "analysis" / v / f"{s}.json" for v, s in self.sessions
@@ -296,37 +301,49 @@ def _tables_outputs(ctx: CohortContext) -> dict[str, Path]:
     }
 
 
+def _cohort_tables(ctx: CohortContext, docs: list[dict]):
+    """``(trials_df, corr_df)`` of ``docs``, computed once per run for tables and report."""
+    key = ("tables", tuple(id(d) for d in docs))
+    if key not in ctx.memo:
+        trials_table = _stage_function("tables", "pipeline.report.tables", "trials_table")
+        correlation_table = _stage_function("tables", "pipeline.report.tables", "correlation_table")
+        ctx.memo[key] = (trials_table(docs), correlation_table(docs))
+    return ctx.memo[key]
+
+
 def _tables_worker(*, ctx, in_files, out_files, config):
-    trials_table = _stage_function("tables", "pipeline.report.tables", "trials_table")
-    correlation_table = _stage_function("tables", "pipeline.report.tables", "correlation_table")
-    docs = ctx.load_docs(in_files)
-    trials = trials_table(docs)
+    trials, correlations = _cohort_tables(ctx, ctx.load_docs(in_files))
     trials.to_csv(out_files["trials_csv"], index=False, lineterminator="\n")
     trials.to_parquet(out_files["trials_parquet"], index=False)
-    correlation_table(docs).to_csv(out_files["correlations_csv"], index=False, lineterminator="\n")
+    correlations.to_csv(out_files["correlations_csv"], index=False, lineterminator="\n")
 
 
 # report ------------------------------------------------------------------------------------
 
 
+def _report_inputs(ctx: CohortContext) -> dict[str, Path]:
+    # The index lists failed sessions and the reports print input hashes: both come from the
+    # session summary, which the runner writes before the cohort stages (see _write_summary).
+    return {**ctx.analysis_inputs(), "sessions": ctx.summary_path}
+
+
 def _report_outputs(ctx: CohortContext) -> dict[str, Path]:
-    reports = ctx.out / "reports"
-    files = {"index": reports / "index.html", "cohort": reports / "cohort.html"}
-    files.update({f"volunteer:{v}": reports / f"{v}.html" for v in ctx.volunteers})
-    return files
+    volunteer_filename = _stage_function("report", "pipeline.report.html", "volunteer_filename")
+    names = ["index.html", "cohort.html"] + [volunteer_filename(v) for v in ctx.volunteers]
+    return {name: ctx.out / "reports" / name for name in names}
 
 
 def _report_worker(*, ctx, in_files, out_files, config):
-    html = "pipeline.report.html"
-    render_volunteer = _stage_function("report", html, "render_volunteer_report")
-    render_cohort = _stage_function("report", html, "render_cohort_report")
-    render_index = _stage_function("report", html, "render_index")
+    build_reports = _stage_function("report", "pipeline.report", "build_reports")
+    summary = _read_json(in_files.pop("sessions"))
     docs = ctx.load_docs(in_files)
-    for volunteer in ctx.volunteers:
-        mine = [d for d in docs if d.get("volunteer") == volunteer]
-        out_files[f"volunteer:{volunteer}"].write_text(render_volunteer(mine), encoding="utf-8")
-    out_files["cohort"].write_text(render_cohort(docs), encoding="utf-8")
-    out_files["index"].write_text(render_index(docs), encoding="utf-8")
+    trials, correlations = _cohort_tables(ctx, docs)
+    pages = build_reports(docs, trials_df=trials, corr_df=correlations, run_doc=summary)
+    if set(pages) != set(out_files):
+        raise RuntimeError(f"the report pages {sorted(pages)} differ from the declared outputs "
+                           f"{sorted(out_files)}")
+    for name, text in pages.items():
+        out_files[name].write_text(text, encoding="utf-8")
 
 
 STAGES: dict[str, Stage] = {
@@ -338,9 +355,7 @@ STAGES: dict[str, Stage] = {
     "tables": Stage(
         "tables", "cohort", CohortContext.analysis_inputs, _tables_outputs, _tables_worker, _no_config
     ),
-    "report": Stage(
-        "report", "cohort", CohortContext.analysis_inputs, _report_outputs, _report_worker, _no_config
-    ),
+    "report": Stage("report", "cohort", _report_inputs, _report_outputs, _report_worker, _no_config),
 }
 """The default stage registry, in execution order."""
 
@@ -884,6 +899,22 @@ def _run_sessions(tasks: list[SessionTask], *, jobs: int, executor: str, schedul
     return results
 
 
+def _write_summary(ctx: CohortContext, results: list[SessionResult]) -> None:
+    """The part of run.json the reports show, free of timings so that it changes only with data.
+
+    ``skipped`` (nothing to redo) is reported as ``ok``: the outputs are the same either way.
+    """
+    sessions = [
+        {"volunteer": r.volunteer, "session": r.session, "path": r.path,
+         "status": "failed" if r.status == "failed" else "ok", "error": r.error,
+         "input_hash": r.input_hash}
+        for r in results
+    ]
+    text = json.dumps({"version": __version__, "sessions": sessions}, indent=1, sort_keys=True)
+    if not ctx.summary_path.is_file() or ctx.summary_path.read_text(encoding="utf-8") != text + "\n":
+        atomic_write_text(ctx.summary_path, text + "\n")
+
+
 def _run_cohort(out: Path, results: list[SessionResult], names: tuple[str, ...],
                 registry: Mapping[str, Stage], config: dict, *, force: bool,
                 progress: bool) -> dict[str, dict]:
@@ -893,6 +924,7 @@ def _run_cohort(out: Path, results: list[SessionResult], names: tuple[str, ...],
         if r.status != "failed" and (out / "analysis" / r.volunteer / f"{r.session}.json").is_file()
     ))
     ctx = CohortContext(out, usable)
+    _write_summary(ctx, results)
     cohort: dict[str, dict] = {}
     for name in names:
         if not usable:

@@ -85,9 +85,11 @@ def fake_tables(*, ctx, in_files, out_files, config):
 
 
 def fake_report(*, ctx, in_files, out_files, config):
+    summary = json.loads(in_files.pop("sessions").read_text())
+    failed = [s["volunteer"] for s in summary["sessions"] if s["status"] == "failed"]
     docs = ctx.load_docs(in_files)
     for name, path in out_files.items():
-        path.write_text(f"<html>{name} {len(docs)}</html>")
+        path.write_text(f"<html>{name} {len(docs)} failed: {failed}</html>")
 
 
 def analyze_config(config):
