@@ -174,8 +174,8 @@ def sniff_dialect(src: TextFile, header: int, *, sep: str | None = None,
                   decimal: str | None = None, origin: str = "[log_format]") -> Dialect:
     """Choose separator and decimal mark from the header line and the first data lines.
 
-    The separator is the first of tab, ``;``, ``,`` that splits the header and the first data
-    lines into at least two fields each. The decimal mark is ``.`` with a ``,`` separator;
+    The separator is the first of tab, ``;``, ``,`` that splits the header and most of the first
+    data lines into at least two fields each. The decimal mark is ``.`` with a ``,`` separator;
     otherwise it is the mark that numeric-looking cells use (``.`` when no cell has a fraction).
     An explicit ``sep`` or ``decimal`` is checked, not trusted: a setting that contradicts the
     file raises a FormatError saying what the file looks like instead.
@@ -194,7 +194,10 @@ def sniff_dialect(src: TextFile, header: int, *, sep: str | None = None,
     line_no = header + 1
 
     def splits(s: str) -> bool:
-        return all(len(strip_trailing_empty(split_fields(ln, s))) >= 2 for ln in lines)
+        # The header and most data lines must split; a bad row (say a truncated last one, which
+        # in a short file is among these lines) is left for read_block to report at its line.
+        ok = [len(strip_trailing_empty(split_fields(ln, s))) >= 2 for ln in lines]
+        return ok[0] and (len(ok) == 1 or 2 * sum(ok[1:]) > len(ok) - 1)
 
     sniffed_sep = next((s for s in SEPARATORS if splits(s)), None)
     if sep is None:
@@ -283,6 +286,9 @@ def read_block(src: TextFile, first: int, names: list[str], dialect: Dialect, *,
     has_comments = src.data.find(b"#", offset) >= 0 and bool((src.kinds(first) == 2).any())
     if has_comments:
         buf = pa.py_buffer(_drop_comment_lines(src, first))
+    if _NON_BLANK.search(src.data, offset) is None:  # header only: pyarrow calls it an empty file
+        columns = {n: np.empty(0) for n in numeric} | {n: np.empty(0, dtype=object) for n in text}
+        return Block(columns, 0, np.empty(0, dtype=np.int64) if with_lines else None)
     types = {n: pa.float64() for n in numeric} | {n: pa.string() for n in text}
     try:
         table = pacsv.read_csv(

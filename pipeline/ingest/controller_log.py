@@ -83,15 +83,16 @@ def read_controller_log(path, log_format: dict | None = None,
     back = np.flatnonzero(np.diff(t_s) <= 0)
     if back.size:
         i = int(back[0]) + 1
-        raise FormatError(src.path, int(line[i]), f"time {t_s[i]!r} s does not increase from the "
-                                                  f"previous row ({t_s[i - 1]!r} s at line {line[i - 1]})")
+        raise FormatError(src.path, int(line[i]), f"time {float(t_s[i])!r} s does not increase from "
+                                                  f"the previous row ({float(t_s[i - 1])!r} s at line "
+                                                  f"{line[i - 1]})")
     stim = None
     if "stim" in col:
         bad = np.flatnonzero((col["stim"] != 0) & (col["stim"] != 1))
         if bad.size:
             i = int(bad[0])
             raise FormatError(src.path, int(line[i]), f"column {columns['stim']!r}: expected 0 or 1, "
-                                                      f"got {col['stim'][i]!r}")
+                                                      f"got {float(col['stim'][i])!r}")
         stim = col["stim"] == 1
     angle_raw = None
     angle_deg = col["angle"]

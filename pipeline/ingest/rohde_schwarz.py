@@ -82,8 +82,8 @@ def read_rohde_schwarz_csv(path) -> ScopeCapture:
     back = np.flatnonzero(np.diff(times) < 0)
     if back.size:
         row = (int(back[0]) + 1) * (2 if peak else 1)
-        raise FormatError(src.path, row_line(src, first, row), f"time {t[row]!r} s is earlier than "
-                                                               f"the previous row's {t[row - 1]!r} s")
+        raise FormatError(src.path, row_line(src, first, row), f"time {float(t[row])!r} s is earlier "
+                                                               f"than the previous row's {float(t[row - 1])!r} s")
     n_times = times.size
     if n_times < 2 or times[-1] == times[0]:
         raise FormatError(src.path, first + 1, "expected at least two distinct timestamps")
@@ -111,6 +111,6 @@ def _is_peak_detect(src: TextFile, first: int, t: np.ndarray) -> bool:
         row, what = t.size - 1, "the last row has no partner (truncated file?)"
     else:
         row = 2 * int(np.flatnonzero(~same)[0]) + 1
-        what = f"expected time {t[row - 1]!r} s again, got {t[row]!r} s"
+        what = f"expected time {float(t[row - 1])!r} s again, got {float(t[row])!r} s"
     raise FormatError(src.path, row_line(src, first, row),
                       f"peak-detect capture (two rows per timestamp): {what}")

@@ -144,8 +144,8 @@ def _read_legacy(src: TextFile, start: int, fmt: str) -> ScopeCapture:
         dt_s = interval_s
         worst = int(np.argmax(np.abs(t_file - rebuilt)))
         if abs(t_file[worst] - rebuilt[worst]) > interval_s / 2:
-            warns.append(f"{src.path}:{_line_of(src, start, worst)}: time column {t_file[worst]!r} s differs "
-                         f"from (i - Trigger Point) * Sample Interval = {rebuilt[worst]!r} s by more than "
+            warns.append(f"{src.path}:{_line_of(src, start, worst)}: time column {float(t_file[worst])!r} s differs "
+                         f"from (i - Trigger Point) * Sample Interval = {float(rebuilt[worst])!r} s by more than "
                          "half a sample; using the header")
     name = header["Source"]
     unit = header.get("Vertical Units", "V")
@@ -198,7 +198,7 @@ def _read_new(src: TextFile) -> ScopeCapture:
     else:
         dt_s = interval_s or (t_file[-1] - t_file[0]) / (block.n_rows - 1)
     if not dt_s > 0:
-        raise FormatError(src.path, table_line + 2, f"time does not increase (sample interval {dt_s!r} s)")
+        raise FormatError(src.path, table_line + 2, f"time does not increase (sample interval {float(dt_s)!r} s)")
     unit = header.get("Vertical Units", "V")
     channels = {c: _channel(c, unit, block.columns[c], peak) for c in channels_named}
     n_times = next(iter(channels.values())).vmin.size
