@@ -455,13 +455,16 @@ def recommend_pi(plant, *, dt_s: float, target_deg: float, duration_s: float,
     candidates = []
     for row in design.rows:
         res = replay(plant, {"type": "pi", "kc": row.kc, "tc": row.tc},
-                     np.full(n, float(target_deg)), dt_s=dt_s, max_vpp=max_vpp, **replay_kwargs)
+                     np.full(n, y0 + float(target_deg)), dt_s=dt_s, max_vpp=max_vpp,
+                     **replay_kwargs)
         reasons = {}
         if res.success:
-            m = response_metrics(np.concatenate([t_pre, res.t_s]),
-                                 np.concatenate([np.full(n_pre, y0), res.angle_deg]),
+            angle = np.concatenate([np.full(n_pre, y0), res.angle_deg])
+            # a replay is noise-free: the metrics use the angle itself as the smoothed angle
+            m = response_metrics(np.concatenate([t_pre, res.t_s]), angle,
                                  np.concatenate([np.zeros(n_pre), res.command_vpp]),
-                                 target_deg, 0.0, n * dt_s, **(metrics_kwargs or {}))
+                                 target_deg, 0.0, n * dt_s,
+                                 **{"smoothed_deg": angle, **(metrics_kwargs or {})})
             values = {k: getattr(m, k) for k in ("ppm_s", "overshoot_deg", "settling_s",
                                                  "rise_time_s", "steady_error_deg")}
             reasons.update(m.reasons)

@@ -4,8 +4,13 @@ import control as ct
 import numpy as np
 import pytest
 
-from pipeline.design.lqr import (ShankParams, design_lqr, operating_point, passive_rest_angle,
-                                 shank_state_space)
+from pipeline.design.lqr import (
+    ShankParams,
+    design_lqr,
+    operating_point,
+    passive_rest_angle,
+    shank_state_space,
+)
 
 # 002 eqs. 37-40 as printed (P in 100 us units)
 A_PRINTED = np.array([[0.0, 1.0, 0.0], [-24.323, -0.746, 2.762], [0.0, 0.0, -1.051]])
