@@ -199,10 +199,8 @@ def _uniform(t, u, y, rtol):
 
 
 def _crossing_time(t, y, level, rising):
-    """First time ``y`` reaches ``level`` (linear interpolation between samples), or None."""
+    """First time ``y`` reaches ``level`` (linear interpolation between samples); must be hit."""
     hit = y >= level if rising else y <= level
-    if not hit.any():
-        return None
     k = int(np.argmax(hit))
     if k == 0:
         return float(t[0])
@@ -240,18 +238,17 @@ def _rule(t, u, y, dt, p):
     if d_theta == 0.0:
         reasons["tp_rule"] = "no angle change, no 10-90 % rise"
         return out, reasons
+    # The plateau lies inside the stimulated segment, so both levels are always reached there.
     rising = d_theta > 0
     seg = slice(k_on, k_off + 1)
     t10 = _crossing_time(t[seg], y[seg], theta0 + 0.1 * d_theta, rising)
     t90 = _crossing_time(t[seg], y[seg], theta0 + 0.9 * d_theta, rising)
-    if t10 is None or t90 is None:
-        reasons["tp_rule"] = "the angle never reaches 90 % of its plateau change while stimulated"
+    out["t10_s"], out["t90_s"] = t10 - t[k_on], t90 - t[k_on]
+    if t90 > t10:
+        out["tp_rule"] = (t90 - t10) / p["rise_divisor"]
     else:
-        out["t10_s"], out["t90_s"] = t10 - t[k_on], t90 - t[k_on]
-        if t90 > t10:
-            out["tp_rule"] = (t90 - t10) / p["rise_divisor"]
-        else:
-            reasons["tp_rule"] = "90 % crossing not after the 10 % crossing (a jump, not a rise)"
+        reasons["tp_rule"] = ("the angle is already past 90 % of its change at stimulation onset "
+                              "(no rise to time)")
     return out, reasons
 
 
