@@ -103,12 +103,16 @@ class Decision:
         The cache key (SHA-256 hex) of this stage's inputs, config slice and version.
     inputs : dict of str to str
         Input name -> SHA-256 of its bytes.
+    error : str or None
+        On a skip: the data error this stage raised before on exactly these inputs (see
+        :meth:`StageMemory.save_failure`); the stage is then failed again without running.
     """
 
     run: bool
     reason: str
     key: str
     inputs: dict
+    error: str | None = None
 
 
 class StageMemory:
@@ -172,6 +176,9 @@ class StageMemory:
             return decide(True, "no cache record (first run)")
         if record.get("key") != key:
             return decide(True, self._why_changed(record, config, inputs))
+        if record.get("error") is not None:
+            return Decision(run=False, key=key, inputs=inputs, error=record["error"],
+                            reason="failed before on the same inputs, config and version")
         recorded_outputs = record.get("outputs", {})
         if set(recorded_outputs) != set(out_files):
             return decide(True, "the set of outputs changed")
@@ -215,6 +222,12 @@ class StageMemory:
             "output_paths": {name: str(p) for name, p in sorted(out_files.items())},
             "seconds": round(seconds, 3),
         }
+        atomic_write_text(self.record_path, json.dumps(record, indent=1, sort_keys=True, default=str) + "\n")
+
+    def save_failure(self, decision: Decision, config: dict, error: str) -> None:
+        """Record a data error (bad input file): rerunning on the same bytes cannot succeed."""
+        record = {"stage": self.stage, "version": self.version, "key": decision.key,
+                  "config": config, "inputs": decision.inputs, "error": error}
         atomic_write_text(self.record_path, json.dumps(record, indent=1, sort_keys=True, default=str) + "\n")
 
     def forget(self) -> None:

@@ -60,6 +60,10 @@ class UsageError(Exception):
     """A problem with the command line or ``ROOT``/``OUT`` (``fes`` exits with status 2)."""
 
 
+class CachedFailure(Exception):
+    """A stage failed before on the same inputs; ``str()`` is the stored error text."""
+
+
 class StageUnavailable(RuntimeError):
     """A stage's implementation cannot be imported (not written or not installed)."""
 
@@ -420,6 +424,8 @@ def _run_stage(stage: Stage, ctx, config: dict, *, force: bool, dry: bool) -> St
     config_slice = stage.stage_config(config)
     memory = StageMemory(ctx.record_path(stage.name), stage=stage.name, version=__version__)
     decision = memory.check(in_files, config_slice, out_files, force=force)
+    if decision.error is not None:
+        raise CachedFailure(decision.error)
     if not decision.run:
         return StageLogEntry(stage.name, "skipped", decision.reason, time.perf_counter() - t0)
     if dry:
@@ -429,7 +435,14 @@ def _run_stage(stage: Stage, ctx, config: dict, *, force: bool, dry: bool) -> St
         for p in tmp_files.values():
             p.parent.mkdir(parents=True, exist_ok=True)
         unread = dict(in_files)
-        stage.worker(ctx=ctx, in_files=unread, out_files=tmp_files, config=config_slice)
+        try:
+            stage.worker(ctx=ctx, in_files=unread, out_files=tmp_files, config=config_slice)
+        except FormatError as exc:
+            # A bad input file fails identically on the same bytes: remember it, so that an
+            # unchanged re-run does not parse it again. Other errors (bugs, missing stages,
+            # resources) are retried on every run.
+            memory.save_failure(decision, config_slice, str(exc))
+            raise
         if unread:
             raise RuntimeError(
                 f"stage {stage.name!r} declares inputs its worker did not read: {sorted(unread)}"
@@ -447,12 +460,13 @@ def _run_stage(stage: Stage, ctx, config: dict, *, force: bool, dry: bool) -> St
     return StageLogEntry(stage.name, "ran", decision.reason, seconds)
 
 
-def _discard_outputs(stage: Stage, ctx) -> None:
-    """Remove a stage's outputs and record: after a failure they no longer match the inputs."""
+def _discard_outputs(stage: Stage, ctx, *, forget: bool = True) -> None:
+    """Remove a stage's outputs (and record): after a failure they no longer match the inputs."""
     with contextlib.suppress(Exception):  # outputs() may itself need what just failed
         for path in stage.outputs(ctx).values():
             Path(path).unlink(missing_ok=True)
-    StageMemory(ctx.record_path(stage.name), stage=stage.name, version=__version__).forget()
+    if forget:
+        StageMemory(ctx.record_path(stage.name), stage=stage.name, version=__version__).forget()
 
 
 def describe_error(exc: BaseException) -> tuple[str, list[str]]:
@@ -471,7 +485,7 @@ def describe_error(exc: BaseException) -> tuple[str, list[str]]:
         f"in {f.name}: {f.line}"
         for f in frames
     ]
-    if isinstance(exc, FormatError | ManifestError):
+    if isinstance(exc, FormatError | ManifestError | CachedFailure):
         return str(exc), lines
     text = f"{type(exc).__name__}: {exc}"
     # The runner's own frames say nothing about the cause: prefer the deepest frame outside it.
@@ -564,6 +578,9 @@ def process_session(task: SessionTask) -> SessionResult:
     registry = task.registry if task.registry is not None else STAGES
     ctx = SessionContext(task.out, task.volunteer, task.session, Path(task.path), task.manifest)
     result = SessionResult(task.volunteer, task.session, str(task.path), status="skipped")
+    if task.stages:
+        with contextlib.suppress(Exception):  # missing inputs are reported by the stage itself
+            result.input_hash = sha256_json(_first_inputs(registry[task.stages[0]], ctx))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         for i, name in enumerate(task.stages):
@@ -573,20 +590,24 @@ def process_session(task: SessionTask) -> SessionResult:
                 entry = _run_stage(stage, ctx, task.config, force=task.force, dry=task.dry)
             except Exception as exc:
                 result.stages[name] = time.perf_counter() - t0
-                if task.dry:  # let the worker hit the error for real
+                cached = isinstance(exc, CachedFailure)
+                if task.dry and not cached:  # let the worker hit the error for real
                     result.pending = True
                     break
                 result.status = "failed"
-                result.error, result.traceback = describe_error(exc)
-                result.log.append(StageLogEntry(name, "failed", result.error,
-                                                result.stages[name]).to_dict())
+                result.error, frames = describe_error(exc)
+                result.traceback = None if cached else frames
+                result.log.append(StageLogEntry(
+                    name, "skipped" if cached else "failed",
+                    "failed before on the same inputs, config and version" if cached
+                    else result.error, result.stages[name]).to_dict())
                 for later in task.stages[i:]:
-                    _discard_outputs(registry[later], ctx)
+                    # a data error's record stays: it is what lets the next run skip the parse
+                    keep = later == name and isinstance(exc, CachedFailure | FormatError)
+                    _discard_outputs(registry[later], ctx, forget=not keep)
                 break
             result.stages[name] = entry.seconds
             result.log.append(entry.to_dict())
-            if i == 0:
-                result.input_hash = sha256_json(_first_inputs(stage, ctx))
             if entry.action == "pending":
                 result.pending = True
                 break

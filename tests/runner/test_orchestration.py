@@ -218,6 +218,19 @@ def test_format_error_fails_one_session_verbatim_others_complete(cohort):
     assert "V00" in table and "V02" in table and "V01" not in table
     record = json.loads((out / "run.json").read_text())
     assert [s["status"] for s in record["sessions"]] == ["skipped", "failed", "skipped"]
+    assert record["sessions"][1]["input_hash"] != record["sessions"][0]["input_hash"]
+
+    # unchanged again: the data error is remembered, nothing is parsed, the text is identical
+    again = run(root, out)
+    assert set(actions(again).values()) == {"skipped"}
+    assert again.failed[0].error == by_vol["V01"].error and again.exit_code == 1
+    # --force retries it; fixing the file clears it
+    forced = run(root, out, force=True)
+    assert actions(forced)[("V01/2019-05-03_right", "ingest")] == "failed"
+    bad.write_text("t_s,angle_deg,command_vpp\n0,1,1\n")
+    fixed = run(root, out)
+    assert fixed.exit_code == 0
+    assert actions(fixed)[("V01/2019-05-03_right", "ingest")] == "ran"
 
 
 def test_unexpected_exception_names_type_and_project_frame(cohort, monkeypatch):
@@ -230,6 +243,10 @@ def test_unexpected_exception_names_type_and_project_frame(cohort, monkeypatch):
     assert failed.log[-1]["stage"] == "analyze" and failed.log[-1]["action"] == "failed"
     assert failed.traceback and any("pipeline/runner.py" in line for line in failed.traceback)
     assert report.exit_code == 1
+    # not a data error: retried on the next run (the code may have been fixed)
+    again = run(root, out)
+    assert actions(again)[("V00/2019-05-03_right", "analyze")] == "failed"
+    assert actions(again)[("V00/2019-05-03_right", "ingest")] == "skipped"
 
 
 def test_bad_manifest_fails_that_session_with_the_key(cohort):
