@@ -7,11 +7,17 @@ the same way.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from mcap.decoder import DecoderFactory
+from mcap.reader import make_reader
+
+from pipeline.errors import FormatError
+from pipeline.ingest.writer import SESSION_STRING_KEYS, TRIAL_STRING_KEYS
 
 
 @dataclass(frozen=True)
@@ -128,12 +134,115 @@ class Session:
         return self.metadata.get("session", self.path.stem)
 
 
-def read_session(path: str | Path) -> Session:
+def read_session(path: str | Path, *, trials: list[str] | None = None) -> Session:
     """Read one session MCAP into a :class:`Session`.
+
+    Messages are decoded by the official ``mcap`` reader with a JSON decoder; metadata values
+    are decoded back to Python (JSON for every key but the plain-string ones of
+    :data:`pipeline.ingest.writer.TRIAL_STRING_KEYS` / ``SESSION_STRING_KEYS``).
 
     Parameters
     ----------
     path : str or Path
         ``OUT/mcap/<volunteer>/<session>.mcap``.
+    trials : list of str, optional
+        Read only these trials (each fetched by its time window, ``first_ns`` to ``last_ns``
+        of its metadata). Default: all, in manifest order.
+
+    Returns
+    -------
+    Session
+
+    Raises
+    ------
+    FormatError
+        The file has no ``session`` metadata record (not written by fes-pipeline), or a
+        requested trial is not in it.
     """
-    raise NotImplementedError("read_session is being written (issue 2)")
+    path = Path(path)
+    with open(path, "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[_JsonDecoderFactory()])
+        metadata, params = None, {}
+        for record in reader.iter_metadata():
+            if record.name == "session":
+                metadata = _decode(record.metadata, SESSION_STRING_KEYS)
+            elif record.name.startswith("trial:"):
+                params[record.name[len("trial:"):]] = _decode(record.metadata, TRIAL_STRING_KEYS)
+        if metadata is None:
+            raise FormatError(path, None, "no 'session' metadata record: not a fes-pipeline MCAP")
+        order = [t for t in metadata.get("trials", list(params)) if t in params]
+        wanted = order if trials is None else list(trials)
+        unknown = [t for t in wanted if t not in params]
+        if unknown:
+            raise FormatError(path, None, f"no trial {unknown[0]!r}; trials: {order}")
+        messages: dict[str, dict[str, list[dict]]] = {t: {} for t in wanted}
+        windows = [(None, None)] if trials is None else \
+            [(params[t]["first_ns"], params[t]["last_ns"] + 1) for t in wanted]
+        for first, end in windows:
+            for _, channel, _, msg in reader.iter_decoded_messages(
+                    log_time_order=False, starting_at=first, ending_before=end):
+                per_topic = messages.get(msg.get("trial"))
+                if per_topic is not None:
+                    per_topic.setdefault(channel.topic, []).append(msg)
+        summary = reader.get_summary()
+        attachments = tuple(a.name for a in summary.attachment_indexes) if summary else ()
+
+    out = {}
+    for tid in wanted:
+        p = dict(params[tid])
+        p["alignment_residual"] = p.get("alignment_residual_s")
+        p["files"] = {"log": p.get("log_file"), "scope": p.get("scope_file") or None}
+        out[tid] = _trial(tid, p, messages[tid])
+    return Session(path=path, metadata=metadata, trials=out, attachments=attachments)
+
+
+class _JsonDecoderFactory(DecoderFactory):
+    """``mcap`` decoder factory for ``json`` channels (mcap ships none)."""
+
+    def decoder_for(self, message_encoding, schema):
+        return json.loads if message_encoding == "json" else None
+
+
+def _decode(record: dict[str, str], string_keys) -> dict:
+    return {k: (v if k in string_keys else json.loads(v)) for k, v in record.items()}
+
+
+def _frame(msgs: list[dict], columns: dict[str, type]) -> pd.DataFrame:
+    """Columns of ``msgs`` as a DataFrame (null -> NaN for float columns)."""
+    data = {}
+    for name, kind in columns.items():
+        if kind is float:
+            data[name] = np.array([np.nan if m[name] is None else m[name] for m in msgs], dtype=float)
+        else:
+            data[name] = np.array([m[name] for m in msgs], dtype=kind)
+    return pd.DataFrame(data)
+
+
+def _trial(tid: str, params: dict, topics: dict[str, list[dict]]) -> Trial:
+    envelope = []
+    scope = {}
+    for topic, msgs in topics.items():
+        if topic.startswith("/stim/") and topic.endswith("/vpp"):
+            df = _frame(msgs, {"t_s": float, "vpp": float})
+            df.insert(0, "muscle", topic[len("/stim/"):-len("/vpp")])
+            envelope.append(df)
+        elif topic.startswith("/scope/"):
+            blocks = sorted(msgs, key=lambda m: m["t0_s"])
+            scope[topic[len("/scope/"):]] = ScopeTrace(
+                t0_s=float(blocks[0]["t0_s"]), dt_s=float(blocks[0]["dt_s"]),
+                unit=blocks[0]["unit"],
+                samples=np.concatenate([np.asarray(b["samples"], dtype=float) for b in blocks]),
+                peak_detect=bool(blocks[0].get("peak_detect", False)))
+    envelope = pd.concat(envelope, ignore_index=True) if envelope else \
+        pd.DataFrame({"muscle": np.array([], dtype=str), "t_s": np.array([], dtype=float),
+                      "vpp": np.array([], dtype=float)})
+    return Trial(
+        id=tid, kind=params.get("kind", ""), params=params,
+        angle=_frame(topics.get("/joint/angle", []), {"t_s": float, "angle_deg": float, "raw": float}),
+        command=_frame(topics.get("/stim/command", []),
+                       {"t_s": float, "agonist_vpp": float, "antagonist_vpp": float, "on": bool}),
+        setpoint=_frame(topics.get("/controller/setpoint", []), {"t_s": float, "target_deg": float}),
+        envelope=envelope, scope=scope,
+        events=[{k: e[k] for k in ("t_s", "level", "name", "message", "file", "line")}
+                for e in sorted(topics.get("/events", []), key=lambda e: e["t_s"])],
+    )

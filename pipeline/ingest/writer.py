@@ -1,0 +1,440 @@
+"""Write one session MCAP (DESIGN.md section 4).
+
+Layout: every channel is ``message_encoding="json"`` with a ``jsonschema`` schema loaded from
+``schemas/<name>.json``; every message carries ``"trial"``; ``log_time`` (= ``publish_time``) is
+the wall clock of the sample in ns, ``start_ns + t_s * 1e9``, where ``start_ns`` is the trial's
+start on the session date. Messages are written in ``log_time`` order (so per channel too),
+in zstd chunks.
+
+========================  ====================  ===================================================
+topic                     schema                one message per
+========================  ====================  ===================================================
+``/joint/angle``          fes.JointAngle        log row: ``t_s, angle_deg, raw`` (ADC count or null)
+``/stim/command``         fes.StimCommand       log row: ``t_s, agonist_vpp, antagonist_vpp, on``
+``/controller/setpoint``  fes.Setpoint          log row: ``t_s, target_deg``
+``/stim/<muscle>/vpp``    fes.StimEnvelope      measured burst: ``t_s, vpp, channel``
+``/scope/<channel>``      fes.WaveformBlock     <= 4096 raw values: ``t0_s, dt_s, unit, samples``
+``/events``               foxglove.Log          trial start/end, stimulation on/off, warnings
+========================  ====================  ===================================================
+
+Metadata ``session`` and ``trial:<id>`` (values are strings; non-strings JSON-encoded, see
+:data:`SESSION_STRING_KEYS` and :data:`TRIAL_STRING_KEYS`), and every raw input attached byte for
+byte. Serialisation builds the JSON text of a whole column at once from ``repr`` of its floats
+(shortest round-trip form, so values read back bit-identical) instead of one ``json.dumps`` per
+message.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from pipeline import __version__
+from pipeline._resources import load_schema
+from pipeline.ingest.align import Alignment, stimulation_on
+from pipeline.ingest.envelope import Envelope
+from pipeline.ingest.model import ControllerLog, ScopeCapture
+
+__all__ = ["BLOCK_VALUES", "Event", "SESSION_STRING_KEYS", "TRIAL_STRING_KEYS", "TrialData",
+           "trial_events", "write_session"]
+
+#: Most raw values in one ``/scope/<channel>`` message (even, so peak-detect pairs never split).
+BLOCK_VALUES = 4096
+#: Keys of the ``session`` metadata record stored as plain strings; every other value is JSON.
+SESSION_STRING_KEYS = frozenset({"schema", "volunteer", "session", "date", "side", "joint",
+                                 "condition", "tool_version"})
+#: Keys of a ``trial:<id>`` metadata record stored as plain strings; every other value is JSON.
+TRIAL_STRING_KEYS = frozenset({"id", "kind", "muscles", "log_file", "scope_file", "scope_format",
+                               "capture_format", "alignment_method", "antagonist_source",
+                               "setpoint_source"})
+MCAP_SCHEMA = "fes-mcap/1"
+LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4}
+_MEDIA_TYPES = {".toml": "application/toml", ".tsv": "text/tab-separated-values"}
+_LOCATED = re.compile(r"^(?P<file>.+?):(?P<line>\d+): (?P<message>.*)$", re.S)
+
+
+@dataclass(frozen=True)
+class TrialData:
+    """One trial, parsed, measured and aligned: what the writer turns into messages.
+
+    Attributes
+    ----------
+    manifest : TrialManifest
+        The ``[[trials]]`` entry (``pipeline.session``).
+    log : ControllerLog
+        The parsed controller log.
+    capture : ScopeCapture or None
+        The parsed capture, when the trial has one.
+    envelopes : dict of str to Envelope
+        Per mapped scope channel (``CH1``), its bursts on the capture clock.
+    alignment : Alignment or None
+        None when the trial has no capture.
+    start_ns : int
+        Wall clock of the trial's t = 0, ns since the Unix epoch (UTC).
+    """
+
+    manifest: object
+    log: ControllerLog
+    capture: ScopeCapture | None
+    envelopes: dict[str, Envelope]
+    alignment: Alignment | None
+    start_ns: int
+
+    def __post_init__(self):
+        if self.start_ns < 0:
+            raise ValueError(f"TrialData.start_ns must be >= 0, got {self.start_ns}")
+        if (self.capture is None) != (self.alignment is None):
+            raise ValueError("TrialData needs an alignment exactly when it has a capture")
+
+    @property
+    def id(self) -> str:
+        return self.manifest.id
+
+    @property
+    def offset_s(self) -> float:
+        """Capture-to-trial clock offset used for placement (0 when it could not be aligned)."""
+        if self.alignment is None or self.alignment.offset_s is None:
+            return 0.0
+        return self.alignment.offset_s
+
+    @property
+    def end_ns(self) -> int:
+        return self.start_ns + _ns(self.log.t_s[-1])
+
+
+@dataclass(frozen=True)
+class Event:
+    """One ``/events`` message (foxglove.Log) before serialisation."""
+
+    t_s: float
+    level: int
+    name: str
+    message: str
+    file: str = ""
+    line: int = 0
+
+
+def trial_events(trial: TrialData, folder: Path) -> list[Event]:
+    """Trial start/end, stimulation on/off and every warning of a trial, in time order.
+
+    Parameters
+    ----------
+    trial : TrialData
+    folder : Path
+        The session folder (file names in events are relative to it).
+    """
+    log = trial.log
+    t = log.t_s
+    events = [Event(float(t[0]), LEVELS["info"], "trial_start", f"trial {trial.id} starts"),
+              Event(float(t[-1]), LEVELS["info"], "trial_end", f"trial {trial.id} ends")]
+    on = stimulation_on(log)
+    for i in np.flatnonzero(np.diff(on.astype(np.int8), prepend=0) > 0):
+        events.append(Event(float(t[i]), LEVELS["info"], "stim_on", "stimulation on",
+                            _rel(log.path, folder), int(log.line[i])))
+    for i in np.flatnonzero(np.diff(on.astype(np.int8)) < 0) + 1:
+        events.append(Event(float(t[i]), LEVELS["info"], "stim_off", "stimulation off",
+                            _rel(log.path, folder), int(log.line[i])))
+    if on[-1]:
+        where = f"{_rel(log.path, folder)}:{int(log.line[-1])}"
+        events.append(Event(float(t[-1]), LEVELS["warning"], "stim_off",
+                            f"{where}: stimulation still on at the last log row",
+                            _rel(log.path, folder), int(log.line[-1])))
+    for text in log.warnings:
+        events.append(_located(text, "parser", float(t[0]), folder, log))
+    if trial.capture is not None:
+        scope = _rel(trial.capture.path, folder)
+        for text in trial.capture.warnings:
+            events.append(_located(text, "parser", float(t[0]), folder, None))
+        for channel, env in trial.envelopes.items():
+            for text in env.warnings:
+                events.append(Event(float(t[0]), LEVELS["warning"], "envelope",
+                                    f"{scope}: channel {channel}: {text}", scope))
+        for text in trial.alignment.warnings:
+            events.append(Event(float(t[0]), LEVELS["warning"], "alignment", f"{scope}: {text}",
+                                scope))
+    return sorted(events, key=lambda e: e.t_s)
+
+
+def write_session(out_path: str | os.PathLike, manifest, trials: list[TrialData]) -> dict[str, int]:
+    """Write the session MCAP atomically (temporary name in the target folder, then rename).
+
+    Parameters
+    ----------
+    out_path : path-like
+        The ``.mcap`` to create or replace. Nothing else is written; on any error the temporary
+        file is removed and ``out_path`` is left as it was.
+    manifest : SessionManifest
+        The session (``pipeline.session``).
+    trials : list of TrialData
+        In manifest order.
+
+    Returns
+    -------
+    dict of str to int
+        Messages written per topic.
+    """
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_path.with_name(f".{out_path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as fh:
+            counts = _write(fh, manifest, trials)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, out_path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return counts
+
+
+# ----------------------------------------------------------------------------- writing
+class _Channels:
+    """Registers each schema and topic once, on first use."""
+
+    def __init__(self, writer: Writer):
+        self._writer = writer
+        self._schemas: dict[str, int] = {}
+        self.ids: dict[str, int] = {}
+
+    def id(self, topic: str, schema_name: str, metadata: dict[str, str]) -> int:
+        if topic not in self.ids:
+            if schema_name not in self._schemas:
+                self._schemas[schema_name] = self._writer.register_schema(
+                    name=schema_name, encoding="jsonschema",
+                    data=json.dumps(load_schema(schema_name)).encode())
+            self.ids[topic] = self._writer.register_channel(
+                topic=topic, message_encoding="json", schema_id=self._schemas[schema_name],
+                metadata=metadata)
+        return self.ids[topic]
+
+
+def _write(fh, manifest, trials: list[TrialData]) -> dict[str, int]:
+    writer = Writer(fh, compression=CompressionType.ZSTD)
+    writer.start(profile="", library=f"fes-pipeline {__version__}")
+    channels = _Channels(writer)
+    ids, times, datas, windows = [], [], [], {}
+    for trial in trials:
+        first = last = trial.start_ns
+        for topic, schema, meta, log_time, data in _trial_messages(trial, manifest.folder):
+            ids.append(np.full(len(data), channels.id(topic, schema, meta), dtype=np.int64))
+            times.append(log_time)
+            datas.extend(data)
+            if log_time.size:
+                first, last = min(first, int(log_time.min())), max(last, int(log_time.max()))
+        windows[trial.id] = (first, last)
+    channel = np.concatenate(ids) if ids else np.empty(0, np.int64)
+    log_time = np.concatenate(times) if times else np.empty(0, np.int64)
+    if log_time.size and log_time.min() < 0:
+        raise ValueError("a message would have a negative log_time: trial starts before 1970?")
+    order = np.argsort(log_time, kind="stable")
+    add = writer.add_message
+    for cid, ns, i in zip(channel[order].tolist(), log_time[order].tolist(), order.tolist(), strict=True):
+        add(channel_id=cid, log_time=ns, data=datas[i], publish_time=ns)
+
+    writer.add_metadata("session", _session_metadata(manifest, trials))
+    for trial in trials:
+        writer.add_metadata(f"trial:{trial.id}",
+                            _trial_metadata(trial, manifest.folder, windows[trial.id]))
+    attached = set()
+    first_ns = min((t.start_ns for t in trials), default=0)
+    for path in _raw_inputs(manifest, trials):
+        if path in attached:
+            continue
+        attached.add(path)
+        name = _rel(path, manifest.folder)
+        writer.add_attachment(create_time=path.stat().st_mtime_ns, log_time=first_ns, name=name,
+                              media_type=_MEDIA_TYPES.get(path.suffix.lower(), "text/csv"),
+                              data=path.read_bytes())
+    writer.finish()
+    names = {cid: topic for topic, cid in channels.ids.items()}
+    counts = np.bincount(channel, minlength=max(names, default=0) + 1)
+    return {names[cid]: int(counts[cid]) for cid in sorted(names)}
+
+
+def _trial_messages(trial: TrialData, folder: Path):
+    """(topic, schema, channel metadata, log_time ns array, list of JSON bytes) per topic."""
+    log = trial.log
+    head = '{"trial":' + json.dumps(trial.id)
+    t = _num(log.t_s)
+    log_time = trial.start_ns + _ns(log.t_s)
+    raw = _num(log.angle_raw) if log.angle_raw is not None else ["null"] * log.n_rows
+    yield ("/joint/angle", "fes.JointAngle", {"unit": "deg"}, log_time, _encode(
+        f'{head},"t_s":{a},"angle_deg":{b},"raw":{c}}}'
+        for a, b, c in zip(t, _num(log.angle_deg), raw, strict=True)))
+
+    antagonist = _antagonist(trial)
+    on = np.where(stimulation_on(log), "true", "false").tolist()
+    yield ("/stim/command", "fes.StimCommand", {"unit": "Vpp"}, log_time, _encode(
+        f'{head},"t_s":{a},"agonist_vpp":{b},"antagonist_vpp":{c},"on":{d}}}'
+        for a, b, c, d in zip(t, _num(log.command_vpp), _num(antagonist), on, strict=True)))
+
+    setpoint = _setpoint(trial)
+    if setpoint is not None:
+        yield ("/controller/setpoint", "fes.Setpoint", {"unit": "deg"}, log_time, _encode(
+            f'{head},"t_s":{a},"target_deg":{b}}}' for a, b in zip(t, _num(setpoint), strict=True)))
+
+    if trial.capture is not None:
+        offset = trial.offset_s
+        muscles = trial.manifest.scope.channels
+        for name, env in trial.envelopes.items():
+            if env.n_bursts == 0:
+                continue
+            t_trial = env.t_s + offset
+            ch = json.dumps(name)
+            yield (f"/stim/{_topic_part(muscles[name])}/vpp", "fes.StimEnvelope", {"unit": "Vpp"},
+                   trial.start_ns + _ns(t_trial), _encode(
+                       f'{head},"t_s":{a},"vpp":{b},"channel":{ch}}}'
+                       for a, b in zip(_num(t_trial), _num(env.vpp), strict=True)))
+        cap = trial.capture
+        per_time = 2 if cap.peak_detect else 1
+        for name, channel in cap.channels.items():
+            values = channel.samples
+            starts = np.arange(0, values.size, BLOCK_VALUES)
+            t0 = cap.t0_s + offset + cap.dt_s * (starts // per_time)
+            text = _num(values)
+            tail = (f',"dt_s":{cap.dt_s!r},"unit":{json.dumps(channel.unit)},'
+                    f'"peak_detect":{"true" if cap.peak_detect else "false"},"samples":[')
+            yield (f"/scope/{_topic_part(name)}", "fes.WaveformBlock", {"unit": channel.unit},
+                   trial.start_ns + _ns(t0), _encode(
+                       f'{head},"t0_s":{a}{tail}{",".join(text[s:s + BLOCK_VALUES])}]}}'
+                       for a, s in zip(_num(t0), starts.tolist(), strict=True)))
+
+    events = trial_events(trial, folder)
+    ev_t = np.array([e.t_s for e in events])
+    ev_ns = trial.start_ns + _ns(ev_t)
+    yield ("/events", "foxglove.Log", {}, ev_ns, [json.dumps({
+        "timestamp": {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000},
+        "level": e.level, "message": e.message, "name": e.name, "file": e.file, "line": e.line,
+        "trial": trial.id, "t_s": e.t_s}).encode() for e, ns in zip(events, ev_ns.tolist(), strict=True)])
+
+
+def _antagonist(trial: TrialData) -> np.ndarray:
+    """Commanded antagonist Vpp: the log's column, else ``antagonist_ratio`` x agonist."""
+    if trial.log.antagonist_vpp is not None:
+        return trial.log.antagonist_vpp
+    return trial.manifest.antagonist_ratio * trial.log.command_vpp
+
+
+def _setpoint(trial: TrialData) -> np.ndarray | None:
+    """Setpoint per row: the log's column, else the manifest's target (None when neither)."""
+    if trial.log.setpoint_deg is not None:
+        return trial.log.setpoint_deg
+    if trial.manifest.target_deg is not None:
+        return np.full(trial.log.n_rows, float(trial.manifest.target_deg))
+    return None
+
+
+def _session_metadata(manifest, trials: list[TrialData]) -> dict[str, str]:
+    return _as_strings({
+        "schema": MCAP_SCHEMA, "volunteer": manifest.volunteer, "session": manifest.name,
+        "date": manifest.date.isoformat(), "side": manifest.side, "joint": manifest.joint,
+        "condition": manifest.condition or "", "stimulator": manifest.stimulator,
+        "log_format": manifest.log_format, "goniometer": manifest.goniometer,
+        "volunteer_info": manifest.volunteer_info, "tool_version": __version__,
+        "trials": [t.id for t in trials],
+    }, SESSION_STRING_KEYS)
+
+
+def _trial_metadata(trial: TrialData, folder: Path, window: tuple[int, int]) -> dict[str, str]:
+    """``window``: log_time of the trial's first and last message (the capture may extend past
+    ``start_ns``/``end_ns``), so a reader can fetch one trial by time range."""
+    m = trial.manifest
+    al = trial.alignment
+    values = {
+        "id": m.id, "kind": m.kind, "muscles": m.muscles, "controller": m.controller,
+        "target_deg": m.target_deg, "antagonist_ratio": m.antagonist_ratio,
+        "hamstring_ratio": m.antagonist_ratio, "start_ns": trial.start_ns,
+        "end_ns": trial.end_ns, "first_ns": window[0], "last_ns": window[1],
+        "n_rows": trial.log.n_rows,
+        "log_file": _rel(m.log, folder),
+        "scope_file": _rel(m.scope.file, folder) if m.scope else "",
+        "scope_format": m.scope.format if m.scope else "",
+        "capture_format": trial.capture.format if trial.capture else "",
+        "channels": dict(m.scope.channels) if m.scope else {},
+        "antagonist_source": "log" if trial.log.antagonist_vpp is not None else "antagonist_ratio",
+        "setpoint_source": ("log" if trial.log.setpoint_deg is not None
+                            else "target_deg" if m.target_deg is not None else "none"),
+        "alignment_offset_s": al.offset_s if al else None,
+        "alignment_residual_s": al.residual_s if al else None,
+        "alignment_method": al.method if al else "",
+        "alignment_residual_vpp": al.residual_vpp if al else None,
+        "alignment_correlation": al.correlation if al else None,
+        "alignment_scale": al.scale if al else None,
+        "alignment_reasons": al.reasons if al else {"offset_s": "the trial has no capture"},
+        "alignment_params": al.params if al else {},
+        "log_dialect": {"sep": trial.log.sep, "decimal": trial.log.decimal},
+        "n_bursts": {ch: env.n_bursts for ch, env in trial.envelopes.items()},
+    }
+    return _as_strings(values, TRIAL_STRING_KEYS)
+
+
+def _as_strings(values: dict, string_keys: frozenset) -> dict[str, str]:
+    return {k: (v if k in string_keys else json.dumps(v, allow_nan=False))
+            for k, v in values.items()}
+
+
+def _raw_inputs(manifest, trials: list[TrialData]) -> list[Path]:
+    paths = [Path(manifest.path)]
+    volunteer = Path(manifest.folder).parent / "volunteer.toml"
+    if manifest.volunteer_info and volunteer.is_file():
+        paths.append(volunteer)
+    for trial in trials:
+        paths.append(Path(trial.manifest.log))
+        if trial.manifest.scope is not None:
+            paths.append(Path(trial.manifest.scope.file))
+    return paths
+
+
+# ----------------------------------------------------------------------------- helpers
+def _ns(t_s) -> np.ndarray | int:
+    """Seconds to integer nanoseconds (rounded)."""
+    ns = np.round(np.asarray(t_s, dtype=float) * 1e9).astype(np.int64)
+    return int(ns) if ns.ndim == 0 else ns
+
+
+def _num(values) -> list[str]:
+    """JSON number text of every value (shortest round-trip repr); non-finite become null."""
+    values = np.asarray(values, dtype=float)
+    text = list(map(repr, values.tolist()))
+    for i in np.flatnonzero(~np.isfinite(values)).tolist():
+        text[i] = "null"
+    return text
+
+
+def _encode(strings) -> list[bytes]:
+    return [s.encode() for s in strings]
+
+
+def _topic_part(name: str) -> str:
+    """A channel or muscle name usable as one topic level (``/`` and spaces replaced)."""
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", name)
+
+
+def _rel(path, folder: Path) -> str:
+    """Path relative to the session folder (POSIX), or its name when outside it."""
+    path = Path(path)
+    try:
+        return path.resolve().relative_to(Path(folder).resolve()).as_posix()
+    except ValueError:
+        return path.name
+
+
+def _located(text: str, name: str, t_s: float, folder: Path, log: ControllerLog | None) -> Event:
+    """An event from a ``file:line: message`` warning, at its log row's time when it has one."""
+    m = _LOCATED.match(text)
+    if m is None:
+        return Event(t_s, LEVELS["warning"], name, text)
+    line = int(m["line"])
+    if log is not None:
+        row = np.searchsorted(log.line, line)
+        if row < log.n_rows and log.line[row] == line:
+            t_s = float(log.t_s[row])
+    return Event(t_s, LEVELS["warning"], name, text, _rel(m["file"], folder), line)
+

@@ -1,0 +1,323 @@
+"""write_session: the MCAP of DESIGN.md section 4, checked with the official reader and jsonschema.
+
+The trials are built from ControllerLog / ScopeCapture objects (what the readers return), so
+these tests exercise the writer alone; tests/ingest/test_store.py goes through real files.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import shutil
+import subprocess
+import textwrap
+from collections import defaultdict
+from dataclasses import replace
+
+import jsonschema
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from pipeline import __version__
+from pipeline._resources import load_schema
+from pipeline.ingest import TRIAL_GAP_S, _to_ns
+from pipeline.ingest.align import align_capture
+from pipeline.ingest.envelope import burst_envelope
+from pipeline.ingest.model import ControllerLog, ScopeCapture, ScopeChannel
+from pipeline.ingest.writer import BLOCK_VALUES, TrialData, write_session
+from pipeline.session import read_manifest
+
+MANIFEST = """\
+schema = "fes-session/1"
+volunteer = "V09"
+date = 2020-02-03
+side = "left"
+joint = "knee"
+
+[goniometer]
+deg_per_count = 0.25
+zero_count = 500
+
+[log_format]
+angle_unit = "counts"
+
+[[trials]]
+id = "ol"
+kind = "open_loop"
+muscles = "q"
+log = "ol_log.csv"
+scope = { file = "ol_CH1.CSV", format = "tektronix", channels = { CH1 = "quadriceps" } }
+
+[[trials]]
+id = "t01"
+kind = "closed_loop"
+muscles = "q"
+target_deg = 30.0
+antagonist_ratio = 0.05
+controller = { type = "pi", kc = 2.11, tc = 3.2 }
+log = "t01_log.csv"
+scope = { file = "scope/t01.csv", format = "rohde_schwarz", channels = { C1 = "quadriceps", C2 = "hamstrings" } }
+"""
+TOPICS = {"/joint/angle": "fes.JointAngle", "/stim/command": "fes.StimCommand",
+          "/controller/setpoint": "fes.Setpoint", "/stim/quadriceps/vpp": "fes.StimEnvelope",
+          "/scope/CH1": "fes.WaveformBlock", "/scope/C1": "fes.WaveformBlock",
+          "/scope/C2": "fes.WaveformBlock", "/events": "foxglove.Log"}
+
+
+def burst_wave(t_s, onsets_s, vpp):
+    """+vpp/2 then -vpp/2, 300 us each, five times per burst (1 ms apart)."""
+    k = np.searchsorted(onsets_s, t_s, side="right") - 1
+    since = t_s - onsets_s[np.maximum(k, 0)]
+    phase = np.mod(since, 1e-3)
+    sign = np.where(phase < 3e-4, 1.0, np.where(phase < 6e-4, -1.0, 0.0))
+    return np.where((k >= 0) & (since < 5e-3), sign * 0.5 * np.asarray(vpp)[np.maximum(k, 0)], 0.0)
+
+
+def make_log(path, t, command, *, counts=None, setpoint=None, antagonist=None):
+    return ControllerLog(path=path, t_s=t, angle_deg=(counts - 500) * 0.25, angle_raw=counts,
+                         command_vpp=command, antagonist_vpp=antagonist, setpoint_deg=setpoint,
+                         stim=command > 0, line=np.arange(2, t.size + 2), sep=";", decimal=",")
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("cohort") / "V09" / "2020-02-03_left"
+    (folder / "scope").mkdir(parents=True)
+    (folder / "session.toml").write_text(MANIFEST)
+    (folder.parent / "volunteer.toml").write_text('id = "V09"\ncondition = "paraplegic"\n')
+    rng = np.random.default_rng(0)
+    for name in ("ol_log.csv", "ol_CH1.CSV", "t01_log.csv", "scope/t01.csv"):
+        (folder / name).write_bytes(b"raw bytes of " + name.encode() + rng.bytes(64) + b"\r\n")
+    manifest = read_manifest(folder)
+    ol, t01 = manifest.trials
+
+    # Open loop: 10 s at 100 ms, 150 Vpp from 1 s to 6 s; Tektronix-like capture at 10 kHz whose
+    # trigger is 1.2 s into the trial (so capture time = trial time - 1.2).
+    t = np.round(np.arange(100) * 0.1, 10)
+    cmd = np.where((t >= 1.0) & (t < 6.0), 150.0, 0.0)
+    log_ol = make_log(ol.log, t, cmd, counts=np.round(500 + 40 * (cmd > 0)).astype(float))
+    tc = -0.5 + np.arange(60_000) / 10_000.0
+    onsets = 1.0 + 0.004 + 0.02 * np.arange(250) - 1.2
+    v = burst_wave(tc, onsets, np.full(onsets.size, 140.0))
+    cap_ol = ScopeCapture(path=ol.scope.file, format="tektronix_legacy", t0_s=-0.5, dt_s=1e-4,
+                          n_times=tc.size, peak_detect=False,
+                          channels={"CH1": ScopeChannel("CH1", "V", v, v, v)})
+
+    # Closed loop: 20 s at 50 ms with a setpoint column; R&S peak-detect capture at 2 ms bins,
+    # C2 (hamstrings) silent; capture time = trial time - 0.3.
+    t2 = np.round(np.arange(400) * 0.05, 10)
+    cmd2 = np.where((t2 >= 0.5) & (t2 < 18.0), np.round(np.minimum(8.0 * t2, 200.0), 1), 0.0)
+    log_t01 = make_log(t01.log, t2, cmd2, counts=np.round(500 + 0.5 * cmd2),
+                       setpoint=np.where(t2 >= 0.5, 30.0, 0.0))
+    fine = -0.2 + np.arange(2_000_000) / 100_000.0
+    on2 = 0.5 + 0.01 + 0.02 * np.arange(875)
+    amp2 = np.minimum(8.0 * on2, 200.0)
+    wave = burst_wave(fine, on2 - 0.3, amp2).reshape(-1, 200)
+    vmin, vmax = wave.min(axis=1), wave.max(axis=1)
+    swap = rng.random(vmin.size) < 0.5  # min/max order in the file is not guaranteed
+    pairs = np.where(swap[:, None], np.c_[vmax, vmin], np.c_[vmin, vmax]).ravel()
+    noise = rng.normal(0.0, 0.05, 2 * vmin.size)
+    nmin, nmax = np.minimum(noise[0::2], noise[1::2]), np.maximum(noise[0::2], noise[1::2])
+    cap_t01 = ScopeCapture(
+        path=t01.scope.file, format="rohde_schwarz", t0_s=-0.2, dt_s=0.002, n_times=vmin.size,
+        peak_detect=True, channels={"C1": ScopeChannel("C1", "V", pairs, vmin, vmax),
+                                    "C2": ScopeChannel("C2", "V", noise, nmin, nmax)})
+
+    start = _to_ns(datetime.datetime(2020, 2, 3, 9, 0))
+    trials = []
+    for tm, log, cap in ((ol, log_ol, cap_ol), (t01, log_t01, cap_t01)):
+        envs = {ch: burst_envelope(cap.time_s(), cap.channels[ch].vmin, cap.channels[ch].vmax)
+                for ch in tm.scope.channels}
+        al = align_capture(log, envs[next(iter(tm.scope.channels))])
+        trials.append(TrialData(tm, log, cap, envs, al, start))
+        start = trials[-1].end_ns + int(TRIAL_GAP_S * 1e9)
+    return manifest, trials
+
+
+def read_all(path):
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        msgs = [(schema, channel, message) for schema, channel, message in reader.iter_messages(
+            log_time_order=False)]
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+        attachments = {a.name: a for a in reader.iter_attachments()}
+    return summary, msgs, metadata, attachments
+
+
+def test_topics_schemas_and_every_message_valid(session, tmp_path):
+    manifest, trials = session
+    out = tmp_path / "out" / "V09" / "2020-02-03_left.mcap"
+    counts = write_session(out, manifest, trials)
+    summary, msgs, _, _ = read_all(out)
+
+    topics = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+    assert topics == TOPICS  # the silent hamstrings channel has no /stim/hamstrings/vpp
+    for c in summary.channels.values():
+        schema = summary.schemas[c.schema_id]
+        assert c.message_encoding == "json" and schema.encoding == "jsonschema"
+        assert json.loads(schema.data) == load_schema(schema.name)
+    assert sum(counts.values()) == len(msgs) == summary.statistics.message_count
+
+    validators = {name: jsonschema.Draft202012Validator(load_schema(name))
+                  for name in set(TOPICS.values())}
+    last = defaultdict(int)
+    for schema, channel, message in msgs:
+        doc = json.loads(message.data)
+        validators[schema.name].validate(doc)
+        assert doc["trial"] in ("ol", "t01")
+        assert message.log_time >= last[channel.topic] > -1  # monotone per channel, >= 0
+        assert message.publish_time == message.log_time
+        last[channel.topic] = message.log_time
+
+
+def test_rows_blocks_and_times(session, tmp_path):
+    manifest, trials = session
+    out = tmp_path / "s.mcap"
+    write_session(out, manifest, trials)
+    _, msgs, _, _ = read_all(out)
+    by = defaultdict(list)
+    for _, channel, message in msgs:
+        doc = json.loads(message.data)
+        by[(channel.topic, doc["trial"])].append((message.log_time, doc))
+
+    for trial in trials:
+        log = trial.log
+        rows = by[("/joint/angle", trial.id)]
+        assert len(rows) == log.n_rows  # every row, none dropped
+        np.testing.assert_array_equal([d["t_s"] for _, d in rows], log.t_s)
+        np.testing.assert_array_equal([d["angle_deg"] for _, d in rows], log.angle_deg)
+        np.testing.assert_array_equal([d["raw"] for _, d in rows], log.angle_raw)
+        assert [ns for ns, _ in rows] == (trial.start_ns + np.round(log.t_s * 1e9).astype(np.int64)).tolist()
+        cmd = by[("/stim/command", trial.id)]
+        np.testing.assert_array_equal([d["agonist_vpp"] for _, d in cmd], log.command_vpp)
+        assert [d["on"] for _, d in cmd] == (log.command_vpp > 0).tolist()
+
+        for name, channel in trial.capture.channels.items():
+            blocks = by[(f"/scope/{name}", trial.id)]
+            assert all(len(d["samples"]) <= BLOCK_VALUES for _, d in blocks)
+            samples = np.concatenate([d["samples"] for _, d in blocks])
+            np.testing.assert_array_equal(samples, channel.samples)  # bit for bit, file order
+            first = blocks[0][1]
+            assert first["t0_s"] == pytest.approx(trial.capture.t0_s + trial.alignment.offset_s)
+            assert first["dt_s"] == trial.capture.dt_s
+            assert first["peak_detect"] == trial.capture.peak_detect
+
+    # Antagonist: no log column, so antagonist_ratio x agonist.
+    t01 = by[("/stim/command", "t01")]
+    np.testing.assert_allclose([d["antagonist_vpp"] for _, d in t01],
+                               0.05 * trials[1].log.command_vpp)
+    # Open loop has no setpoint column and no target: no setpoint messages for it.
+    assert ("/controller/setpoint", "ol") not in by
+    assert len(by[("/controller/setpoint", "t01")]) == trials[1].log.n_rows
+    # Envelope on the trial clock: the open-loop bursts start 4 ms after the 1.0 s onset.
+    env = by[("/stim/quadriceps/vpp", "ol")]
+    assert len(env) == 250
+    assert env[0][1]["t_s"] == pytest.approx(1.004, abs=0.02)
+    assert env[0][1]["vpp"] == pytest.approx(140.0)
+
+
+def test_alignment_recovers_the_injected_offsets(session):
+    _, trials = session
+    assert trials[0].alignment.offset_s == pytest.approx(1.2, abs=0.02)
+    assert trials[1].alignment.offset_s == pytest.approx(0.3, abs=0.02)
+
+
+def test_events(session, tmp_path):
+    manifest, trials = session
+    out = tmp_path / "s.mcap"
+    write_session(out, manifest, trials)
+    _, msgs, _, _ = read_all(out)
+    events = [json.loads(m.data) for _, c, m in msgs if c.topic == "/events"]
+    names = [(e["trial"], e["name"]) for e in events]
+    for tid in ("ol", "t01"):
+        for name in ("trial_start", "stim_on", "stim_off", "trial_end"):
+            assert (tid, name) in names
+    on = next(e for e in events if e["trial"] == "ol" and e["name"] == "stim_on")
+    assert on["t_s"] == 1.0 and on["level"] == 2 and on["file"] == "ol_log.csv"
+    assert on["line"] == 12  # row 11 (t = 1.0 s) of the log, after the header line
+    ns = trials[0].start_ns + 1_000_000_000
+    assert on["timestamp"] == {"sec": ns // 10**9, "nsec": ns % 10**9}
+    silent = [e for e in events if e["name"] == "envelope"]
+    assert len(silent) == 1 and silent[0]["level"] == 3 and "C2" in silent[0]["message"]
+
+
+def test_metadata_records(session, tmp_path):
+    manifest, trials = session
+    out = tmp_path / "s.mcap"
+    write_session(out, manifest, trials)
+    _, _, metadata, _ = read_all(out)
+    assert set(metadata) == {"session", "trial:ol", "trial:t01"}
+    s = metadata["session"]
+    assert {k: s[k] for k in ("volunteer", "session", "date", "side", "joint", "condition",
+                              "tool_version")} == {
+        "volunteer": "V09", "session": "2020-02-03_left", "date": "2020-02-03", "side": "left",
+        "joint": "knee", "condition": "paraplegic", "tool_version": __version__}
+    assert json.loads(s["stimulator"]) == {"max_vpp": 242.0, "burst_hz": 50.0, "pulse_us": 300.0}
+    assert json.loads(s["log_format"])["angle_unit"] == "counts"
+    assert json.loads(s["trials"]) == ["ol", "t01"]
+
+    t = metadata["trial:t01"]
+    required = {"kind", "muscles", "controller", "target_deg", "antagonist_ratio",
+                "hamstring_ratio", "start_ns", "end_ns", "alignment_offset_s",
+                "alignment_residual_s", "log_file", "scope_file", "scope_format", "channels"}
+    assert required <= set(t)
+    assert all(isinstance(v, str) for v in t.values())
+    assert t["kind"] == "closed_loop" and t["muscles"] == "q"
+    assert json.loads(t["controller"]) == {"type": "pi", "kc": 2.11, "tc": 3.2}
+    assert json.loads(t["target_deg"]) == 30.0
+    assert json.loads(t["antagonist_ratio"]) == json.loads(t["hamstring_ratio"]) == 0.05
+    assert json.loads(t["start_ns"]) == trials[1].start_ns
+    assert json.loads(t["end_ns"]) == trials[1].start_ns + 19_950_000_000
+    # laid end to end: t01 starts 60 s after the last open-loop row
+    assert trials[1].start_ns == trials[0].start_ns + int((9.9 + 60.0) * 1e9)
+    assert json.loads(t["alignment_offset_s"]) == trials[1].alignment.offset_s
+    assert json.loads(t["alignment_residual_s"]) == trials[1].alignment.residual_s
+    assert t["log_file"] == "t01_log.csv" and t["scope_file"] == "scope/t01.csv"
+    assert t["scope_format"] == "rohde_schwarz"
+    assert json.loads(t["channels"]) == {"C1": "quadriceps", "C2": "hamstrings"}
+    assert metadata["trial:ol"]["target_deg"] == "null"
+
+
+def test_attachments_byte_for_byte(session, tmp_path):
+    manifest, trials = session
+    out = tmp_path / "s.mcap"
+    write_session(out, manifest, trials)
+    _, _, _, attachments = read_all(out)
+    folder = manifest.folder
+    expected = {"session.toml": (folder / "session.toml", "application/toml"),
+                "volunteer.toml": (folder.parent / "volunteer.toml", "application/toml"),
+                "ol_log.csv": (folder / "ol_log.csv", "text/csv"),
+                "ol_CH1.CSV": (folder / "ol_CH1.CSV", "text/csv"),
+                "t01_log.csv": (folder / "t01_log.csv", "text/csv"),
+                "scope/t01.csv": (folder / "scope" / "t01.csv", "text/csv")}
+    assert set(attachments) == set(expected)
+    for name, (path, media) in expected.items():
+        assert attachments[name].data == path.read_bytes()
+        assert attachments[name].media_type == media
+
+
+def test_failure_leaves_nothing_under_the_final_name(session, tmp_path):
+    manifest, trials = session
+    out = tmp_path / "s.mcap"
+    out.write_bytes(b"previous version")
+    # A raw input that vanished: the attachment step, at the very end, fails.
+    gone = replace(trials[1], manifest=replace(trials[1].manifest,
+                                               log=manifest.folder / "missing.csv"))
+    with pytest.raises(FileNotFoundError):
+        write_session(out, manifest, [trials[0], gone])
+    assert out.read_bytes() == b"previous version"
+    assert [p.name for p in tmp_path.iterdir()] == ["s.mcap"]
+
+
+def test_mcap_cli_doctor(session, tmp_path):
+    cli = shutil.which("mcap")
+    if cli is None:
+        pytest.skip("the Go 'mcap' CLI is not installed (it is not on PyPI or npm; "
+                    "the official Python reader checks the file above)")
+    manifest, trials = session
+    out = tmp_path / "s.mcap"
+    write_session(out, manifest, trials)
+    result = subprocess.run([cli, "doctor", str(out)], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, textwrap.shorten(result.stdout + result.stderr, 500)
