@@ -1,0 +1,355 @@
+"""Report figures: matplotlib (Agg, no pyplot state) rendered to embedded PNG data URIs.
+
+As ``mne.report`` does (``_fig_to_img``, ``MAX_IMG_RES``, ``MAX_IMG_WIDTH``), every figure is
+rendered in memory at a capped resolution and width, its alpha channel removed, and closed
+(cleared) once rendered. Figures are built on :class:`matplotlib.figure.Figure` directly, so
+nothing touches the global pyplot state and rendering is safe in worker processes.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import math
+import textwrap
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from PIL import Image
+from scipy import signal
+
+#: Resolution cap of embedded figures, dots per inch.
+MAX_DPI = 100
+#: Width cap of embedded figures, pixels.
+MAX_WIDTH_PX = 1000
+
+_COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
+           "#7f7f7f", "#bcbd22", "#17becf")
+
+
+def new_figure(width_in: float, height_in: float, *, nrows: int = 1, ncols: int = 1,
+               sharex: bool = False, squeeze: bool = True):
+    """A pyplot-free figure and its axes (``Figure.subplots``)."""
+    fig = Figure(figsize=(width_in, height_in), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(nrows, ncols, sharex=sharex, squeeze=squeeze)
+    return fig, axes
+
+
+def fig_to_data_uri(fig: Figure, *, dpi: int = MAX_DPI, max_width_px: int = MAX_WIDTH_PX) -> str:
+    """Render ``fig`` to an RGB PNG ``data:`` URI and close it.
+
+    Parameters
+    ----------
+    fig : Figure
+        The figure; it is cleared afterwards and must not be reused.
+    dpi : int, default :data:`MAX_DPI`
+        Requested resolution, capped so that the image is at most ``max_width_px`` wide.
+    max_width_px : int, default :data:`MAX_WIDTH_PX`
+        Width cap, pixels.
+    """
+    width_in = float(fig.get_figwidth())
+    dpi = max(20, min(int(dpi), int(max_width_px / width_in)))
+    buf = io.BytesIO()
+    try:
+        fig.savefig(buf, format="png", dpi=dpi, facecolor="white")
+    finally:
+        fig.clear()
+    image = Image.open(io.BytesIO(buf.getvalue())).convert("RGB")
+    out = io.BytesIO()
+    image.save(out, format="PNG")
+    return "data:image/png;base64," + base64.b64encode(out.getvalue()).decode("ascii")
+
+
+def _series(traj: Mapping, key: str) -> np.ndarray | None:
+    values = traj.get(key)
+    if not values:
+        return None
+    arr = np.array([math.nan if v is None else v for v in values], dtype=float)
+    return arr if np.isfinite(arr).any() else None
+
+
+def _suptitle(fig: Figure, title: str) -> None:
+    # Wrapped so that long volunteer/session names stay inside the image.
+    fig.suptitle(textwrap.fill(title, width=int(fig.get_figwidth() * 11)), fontsize=10)
+
+
+def color(i: int) -> str:
+    """The i-th colour of the report palette."""
+    return _COLORS[i % len(_COLORS)]
+
+
+def _no_data(ax, text: str = "not available") -> None:
+    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, color="0.4")
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
+def overlay_figure(trials: Sequence[Mapping], *, title: str) -> Figure:
+    """Angle and voltage of several trials overlaid, aligned at stimulation onset.
+
+    Parameters
+    ----------
+    trials : sequence of dict
+        analysis.json trial entries; their ``trajectory`` (``t_s`` from onset, ``smoothed_deg``
+        or ``angle_deg`` relative to baseline, ``command_vpp``, ``envelope_vpp``) is drawn.
+    title : str
+        Figure title (rendered as plain text, never as markup).
+    """
+    fig, (ax_a, ax_v) = new_figure(10, 6, nrows=2, sharex=True)
+    drawn = 0
+    for i, trial in enumerate(trials):
+        traj = trial.get("trajectory") or {}
+        t = _series(traj, "t_s")
+        if t is None:
+            continue
+        angle = _series(traj, "smoothed_deg")
+        angle = _series(traj, "angle_deg") if angle is None else angle
+        label = str(trial.get("trial"))
+        if angle is not None and angle.size == t.size:
+            ax_a.plot(t, angle, color=color(i), lw=1.2, label=label)
+            drawn += 1
+        command = _series(traj, "command_vpp")
+        if command is not None and command.size == t.size:
+            ax_v.plot(t, command, color=color(i), lw=1.0, label=f"{label} commanded")
+        envelope = _series(traj, "envelope_vpp")
+        if envelope is not None and envelope.size == t.size:
+            ax_v.plot(t, envelope, color=color(i), lw=0.8, ls="--", label=f"{label} measured")
+        if trial.get("target_deg") is not None:
+            ax_a.axhline(trial["target_deg"], color=color(i), lw=0.6, ls=":")
+    if not drawn:
+        _no_data(ax_a)
+    for ax in (ax_a, ax_v):
+        ax.axvline(0.0, color="0.3", lw=0.8)
+        ax.grid(alpha=0.3)
+    ax_a.set_ylabel("angle from baseline (deg)")
+    ax_v.set_ylabel("electrode voltage (Vpp)")
+    ax_v.set_xlabel("time from stimulation onset (s)")
+    if drawn:
+        ax_a.legend(fontsize=7, ncols=min(6, drawn), loc="lower right")
+    _suptitle(fig, title)
+    return fig
+
+
+def heatmap_figure(labels: Sequence[str], matrix: np.ndarray, *, title: str) -> Figure:
+    """Correlation matrix as a heatmap with the value written in each cell (NaN = blank)."""
+    n = len(labels)
+    size = min(12.0, max(5.0, 0.45 * n + 2.5))
+    fig, ax = new_figure(size, size * 0.85)
+    if n == 0:
+        _no_data(ax)
+        _suptitle(fig, title)
+        return fig
+    values = np.asarray(matrix, dtype=float)
+    im = ax.imshow(np.ma.masked_invalid(values), vmin=-1.0, vmax=1.0, cmap="RdBu_r")
+    ax.set_xticks(range(n), labels=list(labels), rotation=90, fontsize=7)
+    ax.set_yticks(range(n), labels=list(labels), fontsize=7)
+    if n <= 24:
+        for i, j in zip(*np.nonzero(np.isfinite(values)), strict=True):
+            ax.text(j, i, f"{values[i, j]:.2f}", ha="center", va="center", fontsize=6)
+    fig.colorbar(im, ax=ax, shrink=0.8, label="r")
+    _suptitle(fig, title)
+    return fig
+
+
+def simulate_first_order(u: np.ndarray, *, kp: float, tp: float, delay_s: float,
+                         dt_s: float) -> np.ndarray:
+    """Response of ``kp e^(-delay s) / (tp s + 1)`` to ``u`` held between samples (ZOH), y(0) = 0."""
+    a = math.exp(-dt_s / tp)
+    nd = int(round(delay_s / dt_s))
+    u_delayed = np.concatenate([np.zeros(nd), u[: u.size - nd]]) if nd else u
+    return signal.lfilter([0.0, kp * (1.0 - a)], [1.0, -a], u_delayed)
+
+
+def simulate_arx(u: np.ndarray, *, a: Sequence[float], b: Sequence[float], nk: int) -> np.ndarray:
+    """Simulation (not one-step prediction) of ``A(q) y = q^-nk B(q) u`` from rest."""
+    return signal.lfilter(np.concatenate([np.zeros(int(nk)), np.asarray(b, dtype=float)]),
+                          np.asarray(a, dtype=float), u)
+
+
+def model_figure(trial: Mapping, plant: Mapping | None, *, title: str) -> Figure:
+    """Measured angle of one trial against the first-order and ARX models driven by its command.
+
+    The models are simulated here from the trial's ``command_vpp`` with the parameters stored
+    in analysis.json (``plant`` for the first-order model, the trial's ``arx`` entry).
+    """
+    fig, ax = new_figure(10, 3.6)
+    traj = trial.get("trajectory") or {}
+    t, u = _series(traj, "t_s"), _series(traj, "command_vpp")
+    y = _series(traj, "angle_deg")
+    if t is None or y is None:
+        _no_data(ax, "no trajectory")
+        _suptitle(fig, title)
+        return fig
+    ax.plot(t, y, color="0.2", lw=1.0, label="measured")
+    smoothed = _series(traj, "smoothed_deg")
+    if smoothed is not None:
+        ax.plot(t, smoothed, color="0.5", lw=0.8, ls=":", label="smoothed")
+    dt = float(np.median(np.diff(t))) if t.size > 1 else math.nan
+    usable_u = u is not None and u.size == t.size and np.isfinite(u).all() and dt > 0
+    plant = plant or {}
+    kp, tp, delay = plant.get("kp_deg_per_v"), plant.get("tp_s"), plant.get("delay_s")
+    if usable_u and None not in (kp, tp, delay) and tp > 0:
+        y_fo = simulate_first_order(u, kp=kp, tp=tp, delay_s=delay, dt_s=dt)
+        fit = plant.get("fit_pct")
+        ax.plot(t, y_fo, color=color(0), lw=1.2,
+                label="first order + delay" + (f" (fit {fit:.1f} %)" if fit is not None else ""))
+    arx = trial.get("arx") or {}
+    if usable_u and arx.get("a") and arx.get("b") and arx.get("nk") is not None:
+        y_arx = simulate_arx(u, a=arx["a"], b=arx["b"], nk=arx["nk"])
+        if np.isfinite(y_arx).all() and np.abs(y_arx).max() < 1e6:
+            fit = arx.get("fit_pct")
+            ax.plot(t, y_arx, color=color(1), lw=1.0, ls="--",
+                    label=f"ARX({arx.get('na')},{arx.get('nb')},{arx.get('nk')})"
+                    + (f" (fit {fit:.1f} %)" if fit is not None else ""))
+    ax.axvline(0.0, color="0.3", lw=0.8)
+    ax.set_xlabel("time from stimulation onset (s)")
+    ax.set_ylabel("angle from baseline (deg)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    _suptitle(fig, title)
+    return fig
+
+
+def replay_figure(trials: Sequence[Mapping], *, title: str) -> Figure:
+    """Per closed-loop trial: measured angle, recorded controller replayed, recommended controller."""
+    n = max(1, len(trials))
+    ncols = 2 if n > 1 else 1
+    nrows = math.ceil(n / ncols)
+    fig, axes = new_figure(10, 2.6 * nrows + 0.6, nrows=nrows, ncols=ncols, squeeze=False)
+    flat = list(axes.ravel())
+    for ax, trial in zip(flat, trials, strict=False):
+        traj = trial.get("trajectory") or {}
+        t = _series(traj, "t_s")
+        drawn = False
+        for key, style, label in (("smoothed_deg", dict(color="0.2", lw=1.2), "measured (smoothed)"),
+                                  ("replay_deg", dict(color=color(0), lw=1.0), "recorded controller, replayed"),
+                                  ("recommended_deg", dict(color=color(2), lw=1.0, ls="--"), "recommended controller")):
+            y = _series(traj, key)
+            if t is not None and y is not None and y.size == t.size:
+                ax.plot(t, y, label=label, **style)
+                drawn = True
+        if not drawn:
+            _no_data(ax, "no replay")
+        elif trial.get("target_deg") is not None:
+            ax.axhline(trial["target_deg"], color="0.5", lw=0.6, ls=":")
+        ax.set_title(str(trial.get("trial")), fontsize=9)
+        ax.grid(alpha=0.3)
+        ax.set_xlabel("time from onset (s)", fontsize=8)
+        ax.set_ylabel("angle (deg)", fontsize=8)
+        if drawn:
+            ax.legend(fontsize=6, loc="lower right")
+    for ax in flat[len(trials):]:
+        ax.set_visible(False)
+    _suptitle(fig, title)
+    return fig
+
+
+def fatigue_figure(labels: Sequence[str], commanded: Sequence[float | None],
+                   measured: Sequence[float | None], *, title: str) -> Figure:
+    """Voltage rise ΔV per trial in trial order (commanded and, where captured, measured)."""
+    fig, ax = new_figure(10, 3.2)
+    x = np.arange(len(labels))
+    cmd = np.array([math.nan if v is None else v for v in commanded], dtype=float)
+    meas = np.array([math.nan if v is None else v for v in measured], dtype=float)
+    if not len(labels) or not (np.isfinite(cmd).any() or np.isfinite(meas).any()):
+        _no_data(ax, "no voltage rise measured")
+    else:
+        ax.bar(x - 0.2, np.nan_to_num(cmd), width=0.4, color=color(0), label="commanded ΔV")
+        ax.bar(x + 0.2, np.nan_to_num(meas), width=0.4, color=color(1), label="measured ΔV")
+        for xi, c, m in zip(x, cmd, meas, strict=True):
+            if not math.isfinite(c):
+                ax.text(xi - 0.2, 0, "n/a", ha="center", va="bottom", fontsize=6, rotation=90)
+            if not math.isfinite(m):
+                ax.text(xi + 0.2, 0, "n/a", ha="center", va="bottom", fontsize=6, rotation=90)
+        ax.legend(fontsize=7)
+        ax.set_xticks(x, labels=list(labels), rotation=45, ha="right", fontsize=7)
+    ax.set_ylabel("ΔV (Vpp)")
+    ax.set_xlabel("trial (in recording order)")
+    ax.grid(alpha=0.3, axis="y")
+    _suptitle(fig, title)
+    return fig
+
+
+def trends_figure(panels: Sequence[Mapping], *, title: str) -> Figure:
+    """Scatter panels of a metric against a controller setting, with Spearman rho, p and N.
+
+    Parameters
+    ----------
+    panels : sequence of dict
+        Keys ``x``, ``y`` (arrays), ``groups`` (label per point, for colours), ``xlabel``,
+        ``ylabel``, ``stat`` (:class:`pipeline.report.stats.SpearmanResult`).
+    """
+    fig, axes = new_figure(10, 7.5, nrows=2, ncols=2, squeeze=False)
+    for ax, panel in zip(axes.ravel(), panels, strict=False):
+        x = np.asarray(panel["x"], dtype=float)
+        y = np.asarray(panel["y"], dtype=float)
+        groups = list(panel["groups"])
+        keep = np.isfinite(x) & np.isfinite(y)
+        names = list(dict.fromkeys(g for g, k in zip(groups, keep, strict=True) if k))
+        for gi, name in enumerate(names):
+            sel = keep & np.array([g == name for g in groups])
+            ax.scatter(x[sel], y[sel], s=18, color=color(gi), label=str(name))
+        if not keep.any():
+            _no_data(ax, "no complete pairs")
+        stat = panel["stat"]
+        if stat.rho is None:
+            text = f"rho n/a ({stat.reason}), N = {stat.n}"
+        else:
+            text = f"Spearman rho = {stat.rho:.2f}, p = {stat.p:.3g}, N = {stat.n}"
+        ax.set_title(text, fontsize=8)
+        ax.set_xlabel(panel["xlabel"], fontsize=8)
+        ax.set_ylabel(panel["ylabel"], fontsize=8)
+        ax.grid(alpha=0.3)
+        if names:
+            ax.legend(fontsize=6)
+    _suptitle(fig, title)
+    return fig
+
+
+def groups_figure(metrics: Sequence[tuple[str, str]], groups: Mapping[str, Mapping[str, np.ndarray]],
+                  *, title: str) -> Figure:
+    """Box-and-points comparison of metrics between groups (quadriceps vs quadriceps+hamstrings).
+
+    Parameters
+    ----------
+    metrics : sequence of (key, axis label)
+    groups : dict group name -> dict metric key -> values (NaN dropped)
+    """
+    fig, axes = new_figure(10, 3.4, ncols=max(1, len(metrics)), squeeze=False)
+    names = list(groups)
+    for ax, (key, label) in zip(axes.ravel(), metrics, strict=True):
+        data = [np.asarray(groups[g].get(key, []), dtype=float) for g in names]
+        data = [d[np.isfinite(d)] for d in data]
+        if not any(d.size for d in data):
+            _no_data(ax)
+        else:
+            ax.boxplot([d if d.size else [math.nan] for d in data], widths=0.5)
+            for gi, d in enumerate(data):
+                ax.scatter(np.full(d.size, gi + 1.0), d, s=12, color=color(gi), zorder=3)
+            ax.set_xticks(range(1, len(names) + 1),
+                          labels=[f"{n}\nN={d.size}" for n, d in zip(names, data, strict=True)])
+        ax.set_title(label, fontsize=8)
+        ax.grid(alpha=0.3, axis="y")
+    _suptitle(fig, title)
+    return fig
+
+
+def distributions_figure(panels: Sequence[tuple[str, Sequence[float]]], *, title: str) -> Figure:
+    """Histogram with the individual values marked, one panel per identified parameter."""
+    fig, axes = new_figure(10, 3.2, ncols=max(1, len(panels)), squeeze=False)
+    for ax, (label, values) in zip(axes.ravel(), panels, strict=True):
+        v = np.asarray([math.nan if x is None else x for x in values], dtype=float)
+        v = v[np.isfinite(v)]
+        if not v.size:
+            _no_data(ax)
+        else:
+            ax.hist(v, bins=min(10, max(3, v.size)), color=color(0), alpha=0.6)
+            ax.plot(v, np.zeros(v.size), "|", color="k", ms=14)
+        ax.set_xlabel(label, fontsize=8)
+        ax.set_title(f"N = {v.size}", fontsize=8)
+        ax.grid(alpha=0.3)
+    _suptitle(fig, title)
+    return fig

@@ -1,0 +1,212 @@
+"""Rendered reports: content, self-containment, escaping, missing sections."""
+
+from __future__ import annotations
+
+import base64
+import re
+from html.parser import HTMLParser
+
+import pytest
+
+from pipeline.report import build_reports
+from pipeline.report.html import render_index, volunteer_filename
+from pipeline.report.stats import spearman
+
+XSS = "<script>alert(1)</script>"
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+class _Collector(HTMLParser):
+    def __init__(self):
+        super().__init__(convert_charrefs=True)
+        self.imgs, self.links, self.scripts, self.text = [], [], 0, []
+
+    def handle_starttag(self, tag, attrs):
+        attrs = dict(attrs)
+        if tag == "img":
+            self.imgs.append(attrs.get("src", ""))
+        elif tag == "a":
+            self.links.append(attrs.get("href", ""))
+        elif tag == "script":
+            self.scripts += 1
+
+    def handle_data(self, data):
+        self.text.append(data)
+
+    @property
+    def plain(self) -> str:
+        return re.sub(r"\s+", " ", " ".join(self.text))
+
+
+def _parse(page: str) -> _Collector:
+    collector = _Collector()
+    collector.feed(page)
+    collector.close()
+    return collector
+
+
+def test_pages_present(rendered):
+    names = set(rendered.pages)
+    assert {"index.html", "cohort.html", "V01.html", volunteer_filename(XSS)} == names
+    assert all((rendered.folder / n).stat().st_size > 1000 for n in names)
+
+
+def test_self_contained_no_urls_no_scripts(rendered):
+    for name, page in rendered.pages.items():
+        assert "http://" not in page and "https://" not in page, name
+        assert "//" not in re.sub(r"data:image/png;base64,[A-Za-z0-9+/=]+", "", page).replace(
+            "<!-- ", ""), name
+        parsed = _parse(page)
+        assert parsed.scripts == 0, f"{name}: a <script> element was rendered"
+        for src in parsed.imgs:
+            assert src.startswith("data:image/png;base64,"), (name, src[:40])
+            png = base64.b64decode(src.split(",", 1)[1], validate=True)
+            assert png.startswith(PNG_MAGIC)
+        for href in parsed.links:
+            assert href in rendered.pages or href.startswith("#"), (name, href)
+
+
+def test_volunteer_report_content(rendered):
+    for volunteer in ("V01", XSS):
+        page = rendered.pages[volunteer_filename(volunteer)]
+        text = _parse(page).plain
+        docs = [d for d in rendered.docs if d["volunteer"] == volunteer]
+        n_trials = sum(len(d["trials"]) for d in docs)
+        assert f"{n_trials} trials" in text and f"N = {n_trials} trials" in text
+        for doc in docs:
+            assert doc["session"] in text
+            ids = ", ".join(t["trial"] for t in doc["trials"])
+            assert f"{volunteer}/{doc['session']}: {ids}" in text
+            for trial in doc["trials"]:
+                assert re.search(rf"<td class=\"text\">{trial['trial']}</td>", page)
+        # every threshold of params, and the ARX delay convention
+        assert "metrics.settling_band" in text and "0.05" in text
+        assert "nk = total input delay in samples (MATLAB)" in text
+        # provenance at the end: tool version and input hashes from run.json
+        tail = page[page.index("<footer>"):]
+        assert "Tool version 0.1.0" in tail and "sha256:" in tail
+
+
+def test_volunteer_report_figures(rendered):
+    page = rendered.pages["V01.html"]
+    imgs = _parse(page).imgs
+    # right leg: overlay, correlation, model, replay, fatigue; left leg: no replay, no correlation? (2 closed)
+    assert len(imgs) >= 9
+    assert page.count("Angle and voltage aligned at stimulation onset") == 2
+
+
+def test_source_layout_values_and_reasons(rendered):
+    text = _parse(rendered.pages["V01.html"]).plain
+    # Tabela 4 settings of the right leg
+    for value in ("2.11", "3.20", "1.85", "6.77", "2.15", "4.98"):
+        assert value in text
+    # null metrics carry their reason as a footnote
+    assert "never settles within 5 % of target" in text
+    assert "no scope capture" in text
+    assert "not defined for open-loop trials" in text
+
+
+def test_missing_sections_say_not_available(rendered):
+    page = rendered.pages["V01.html"]
+    left = page[page.index("V01 / 2019-05-31_left"):]
+    text = _parse(left).plain
+    assert "PI design table: not available. analysis.json has no pi_design section" in text
+    assert "Recommended controller: not available. analysis.json has no recommended section" in text
+    assert "Session plant: not available. analysis.json has no plant section" in text
+    assert "Replay plot: not available" in text
+
+
+def test_within_leg_correlation_against_reference(rendered):
+    text = _parse(rendered.pages["V01.html"]).plain
+    corr = rendered.corr_df.set_index(["session_a", "trial_a", "session_b", "trial_b"])
+    r = corr.loc[("2019-05-03_right", "t01", "2019-05-03_right", "t03"), "r"]
+    assert "relative to trial t01" in text
+    assert f"t01 & t03 {r:.4f}" in text
+
+
+def test_reference_trial_from_context(docs, rendered):
+    key = "V01/2019-05-03_right"
+    pages = build_reports(docs[:1], trials_df=rendered.trials_df, corr_df=rendered.corr_df,
+                          context={"reference_trials": {key: "t03"}})
+    text = _parse(pages["V01.html"]).plain
+    assert "relative to trial t03" in text and "t03 & t01" in text
+
+
+def test_xss_volunteer_renders_as_text(rendered):
+    for name, page in rendered.pages.items():
+        assert XSS not in page, name
+        assert "<script" not in page.lower(), name
+    page = rendered.pages[volunteer_filename(XSS)]
+    assert "&lt;script&gt;alert(1)&lt;/script&gt;" in page
+    assert f"Volunteer {XSS}" in _parse(page).plain
+    assert "&lt;script&gt;" in rendered.pages["index.html"]
+    assert re.fullmatch(r"volunteer-script-alert-1-script-[0-9a-f]{8}\.html", volunteer_filename(XSS))
+
+
+def test_volunteer_filename():
+    assert volunteer_filename("V01") == "V01.html"
+    assert volunteer_filename("index") != "index.html"
+    assert volunteer_filename("../etc") != volunteer_filename("..-etc")
+    assert "/" not in volunteer_filename("a/b")
+
+
+def test_cohort_report_n_and_stats(rendered):
+    page = rendered.pages["cohort.html"]
+    text = _parse(page).plain
+    assert "N = 2 volunteers" in text and "3 sessions, 12 trials (9 closed loop)" in text
+    df = rendered.trials_df
+    closed = df[df["kind"] == "closed_loop"]
+    stat = spearman(closed["kc"], closed["ppm_s"])
+    assert stat.n == 9
+    assert f"first passage PPM (s) vs Kc {stat.rho:.3f} {stat.p:.4f} 9" in text
+    settle = spearman(closed["tc"], closed["settling_s"])
+    assert settle.n == 7  # two trials never settle
+    assert f"settling TA (s) vs Tc (s) {settle.rho:.3f} {settle.p:.4f} 7" in text
+    # every figure and table says which trials it includes
+    assert text.count("N = 9 trials from 2 volunteers") >= 4
+    assert "q+i" in text and "N = 2 sessions with a plant" in text
+    assert len(_parse(page).imgs) == 4
+
+
+def test_index_links_and_failed_sessions(rendered):
+    page = rendered.pages["index.html"]
+    parsed = _parse(page)
+    assert {"cohort.html", "V01.html", volunteer_filename(XSS)} <= set(parsed.links)
+    text = parsed.plain
+    assert "3 ok, 1 failed, 0 skipped" in text
+    assert "/data/V03/x/t01.csv:17: expected 4 columns, got 3 <b>bold</b>" in text
+    assert "&lt;b&gt;bold&lt;/b&gt;" in page
+
+
+def test_index_without_run_doc():
+    page = render_index(["V01"])
+    assert "run.json was not given" in page and 'href="V01.html"' in page
+
+
+_EXPECTED = {
+    "arx": "not available: analysis.json has no arx for this trial",
+    "replay": "not available: analysis.json has no replay for this trial",
+    "first_order": "not available: analysis.json has no first_order for this trial",
+    "pi_design": "PI design table: not available. analysis.json has no pi_design section",
+    "recommended": "Recommended controller: not available. analysis.json has no recommended section",
+    "plant": "Session plant: not available. analysis.json has no plant section",
+    "trajectory": "Replay plot: not available",
+}
+
+
+@pytest.mark.parametrize("drop", sorted(_EXPECTED))
+def test_missing_or_null_section_still_renders(docs, drop):
+    from pipeline.report.tables import correlation_table, trials_table
+
+    doc = docs[0]
+    doc["trials"] = doc["trials"][:3]
+    doc.pop(drop, None)
+    for trial in doc["trials"]:
+        if drop in ("trajectory", "first_order"):
+            trial.pop(drop, None)
+        else:
+            trial[drop] = None
+    pages = build_reports([doc], trials_df=trials_table([doc]), corr_df=correlation_table([doc]))
+    text = _parse(pages["V01.html"]).plain
+    assert _EXPECTED[drop] in text
+    assert "V01/2019-05-03_right: ol, t01, t02" in text
