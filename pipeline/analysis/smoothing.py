@@ -23,8 +23,11 @@ Conventions shared by both implementations (so that they agree to rounding):
 ``method="reference"`` runs filterpy's ``KalmanFilter.batch_filter`` and ``rts_smoother``.
 ``method="fast"`` runs the same recursions but replaces every stretch of regularly sampled,
 measured samples on which the covariance has converged (to ``steady_rtol`` of the steady state
-from ``scipy.linalg.solve_discrete_are``) by the steady-state filter and smoother, evaluated as
-linear recursions with ``scipy.signal.lfilter``. Until convergence (record start, after every gap,
+of the discrete algebraic Riccati equation) by the steady-state filter and smoother, evaluated
+as linear recursions with ``scipy.signal.lfilter``. The DARE is solved by the structure-preserving
+doubling algorithm in NumPy; it equals ``scipy.linalg.solve_discrete_are`` (tested), which we do
+not call on the hot path because its LAPACK triangular solves cost ~15 ms each for a 2x2 system
+on our shared, loaded 2-core machines (OpenBLAS threading), against ~50 us for the doubling. Until convergence (record start, after every gap,
 around irregular steps) it runs the exact time-varying recursion sample by sample, so the two
 methods agree from the first sample, not only after the transient.
 """
@@ -36,7 +39,6 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.linalg
 import scipy.optimize
 import scipy.signal
 
@@ -133,34 +135,66 @@ class _Steady:
     C: np.ndarray  # RTS gain: xs[k] = xf[k] + C (xs[k+1] - F xf[k])
 
 
+def _solve_filter_dare(F: np.ndarray, Q: np.ndarray, r: float, *, max_iter: int = 200):
+    """Steady prediction covariance P = F P F' - F P H' (H P H' + r)^-1 H P F' + Q, H = e_0.
+
+    Structure-preserving doubling (Chu, Fan, Lin 2005) on the dual control DARE with A = F',
+    G = H' H / r: quadratic convergence; returns None if it does not converge.
+    """
+    n = F.shape[0]
+    A = F.T.copy()
+    G = np.zeros((n, n))
+    G[0, 0] = 1.0 / r
+    X = Q.copy()
+    eye = np.eye(n)
+    for _ in range(max_iter):
+        W = eye + G @ X
+        WA = np.linalg.solve(W, A)
+        WG = np.linalg.solve(W, G)
+        X_new = X + A.T @ X @ WA
+        G = G + A @ WG @ A.T
+        A = A @ WA
+        if not np.all(np.isfinite(X_new)):
+            return None
+        if np.max(np.abs(X_new - X)) <= 1e-15 * np.max(np.abs(X_new)):
+            return (X_new + X_new.T) / 2
+        X = X_new
+    return None
+
+
 def _steady_state(dt: float, dim: int, q: float, r: float) -> _Steady | None:
     F = _transition(dt, dim)
     Q = _process_noise(dt, dim, q)
-    H = np.zeros((dim, 1))
-    H[0, 0] = 1.0
-    try:
-        # The filter Riccati equation is the control DARE of the dual system (F', H').
-        Pp = scipy.linalg.solve_discrete_are(F.T, H, Q, np.array([[r]]))
-    except (np.linalg.LinAlgError, ValueError) as exc:
-        logger.debug("no steady state for dt=%g q=%g r=%g: %s", dt, q, r, exc)
+    Pp = _solve_filter_dare(F, Q, r)
+    if Pp is None:
+        logger.debug("no steady state for dt=%g q=%g r=%g", dt, q, r)
         return None
-    if not np.all(np.isfinite(Pp)):
-        return None
-    Pp = (Pp + Pp.T) / 2
     S = Pp[0, 0] + r
     K = Pp[:, 0] / S
     Pf = Pp - np.outer(K, Pp[0])
-    A = (np.eye(dim) - np.outer(K, H[:, 0])) @ F
+    A = F - np.outer(K, F[0])
     C = np.linalg.solve(Pp, F @ Pf).T
     return _Steady(F=F, Pp=Pp, Pf=Pf, K=K, S=S, A=A, C=C)
 
 
-def _linear_recursion(M: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """``y[:, m] = M y[:, m-1] + u[:, m]`` with ``y[:, -1] = 0``, without a loop over m.
+def _linear_recursion(M: np.ndarray, G: np.ndarray, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``y[:, m] = M y[:, m-1] + G x[:, m]`` for m >= 1 and ``y[:, 0] = v + G x[:, 0]``, loop-free.
 
-    By Cayley-Hamilton, ``sum_i c_i y[m-i] = sum_l B_l u[m-l]`` where ``c`` is the characteristic
-    polynomial of M and ``B_l`` its Faddeev-LeVerrier matrices; the right side is a short FIR sum
-    and the left an all-pole filter that ``lfilter`` runs in C.
+    By Cayley-Hamilton, ``sum_i c_i y[m-i] = sum_l B_l (G x[m-l] + v delta[m-l])`` with ``c`` the
+    characteristic polynomial of M and ``B_l`` its Faddeev-LeVerrier matrices, so every output
+    row is a sum of ``lfilter(b, c, x_j)`` calls (run in C); the ``v`` term only touches the first
+    ``n`` samples and enters as lfilter's initial state ``zi``.
+
+    Parameters
+    ----------
+    M : ndarray of shape (n, n)
+    G : ndarray of shape (n, k)
+    x : ndarray of shape (k, L)
+    v : ndarray of shape (n,)
+
+    Returns
+    -------
+    ndarray of shape (n, L)
     """
     n = M.shape[0]
     coef = [1.0]
@@ -170,12 +204,14 @@ def _linear_recursion(M: np.ndarray, u: np.ndarray) -> np.ndarray:
         Mk = M @ Mk + coef[-1] * np.eye(n)
         B.append(Mk)
         coef.append(-np.trace(M @ Mk) / k)
-    w = B[0] @ u
-    for lag in range(1, min(n, u.shape[1])):
-        w[:, lag:] += B[lag] @ u[:, :-lag]
+    BG = np.array([Bl @ G for Bl in B])  # (n lags, n, k)
+    Bv = np.array([Bl @ v for Bl in B])  # (n lags, n)
+    y = np.empty((n, x.shape[1]))
     for i in range(n):
-        w[i] = scipy.signal.lfilter([1.0], coef, w[i])
-    return w
+        y[i], _ = scipy.signal.lfilter(BG[:, i, 0], coef, x[0], zi=Bv[:, i])
+        for j in range(1, x.shape[0]):
+            y[i] += scipy.signal.lfilter(BG[:, i, j], coef, x[j])
+    return y
 
 
 @dataclass
@@ -234,9 +270,9 @@ def _forward_fast(dt, z, measured, regular, dim, q, r, x0, P0, steady, steady_rt
             stop = breaks[np.searchsorted(breaks, k)] if breaks.size and breaks[-1] >= k else n
             if stop - k >= _MIN_STEADY_RUN:
                 segments.append(_Segment(ex_start, k, np.array(ex_Pf), np.array(ex_Pp)))
-                u = np.outer(steady.K, z[k:stop])
-                u[:, 0] += steady.A @ x
-                xf[:, k:stop] = _linear_recursion(steady.A, u)
+                xf[:, k:stop] = _linear_recursion(
+                    steady.A, steady.K[:, None], z[None, k:stop], steady.A @ x
+                )
                 # Innovations of the steady stretch: nu[m] = z[m] - (F xf[m-1])[0].
                 nu = z[k:stop] - steady.F[0] @ xf[:, k - 1 : stop - 1]
                 count = stop - k - max(0, dim - n_measured)
@@ -275,9 +311,13 @@ def _backward_fast(xf, segments, dt, dim):
         if seg.steady is not None and k + 1 < seg.stop:
             st = seg.steady
             s = seg.start
-            u = (np.eye(dim) - st.C @ st.F) @ xf[:, s : k + 1][:, ::-1]
-            u[:, 0] += st.C @ xs[:, k + 1]
-            xs[:, s : k + 1] = _linear_recursion(st.C, u)[:, ::-1]
+            # xs[k'] = C xs[k'+1] + (I - C F) xf[k'], run backwards from k down to s.
+            xs[:, s : k + 1] = _linear_recursion(
+                st.C,
+                np.eye(dim) - st.C @ st.F,
+                xf[:, k::-1] if s == 0 else xf[:, k : s - 1 : -1],
+                st.C @ xs[:, k + 1],
+            )[:, ::-1]
             k = s - 1
             continue
         Pf_k, _ = _covariances(seg, k)
@@ -290,8 +330,8 @@ def _backward_fast(xf, segments, dt, dim):
     return xs
 
 
-def _run_reference(dt, z, measured, dim, q, r, x0, P0):
-    """filterpy batch_filter + rts_smoother; returns smoothed states (dim, n) and loglik."""
+def _run_reference(dt, z, measured, dim, q, r, x0, P0, smooth):
+    """filterpy batch_filter (+ rts_smoother); returns smoothed states (dim, n) or None, loglik."""
     from filterpy.kalman import KalmanFilter
 
     kf = KalmanFilter(dim_x=dim, dim_z=1)
@@ -305,11 +345,14 @@ def _run_reference(dt, z, measured, dim, q, r, x0, P0):
     # filterpy skips the update for z=None; pass scalars (a column z silently broadcasts x).
     zs = [float(v) if m else None for v, m in zip(z, measured, strict=True)]
     means, covs, means_p, covs_p = kf.batch_filter(zs, Fs=Fs, Qs=Qs)
-    xs, _, _, _ = kf.rts_smoother(means, covs, Fs=Fs, Qs=Qs)
     idx = np.flatnonzero(measured)[dim:]
     nu = z[idx] - means_p[idx, 0, 0]
     S = covs_p[idx, 0, 0] + r
     loglik = -0.5 * float(np.sum(np.log(2 * np.pi * S) + nu * nu / S))
+    if not smooth:
+        return None, loglik
+    # rts_smoother returns 4 arrays (its docstring says 3; rlabbe/filterpy#232).
+    xs, _, _, _ = kf.rts_smoother(means, covs, Fs=Fs, Qs=Qs)
     return xs[:, :, 0].T, loglik
 
 
@@ -465,22 +508,22 @@ def smooth_angle(
     P0 = np.diag(np.asarray(initial_sd[:dim], dtype=float) ** 2)
 
     def run(qv: float, smooth: bool):
+        """(smoothed states or None, loglik, samples run through the exact recursion)."""
         if used == "reference":
-            xs, ll = _run_reference(dt, zf, measured, dim, qv, r, x0, P0)
-            return xs, ll
+            xs, ll = _run_reference(dt, zf, measured, dim, qv, r, x0, P0, smooth)
+            return xs, ll, z.size
         steady = _steady_state(dt_ref, dim, qv, r) if np.any(regular) else None
         xf, segments, ll = _forward_fast(
             dt_fast, zf, measured, regular, dim, qv, r, x0, P0, steady, steady_rtol
         )
-        return (_backward_fast(xf, segments, dt_fast, dim) if smooth else None), ll
+        exact = sum(g.stop - g.start for g in segments if g.steady is None)
+        return (_backward_fast(xf, segments, dt_fast, dim) if smooth else None), ll, exact
 
     if q is None:
         unit = dt_ref ** (2 * dim - 1) / r
         lo, hi = (math.log(b / unit) for b in q_bounds_rel)
 
         def negloglik(logq: float) -> float:
-            if used == "reference":
-                return -run(math.exp(logq), True)[1]
             return -run(math.exp(logq), False)[1]
 
         res = scipy.optimize.minimize_scalar(
@@ -493,7 +536,7 @@ def smooth_angle(
     else:
         qv, q_source = float(q), "given"
 
-    xs, loglik = run(qv, True)
+    xs, loglik, exact_steps = run(qv, True)
     params = {
         "model": model,
         "method": method,
@@ -509,6 +552,8 @@ def smooth_angle(
         "steady_rtol": steady_rtol,
         "r_min_deg2": r_min_deg2,
         "dt_s": dt_ref,
+        # Samples the exact (per-sample) recursion handled; the rest ran as steady state.
+        "exact_steps": exact_steps,
     }
     return SmoothedAngle(
         t_s=t,
