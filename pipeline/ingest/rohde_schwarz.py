@@ -29,9 +29,9 @@ __all__ = ["read_rohde_schwarz_csv"]
 
 _TIME = re.compile(r"^in s$")
 _CHANNEL = re.compile(r"^(\S+) in (\S+)$")
-# A file whose first rows share timestamps but whose pairing later breaks is a damaged
-# peak-detect file (reported at the break) when at least this share of pairs match; below it,
-# equal neighbours are taken for rounding collisions of a normal capture.
+# A file in which at least this share of the n/2 possible pairs of neighbours share their time
+# is a peak-detect file (a broken pairing is then reported where it breaks); below it, equal
+# neighbours are rounding collisions of a normal capture printed with six digits.
 _PAIRED_SHARE = 0.9
 
 
@@ -99,18 +99,13 @@ def read_rohde_schwarz_csv(path) -> ScopeCapture:
 
 def _is_peak_detect(src: TextFile, first: int, t: np.ndarray) -> bool:
     """True when every timestamp is written twice; raise where a peak-detect file breaks."""
-    if t[0] != t[1]:
-        return False
     m = t.size // 2
+    if np.count_nonzero(t[1:] == t[:-1]) < _PAIRED_SHARE * m:
+        return False
     same = t[0: 2 * m: 2] == t[1: 2 * m: 2]
     if t.size % 2 == 0 and same.all():
         return True
-    if same.mean() < _PAIRED_SHARE:
-        return False
-    if same.all():  # odd row count with every full pair intact: the last row lost its partner
-        row, what = t.size - 1, "the last row has no partner (truncated file?)"
-    else:
-        row = 2 * int(np.flatnonzero(~same)[0]) + 1
-        what = f"expected time {float(t[row - 1])!r} s again, got {float(t[row])!r} s"
+    row = 2 * int(np.flatnonzero(~same)[0]) if not same.all() else t.size - 1
     raise FormatError(src.path, row_line(src, first, row),
-                      f"peak-detect capture (two rows per timestamp): {what}")
+                      f"peak-detect capture (two rows per timestamp): time {float(t[row])!r} s "
+                      "appears only once (row lost or file truncated?)")

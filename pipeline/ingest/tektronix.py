@@ -158,7 +158,9 @@ def _read_new(src: TextFile) -> ScopeCapture:
     header, lines = {}, {}
     table_line = None
     for i in src.content_lines(0, 200):
-        fields = split_fields(src.line(i), ",")
+        line = src.line(i)
+        # Header rows are 'key,value[,]'; a spreadsheet re-save may use ';' or tab instead.
+        fields = split_fields(line, next((s for s in ("\t", ";") if s in line), ","))
         if fields[0].upper() == "TIME":
             table_line = i
             break

@@ -8,7 +8,7 @@ returning the arrays the reader produced. It then checks that
 
 - the comma, semicolon/decimal-comma, tab, UTF-8 BOM and CRLF variants give identical arrays
   (and, when given, exactly the ``expected`` values written in the file);
-- a truncated last row (fewer fields) fails naming that line;
+- a truncated last row (its last two fields cut off) fails naming that line;
 - a non-numeric cell fails naming its line.
 """
 
@@ -105,7 +105,8 @@ def _check_reader(read, tmp_path: Path, render, extract, *, first_data_line: int
                 np.testing.assert_array_equal(arrays[key], baseline[key], err_msg=f"{v.name}: {key}")
 
     lines = render(",", ".")
-    truncated = lines[:-1] + [lines[-1].split(",")[0]]
+    fields = lines[-1].split(",")
+    truncated = lines[:-1] + [",".join(fields[: max(1, len(fields) - 2)])]
     path = write_lines(tmp_path / "truncated.csv", truncated)
     with pytest.raises(FormatError) as exc_info:
         read(path)
