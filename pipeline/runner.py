@@ -437,7 +437,7 @@ def _run_stage(stage: Stage, ctx, config: dict, *, force: bool, dry: bool) -> St
         unread = dict(in_files)
         try:
             stage.worker(ctx=ctx, in_files=unread, out_files=tmp_files, config=config_slice)
-        except FormatError as exc:
+        except (FormatError, ManifestError) as exc:
             # A bad input file fails identically on the same bytes: remember it, so that an
             # unchanged re-run does not parse it again. Other errors (bugs, missing stages,
             # resources) are retried on every run.
@@ -603,7 +603,8 @@ def process_session(task: SessionTask) -> SessionResult:
                     else result.error, result.stages[name]).to_dict())
                 for later in task.stages[i:]:
                     # a data error's record stays: it is what lets the next run skip the parse
-                    keep = later == name and isinstance(exc, CachedFailure | FormatError)
+                    keep = later == name and isinstance(exc, CachedFailure | FormatError
+                                                        | ManifestError)
                     _discard_outputs(registry[later], ctx, forget=not keep)
                 break
             result.stages[name] = entry.seconds
