@@ -325,7 +325,9 @@ def replay(plant, controller: dict, reference_deg, *, dt_s: float, max_vpp: floa
 class PiCandidate:
     """One tuning-table row replayed against the plant, with its predicted metrics.
 
-    ``ppm_s``, ``overshoot_deg``, ``settling_s``, ``rise_time_s`` and ``steady_error_deg`` come from
+    ``band_entry_s`` (``settling_first_entry_s``: first entry into the settling band, i.e. the
+    first passage of ``(1 - settling_band) * target`` for a response rising from rest), ``ppm_s``,
+    ``overshoot_deg``, ``settling_s``, ``rise_time_s`` and ``steady_error_deg`` come from
     :func:`pipeline.analysis.metrics.response_metrics` on the replayed trajectory (None with the
     reason in ``reasons`` when not measurable); ``eligible`` says whether the row meets the bound.
     """
@@ -335,6 +337,7 @@ class PiCandidate:
     kc: float
     tc: float
     kc_capped: bool
+    band_entry_s: float | None
     ppm_s: float | None
     overshoot_deg: float | None
     settling_s: float | None
@@ -361,8 +364,8 @@ class PiRecommendation:
     criterion : str
         The rule applied, with its bound.
     predicted : dict
-        The chosen row's predicted ``ppm_s``, ``overshoot_deg``, ``settling_s``, ``rise_time_s``,
-        ``steady_error_deg`` (empty when nothing is chosen).
+        The chosen row's predicted ``band_entry_s``, ``ppm_s``, ``overshoot_deg``, ``settling_s``,
+        ``rise_time_s``, ``steady_error_deg`` (empty when nothing is chosen).
     candidates : tuple of PiCandidate
         Every row, in table order.
     reason : str or None
@@ -398,9 +401,11 @@ def recommend_pi(plant, *, dt_s: float, target_deg: float, duration_s: float,
                  **replay_kwargs) -> PiRecommendation:
     """Replay every row of a PI tuning table against ``plant`` and pick one.
 
-    Criterion: the fastest first passage (smallest ``ppm_s``) among rows whose replay reaches the
-    target with ``overshoot_deg <= overshoot_max_deg``; ties go to the smaller overshoot, then the
-    smaller Kc.  The replay starts at rest with a step setpoint ``target_deg`` at t = 0 (the
+    Criterion: the fastest first passage of ``(1 - settling_band) * target`` (smallest
+    ``band_entry_s``; a noise-free well-damped response approaches the target itself only
+    asymptotically, so its ``ppm_s`` is undefined) among rows with ``overshoot_deg <=
+    overshoot_max_deg`` (a row that never reaches the target has no overshoot); ties go to the
+    smaller overshoot, then the smaller Kc.  The replay starts at rest with a step setpoint ``target_deg`` at t = 0 (the
     stimulation onset) held for ``duration_s``; ``pre_stim_s`` of the rest angle is prepended so
     the metrics' baseline window sees the leg at rest, as in a recorded trial.
 
@@ -424,7 +429,8 @@ def recommend_pi(plant, *, dt_s: float, target_deg: float, duration_s: float,
     pre_stim_s : float, default 1.0
         Rest before onset given to the metrics, s.
     metrics_kwargs : dict, optional
-        Extra keywords for ``response_metrics`` (thresholds).
+        Extra keywords for ``response_metrics`` (thresholds; ``settling_band``, default 0.05, also
+        sets the passage level of the criterion).
     **replay_kwargs
         ``anti_windup``, ``ramp_vpp_per_s``, ``ramp_s``, ``antagonist_ratio``, ``input_delay_s``,
         ``y0_deg``, ``pi_form`` for :func:`replay`.
@@ -450,8 +456,14 @@ def recommend_pi(plant, *, dt_s: float, target_deg: float, duration_s: float,
     n_pre = max(int(round(pre_stim_s / dt_s)), 3)
     y0 = float(replay_kwargs.get("y0_deg", 0.0))
     t_pre = -dt_s * np.arange(n_pre, 0, -1)
-    criterion = (f"fastest first passage (min ppm_s) among rows with overshoot_deg <= "
-                 f"{overshoot_max_deg:g} deg; ties: smaller overshoot, then smaller Kc")
+    metrics_kwargs = dict(metrics_kwargs or {})
+    band = float(metrics_kwargs.get("settling_band", 0.05))
+    criterion = (f"fastest first passage of {100 * (1 - band):g} % of the target (min "
+                 f"band_entry_s) among rows with overshoot_deg <= {overshoot_max_deg:g} deg "
+                 "(no overshoot if the target is never reached); ties: smaller overshoot, then "
+                 "smaller Kc")
+    names = ("band_entry_s", "ppm_s", "overshoot_deg", "settling_s", "rise_time_s",
+             "steady_error_deg")
     candidates = []
     for row in design.rows:
         res = replay(plant, {"type": "pi", "kc": row.kc, "tc": row.tc},
@@ -464,23 +476,23 @@ def recommend_pi(plant, *, dt_s: float, target_deg: float, duration_s: float,
             m = response_metrics(np.concatenate([t_pre, res.t_s]), angle,
                                  np.concatenate([np.zeros(n_pre), res.command_vpp]),
                                  target_deg, 0.0, n * dt_s,
-                                 **{"smoothed_deg": angle, **(metrics_kwargs or {})})
-            values = {k: getattr(m, k) for k in ("ppm_s", "overshoot_deg", "settling_s",
-                                                 "rise_time_s", "steady_error_deg")}
+                                 **{"smoothed_deg": angle, **metrics_kwargs})
+            values = {k: getattr(m, "settling_first_entry_s" if k == "band_entry_s" else k)
+                      for k in names}
             reasons.update(m.reasons)
         else:
-            values = dict.fromkeys(("ppm_s", "overshoot_deg", "settling_s", "rise_time_s",
-                                    "steady_error_deg"))
+            values = dict.fromkeys(names)
             reasons["replay"] = res.message
-        eligible = (values["ppm_s"] is not None and values["overshoot_deg"] is not None
-                    and values["overshoot_deg"] <= overshoot_max_deg)
+        overshoot = 0.0 if values["ppm_s"] is None else values["overshoot_deg"]
+        eligible = (values["band_entry_s"] is not None and overshoot is not None
+                    and overshoot <= overshoot_max_deg)
         candidates.append(PiCandidate(pm_deg=row.pm_deg, wc_tp=row.wc_tp, kc=row.kc, tc=row.tc,
                                       kc_capped=row.kc_capped, saturated_fraction=float(
                                           np.mean(res.saturated)), eligible=eligible,
                                       reasons=reasons, **values))
     params = {"dt_s": dt_s, "target_deg": float(target_deg), "duration_s": float(duration_s),
               "max_vpp": float(max_vpp), "overshoot_max_deg": float(overshoot_max_deg),
-              "pre_stim_s": n_pre * dt_s, "metrics_kwargs": dict(metrics_kwargs or {}),
+              "pre_stim_s": n_pre * dt_s, "metrics_kwargs": metrics_kwargs,
               "replay": dict(replay_kwargs), "design": dict(design.params)}
     pool = [c for c in candidates if c.eligible]
     if not pool:
@@ -488,9 +500,8 @@ def recommend_pi(plant, *, dt_s: float, target_deg: float, duration_s: float,
                                 predicted={}, candidates=tuple(candidates), params=params,
                                 reason=f"no row reaches {target_deg:g} deg with overshoot <= "
                                        f"{overshoot_max_deg:g} deg within {duration_s:g} s")
-    best = min(pool, key=lambda c: (c.ppm_s, c.overshoot_deg, c.kc))
-    predicted = {k: getattr(best, k) for k in ("ppm_s", "overshoot_deg", "settling_s",
-                                               "rise_time_s", "steady_error_deg")}
+    best = min(pool, key=lambda c: (c.band_entry_s, c.overshoot_deg or 0.0, c.kc))
+    predicted = {k: getattr(best, k) for k in names}
     return PiRecommendation(kc=best.kc, tc=best.tc, pm_deg=best.pm_deg, wc_tp=best.wc_tp,
                             criterion=criterion, predicted=predicted,
                             candidates=tuple(candidates), params=params)

@@ -1,0 +1,73 @@
+"""recommend_pi: every table row replayed; fastest first passage under an overshoot bound."""
+
+import numpy as np
+import pytest
+
+from pipeline.design.pi import design_pi
+from pipeline.identify.convert import first_order_to_tf
+from pipeline.replay import recommend_pi, replay
+
+DT = 0.1
+KP, TP, DELAY = 0.6, 0.9, 0.3
+
+
+def first_passage(t, angle, level):
+    k = int(np.argmax(angle >= level))
+    assert angle[k] >= level
+    frac = (level - angle[k - 1]) / (angle[k] - angle[k - 1])
+    return t[k - 1] + frac * (t[k] - t[k - 1])
+
+
+@pytest.fixture(scope="module")
+def plant():
+    return first_order_to_tf(KP, TP, DELAY, DT)
+
+
+@pytest.fixture(scope="module")
+def design():
+    return design_pi(KP, TP, delay_s=DELAY, pm_deg=(45, 60, 75, 90), wc_tp=(1.5, 2.5, 4.0))
+
+
+def test_choice_follows_the_stated_criterion(plant, design):
+    rec = recommend_pi(plant, dt_s=DT, target_deg=30.0, duration_s=30.0, design=design,
+                       overshoot_max_deg=2.0)
+    assert len(rec.candidates) == len(design.rows)
+    pool = [c for c in rec.candidates if c.eligible]
+    assert pool and all((c.overshoot_deg or 0.0) <= 2.0 for c in pool)
+    assert all(not c.eligible for c in rec.candidates if (c.overshoot_deg or 0.0) > 2.0)
+    assert rec.kc is not None
+    assert rec.predicted["band_entry_s"] == min(c.band_entry_s for c in pool)
+    assert "95 % of the target" in rec.criterion and "overshoot_deg <= 2" in rec.criterion
+    # independent check of the predicted metrics on a fresh replay of the chosen setting
+    res = replay(plant, {"type": "pi", "kc": rec.kc, "tc": rec.tc}, np.full(300, 30.0), dt_s=DT)
+    entry = first_passage(res.t_s, res.angle_deg, 0.95 * 30.0)
+    assert rec.predicted["band_entry_s"] == pytest.approx(entry, abs=1e-9)
+    if res.angle_deg.max() >= 30.0:
+        over = res.angle_deg.max() - 30.0
+        assert rec.predicted["overshoot_deg"] == pytest.approx(over, abs=1e-6)
+    else:
+        assert rec.predicted["ppm_s"] is None
+    d = rec.to_dict()
+    assert set(d) >= {"kc", "tc", "criterion", "predicted"}
+    assert set(d["predicted"]) >= {"ppm_s", "overshoot_deg", "settling_s"}
+
+
+def test_bound_changes_the_pool(plant, design):
+    loose = recommend_pi(plant, dt_s=DT, target_deg=30.0, duration_s=30.0, design=design,
+                         overshoot_max_deg=100.0)
+    strict = recommend_pi(plant, dt_s=DT, target_deg=30.0, duration_s=30.0, design=design,
+                          overshoot_max_deg=0.0)
+    fastest = min(c.band_entry_s for c in loose.candidates if c.band_entry_s is not None)
+    assert loose.predicted["band_entry_s"] == fastest
+    assert loose.predicted["overshoot_deg"] > 2.0  # the fastest row overshoots
+    assert strict.kc is not None and not strict.predicted["overshoot_deg"]
+    assert strict.predicted["band_entry_s"] > loose.predicted["band_entry_s"]
+
+
+def test_unreachable_target_gives_no_choice_and_a_reason(plant, design):
+    # 0.6 deg/Vpp x 242 Vpp = 145 deg at most: 200 deg is out of reach
+    rec = recommend_pi(plant, dt_s=DT, target_deg=200.0, duration_s=10.0, design=design)
+    assert rec.kc is None and rec.tc is None and "no row reaches" in rec.reason
+    assert all(c.band_entry_s is None and c.ppm_s is None for c in rec.candidates)
+    assert all("ppm_s" in c.reasons for c in rec.candidates)
+    assert any(c.saturated_fraction > 0.5 for c in rec.candidates)
