@@ -581,7 +581,7 @@ def process_session(task: SessionTask) -> SessionResult:
     if task.stages:
         with contextlib.suppress(Exception):  # missing inputs are reported by the stage itself
             result.input_hash = sha256_json(_first_inputs(registry[task.stages[0]], ctx))
-    with warnings.catch_warnings(record=True) as caught:
+    with warnings.catch_warnings(record=True) as caught, _collect_log(result):
         warnings.simplefilter("always")
         for i, name in enumerate(task.stages):
             stage = registry[name]
@@ -614,8 +614,34 @@ def process_session(task: SessionTask) -> SessionResult:
                 break
             if entry.action == "ran":
                 result.status = "ok"
-    result.warnings = [f"{w.category.__name__}: {w.message}" for w in caught]
+    result.warnings += [f"{w.category.__name__}: {w.message}" for w in caught]
     return result
+
+
+class _ListHandler(logging.Handler):
+    def __init__(self, sink: list[str]):
+        super().__init__(logging.WARNING)
+        self.sink = sink
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.sink.append(f"{record.levelname} {record.name}: {record.getMessage()}")
+
+
+@contextlib.contextmanager
+def _collect_log(result: SessionResult):
+    """In a worker process (no handler on the package logger), keep the stage code's warnings
+    and errors with the session's result, so that the parent logs them in order with its own
+    lines instead of having them printed through the progress bar."""
+    package = logging.getLogger("pipeline")
+    if package.handlers:  # running in the CLI's process: its handler already shows them
+        yield
+        return
+    handler = _ListHandler(result.warnings)
+    package.addHandler(handler)
+    try:
+        yield
+    finally:
+        package.removeHandler(handler)
 
 
 def _first_inputs(stage: Stage, ctx) -> dict[str, str]:
