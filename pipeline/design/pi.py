@@ -118,7 +118,7 @@ class PiDesign:
         out += ["  ".join(c.rjust(w) for c, w in zip(line, widths, strict=True)) for line in lines]
         p = self.params
         out.append(f"# C(s) = Kc (Tc s + 1)/s on G(s) = {p['kp']:g} e^(-{p['delay_s']:g} s)"
-                   f"/({p['tp']:g} s + 1); Kc capped at {p['kc_max']:g}")
+                   f"/({p['tp']:g} s + 1); Kc cap {p['kc_max']}")
         out += [f"# excluded MF={e['pm_deg']:g} wc*Tp={e['wc_tp']:g}: {e['reason']}"
                 for e in self.excluded]
         return "\n".join(out)
@@ -137,7 +137,7 @@ def _check_positive(name: str, value: float) -> float:
 
 
 def design_pi(kp: float, tp: float, *, pm_deg=DEFAULT_PM_DEG, wc_tp=DEFAULT_WC_TP,
-              kc_max: float = 4.0, delay_s: float = 0.0) -> PiDesign:
+              kc_max: float | None = 4.0, delay_s: float = 0.0) -> PiDesign:
     """Tune ``C(s) = Kc (Tc s + 1)/s`` for a first-order plant over a (phase margin, wc*Tp) grid.
 
     Parameters
@@ -150,8 +150,8 @@ def design_pi(kp: float, tp: float, *, pm_deg=DEFAULT_PM_DEG, wc_tp=DEFAULT_WC_T
         Requested phase margins, degrees, each within [45, 90] (the source's range).
     wc_tp : sequence of float, default 1.5, 2.0, ..., 4.0
         Requested ``x = wc * Tp``, each > 0; the source sweeps 1.5 to 4.
-    kc_max : float, default 4.0
-        Safety cap on Kc (the source's limit).  A row whose formula gives more keeps
+    kc_max : float or None, default 4.0
+        Safety cap on Kc (the source's limit); None for no cap.  A row whose formula gives more keeps
         ``kc = kc_max`` and the formula's Tc, and reports the margin that capped loop actually has.
     delay_s : float, default 0.0
         Plant dead time, s.  0 reproduces the source's method; > 0 adds ``wc * delay`` of lead to
@@ -171,7 +171,8 @@ def design_pi(kp: float, tp: float, *, pm_deg=DEFAULT_PM_DEG, wc_tp=DEFAULT_WC_T
     """
     kp = _check_positive("kp (deg/Vpp)", kp)
     tp = _check_positive("tp (s)", tp)
-    kc_max = _check_positive("kc_max", kc_max)
+    if kc_max is not None:
+        kc_max = _check_positive("kc_max", kc_max)
     delay_s = float(delay_s)
     if not (np.isfinite(delay_s) and delay_s >= 0):
         raise ValueError(f"delay_s must be a finite number >= 0 s, got {delay_s!r}")
@@ -196,10 +197,11 @@ def design_pi(kp: float, tp: float, *, pm_deg=DEFAULT_PM_DEG, wc_tp=DEFAULT_WC_T
             wtc = np.tan(zero_phase)
             tc = wtc / wc
             kc_formula = wc * np.sqrt(x**2 + 1.0) / (kp * np.sqrt(wtc**2 + 1.0))
-            kc = min(kc_formula, kc_max)
+            capped = bool(kc_max is not None and kc_formula > kc_max)
+            kc = kc_max if capped else kc_formula
             _, pm0, _, _, wgc, _ = ct.stability_margins(pi_loop(kp, tp, kc, tc))
             rows.append(PiRow(pm_deg=mf, wc_tp=x, wc=float(wc), kc=float(kc), tc=float(tc),
-                              kc_formula=float(kc_formula), kc_capped=bool(kc_formula > kc_max),
+                              kc_formula=float(kc_formula), kc_capped=capped,
                               pm_check_deg=float(pm0 - np.degrees(wgc * delay_s)),
                               wc_check=float(wgc)))
     params = {"kp": kp, "tp": tp, "delay_s": delay_s, "kc_max": kc_max, "pm_deg": pms,
