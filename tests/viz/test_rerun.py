@@ -1,0 +1,139 @@
+"""Session recordings: written atomically, verified by the rerun CLI, read back entity by entity."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rerun.chunk as rc
+
+from pipeline.viz.rerun import TIMELINE, write_session_recording
+
+REL = "/analysis/angle_from_baseline"
+
+
+def _rerun_cli() -> str:
+    candidate = Path(sys.executable).with_name("rerun")
+    found = str(candidate) if candidate.exists() else shutil.which("rerun")
+    if not found:
+        pytest.fail("the rerun CLI ships with the rerun-sdk wheel but was not found beside python")
+    return found
+
+
+def _read_back(path: Path):
+    """Rows per entity (temporal chunks), the static entities, and the chunks themselves."""
+    reader = rc.RrdReader(path)
+    recordings = reader.recordings()
+    rows, static, chunks = {}, set(), {}
+    for chunk in reader.store().stream():
+        if chunk.is_static:
+            static.add(chunk.entity_path)
+            continue
+        assert chunk.timeline_names == [TIMELINE], chunk.entity_path
+        rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+        chunks.setdefault(chunk.entity_path, []).append(chunk)
+    return reader, recordings, rows, static, chunks
+
+
+def _column(chunks, name):
+    """Concatenated values of one column over an entity's chunks (times sorted)."""
+    out = []
+    for chunk in chunks:
+        batch = chunk.to_record_batch()
+        col = batch.column(batch.schema.get_field_index(name))
+        out.extend(col.to_pylist())
+    return out
+
+
+@pytest.fixture
+def recording(session, doc, tmp_path):
+    out = tmp_path / "rerun" / "V01" / "2019-05-03_right.rrd"
+    return write_session_recording(session, doc, out)
+
+
+def test_written_atomically(recording):
+    assert recording.is_file() and recording.stat().st_size > 1000
+    assert [p.name for p in recording.parent.iterdir()] == [recording.name]
+
+
+def test_rerun_cli_verifies(recording, tmp_path):
+    env = {**os.environ, "HOME": str(tmp_path), "XDG_CONFIG_HOME": str(tmp_path / "cfg")}
+    proc = subprocess.run([_rerun_cli(), "rrd", "verify", str(recording)], capture_output=True,
+                          text=True, timeout=120, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert "verified without error" in proc.stderr + proc.stdout
+
+
+def test_rerun_cli_rejects_a_damaged_file(recording, tmp_path):
+    """The verify step can fail: a truncated recording does not pass."""
+    bad = tmp_path / "bad.rrd"
+    data = recording.read_bytes()
+    bad.write_bytes(data[: len(data) // 2])
+    env = {**os.environ, "HOME": str(tmp_path), "XDG_CONFIG_HOME": str(tmp_path / "cfg")}
+    proc = subprocess.run([_rerun_cli(), "rrd", "verify", str(bad)], capture_output=True,
+                          text=True, timeout=120, env=env)
+    assert proc.returncode != 0
+
+
+def test_entities_and_samples_per_series(recording, session, doc):
+    reader, recordings, rows, static, _ = _read_back(recording)
+    assert [r.recording_id for r in recordings] == ["V01/2019-05-03_right"]
+    assert recordings[0].application_id == "fes_pipeline"
+    assert len(reader.blueprints()) == 1
+    ol, t01 = session.trials["ol"], session.trials["t01"]
+    n_traj = len(doc["trials"][0]["trajectory"]["t_s"])
+    expected = {
+        "/joint/angle/raw": len(ol.angle) + len(t01.angle),
+        "/joint/angle/setpoint": len(t01.setpoint),
+        "/joint/angle/smoothed": n_traj,  # only the open-loop trial has a baseline_deg
+        "/stim/command/agonist": len(ol.command) + len(t01.command),
+        "/stim/command/antagonist": len(ol.command) + len(t01.command),
+        "/stim/measured/quadriceps": len(ol.envelope) + len(t01.envelope),
+        "/scope/CH1": 2500,
+        "/scope/CH2": 600,  # 1200 peak-detect values = 600 (min, max) timestamps
+        f"{REL}/measured": 2 * n_traj,
+        f"{REL}/smoothed": 2 * n_traj,
+        f"{REL}/target": n_traj,
+        f"{REL}/replay_recorded": n_traj,
+        f"{REL}/replay_recommended": n_traj,
+        f"{REL}/markers/stim_onset": 2,
+        f"{REL}/markers/movement_onset": 2,
+        f"{REL}/markers/first_passage": 1,
+        # events: per trial a header line, the MCAP events, and one line per marker
+        "/events": (1 + 3 + 2) + (1 + 2 + 3),
+    }
+    assert rows == expected
+    assert f"{REL}/markers/settling" not in rows  # settling_s is null in both trials
+    assert {"/session", "/joint/angle/raw", "/scope/CH2"} <= static
+
+
+def test_values_and_session_timeline(recording, session):
+    *_, chunks = _read_back(recording)
+    times = np.array(_column(chunks["/joint/angle/raw"], TIMELINE), dtype="timedelta64[ns]")
+    seconds = times.astype(np.int64) / 1e9
+    values = np.array([v[0] if v else np.nan for v in _column(chunks["/joint/angle/raw"],
+                                                               "Scalars:scalars")], dtype=float)
+    ol, t01 = session.trials["ol"], session.trials["t01"]
+    expected = np.concatenate([ol.angle["angle_deg"], t01.angle["angle_deg"]])
+    np.testing.assert_allclose(values, expected, equal_nan=True)
+    # t01 started 75 s after ol: both on one session timeline
+    np.testing.assert_allclose(seconds[len(ol.angle)], 75.0, atol=1e-6)
+    assert np.all(np.diff(seconds) >= 0)
+    pairs = _column(chunks["/scope/CH2"], "Scalars:scalars")
+    assert all(len(p) == 2 for p in pairs)
+    np.testing.assert_allclose(np.ravel(pairs), session.trials["ol"].scope["CH2"].samples)
+    markers = _column(chunks[f"{REL}/markers/first_passage"], TIMELINE)
+    # first passage of t01: 75 s offset + stim onset 1.0 s + ppm 2.9 s
+    assert np.array(markers, dtype="timedelta64[ns]").astype(np.int64)[0] / 1e9 == pytest.approx(78.9)
+
+
+def test_without_analysis_doc(session, tmp_path):
+    path = write_session_recording(session, None, tmp_path / "s.rrd")
+    _, _, rows, _, _ = _read_back(path)
+    assert not any(e.startswith("/analysis") for e in rows)
+    assert rows["/joint/angle/raw"] == 250 and rows["/events"] == (1 + 3) + (1 + 2)
