@@ -5,8 +5,8 @@ controller computes its output ``v[k]`` from ``r[k], y[k]`` and its memory, the 
 ``u[k] = clip(v[k], 0, ceiling[k]) * ramp_gain[k]`` during ``[t_k, t_k+1)``, and the plant receives
 ``u[k - n_delay]`` (zero before the start).  So a discrete plant must be strictly proper.
 
-Controllers (all run as one RST recursion ``S(q^-1) v = T(q^-1) r - R(q^-1) y``, memory zero before
-the start, i.e. the loop starts at rest):
+Controllers (all run as one RST recursion ``S(q^-1) v = T(q^-1) r - R(q^-1) y``; the loop starts
+at rest: past outputs 0, past angles the first angle, past setpoints ``reference_before_deg``):
 
 * ``{"type": "pi", "kc", "tc"}``: ``C(s) = Kc (Tc s + 1)/s`` discretised with Tustin
   (:func:`pi_polynomials`).  ``pi_form="ip"`` (default) is the source's law, the setpoint entering
@@ -182,7 +182,8 @@ def _is_leg(plant) -> bool:
 def replay(plant, controller: dict, reference_deg, *, dt_s: float, max_vpp: float = 242.0,
            anti_windup: bool = False, ramp_vpp_per_s: float | None = None,
            ramp_s: float | None = None, antagonist_ratio: float = 0.0,
-           input_delay_s: float = 0.0, y0_deg: float = 0.0, pi_form: str = "ip") -> ReplayResult:
+           input_delay_s: float = 0.0, y0_deg: float = 0.0, pi_form: str = "ip",
+           reference_before_deg: float | None = None) -> ReplayResult:
     """Run ``controller`` in closed loop with ``plant`` at the log period.
 
     Parameters
@@ -219,6 +220,11 @@ def replay(plant, controller: dict, reference_deg, *, dt_s: float, max_vpp: floa
         must be 0 for leg objects, whose ``reset()`` sets their start.
     pi_form : {"ip", "error", "isa"}, default "ip"
         Discrete PI structure for ``"pi"`` controllers (:func:`pi_polynomials`).
+    reference_before_deg : float, optional
+        Setpoint the controller remembers from before the first sample.  None (default) means
+        ``reference_deg[0]``: the target is set before stimulation starts, as in the source's GUI
+        and the simulator; 0.0 makes the setpoint a step at sample 0 (python-control's
+        zero-initial-condition convention).  Past angles are the first angle, past outputs 0.
 
     Returns
     -------
@@ -274,8 +280,9 @@ def replay(plant, controller: dict, reference_deg, *, dt_s: float, max_vpp: floa
     gain = np.ones(n) if ramp_s is None else np.clip(t_s / ramp_s, 0.0, 1.0)
     if kind == "rst":
         r_poly, s_poly, t_poly = law
-        r_mem = deque([0.0] * len(t_poly), maxlen=len(t_poly))   # r[k], r[k-1], ...
-        y_mem = deque([0.0] * len(r_poly), maxlen=len(r_poly))
+        r_before = ref[0] if reference_before_deg is None else float(reference_before_deg)
+        r_mem = deque([r_before] * len(t_poly), maxlen=len(t_poly))   # r[k], r[k-1], ...
+        y_mem = None  # filled with the first angle: the leg was at rest before the start
         v_mem = deque([0.0] * (len(s_poly) - 1), maxlen=max(len(s_poly) - 1, 1))
     pipe = deque([0.0] * n_delay)
     y_next = 0.0
@@ -290,6 +297,8 @@ def replay(plant, controller: dict, reference_deg, *, dt_s: float, max_vpp: floa
             angle[k] = y_k
             if kind == "rst":
                 r_mem.appendleft(ref[k])
+                if y_mem is None:
+                    y_mem = deque([y_k] * len(r_poly), maxlen=len(r_poly))
                 y_mem.appendleft(y_k)
                 v = (np.dot(t_poly, r_mem) - np.dot(r_poly, y_mem)
                      - np.dot(s_poly[1:], v_mem)) / s_poly[0]
@@ -313,6 +322,7 @@ def replay(plant, controller: dict, reference_deg, *, dt_s: float, max_vpp: floa
               "ramp_vpp_per_s": ramp_vpp_per_s, "ramp_s": ramp_s,
               "antagonist_ratio": float(antagonist_ratio), "input_delay_s": float(input_delay_s),
               "input_delay_samples": n_delay, "y0_deg": float(y0_deg), "pi_form": pi_form,
+              "reference_before_deg": reference_before_deg,
               "controller": {k: (np.asarray(v).tolist() if isinstance(v, (list, tuple, np.ndarray))
                                  else v) for k, v in controller.items()},
               "plant": "leg object" if leg is not None else type(plant).__name__}

@@ -41,7 +41,8 @@ def test_pi_equals_python_control_closed_loop_without_saturation(form):
     n = 400
     t = np.arange(n) * DT
     ref = np.where(t < 20, 30.0, 22.0)
-    res = replay(g, {"type": "pi", "kc": KC, "tc": TC}, ref, dt_s=DT, max_vpp=1e9, pi_form=form)
+    res = replay(g, {"type": "pi", "kc": KC, "tc": TC}, ref, dt_s=DT, max_vpp=1e9, pi_form=form,
+                 reference_before_deg=0.0)  # python-control: zero initial conditions
     assert res.success and not res.saturated.any()
     if form == "isa":
         c = tustin([KC * TC, KC], [TC, 0.0])      # Kc (1 + 1/(Tc s))
@@ -81,12 +82,13 @@ def test_rst_replay_equals_closed_loop_and_tracks():
 
 
 def test_saturation_and_windup_closed_form():
-    # fixed goniometer: u ramps at Kc r per second (I-P), clips at max_vpp; r goes to -r at m
+    # fixed goniometer: u ramps at Kc r per second (I-P), clips at max_vpp; r goes to -r at m.
+    # The setpoint is held from before the start, so each sample adds Kc Ts r from k = 0 on.
     n, m, r0, vmax = 260, 120, 30.0, 242.0
     ref = np.where(np.arange(n) < m, r0, -r0)
     rate = KC * DT * r0
     k = np.arange(n)
-    wound = np.where(k < m, rate * (k + 0.5), rate * (m - 0.5) - rate * (k - m))
+    wound = np.where(k < m, rate * (k + 1), rate * m - rate * (k - m))
     res = replay(FixedGoniometer(), {"type": "pi", "kc": KC, "tc": TC}, ref, dt_s=DT,
                  max_vpp=vmax)
     np.testing.assert_allclose(res.controller_output_vpp, wound, atol=1e-9)
@@ -95,7 +97,7 @@ def test_saturation_and_windup_closed_form():
     # anti-windup: the memory holds max_vpp, so the output leaves saturation right after m
     aw = replay(FixedGoniometer(), {"type": "pi", "kc": KC, "tc": TC}, ref, dt_s=DT,
                 max_vpp=vmax, anti_windup=True)
-    k_sat = int(np.ceil(vmax / rate - 0.5))  # first sample above max_vpp
+    k_sat = int(np.ceil(vmax / rate - 1))  # first sample above max_vpp
     expected = np.clip(wound, 0, vmax)
     expected[k_sat:m] = vmax
     expected[m:] = np.clip(vmax - rate * (k[m:] - m), 0, vmax)
@@ -103,6 +105,10 @@ def test_saturation_and_windup_closed_form():
     first_below = m + int(np.argmax(res.command_vpp[m:] < vmax))
     assert first_below - m == int(np.floor((wound[m - 1] - vmax) / rate)) + 1
     assert np.argmax(aw.command_vpp[m:] < vmax) == 1
+    # a setpoint stepping at sample 0 integrates only half a period on the first sample
+    step = replay(FixedGoniometer(), {"type": "pi", "kc": KC, "tc": TC}, ref, dt_s=DT,
+                  reference_before_deg=0.0)
+    np.testing.assert_allclose(step.controller_output_vpp[:m], rate * (k[:m] + 0.5), atol=1e-9)
 
 
 def test_input_delay_shifts_by_whole_samples():
