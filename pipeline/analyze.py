@@ -1,0 +1,443 @@
+"""One session's analysis: the composition of the stages into an ``analysis.json`` document.
+
+Pure: takes a :class:`pipeline.store.Session` and a parameter dictionary, returns a JSON-ready
+dict (``schemas/analysis.schema.json``); the runner writes it. Per trial it runs
+
+1. the stimulation window (first/last log row with stimulation on; onset refined by the first
+   measured burst when a capture exists and agrees within one log period);
+2. the Kalman/RTS smoother (R from the pre-stimulus baseline plus the goniometer's quantisation);
+3. the response metrics of DOMAIN.md section 2;
+4. the first-order-plus-delay fit and the source's 10-90 % rule on the trial's own input;
+5. an ARX order/delay scan, cross-validated on the next trial of the same session;
+6. a replay of the recorded controller on the session's plant (the open-loop test's fit).
+
+and per session the PI design table on that plant and a recommended (Kc, Tc), whose replay is
+stored beside each closed-loop trial so a report can overlay recorded and recommended responses.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from typing import Any
+
+import numpy as np
+
+from pipeline import __version__
+from pipeline.analysis.metrics import response_metrics, stimulation_window
+from pipeline.analysis.smoothing import smooth_angle
+from pipeline.design.pi import design_pi
+from pipeline.identify.arx import select_arx
+from pipeline.identify.convert import first_order_to_tf
+from pipeline.identify.first_order import fit_first_order
+from pipeline.replay import recommend_pi, replay
+from pipeline.store import Session, Trial
+
+SCHEMA = "fes-analysis/1"
+
+_DEFAULTS: dict[str, dict[str, Any]] = {
+    "metrics": {
+        "settling_band": 0.05,
+        "rise_limits": [0.1, 0.9],
+        "emd_min_deg": 0.5,
+        "emd_sigma_mult": 3.0,
+        "emd_hold_s": 0.2,
+        "baseline_s": 0.5,
+        "steady_window_s": 2.0,
+        # The capture refines the log's onset only when both agree this closely (log periods).
+        "onset_refine_max_periods": 1.0,
+    },
+    "smoothing": {"model": "cv", "method": "auto"},
+    "identify": {
+        "delay_bounds_s": [0.0, 2.0],
+        "rise_divisor": 2.2,
+        "kp_variant": "plateau",
+        "arx_na": [1, 2, 3, 4],
+        "arx_nb": [1, 2, 3, 4],
+        "arx_nk": list(range(1, 11)),
+        "arx_criterion": "aic",
+        "arx_delay_convention": "nk = total input delay in samples (MATLAB)",
+        "fit_pct_definition": "100 (1 - ||y - yhat|| / ||y - mean y||), simulation",
+    },
+    "design": {
+        "pm_deg": [45.0, 50.0, 55.0, 60.0, 65.0, 70.0, 75.0, 80.0, 85.0, 90.0],
+        "wc_tp": [1.5, 2.0, 2.5, 3.0, 3.5, 4.0],
+        "kc_max": 4.0,
+        "pi_form": "C(s) = Kc (Tc s + 1)/s, I-P discrete law (Tustin)",
+        # The source designs on Kp/(Tp s + 1) without dead time; the replays include the delay.
+        "design_with_delay": False,
+    },
+    "replay": {
+        "anti_windup": False,
+        "pi_form": "ip",
+        "overshoot_max_deg": 2.0,
+    },
+}
+
+
+def default_params() -> dict:
+    """Every threshold and convention the analysis uses (the cache key's config slice).
+
+    Returns a fresh deep copy, so callers may modify it.
+    """
+    return copy.deepcopy(_DEFAULTS)
+
+
+def _merge(base: dict, override: dict | None) -> dict:
+    out = copy.deepcopy(base)
+    for section, values in (override or {}).items():
+        if section not in out:
+            raise ValueError(f"unknown analysis parameter section {section!r}; "
+                             f"expected one of {sorted(out)}")
+        unknown = set(values) - set(out[section])
+        if unknown:
+            raise ValueError(f"unknown parameter(s) {sorted(unknown)} in section {section!r}; "
+                             f"expected some of {sorted(out[section])}")
+        out[section].update(values)
+    return out
+
+
+def _json(value):
+    """numpy -> plain Python, non-finite floats -> None (JSON has no NaN)."""
+    if isinstance(value, dict):
+        return {str(k): _json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _json(value.tolist())
+    if isinstance(value, (np.bool_, bool)):
+        return bool(value)
+    if isinstance(value, (np.integer, int)):
+        return int(value)
+    if isinstance(value, (np.floating, float)):
+        f = float(value)
+        return f if math.isfinite(f) else None
+    return value
+
+
+def _series(x: np.ndarray, decimals: int = 6) -> list:
+    return [None if not math.isfinite(v) else v for v in np.round(x, decimals).tolist()]
+
+
+def _agonist(trial: Trial) -> str | None:
+    channels = trial.params.get("channels") or {}
+    return next(iter(channels.values()), None)
+
+
+def _envelope(trial: Trial) -> tuple[np.ndarray | None, np.ndarray | None]:
+    muscle = _agonist(trial)
+    env = trial.envelope
+    if muscle is None or env.empty:
+        return None, None
+    rows = env[env["muscle"] == muscle]
+    if rows.empty:
+        return None, None
+    return rows["t_s"].to_numpy(float), rows["vpp"].to_numpy(float)
+
+
+def _zoh(t_grid: np.ndarray, t: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Zero-order hold of samples ``(t, v)`` on ``t_grid`` (NaN before the first sample)."""
+    idx = np.searchsorted(t, t_grid, side="right") - 1
+    out = np.full(t_grid.shape, np.nan)
+    ok = idx >= 0
+    out[ok] = v[idx[ok]]
+    return out
+
+
+def _uniform(t: np.ndarray, dt: float) -> np.ndarray:
+    n = int(math.floor((t[-1] - t[0]) / dt + 1e-9)) + 1
+    return t[0] + dt * np.arange(n)
+
+
+def _pearson(a: np.ndarray, b: np.ndarray) -> float | None:
+    ok = np.isfinite(a) & np.isfinite(b)
+    if ok.sum() < 3 or np.std(a[ok]) == 0 or np.std(b[ok]) == 0:
+        return None
+    return float(np.corrcoef(a[ok], b[ok])[0, 1])
+
+
+class _Prepared:
+    """The arrays of one trial that every later step reads (on the log clock)."""
+
+    def __init__(self, trial: Trial, session: Session, params: dict):
+        self.trial = trial
+        self.t = trial.angle["t_s"].to_numpy(float)
+        self.angle = trial.angle["angle_deg"].to_numpy(float)
+        cmd = trial.command
+        # Commands are logged on the same rows as angles; re-key by time to be safe.
+        self.u = np.interp(self.t, cmd["t_s"].to_numpy(float), cmd["agonist_vpp"].to_numpy(float))
+        self.stim = _zoh(self.t, cmd["t_s"].to_numpy(float), cmd["on"].to_numpy(float))
+        self.dt = trial.log_period_s
+        self.env_t, self.env_v = _envelope(trial)
+        self.reasons: dict[str, str] = {}
+        self.stim_on, self.stim_off = stimulation_window(self.t, self.stim, self.u,
+                                                         log_period_s=self.dt)
+        self.onset_source = "log"
+        mp = params["metrics"]
+        if self.env_t is not None and self.env_t.size:
+            first = float(self.env_t[0])
+            if abs(first - self.stim_on) <= mp["onset_refine_max_periods"] * self.dt:
+                self.stim_on, self.onset_source = first, "capture"
+        gonio = session.metadata.get("goniometer") or {}
+        counts = (session.metadata.get("log_format") or {}).get("angle_unit") == "counts"
+        self.quantisation_deg = float(gonio.get("deg_per_count", 0.0)) if counts else 0.0
+        base = (self.stim_on - mp["baseline_s"], self.stim_on)
+        self.smoothed = smooth_angle(self.t, self.angle, quantisation_deg=self.quantisation_deg,
+                                     baseline_window=base, **params["smoothing"])
+
+
+def _metrics(p: _Prepared, params: dict):
+    mp = {k: v for k, v in params["metrics"].items() if k != "onset_refine_max_periods"}
+    mp["rise_limits"] = tuple(mp["rise_limits"])
+    return response_metrics(
+        p.t, p.angle, p.u, p.trial.target_deg, p.stim_on, p.stim_off,
+        smoothed_deg=p.smoothed.angle, envelope_t_s=p.env_t, envelope_vpp=p.env_v,
+        kind=p.trial.kind, **mp)
+
+
+def _first_order(p: _Prepared, theta: np.ndarray, params: dict):
+    ip = params["identify"]
+    return fit_first_order(p.t, p.u, theta, delay_bounds_s=tuple(ip["delay_bounds_s"]),
+                           rise_divisor=ip["rise_divisor"], kp_variant=ip["kp_variant"],
+                           baseline_s=params["metrics"]["baseline_s"])
+
+
+def _arx_data(p: _Prepared, theta: np.ndarray, dt: float):
+    grid = _uniform(p.t, dt)
+    return np.interp(grid, p.t, p.u), np.interp(grid, p.t, theta)
+
+
+def _arx(p: _Prepared, theta: np.ndarray, validation, params: dict) -> dict:
+    ip = params["identify"]
+    u, y = _arx_data(p, theta, p.dt)
+    val = None
+    if validation is not None:
+        vp, vtheta = validation
+        if abs(vp.dt - p.dt) <= 1e-6 * p.dt:
+            val = _arx_data(vp, vtheta, p.dt)
+    sel = select_arx(u, y, na=ip["arx_na"], nb=ip["arx_nb"], nk=ip["arx_nk"],
+                     criterion=ip["arx_criterion"], validation=val, dt_s=p.dt)
+    out = sel.best.to_dict()
+    out["validation"] = (None if validation is None else
+                         {"trial": validation[0].trial.id, "fit_pct": sel.val_fit_pct})
+    out["criterion"] = sel.criterion
+    out["n_candidates"] = len(sel.candidates)
+    return out
+
+
+def _plant_tf(plant: dict | None, dt: float):
+    if plant is None or plant.get("kp_deg_per_v") is None:
+        return None
+    return first_order_to_tf(plant["kp_deg_per_v"], plant["tp_s"], plant["delay_s"], dt)
+
+
+def _closed_loop_reference(p: _Prepared, grid: np.ndarray) -> np.ndarray:
+    return np.where(grid >= 0.0, float(p.trial.target_deg), 0.0)
+
+
+def _replay_recorded(p: _Prepared, theta: np.ndarray, plant: dict | None, params: dict,
+                     max_vpp: float):
+    """Replay of the trial's own controller on the session plant, from onset to t_off."""
+    reasons = {}
+    if p.trial.kind != "closed_loop":
+        return {"plant": None, "r": None, "rmse_deg": None,
+                "reasons": {"r": "open-loop trial", "rmse_deg": "open-loop trial"}}, None
+    controller = p.trial.controller
+    tf = _plant_tf(plant, p.dt)
+    if tf is None:
+        why = "no identified plant for this session"
+        return {"plant": None, "r": None, "rmse_deg": None,
+                "reasons": {"r": why, "rmse_deg": why}}, None
+    rel = np.arange(0.0, p.stim_off - p.stim_on - 0.5 * p.dt, p.dt)
+    ref = _closed_loop_reference(p, rel)
+    rp = params["replay"]
+    res = replay(tf, controller, ref, dt_s=p.dt, max_vpp=max_vpp,
+                 anti_windup=rp["anti_windup"], pi_form=rp["pi_form"],
+                 antagonist_ratio=float(p.trial.params.get("antagonist_ratio") or 0.0))
+    recorded = np.interp(rel + p.stim_on, p.t, theta)
+    r = _pearson(res.angle_deg, recorded) if res.success else None
+    rmse = (float(np.sqrt(np.nanmean((res.angle_deg - recorded) ** 2)))
+            if res.success else None)
+    if r is None:
+        reasons["r"] = res.message if not res.success else "replay or record is constant"
+    if rmse is None:
+        reasons["rmse_deg"] = res.message
+    return {"plant": plant["model"], "plant_trial": plant["source_trial"], "r": r,
+            "rmse_deg": rmse, "saturated_fraction": float(np.mean(res.saturated)),
+            "success": res.success, "message": res.message, "reasons": reasons}, (rel, res)
+
+
+def _trajectory(p: _Prepared, baseline: float, replays: dict[str, tuple | None]) -> dict:
+    # Whole multiples of the log period from onset, so trials of one lab share the grid.
+    k0 = math.ceil((p.t[0] - p.stim_on) / p.dt - 1e-9)
+    k1 = math.floor((p.t[-1] - p.stim_on) / p.dt + 1e-9)
+    grid_rel = p.dt * np.arange(k0, k1 + 1)
+    grid = grid_rel + p.stim_on
+    out = {
+        "t_s": _series(grid_rel),
+        "angle_deg": _series(np.interp(grid, p.t, p.angle) - baseline),
+        "smoothed_deg": _series(np.interp(grid, p.t, p.smoothed.angle) - baseline),
+        "command_vpp": _series(_zoh(grid, p.t, p.u)),
+    }
+    if p.env_t is not None and p.env_t.size:
+        out["envelope_vpp"] = _series(_zoh(grid, p.env_t, p.env_v))
+    for name, rep in replays.items():
+        if rep is None:
+            continue
+        rel, res = rep
+        out[name] = _series(np.interp(grid_rel, rel, res.angle_deg, left=np.nan, right=np.nan))
+    return out
+
+
+def _session_plant(prepared: list[_Prepared], fits: dict[str, Any]) -> dict | None:
+    """The open-loop test's first-order fit (the source's per-session plant)."""
+    for p in prepared:
+        if p.trial.kind == "open_loop":
+            fo = fits.get(p.trial.id)
+            if fo is None:
+                continue
+            d = fo.to_dict()
+            return {"source_trial": p.trial.id, "model": "first_order_plus_delay",
+                    "kp_deg_per_v": d["kp_deg_per_v"], "tp_s": d["tp_s"], "delay_s": d["delay_s"],
+                    "fit_pct": d["fit_pct"], "kp_rule_deg_per_v": d["kp_rule_deg_per_v"],
+                    "tp_rule_s": d["tp_rule_s"], "rule_fit_pct": d["rule_fit_pct"],
+                    "reasons": d["reasons"]}
+    return None
+
+
+def analyze_session(session: Session, *, params: dict | None = None) -> dict:
+    """Analyse one session read from its MCAP.
+
+    Parameters
+    ----------
+    session : Session
+        From :func:`pipeline.read_session`.
+    params : dict, optional
+        Overrides of :func:`default_params`, by section (``{"metrics": {"settling_band": 0.02}}``).
+        Unknown sections or keys raise ``ValueError``.
+
+    Returns
+    -------
+    dict
+        The ``analysis.json`` document (``schemas/analysis.schema.json``), JSON-ready: no NaN,
+        null values carry their reason in the nearest ``reasons`` object.
+    """
+    params = _merge(_DEFAULTS, params)
+    meta = session.metadata
+    max_vpp = float((meta.get("stimulator") or {}).get("max_vpp", 242.0))
+    prepared, failures = [], {}
+    for trial in session.trials.values():
+        try:
+            prepared.append(_Prepared(trial, session, params))
+        except ValueError as exc:
+            failures[trial.id] = str(exc)
+
+    metrics, thetas, fits = {}, {}, {}
+    for p in prepared:
+        m = _metrics(p, params)
+        metrics[p.trial.id] = m
+        thetas[p.trial.id] = p.smoothed.angle - m.baseline_deg
+        fits[p.trial.id] = _first_order(p, thetas[p.trial.id], params)
+
+    plant = _session_plant(prepared, fits)
+    design_doc, recommended, rec = None, None, None
+    closed = [p for p in prepared if p.trial.kind == "closed_loop" and p.trial.target_deg]
+    if plant is not None and plant["kp_deg_per_v"] and plant["tp_s"]:
+        dp = params["design"]
+        design = design_pi(plant["kp_deg_per_v"], plant["tp_s"], pm_deg=dp["pm_deg"],
+                           wc_tp=dp["wc_tp"], kc_max=dp["kc_max"],
+                           delay_s=plant["delay_s"] if dp["design_with_delay"] else 0.0)
+        design_doc = design.to_dict()
+        if closed:
+            dt = float(np.median([p.dt for p in closed]))
+            target = float(np.median([p.trial.target_deg for p in closed]))
+            duration = float(np.median([p.stim_off - p.stim_on for p in closed]))
+            rec = recommend_pi(_plant_tf(plant, dt), dt_s=dt, target_deg=target,
+                               duration_s=duration, design=design, max_vpp=max_vpp,
+                               overshoot_max_deg=params["replay"]["overshoot_max_deg"],
+                               anti_windup=params["replay"]["anti_windup"],
+                               pi_form=params["replay"]["pi_form"])
+            recommended = rec.to_dict()
+            recommended.update({"dt_s": dt, "target_deg": target, "duration_s": duration})
+
+    by_id = {p.trial.id: p for p in prepared}
+    order = [p.trial.id for p in prepared]
+    trials = []
+    for i, tid in enumerate(order):
+        p = by_id[tid]
+        m, theta = metrics[tid], thetas[tid]
+        nxt = by_id[order[(i + 1) % len(order)]] if len(order) > 1 else None
+        validation = None if nxt is None else (nxt, thetas[nxt.trial.id])
+        replay_doc, recorded_replay = _replay_recorded(p, theta, plant, params, max_vpp)
+        recommended_replay = None
+        if rec is not None and rec.kc is not None and p.trial.kind == "closed_loop":
+            rel = np.arange(0.0, p.stim_off - p.stim_on - 0.5 * p.dt, p.dt)
+            res = replay(_plant_tf(plant, p.dt), {"type": "pi", "kc": rec.kc, "tc": rec.tc},
+                         _closed_loop_reference(p, rel), dt_s=p.dt, max_vpp=max_vpp,
+                         anti_windup=params["replay"]["anti_windup"],
+                         pi_form=params["replay"]["pi_form"])
+            recommended_replay = (rel, res)
+        controller = p.trial.controller or None
+        trials.append({
+            "trial": tid,
+            "kind": p.trial.kind,
+            "muscles": p.trial.muscles,
+            "target_deg": p.trial.target_deg,
+            "antagonist_ratio": p.trial.params.get("antagonist_ratio"),
+            "controller": controller,
+            "log_period_s": p.dt,
+            "n_samples": int(p.t.size),
+            "stim_on_s": p.stim_on,
+            "stim_off_s": p.stim_off,
+            "onset_source": p.onset_source,
+            "alignment": {"offset_s": p.trial.params.get("alignment_offset_s"),
+                          "residual_s": p.trial.params.get("alignment_residual_s"),
+                          "residual_vpp": p.trial.params.get("alignment_residual_vpp")},
+            "smoothing": {"model": p.smoothed.params.get("model"), "q": p.smoothed.q,
+                          "r": p.smoothed.r, "loglik": p.smoothed.loglik,
+                          "quantisation_deg": p.quantisation_deg,
+                          "gaps": [list(g) for g in p.smoothed.gaps]},
+            "metrics": m.as_dict(),
+            "first_order": fits[tid].to_dict(),
+            "arx": _arx(p, theta, validation, params),
+            "replay": replay_doc,
+            "trajectory": _trajectory(p, m.baseline_deg, {"replay_deg": recorded_replay,
+                                                          "recommended_deg": recommended_replay}),
+        })
+    for tid, why in failures.items():
+        trials.append(_failed_trial(session.trials[tid], why))
+
+    doc = {
+        "schema": SCHEMA,
+        "version": __version__,
+        "volunteer": session.volunteer,
+        "session": session.name,
+        "date": meta.get("date"),
+        "joint": meta.get("joint"),
+        "side": meta.get("side"),
+        "condition": meta.get("condition") or None,
+        "params": params,
+        "plant": plant,
+        "pi_design": design_doc,
+        "recommended": recommended,
+        "failed_trials": failures,
+        "trials": trials,
+    }
+    return _json(doc)
+
+
+def _failed_trial(trial: Trial, why: str) -> dict:
+    """A trial that could not be analysed keeps its row, every value empty with the reason."""
+    names = ("emd_s", "ppm_s", "overshoot_deg", "overshoot_pct", "settling_s", "delta_v_vpp",
+             "delta_v_measured_vpp", "rise_time_s", "steady_error_deg")
+    metrics = {n: None for n in names}
+    metrics["delta_v_source"] = None
+    metrics["reasons"] = {n: why for n in names}
+    return {
+        "trial": trial.id, "kind": trial.kind, "muscles": trial.muscles,
+        "target_deg": trial.target_deg, "antagonist_ratio": trial.params.get("antagonist_ratio"),
+        "controller": trial.controller or None, "log_period_s": trial.log_period_s,
+        "stim_on_s": None, "stim_off_s": None, "error": why, "metrics": metrics,
+        "first_order": None, "arx": None, "replay": None,
+        "trajectory": {"t_s": [], "angle_deg": [], "smoothed_deg": [], "command_vpp": []},
+    }
