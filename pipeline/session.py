@@ -275,12 +275,20 @@ _FORMATS = jsonschema.FormatChecker(formats=())
 
 @_FORMATS.checks("date", raises=ValueError)
 def _is_date(value) -> bool:
-    return not isinstance(value, str) or bool(_dt.date.fromisoformat(value)) and len(value) == 10
+    # A TOML date becomes "YYYY-MM-DD"; a date-time (longer) is not a date.
+    if not isinstance(value, str):
+        return True
+    _dt.date.fromisoformat(value)
+    return len(value) == 10
 
 
 @_FORMATS.checks("date-time", raises=ValueError)
 def _is_datetime(value) -> bool:
-    return not isinstance(value, str) or bool(_dt.datetime.fromisoformat(value)) and "T" in value
+    # A TOML date-time becomes "YYYY-MM-DDTHH:MM:SS[+HH:MM]"; a bare date or time is not one.
+    if not isinstance(value, str):
+        return True
+    _dt.datetime.fromisoformat(value)
+    return "T" in value
 
 
 _FORMAT_HINT = {"date": "a TOML date like 2019-05-03",
