@@ -56,6 +56,7 @@ TRIAL_STRING_KEYS = frozenset({"id", "kind", "muscles", "log_file", "scope_file"
 MCAP_SCHEMA = "fes-mcap/1"
 LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4}
 _MEDIA_TYPES = {".toml": "application/toml", ".tsv": "text/tab-separated-values"}
+_dumps = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
 _LOCATED = re.compile(r"^(?P<file>.+?):(?P<line>\d+): (?P<message>.*)$", re.S)
 
 
@@ -298,13 +299,15 @@ def _trial_messages(trial: TrialData, folder: Path):
             values = channel.samples
             starts = np.arange(0, values.size, BLOCK_VALUES)
             t0 = cap.t0_s + offset + cap.dt_s * (starts // per_time)
-            text = _num(values)
+            # json.dumps of a plain list of floats runs its repr loop in C: the fastest exact
+            # text for the bulk of the file (ingest has checked that every value is finite).
+            plain = values.tolist()
             tail = (f',"dt_s":{cap.dt_s!r},"unit":{json.dumps(channel.unit)},'
-                    f'"peak_detect":{"true" if cap.peak_detect else "false"},"samples":[')
+                    f'"peak_detect":{"true" if cap.peak_detect else "false"},"samples":')
             yield (f"/scope/{_topic_part(name)}", "fes.WaveformBlock", {"unit": channel.unit},
                    trial.start_ns + _ns(t0), _encode(
-                       f'{head},"t0_s":{a}{tail}{",".join(text[s:s + BLOCK_VALUES])}]}}'
-                       for a, s in zip(_num(t0), starts.tolist(), strict=True)))
+                       f'{head},"t0_s":{a}{tail}{_dumps(plain[i:i + BLOCK_VALUES])}}}'
+                       for a, i in zip(_num(t0), starts.tolist(), strict=True)))
 
     events = trial_events(trial, folder)
     ev_t = np.array([e.t_s for e in events])
