@@ -27,6 +27,7 @@ output instead (Landau & Zito's anti-windup for RST; for the incremental PI this
 from __future__ import annotations
 
 import math
+import operator
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -279,39 +280,45 @@ def replay(plant, controller: dict, reference_deg, *, dt_s: float, max_vpp: floa
         ceiling = np.minimum(ceiling, ramp_vpp_per_s * t_s)
     gain = np.ones(n) if ramp_s is None else np.clip(t_s / ramp_s, 0.0, 1.0)
     if kind == "rst":
-        r_poly, s_poly, t_poly = law
+        # plain floats: the polynomials are short and numpy's per-call overhead would dominate
+        r_poly, s_poly, t_poly = (arr.tolist() for arr in law)
+        s0, s_tail = s_poly[0], s_poly[1:]
         r_before = ref[0] if reference_before_deg is None else float(reference_before_deg)
         r_mem = deque([r_before] * len(t_poly), maxlen=len(t_poly))   # r[k], r[k-1], ...
         y_mem = None  # filled with the first angle: the leg was at rest before the start
-        v_mem = deque([0.0] * (len(s_poly) - 1), maxlen=max(len(s_poly) - 1, 1))
+        v_mem = deque([0.0] * len(s_tail), maxlen=max(len(s_tail), 1))
+    else:
+        k_gain, n_ref = law
+    ref_l, ceil_l, gain_l = ref.tolist(), ceiling.tolist(), gain.tolist()
     pipe = deque([0.0] * n_delay)
     y_next = 0.0
     success, message = True, "ok"
     with np.errstate(over="ignore", invalid="ignore"):  # divergence is reported, not warned
         for k in range(n):
-            y_k = (lin.c @ lin.x + y0_deg) if leg is None else y_next
-            if not np.isfinite(y_k):
+            y_k = float(lin.c @ lin.x) + y0_deg if leg is None else y_next
+            if not math.isfinite(y_k):
                 success = False
                 message = f"the angle diverged (non-finite) at t = {t_s[k]:.6g} s"
                 break
             angle[k] = y_k
             if kind == "rst":
-                r_mem.appendleft(ref[k])
+                r_mem.appendleft(ref_l[k])
                 if y_mem is None:
                     y_mem = deque([y_k] * len(r_poly), maxlen=len(r_poly))
                 y_mem.appendleft(y_k)
-                v = (np.dot(t_poly, r_mem) - np.dot(r_poly, y_mem)
-                     - np.dot(s_poly[1:], v_mem)) / s_poly[0]
+                v = (sum(map(operator.mul, t_poly, r_mem)) - sum(map(operator.mul, r_poly, y_mem))
+                     - sum(map(operator.mul, s_tail, v_mem))) / s0
             else:
-                k_gain, n_ref = law
-                v = n_ref * ref[k] - k_gain @ lin.x
-            clipped = min(max(v, 0.0), ceiling[k])
-            sat[k] = v < 0.0 or v > ceiling[k]
+                v = n_ref * ref_l[k] - float(k_gain @ lin.x)
+            top = ceil_l[k]
+            clipped = min(max(v, 0.0), top)
+            sat[k] = v < 0.0 or v > top
             out[k] = v
-            cmd[k] = clipped * gain[k]
-            if kind == "rst" and len(s_poly) > 1:
+            applied = clipped * gain_l[k]
+            cmd[k] = applied
+            if kind == "rst" and s_tail:
                 v_mem.appendleft(clipped if anti_windup else v)
-            pipe.append(cmd[k])
+            pipe.append(applied)
             u_in = pipe.popleft()
             if leg is None:
                 lin.x = lin.a @ lin.x + lin.b * u_in
