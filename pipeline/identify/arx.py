@@ -25,6 +25,7 @@ from itertools import product
 
 import numpy as np
 from scipy import linalg, signal
+from threadpoolctl import threadpool_limits
 
 from .validation import (
     CorrelationTest,
@@ -225,7 +226,7 @@ def persistent_excitation_order(u, max_order: int, *, rtol: float = 1e-3) -> int
     u = np.asarray(u, dtype=float)
     n = u.size
     lags = np.arange(max_order)
-    r = np.array([u[k:] @ u[: n - k] for k in lags]) / n
+    r = np.array([np.add.reduce(u[k:] * u[: n - k]) for k in lags]) / n
     if r[0] <= 0.0:
         return 0
     order = 0
@@ -286,8 +287,7 @@ def arx_validation_fit_pct(fit: ArxFit, u, y) -> float | None:
 def _solve_triangular_block(rc: np.ndarray, d: int, rank_rtol: float, *, with_cov: bool):
     """theta, RSS, (Phi^T Phi)^-1 (None if rank deficient or not asked), cond.
 
-    ``rc`` is the R factor of ``[Phi | y]``. The inverse is skipped in the scan: a multi-column
-    triangular solve goes through threaded BLAS, whose start-up dominates at this size.
+    ``rc`` is the R factor of ``[Phi | y]``; the scan does not need the inverse.
     """
     r = rc[:d, :d]
     z = rc[:d, d]
@@ -373,6 +373,12 @@ def _params(dt_s, pe_rtol, cond_max, rank_rtol, test_max_lag, alpha) -> dict:
             "fit_pred_pct": "1-step prediction over samples n0.."}
 
 
+# Small dense problems: BLAS threads only add start-up cost (and oversubscribe the runner's
+# process pool), so the fits run with one BLAS thread.
+_ONE_BLAS_THREAD = threadpool_limits.wrap(limits=1, user_api="blas")
+
+
+@_ONE_BLAS_THREAD
 def fit_arx(u, y, na: int, nb: int, nk: int, *, dt_s: float = 1.0, pe_rtol: float = 1e-3,
             cond_max: float = 1e8, rank_rtol: float = 1e-12, test_max_lag: int = 25,
             alpha: float = 0.01) -> ArxFit:
@@ -433,6 +439,7 @@ def _order_list(name: str, values, minimum: int) -> list[int]:
     return sorted({_check_int(name, v, minimum) for v in values})
 
 
+@_ONE_BLAS_THREAD
 def select_arx(u, y, *, na=range(1, 5), nb=range(1, 5), nk=range(1, 11), criterion: str = "aic",
                validation=None, dt_s: float = 1.0, pe_rtol: float = 1e-3, cond_max: float = 1e8,
                rank_rtol: float = 1e-12, test_max_lag: int = 25,
@@ -473,7 +480,8 @@ def select_arx(u, y, *, na=range(1, 5), nb=range(1, 5), nk=range(1, 11), criteri
         raise ValueError(f"need more than {d_max} regression rows for the largest candidate, got "
                          f"{y.size - n0_max} (n_samples={y.size})")
     # One QR of the largest regressor; every candidate is a column subset of it.
-    r_big = np.linalg.qr(_columns(u, y, np.arange(n0_max, y.size), na_max, u_lags), mode="r")
+    r_big = np.linalg.qr(_columns(u, y, np.arange(n0_max, y.size), na_max, u_lags),
+                         mode="r")
     head = _columns(u, y, np.arange(n0_max), na_max, u_lags) if n0_max else None
     y_col = d_max
     rows_out, solved = [], {}

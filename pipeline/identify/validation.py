@@ -82,6 +82,11 @@ class CorrelationTest:
                 if self.correlations else None}
 
 
+def _sumsq(x: np.ndarray) -> float:
+    """Sum of squares as one ufunc reduction (no BLAS call, none of its thread start-up)."""
+    return float(np.add.reduce(x * x))
+
+
 def fit_percent(y, yhat) -> float:
     """NRMSE fit percent ``100 (1 - ||y - yhat|| / ||y - mean(y)||)``.
 
@@ -100,11 +105,11 @@ def fit_percent(y, yhat) -> float:
     yhat = np.asarray(yhat, dtype=float)
     if y.shape != yhat.shape:
         raise ValueError(f"y and yhat must have the same shape, got {y.shape} and {yhat.shape}")
-    denom = np.linalg.norm(y - y.mean())
+    denom = _sumsq(y - y.mean())
     if denom == 0.0 or not np.all(np.isfinite(yhat)):
         return float("nan")
     with np.errstate(over="ignore", invalid="ignore"):
-        fit = float(100.0 * (1.0 - np.linalg.norm(y - yhat) / denom))
+        fit = 100.0 * (1.0 - np.sqrt(_sumsq(y - yhat) / denom))
     return fit if np.isfinite(fit) else float("nan")
 
 
@@ -139,7 +144,7 @@ def whiteness_test(residuals, *, max_lag: int = 25, alpha: float = 0.01) -> Corr
     if m < 1:
         raise ValueError(f"whiteness test needs at least 4 residuals, got {n}")
     lags = np.arange(1, m + 1)
-    energy = float(e @ e)
+    energy = _sumsq(e)
     r = _xcorr(e, e, lags) / energy if energy > 0 else np.zeros(m)
     q = float(n * (n + 2) * np.sum(r**2 / (n - lags)))
     p = float(stats.chi2.sf(q, m))
@@ -187,7 +192,7 @@ def input_residual_xcorr_test(residuals, u, *, max_lag: int = 25, alpha: float =
     if m < 1:
         raise ValueError(f"cross-correlation test needs at least 4 samples, got {n}")
     lags = np.arange(0, m + 1)
-    ee, uu = float(e @ e), float(uc @ uc)
+    ee, uu = _sumsq(e), _sumsq(uc)
     if ee == 0.0 or uu == 0.0:
         r = np.zeros(lags.size)
         s, dof = 0.0, 0
