@@ -43,7 +43,8 @@ def _chromium() -> str:
         _install_attempted = True
         for cmd in (["apt-get", "update", "-qq"], ["apt-get", "install", "-y", "-qq", "chromium"]):
             try:
-                proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+                proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900,
+                                      env={**os.environ, "DEBIAN_FRONTEND": "noninteractive"})
             except (OSError, subprocess.TimeoutExpired) as exc:
                 print(f"chromium install failed: {' '.join(cmd)}: {exc}")
                 break
