@@ -130,12 +130,20 @@ class TextFile:
         starts, _ = self._for(index)
         return int(starts[index]) if index < starts.size else len(self.data)
 
-    def kinds(self, first: int = 0, full: bool = True) -> np.ndarray:
-        """Per line from ``first``: 0 data, 1 blank, 2 ``#`` comment."""
+    def kinds(self, first: int = 0, full: bool = True, sep: str | None = None) -> np.ndarray:
+        """Per line from ``first``: 0 data, 1 blank, 2 ``#`` comment.
+
+        With ``sep``, a line holding nothing but separators and blanks (the empty rows a
+        spreadsheet leaves at the end of an export) is blank too.
+        """
         starts, ends = self._index(full)
         starts, ends = starts[first:], ends[first:]
         buf = np.frombuffer(self.data, dtype=np.uint8)
         blank = ends == starts
+        if sep is not None and starts.size:
+            filler = np.frombuffer(f"{sep} \t\r\n".encode(), dtype=np.uint8)
+            content = (~np.isin(buf[starts[0]:], filler)).view(np.uint8)
+            blank |= np.maximum.reduceat(content, starts - starts[0]) == 0
         first_byte = buf[np.minimum(starts, max(buf.size - 1, 0))]
         comment = ~blank & (first_byte == ord("#"))
         return blank.astype(np.int8) + 2 * comment.astype(np.int8)
@@ -232,7 +240,6 @@ def sniff_dialect(src: TextFile, header: int, *, sep: str | None = None,
     return Dialect(sep, decimal, origin_text)
 
 
-@dataclass(frozen=True)
 class Block:
     """A parsed run of data rows.
 
@@ -242,12 +249,29 @@ class Block:
         float64 arrays for the numeric columns, object arrays of str for the text columns.
     n_rows : int
     line : ndarray of int or None
-        1-based line number of each row, when asked for.
+        1-based line number of each row, when asked for (``with_lines``).
     """
 
-    columns: dict[str, np.ndarray]
-    n_rows: int
-    line: np.ndarray | None
+    def __init__(self, src: TextFile, first: int, sep: str, columns: dict, n_rows: int,
+                 with_lines: bool):
+        self._src, self._first, self._sep = src, first, sep
+        self.columns = columns
+        self.n_rows = int(n_rows)
+        self._lines = None
+        self.line = self._row_lines() if with_lines else None
+
+    def _row_lines(self) -> np.ndarray:
+        if self._lines is None:
+            kinds = self._src.kinds(self._first, sep=self._sep)
+            self._lines = (np.flatnonzero(kinds == 0) + self._first + 1).astype(np.int64)
+            if self._lines.size != self.n_rows:  # the row/line bookkeeping must agree
+                raise AssertionError(f"{self._src.path}: {self._lines.size} data lines for "
+                                     f"{self.n_rows} parsed rows")
+        return self._lines
+
+    def row_line(self, row: int) -> int:
+        """1-based file line of data row ``row`` (0-based)."""
+        return int(self._row_lines()[row])
 
 
 def read_block(src: TextFile, first: int, names: list[str], dialect: Dialect, *,
@@ -255,8 +279,9 @@ def read_block(src: TextFile, first: int, names: list[str], dialect: Dialect, *,
                expect: str = "") -> Block:
     """Convert every data row from line index ``first`` to the end of the file.
 
-    Blank lines and ``#`` comment lines are skipped (they are not data rows); every other line
-    must have exactly ``len(names)`` fields, and the ``numeric`` ones must be finite numbers.
+    Blank lines, ``#`` comment lines and lines of nothing but separators are skipped (they are
+    not data rows); every other line must have exactly ``len(names)`` fields, and the
+    ``numeric`` ones must be finite numbers.
 
     Parameters
     ----------
@@ -281,77 +306,78 @@ def read_block(src: TextFile, first: int, names: list[str], dialect: Dialect, *,
         At the first bad line: wrong number of fields, or a cell that is not a number.
     """
     offset = src.offset(first) if first > 0 else 0
-    buf = pa.py_buffer(src.data).slice(offset)
-    # A one-byte search runs at memchr speed; only files holding a '#' pay for the line index.
-    has_comments = src.data.find(b"#", offset) >= 0 and bool((src.kinds(first) == 2).any())
-    if has_comments:
-        buf = pa.py_buffer(_drop_comment_lines(src, first))
     if _NON_BLANK.search(src.data, offset) is None:  # header only: pyarrow calls it an empty file
         columns = {n: np.empty(0) for n in numeric} | {n: np.empty(0, dtype=object) for n in text}
-        return Block(columns, 0, np.empty(0, dtype=np.int64) if with_lines else None)
+        return Block(src, first, dialect.sep, columns, 0, with_lines)
     types = {n: pa.float64() for n in numeric} | {n: pa.string() for n in text}
+    options = dict(
+        read_options=pacsv.ReadOptions(column_names=names, block_size=1 << 22),
+        parse_options=pacsv.ParseOptions(delimiter=dialect.sep, newlines_in_values=False,
+                                         ignore_empty_lines=True),
+        convert_options=pacsv.ConvertOptions(
+            column_types=types, include_columns=list(numeric) + list(text),
+            decimal_point=dialect.decimal, null_values=[], strings_can_be_null=False,
+            quoted_strings_can_be_null=False),
+    )
+    # Comment and separator-only lines are not rows. A one-byte search (memchr speed) tells
+    # whether a file may hold comments; separator-only lines make the fast path fail (empty
+    # numeric cells), so they are looked for only then. Either way those lines are cut out with
+    # one vectorised mask and the block is parsed again; only a second failure is diagnosed.
+    kinds = None
+    if src.data.find(b"#", offset) >= 0:
+        kinds = src.kinds(first, sep=dialect.sep)
+    buf = _without_skipped(src, first, kinds) if kinds is not None and kinds.any() else \
+        pa.py_buffer(src.data).slice(offset)
     try:
-        table = pacsv.read_csv(
-            pa.BufferReader(buf),
-            read_options=pacsv.ReadOptions(column_names=names, block_size=1 << 22),
-            parse_options=pacsv.ParseOptions(delimiter=dialect.sep, newlines_in_values=False,
-                                             ignore_empty_lines=True),
-            convert_options=pacsv.ConvertOptions(
-                column_types=types, include_columns=list(numeric) + list(text),
-                decimal_point=dialect.decimal, null_values=[], strings_can_be_null=False,
-                quoted_strings_can_be_null=False),
-        )
-    except (pa.ArrowInvalid, pa.ArrowTypeError) as exc:
-        _diagnose(src, first, names, dialect, numeric, expect)
-        raise FormatError(src.path, None, f"unreadable table ({exc})") from None
+        table = pacsv.read_csv(pa.BufferReader(buf), **options)
+    except (pa.ArrowInvalid, pa.ArrowTypeError):
+        table = None
+        if kinds is None:
+            kinds = src.kinds(first, sep=dialect.sep)
+            if (kinds != 0).any():
+                try:
+                    table = pacsv.read_csv(pa.BufferReader(_without_skipped(src, first, kinds)), **options)
+                except (pa.ArrowInvalid, pa.ArrowTypeError):
+                    table = None
+        if table is None:
+            _diagnose(src, first, names, dialect, numeric, kinds, expect)
+            raise FormatError(src.path, None, "unreadable table") from None
     except pa.ArrowException as exc:
         raise FormatError(src.path, None, f"unreadable table ({exc})") from None
     columns = {n: table.column(n).to_numpy() for n in numeric}
     columns |= {n: np.asarray(table.column(n).to_pylist(), dtype=object) for n in text}
-    n_rows = table.num_rows
-    lines = None
-    if with_lines or has_comments:
-        lines = np.flatnonzero(src.kinds(first) == 0) + first + 1
+    block = Block(src, first, dialect.sep, columns, table.num_rows, with_lines)
     for n in numeric:
         bad = np.flatnonzero(~np.isfinite(columns[n]))
         if bad.size:
-            row = int(bad[0])
-            line = int(lines[row]) if lines is not None else row_line(src, first, row)
+            line = block.row_line(int(bad[0]))
             cell = split_fields(src.line(line - 1), dialect.sep)[names.index(n)]
             raise FormatError(src.path, line, f"column {n!r}: {cell!r} is not a finite number")
-    return Block(columns, n_rows, lines if with_lines else None)
+    return block
 
 
-def row_line(src: TextFile, first: int, row: int) -> int:
-    """1-based line of data row ``row`` (0-based) of the block starting at line index ``first``."""
-    return int(np.flatnonzero(src.kinds(first) == 0)[row]) + first + 1
-
-
-def _drop_comment_lines(src: TextFile, first: int) -> bytes:
-    """The block from line ``first`` with its ``#`` lines removed (vectorised)."""
+def _without_skipped(src: TextFile, first: int, kinds: np.ndarray) -> bytes:
+    """The block from line ``first`` without its blank, comment and separator-only lines."""
     starts, _ = src._index()
-    kinds = src.kinds(first)
-    n = starts.size
-    line_end = np.concatenate((starts[1:], [len(src.data)]))  # next line start: keeps the newline
-    comment = np.flatnonzero(kinds == 2) + first
+    skipped = np.flatnonzero(kinds != 0) + first
+    line_end = np.concatenate((starts[1:], [len(src.data)]))  # next line start: drops the newline
     delta = np.zeros(len(src.data) + 1, dtype=np.int32)
-    np.add.at(delta, starts[comment], 1)
-    np.add.at(delta, line_end[comment], -1)
+    np.add.at(delta, starts[skipped], 1)
+    np.add.at(delta, line_end[skipped], -1)
     keep = np.cumsum(delta)[:-1] == 0
-    keep[: src.offset(first) if first < n else len(src.data)] = False
+    keep[: src.offset(first)] = False
     return np.frombuffer(src.data, dtype=np.uint8)[keep].tobytes()
 
 
 def _diagnose(src: TextFile, first: int, names: list[str], dialect: Dialect, numeric: list[str],
-              expect: str) -> None:
+              kinds: np.ndarray, expect: str) -> None:
     """Find the first line the fast path rejected and raise a FormatError naming it."""
     n_fields = len(names)
     index = {n: names.index(n) for n in numeric}
     shape = f" like {expect!r}" if expect else ""
-    for i in range(first, src.n_lines):
+    for i in np.flatnonzero(kinds == 0) + first:
+        i = int(i)
         text = src.line(i)
-        if not text or text.startswith("#"):
-            continue
         fields = split_fields(text, dialect.sep)
         if len(fields) != n_fields:
             what = "truncated row? " if len(fields) < n_fields else ""

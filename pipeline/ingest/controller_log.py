@@ -77,7 +77,7 @@ def read_controller_log(path, log_format: dict | None = None,
     if block.n_rows == 0:
         raise FormatError(src.path, header + 2, "no data rows after the header")
     col = {role: block.columns[name] for role, name in found.items()}
-    line = block.line.astype(np.int64)
+    line = block.line
 
     t_s = col["time"]
     back = np.flatnonzero(np.diff(t_s) <= 0)

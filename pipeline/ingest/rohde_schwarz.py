@@ -15,10 +15,10 @@ import numpy as np
 
 from pipeline.errors import FormatError
 from pipeline.ingest._delimited import (
+    Block,
     TextFile,
     min_max_pairs,
     read_block,
-    row_line,
     sniff_dialect,
     split_fields,
     strip_trailing_empty,
@@ -77,12 +77,12 @@ def read_rohde_schwarz_csv(path) -> ScopeCapture:
     if n < 2:
         raise FormatError(src.path, first + 1, f"expected at least two data rows, got {n}")
 
-    peak = _is_peak_detect(src, first, t)
+    peak = _is_peak_detect(src, block, t)
     times = t[0::2] if peak else t
     back = np.flatnonzero(np.diff(times) < 0)
     if back.size:
         row = (int(back[0]) + 1) * (2 if peak else 1)
-        raise FormatError(src.path, row_line(src, first, row), f"time {float(t[row])!r} s is earlier "
+        raise FormatError(src.path, block.row_line(row), f"time {float(t[row])!r} s is earlier "
                                                                f"than the previous row's {float(t[row - 1])!r} s")
     n_times = times.size
     if n_times < 2 or times[-1] == times[0]:
@@ -97,7 +97,7 @@ def read_rohde_schwarz_csv(path) -> ScopeCapture:
                         n_times=int(n_times), peak_detect=peak, channels=out)
 
 
-def _is_peak_detect(src: TextFile, first: int, t: np.ndarray) -> bool:
+def _is_peak_detect(src: TextFile, block: Block, t: np.ndarray) -> bool:
     """True when every timestamp is written twice; raise where a peak-detect file breaks."""
     m = t.size // 2
     if np.count_nonzero(t[1:] == t[:-1]) < _PAIRED_SHARE * m:
@@ -106,6 +106,6 @@ def _is_peak_detect(src: TextFile, first: int, t: np.ndarray) -> bool:
     if t.size % 2 == 0 and same.all():
         return True
     row = 2 * int(np.flatnonzero(~same)[0]) if not same.all() else t.size - 1
-    raise FormatError(src.path, row_line(src, first, row),
+    raise FormatError(src.path, block.row_line(row),
                       f"peak-detect capture (two rows per timestamp): time {float(t[row])!r} s "
                       "appears only once (row lost or file truncated?)")

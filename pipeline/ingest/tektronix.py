@@ -28,7 +28,6 @@ from pipeline.ingest._delimited import (
     is_number,
     min_max_pairs,
     read_block,
-    row_line,
     sniff_dialect,
     split_fields,
     strip_trailing_empty,
@@ -115,10 +114,10 @@ def _read_legacy(src: TextFile, start: int, fmt: str) -> ScopeCapture:
     header, lines = {}, {}
     for i in np.flatnonzero(keys != ""):
         if i >= _LEGACY_HEADER_ROWS:
-            raise FormatError(src.path, row_line(src, start, int(i)), f"unexpected header key "
+            raise FormatError(src.path, block.row_line(int(i)), f"unexpected header key "
                               f"{keys[i]!r}: the legacy header holds {_LEGACY_HEADER_ROWS} rows")
         header[str(keys[i])] = str(values[i])
-        lines[str(keys[i])] = row_line(src, start, int(i))
+        lines[str(keys[i])] = block.row_line(int(i))
     missing = [k for k in _LEGACY_REQUIRED if k not in header]
     if missing:
         raise FormatError(src.path, start + 1, f"legacy Tektronix header lacks {', '.join(map(repr, missing))} "
@@ -129,7 +128,7 @@ def _read_legacy(src: TextFile, start: int, fmt: str) -> ScopeCapture:
     if not interval_s > 0:
         raise FormatError(src.path, lines["Sample Interval"], f"Sample Interval must be > 0 s, got {interval_s}")
     if n_record != block.n_rows:
-        raise FormatError(src.path, row_line(src, start, block.n_rows - 1),
+        raise FormatError(src.path, block.row_line(block.n_rows - 1),
                           f"header Record Length is {n_record:g} but the file has {block.n_rows} data rows "
                           "(truncated file?)")
     t_file = block.columns["time_s"]
@@ -138,13 +137,13 @@ def _read_legacy(src: TextFile, start: int, fmt: str) -> ScopeCapture:
     rebuilt = (np.arange(block.n_rows) - trigger) * interval_s
     warns = []
     if peak:
-        _check_even(src, block.n_rows, start)
+        _check_even(src, block)
         dt_s = _pair_dt(t_file, interval_s)
     else:
         dt_s = interval_s
         worst = int(np.argmax(np.abs(t_file - rebuilt)))
         if abs(t_file[worst] - rebuilt[worst]) > interval_s / 2:
-            warns.append(f"{src.path}:{row_line(src, start, worst)}: time column {float(t_file[worst])!r} s differs "
+            warns.append(f"{src.path}:{block.row_line(worst)}: time column {float(t_file[worst])!r} s differs "
                          f"from (i - Trigger Point) * Sample Interval = {float(rebuilt[worst])!r} s by more than "
                          "half a sample; using the header")
     name = header["Source"]
@@ -185,7 +184,7 @@ def _read_new(src: TextFile) -> ScopeCapture:
     if "Record Length" in header:
         n_record = _number(src, header, lines, "Record Length", dialect.decimal)
         if n_record != block.n_rows:
-            raise FormatError(src.path, row_line(src, table_line + 1, block.n_rows - 1),
+            raise FormatError(src.path, block.row_line(block.n_rows - 1),
                               f"header Record Length is {n_record:g} but the file has {block.n_rows} data "
                               "rows (truncated file?)")
     peak = header.get("Point Format", "Y").upper() == "ENV"
@@ -193,7 +192,7 @@ def _read_new(src: TextFile) -> ScopeCapture:
     if "Sample Interval" in header:
         interval_s = _number(src, header, lines, "Sample Interval", dialect.decimal)
     if peak:
-        _check_even(src, block.n_rows, table_line + 1)
+        _check_even(src, block)
         n_times = block.n_rows // 2
         dt_s = (_pair_dt(t_file, interval_s) if interval_s
                 else (t_file[2 * (n_times - 1)] - t_file[0]) / max(n_times - 1, 1))
@@ -208,9 +207,9 @@ def _read_new(src: TextFile) -> ScopeCapture:
                     header, [])
 
 
-def _check_even(src: TextFile, n_rows: int, first: int) -> None:
-    if n_rows % 2:
-        raise FormatError(src.path, row_line(src, first, n_rows - 1),
+def _check_even(src: TextFile, block) -> None:
+    if block.n_rows % 2:
+        raise FormatError(src.path, block.row_line(block.n_rows - 1),
                           "peak-detect (ENV) capture with an odd number of samples: expected "
                           "alternating min and max values, the last one is unpaired")
 

@@ -212,3 +212,15 @@ def test_missing_file(tmp_path):
     with pytest.raises(FormatError) as exc_info:
         read_controller_log(tmp_path / "nope.csv")
     assert_format_error(exc_info, tmp_path / "nope.csv", None, "file not found")
+
+
+def test_separator_only_rows_are_not_data(tmp_path):
+    """Spreadsheets pad exports with empty rows (';;;'); they hold nothing and are skipped, and
+    the line numbers of the rows after them stay right."""
+    lines = render(";", ",", comments=False, trailing=True)
+    lines = lines[:4] + [";;;;", "  "] + lines[4:] + [";;;;", ";;;;"]
+    log = read_controller_log(write_lines(tmp_path / "log.csv", lines))
+    np.testing.assert_array_equal(log.angle_deg, ANGLE)
+    np.testing.assert_array_equal(log.line, [2, 3, 4, 7, 8, 9, 10, 11])
+    lines[9] = lines[9].replace(";1;", ";x;")
+    _fails(tmp_path, lines, 10, "column 'stim': 'x' is not a number")
