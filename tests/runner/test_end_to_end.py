@@ -152,14 +152,21 @@ def test_unchanged_rerun_does_no_work(reference, cohort):
 def test_corrupt_capture_fails_only_that_session(corrupt_cohort, reference, tmp_path, capsys):
     root, capture = corrupt_cohort
     out = tmp_path / "out"
+    # Start from the clean run's outputs: the cache is keyed by file contents, not by where ROOT
+    # is, so only the new session and the cohort stages have work to do.
+    shutil.copytree(reference[0], out)
     code = cli.main(["run", str(root), "--out", str(out), "--jobs", "2", "--quiet"])
     assert code == 1
     record = json.loads((out / "run.json").read_text())
+    assert {s["status"] for s in record["sessions"] if s["volunteer"] != "VBAD"} == {"skipped"}
+    # same analysed sessions as the clean run: same tables; the index now lists the failure
+    assert {k: v["action"] for k, v in record["cohort"].items()} == {"tables": "skipped",
+                                                                      "report": "ran"}
+    assert str(capture) in (out / "reports" / "index.html").read_text(encoding="utf-8")
     failed = [s for s in record["sessions"] if s["status"] == "failed"]
     assert [s["volunteer"] for s in failed] == ["VBAD"]
     assert re.match(rf"^{re.escape(str(capture))}:\d+: .+", failed[0]["error"]), failed[0]["error"]
     assert failed[0]["input_hash"] and failed[0]["stages"].keys() == {"ingest"}
-    assert {s["status"] for s in record["sessions"] if s["volunteer"] != "VBAD"} == {"ok"}
     assert not (out / "mcap" / "VBAD").exists() or not any((out / "mcap" / "VBAD").iterdir())
     # the other sessions' outputs are exactly those of a clean run
     ref_out = reference[0]
