@@ -16,10 +16,14 @@ import datetime as _dt
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from pipeline.errors import FormatError, ManifestError
+
+if TYPE_CHECKING:
+    from pipeline.session import SessionManifest
 
 __all__ = ["IngestReport", "TrialReport", "check_session", "ingest_session"]
 
@@ -96,7 +100,7 @@ class IngestReport:
             raise ValueError("IngestReport.messages must be empty when nothing was written")
 
 
-def ingest_session(manifest, out_path: str | Path) -> IngestReport:
+def ingest_session(manifest: SessionManifest, out_path: str | Path) -> IngestReport:
     """Parse, measure and align every trial of a session and write its MCAP atomically.
 
     Parameters
@@ -126,7 +130,7 @@ def ingest_session(manifest, out_path: str | Path) -> IngestReport:
     return _report(manifest, trials, out_path, messages)
 
 
-def check_session(manifest) -> IngestReport:
+def check_session(manifest: SessionManifest) -> IngestReport:
     """Everything :func:`ingest_session` does except writing (``fes validate``).
 
     Parameters
@@ -141,7 +145,7 @@ def check_session(manifest) -> IngestReport:
     return _report(manifest, _prepare(manifest), None, {})
 
 
-def _prepare(manifest) -> list:
+def _prepare(manifest: SessionManifest) -> list:
     # Readers are imported here, not at module level, so that importing pipeline.ingest (and
     # its model) stays cheap and does not depend on every reader module.
     from pipeline.ingest.align import align_capture
@@ -208,7 +212,7 @@ def _to_ns(moment: _dt.datetime) -> int:
     return (moment - _EPOCH) // _dt.timedelta(microseconds=1) * 1000
 
 
-def _report(manifest, trials: list, out_path: Path | None, messages: dict) -> IngestReport:
+def _report(manifest: SessionManifest, trials: list, out_path: Path | None, messages: dict) -> IngestReport:
     from pipeline.ingest.writer import LEVELS, trial_events
 
     warnings = []

@@ -206,11 +206,19 @@ def _first_train(b: np.ndarray, m: int, period_s: float) -> int | None:
     return int(ok[0]) if ok.size else None
 
 
-def _match(t, cmd, period_log_s, envelope: Envelope, deltas):
+def _match(t, cmd, period_log_s, envelope: Envelope, deltas, *, chunk: int = 64):
     """Cosine similarity, gain and RMS mismatch of held envelope vs command, per candidate offset.
 
-    All candidates at once: burst ``k`` shifted by ``deltas[c]`` falls in log interval
-    ``searchsorted(t, b_k + delta_c) - 1``; a flat index ``c * n + i`` bins them.
+    ``chunk`` candidates at a time (bounding memory to a few ``chunk x n_bursts`` arrays).
+    """
+    parts = [_match_chunk(t, cmd, period_log_s, envelope, deltas[i:i + chunk])
+             for i in range(0, deltas.size, chunk)]
+    return tuple(np.concatenate(p) for p in zip(*parts, strict=True))
+
+
+def _match_chunk(t, cmd, period_log_s, envelope: Envelope, deltas):
+    """:func:`_match` for a few candidates at once: burst ``k`` shifted by ``deltas[c]`` falls
+    in log interval ``searchsorted(t, b_k + delta_c) - 1``; a flat index ``c * n + i`` bins them.
     """
     n, nc = t.size, deltas.size
     last_s = t[-1] + (period_log_s if period_log_s > 0 else 0.0)

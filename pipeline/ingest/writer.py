@@ -40,6 +40,7 @@ from pipeline._resources import load_schema
 from pipeline.ingest.align import Alignment, stimulation_on
 from pipeline.ingest.envelope import Envelope
 from pipeline.ingest.model import ControllerLog, ScopeCapture
+from pipeline.session import SessionManifest, TrialManifest
 
 __all__ = ["BLOCK_VALUES", "Event", "SESSION_STRING_KEYS", "TRIAL_STRING_KEYS", "TrialData",
            "trial_events", "write_session"]
@@ -80,7 +81,7 @@ class TrialData:
         Wall clock of the trial's t = 0, ns since the Unix epoch (UTC).
     """
 
-    manifest: object
+    manifest: TrialManifest
     log: ControllerLog
     capture: ScopeCapture | None
     envelopes: dict[str, Envelope]
@@ -162,7 +163,8 @@ def trial_events(trial: TrialData, folder: Path) -> list[Event]:
     return sorted(events, key=lambda e: e.t_s)
 
 
-def write_session(out_path: str | os.PathLike, manifest, trials: list[TrialData]) -> dict[str, int]:
+def write_session(out_path: str | os.PathLike, manifest: SessionManifest,
+                  trials: list[TrialData]) -> dict[str, int]:
     """Write the session MCAP atomically (temporary name in the target folder, then rename).
 
     Parameters
@@ -216,7 +218,7 @@ class _Channels:
         return self.ids[topic]
 
 
-def _write(fh, manifest, trials: list[TrialData]) -> dict[str, int]:
+def _write(fh, manifest: SessionManifest, trials: list[TrialData]) -> dict[str, int]:
     writer = Writer(fh, compression=CompressionType.ZSTD)
     writer.start(profile="", library=f"fes-pipeline {__version__}")
     channels = _Channels(writer)
@@ -334,7 +336,7 @@ def _setpoint(trial: TrialData) -> np.ndarray | None:
     return None
 
 
-def _session_metadata(manifest, trials: list[TrialData]) -> dict[str, str]:
+def _session_metadata(manifest: SessionManifest, trials: list[TrialData]) -> dict[str, str]:
     return _as_strings({
         "schema": MCAP_SCHEMA, "volunteer": manifest.volunteer, "session": manifest.name,
         "date": manifest.date.isoformat(), "side": manifest.side, "joint": manifest.joint,
@@ -383,7 +385,7 @@ def _as_strings(values: dict, string_keys: frozenset) -> dict[str, str]:
             for k, v in values.items()}
 
 
-def _raw_inputs(manifest, trials: list[TrialData]) -> list[Path]:
+def _raw_inputs(manifest: SessionManifest, trials: list[TrialData]) -> list[Path]:
     paths = [Path(manifest.path)]
     volunteer = Path(manifest.folder).parent / "volunteer.toml"
     if manifest.volunteer_info and volunteer.is_file():
