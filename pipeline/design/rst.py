@@ -79,6 +79,10 @@ class RstDesign:
                 "integrator": self.integrator, "degrees": dict(self.degrees),
                 "convention": "ascending powers of q^-1; S u = T r - R y; T = P(1)/B(1)"}
 
+    def to_controller(self) -> dict:
+        """Controller dict for :func:`pipeline.replay.replay`: ``{"type": "rst", "r", "s", "t"}``."""
+        return {"type": "rst", "r": self.r.tolist(), "s": self.s.tolist(), "t": self.t.tolist()}
+
     def to_text(self) -> str:
         """Plain text, one polynomial per line (what ``fes design rst`` prints)."""
         def fmt(x):

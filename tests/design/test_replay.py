@@ -71,8 +71,7 @@ def test_rst_replay_equals_closed_loop_and_tracks():
     g = ct.tf(np.pad(b, (0, 1)), np.pad(a, (0, 2)), dt=DT)  # q^-1 polynomials as z-polynomials
     n = 200
     t = np.arange(n) * DT
-    res = replay(g, {"type": "rst", "r": des.r, "s": des.s, "t": des.t}, np.full(n, 10.0),
-                 dt_s=DT, max_vpp=1e9)
+    res = replay(g, des.to_controller(), np.full(n, 10.0), dt_s=DT, max_vpp=1e9)
     size = max(b.size, des.p.size)  # same power of z on both sides keeps the delay
     closed = ct.tf(des.t[0] * np.pad(b, (0, size - b.size)), np.pad(des.p, (0, size - des.p.size)),
                    dt=DT)
