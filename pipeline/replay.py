@@ -194,7 +194,8 @@ def replay(plant, controller: dict, reference_deg, *, dt_s: float, max_vpp: floa
         and no direct feed-through (e.g. ``pipeline.identify.convert.first_order_to_tf``), or an
         object with ``reset()`` and ``step(u_vpp) -> angle_deg`` that applies ``u_vpp`` for one
         period and returns the angle at its end (called ``step(u_vpp, antagonist_vpp=...)`` when
-        ``antagonist_ratio > 0``).
+        ``antagonist_ratio > 0``); its angles are relative to the reset position, so the angle
+        at sample 0 is 0.
     controller : dict
         ``{"type": "pi", "kc", "tc"}``, ``{"type": "rst", "r", "s", "t"}`` or
         ``{"type": "lqr", "k", "n"}`` (module docstring).
