@@ -133,20 +133,21 @@ def trial_events(trial: TrialData, folder: Path) -> list[Event]:
     """
     log = trial.log
     t = log.t_s
+    log_file = _rel(log.path, folder)
     events = [Event(float(t[0]), LEVELS["info"], "trial_start", f"trial {trial.id} starts"),
               Event(float(t[-1]), LEVELS["info"], "trial_end", f"trial {trial.id} ends")]
-    on = stimulation_on(log)
-    for i in np.flatnonzero(np.diff(on.astype(np.int8), prepend=0) > 0):
-        events.append(Event(float(t[i]), LEVELS["info"], "stim_on", "stimulation on",
-                            _rel(log.path, folder), int(log.line[i])))
-    for i in np.flatnonzero(np.diff(on.astype(np.int8)) < 0) + 1:
-        events.append(Event(float(t[i]), LEVELS["info"], "stim_off", "stimulation off",
-                            _rel(log.path, folder), int(log.line[i])))
-    if on[-1]:
-        where = f"{_rel(log.path, folder)}:{int(log.line[-1])}"
+    step = np.diff(stimulation_on(log).astype(np.int8), prepend=0, append=0)
+    for i in np.flatnonzero(step[:-1] > 0):
+        events.append(Event(float(t[i]), LEVELS["info"], "stim_on", "stimulation on", log_file,
+                            int(log.line[i])))
+    for i in np.flatnonzero(step[1:-1] < 0) + 1:
+        events.append(Event(float(t[i]), LEVELS["info"], "stim_off", "stimulation off", log_file,
+                            int(log.line[i])))
+    if step[-1] < 0:
+        line = int(log.line[-1])
         events.append(Event(float(t[-1]), LEVELS["warning"], "stim_off",
-                            f"{where}: stimulation still on at the last log row",
-                            _rel(log.path, folder), int(log.line[-1])))
+                            f"{log_file}:{line}: stimulation still on at the last log row",
+                            log_file, line))
     for text in log.warnings:
         events.append(_located(text, "parser", float(t[0]), folder, log))
     if trial.capture is not None:

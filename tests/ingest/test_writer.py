@@ -25,7 +25,7 @@ from pipeline.ingest import TRIAL_GAP_S, _to_ns
 from pipeline.ingest.align import align_capture
 from pipeline.ingest.envelope import burst_envelope
 from pipeline.ingest.model import ControllerLog, ScopeCapture, ScopeChannel
-from pipeline.ingest.writer import BLOCK_VALUES, TrialData, write_session
+from pipeline.ingest.writer import BLOCK_VALUES, TrialData, trial_events, write_session
 from pipeline.session import read_manifest
 
 MANIFEST = """\
@@ -321,3 +321,15 @@ def test_mcap_cli_doctor(session, tmp_path):
     write_session(out, manifest, trials)
     result = subprocess.run([cli, "doctor", str(out)], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, textwrap.shorten(result.stdout + result.stderr, 500)
+
+
+def test_events_of_stimulation_on_from_the_first_to_the_last_row(session):
+    manifest, trials = session
+    t = np.arange(5) * 0.1
+    log = make_log(trials[0].log.path, t, np.full(5, 50.0), counts=np.full(5, 500.0))
+    events = trial_events(TrialData(trials[0].manifest, log, None, {}, None, 0), manifest.folder)
+    named = [(e.name, e.t_s, e.level) for e in events]
+    assert ("stim_on", 0.0, 2) in named
+    still_on = [e for e in events if e.name == "stim_off"]
+    assert len(still_on) == 1 and still_on[0].level == 3 and still_on[0].line == 6
+    assert still_on[0].message == "ol_log.csv:6: stimulation still on at the last log row"
