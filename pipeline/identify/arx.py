@@ -226,7 +226,7 @@ def persistent_excitation_order(u, max_order: int, *, rtol: float = 1e-3) -> int
     u = np.asarray(u, dtype=float)
     n = u.size
     lags = np.arange(max_order)
-    r = np.array([np.add.reduce(u[k:] * u[: n - k]) for k in lags]) / n
+    r = np.array([u[k:] @ u[: n - k] for k in lags]) / n
     if r[0] <= 0.0:
         return 0
     order = 0

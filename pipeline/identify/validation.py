@@ -82,11 +82,6 @@ class CorrelationTest:
                 if self.correlations else None}
 
 
-def _sumsq(x: np.ndarray) -> float:
-    """Sum of squares as one ufunc reduction (no BLAS call, none of its thread start-up)."""
-    return float(np.add.reduce(x * x))
-
-
 def fit_percent(y, yhat) -> float:
     """NRMSE fit percent ``100 (1 - ||y - yhat|| / ||y - mean(y)||)``.
 
@@ -105,20 +100,20 @@ def fit_percent(y, yhat) -> float:
     yhat = np.asarray(yhat, dtype=float)
     if y.shape != yhat.shape:
         raise ValueError(f"y and yhat must have the same shape, got {y.shape} and {yhat.shape}")
-    denom = _sumsq(y - y.mean())
-    if denom == 0.0 or not np.all(np.isfinite(yhat)):
+    yc = y - y.mean()
+    denom = float(yc @ yc)
+    if denom == 0.0:
         return float("nan")
     with np.errstate(over="ignore", invalid="ignore"):
-        fit = 100.0 * (1.0 - np.sqrt(_sumsq(y - yhat) / denom))
+        err = y - yhat
+        fit = 100.0 * (1.0 - np.sqrt(float(err @ err) / denom))
     return fit if np.isfinite(fit) else float("nan")
 
 
 def _xcorr(a: np.ndarray, b: np.ndarray, lags: np.ndarray) -> np.ndarray:
-    """``sum_t a(t) b(t - lag)`` for each lag (positive: b leads), vectorised through one FFT."""
+    """``sum_t a(t) b(t - lag)`` for each lag >= 0 (one dot per lag: M is small next to N)."""
     n = a.size
-    nfft = 1 << int(np.ceil(np.log2(2 * n)))
-    full = np.fft.irfft(np.fft.rfft(a, nfft) * np.conj(np.fft.rfft(b, nfft)), nfft)
-    return full[np.mod(lags, nfft)]
+    return np.array([a[k:] @ b[: n - k] for k in lags])
 
 
 def whiteness_test(residuals, *, max_lag: int = 25, alpha: float = 0.01) -> CorrelationTest:
@@ -144,7 +139,7 @@ def whiteness_test(residuals, *, max_lag: int = 25, alpha: float = 0.01) -> Corr
     if m < 1:
         raise ValueError(f"whiteness test needs at least 4 residuals, got {n}")
     lags = np.arange(1, m + 1)
-    energy = _sumsq(e)
+    energy = float(e @ e)
     r = _xcorr(e, e, lags) / energy if energy > 0 else np.zeros(m)
     q = float(n * (n + 2) * np.sum(r**2 / (n - lags)))
     p = float(stats.chi2.sf(q, m))
@@ -192,7 +187,7 @@ def input_residual_xcorr_test(residuals, u, *, max_lag: int = 25, alpha: float =
     if m < 1:
         raise ValueError(f"cross-correlation test needs at least 4 samples, got {n}")
     lags = np.arange(0, m + 1)
-    ee, uu = _sumsq(e), _sumsq(uc)
+    ee, uu = float(e @ e), float(uc @ uc)
     if ee == 0.0 or uu == 0.0:
         r = np.zeros(lags.size)
         s, dof = 0.0, 0
