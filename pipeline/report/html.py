@@ -378,19 +378,20 @@ def _correlation_section(doc: Mapping, corr_df: pd.DataFrame, ctx: Mapping) -> d
     for trial in closed:
         if trial.get("trial") == reference:
             continue
-        r, n = lookup.get((ref_key, (vol, ses, trial.get("trial"))), (math.nan, 0))
+        r, n, why = lookup.get((ref_key, (vol, ses, trial.get("trial"))),
+                               (math.nan, 0, "no trajectory"))
         rows.append([_text(f"{reference} & {trial.get('trial')}"),
-                     notes.cell(r, "fewer common samples than the correlation needs", 4),
-                     _text(n)])
+                     notes.cell(r, why or _NO_REASON, 4), _text(n)])
     ids = [t.get("trial") for t in closed]
     matrix_rows = []
     matrix = np.full((len(ids), len(ids)), math.nan)
     for i, a in enumerate(ids):
         row = [_text(a)]
         for j, b in enumerate(ids):
-            value = 1.0 if a == b else lookup.get(((vol, ses, a), (vol, ses, b)), (math.nan, 0))[0]
+            value, _, why = (1.0, 0, None) if a == b else lookup.get(
+                ((vol, ses, a), (vol, ses, b)), (math.nan, 0, "no trajectory"))
             matrix[i, j] = value
-            row.append(notes.cell(value, "fewer common samples than the correlation needs", 3))
+            row.append(notes.cell(value, why or _NO_REASON, 3))
         matrix_rows.append(row)
     return {
         "available": True, "reason": None, "reference": reference,
@@ -630,7 +631,7 @@ def _cohort_heatmap(docs: Sequence[Mapping], corr_df: pd.DataFrame) -> tuple[lis
     matrix = np.full((len(keys), len(keys)), math.nan)
     for i, a in enumerate(keys):
         for j, b in enumerate(keys):
-            matrix[i, j] = 1.0 if i == j else lookup.get((a, b), (math.nan, 0))[0]
+            matrix[i, j] = 1.0 if i == j else lookup.get((a, b), (math.nan, 0, None))[0]
     return labels, matrix, keys
 
 

@@ -31,7 +31,7 @@ TRIALS_EXTRA_COLUMNS = (
 
 #: The contract columns of ``OUT/tables/correlations.csv``, then the extras.
 CORRELATION_COLUMNS = ("volunteer_a", "trial_a", "volunteer_b", "trial_b", "r", "n")
-CORRELATION_EXTRA_COLUMNS = ("session_a", "session_b")
+CORRELATION_EXTRA_COLUMNS = ("session_a", "session_b", "reason")
 
 _STRING_COLUMNS = {
     "volunteer", "session", "trial", "kind", "side", "joint", "muscles", "condition",
@@ -149,9 +149,9 @@ def correlation_table(
     *,
     signal: str = "smoothed_deg",
     kinds: tuple[str, ...] = ("closed_loop",),
-    **correlation_kwargs,
+    dt_s: float | None = None,
 ) -> pd.DataFrame:
-    """Pairwise correlation of onset-aligned trajectories across all trials (both orders once).
+    """Pairwise correlation of onset-aligned trajectories across all trials (each pair once).
 
     Parameters
     ----------
@@ -162,18 +162,19 @@ def correlation_table(
         the time grid ``trajectory.t_s`` (seconds from stimulation onset).
     kinds : tuple of str, default ("closed_loop",)
         Trial kinds included (the source correlates closed-loop tests, Tables 5, 8, 10, 17, 19).
-    **correlation_kwargs
-        Passed to :func:`pipeline.analysis.correlation.trial_correlation`.
+    dt_s : float, optional
+        Common resampling step, seconds. Default: the largest log period over the included
+        trials, so that every pair is compared on the same grid.
 
     Returns
     -------
     DataFrame
-        Columns :data:`CORRELATION_COLUMNS` (``r`` Pearson-type correlation factor, ``n`` the
-        number of common samples), then ``session_a``, ``session_b``; one row per unordered
-        pair ``a`` before ``b`` in document and trial order. ``r`` is NaN when the two
-        trajectories share too few samples.
+        Columns :data:`CORRELATION_COLUMNS` (``r`` Pearson correlation factor of
+        :func:`pipeline.analysis.correlation.trial_correlation`, ``n`` the number of common grid
+        points), then ``session_a``, ``session_b``, ``reason`` (why ``r`` is missing); one row
+        per unordered pair, ``a`` before ``b`` in document and trial order.
     """
-    from pipeline.analysis.correlation import trial_correlation
+    from pipeline.analysis import correlation
 
     entries = []
     for doc in analysis_docs:
@@ -182,31 +183,65 @@ def correlation_table(
                 continue
             series = _trajectory(trial, signal)
             if series is not None:
-                entries.append((doc.get("volunteer"), doc.get("session"), trial.get("trial"), series))
+                entries.append(((doc.get("volunteer"), doc.get("session"), trial.get("trial")), series))
+    if dt_s is None and entries:
+        dt_s = max(float(np.median(np.diff(t))) for _, (t, _) in entries)
+    matrix = _matrix(correlation, entries, dt_s)
     rows = []
-    for i, (vol_a, ses_a, tr_a, (t_a, y_a)) in enumerate(entries):
-        for vol_b, ses_b, tr_b, (t_b, y_b) in entries[i + 1:]:
-            res = trial_correlation(t_a, y_a, t_b, y_b, **correlation_kwargs)
-            r = getattr(res, "r", None)
+    for i, (key_a, (t_a, y_a)) in enumerate(entries):
+        for j in range(i + 1, len(entries)):
+            key_b, (t_b, y_b) = entries[j]
+            if matrix is not None:
+                r, n = matrix[0][i, j], int(matrix[1][i, j])
+                reason = None if math.isfinite(r) else "undefined: fewer than 3 common grid " \
+                    "points or a constant trajectory"
+            else:
+                r, n, reason = _pair(correlation.trial_correlation, t_a, y_a, t_b, y_b, dt_s)
             rows.append({
-                "volunteer_a": vol_a, "trial_a": tr_a, "volunteer_b": vol_b, "trial_b": tr_b,
-                "r": math.nan if r is None else float(r), "n": int(getattr(res, "n", 0) or 0),
-                "session_a": ses_a, "session_b": ses_b,
+                "volunteer_a": key_a[0], "trial_a": key_a[2], "volunteer_b": key_b[0],
+                "trial_b": key_b[2], "r": r, "n": n, "session_a": key_a[1],
+                "session_b": key_b[1], "reason": reason,
             })
     columns = list(CORRELATION_COLUMNS + CORRELATION_EXTRA_COLUMNS)
     frame = pd.DataFrame.from_records(rows, columns=columns)
-    for name in ("volunteer_a", "trial_a", "volunteer_b", "trial_b", "session_a", "session_b"):
+    for name in ("volunteer_a", "trial_a", "volunteer_b", "trial_b", "session_a", "session_b",
+                 "reason"):
         frame[name] = frame[name].astype("string")
     frame["r"] = frame["r"].astype("float64")
     frame["n"] = frame["n"].astype("int64")
     return frame
 
 
-def pair_lookup(corr_df: pd.DataFrame) -> dict[tuple, tuple[float, int]]:
-    """Map both orders of every pair ``((volunteer, session, trial), (...))`` to ``(r, n)``."""
-    out: dict[tuple, tuple[float, int]] = {}
+def _matrix(correlation, entries, dt_s):
+    """All pairs at once via ``correlation_matrix`` (vectorised), or None to go pair by pair."""
+    func = getattr(correlation, "correlation_matrix", None)
+    if func is None or len(entries) < 2:
+        return None
+    try:
+        _, r, n = func({i: series for i, (_, series) in enumerate(entries)}, dt_s=dt_s)
+    except ValueError:
+        return None  # one unusable trajectory: the pairwise path records which pairs fail
+    return r, n
+
+
+def _pair(trial_correlation, t_a, y_a, t_b, y_b, dt_s) -> tuple[float, int, str | None]:
+    try:
+        res = trial_correlation(t_a, y_a, t_b, y_b, dt_s=dt_s)
+    except ValueError as exc:
+        return math.nan, 0, str(exc)
+    r = getattr(res, "r", None)
+    if r is None:
+        return math.nan, int(res.n), getattr(res, "reason", None) or "undefined"
+    return float(r), int(res.n), None
+
+
+def pair_lookup(corr_df: pd.DataFrame) -> dict[tuple, tuple[float, int, str | None]]:
+    """Map both orders of every pair ``((volunteer, session, trial), (...))`` to ``(r, n, reason)``."""
+    out: dict[tuple, tuple[float, int, str | None]] = {}
+    has_reason = "reason" in corr_df.columns
     for row in corr_df.itertuples(index=False):
         a = (row.volunteer_a, row.session_a, row.trial_a)
         b = (row.volunteer_b, row.session_b, row.trial_b)
-        out[(a, b)] = out[(b, a)] = (float(row.r), int(row.n))
+        reason = row.reason if has_reason and not pd.isna(row.reason) else None
+        out[(a, b)] = out[(b, a)] = (float(row.r), int(row.n), reason)
     return out

@@ -195,16 +195,17 @@ def make_run_doc(docs) -> dict:
 class _Corr:
     r: float | None
     n: int
+    reason: str | None = None
 
 
-def _double_trial_correlation(t_a_s, theta_a_deg, t_b_s, theta_b_deg, **_):
+def _double_trial_correlation(t_a_s, theta_a_deg, t_b_s, theta_b_deg, *, dt_s=None):
     """Test double of pipeline.analysis.correlation.trial_correlation: Pearson r on the common grid."""
     lo, hi = max(t_a_s[0], t_b_s[0]), min(t_a_s[-1], t_b_s[-1])
     keep = (t_a_s >= lo) & (t_a_s <= hi)
     a = theta_a_deg[keep]
     b = np.interp(t_a_s[keep], t_b_s, theta_b_deg)
     if a.size < 3 or np.ptp(a) == 0 or np.ptp(b) == 0:
-        return _Corr(None, int(a.size))
+        return _Corr(None, int(a.size), "undefined")
     return _Corr(float(np.corrcoef(a, b)[0, 1]), int(a.size))
 
 

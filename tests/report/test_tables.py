@@ -112,3 +112,28 @@ def test_spearman_monotone_and_undefined_cases():
     assert const.rho is None and "constant" in const.reason
     with pytest.raises(ValueError, match="min_n"):
         spearman(x, x, min_n=2)
+
+
+def test_vectorised_and_pairwise_paths_agree(docs, correlation_module, monkeypatch):
+    if not hasattr(correlation_module, "correlation_matrix"):
+        pytest.skip("pipeline.analysis.correlation.correlation_matrix not available (test double)")
+    fast = correlation_table(docs)
+    monkeypatch.delattr(correlation_module, "correlation_matrix")
+    slow = correlation_table(docs)
+    np.testing.assert_allclose(fast["r"], slow["r"], rtol=1e-9, atol=1e-12)
+    assert (fast["n"] == slow["n"]).all()
+
+
+def test_unusable_trajectory_gives_reason_not_crash(docs, correlation_module):
+    """A trajectory that does not cover the onset: its pairs get NaN and a reason, the rest r."""
+    if not hasattr(correlation_module, "correlation_matrix"):
+        pytest.skip("needs the real pipeline.analysis.correlation (it rejects such trajectories)")
+    traj = docs[0]["trials"][1]["trajectory"]
+    keep = [i for i, t in enumerate(traj["t_s"]) if t >= 2.0]
+    for key in list(traj):
+        traj[key] = [traj[key][i] for i in keep]
+    df = correlation_table(docs[:1]).set_index(["trial_a", "trial_b"])
+    good = df.loc[("t02", "t03")]
+    assert math.isfinite(good["r"]) and pd.isna(good["reason"])
+    bad = df.loc[("t01", "t02")]
+    assert math.isnan(bad["r"]) and "after onset" in bad["reason"]
