@@ -27,7 +27,7 @@ def _open_loop_cases(example_dir):
         pytest.skip(f"{example_dir} not generated yet (simulator owner: `make example`)")
     from pipeline.analysis.metrics import stimulation_window
     from pipeline.analysis.smoothing import smooth_angle
-    from pipeline.ingest import read_controller_log
+    from pipeline.ingest.controller_log import read_controller_log
     from pipeline.session import discover_sessions, read_manifest
 
     cases = []
