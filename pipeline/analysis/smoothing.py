@@ -235,15 +235,14 @@ def _forward_fast(dt, z, measured, regular, dim, q, r, x0, P0, steady, steady_rt
     x = x0.copy()
     P = P0.copy()
     ex_start, ex_Pf, ex_Pp = 0, [], []
-    F_cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
     if steady is not None:
-        scale = np.sqrt(np.outer(np.diag(steady.Pp), np.diag(steady.Pp)))
+        tol = steady_rtol * np.sqrt(np.outer(np.diag(steady.Pp), np.diag(steady.Pp)))
+    dt_prev = None
     k = 0
     while k < n:
-        FQ = F_cache.get(dt[k])
-        if FQ is None:
-            FQ = F_cache.setdefault(dt[k], (_transition(dt[k], dim), _process_noise(dt[k], dim, q)))
-        F, Q = FQ
+        if dt[k] != dt_prev:
+            dt_prev = dt[k]
+            F, Q = _transition(dt_prev, dim), _process_noise(dt_prev, dim, q)
         xp = F @ x
         Pp = F @ P @ F.T + Q
         if measured[k]:
@@ -265,7 +264,7 @@ def _forward_fast(dt, z, measured, regular, dim, q, r, x0, P0, steady, steady_rt
             steady is not None
             and measured[k - 1]
             and regular[k - 1]
-            and np.all(np.abs(Pp - steady.Pp) <= steady_rtol * scale)
+            and (np.abs(Pp - steady.Pp) <= tol).all()
         ):
             stop = breaks[np.searchsorted(breaks, k)] if breaks.size and breaks[-1] >= k else n
             if stop - k >= _MIN_STEADY_RUN:
