@@ -293,9 +293,12 @@ def _plant_table(doc: Mapping) -> dict | None:
     return _table(headers, rows, notes)
 
 
-_PI_ORDER = ("pm_deg", "wc", "wc_rad_s", "kc", "tc", "tc_s", "kc_capped")
-_PI_HEADERS = {"pm_deg": "phase margin (deg)", "wc": "ωc (rad/s)", "wc_rad_s": "ωc (rad/s)",
-               "kc": "Kc", "tc": "Tc (s)", "tc_s": "Tc (s)", "kc_capped": "Kc capped"}
+_PI_ORDER = ("pm_deg", "wc_tp", "wc", "wc_rad_s", "kc", "kc_formula", "tc", "tc_s", "kc_capped",
+             "pm_check_deg", "wc_check")
+_PI_HEADERS = {"pm_deg": "phase margin (deg)", "wc_tp": "ωc·Tp", "wc": "ωc (rad/s)",
+               "wc_rad_s": "ωc (rad/s)", "kc": "Kc (Vpp/(deg·s))", "kc_formula": "Kc formula",
+               "tc": "Tc (s)", "tc_s": "Tc (s)", "kc_capped": "Kc capped",
+               "pm_check_deg": "verified margin (deg)", "wc_check": "verified ωc (rad/s)"}
 
 
 def _pi_table(doc: Mapping) -> dict | None:
@@ -320,17 +323,39 @@ def _recommended_table(doc: Mapping) -> dict | None:
     pred = _section(rec, "predicted")
     notes = _Notes()
     reasons = _section(pred, "reasons")
-    r = lambda key: reasons.get(key, _NO_REASON)  # noqa: E731
+    why = str(rec.get("reason") or _NO_REASON)
+    r = lambda key: reasons.get(key, why)  # noqa: E731
     rows = [[
-        notes.cell(rec.get("kc"), _NO_REASON, 3), notes.cell(rec.get("tc"), _NO_REASON, 3),
+        notes.cell(rec.get("kc"), why, 3), notes.cell(rec.get("tc"), why, 3),
+        notes.cell(rec.get("pm_deg"), why, 0), notes.cell(rec.get("wc_tp"), why, 2),
         _text(rec.get("criterion")),
         notes.cell(pred.get("ppm_s"), r("ppm_s")),
         notes.cell(pred.get("overshoot_deg"), r("overshoot_deg"), 1),
         notes.cell(pred.get("settling_s"), r("settling_s")),
+        _text(len(rec.get("candidates") or ())),
     ]]
-    headers = ["Kc", "Tc (s)", "criterion", "predicted first passage (s)",
-               "predicted overshoot (deg)", "predicted settling (s)"]
+    headers = ["Kc", "Tc (s)", "phase margin (deg)", "ωc·Tp", "criterion",
+               "predicted first passage (s)", "predicted overshoot (deg)", "predicted settling (s)",
+               "candidates replayed"]
     return _table(headers, rows, notes)
+
+
+def _excluded_rows(doc: Mapping) -> list[str]:
+    """PI grid points without a realisable controller, as sentences."""
+    out = []
+    for e in _section(doc, "pi_design").get("excluded") or ():
+        if isinstance(e, Mapping):
+            out.append(f"phase margin {_num(e.get('pm_deg'), 0)} deg, ωc·Tp {_num(e.get('wc_tp'))}: "
+                       f"{e.get('reason', _NO_REASON)}")
+    return out
+
+
+def _failed_trials(doc: Mapping) -> list[str]:
+    failed = doc.get("failed_trials") if isinstance(doc.get("failed_trials"), Mapping) else {}
+    out = [f"{tid}: {why}" for tid, why in failed.items()]
+    out += [f"{t.get('trial')}: {t['error']}" for t in doc.get("trials") or ()
+            if isinstance(t, Mapping) and t.get("error") and t.get("trial") not in failed]
+    return out
 
 
 def _replay_table(doc: Mapping) -> dict:
@@ -341,10 +366,16 @@ def _replay_table(doc: Mapping) -> dict:
             continue
         rep = _section(trial, "replay")
         rr = lambda key, t=trial: _metric_reason(t, "replay", key)  # noqa: E731
+        saturated = rep.get("saturated_fraction")
         rows.append([_text(trial.get("trial")), _text(rep.get("plant")),
+                     _text(rep.get("plant_trial")),
                      notes.cell(rep.get("r"), rr("r"), 3),
-                     notes.cell(rep.get("rmse_deg"), rr("rmse_deg"))])
-    return _table(["Test", "plant", "r (replay vs measured)", "RMSE (deg)"], rows, notes)
+                     notes.cell(rep.get("rmse_deg"), rr("rmse_deg")),
+                     notes.cell(None if saturated is None else 100.0 * saturated,
+                                "not reported", 1),
+                     _text(rep.get("message"))])
+    return _table(["Test", "plant", "plant identified on", "r (replay vs measured)", "RMSE (deg)",
+                   "saturated (% of samples)", "replay message"], rows, notes)
 
 
 def _reference_trial(doc: Mapping, closed: Sequence[Mapping], ctx: Mapping) -> str | None:
@@ -418,6 +449,8 @@ def _session_view(doc: Mapping, corr_df: pd.DataFrame, ctx: Mapping, index: int)
         "recommended_table": _recommended_table(doc),
         "recommended_reason": _missing_reason(doc, "recommended"),
         "replay_table": _replay_table(doc),
+        "excluded": _excluded_rows(doc),
+        "failed_trials": _failed_trials(doc),
         "params": _params_rows(doc.get("params")),
         "smoothing_table": _smoothing_table(doc),
         "conventions": _conventions(doc),

@@ -144,14 +144,15 @@ def _doc(volunteer, session, side, trials, *, full=True):
         doc["pi_design"] = {"rows": [
             {"pm_deg": 45, "wc": 1.2, "kc": 2.1, "tc": 3.2, "kc_capped": False},
             {"pm_deg": 60, "wc": 0.9, "kc": 1.6, "tc": 4.1, "kc_capped": False},
-            {"pm_deg": 90, "wc": 2.4, "kc": 4.0, "tc": 1.2, "kc_capped": True}]}
+            {"pm_deg": 90, "wc": 2.4, "kc": 4.0, "tc": 1.2, "kc_capped": True}],
+            "excluded": [{"pm_deg": 45, "wc_tp": 4.0, "reason": "needs 90 degrees of lead or more"}]}
         doc["recommended"] = {"kc": 2.5, "tc": 2.0, "criterion": "min settling with overshoot < 10 %",
                               "predicted": {"ppm_s": 3.1, "overshoot_deg": 1.2, "settling_s": 6.0}}
     return doc
 
 
 def make_docs() -> list[dict]:
-    """The fabricated cohort: 3 sessions, 2 volunteers, 12 trials (9 closed loop)."""
+    """The fabricated cohort: 3 sessions, 2 volunteers, 13 trials (10 closed loop, one failed)."""
     right = _doc("V01", "2019-05-03_right", "right", [
         _open_loop_trial("ol", 10),
         _closed_trial("t01", kc=2.11, tc=3.20, emd=0.7, tau=0.9, zeta=0.45, seed=1),
@@ -175,6 +176,18 @@ def make_docs() -> list[dict]:
         _closed_trial("t04", kc=1.78, tc=2.74, muscles="q+i", emd=1.6, tau=0.9, zeta=0.8,
                       seed=11, ratio=0.075),
     ])
+    why = "t05.csv:12: angle column is constant (goniometer unplugged?)"
+    metric_names = ("emd_s", "ppm_s", "overshoot_deg", "overshoot_pct", "settling_s", "delta_v_vpp",
+                    "delta_v_measured_vpp", "rise_time_s", "steady_error_deg")
+    xss["trials"].append({
+        "trial": "t05", "kind": "closed_loop", "muscles": "q", "target_deg": 30.0,
+        "antagonist_ratio": 0.0, "controller": {"type": "pi", "kc": 2.0, "tc": 3.0},
+        "log_period_s": DT, "stim_on_s": None, "stim_off_s": None, "error": why,
+        "metrics": {**{n: None for n in metric_names}, "delta_v_source": None,
+                    "reasons": {n: why for n in metric_names}},
+        "first_order": None, "arx": None, "replay": None,
+        "trajectory": {"t_s": [], "angle_deg": [], "smoothed_deg": [], "command_vpp": []}})
+    xss["failed_trials"] = {"t05": why}
     return [right, left, xss]
 
 

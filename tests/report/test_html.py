@@ -106,6 +106,14 @@ def test_source_layout_values_and_reasons(rendered):
     assert "not defined for open-loop trials" in text
 
 
+def test_failed_trial_and_excluded_design_points_listed(rendered):
+    text = _parse(rendered.pages[volunteer_filename(XSS)]).plain
+    assert "Trials that could not be analysed:" in text
+    assert "t05: t05.csv:12: angle column is constant (goniometer unplugged?)" in text
+    text = _parse(rendered.pages["V01.html"]).plain
+    assert "phase margin 45 deg, ωc·Tp 4.00: needs 90 degrees of lead or more" in text
+
+
 def test_missing_sections_say_not_available(rendered):
     page = rendered.pages["V01.html"]
     left = page[page.index("V01 / 2019-05-31_left"):]
@@ -153,7 +161,7 @@ def test_volunteer_filename():
 def test_cohort_report_n_and_stats(rendered):
     page = rendered.pages["cohort.html"]
     text = _parse(page).plain
-    assert "N = 2 volunteers" in text and "3 sessions, 12 trials (9 closed loop)" in text
+    assert "N = 2 volunteers" in text and "3 sessions, 13 trials (10 closed loop)" in text
     df = rendered.trials_df
     closed = df[df["kind"] == "closed_loop"]
     stat = spearman(closed["kc"], closed["ppm_s"])
@@ -163,7 +171,9 @@ def test_cohort_report_n_and_stats(rendered):
     assert settle.n == 7  # two trials never settle
     assert f"settling TA (s) vs Tc (s) {settle.rho:.3f} {settle.p:.4f} 7" in text
     # every figure and table says which trials it includes
-    assert text.count("N = 9 trials from 2 volunteers") >= 4
+    assert text.count("N = 10 trials from 2 volunteers") >= 4
+    # the heatmap leaves out the failed trial, which has no trajectory, and says so
+    assert "N = 9 trials from 2 volunteers" in text
     assert "q+i" in text and "N = 2 sessions with a plant" in text
     assert len(_parse(page).imgs) == 4
 

@@ -29,7 +29,7 @@ def test_trials_table_columns_in_contract_order(docs):
     df = trials_table(docs)
     assert list(TRIALS_COLUMNS) == DESIGN_COLUMNS
     assert list(df.columns[: len(DESIGN_COLUMNS)]) == DESIGN_COLUMNS
-    assert len(df) == sum(len(d["trials"]) for d in docs) == 12
+    assert len(df) == sum(len(d["trials"]) for d in docs) == 13
 
 
 def test_trials_table_values_and_nulls(docs):
@@ -75,8 +75,11 @@ def test_empty_cohort_gives_empty_table_with_columns():
 def test_correlation_table_pairs(docs):
     df = correlation_table(docs)
     assert list(df.columns[:6]) == ["volunteer_a", "trial_a", "volunteer_b", "trial_b", "r", "n"]
-    n_closed = sum(t["kind"] == "closed_loop" for d in docs for t in d["trials"])
+    n_closed = sum(t["kind"] == "closed_loop" and bool(t["trajectory"]["t_s"])
+                   for d in docs for t in d["trials"])
+    assert n_closed == 9  # the failed trial t05 has an empty trajectory and is left out
     assert len(df) == n_closed * (n_closed - 1) // 2
+    assert "t05" not in set(df["trial_a"]) | set(df["trial_b"])
     assert df["r"].between(-1, 1).all() and (df["n"] > 100).all()
 
 
