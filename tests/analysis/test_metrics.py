@@ -325,3 +325,47 @@ def test_stimulation_window():
         stimulation_window(t, np.zeros(40), u)
     with pytest.raises(ValueError, match="stimulation never starts"):
         stimulation_window(t, None, np.zeros(40))
+
+
+def _ip_pi_loop(kc, tc, kp, tp, delay_s, ts, t_end, target, threshold_vpp=20.0, pre_s=2.0):
+    """Noise-free I-P PI loop (DOMAIN.md section 5) on a first-order plant with dead time and a
+    recruitment threshold; returns times (onset at 0), angle and commanded amplitude."""
+    n_pre, n = round(pre_s / ts), round(t_end / ts)
+    t = np.round((np.arange(n_pre + n) - n_pre) * ts, 12)
+    a, nd = math.exp(-ts / tp), round(delay_s / ts)
+    u, y = np.zeros(t.size), np.zeros(t.size)
+    x = u_prev = y_prev = 0.0
+    for k in range(n_pre, t.size):
+        x = a * x + kp * (1 - a) * max(u[k - nd - 1] - threshold_vpp, 0.0)
+        y[k] = x
+        u[k] = min(
+            max(
+                u_prev + kc * ts * target - kc * (ts / 2 + tc) * x + kc * (tc - ts / 2) * y_prev, 0
+            ),
+            242.0,
+        )
+        u_prev, y_prev = u[k], x
+    return t, y, u
+
+
+def test_noisy_quantised_closed_loop_matches_noise_free_metrics():
+    """Issue-4 tolerances on a simulated PI trial: 0.25 deg noise, 0.35 deg ADC steps."""
+    t, y, u = _ip_pi_loop(
+        kc=2.1, tc=0.5, kp=0.5, tp=0.9, delay_s=0.5, ts=0.1, t_end=30.0, target=30.0
+    )
+    y = y + 12.0
+    truth = response_metrics(t, y, u, 30.0, 0.0, 30.0, smoothed_deg=y)
+    assert 2.0 < truth.overshoot_deg < 8.0 and truth.settling_s is not None
+    tolerances = {
+        "emd_s": 0.15,
+        "ppm_s": 0.1,
+        "overshoot_deg": 0.5,
+        "settling_s": 0.5,
+        "delta_v_vpp": 2.0,
+    }
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        noisy = np.round((y + rng.normal(0, 0.25, t.size)) / 0.35) * 0.35
+        m = response_metrics(t, noisy, u, 30.0, 0.0, 30.0, smoothing={"quantisation_deg": 0.35})
+        for name, tol in tolerances.items():
+            assert getattr(m, name) == pytest.approx(getattr(truth, name), abs=tol), (seed, name)
