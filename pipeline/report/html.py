@@ -300,6 +300,8 @@ _PI_HEADERS = {"pm_deg": "phase margin (deg)", "wc_tp": "ωc·Tp", "wc": "ωc (r
                "tc": "Tc (s)", "tc_s": "Tc (s)", "kc_capped": "Kc capped",
                "pm_check_deg": "verified margin (deg)", "wc_check": "verified ωc (rad/s)"}
 
+_PI_DIGITS = {"pm_deg": 0, "wc_tp": 2, "pm_check_deg": 1}
+
 
 def _pi_table(doc: Mapping) -> dict | None:
     pi = _section(doc, "pi_design")
@@ -311,8 +313,8 @@ def _pi_table(doc: Mapping) -> dict | None:
     notes = _Notes()
     out = []
     for row in rows:
-        out.append([notes.cell(row.get(k), _NO_REASON, 3) if not isinstance(row.get(k), str)
-                    else _text(row.get(k)) for k in keys])
+        out.append([notes.cell(row.get(k), _NO_REASON, _PI_DIGITS.get(k, 3))
+                    if not isinstance(row.get(k), str) else _text(row.get(k)) for k in keys])
     return _table([_PI_HEADERS.get(k, k) for k in keys], out, notes)
 
 
