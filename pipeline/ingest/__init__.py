@@ -82,7 +82,8 @@ class IngestReport:
     trials : tuple of TrialReport
         In manifest order.
     warnings : tuple of str
-        Every data-quality warning (``file[:line]: message``), as written to ``/events``.
+        Every data-quality warning (``file[:line]: message``, the file relative to the session
+        folder), as written to ``/events``.
     messages : dict of str to int
         Messages per topic (empty for :func:`check_session`).
     """

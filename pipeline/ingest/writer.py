@@ -22,6 +22,11 @@ Metadata ``session`` and ``trial:<id>`` (values are strings; non-strings JSON-en
 byte. Serialisation builds the JSON text of a whole column at once from ``repr`` of its floats
 (shortest round-trip form, so values read back bit-identical) instead of one ``json.dumps`` per
 message.
+
+The file is reproducible: its bytes depend only on the input files' bytes and the tool version
+(the result cache and the crash-safety checks compare outputs). Every time in it comes from the
+data (attachments carry their trial's start, never a file mtime), file names are relative to the
+session folder, and record order follows the manifest and the data.
 """
 
 from __future__ import annotations
@@ -247,13 +252,13 @@ def _write(fh, manifest: SessionManifest, trials: list[TrialData]) -> dict[str, 
         writer.add_metadata(f"trial:{trial.id}",
                             _trial_metadata(trial, manifest.folder, windows[trial.id]))
     attached = set()
-    first_ns = min((t.start_ns for t in trials), default=0)
-    for path in _raw_inputs(manifest, trials):
+    for path, ns in _raw_inputs(manifest, trials):
         if path in attached:
             continue
         attached.add(path)
-        name = _rel(path, manifest.folder)
-        writer.add_attachment(create_time=path.stat().st_mtime_ns, log_time=first_ns, name=name,
+        # Both times come from the data, never from the file system (mtimes change when a
+        # folder is copied): the MCAP bytes depend only on the input bytes and the tool version.
+        writer.add_attachment(create_time=ns, log_time=ns, name=_rel(path, manifest.folder),
                               media_type=_MEDIA_TYPES.get(path.suffix.lower(), "text/csv"),
                               data=path.read_bytes())
     writer.finish()
@@ -386,15 +391,18 @@ def _as_strings(values: dict, string_keys: frozenset) -> dict[str, str]:
             for k, v in values.items()}
 
 
-def _raw_inputs(manifest: SessionManifest, trials: list[TrialData]) -> list[Path]:
-    paths = [Path(manifest.path)]
+def _raw_inputs(manifest: SessionManifest, trials: list[TrialData]) -> list[tuple[Path, int]]:
+    """Every raw input with its attachment time: a trial's files at the trial's start, the
+    session's own files at the first trial's start (0 for a session without trials)."""
+    session_ns = min((t.start_ns for t in trials), default=0)
+    paths = [(Path(manifest.path), session_ns)]
     volunteer = Path(manifest.folder).parent / "volunteer.toml"
     if manifest.volunteer_info and volunteer.is_file():
-        paths.append(volunteer)
+        paths.append((volunteer, session_ns))
     for trial in trials:
-        paths.append(Path(trial.manifest.log))
+        paths.append((Path(trial.manifest.log), trial.start_ns))
         if trial.manifest.scope is not None:
-            paths.append(Path(trial.manifest.scope.file))
+            paths.append((Path(trial.manifest.scope.file), trial.start_ns))
     return paths
 
 
@@ -433,7 +441,10 @@ def _rel(path, folder: Path) -> str:
 
 
 def _located(text: str, name: str, t_s: float, folder: Path, log: ControllerLog | None) -> Event:
-    """An event from a ``file:line: message`` warning, at its log row's time when it has one."""
+    """An event from a ``file:line: message`` warning, at its log row's time when it has one.
+
+    The message names the file relative to the session folder: readers put the absolute path
+    in their warnings, which would make the MCAP depend on where the folder lies."""
     m = _LOCATED.match(text)
     if m is None:
         return Event(t_s, LEVELS["warning"], name, text)
@@ -442,5 +453,6 @@ def _located(text: str, name: str, t_s: float, folder: Path, log: ControllerLog 
         row = np.searchsorted(log.line, line)
         if row < log.n_rows and log.line[row] == line:
             t_s = float(log.t_s[row])
-    return Event(t_s, LEVELS["warning"], name, text, _rel(m["file"], folder), line)
+    file = _rel(m["file"], folder)
+    return Event(t_s, LEVELS["warning"], name, f"{file}:{line}: {m['message']}", file, line)
 

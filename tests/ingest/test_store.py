@@ -7,13 +7,18 @@ with a silent hamstrings channel; the capture clocks are offset from the logs by
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pandas as pd
 import pytest
 from mcap.reader import make_reader
 
 from pipeline import read_session
-from pipeline.errors import FormatError, ManifestError
+from pipeline.errors import FormatError, ManifestError, PipelineWarning
 from pipeline.ingest import check_session, ingest_session
 from pipeline.ingest.controller_log import read_controller_log
 from pipeline.ingest.envelope import burst_envelope
@@ -115,6 +120,16 @@ def write_rohde_schwarz_peak(path, rng, t_log, command):
     t = np.repeat(t0 + dt * np.arange(n_times), 2)
     rows = ["in s,C1 in V,C2 in V"] + [f"{a:.5E},{b:.5E},{c:.5E}" for a, b, c in zip(t, c1, c2, strict=True)]
     path.write_text("\n".join(rows) + "\n")
+
+
+def copy_session(src, dst):
+    """Copy a session folder; returns ``dst``."""
+    for p in src.rglob("*"):
+        if p.is_file():
+            target = dst / p.relative_to(src)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            target.write_bytes(p.read_bytes())
+    return dst
 
 
 @pytest.fixture(scope="module")
@@ -241,13 +256,7 @@ def test_check_session_writes_nothing(session_dir, ingested):
 
 
 def test_bad_input_propagates_and_leaves_no_file(session_dir, tmp_path):
-    broken = tmp_path / "V03" / "broken"
-    broken.mkdir(parents=True)
-    for p in session_dir.rglob("*"):
-        if p.is_file():
-            target = broken / p.relative_to(session_dir)
-            target.parent.mkdir(parents=True, exist_ok=True)
-            target.write_bytes(p.read_bytes())
+    broken = copy_session(session_dir, tmp_path / "V03" / "broken")
     log = broken / "t01_log.csv"
     lines = log.read_bytes().split(b"\r\n")
     lines[10] = lines[10].replace(b";", b";abc", 1)  # a non-numeric cell on line 11
@@ -262,16 +271,63 @@ def test_bad_input_propagates_and_leaves_no_file(session_dir, tmp_path):
 def test_channel_missing_from_the_capture_names_the_manifest_key(session_dir, tmp_path):
     manifest = read_manifest(session_dir)
     text = (session_dir / "session.toml").read_text().replace("C2 = ", "C3 = ")
-    folder = tmp_path / "V03" / "s"
-    folder.mkdir(parents=True)
-    for p in session_dir.rglob("*"):
-        if p.is_file():
-            target = folder / p.relative_to(session_dir)
-            target.parent.mkdir(parents=True, exist_ok=True)
-            target.write_bytes(p.read_bytes())
+    folder = copy_session(session_dir, tmp_path / "V03" / "s")
     (folder / "session.toml").write_text(text)
     with pytest.raises(ManifestError) as err:
         check_session(read_manifest(folder))
     assert err.value.key == "trials[1].scope.channels.C3"
     assert "C1, C2" in err.value.message
     assert manifest.trials[1].scope.channels == {"C1": "quadriceps", "C2": "hamstrings"}
+
+
+# Ingests one session in a fresh interpreter, so that anything depending on the hash seed
+# (set iteration order) or on the working folder would show up as a byte difference.
+INGEST_IN_CHILD = """
+import sys
+from pipeline.ingest import ingest_session
+from pipeline.session import read_manifest
+ingest_session(read_manifest(sys.argv[1]), sys.argv[2])
+"""
+
+
+def test_mcap_bytes_depend_only_on_the_input_bytes(session_dir, tmp_path):
+    # The session, plus what the shared fixture lacks: a volunteer.toml and a parser warning
+    # (a Tektronix time column off by a sample, reported with the reader's absolute path).
+    first = copy_session(session_dir, tmp_path / "a" / "V03" / session_dir.name)
+    (first.parent / "volunteer.toml").write_text('id = "V03"\nnotes = "copied with its session"\n')
+    rows = (first / "ol_CH1.CSV").read_bytes().decode().split("\r\n")
+    rows[12] = rows[12].replace("ENV", "Y")
+    cells = rows[100].split(",")
+    cells[3] = f"{float(cells[3]) + 0.01:16.12f}"
+    rows[100] = ",".join(cells)
+    (first / "ol_CH1.CSV").write_bytes("\r\n".join(rows).encode())
+    out_a = tmp_path / "out_a" / "s.mcap"
+    with pytest.warns(PipelineWarning, match="time column"):
+        report = ingest_session(read_manifest(first), out_a)
+
+    second = tmp_path / "elsewhere" / "deeper" / "V03" / session_dir.name
+    copy_session(first.parent, second.parent)
+    for i, p in enumerate(sorted(second.parent.rglob("*"))):
+        os.utime(p, ns=(1_000_000_000 * (10 + i), 1_700_000_000_000_000_000 + 7_777 * i))
+    assert all(p.stat().st_mtime_ns != q.stat().st_mtime_ns
+               for p, q in zip(sorted(first.parent.rglob("*")), sorted(second.parent.rglob("*")),
+                               strict=True) if p.is_file())
+    out_b = tmp_path / "out_b" / "other-name.mcap"
+    subprocess.run([sys.executable, "-c", INGEST_IN_CHILD, str(second), str(out_b)], check=True,
+                   cwd=tmp_path, env={**os.environ, "PYTHONHASHSEED": "12345"}, timeout=120)
+
+    assert out_a.read_bytes() == out_b.read_bytes()
+    # ...and not vacuously: the copied-in parts are there, relative and timed by the data.
+    assert "ol_CH1.CSV:101: time column" in " ".join(report.warnings)
+    with open(out_a, "rb") as fh:
+        reader = make_reader(fh)
+        events = [json.loads(m.data) for _, c, m in reader.iter_messages(topics=["/events"])]
+        attachments = {a.name: a for a in reader.iter_attachments()}
+    parser = [e for e in events if e["name"] == "parser"]
+    assert len(parser) == 1 and parser[0]["message"].startswith("ol_CH1.CSV:101: ")
+    assert str(tmp_path) not in json.dumps(events)
+    starts = {t.id: t.start_ns for t in report.trials}
+    assert {name: (a.create_time, a.log_time) for name, a in attachments.items()} == {
+        "session.toml": (starts["ol"],) * 2, "volunteer.toml": (starts["ol"],) * 2,
+        "ol_log.csv": (starts["ol"],) * 2, "ol_CH1.CSV": (starts["ol"],) * 2,
+        "t01_log.csv": (starts["t01"],) * 2, "capturas/t01.csv": (starts["t01"],) * 2}
