@@ -9,11 +9,13 @@ nothing touches the global pyplot state and rendering is safe in worker processe
 from __future__ import annotations
 
 import base64
+import functools
 import io
 import math
 import textwrap
 from collections.abc import Mapping, Sequence
 
+import matplotlib
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
@@ -54,7 +56,9 @@ def fig_to_data_uri(fig: Figure, *, dpi: int = MAX_DPI, max_width_px: int = MAX_
     dpi = max(20, min(int(dpi), int(max_width_px / width_in)))
     buf = io.BytesIO()
     try:
-        fig.savefig(buf, format="png", dpi=dpi, facecolor="white")
+        # tick labels are created at draw time: keep user text plain there too
+        with matplotlib.rc_context({"text.parse_math": False}):
+            fig.savefig(buf, format="png", dpi=dpi, facecolor="white")
     finally:
         fig.clear()
     image = Image.open(io.BytesIO(buf.getvalue())).convert("RGB")
@@ -69,6 +73,17 @@ def _series(traj: Mapping, key: str) -> np.ndarray | None:
         return None
     arr = np.array([math.nan if v is None else v for v in values], dtype=float)
     return arr if np.isfinite(arr).any() else None
+
+
+def _plain_text(builder):
+    """Build the figure with mathtext off: ids such as ``V$1`` are user text, not TeX."""
+
+    @functools.wraps(builder)
+    def wrapper(*args, **kwargs):
+        with matplotlib.rc_context({"text.parse_math": False}):
+            return builder(*args, **kwargs)
+
+    return wrapper
 
 
 def _suptitle(fig: Figure, title: str) -> None:
@@ -87,6 +102,7 @@ def _no_data(ax, text: str = "not available") -> None:
     ax.set_yticks([])
 
 
+@_plain_text
 def overlay_figure(trials: Sequence[Mapping], *, title: str) -> Figure:
     """Angle and voltage of several trials overlaid, aligned at stimulation onset.
 
@@ -133,6 +149,7 @@ def overlay_figure(trials: Sequence[Mapping], *, title: str) -> Figure:
     return fig
 
 
+@_plain_text
 def heatmap_figure(labels: Sequence[str], matrix: np.ndarray, *, title: str) -> Figure:
     """Correlation matrix as a heatmap with the value written in each cell (NaN = blank)."""
     n = len(labels)
@@ -169,6 +186,7 @@ def simulate_arx(u: np.ndarray, *, a: Sequence[float], b: Sequence[float], nk: i
                           np.asarray(a, dtype=float), u)
 
 
+@_plain_text
 def model_figure(trial: Mapping, plant: Mapping | None, *, title: str) -> Figure:
     """Measured angle of one trial against the first-order and ARX models driven by its command.
 
@@ -213,6 +231,7 @@ def model_figure(trial: Mapping, plant: Mapping | None, *, title: str) -> Figure
     return fig
 
 
+@_plain_text
 def replay_figure(trials: Sequence[Mapping], *, title: str) -> Figure:
     """Per closed-loop trial: measured angle, recorded controller replayed, recommended controller."""
     n = max(1, len(trials))
@@ -247,6 +266,7 @@ def replay_figure(trials: Sequence[Mapping], *, title: str) -> Figure:
     return fig
 
 
+@_plain_text
 def fatigue_figure(labels: Sequence[str], commanded: Sequence[float | None],
                    measured: Sequence[float | None], *, title: str) -> Figure:
     """Voltage rise ΔV per trial in trial order (commanded and, where captured, measured)."""
@@ -273,6 +293,7 @@ def fatigue_figure(labels: Sequence[str], commanded: Sequence[float | None],
     return fig
 
 
+@_plain_text
 def trends_figure(panels: Sequence[Mapping], *, title: str) -> Figure:
     """Scatter panels of a metric against a controller setting, with Spearman rho, p and N.
 
@@ -309,6 +330,7 @@ def trends_figure(panels: Sequence[Mapping], *, title: str) -> Figure:
     return fig
 
 
+@_plain_text
 def groups_figure(metrics: Sequence[tuple[str, str]], groups: Mapping[str, Mapping[str, np.ndarray]],
                   *, title: str) -> Figure:
     """Box-and-points comparison of metrics between groups (quadriceps vs quadriceps+hamstrings).
@@ -337,6 +359,7 @@ def groups_figure(metrics: Sequence[tuple[str, str]], groups: Mapping[str, Mappi
     return fig
 
 
+@_plain_text
 def distributions_figure(panels: Sequence[tuple[str, Sequence[float]]], *, title: str) -> Figure:
     """Histogram with the individual values marked, one panel per identified parameter."""
     fig, axes = new_figure(10, 3.2, ncols=max(1, len(panels)), squeeze=False)

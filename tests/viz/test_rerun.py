@@ -137,3 +137,27 @@ def test_without_analysis_doc(session, tmp_path):
     _, _, rows, _, _ = _read_back(path)
     assert not any(e.startswith("/analysis") for e in rows)
     assert rows["/joint/angle/raw"] == 250 and rows["/events"] == (1 + 3) + (1 + 2)
+
+
+def test_view_session_save_finds_the_analysis_doc(session, doc, tmp_path, monkeypatch):
+    """``fes view OUT/mcap/V01/S.mcap --save F`` reads the MCAP and OUT/analysis/V01/S.json."""
+    import json
+
+    import pipeline.store
+    from pipeline.viz.rerun import view_session
+
+    mcap = tmp_path / "out" / "mcap" / "V01" / "2019-05-03_right.mcap"
+    mcap.parent.mkdir(parents=True)
+    mcap.write_bytes(b"")
+    analysis = tmp_path / "out" / "analysis" / "V01" / "2019-05-03_right.json"
+    analysis.parent.mkdir(parents=True)
+    analysis.write_text(json.dumps(doc), encoding="utf-8")
+    read = []
+    monkeypatch.setattr(pipeline.store, "read_session", lambda p: read.append(p) or session)
+    saved = view_session(mcap, save=tmp_path / "view.rrd")
+    assert read == [mcap] and saved == tmp_path / "view.rrd"
+    _, _, rows, _, _ = _read_back(saved)
+    assert rows[f"{REL}/smoothed"] == 2 * len(doc["trials"][0]["trajectory"]["t_s"])
+    analysis.unlink()
+    _, _, rows, _, _ = _read_back(view_session(mcap, save=tmp_path / "bare.rrd"))
+    assert not any(e.startswith("/analysis") for e in rows)
