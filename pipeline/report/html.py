@@ -29,6 +29,7 @@ import re
 import zlib
 from collections.abc import Mapping, Sequence
 from functools import lru_cache
+from urllib.parse import quote
 
 import jinja2
 import numpy as np
@@ -43,6 +44,7 @@ from pipeline.report.tables import pair_lookup
 _DASH = "—"
 _OPEN_LOOP_REASON = "not defined for open-loop trials (DESIGN.md section 5)"
 _NO_REASON = "not measured; analysis.json gives no reason"
+_TABLE_FILES = ("trials.csv", "trials.parquet", "correlations.csv")
 _SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 
 
@@ -790,8 +792,17 @@ def render_index(volunteers: Sequence[str], *, run_doc: Mapping | None = None,
               "sessions": [s.get("session") for s in sessions if s.get("volunteer") == v]}
              for v in volunteers]
     counts = {k: sum(1 for s in sessions if s.get("status") == k) for k in ("ok", "failed", "skipped")}
+    outputs = []
+    for s in sessions:
+        if s.get("status") == "failed":
+            continue
+        vol, ses = str(s.get("volunteer")), str(s.get("session"))
+        outputs.append({"label": f"{vol} / {ses}", "links": [
+            (kind, f"../{kind}/{quote(vol, safe='')}/{quote(ses, safe='')}{suffix}")
+            for kind, suffix in (("analysis", ".json"), ("mcap", ".mcap"), ("rerun", ".rrd"))]})
     return _render(
         "index.html.j2", title="fes-pipeline reports", links=links,
         failed=_table(["volunteer", "session", "path", "status", "error"], failed),
         counts=counts, n_sessions=len(sessions), run=_run_summary(run_doc), ctx=ctx,
+        outputs=outputs, tables=[(name, f"../tables/{name}") for name in _TABLE_FILES],
     )

@@ -63,7 +63,8 @@ def test_self_contained_no_urls_no_scripts(rendered):
             png = base64.b64decode(src.split(",", 1)[1], validate=True)
             assert png.startswith(PNG_MAGIC)
         for href in parsed.links:
-            assert href in rendered.pages or href.startswith("#"), (name, href)
+            assert href in rendered.pages or href.startswith(("#", "../")), (name, href)
+            assert ":" not in href, (name, href)  # relative links only, no scheme
 
 
 def test_volunteer_report_content(rendered):
@@ -184,6 +185,10 @@ def test_index_links_and_failed_sessions(rendered):
     assert {"cohort.html", "V01.html", volunteer_filename(XSS)} <= set(parsed.links)
     text = parsed.plain
     assert "3 ok, 1 failed, 0 skipped" in text
+    assert "../tables/trials.csv" in parsed.links and "../run.json" in parsed.links
+    assert "../rerun/V01/2019-05-03_right.rrd" in parsed.links
+    assert "../analysis/%3Cscript%3Ealert%281%29%3C%2Fscript%3E/2019-05-23_right.json" in parsed.links
+    assert not any("V03" in link for link in parsed.links)  # the failed session has no outputs
     assert "/data/V03/x/t01.csv:17: expected 4 columns, got 3 <b>bold</b>" in text
     assert "&lt;b&gt;bold&lt;/b&gt;" in page
 
