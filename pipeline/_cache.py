@@ -141,7 +141,8 @@ class StageMemory:
             return None
         return record if isinstance(record, dict) else None
 
-    def check(self, in_files: dict, config: dict, out_files: dict, *, force: bool) -> Decision:
+    def check(self, in_files: dict, config: dict, out_files: dict, *, force: bool,
+              dynamic_dir: Path | None = None) -> Decision:
         """Decide whether the stage runs.
 
         Parameters
@@ -154,6 +155,9 @@ class StageMemory:
             Declared outputs (name -> final path).
         force : bool
             Run regardless of the record (``--force``).
+        dynamic_dir : Path, optional
+            The stage may also write outputs named by the data in this folder: the record's
+            extra outputs (inside it) are verified too.
         """
         missing = sorted(name for name, p in in_files.items() if not Path(p).is_file())
         if missing:
@@ -180,6 +184,13 @@ class StageMemory:
             return Decision(run=False, key=key, inputs=inputs, error=record["error"],
                             reason="failed before on the same inputs, config and version")
         recorded_outputs = record.get("outputs", {})
+        recorded_paths = record.get("output_paths", {})
+        if dynamic_dir is not None:
+            extra = {name: Path(recorded_paths.get(name, "")) for name in recorded_outputs
+                     if name not in out_files}
+            if any(p.parent != Path(dynamic_dir) for p in extra.values()):
+                return decide(True, "the output folder changed")
+            out_files = {**out_files, **extra}
         if set(recorded_outputs) != set(out_files):
             return decide(True, "the set of outputs changed")
         for name, path in sorted(out_files.items()):

@@ -202,6 +202,12 @@ class Stage:
         runner renames afterwards.
     stage_config : callable(config) -> dict
         The slice of the run config this stage reads (JSON-serialisable; enters the cache key).
+        Called once per run, in the submitting process.
+    output_dir : callable(ctx) -> Path, optional
+        For stages whose file names depend on the data (one report per volunteer): the worker
+        may also write ``out_files[name]`` for any new ``name``, created in this folder. Those
+        outputs are a function of the inputs, so the cache record lists them and a hit verifies
+        the recorded ones.
     """
 
     name: str
@@ -210,6 +216,7 @@ class Stage:
     outputs: Callable
     worker: Callable
     stage_config: Callable
+    output_dir: Callable | None = None
 
     def __post_init__(self):
         if self.scope not in ("session", "cohort"):
@@ -256,7 +263,8 @@ def _ingest_worker(*, ctx, in_files, out_files, config):
 def _analyze_config(config: dict) -> dict:
     default_params = _stage_function("analyze", "pipeline.analyze", "default_params")
     params = default_params()
-    params.update(config.get("analyze", {}))
+    for section, values in config.get("analyze", {}).items():  # section-wise, like analyze
+        params[section] = {**params.get(section, {}), **values}
     return {"params": params}
 
 
@@ -332,9 +340,12 @@ def _report_inputs(ctx: CohortContext) -> dict[str, Path]:
 
 
 def _report_outputs(ctx: CohortContext) -> dict[str, Path]:
-    volunteer_filename = _stage_function("report", "pipeline.report.html", "volunteer_filename")
-    names = ["index.html", "cohort.html"] + [volunteer_filename(v) for v in ctx.volunteers]
-    return {name: ctx.out / "reports" / name for name in names}
+    # Volunteer pages are named by pipeline.report.html.volunteer_filename: dynamic outputs.
+    return {name: ctx.out / "reports" / name for name in ("index.html", "cohort.html")}
+
+
+def _report_dir(ctx: CohortContext) -> Path:
+    return ctx.out / "reports"
 
 
 def _report_worker(*, ctx, in_files, out_files, config):
@@ -343,9 +354,6 @@ def _report_worker(*, ctx, in_files, out_files, config):
     docs = ctx.load_docs(in_files)
     trials, correlations = _cohort_tables(ctx, docs)
     pages = build_reports(docs, trials_df=trials, corr_df=correlations, run_doc=summary)
-    if set(pages) != set(out_files):
-        raise RuntimeError(f"the report pages {sorted(pages)} differ from the declared outputs "
-                           f"{sorted(out_files)}")
     for name, text in pages.items():
         out_files[name].write_text(text, encoding="utf-8")
 
@@ -359,7 +367,8 @@ STAGES: dict[str, Stage] = {
     "tables": Stage(
         "tables", "cohort", CohortContext.analysis_inputs, _tables_outputs, _tables_worker, _no_config
     ),
-    "report": Stage("report", "cohort", _report_inputs, _report_outputs, _report_worker, _no_config),
+    "report": Stage("report", "cohort", _report_inputs, _report_outputs, _report_worker, _no_config,
+                    output_dir=_report_dir),
 }
 """The default stage registry, in execution order."""
 
@@ -413,7 +422,24 @@ class StageLogEntry:
                 "seconds": round(self.seconds, 3)}
 
 
-def _run_stage(stage: Stage, ctx, config: dict, *, force: bool, dry: bool) -> StageLogEntry:
+class _TempOutputs(dict):
+    """``name -> temporary path``; with an output folder, new names are accepted on first use."""
+
+    def __init__(self, declared: dict[str, Path], folder: Path | None):
+        super().__init__({name: temp_path(p) for name, p in declared.items()})
+        self.finals = dict(declared)
+        self.folder = folder
+
+    def __missing__(self, name: str) -> Path:
+        if self.folder is None or Path(name).name != name or is_temp_name(name):
+            raise KeyError(f"{name!r} is not a declared output")
+        self.finals[name] = self.folder / name
+        self[name] = temp_path(self.finals[name])
+        return self[name]
+
+
+def _run_stage(stage: Stage, ctx, config_slice: dict, *, force: bool, dry: bool
+               ) -> StageLogEntry:
     """Check the cache of one stage and run its worker when needed.
 
     With ``dry=True`` nothing runs: a needed run is returned as action ``"pending"``.
@@ -421,19 +447,20 @@ def _run_stage(stage: Stage, ctx, config: dict, *, force: bool, dry: bool) -> St
     t0 = time.perf_counter()
     in_files = stage.inputs(ctx)
     out_files = stage.outputs(ctx)
-    config_slice = stage.stage_config(config)
+    folder = stage.output_dir(ctx) if stage.output_dir is not None else None
     memory = StageMemory(ctx.record_path(stage.name), stage=stage.name, version=__version__)
-    decision = memory.check(in_files, config_slice, out_files, force=force)
+    decision = memory.check(in_files, config_slice, out_files, force=force,
+                            dynamic_dir=folder)
     if decision.error is not None:
         raise CachedFailure(decision.error)
     if not decision.run:
         return StageLogEntry(stage.name, "skipped", decision.reason, time.perf_counter() - t0)
     if dry:
         return StageLogEntry(stage.name, "pending", decision.reason, time.perf_counter() - t0)
-    tmp_files = {name: temp_path(p) for name, p in out_files.items()}
+    tmp_files = _TempOutputs(out_files, folder)
     try:
-        for p in tmp_files.values():
-            p.parent.mkdir(parents=True, exist_ok=True)
+        for p in [*tmp_files.values(), *([folder] if folder is not None else [])]:
+            (p if p is folder else p.parent).mkdir(parents=True, exist_ok=True)
         unread = dict(in_files)
         try:
             stage.worker(ctx=ctx, in_files=unread, out_files=tmp_files, config=config_slice)
@@ -451,12 +478,12 @@ def _run_stage(stage: Stage, ctx, config: dict, *, force: bool, dry: bool) -> St
         if unwritten:
             raise RuntimeError(f"stage {stage.name!r} did not write its output(s) {unwritten}")
         for name, p in tmp_files.items():
-            commit(p, out_files[name])
+            commit(p, tmp_files.finals[name])
     finally:
         for p in tmp_files.values():
             p.unlink(missing_ok=True)
     seconds = time.perf_counter() - t0
-    memory.save(decision, config_slice, out_files, seconds=seconds)
+    memory.save(decision, config_slice, tmp_files.finals, seconds=seconds)
     return StageLogEntry(stage.name, "ran", decision.reason, seconds)
 
 
@@ -518,8 +545,8 @@ class SessionTask:
         Parsed manifest (None when starting from an MCAP).
     stages : tuple of str
         Session stages to run, in order.
-    config : dict
-        The run config (each stage picks its slice).
+    slices : dict of str to dict
+        Each stage's config slice (``Stage.stage_config`` of the run config).
     force : bool
         Ignore the cache.
     registry : mapping of str to Stage, or None
@@ -534,7 +561,7 @@ class SessionTask:
     path: Path
     manifest: object | None
     stages: tuple[str, ...]
-    config: dict
+    slices: dict
     force: bool = False
     registry: Mapping[str, Stage] | None = None
     dry: bool = False
@@ -587,7 +614,8 @@ def process_session(task: SessionTask) -> SessionResult:
             stage = registry[name]
             t0 = time.perf_counter()
             try:
-                entry = _run_stage(stage, ctx, task.config, force=task.force, dry=task.dry)
+                entry = _run_stage(stage, ctx, task.slices[name], force=task.force,
+                                   dry=task.dry)
             except Exception as exc:
                 result.stages[name] = time.perf_counter() - t0
                 cached = isinstance(exc, CachedFailure)
@@ -772,6 +800,40 @@ def _plan_from_out(out: Path) -> list[dict]:
     ]
 
 
+def _code_fingerprint() -> str:
+    """Identity of the installed package code (every module's size and modification time)."""
+    files = sorted(_PACKAGE_DIR.rglob("*.py"))
+    return sha256_json([__version__] + [
+        (f.relative_to(_PACKAGE_DIR).as_posix(), f.stat().st_size, f.stat().st_mtime_ns)
+        for f in files])
+
+
+def _config_slices(out: Path, registry: Mapping[str, Stage], names: tuple[str, ...],
+                   config: dict) -> dict[str, dict]:
+    """Every stage's config slice, computed once per run.
+
+    A slice is a pure function of the run config and of the code (``default_params()``), but
+    computing it imports the whole analysis stack (about a second). It is therefore kept in
+    ``OUT/.cache/config.json`` with the code's fingerprint, so that an unchanged re-run decides
+    everything without importing the stages.
+    """
+    memo_path = out / ".cache" / "config.json"
+    key = sha256_json({"code": _code_fingerprint(), "config": config, "stages": sorted(names),
+                       "registry": sorted((n, s.stage_config.__module__,
+                                           s.stage_config.__qualname__)
+                                          for n, s in registry.items() if n in names)})
+    with contextlib.suppress(FileNotFoundError, json.JSONDecodeError, KeyError, TypeError):
+        memo = _read_json(memo_path)
+        if memo["key"] == key:
+            return memo["slices"]
+    # A round trip through JSON makes the slices exactly what a memoised run would read back.
+    slices = json.loads(json.dumps(to_jsonable(
+        {name: registry[name].stage_config(config) for name in names})))
+    atomic_write_text(memo_path, json.dumps({"key": key, "slices": slices}, indent=1,
+                                            sort_keys=True) + "\n")
+    return slices
+
+
 def _check_config(config: dict, registry: Mapping[str, Stage]) -> None:
     # A setting outside every stage's slice would be silently ignored by the cache key.
     unknown = sorted(set(config) - set(registry))
@@ -864,6 +926,7 @@ def run(
 
     with _out_lock(out):
         _remove_stale_temps(out)
+        slices = _config_slices(out, registry, session_stages + cohort_stages, config)
         if root is not None:
             planned, results = _plan_from_root(root, out)
             if not planned and not results:
@@ -873,14 +936,14 @@ def run(
             if not planned:
                 raise UsageError(f"{out / 'mcap'}: no session MCAP found; run fes ingest first")
         tasks = [
-            SessionTask(out=out, stages=session_stages, config=config, force=force,
+            SessionTask(out=out, stages=session_stages, slices=slices, force=force,
                         registry=registry if custom_registry else None, **p)
             for p in planned
         ]
         results.extend(_run_sessions(tasks, jobs=jobs, executor=executor, scheduler=scheduler,
                                      force=force, progress=progress))
         results.sort(key=lambda r: (r.volunteer, r.session, r.path))
-        cohort = _run_cohort(out, results, cohort_stages, registry, config, force=force,
+        cohort = _run_cohort(out, results, cohort_stages, registry, slices, force=force,
                              progress=progress)
         report = RunReport(started=started, finished=_now(), sessions=results, cohort=cohort,
                            run_json=out / record_name, out=out)
@@ -964,7 +1027,7 @@ def _write_summary(ctx: CohortContext, results: list[SessionResult]) -> None:
 
 
 def _run_cohort(out: Path, results: list[SessionResult], names: tuple[str, ...],
-                registry: Mapping[str, Stage], config: dict, *, force: bool,
+                registry: Mapping[str, Stage], slices: dict, *, force: bool,
                 progress: bool) -> dict[str, dict]:
     """Run the cohort stages over every session that has a valid analysis.json."""
     usable = tuple(sorted(
@@ -982,7 +1045,7 @@ def _run_cohort(out: Path, results: list[SessionResult], names: tuple[str, ...],
             continue
         t0 = time.perf_counter()
         try:
-            entry = _run_stage(registry[name], ctx, config, force=force, dry=False)
+            entry = _run_stage(registry[name], ctx, slices[name], force=force, dry=False)
             cohort[name] = {**entry.to_dict(), "error": None}
             del cohort[name]["stage"]
             logger.info("cohort %s: %s (%s)", name, entry.action, entry.reason)

@@ -88,8 +88,8 @@ def fake_report(*, ctx, in_files, out_files, config):
     summary = json.loads(in_files.pop("sessions").read_text())
     failed = [s["volunteer"] for s in summary["sessions"] if s["status"] == "failed"]
     docs = ctx.load_docs(in_files)
-    for name, path in out_files.items():
-        path.write_text(f"<html>{name} {len(docs)} failed: {failed}</html>")
+    for name in ["index.html", "cohort.html"] + [f"{d['volunteer']}.html" for d in docs]:
+        out_files[name].write_text(f"<html>{name} {len(docs)} failed: {failed}</html>")
 
 
 def analyze_config(config):
@@ -189,6 +189,11 @@ def test_config_with_a_global_key_is_refused(cohort):
 def test_missing_or_tampered_output_is_recomputed(cohort):
     root, _, out = cohort
     run(root, out)
+    (out / "reports" / "V02.html").unlink()  # an output named by the data (dynamic)
+    report = run(root, out)
+    log = {(r["unit"], r["stage"]): r for r in report.stage_log()}
+    assert log[("cohort", "report")]["reason"].startswith("output V02.html missing")
+    assert (out / "reports" / "V02.html").is_file()
     (out / "analysis" / "V00" / "2019-05-03_right.json").unlink()
     (out / "tables" / "correlations.csv").write_text("edited by hand\n")
     report = run(root, out)
