@@ -219,6 +219,11 @@ def log_session(rec: rr.RecordingStream, session: Session,
                 analysis_doc: Mapping | None = None) -> dict[str, int]:
     """Log a whole session to ``rec``; returns the number of samples sent per entity."""
     offsets = _trial_offsets(session)
+    rec.send_recording_name(f"{session.volunteer} / {session.name}")
+    starts = [tr.params.get("start_ns") for tr in session.trials.values()]
+    if starts and all(isinstance(v, int) for v in starts):
+        # the session's own wall clock, not the time the recording was written
+        rec.send_recording_start_time_nanos(min(starts))
     doc_trials = {t.get("trial"): t for t in (analysis_doc or {}).get("trials") or ()}
     cols = _Columns()
     for tid, trial in session.trials.items():

@@ -161,3 +161,19 @@ def test_view_session_save_finds_the_analysis_doc(session, doc, tmp_path, monkey
     analysis.unlink()
     _, _, rows, _, _ = _read_back(view_session(mcap, save=tmp_path / "bare.rrd"))
     assert not any(e.startswith("/analysis") for e in rows)
+
+
+def test_recording_properties_name_and_session_start(recording, session):
+    reader = rc.RrdReader(recording)
+    props = [c for c in reader.store().stream() if c.entity_path == "/__properties"]
+    values = {}
+    for chunk in props:
+        batch = chunk.to_record_batch()
+        for name in batch.schema.names:
+            values.setdefault(name, []).extend(batch.column(name).to_pylist())
+    start = [v for k, vs in values.items() if "start_time" in k for v in vs]
+    names = [v for k, vs in values.items() if k.endswith("name") for v in vs]
+    # the first trial's start_ns (2019-05-03 09:00 UTC) replaces the time of writing
+    first = min(t.params["start_ns"] for t in session.trials.values())
+    assert start[-1] == [first]
+    assert names and names[-1] == ["V01 / 2019-05-03_right"]
