@@ -225,3 +225,19 @@ def test_missing_or_null_section_still_renders(docs, drop):
     text = _parse(pages["V01.html"]).plain
     assert _EXPECTED[drop] in text
     assert "V01/2019-05-03_right: ol, t01, t02" in text
+
+
+def test_degenerate_cohorts_render(docs):
+    """No documents at all, and a cohort with only an open-loop trial, still give every page."""
+    empty = build_reports([], run_doc={"sessions": []})
+    assert set(empty) == {"index.html", "cohort.html"}
+    assert "N = 0 volunteers" in _parse(empty["cohort.html"]).plain
+    doc = docs[0]
+    doc["trials"] = doc["trials"][:1]
+    pages = build_reports([doc])
+    text = _parse(pages["cohort.html"]).plain
+    assert "N = 1 volunteer" in text and "(0 closed loop)" in text
+    assert "only 0 complete pairs (need 3)" in text
+    v01 = _parse(pages["V01.html"]).plain
+    assert "Within-leg correlation: not available. needs at least two closed-loop trials" in v01
+    assert "Fatigue view: not available" in v01
