@@ -44,30 +44,35 @@ def map_serial(fn: Callable, tasks: Sequence) -> Iterator[tuple[int, object]]:
 def map_processes(fn: Callable, tasks: Sequence, *, jobs: int) -> Iterator[tuple[int, object]]:
     """Run the tasks in a pool of ``jobs`` spawned worker processes.
 
-    A worker that dies (killed, out of memory) breaks the whole pool; the tasks it took down are
-    retried once in a fresh pool, and fail with the pool error if it breaks again.
+    A worker that dies (killed, out of memory, a crash in native code) breaks the whole pool and
+    every task still in it. Those tasks are then retried one by one, each in a fresh
+    single-worker pool, so that only the task that kills its worker fails (with the pool error).
     """
-    pending = list(range(len(tasks)))
-    for attempt in (1, 2):
-        broken: list[int] = []
-        context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(
-            max_workers=min(jobs, len(pending)), mp_context=context, initializer=_worker_init
-        ) as pool:
-            futures = {pool.submit(fn, tasks[i]): i for i in pending}
-            for future in as_completed(futures):
-                i = futures[future]
-                try:
-                    yield i, future.result()
-                except BrokenProcessPool as exc:
-                    if attempt == 1:
-                        broken.append(i)
-                    else:
-                        yield i, exc
-        if not broken:
-            return
-        logger.warning("a worker process died; retrying %d task(s) in a fresh pool", len(broken))
-        pending = sorted(broken)
+    context = multiprocessing.get_context("spawn")
+
+    def pool(n: int) -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(max_workers=n, mp_context=context, initializer=_worker_init)
+
+    broken: list[int] = []
+    with pool(min(jobs, len(tasks))) as executor:
+        futures = {executor.submit(fn, task): i for i, task in enumerate(tasks)}
+        for future in as_completed(futures):
+            try:
+                outcome = future.result()
+            except BrokenProcessPool:
+                broken.append(futures[future])
+                continue
+            yield futures[future], outcome
+    if broken:
+        logger.warning("a worker process died; retrying its %d task(s) one at a time",
+                       len(broken))
+    for i in sorted(broken):
+        with pool(1) as solo:
+            try:
+                outcome = solo.submit(fn, tasks[i]).result()
+            except BrokenProcessPool as exc:
+                outcome = exc
+        yield i, outcome
 
 
 def map_dask(

@@ -1,108 +1,21 @@
 """Runner orchestration against small stand-in workers: caching, invalidation, failure isolation.
 
-The stand-ins keep the real stages' declared inputs and outputs (so the cache sees the real
-file lists) and replace only the workers with cheap deterministic ones; the real stages are
-exercised end to end in ``test_end_to_end.py``.
+The stand-ins (``runner_fakes.py``) keep the real stages' declared inputs and outputs and replace
+only the workers; the real stages are exercised end to end in ``test_end_to_end.py``.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import replace
+import sys
 from pathlib import Path
 
 import pytest
 
 from pipeline import runner
-from pipeline.errors import FormatError
 
-MANIFEST = """schema = "fes-session/1"
-volunteer = "{volunteer}"
-date = 2019-05-03
-side = "right"
-joint = "knee"
-
-[[trials]]
-id = "ol"
-kind = "open_loop"
-muscles = "q"
-log = "ol_log.csv"
-
-[[trials]]
-id = "t01"
-kind = "closed_loop"
-muscles = "q"
-target_deg = 30.0
-controller = {{ type = "pi", kc = 2.11, tc = 3.2 }}
-log = "t01_log.csv"
-"""
-
-
-def make_cohort(root: Path, n: int) -> list[Path]:
-    folders = []
-    for i in range(n):
-        folder = root / f"V{i:02d}" / "2019-05-03_right"
-        folder.mkdir(parents=True)
-        (folder / "session.toml").write_text(MANIFEST.format(volunteer=f"V{i:02d}"))
-        for trial in ("ol", "t01"):
-            (folder / f"{trial}_log.csv").write_text(f"t_s,angle_deg,command_vpp\n0,{i},1\n")
-        folders.append(folder)
-    (root / "README.txt").write_text("loose file, ignored\n")
-    return folders
-
-
-def fake_ingest(*, ctx, in_files, out_files, config):
-    data = b""
-    for name in sorted(in_files):
-        path = in_files.pop(name)
-        if b"CORRUPT" in path.read_bytes():
-            raise FormatError(path, 3, "expected 3 numeric cells, found 1 (truncated row?)")
-        data += name.encode() + b"\n" + path.read_bytes()
-    out_files["mcap"].write_bytes(data)
-
-
-def fake_analyze(*, ctx, in_files, out_files, config):
-    data = in_files.pop("mcap").read_bytes()
-    if b"BUG" in data:
-        {}["missing"]  # noqa: B018 - an unexpected exception inside a stage
-    doc = {"volunteer": ctx.volunteer, "session": ctx.session, "bytes": len(data),
-           "gain": config["params"]["gain"] * 1.5}
-    out_files["analysis"].write_text(runner.dump_json(doc))
-
-
-def fake_rerun(*, ctx, in_files, out_files, config):
-    in_files.pop("mcap")
-    in_files.pop("analysis")
-    out_files["rrd"].write_bytes(b"rrd")
-
-
-def fake_tables(*, ctx, in_files, out_files, config):
-    docs = ctx.load_docs(in_files)
-    lines = ["volunteer,session,bytes,gain"] + [
-        f"{d['volunteer']},{d['session']},{d['bytes']},{d['gain']}" for d in docs]
-    for name in out_files:
-        out_files[name].write_text("\n".join(lines) + "\n")
-
-
-def fake_report(*, ctx, in_files, out_files, config):
-    summary = json.loads(in_files.pop("sessions").read_text())
-    failed = [s["volunteer"] for s in summary["sessions"] if s["status"] == "failed"]
-    docs = ctx.load_docs(in_files)
-    for name in ["index.html", "cohort.html"] + [f"{d['volunteer']}.html" for d in docs]:
-        out_files[name].write_text(f"<html>{name} {len(docs)} failed: {failed}</html>")
-
-
-def analyze_config(config):
-    return {"params": {"gain": 2.0, **config.get("analyze", {})}}
-
-
-FAKES = {
-    "ingest": replace(runner.STAGES["ingest"], worker=fake_ingest),
-    "analyze": replace(runner.STAGES["analyze"], worker=fake_analyze, stage_config=analyze_config),
-    "rerun": replace(runner.STAGES["rerun"], worker=fake_rerun),
-    "tables": replace(runner.STAGES["tables"], worker=fake_tables),
-    "report": replace(runner.STAGES["report"], worker=fake_report),
-}
+sys.path.insert(0, str(Path(__file__).parent))  # spawned workers inherit sys.path
+from runner_fakes import FAKES, make_cohort  # noqa: E402
 
 
 def run(root, out, **kwargs):
@@ -325,3 +238,21 @@ def test_dump_json_is_deterministic_and_strict():
     text = runner.dump_json(doc)
     assert text == runner.dump_json(dict(reversed(doc.items())))
     assert json.loads(text) == {"a": [2, None, [1.5, None]], "b": 0.30000000000000004}
+
+
+def test_process_pool_matches_serial_and_isolates_a_dying_worker(tmp_path):
+    root = tmp_path / "root"
+    folders = make_cohort(root, 4)
+    serial = runner.run(root, tmp_path / "serial", jobs=1, registry=FAKES)
+    pooled = runner.run(root, tmp_path / "pool", jobs=2, registry=FAKES)
+    assert serial.exit_code == pooled.exit_code == 0
+    for rel in ("tables/trials.csv", "analysis/V03/2019-05-03_right.json"):
+        assert (tmp_path / "serial" / rel).read_bytes() == (tmp_path / "pool" / rel).read_bytes()
+
+    (folders[2] / "ol_log.csv").write_text("CRASH\n")
+    (folders[1] / "ol_log.csv").write_text("t_s,angle_deg,command_vpp\n0,9,9\n")
+    report = runner.run(root, tmp_path / "pool", jobs=2, registry=FAKES)
+    status = {s.volunteer: s.status for s in report.sessions}
+    assert status == {"V00": "skipped", "V01": "ok", "V02": "failed", "V03": "skipped"}
+    assert report.failed[0].error.startswith("BrokenProcessPool: worker lost")
+    assert "V01" in (tmp_path / "pool" / "tables" / "trials.csv").read_text()
