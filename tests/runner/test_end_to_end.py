@@ -243,3 +243,11 @@ def test_ingest_then_analyze_then_report(corrupt_cohort, reference, tmp_path, ca
     assert analysis_files(out) == analysis_files(ref_out)
     assert tables(out) == tables(ref_out)
     assert (out / "reports" / "index.html").is_file()
+
+
+def test_view_saves_a_recording(reference, tmp_path):
+    mcap = next((reference[0] / "mcap").glob("*/*.mcap"))
+    target = tmp_path / "session.rrd"
+    assert cli.main(["view", str(mcap), "--save", str(target)]) == 0
+    assert target.stat().st_size > 0
+    assert cli.main(["view", str(tmp_path / "missing.mcap")]) == 2
