@@ -950,7 +950,7 @@ def run(
         record = {
             "version": __version__, "started": report.started, "finished": report.finished,
             "root": str(root) if root is not None else None, "out": str(out),
-            "stages": list(session_stages + cohort_stages), "executor": executor, "jobs": jobs,
+            "requested_stages": list(session_stages + cohort_stages), "executor": executor, "jobs": jobs,
             "force": force, "sessions": [r.to_dict() for r in results], "cohort": cohort,
         }
         atomic_write_text(report.run_json, json.dumps(record, indent=1) + "\n")
