@@ -459,8 +459,8 @@ def _run_stage(stage: Stage, ctx, config_slice: dict, *, force: bool, dry: bool
         return StageLogEntry(stage.name, "pending", decision.reason, time.perf_counter() - t0)
     tmp_files = _TempOutputs(out_files, folder)
     try:
-        for p in [*tmp_files.values(), *([folder] if folder is not None else [])]:
-            (p if p is folder else p.parent).mkdir(parents=True, exist_ok=True)
+        for directory in {p.parent for p in tmp_files.values()} | ({folder} - {None}):
+            directory.mkdir(parents=True, exist_ok=True)
         unread = dict(in_files)
         try:
             stage.worker(ctx=ctx, in_files=unread, out_files=tmp_files, config=config_slice)
