@@ -143,6 +143,11 @@ def _missing_reason(doc: Mapping, key: str) -> str:
     return f"analysis.json has no {key} section"
 
 
+def _kind(trial: Mapping) -> str | None:
+    kind = trial.get("kind")
+    return kind.replace("_", " ") if isinstance(kind, str) else kind
+
+
 def _leg_label(doc: Mapping, trial: Mapping) -> str:
     side = {"right": "right", "left": "left"}.get(doc.get("side"), str(doc.get("side")))
     return f"{doc.get('volunteer')}/{side}/{trial.get('muscles')}"
@@ -222,7 +227,7 @@ def _trials_source_table(doc: Mapping) -> dict:
         rows.append([
             _text(trial.get("trial")),
             _text(_leg_label(doc, trial)),
-            _text(trial.get("kind")),
+            _text(_kind(trial)),
             notes.cell(ctrl.get("kc") if pi else None, ctrl_reason),
             notes.cell(ctrl.get("tc") if pi else None, ctrl_reason),
             notes.cell(trial.get("target_deg"), "no target (open loop)"),
@@ -252,7 +257,7 @@ def _fits_table(doc: Mapping) -> dict:
         fr = lambda key, t=trial: _metric_reason(t, "first_order", key)  # noqa: E731
         ar = lambda key, t=trial: _metric_reason(t, "arx", key)  # noqa: E731
         rows.append([
-            _text(trial.get("trial")), _text(trial.get("kind")),
+            _text(trial.get("trial")), _text(_kind(trial)),
             notes.cell(fo.get("kp_deg_per_v"), fr("kp_deg_per_v"), 3),
             notes.cell(fo.get("tp_s"), fr("tp_s")),
             notes.cell(fo.get("delay_s"), fr("delay_s")),
@@ -462,7 +467,8 @@ def _session_view(doc: Mapping, corr_df: pd.DataFrame, ctx: Mapping, index: int)
     view["overlay_img"] = figures.fig_to_data_uri(
         figures.overlay_figure(trials, title=f"{label}: angle and voltage from onset"))
     corr = _correlation_section(doc, corr_df, ctx)
-    if corr["available"]:
+    corr["img"] = None
+    if corr["available"] and len(corr["ids"]) >= 3:  # two trials: the table says it all
         corr["img"] = figures.fig_to_data_uri(figures.heatmap_figure(
             corr["ids"], corr["values"], title=f"{label}: within-leg correlation"))
     view["correlation"] = corr

@@ -260,4 +260,4 @@ def test_dump_dom(rendered, tmp_path):
         proc.wait()
     assert proc.returncode == 0, stderr[-500:]
     assert "fes-pipeline report: V01" in stdout
-    assert stdout.count("data:image/png;base64,") >= 9
+    assert stdout.count("data:image/png;base64,") == 8

@@ -91,8 +91,9 @@ def test_volunteer_report_content(rendered):
 def test_volunteer_report_figures(rendered):
     page = rendered.pages["V01.html"]
     imgs = _parse(page).imgs
-    # right leg: overlay, correlation, model, replay, fatigue; left leg: no replay, no correlation? (2 closed)
-    assert len(imgs) >= 9
+    # right leg: overlay, correlation heatmap, model, replay, fatigue; left leg (two closed-loop
+    # trials, no replay): overlay, model, fatigue
+    assert len(imgs) == 8
     assert page.count("Angle and voltage aligned at stimulation onset") == 2
 
 
