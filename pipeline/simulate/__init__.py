@@ -1,1 +1,18 @@
-"""simulate stage."""
+"""Session simulator: a ground-truth leg, the Souza (2019) stimulator and instruments, and writers
+of the real file formats (``fes simulate``).
+
+The one public entry point is :func:`simulate_cohort`; the modules hold the pieces
+(``leg``, ``elbow``, ``stimulator``, ``instruments``, ``engine``, ``writers``, ``truth``,
+``cohorts``).
+"""
+
+from __future__ import annotations
+
+__all__ = ["simulate_cohort"]
+
+
+def simulate_cohort(cohort: str, out_dir, *, seed: int = 0):
+    """Write a simulated cohort; see :func:`pipeline.simulate.cohorts.simulate_cohort`."""
+    from pipeline.simulate.cohorts import simulate_cohort as _simulate
+
+    return _simulate(cohort, out_dir, seed=seed)

@@ -1,0 +1,494 @@
+"""The bundled cohorts: the Souza (2019) protocol and a small example, as session folders.
+
+``simulate_cohort(cohort, out_dir, seed=...)`` builds the protocol (volunteers, sessions, trials),
+draws each volunteer's leg and instruments from its own random stream
+(``SeedSequence(seed, spawn_key=(volunteer, ...))``, so one volunteer's files do not depend on the
+others), integrates every trial of the cohort in one batch (:mod:`pipeline.simulate.engine`) and
+writes the folders with :mod:`pipeline.simulate.writers` (layouts in ``datasets/README.md``).
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as dt
+import math
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.analysis.metrics import stimulation_window
+from pipeline.simulate import writers
+from pipeline.simulate.engine import DRIVE_EVERY, DT_S, BatchSpec, run_batch
+from pipeline.simulate.instruments import (
+    Goniometer,
+    force_fluctuation,
+    goniometer_noise,
+    peak_detect,
+    quantise,
+)
+from pipeline.simulate.leg import (
+    KneeBatch,
+    ShankParams,
+    equilibrium_vpp,
+    fatigue_after_rest,
+    fatigue_factor,
+    linearise,
+    rest_angle_rad,
+)
+from pipeline.simulate.stimulator import burst_times_s
+from pipeline.simulate.truth import fit_first_order_truth, open_loop_emd, trial_metrics
+
+__all__ = ["simulate_cohort", "COHORTS", "TrialDef", "SessionDef", "souza2019_protocol",
+           "example_protocol"]
+
+COHORTS = ("souza2019", "example")
+MAX_VPP = 242.0
+BURST_HZ = 50.0
+PULSE_US = 300.0
+PRE_STIM_S = 1.0
+POST_STIM_S = 2.0
+OL_STIM_S = 5.0
+REST_S = 20 * 60.0
+SIM_VERSION = "fes-sim/1"
+SLOT_S = DT_S * DRIVE_EVERY
+
+# Souza (2019) Tabela 3; the source's conditions, written as the manifest's condition string.
+_CONDITIONS = {1: "tetraplegic", 2: "tetraplegic", 3: "paraplegic", 4: "tetraplegic",
+               5: "paraplegic", 6: "paraplegic", 7: "transverse myelitis", 8: "poliomyelitis",
+               9: "paraplegic", 10: "stroke", 11: "healthy"}
+# Hamstring fraction per q+i test (Tabela 32; test 21 is q+i with no ISQ given: 7 % assumed).
+_ISQ = {6: 0.064, 14: 0.085, 15: 0.085, 21: 0.07, 23: 0.09, 38: 0.075, 40: 0.035}
+# Stimulated durations of the prolonged tests (Tabelas 25-26, sec. 6.5); others about 30 s.
+_DURATION_S = {4: 40.0, 15: 93.0, 23: 66.0, 27: 98.0}
+# Dates the source does not give (V3, V7 right): assigned, and flagged in truth.json.
+_ASSIGNED_DATES = {(3, "right"): "2019-05-16", (3, "left"): "2019-05-17",
+                   (7, "right"): "2019-05-29"}
+
+# Nominal leg per volunteer, found by a random search of the leg parameters that brings each
+# volunteer's simulated metrics near its rows of souza2019_tests.csv (see datasets/README.md);
+# every volunteer then draws its own leg around these values.
+_NOMINAL = {
+    1: dict(m_max_nm=23.48, v_th_vpp=25.828, v_sat_vpp=223.003, tau_act_s=2.466, b_nms=2.281, emd_s=0.091),
+    2: dict(m_max_nm=19.381, v_th_vpp=45.628, v_sat_vpp=297.306, tau_act_s=2.84, b_nms=3.649, emd_s=0.082),
+    3: dict(m_max_nm=8.388, v_th_vpp=52.432, v_sat_vpp=229.186, tau_act_s=2.936, b_nms=3.522, emd_s=0.144),
+    4: dict(m_max_nm=24.332, v_th_vpp=33.708, v_sat_vpp=262.916, tau_act_s=1.314, b_nms=4.428, emd_s=0.16),
+    5: dict(m_max_nm=17.893, v_th_vpp=66.265, v_sat_vpp=279.074, tau_act_s=1.393, b_nms=3.431, emd_s=0.181),
+    6: dict(m_max_nm=17.545, v_th_vpp=20.34, v_sat_vpp=184.327, tau_act_s=1.868, b_nms=2.843, emd_s=0.192),
+    7: dict(m_max_nm=16.068, v_th_vpp=39.797, v_sat_vpp=194.814, tau_act_s=1.094, b_nms=4.443, emd_s=0.079),
+    8: dict(m_max_nm=21.452, v_th_vpp=30.445, v_sat_vpp=334.783, tau_act_s=1.185, b_nms=4.315, emd_s=0.145),
+    9: dict(m_max_nm=19.381, v_th_vpp=45.628, v_sat_vpp=297.306, tau_act_s=1.527, b_nms=4.22, emd_s=0.082),
+    10: dict(m_max_nm=23.637, v_th_vpp=44.264, v_sat_vpp=215.634, tau_act_s=0.756, b_nms=4.446, emd_s=0.185),
+    11: dict(m_max_nm=18.854, v_th_vpp=50.367, v_sat_vpp=234.866, tau_act_s=1.078, b_nms=3.939, emd_s=0.17),
+}
+
+# Custom log layout used by one session of each cohort (a lab with its own column names).
+CUSTOM_COLUMNS = {"time": "tempo_s", "angle": "goniometro_adc", "command": "quadriceps_V",
+                  "setpoint": "alvo_graus", "antagonist": "isquiotibiais_V", "stim": "estimulo"}
+
+
+@dataclass(frozen=True)
+class TrialDef:
+    """One trial of the protocol (``kind`` open_loop trials use ``v_ol_vpp`` = None: chosen)."""
+
+    id: str
+    kind: str
+    muscles: str = "q"
+    kc: float | None = None
+    tc: float | None = None
+    target_deg: float | None = None
+    ratio: float = 0.0
+    stim_s: float = 30.0
+    source_test: int | None = None
+    force_slip: bool | None = None
+
+
+@dataclass(frozen=True)
+class SessionDef:
+    """One session folder: who, when, which leg, how its logs are written, and its trials."""
+
+    volunteer: str
+    volunteer_no: int
+    name: str
+    date: dt.date
+    side: str
+    condition: str
+    trials: tuple[TrialDef, ...]
+    log_period_s: float = 0.05
+    sep: str = ";"
+    decimal: str = ","
+    angle_unit: str = "deg"
+    columns: dict | None = None
+    declare_dialect: bool = False
+    comments: bool = False
+    date_assigned: bool = False
+    scope_times: int = 20000
+    nominal: dict = field(default_factory=dict)
+
+
+def _souza_rows() -> list[dict]:
+    text = resources.files("pipeline.simulate").joinpath("data/souza2019_tests.csv").read_text(
+        encoding="utf-8")
+    return list(csv.DictReader(text.splitlines()))
+
+
+def souza2019_protocol() -> list[SessionDef]:
+    """The 46 trials of Souza (2019), grouped into sessions by volunteer, leg and date."""
+    groups: dict[tuple, list[dict]] = {}
+    for row in _souza_rows():
+        v, side = int(row["volunteer"]), row["leg"]
+        date = row["date"] or _ASSIGNED_DATES[(v, side)]
+        groups.setdefault((v, side, date), []).append(row)
+    sessions = []
+    for n_session, ((v, side, date), rows) in enumerate(groups.items()):
+        trials = [TrialDef(id="ol", kind="open_loop", stim_s=OL_STIM_S)]
+        for row in rows:
+            test = int(row["test"])
+            notes = row["notes"]
+            target = 22.0 if "target 22" in notes else 40.0 if "target 40" in notes else 30.0
+            trials.append(TrialDef(
+                id=f"t{test:02d}", kind="closed_loop", muscles=row["muscles"],
+                kc=float(row["Kc"]), tc=float(row["Tc"]), target_deg=target,
+                ratio=_ISQ.get(test, 0.0), stim_s=_DURATION_S.get(test, 30.0), source_test=test))
+        custom = (v, side) == (3, "right")
+        dotted = (v, side, date) == (6, "left", "2019-05-02")
+        sessions.append(SessionDef(
+            volunteer=f"V{v:02d}", volunteer_no=v, name=f"{date}_{side}",
+            date=dt.date.fromisoformat(date), side=side, condition=_CONDITIONS[v],
+            trials=tuple(trials), log_period_s=0.1 if n_session % 3 == 2 else 0.05,
+            sep="," if dotted else ";", decimal="." if dotted else ",",
+            angle_unit="counts" if custom else "deg", columns=CUSTOM_COLUMNS if custom else None,
+            declare_dialect=custom, comments=v in (1, 7),
+            date_assigned=not rows[0]["date"], nominal=_NOMINAL[v]))
+    return sessions
+
+
+def example_protocol() -> list[SessionDef]:
+    """Two volunteers, one session each: the open-loop test and two closed-loop trials."""
+    nominal = _NOMINAL[1]
+    s1 = SessionDef(
+        volunteer="V01", volunteer_no=1, name="2019-05-03_right", date=dt.date(2019, 5, 3),
+        side="right", condition="tetraplegic", log_period_s=0.05, comments=True,
+        scope_times=10000, nominal=nominal,
+        trials=(TrialDef(id="ol", kind="open_loop", stim_s=OL_STIM_S),
+                TrialDef(id="t01", kind="closed_loop", kc=2.11, tc=3.20, target_deg=30.0),
+                TrialDef(id="t02", kind="closed_loop", muscles="q+i", kc=2.11, tc=3.20,
+                         target_deg=30.0, ratio=0.065)))
+    s2 = SessionDef(
+        volunteer="V02", volunteer_no=2, name="2019-05-23_right", date=dt.date(2019, 5, 23),
+        side="right", condition="tetraplegic", log_period_s=0.1, sep=",", decimal=".",
+        angle_unit="counts", columns=CUSTOM_COLUMNS, declare_dialect=True, scope_times=10000,
+        nominal=_NOMINAL[2],
+        trials=(TrialDef(id="ol", kind="open_loop", stim_s=OL_STIM_S),
+                TrialDef(id="t01", kind="closed_loop", kc=1.78, tc=2.74, target_deg=30.0),
+                TrialDef(id="t02", kind="closed_loop", kc=3.21, tc=1.79, target_deg=30.0,
+                         force_slip=True)))
+    return [s1, s2]
+
+
+def _draw_leg(nominal: dict, rng: np.random.Generator) -> ShankParams:
+    """A leg around the volunteer's nominal values: anthropometry, passive and muscle properties."""
+    def jitter(v, sd):
+        return float(v * math.exp(rng.normal(0.0, sd)))
+
+    mass = jitter(4.37, 0.1)
+    length = jitter(0.238, 0.04)
+    v_th = jitter(nominal["v_th_vpp"], 0.08)
+    return ShankParams(
+        j_kgm2=0.362 * (mass / 4.37) * (length / 0.238) ** 2, m_kg=mass, l_m=length,
+        b_nms=jitter(nominal["b_nms"], 0.08), lam_nm=jitter(41.208, 0.1),
+        tau_act_s=jitter(nominal["tau_act_s"], 0.08), emd_s=jitter(nominal["emd_s"], 0.15),
+        m_max_nm=jitter(nominal["m_max_nm"], 0.06) * (mass * length) / (4.37 * 0.238),
+        v_th_vpp=v_th, v_sat_vpp=v_th + jitter(nominal["v_sat_vpp"] - nominal["v_th_vpp"], 0.08),
+        fatigue_min=float(rng.uniform(0.35, 0.6)), fatigue_tau_s=float(rng.uniform(90, 220)),
+        recovery_tau_s=float(rng.uniform(400, 900)),
+        c_ham_nm_per_vpp=float(rng.uniform(0.05, 0.11)), b_cc_s_per_rad=float(rng.uniform(0.3, 0.9)),
+        force_cv=float(rng.uniform(0.02, 0.06)), force_tau_s=float(rng.uniform(0.6, 1.6)))
+
+
+@dataclass
+class _Planned:
+    """A trial with everything drawn: the batch row and what the writers need afterwards."""
+
+    session: int
+    trial: TrialDef
+    rng: np.random.Generator
+    leg: ShankParams
+    gon: Goniometer
+    ts_s: float
+    n_rows: int
+    k_on: int
+    n_stim: int
+    v_ol: float
+    ramp_s: float
+    latency_s: float
+    f0: float
+    f_end: float
+    start: dt.datetime
+    noise: np.ndarray
+    slip: np.ndarray
+    slips: list
+    force: np.ndarray
+
+
+def _plan(sessions: list[SessionDef], seed: int):
+    planned, session_draws = [], []
+    for si, s in enumerate(sessions):
+        side_key = 0 if s.side == "right" else 1
+        leg_rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(s.volunteer_no, side_key)))
+        leg = _draw_leg(s.nominal, leg_rng)
+        srng = np.random.default_rng(np.random.SeedSequence(
+            seed, spawn_key=(s.volunteer_no, side_key, s.date.toordinal())))
+        gon = Goniometer(zero_count=int(srng.integers(470, 560)),
+                         mount_deg=float(srng.uniform(-4.0, 4.0)),
+                         noise_sd_deg=float(srng.uniform(0.08, 0.25)), slip_p=0.1)
+        draws = {"ramp_s": float(srng.uniform(0.6, 1.5)),
+                 "skin_q": float(srng.uniform(0.8, 0.97)), "skin_h": float(srng.uniform(0.8, 0.97)),
+                 "scope_noise_v": float(srng.uniform(0.2, 0.6)),
+                 "tek_serial": f"C0{int(srng.integers(10000, 99999))}"}
+        session_draws.append((leg, gon, draws))
+        v_ol = equilibrium_vpp(25.0, leg)
+        v_ol = MAX_VPP if math.isnan(v_ol) else min(MAX_VPP, 5.0 * math.ceil(v_ol / 5.0))
+        fatigue = 1.0
+        clock = dt.datetime.combine(s.date, dt.time(9, 0))
+        for ti, trial in enumerate(s.trials):
+            trng = np.random.default_rng(np.random.SeedSequence(
+                seed, spawn_key=(s.volunteer_no, side_key, s.date.toordinal(), ti + 1)))
+            ts = s.log_period_s
+            k_on = int(round(PRE_STIM_S / ts))
+            n_stim = int(round(trial.stim_s / ts))
+            n_rows = k_on + n_stim + int(round(POST_STIM_S / ts))
+            noise, slip, slips = goniometer_noise(gon, n_rows, (k_on, k_on + n_stim), trng,
+                                                  force_slip=trial.force_slip)
+            f_end = float(fatigue_factor(trial.stim_s, fatigue, leg))
+            n_slots = int(math.ceil(n_rows * ts / SLOT_S)) + 1
+            force = force_fluctuation(n_slots, SLOT_S, sd=leg.force_cv, tau_s=leg.force_tau_s,
+                                      rng=trng)
+            planned.append(_Planned(
+                session=si, trial=trial, rng=trng, leg=leg, gon=gon, ts_s=ts, n_rows=n_rows,
+                k_on=k_on, n_stim=n_stim, v_ol=v_ol, ramp_s=draws["ramp_s"],
+                latency_s=float(trng.uniform(0.005, 0.03)), f0=fatigue, f_end=f_end,
+                start=clock, noise=noise, slip=slip, slips=slips, force=force))
+            fatigue = fatigue_after_rest(f_end, REST_S, leg)
+            clock = clock + dt.timedelta(seconds=round(n_rows * ts + REST_S))
+    return planned, session_draws
+
+
+def _batch(planned: list[_Planned]) -> BatchSpec:
+    n_max = max(p.n_rows for p in planned)
+
+    def col(fn, dtype=float):
+        return np.array([fn(p) for p in planned], dtype=dtype)
+
+    def rows(name):
+        out = np.zeros((n_max, len(planned)))
+        for i, p in enumerate(planned):
+            out[: p.n_rows, i] = getattr(p, name)
+        return out
+
+    closed = col(lambda p: p.trial.kind == "closed_loop", bool)
+    force = np.zeros((max(p.force.size for p in planned), len(planned)))
+    for i, p in enumerate(planned):
+        force[: p.force.size, i] = p.force
+    return BatchSpec(
+        ts_s=col(lambda p: p.ts_s), n_rows=col(lambda p: p.n_rows, np.int64),
+        k_on=col(lambda p: p.k_on, np.int64), n_stim_rows=col(lambda p: p.n_stim, np.int64),
+        closed=closed, kc=col(lambda p: p.trial.kc or 0.0), tc=col(lambda p: p.trial.tc or 0.0),
+        target_deg=col(lambda p: p.trial.target_deg or 0.0), v_ol_vpp=col(lambda p: p.v_ol),
+        ratio=col(lambda p: p.trial.ratio), ramp_s=col(lambda p: p.ramp_s),
+        max_vpp=np.full(len(planned), MAX_VPP),
+        delay_s=col(lambda p: p.latency_s + p.leg.emd_s), f0=col(lambda p: p.f0),
+        fatigue_min=col(lambda p: p.leg.fatigue_min), fatigue_tau_s=col(lambda p: p.leg.fatigue_tau_s),
+        noise_deg=rows("noise"), slip_deg=rows("slip"), mount_deg=col(lambda p: p.gon.mount_deg),
+        deg_per_count=col(lambda p: p.gon.deg_per_count), force_noise=force)
+
+
+def _bursts(p: _Planned, u_rows: np.ndarray):
+    """Burst onsets (trial clock) and the amplitude the stimulator gave each, Vpp."""
+    t_on = p.k_on * p.ts_s
+    t_off = (p.k_on + p.n_stim) * p.ts_s
+    tb = burst_times_s(t_on + p.latency_s, t_off + p.latency_s, BURST_HZ)
+    t_ctrl = tb - p.latency_s
+    k = np.clip(np.floor(t_ctrl / p.ts_s + 1e-9).astype(np.int64), 0, p.n_rows - 1)
+    ramp = np.clip((t_ctrl - t_on) / p.ramp_s, 0.0, 1.0)
+    return tb, np.clip(u_rows[k], 0.0, MAX_VPP) * ramp
+
+
+def _scope_capture(p: _Planned, tb, amp, draws, *, n_times: int, div_s: float, pre_div: float,
+                   trigger_v: float):
+    """Peak-detect acquisition of both electrode channels; t = 0 at the trigger burst."""
+    rng = p.rng
+    skin_q = draws["skin_q"] * (1 + rng.normal(0.0, 0.01, tb.size))
+    vq = amp * skin_q
+    vh = amp * p.trial.ratio * draws["skin_h"]
+    hit = np.nonzero(vq / 2 >= trigger_v)[0]
+    t_trig = float(tb[hit[0]] if hit.size else tb[0])
+    window = 10 * div_s
+    dt_s = window / n_times
+    t0 = -pre_div * div_s
+    noise = draws["scope_noise_v"]
+    c1 = peak_detect(t0, dt_s, n_times, tb - t_trig, vq, noise_sd_v=noise, rng=rng)
+    c2 = peak_detect(t0, dt_s, n_times, tb - t_trig, vh, noise_sd_v=noise * 0.5, rng=rng)
+    return t_trig, t0, dt_s, c1, c2
+
+
+def _write_session(root: Path, s: SessionDef, trials: list[_Planned], result, cols: np.ndarray,
+                   leg: ShankParams, gon: Goniometer, draws: dict, seed: int, cohort: str) -> Path:
+    folder = root / s.volunteer / s.name
+    folder.mkdir(parents=True, exist_ok=True)
+    names = {**writers.DEFAULT_COLUMNS, **(s.columns or {})}
+    manifest_trials, truth_trials = [], []
+    for p, c in zip(trials, cols, strict=True):
+        tr = p.trial
+        n = p.n_rows
+        t = np.round(np.arange(n) * p.ts_s, 3)  # exactly the times the log holds
+        counts = result.counts[:n, c]
+        angle_meas = counts * gon.deg_per_count
+        out = result.out_vpp[:n, c]
+        u = result.u[:n, c]
+        stim = (np.arange(n) >= p.k_on) & (np.arange(n) < p.k_on + p.n_stim)
+        ant = np.round(out * tr.ratio, 2)
+        setpoint = np.full(n, tr.target_deg if tr.kind == "closed_loop" else 0.0)
+        log_name = f"{tr.id}_log.csv"
+        comments = ()
+        if s.comments:
+            comments = (f"FES controller log; volunteer {s.volunteer}; trial {tr.id}",
+                        f"Kc={tr.kc} Tc={tr.tc} Ts={p.ts_s} s" if tr.kind == "closed_loop"
+                        else f"open-loop test, {p.v_ol:.0f} Vpp for {tr.stim_s:.0f} s")
+        writers.write_controller_log(
+            folder / log_name, t_s=t,
+            angle=counts + gon.zero_count if s.angle_unit == "counts" else angle_meas,
+            command_vpp=out, setpoint_deg=setpoint, antagonist_vpp=ant, stim=stim,
+            columns=names, sep=s.sep, decimal=s.decimal, angle_unit=s.angle_unit,
+            comments=comments)
+        t_on, t_off = stimulation_window(t, stim, out)
+        tb, amp = _bursts(p, u)
+        entry = {"id": tr.id, "kind": tr.kind, "muscles": tr.muscles}
+        truth = {"id": tr.id, "kind": tr.kind, "source_test": tr.source_test,
+                 "start": p.start.isoformat(), "log_period_s": p.ts_s, "stim_on_s": t_on,
+                 "stim_off_s": t_off, "stim_duration_s": tr.stim_s,
+                 "fatigue_start": p.f0, "fatigue_end": p.f_end,
+                 "latency_s": p.latency_s, "total_delay_s": p.latency_s + leg.emd_s}
+        if tr.kind == "closed_loop":
+            entry.update(target_deg=tr.target_deg, antagonist_ratio=tr.ratio,
+                         controller={"type": "pi", "kc": tr.kc, "tc": tr.tc})
+            scope_name = f"{tr.id}_scope.csv"
+            div_s = 10.0 if tr.stim_s > 45 else (4.0 if s.scope_times <= 10000 else 5.0)
+            t_trig, t0, dt_s, c1, c2 = _scope_capture(p, tb, amp, draws, n_times=s.scope_times,
+                                                       div_s=div_s, pre_div=1.0, trigger_v=1.0)
+            t_scope = t0 + dt_s * np.arange(s.scope_times)
+            writers.write_rohde_schwarz_csv(
+                folder / scope_name, t_s=t_scope, channels={"C1": c1, "C2": c2},
+                max_first=p.rng.random(s.scope_times) < 0.5)
+            entry["scope"] = {"file": scope_name, "format": "rohde_schwarz",
+                              "channels": {"C1": "quadriceps", "C2": "hamstrings"}}
+            truth["metrics"] = trial_metrics(t, result.angle_true_deg[:n, c], out,
+                                             tr.target_deg, t_on, t_off)
+            truth["plant_at_target"] = linearise(leg, tr.target_deg, fatigue=p.f0,
+                                                 ham_ratio=tr.ratio).to_dict()
+        else:
+            scope_name = f"{tr.id}_CH1.CSV"
+            n_pairs = 1250
+            t_trig, t0, dt_s, c1, _ = _scope_capture(p, tb, amp, draws, n_times=n_pairs,
+                                                      div_s=1.0, pre_div=1.0, trigger_v=1.0)
+            step = 50.0 / 25  # 8-bit scope: 25 levels per division at 50 V/div
+            interleaved = np.empty(2 * n_pairs)
+            interleaved[0::2] = quantise(np.clip(c1[0], -250, 250), step)
+            interleaved[1::2] = quantise(np.clip(c1[1], -250, 250), step)
+            writers.write_tektronix_csv(
+                folder / scope_name, samples=interleaved, sample_interval_s=dt_s / 2,
+                trigger_point=int(round(-t0 / (dt_s / 2))), vertical_scale_v=50.0,
+                horizontal_scale_s=1.0, serial=draws["tek_serial"])
+            entry["scope"] = {"file": scope_name, "format": "tektronix",
+                              "channels": {"CH1": "quadriceps"}}
+            rel = result.angle_true_deg[:n, c] - result.angle_true_deg[0, c]
+            truth["open_loop_vpp"] = p.v_ol
+            truth["metrics"] = {"emd_s": open_loop_emd(t, result.angle_true_deg[:n, c], out,
+                                                         t_on, t_off)}
+            truth["first_order"] = fit_first_order_truth(t, out, rel)
+            truth["plant_at_25deg"] = linearise(leg, 25.0, fatigue=p.f0).to_dict()
+        entry["log"] = log_name
+        entry["start"] = p.start
+        truth["scope"] = {"file": scope_name, "t0_trial_s": t_trig, "alignment_offset_s": t_trig,
+                          "first_burst_trial_s": float(tb[0]), "dt_s": dt_s,
+                          "skin_scale_quadriceps": draws["skin_q"],
+                          "skin_scale_hamstrings": draws["skin_h"],
+                          "noise_sd_v": draws["scope_noise_v"]}
+        truth["slips"] = [{"t_s": float(t[e["row"]]), "offset_deg": e["offset_deg"]}
+                          for e in p.slips]
+        truth["command_saturated_fraction"] = float(np.mean(u[stim] > MAX_VPP)) if stim.any() else 0.0
+        manifest_trials.append(entry)
+        truth_trials.append(truth)
+
+    manifest = {"schema": "fes-session/1", "volunteer": s.volunteer, "date": s.date,
+                "side": s.side, "joint": "knee", "condition": s.condition}
+    if s.angle_unit == "counts":
+        manifest["goniometer"] = {"deg_per_count": gon.deg_per_count, "zero_count": gon.zero_count}
+    manifest["stimulator"] = {"max_vpp": MAX_VPP, "burst_hz": int(BURST_HZ), "pulse_us": int(PULSE_US)}
+    if s.declare_dialect or s.columns:
+        lf = {"sep": s.sep, "decimal": s.decimal, "angle_unit": s.angle_unit}
+        if s.columns:
+            lf["columns"] = dict(s.columns)
+        manifest["log_format"] = lf
+    manifest["trials"] = manifest_trials
+    writers.write_session_toml(folder / "session.toml", manifest, comments=(
+        f"Simulated session ({cohort} cohort, seed {seed}); ground truth in truth.json",))
+    truth_doc = {
+        "schema": SIM_VERSION, "cohort": cohort, "seed": seed, "volunteer": s.volunteer,
+        "session": s.name, "date_assigned": s.date_assigned,
+        "integration": {"dt_s": 1e-3, "drive_update_s": 1e-2, "method": "semi-implicit Euler"},
+        "leg": {**leg.to_dict(), "rest_angle_deg": math.degrees(rest_angle_rad(leg))},
+        "plant_fresh_at_30deg": linearise(leg, 30.0).to_dict(),
+        "goniometer": {**gon.to_dict(), "quantisation_step_deg": gon.deg_per_count},
+        "stimulator": {"max_vpp": MAX_VPP, "burst_hz": BURST_HZ, "pulse_us": PULSE_US,
+                       "ramp_s": draws["ramp_s"], "controller": "PI I-P Tustin, no anti-windup"},
+        "noise": {"angle_noise_sd_deg": gon.noise_sd_deg,
+                  "quantisation_step_deg": gon.deg_per_count,
+                  "voltage_noise_sd_v": draws["scope_noise_v"]},
+        "trials": truth_trials,
+    }
+    writers.write_json(folder / "truth.json", truth_doc)
+    return folder
+
+
+def simulate_cohort(cohort: str, out_dir, *, seed: int = 0) -> list[Path]:
+    """Write a simulated cohort of session folders under ``out_dir``.
+
+    Parameters
+    ----------
+    cohort : {"souza2019", "example"}
+        ``souza2019``: the 46 trials of Souza (2019), 11 volunteers, each session opening with
+        its open-loop test; ``example``: 2 volunteers, one session each (open-loop test and two
+        closed-loop trials).
+    out_dir : path-like
+        Root folder; ``<volunteer>/<session>/`` folders are created in it.
+    seed : int
+        Seed of every random draw (identical seeds give byte-identical files).
+
+    Returns
+    -------
+    list of Path
+        The session folders written, in protocol order.
+    """
+    if cohort not in COHORTS:
+        raise ValueError(f"cohort must be one of {COHORTS}, got {cohort!r}")
+    sessions = souza2019_protocol() if cohort == "souza2019" else example_protocol()
+    planned, draws = _plan(sessions, int(seed))
+    spec = _batch(planned)
+    legs = [p.leg for p in planned]
+    result = run_batch(KneeBatch(legs), spec)
+    root = Path(out_dir)
+    folders = []
+    for si, s in enumerate(sessions):
+        cols = np.array([i for i, p in enumerate(planned) if p.session == si])
+        leg, gon, d = draws[si]
+        vfolder = root / s.volunteer
+        vfolder.mkdir(parents=True, exist_ok=True)
+        writers.write_volunteer_toml(vfolder / "volunteer.toml", {
+            "id": s.volunteer, "condition": s.condition,
+            "notes": f"simulated ({cohort} cohort, seed {seed})"})
+        folders.append(_write_session(root, s, [planned[i] for i in cols], result, cols, leg, gon,
+                                      d, int(seed), cohort))
+    return folders
+

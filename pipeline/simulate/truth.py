@@ -1,0 +1,82 @@
+"""Ground truth computed from the noise-free simulation: response metrics and first-order fits.
+
+The metrics come from :func:`pipeline.analysis.metrics.response_metrics`, given the noise-free
+angle as its own smoothed signal, so the definitions are exactly the pipeline's.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["trial_metrics", "open_loop_emd", "fit_first_order_truth", "METRIC_NAMES"]
+
+METRIC_NAMES = ("emd_s", "ppm_s", "overshoot_deg", "settling_s", "delta_v_vpp", "rise_time_s",
+                "steady_error_deg")
+
+
+def trial_metrics(t_s, angle_deg, command_vpp, target_deg, stim_on_s, stim_off_s) -> dict:
+    """Metrics of one trial, as a dict of the ``METRIC_NAMES`` (None where undefined)."""
+    from pipeline.analysis.metrics import response_metrics
+
+    angle = np.asarray(angle_deg, float)
+    m = response_metrics(t_s, angle, command_vpp, target_deg, stim_on_s, stim_off_s,
+                         smoothed_deg=angle, angle_signal="raw")
+    return {name: getattr(m, name) for name in METRIC_NAMES}
+
+
+def open_loop_emd(t_s, angle_deg, command_vpp, stim_on_s, stim_off_s) -> float | None:
+    """Electromechanical delay of an open-loop test (the one response metric defined there)."""
+    from pipeline.analysis.metrics import response_metrics
+
+    angle = np.asarray(angle_deg, float)
+    m = response_metrics(t_s, angle, command_vpp, None, stim_on_s, stim_off_s,
+                         smoothed_deg=angle, kind="open_loop", angle_signal="raw")
+    return m.emd_s
+
+
+def _fopdt_response(t_s, u, kp, tp, delay_s):
+    """First order plus dead time driven by the zero-order-held input ``u`` on grid ``t_s``."""
+    ts = float(np.median(np.diff(t_s)))
+    a = math.exp(-ts / tp)
+    shift = delay_s / ts
+    n0 = int(math.floor(shift))
+    frac = shift - n0
+    ud = np.concatenate([np.zeros(n0 + 1), u])[: len(u) + 1]
+    ud = (1 - frac) * ud[1:] + frac * ud[:-1]
+    from scipy.signal import lfilter
+
+    return lfilter([0.0, kp * (1 - a)], [1.0, -a], ud)
+
+
+def fit_first_order_truth(t_s, command_vpp, angle_rel_deg, *, valid_fit_pct: float = 90.0) -> dict:
+    """Best first-order-plus-dead-time model of the noise-free open-loop response.
+
+    Simulation-error least squares over (kp, tp, delay) on the log grid, input zero-order held.
+    ``valid`` is True when the fit explains the response to ``valid_fit_pct`` (NRMSE fit %,
+    ``100 (1 - |y - yhat| / |y - mean y|)``): the criterion for "approximately first order".
+    """
+    from scipy.optimize import least_squares
+
+    t = np.asarray(t_s, float)
+    u = np.asarray(command_vpp, float)
+    y = np.asarray(angle_rel_deg, float)
+    umax = max(float(u.max()), 1e-9)
+    kp0 = float(y.max()) / umax
+
+    def resid(p):
+        return _fopdt_response(t, u, p[0], p[1], p[2]) - y
+
+    best = None
+    for tp0 in (0.3, 1.0, 2.5):
+        for d0 in (0.05, 0.3, 0.8):
+            sol = least_squares(resid, [kp0, tp0, d0], bounds=([0, 0.02, 0], [10, 30, 3]))
+            if best is None or sol.cost < best.cost:
+                best = sol
+    kp, tp, delay = (float(v) for v in best.x)
+    err = np.linalg.norm(best.fun)
+    fit = 100.0 * (1.0 - err / max(np.linalg.norm(y - y.mean()), 1e-12))
+    return {"kp_deg_per_v": kp, "tp_s": tp, "delay_s": delay, "fit_pct": float(fit),
+            "valid": bool(fit >= valid_fit_pct),
+            "validity_rule": f"fit_pct >= {valid_fit_pct} (simulation-error NRMSE fit)"}
