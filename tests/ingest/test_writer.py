@@ -1,4 +1,5 @@
-"""write_session: the MCAP of DESIGN.md section 4, checked with the official reader and jsonschema.
+"""write_session: the MCAP of DESIGN.md section 4, checked with the official reader and jsonschema,
+then with two independent readers (@mcap/core under node, rerun's CLI and MCAP reader).
 
 The trials are built from ControllerLog / ScopeCapture objects (what the readers return), so
 these tests exercise the writer alone; tests/ingest/test_store.py goes through real files.
@@ -7,12 +8,19 @@ these tests exercise the writer alone; tests/ingest/test_store.py goes through r
 from __future__ import annotations
 
 import datetime
+import hashlib
 import json
+import os
+import re
 import shutil
 import subprocess
+import sys
+import tempfile
 import textwrap
 from collections import defaultdict
 from dataclasses import replace
+from pathlib import Path
+from typing import NamedTuple
 
 import jsonschema
 import numpy as np
@@ -280,22 +288,29 @@ def test_metadata_records(session, tmp_path):
     assert metadata["trial:ol"]["target_deg"] == "null"
 
 
+def raw_files(folder):
+    """Attachment name -> (file, media type, trial whose start is its time) of the fixture."""
+    return {"session.toml": (folder / "session.toml", "application/toml", "ol"),
+            "volunteer.toml": (folder.parent / "volunteer.toml", "application/toml", "ol"),
+            "ol_log.csv": (folder / "ol_log.csv", "text/csv", "ol"),
+            "ol_CH1.CSV": (folder / "ol_CH1.CSV", "text/csv", "ol"),
+            "t01_log.csv": (folder / "t01_log.csv", "text/csv", "t01"),
+            "scope/t01.csv": (folder / "scope" / "t01.csv", "text/csv", "t01")}
+
+
 def test_attachments_byte_for_byte(session, tmp_path):
     manifest, trials = session
     out = tmp_path / "s.mcap"
     write_session(out, manifest, trials)
     _, _, _, attachments = read_all(out)
-    folder = manifest.folder
-    expected = {"session.toml": (folder / "session.toml", "application/toml"),
-                "volunteer.toml": (folder.parent / "volunteer.toml", "application/toml"),
-                "ol_log.csv": (folder / "ol_log.csv", "text/csv"),
-                "ol_CH1.CSV": (folder / "ol_CH1.CSV", "text/csv"),
-                "t01_log.csv": (folder / "t01_log.csv", "text/csv"),
-                "scope/t01.csv": (folder / "scope" / "t01.csv", "text/csv")}
+    expected = raw_files(manifest.folder)
+    starts = {t.id: t.start_ns for t in trials}
     assert set(attachments) == set(expected)
-    for name, (path, media) in expected.items():
+    for name, (path, media, trial) in expected.items():
         assert attachments[name].data == path.read_bytes()
         assert attachments[name].media_type == media
+        # times from the data, not the file system (see test_store's byte-identity test)
+        assert attachments[name].log_time == attachments[name].create_time == starts[trial]
 
 
 def test_failure_leaves_nothing_under_the_final_name(session, tmp_path):
@@ -311,15 +326,229 @@ def test_failure_leaves_nothing_under_the_final_name(session, tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["s.mcap"]
 
 
-def test_mcap_cli_doctor(session, tmp_path):
+# ----------------------------------------------------------------------------- independent readers
+# The official Python reader above shares nothing with these: @mcap/core is the TypeScript
+# reader Foxglove is built on, and rerun reads MCAP with its own Rust crate (re_mcap). Each one
+# must see exactly what the writer reports: messages per topic, schemas, metadata, attachments.
+
+#: Pinned so that a new release cannot change what the test checks.
+NPM_PACKAGES = ("@mcap/core@2.2.2", "@foxglove/wasm-zstd@1.0.1")
+TS_SUMMARY = Path(__file__).with_name("mcap_ts_summary.mjs")
+
+
+class Written(NamedTuple):
+    path: Path
+    counts: dict  # messages per topic, as write_session reported them
+    view: dict  # what the official Python reader sees, in the shape of mcap_ts_summary.mjs
+    starts: dict  # trial id -> start_ns
+    folder: Path  # the session folder
+
+
+@pytest.fixture(scope="module")
+def written(session, tmp_path_factory) -> Written:
+    manifest, trials = session
+    out = tmp_path_factory.mktemp("written") / "s.mcap"
+    counts = write_session(out, manifest, trials)
+    with open(out, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        messages = defaultdict(list)
+        for _, channel, message in reader.iter_messages(log_time_order=False):
+            messages[channel.topic].append((message.log_time, _sha256(message.data)))
+        view = {
+            "library": reader.get_header().library,
+            "channels": {c.topic: {
+                "message_encoding": c.message_encoding, "metadata": dict(c.metadata),
+                "schema_name": summary.schemas[c.schema_id].name,
+                "schema_encoding": summary.schemas[c.schema_id].encoding,
+                "schema_data": summary.schemas[c.schema_id].data.decode()}
+                for c in summary.channels.values()},
+            "messages": {t: sorted(v) for t, v in messages.items()},
+            "metadata": {m.name: dict(m.metadata) for m in reader.iter_metadata()},
+            "attachments": {a.name: {"media_type": a.media_type, "log_time": a.log_time,
+                                     "create_time": a.create_time, "sha256": _sha256(a.data)}
+                            for a in reader.iter_attachments()},
+        }
+    return Written(out, counts, view, {t.id: t.start_ns for t in trials}, manifest.folder)
+
+
+def _sha256(data) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def check_against_writer(seen: dict, written: Written) -> None:
+    """``seen`` (channels, messages, metadata, attachments as an independent reader decoded
+    them) equals what the writer reported and what the Python reader sees."""
+    counts, view, starts = written.counts, written.view, written.starts
+    assert {t: len(m) for t, m in seen["messages"].items()} == counts
+    assert set(seen["channels"]) == set(counts)
+    for topic, channel in seen["channels"].items():
+        assert channel["schema_name"] == TOPICS[topic], topic
+        assert channel["schema_encoding"] == "jsonschema" and channel["message_encoding"] == "json"
+        assert json.loads(channel["schema_data"]) == load_schema(TOPICS[topic]), topic
+    assert seen["channels"] == view["channels"]
+    for topic, messages in seen["messages"].items():
+        assert sorted(messages) == view["messages"][topic], topic  # same times, same bytes
+    assert set(seen["metadata"]) == {"session", "trial:ol", "trial:t01"}
+    assert seen["metadata"] == view["metadata"]
+    assert seen["metadata"]["session"]["tool_version"] == __version__
+    files = raw_files(written.folder)
+    assert set(seen["attachments"]) == set(files)
+    for name, (path, media, trial) in files.items():
+        assert seen["attachments"][name] == {
+            "media_type": media, "log_time": starts[trial], "create_time": starts[trial],
+            "sha256": _sha256(path.read_bytes())}, name
+
+
+def _node_with_modules() -> tuple[str, Path]:
+    """``node`` and a node_modules holding NPM_PACKAGES, installed once into the user's cache
+    (never into the repository); skips, saying why, when node or npm is missing or too old, or
+    the install fails."""
+    node, npm = shutil.which("node"), shutil.which("npm")
+    if node is None or npm is None:
+        pytest.skip(f"@mcap/core reader test: {'node' if node is None else 'npm'} is not on PATH "
+                    "(install Node.js >= 18 to run it)")
+    version = subprocess.run([node, "--version"], capture_output=True, text=True, timeout=30)
+    major = re.match(r"v(\d+)", version.stdout.strip())
+    if major is None or int(major[1]) < 18:
+        pytest.skip(f"@mcap/core reader test: needs Node.js >= 18, found {version.stdout.strip()!r}")
+    root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "fes-pipeline-tests"
+    target = root / ("npm-" + "-".join(re.sub(r"[^A-Za-z0-9.]+", "_", p).strip("_")
+                               for p in NPM_PACKAGES))
+    if (target / "node_modules" / "@mcap" / "core" / "package.json").is_file():
+        return node, target / "node_modules"
+    root.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=".staging-", dir=root))
+    (staging / "package.json").write_text('{"private": true}\n')
+    try:
+        done = subprocess.run(
+            [npm, "install", "--prefix", str(staging), "--no-audit", "--no-fund", "--ignore-scripts",
+             "--no-package-lock", "--loglevel=error", "--fetch-retries=1",
+             "--fetch-retry-mintimeout=2000",
+             "--fetch-retry-maxtimeout=5000", "--fetch-timeout=60000", *NPM_PACKAGES],
+            capture_output=True, text=True, timeout=300)
+    except subprocess.TimeoutExpired:
+        shutil.rmtree(staging, ignore_errors=True)
+        pytest.skip(f"@mcap/core reader test: 'npm install {' '.join(NPM_PACKAGES)}' did not finish "
+                    "in 300 s (is the npm registry reachable?)")
+    if done.returncode != 0:
+        shutil.rmtree(staging, ignore_errors=True)
+        pytest.skip(f"@mcap/core reader test: 'npm install {' '.join(NPM_PACKAGES)}' failed "
+                    f"(exit {done.returncode}): {textwrap.shorten(done.stderr, 300)}")
+    try:
+        staging.rename(target)
+    except OSError:  # another run installed it first
+        shutil.rmtree(staging, ignore_errors=True)
+    return node, target / "node_modules"
+
+
+def test_foxglove_typescript_reader(written):
+    node, modules = _node_with_modules()
+    done = subprocess.run([node, str(TS_SUMMARY), str(modules), str(written.path)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, textwrap.shorten(done.stderr, 1000)
+    ts = json.loads(done.stdout)
+    seen = dict(ts, messages={t: [(int(ns), h) for ns, h in v] for t, v in ts["messages"].items()},
+                attachments={n: dict(a, log_time=int(a["log_time"]),
+                                     create_time=int(a["create_time"]))
+                             for n, a in ts["attachments"].items()})
+    check_against_writer(seen, written)
+    counts = written.counts
+    assert ts["header"]["library"] == written.view["library"] == f"fes-pipeline {__version__}"
+    stats = ts["statistics"]
+    assert {t: int(n) for t, n in stats["channel_message_counts"].items()} == counts
+    assert int(stats["message_count"]) == sum(counts.values())
+    assert (stats["attachment_count"], stats["metadata_count"]) == (6, 3)
+    # the linear pass (no summary used) finds the same records
+    records = ts["stream_records"]
+    assert (records["Message"], records["Attachment"], records["Metadata"]) == (
+        sum(counts.values()), 6, 3)
+
+
+def _rerun_cli() -> str:
+    beside = Path(sys.executable).with_name("rerun")
+    cli = str(beside) if beside.is_file() else shutil.which("rerun")
+    if cli is None:
+        pytest.skip(f"rerun CLI test: no 'rerun' beside {sys.executable} nor on PATH "
+                    "(it ships in the rerun-sdk wheel)")
+    return cli
+
+
+def test_rerun_cli_check_and_info(written):
+    cli = _rerun_cli()
+    out, counts = written.path, written.counts
+    check = subprocess.run([cli, "mcap", "check", str(out)], capture_output=True, text=True,
+                           timeout=120)
+    assert check.returncode == 0, textwrap.shorten(check.stdout + check.stderr, 1000)
+    status = {topic: state for state, topic in re.findall(r"^(\w+)\s+\d+\s+\d+\s+(/\S+)",
+                                                          check.stdout, re.M)}
+    assert status == dict.fromkeys(counts, "ok"), check.stdout
+
+    info = subprocess.run([cli, "mcap", "info", str(out)], capture_output=True, text=True,
+                          timeout=120)
+    assert info.returncode == 0, textwrap.shorten(info.stdout + info.stderr, 1000)
+    rows = re.findall(r"^\s*\d+\s+(/\S+)\s+(\d+)\s+.*?\s(\S+)\s+jsonschema / json\s*$",
+                      info.stdout, re.M)
+    assert {t: (int(n), schema) for t, n, schema in rows} == {
+        t: (n, TOPICS[t]) for t, n in counts.items()}, info.stdout
+    fields = dict(re.findall(r"^\s+(Messages|Attachments|Metadata|Library)\s+(.+?)\s*$",
+                             info.stdout, re.M))
+    assert fields == {"Messages": str(sum(counts.values())), "Attachments": "6",
+                      "Metadata": "3", "Library": f"fes-pipeline {__version__}"}, info.stdout
+
+
+def test_rerun_mcap_reader(written):
+    chunk = pytest.importorskip("rerun.chunk", reason="rerun MCAP reader test: rerun-sdk is not "
+                                "importable (pip install rerun-sdk)")
+    import pyarrow as pa
+
+    def blobs(column):  # list<list<uint8>>, one blob per row -> bytes
+        return [bytes(b.values.to_numpy(zero_copy_only=False)) for b in column.flatten()]
+
+    def pairs(cell):  # rerun KeyValuePairs -> dict
+        return {p["first"]: p["second"] for p in cell}
+
+    counts = written.counts
+    reader = chunk.McapReader(written.path, decoders=["schema", "raw", "metadata", "attachments"])
+    seen = {"channels": {}, "messages": defaultdict(list), "metadata": {}, "attachments": {}}
+    for piece in reader.stream():
+        batch = piece.to_record_batch()
+        col = {name: batch.column(name) for name in batch.schema.names}
+        if piece.entity_path == "/__mcap_metadata":
+            for name in batch.schema.names[1:]:
+                seen["metadata"][name] = pairs(col[name].to_pylist()[0][0])
+        elif piece.entity_path == "/__mcap_attachments":
+            for meta, data in zip(col["metadata"].to_pylist()[0], blobs(col["data"]), strict=True):
+                a = pairs(meta)
+                seen["attachments"][a["name"]] = {
+                    "media_type": a["media_type"], "log_time": int(a["log_time"]),
+                    "create_time": int(a["create_time"]), "sha256": _sha256(data)}
+        elif "McapSchema:data" in col:
+            topic, = col["McapChannel:topic"].to_pylist()[0]
+            seen["channels"][topic] = {
+                "message_encoding": col["McapChannel:message_encoding"].to_pylist()[0][0],
+                "metadata": pairs(col["McapChannel:metadata"].to_pylist()[0][0]),
+                "schema_name": col["McapSchema:name"].to_pylist()[0][0],
+                "schema_encoding": col["McapSchema:encoding"].to_pylist()[0][0],
+                "schema_data": blobs(col["McapSchema:data"])[0].decode()}
+        elif "McapMessage:data" in col:
+            times = col["message_log_time"].cast(pa.int64()).to_pylist()
+            seen["messages"][piece.entity_path].extend(
+                zip(times, map(_sha256, blobs(col["McapMessage:data"])), strict=True))
+    check_against_writer(dict(seen, messages=dict(seen["messages"])), written)
+    info = reader.info()
+    assert {c.topic: c.message_count for c in info.channels} == counts
+    assert (info.library, info.message_count, info.attachment_count, info.metadata_count) == (
+        f"fes-pipeline {__version__}", sum(counts.values()), 6, 3)
+
+
+def test_mcap_cli_doctor(written):
     cli = shutil.which("mcap")
     if cli is None:
-        pytest.skip("the Go 'mcap' CLI is not installed (it is not on PyPI or npm; "
-                    "the official Python reader checks the file above)")
-    manifest, trials = session
-    out = tmp_path / "s.mcap"
-    write_session(out, manifest, trials)
-    result = subprocess.run([cli, "doctor", str(out)], capture_output=True, text=True, timeout=60)
+        pytest.skip("Go 'mcap' CLI test: 'mcap' is not on PATH (it is on neither PyPI nor npm; "
+                    "the @mcap/core and rerun tests read the file independently)")
+    result = subprocess.run([cli, "doctor", str(written.path)], capture_output=True, text=True,
+                            timeout=60)
     assert result.returncode == 0, textwrap.shorten(result.stdout + result.stderr, 500)
 
 
