@@ -33,7 +33,7 @@ test: $(STAMP_TEST) chromium
 	MPLBACKEND=Agg $(PY) -m pytest -q -W error::pipeline.errors.PipelineWarning tests
 
 bench: $(STAMP_TEST)
-	MPLBACKEND=Agg $(PY) -m pytest -q -s tests/benchmarks -p no:cacheprovider -o testpaths=tests/benchmarks -o norecursedirs=
+	MPLBACKEND=Agg $(PY) -m pytest -q -s tests/benchmarks -p no:cacheprovider -o testpaths=tests/benchmarks -o norecursedirs= -o python_files='bench_*.py'
 
 lint: $(STAMP_TEST)
 	$(VENV)/bin/ruff check pipeline tests
