@@ -68,7 +68,8 @@ def test_first_order_fit_recovers_simulator_truth(example_dir):
         e_d = fit.delay - d_t
         print(f"{name}: Kp {fit.kp:.4f} vs {kp_t:.4f} ({100 * e_kp:+.1f} %), Tp {fit.tp:.3f} vs "
               f"{tp_t:.3f} s ({100 * e_tp:+.1f} %), delay {fit.delay:.3f} vs {d_t:.3f} s "
-              f"({e_d:+.3f} s), fit {fit.fit_pct:.1f} %, rule Kp {fit.kp_rule} Tp {fit.tp_rule}"
+              f"({e_d:+.3f} s), fit {fit.fit_pct:.1f} %; source rule Kp {fit.kp_rule:.4f}, "
+              f"Tp {fit.tp_rule:.3f} s, fit {fit.rule_fit_pct:.1f} %"
               f"{'' if truth.get('valid', True) else '  [truth not first order: not checked]'}")
         if not truth.get("valid", True):
             continue
