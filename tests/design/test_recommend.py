@@ -71,3 +71,14 @@ def test_unreachable_target_gives_no_choice_and_a_reason(plant, design):
     assert all(c.band_entry_s is None and c.ppm_s is None for c in rec.candidates)
     assert all("ppm_s" in c.reasons for c in rec.candidates)
     assert any(c.saturated_fraction > 0.5 for c in rec.candidates)
+
+
+def test_public_api_and_default_table(plant):
+    import pipeline
+
+    assert pipeline.design_pi is design_pi and pipeline.replay is replay
+    rec = recommend_pi(plant, kp=KP, tp=TP, dt_s=DT, target_deg=30.0, duration_s=20.0)
+    assert len(rec.candidates) == 60 and rec.params["design"]["kc_max"] == 4.0
+    assert all(c.kc <= 4.0 for c in rec.candidates)
+    with pytest.raises(ValueError, match="design= or both kp= and tp="):
+        recommend_pi(plant, kp=KP, dt_s=DT, target_deg=30.0, duration_s=20.0)
