@@ -203,14 +203,34 @@ def _columns(u, y, rows, na, u_lags) -> np.ndarray:
                       y[rows, None]])
 
 
+def _pe_ratios(u: np.ndarray, max_order: int) -> np.ndarray:
+    """Smallest / largest eigenvalue of the input covariance matrix R_n, n = 1..max_order.
+
+    ``R_n = U^T U / rows`` with ``U`` the lagged-input matrix ``[u(t), .., u(t - n + 1)]`` over
+    the rows where every lag exists: the input block of an ARX regression. (The Toeplitz matrix
+    of the biased autocorrelation would make a constant look PE of order > 1 through its
+    end effects.)
+    """
+    lagged = np.lib.stride_tricks.sliding_window_view(u, max_order)
+    gram = lagged.T @ lagged / lagged.shape[0]
+    out = np.zeros(max_order)
+    if gram[0, 0] <= 0.0:
+        return out
+    for m in range(1, max_order + 1):
+        w = linalg.eigvalsh(gram[:m, :m])
+        out[m - 1] = max(w[0], 0.0) / w[-1]
+    return out
+
+
 def persistent_excitation_order(u, max_order: int, *, rtol: float = 1e-3) -> int:
     """Largest n <= max_order for which ``u`` is persistently exciting of order n.
 
-    The input is PE of order n when its (non-centred) sample autocorrelation matrix
-    ``R_n[i, j] = (1/N) sum u(t - i) u(t - j)`` is positive definite; numerically, when its
-    smallest eigenvalue is at least ``rtol`` times its largest. A non-zero constant is PE of order
-    1, a single step in a record of N samples has ratio about 1/N at order 2 (so it is flagged
-    when N > 1/rtol), white noise is PE of any order.
+    The input is PE of order n when its (non-centred) sample covariance matrix
+    ``R_n[i, j] = mean_t u(t - i) u(t - j)`` (t over the rows where all n lags exist) is positive
+    definite; numerically, when its smallest eigenvalue is at least ``rtol`` times its largest
+    (the ratio only falls as n grows).
+    A non-zero constant is PE of order 1; a single step in a record of N samples has a ratio of
+    about 1/N at order 2, so it is flagged when N > 1/rtol; white noise is PE of any order.
 
     Parameters
     ----------
@@ -223,19 +243,9 @@ def persistent_excitation_order(u, max_order: int, *, rtol: float = 1e-3) -> int
     int
         0 for an all-zero input.
     """
-    u = np.asarray(u, dtype=float)
-    n = u.size
-    lags = np.arange(max_order)
-    r = np.array([u[k:] @ u[: n - k] for k in lags]) / n
-    if r[0] <= 0.0:
-        return 0
-    order = 0
-    for m in range(1, max_order + 1):
-        w = linalg.eigvalsh(linalg.toeplitz(r[:m]))
-        if w[0] < rtol * w[-1]:
-            break
-        order = m
-    return order
+    ratios = _pe_ratios(np.asarray(u, dtype=float), max_order)
+    below = np.nonzero(ratios < rtol)[0]
+    return int(below[0]) if below.size else max_order
 
 
 def simulate_arx(a, b, nk: int, u, *, y_init=None) -> np.ndarray:
@@ -327,11 +337,14 @@ def _make_fit(u, y, na, nb, nk, n0, rc, *, dt_s, params) -> ArxFit:
         reasons["cov"] = f"regressor rank deficient (condition number {cond:.3g})"
     else:
         cov = sigma2 * pinv
-    pe = persistent_excitation_order(u, d, rtol=params["pe_rtol"])
+    ratios = _pe_ratios(u, d)
+    below = np.nonzero(ratios < params["pe_rtol"])[0]
+    pe = int(below[0]) if below.size else d
     if pe < d:
         warnings.append(f"poorly exciting input: persistently exciting of order {pe} < na + nb = "
-                        f"{d} (pe_rtol={params['pe_rtol']}); the dynamics are not identifiable "
-                        "from these data (a constant or a single step is not enough)")
+                        f"{d} (eigenvalue ratio {ratios[-1]:.2g} at order {d} < pe_rtol="
+                        f"{params['pe_rtol']}): step-like or constant input, the dynamics rest on "
+                        "a few transients and are weakly determined")
     if cond > params["cond_max"]:
         warnings.append(f"ill-conditioned regressor: condition number {cond:.3g} > cond_max="
                         f"{params['cond_max']:.3g}")

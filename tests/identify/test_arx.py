@@ -224,3 +224,15 @@ def test_result_checks_invariants():
         ArxFit(**{**fields, "a": np.array([2.0, -0.5])})
     with pytest.raises(ValueError, match="fit_pct must be <= 100"):
         ArxFit(**{**fields, "fit_pct": 101.0})
+
+
+def test_persistent_excitation_order_of_textbook_inputs():
+    assert persistent_excitation_order(np.zeros(100), 4) == 0
+    assert persistent_excitation_order(np.full(100, 3.0), 4) == 1
+    # a step after 10 % of N samples: order-2 eigenvalue ratio about 1/(0.9 N)
+    step = np.where(np.arange(2000) >= 200, 1.0, 0.0)
+    assert persistent_excitation_order(step, 4, rtol=1e-3) == 1
+    assert persistent_excitation_order(step, 4, rtol=1e-4) >= 2
+    # a sinusoid is PE of order 2 exactly (two spectral lines)
+    sine = np.sin(0.3 * np.arange(5000))
+    assert persistent_excitation_order(sine, 4, rtol=1e-3) == 2
