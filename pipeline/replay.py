@@ -28,6 +28,8 @@ from __future__ import annotations
 
 import math
 import operator
+import sys
+import types
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -523,3 +525,16 @@ def recommend_pi(plant, *, dt_s: float, target_deg: float, duration_s: float,
     return PiRecommendation(kc=best.kc, tc=best.tc, pm_deg=best.pm_deg, wc_tp=best.wc_tp,
                             criterion=criterion, predicted=predicted,
                             candidates=tuple(candidates), params=params)
+
+
+class _CallableModule(types.ModuleType):
+    """``pipeline.replay`` is both this module (DESIGN.md section 2) and the function (section 7):
+    importing the submodule makes the package attribute the module, so ``from pipeline import
+    replay`` would return the module once anything imported ``pipeline.replay``. Calling the module
+    runs :func:`replay`, so both readings of the contract work."""
+
+    def __call__(self, *args, **kwargs):
+        return replay(*args, **kwargs)
+
+
+sys.modules[__name__].__class__ = _CallableModule

@@ -76,7 +76,14 @@ def test_unreachable_target_gives_no_choice_and_a_reason(plant, design):
 def test_public_api_and_default_table(plant):
     import pipeline
 
-    assert pipeline.design_pi is design_pi and pipeline.replay is replay
+    assert pipeline.design_pi is design_pi
+    # pipeline.replay is the module once imported; calling it runs the function (DESIGN.md s. 7)
+    from pipeline import replay as api_replay
+
+    res = api_replay(plant, {"type": "pi", "kc": 2.0, "tc": 0.9}, np.full(50, 30.0), dt_s=DT)
+    np.testing.assert_array_equal(res.angle_deg, replay(plant, {"type": "pi", "kc": 2.0,
+                                                                "tc": 0.9}, np.full(50, 30.0),
+                                                         dt_s=DT).angle_deg)
     rec = recommend_pi(plant, kp=KP, tp=TP, dt_s=DT, target_deg=30.0, duration_s=20.0)
     assert len(rec.candidates) == 60 and rec.params["design"]["kc_max"] == 4.0
     assert all(c.kc <= 4.0 for c in rec.candidates)
