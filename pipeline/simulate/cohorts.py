@@ -40,7 +40,7 @@ from pipeline.simulate.leg import (
 from pipeline.simulate.stimulator import burst_times_s
 from pipeline.simulate.truth import fit_first_order_truth, open_loop_emd, trial_metrics
 
-__all__ = ["simulate_cohort", "COHORTS", "TrialDef", "SessionDef", "souza2019_protocol",
+__all__ = ["simulate_cohort", "write_sessions", "COHORTS", "TrialDef", "SessionDef", "souza2019_protocol",
            "example_protocol"]
 
 COHORTS = ("souza2019", "example")
@@ -71,14 +71,14 @@ _ASSIGNED_DATES = {(3, "right"): "2019-05-16", (3, "left"): "2019-05-17",
 # every volunteer then draws its own leg around these values.
 _NOMINAL = {
     1: dict(m_max_nm=23.48, v_th_vpp=25.828, v_sat_vpp=223.003, tau_act_s=2.466, b_nms=2.281, emd_s=0.091),
-    2: dict(m_max_nm=19.381, v_th_vpp=45.628, v_sat_vpp=297.306, tau_act_s=2.84, b_nms=3.649, emd_s=0.082),
-    3: dict(m_max_nm=8.388, v_th_vpp=52.432, v_sat_vpp=229.186, tau_act_s=2.936, b_nms=3.522, emd_s=0.144),
+    2: dict(m_max_nm=11.948, v_th_vpp=34.992, v_sat_vpp=242.135, tau_act_s=4.858, b_nms=4.009, emd_s=0.109),
+    3: dict(m_max_nm=21.043, v_th_vpp=51.833, v_sat_vpp=359.364, tau_act_s=4.744, b_nms=3.927, emd_s=0.125),
     4: dict(m_max_nm=24.332, v_th_vpp=33.708, v_sat_vpp=262.916, tau_act_s=1.314, b_nms=4.428, emd_s=0.16),
     5: dict(m_max_nm=17.893, v_th_vpp=66.265, v_sat_vpp=279.074, tau_act_s=1.393, b_nms=3.431, emd_s=0.181),
-    6: dict(m_max_nm=17.545, v_th_vpp=20.34, v_sat_vpp=184.327, tau_act_s=1.868, b_nms=2.843, emd_s=0.192),
-    7: dict(m_max_nm=16.068, v_th_vpp=39.797, v_sat_vpp=194.814, tau_act_s=1.094, b_nms=4.443, emd_s=0.079),
+    6: dict(m_max_nm=23.311, v_th_vpp=25.828, v_sat_vpp=223.003, tau_act_s=4.15, b_nms=2.781, emd_s=0.091),
+    7: dict(m_max_nm=17.784, v_th_vpp=15.714, v_sat_vpp=235.203, tau_act_s=4.846, b_nms=2.488, emd_s=0.084),
     8: dict(m_max_nm=21.452, v_th_vpp=30.445, v_sat_vpp=334.783, tau_act_s=1.185, b_nms=4.315, emd_s=0.145),
-    9: dict(m_max_nm=19.381, v_th_vpp=45.628, v_sat_vpp=297.306, tau_act_s=1.527, b_nms=4.22, emd_s=0.082),
+    9: dict(m_max_nm=8.712, v_th_vpp=50.839, v_sat_vpp=228.155, tau_act_s=1.748, b_nms=3.592, emd_s=0.137),
     10: dict(m_max_nm=23.637, v_th_vpp=44.264, v_sat_vpp=215.634, tau_act_s=0.756, b_nms=4.446, emd_s=0.185),
     11: dict(m_max_nm=18.854, v_th_vpp=50.367, v_sat_vpp=234.866, tau_act_s=1.078, b_nms=3.939, emd_s=0.17),
 }
@@ -201,7 +201,7 @@ def _draw_leg(nominal: dict, rng: np.random.Generator) -> ShankParams:
         tau_act_s=jitter(nominal["tau_act_s"], 0.08), emd_s=jitter(nominal["emd_s"], 0.15),
         m_max_nm=jitter(nominal["m_max_nm"], 0.06) * (mass * length) / (4.37 * 0.238),
         v_th_vpp=v_th, v_sat_vpp=v_th + jitter(nominal["v_sat_vpp"] - nominal["v_th_vpp"], 0.08),
-        fatigue_min=float(rng.uniform(0.35, 0.6)), fatigue_tau_s=float(rng.uniform(90, 220)),
+        fatigue_min=float(rng.uniform(0.3, 0.55)), fatigue_tau_s=float(rng.uniform(60, 150)),
         recovery_tau_s=float(rng.uniform(400, 900)),
         c_ham_nm_per_vpp=float(rng.uniform(0.05, 0.11)), b_cc_s_per_rad=float(rng.uniform(0.3, 0.9)),
         force_cv=float(rng.uniform(0.02, 0.06)), force_tau_s=float(rng.uniform(0.6, 1.6)))
@@ -474,10 +474,14 @@ def simulate_cohort(cohort: str, out_dir, *, seed: int = 0) -> list[Path]:
     if cohort not in COHORTS:
         raise ValueError(f"cohort must be one of {COHORTS}, got {cohort!r}")
     sessions = souza2019_protocol() if cohort == "souza2019" else example_protocol()
+    return write_sessions(sessions, out_dir, seed=seed, cohort=cohort)
+
+
+def write_sessions(sessions: list[SessionDef], out_dir, *, seed: int, cohort: str) -> list[Path]:
+    """Simulate and write the given sessions (any protocol) under ``out_dir``; see
+    :func:`simulate_cohort`. A session's files depend only on its own definition and the seed."""
     planned, draws = _plan(sessions, int(seed))
-    spec = _batch(planned)
-    legs = [p.leg for p in planned]
-    result = run_batch(KneeBatch(legs), spec)
+    result = run_batch(KneeBatch([p.leg for p in planned]), _batch(planned))
     root = Path(out_dir)
     folders = []
     for si, s in enumerate(sessions):
@@ -491,4 +495,3 @@ def simulate_cohort(cohort: str, out_dir, *, seed: int = 0) -> list[Path]:
         folders.append(_write_session(root, s, [planned[i] for i in cols], result, cols, leg, gon,
                                       d, int(seed), cohort))
     return folders
-
