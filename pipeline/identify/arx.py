@@ -312,7 +312,10 @@ def _solve_triangular_block(rc: np.ndarray, d: int, rank_rtol: float, *, with_co
         rinv = linalg.solve_triangular(r, np.eye(d))
         return theta, rss, rinv @ rinv.T, cond
     theta = np.linalg.lstsq(r, z, rcond=rank_rtol)[0]
-    return theta, rss, None, cond
+    # r_dd alone would miss the part of y along the spurious directions Q picked for the
+    # dependent columns: ||Phi theta - y||^2 = ||R theta - z||^2 + r_dd^2.
+    misfit = r @ theta - z
+    return theta, rss + float(misfit @ misfit), None, cond
 
 
 def _criteria(rss: float, n: int, d: int) -> tuple[float, float]:

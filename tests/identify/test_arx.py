@@ -236,3 +236,18 @@ def test_persistent_excitation_order_of_textbook_inputs():
     # a sinusoid is PE of order 2 exactly (two spectral lines)
     sine = np.sin(0.3 * np.arange(5000))
     assert persistent_excitation_order(sine, 4, rtol=1e-3) == 2
+
+
+def test_rank_deficient_regressor_reports_true_residual():
+    """Constant input: the u lags are collinear; the minimum-norm fit's RSS is the real one."""
+    rng = np.random.default_rng(12)
+    u = np.full(400, 40.0)
+    y = 0.3 * 40 + signal.lfilter([1.0], [1.0, -0.8], rng.standard_normal(400))
+    fit = fit_arx(u, y, 1, 2, 1, rank_rtol=1e-6)
+    assert fit.cov is None and "rank deficient" in fit.reasons["cov"]
+    t = np.arange(2, 400)
+    phi = np.column_stack([-y[t - 1], u[t - 1], u[t - 2]])
+    theta, *_ = np.linalg.lstsq(phi, y[t], rcond=None)
+    np.testing.assert_allclose(phi @ fit.theta, phi @ theta, atol=1e-8)
+    rss = float((y[t] - phi @ theta) @ (y[t] - phi @ theta))
+    assert fit.sigma2 == pytest.approx(rss / (t.size - 3), rel=1e-9)
