@@ -330,6 +330,10 @@ def fit_first_order(t_s, u_vpp, y_deg, *, delay_bounds_s=(0.0, 2.0), tp_bounds_s
         raise ValueError(f"kp_variant must be 'plateau' or 'rise', got {kp_variant!r}")
     if not rise_divisor > 0:
         raise ValueError(f"rise_divisor must be > 0, got {rise_divisor}")
+    if not plateau_s > 0:
+        raise ValueError(f"plateau_s must be > 0 s, got {plateau_s}")
+    if not baseline_s >= 0:
+        raise ValueError(f"baseline_s must be >= 0 s, got {baseline_s}")
     params = {"delay_bounds_s": (lo_d, hi_d), "tp_bounds_s": (lo_tp, hi_tp),
               "u_on_vpp": u_on_vpp, "baseline_s": baseline_s, "plateau_s": plateau_s,
               "rise_divisor": rise_divisor, "kp_variant": kp_variant,

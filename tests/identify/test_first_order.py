@@ -138,7 +138,9 @@ def test_angle_already_up_at_onset_gives_no_rule_tp():
     ({"tp_bounds_s": (0.0, 1.0)}, "tp_bounds_s"),
     ({"kp_variant": "x"}, "kp_variant"),
     ({"rise_divisor": 0.0}, "rise_divisor"),
-], ids=["delay", "tp", "variant", "divisor"])
+    ({"plateau_s": 0.0}, "plateau_s must be > 0 s, got 0.0"),
+    ({"baseline_s": -1.0}, "baseline_s must be >= 0 s"),
+], ids=["delay", "tp", "variant", "divisor", "plateau", "baseline"])
 def test_invalid_parameters(kwargs, match):
     t = np.arange(0, 2, DT)
     with pytest.raises(ValueError, match=match):
