@@ -166,3 +166,19 @@ def test_result_checks_invariants():
         FirstOrderFit(**{**fields, "delay": 5.0})
     d = fit.to_dict()
     assert d["kp_deg_per_v"] == fit.kp and d["tp_rule_s"] == fit.tp_rule
+
+
+def test_covariance_matches_error_over_seeds():
+    """sum over seeds of err^T cov^-1 err for (kp, tp, delay) is chi-square with 3 * seeds dof."""
+    from scipy import stats
+
+    t = np.arange(0, 9, DT)
+    u = _ramp_saturating(t, 1.0, 6.0, slope=60.0, top=150.0)
+    clean = simulate_first_order(u, KP, TP, DELAY, DT)
+    seeds, stat = 30, 0.0
+    for seed in range(seeds):
+        fit = fit_first_order(t, u, clean + np.random.default_rng(seed).normal(0, 0.5, t.size))
+        err = np.array([fit.kp - KP, fit.tp - TP, fit.delay - DELAY])
+        stat += float(err @ np.linalg.solve(fit.cov, err))
+    lo, hi = stats.chi2.ppf([0.001, 0.999], 3 * seeds)
+    assert lo < stat < hi, (stat, 3 * seeds)
