@@ -192,21 +192,26 @@ def test_killed_runs_resume_to_identical_outputs(reference, cohort, tmp_path):
     cmd = [sys.executable, "-m", "pipeline.cli", "run", str(cohort), "--out", str(out),
            "--jobs", "2", "--quiet"]
     env = {**os.environ, "MPLBACKEND": "Agg"}
-    # Kill points spread over a cold run (plus interpreter start-up); each killed run resumes from
-    # what the previous ones completed, so later kills land in later stages.
+    # SIGKILL the run (and its workers) at random points of a cold run's duration; each killed
+    # run resumes from what the previous ones completed. A run that finishes before its kill
+    # point is not a test of anything: start that cycle again from an empty OUT.
     rng = np.random.default_rng(20261213)
-    kills = 0
-    for delay in rng.uniform(0.5, ref_seconds + 2.0, size=4):
+    kills = attempts = 0
+    while kills < 3 and attempts < 8:
+        attempts += 1
+        delay = rng.uniform(0.3, 0.7 * (ref_seconds + 2.0))
         proc = subprocess.Popen(cmd, env=env, start_new_session=True,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
             proc.wait(timeout=delay)
+            shutil.rmtree(out)
+            continue
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)  # the run and its worker processes
             proc.wait()
             kills += 1
         assert_complete(out)
-    assert kills >= 1
+    assert kills >= 2, f"only {kills} of {attempts} runs were still running at their kill point"
     final = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert final.returncode == 0, final.stderr
     assert not [p for p in out.rglob("*") if is_temp_name(p.name)]
@@ -231,18 +236,28 @@ def test_validate_writes_nothing(corrupt_cohort, tmp_path, monkeypatch, capsys):
 
 def test_ingest_then_analyze_then_report(corrupt_cohort, reference, tmp_path, capsys):
     root, capture = corrupt_cohort
+    ref_out = reference[0]
     out = tmp_path / "out"
+    shutil.copytree(ref_out, out)
     assert cli.main(["ingest", str(root), "--out", str(out), "--jobs", "2"]) == 1
     assert str(capture) in capsys.readouterr().err
     record = json.loads((out / "ingest.json").read_text())
-    assert [s["volunteer"] for s in record["sessions"] if s["status"] == "failed"] == ["VBAD"]
-    assert not (out / "analysis").exists() and not (out / "run.json").exists()
-    assert cli.main(["analyze", str(out), "--jobs", "2", "-q"]) == 0
-    assert cli.main(["report", str(out), "--jobs", "2", "-q"]) == 0
-    ref_out = reference[0]
+    assert {s["volunteer"]: s["status"] for s in record["sessions"]}["VBAD"] == "failed"
+    assert {s["status"] for s in record["sessions"] if s["volunteer"] != "VBAD"} == {"skipped"}
+    assert json.loads((out / "run.json").read_text()) == json.loads((ref_out / "run.json").read_text())
+
+    first = sorted((out / "analysis").glob("*/*.json"))[0]
+    first.unlink()
+    shutil.rmtree(out / "tables")
+    assert cli.main(["analyze", str(out), "-q"]) == 0
+    record = json.loads((out / "analyze.json").read_text())
+    assert sorted(s["status"] for s in record["sessions"]) == ["ok"] + ["skipped"] * (
+        len(record["sessions"]) - 1)
+    assert cli.main(["report", str(out), "-q"]) == 0
+    record = json.loads((out / "report.json").read_text())
+    assert record["cohort"]["tables"]["action"] == "ran"
     assert analysis_files(out) == analysis_files(ref_out)
     assert tables(out) == tables(ref_out)
-    assert (out / "reports" / "index.html").is_file()
 
 
 def test_view_saves_a_recording(reference, tmp_path):
