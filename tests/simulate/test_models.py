@@ -142,3 +142,18 @@ def test_batch_elements_do_not_depend_on_each_other():
     alone = run_batch(KneeBatch(legs[1:]), _spec(1, kc=np.array([3.5])))
     np.testing.assert_array_equal(both.counts[:, 1], alone.counts[:, 0])
     np.testing.assert_allclose(both.angle_true_deg[:, 1], alone.angle_true_deg[:, 0], rtol=1e-12)
+
+
+@pytest.mark.parametrize("key", [(36, 2), (50, 1)], ids=["36mA-s2", "50mA-s1"])
+def test_elbow_steady_state_is_the_dc_gain(key):
+    from pipeline.simulate.elbow import ElbowBatch, ElbowParams
+
+    arm = ElbowParams.from_barbosa(*key, i_th_ma=10.0)
+    plant = ElbowBatch([arm])
+    i_b, i_t = plant.drive(np.array([100.0]), np.array([0.0]), 1.0)  # 50 mA peak, 40 above threshold
+    assert i_b[0] == pytest.approx(40.0) and i_t[0] == 0.0
+    # settle for ~10 time constants of the slower mode
+    t_end = 12 / (arm.zeta * arm.wn_rad_s) if arm.zeta < 1 else 12 * arm.a1 / arm.a0
+    for _ in range(int(t_end / 1e-2)):
+        plant.step(i_b, i_t, 1e-2)
+    assert plant.angle_deg()[0] == pytest.approx(arm.dc_gain_deg_per_ma * 40.0, rel=2e-3)
