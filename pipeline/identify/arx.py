@@ -277,8 +277,18 @@ def simulate_arx(a, b, nk: int, u, *, y_init=None) -> np.ndarray:
 
 
 def _simulation_fit(a, b, nk, u, y, n0) -> float:
+    """Simulation fit over samples n0.., the first n0 measured samples as initial conditions.
+
+    Same as :func:`simulate_arx` on ``u[n0:]``, but filters the delayed input ``u(t - nk)`` with
+    B alone: the nk leading zeros of q^-nk B would cost lfilter one multiply-add each per sample.
+    """
+    nb = len(b)
+    delayed = u[n0 - nk: u.size - nk]
+    y_past = y[n0 - len(a) + 1: n0][::-1]
+    u_past = u[n0 - nk - nb + 1: n0 - nk][::-1]
     with np.errstate(over="ignore", invalid="ignore"):
-        ysim = simulate_arx(a, b, nk, u[n0:], y_init=(y[:n0], u[:n0]))
+        zi = signal.lfiltic(b, a, y_past, u_past)
+        ysim = signal.lfilter(b, a, delayed, zi=zi)[0]
     return fit_percent(y[n0:], ysim)
 
 

@@ -251,3 +251,17 @@ def test_rank_deficient_regressor_reports_true_residual():
     np.testing.assert_allclose(phi @ fit.theta, phi @ theta, atol=1e-8)
     rss = float((y[t] - phi @ theta) @ (y[t] - phi @ theta))
     assert fit.sigma2 == pytest.approx(rss / (t.size - 3), rel=1e-9)
+
+
+@pytest.mark.parametrize("na, nb, nk", [(0, 1, 0), (2, 1, 7), (3, 4, 1), (1, 2, 0)],
+                         ids=["static", "long-delay", "na3nb4", "feedthrough"])
+def test_simulation_fit_equals_simulate_arx(na, nb, nk):
+    from pipeline.identify import fit_percent
+
+    rng = np.random.default_rng(13)
+    u = rng.standard_normal(300)
+    y = _simulate([1.0, -0.6], [0.5], 2, u, 0.3 * rng.standard_normal(300))
+    fit = fit_arx(u, y, na, nb, nk)
+    n0 = max(na, nk + nb - 1)
+    ysim = simulate_arx(fit.a, fit.b, nk, u[n0:], y_init=(y[:n0], u[:n0]))
+    assert fit.fit_pct == pytest.approx(fit_percent(y[n0:], ysim), abs=1e-10)
