@@ -757,7 +757,7 @@ def _check_name(value: str, manifest_path: Path, key: str) -> None:
         raise ManifestError(manifest_path, key, f"{value!r} cannot be used as a folder name")
 
 
-def _plan_from_root(root: Path, out: Path) -> tuple[list[dict], list[SessionResult]]:
+def _plan_from_root(root: Path) -> tuple[list[dict], list[SessionResult]]:
     """Read every manifest under ``root``: session descriptions, and failures for bad manifests."""
     discover_sessions = _stage_function("ingest", "pipeline.session", "discover_sessions")
     read_manifest = _stage_function("ingest", "pipeline.session", "read_manifest")
@@ -928,7 +928,7 @@ def run(
         _remove_stale_temps(out)
         slices = _config_slices(out, registry, session_stages + cohort_stages, config)
         if root is not None:
-            planned, results = _plan_from_root(root, out)
+            planned, results = _plan_from_root(root)
             if not planned and not results:
                 raise UsageError(f"{root}: no session folder (holding a session.toml) found")
         else:
