@@ -204,7 +204,7 @@ def _first_order(p: _Prepared, theta: np.ndarray, params: dict):
 
 def _arx_data(p: _Prepared, theta: np.ndarray, dt: float):
     grid = _uniform(p.t, dt)
-    return np.interp(grid, p.t, p.u), np.interp(grid, p.t, theta)
+    return _zoh(grid, p.t, p.u), np.interp(grid, p.t, theta)
 
 
 def _arx(p: _Prepared, theta: np.ndarray, validation, params: dict) -> dict:
