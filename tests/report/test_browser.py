@@ -261,3 +261,10 @@ def test_dump_dom(rendered, tmp_path):
     assert proc.returncode == 0, stderr[-500:]
     assert "fes-pipeline report: V01" in stdout
     assert stdout.count("data:image/png;base64,") == 8
+
+
+def test_example_cohort_reports_in_the_browser(browser, example_rendered):
+    for name in example_rendered.pages:
+        errors, state = browser.open(example_rendered.folder / name, _PAGE_STATE)
+        assert errors == [], f"{name}: {errors}"
+        assert state["images"] == state["decoded"], name
