@@ -14,6 +14,7 @@ from pipeline.analysis.metrics import (
     response_metrics,
     stimulation_window,
 )
+from pipeline.analysis.smoothing import smooth_angle
 
 T_ON = 0.0
 
@@ -238,6 +239,7 @@ def test_params_echo_the_source_defaults():
         "steady_window_s": 2.0,
         "kind": "closed_loop",
         "angle_signal": "smoothed",
+        "baseline_signal": "smoothed",
         "baseline_source": "pre_stimulus",
     }
     assert {k: m.params[k] for k in expected} == expected
@@ -247,13 +249,21 @@ def test_baseline_median_and_population_sd():
     rng = np.random.default_rng(9)
     t = _grid(0.1, 10.0, t_start=-3.0)
     y = _first_order(t, 30.0, 1.0, 0.5) + 7.0 + rng.normal(0, 0.3, t.size)
-    m = _metrics(t, y, 30.0, 10.0)
-    pre = y[(t >= -0.5) & (t < 0)]
+    m = _metrics(t, y, 30.0, 10.0, baseline_signal="recorded")
+    sel = (t >= -0.5) & (t < 0)
+    pre = y[sel]
     assert m.baseline_deg == pytest.approx(np.median(pre))
     assert m.sigma_baseline_deg == pytest.approx(np.std(pre, ddof=0))
+    # Default: median of the smoothed angle over the window; sigma still of the recorded angle.
+    smoothed = smooth_angle(t, y, baseline_window=(-0.5, 0.0)).angle
+    d = response_metrics(t, y, np.zeros(t.size), 30.0, 0.0, 10.0)
+    assert d.params["baseline_signal"] == "smoothed"
+    assert d.baseline_deg == pytest.approx(np.median(smoothed[sel]))
+    assert d.sigma_baseline_deg == pytest.approx(np.std(pre, ddof=0))
+    assert abs(d.baseline_deg - 7.0) < abs(m.baseline_deg - 7.0)
     # No pre-stimulus data: the first 3 samples.
     t2 = t[t >= 0]
-    m2 = _metrics(t2, y[t >= 0], 30.0, 10.0)
+    m2 = _metrics(t2, y[t >= 0], 30.0, 10.0, baseline_signal="recorded")
     assert m2.params["baseline_source"] == "first_samples"
     assert m2.baseline_deg == pytest.approx(np.median(y[t >= 0][:3]))
 
