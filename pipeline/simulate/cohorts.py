@@ -245,7 +245,7 @@ def _plan(sessions: list[SessionDef], seed: int):
                          noise_sd_deg=float(srng.uniform(0.08, 0.25)), slip_p=0.1)
         draws = {"ramp_s": float(srng.uniform(0.6, 1.5)),
                  "skin_q": float(srng.uniform(0.8, 0.97)), "skin_h": float(srng.uniform(0.8, 0.97)),
-                 "scope_noise_v": float(srng.uniform(0.2, 0.6)),
+                 "scope_noise_v": float(srng.uniform(0.03, 0.12)),
                  "tek_serial": f"C0{int(srng.integers(10000, 99999))}"}
         session_draws.append((leg, gon, draws))
         v_ol = equilibrium_vpp(25.0, leg)
