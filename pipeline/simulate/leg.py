@@ -17,7 +17,9 @@ own voltage and stiffen the joint with co-contraction damping ``b_cc`` per N m o
 Where the source parameters are changed, the change is deliberate: the nominal damping
 B = 0.27 N m s/rad gives a damping ratio near 0.08 at 30 deg, with which every recorded Souza (2019)
 PI setting would oscillate; a strapped, harnessed leg with a goniometer on it is damped more, so
-volunteers draw B between about 0.9 and 2.4 N m s/rad.
+volunteers draw B between about 2 and 4.5 N m s/rad. The activation time constant ranges up to
+about 5 s (Ferrarin & Pedotti: 0.951 s): the source's own tuning rule gives ``Tc <= Tp``, and its
+Tc reach 8.8-10 s, so the plants it identified were that slow.
 """
 
 from __future__ import annotations

@@ -213,3 +213,20 @@ def test_souza2019_trends(souza_root, shared_dir):
     assert rho(kc, "ppm_s") < -0.2     # first passage falls as Kc rises
     assert rho(tc, "settling_s") > 0.2  # settling grows with Tc
     assert rho(tc, "emd_s") > 0.2       # EMD grows with Tc
+
+
+def test_ingest_alignment_finds_the_simulated_clock_offsets(example_root):
+    import warnings
+
+    from pipeline.errors import PipelineWarning
+    from pipeline.ingest import check_session
+
+    for folder in discover_sessions(example_root):
+        truth = {t["id"]: t for t in json.loads((folder / "truth.json").read_text())["trials"]}
+        with warnings.catch_warnings():
+            # agonist-only trials leave the hamstring channel silent, which ingest reports
+            warnings.simplefilter("ignore", PipelineWarning)
+            report = check_session(read_manifest(folder))
+        for trial in report.trials:
+            expected = truth[trial.id]["scope"]["alignment_offset_s"]
+            assert trial.alignment_offset_s == pytest.approx(expected, abs=0.05), trial.id
