@@ -24,12 +24,15 @@ Conventions shared by both implementations (so that they agree to rounding):
 ``method="fast"`` runs the same recursions but replaces every stretch of regularly sampled,
 measured samples on which the covariance has converged (to ``steady_rtol`` of the steady state
 of the discrete algebraic Riccati equation) by the steady-state filter and smoother, evaluated
-as linear recursions with ``scipy.signal.lfilter``. The DARE is solved by the structure-preserving
-doubling algorithm in NumPy; it equals ``scipy.linalg.solve_discrete_are`` (tested), which we do
-not call on the hot path because its LAPACK triangular solves cost ~15 ms each for a 2x2 system
-on our shared, loaded 2-core machines (OpenBLAS threading), against ~50 us for the doubling. Until convergence (record start, after every gap,
-around irregular steps) it runs the exact time-varying recursion sample by sample, so the two
-methods agree from the first sample, not only after the transient.
+as linear recursions with ``scipy.signal.lfilter``. Until convergence (record start, after every
+gap, around irregular steps) it runs the exact time-varying recursion sample by sample, so the
+two methods agree from the first sample, not only after the transient; an irregularly sampled
+record therefore runs entirely through the per-sample recursion (about filterpy's speed).
+
+The DARE is solved by the structure-preserving doubling algorithm in NumPy; it equals
+``scipy.linalg.solve_discrete_are`` (tested), which is not called on the hot path because its
+LAPACK triangular solves took ~15 ms per 2x2 call on our shared, loaded 2-core machines (OpenBLAS
+threading) against ~50 us for the doubling, and the q search solves one DARE per evaluation.
 """
 
 from __future__ import annotations
@@ -440,6 +443,8 @@ def smooth_angle(
         vectorised recursion with exact transients (module docstring); "auto" is "fast".
     q_bounds_rel : (float, float)
         Search bounds of the dimensionless ratio ``q dt**(2d-1) / r`` (``dt`` the median step).
+    q_xatol : float
+        Absolute tolerance of the search in ``log q``.
     initial_sd : tuple of float
         Prior standard deviations of angle (deg), velocity (deg/s) and acceleration (deg/s^2).
     regular_rtol : float
