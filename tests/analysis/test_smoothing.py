@@ -211,3 +211,14 @@ def test_invalid_inputs():
         smooth_angle(t, y[:-1])
     with pytest.raises(ValueError, match="at least 4 finite"):
         smooth_angle(t, np.where(np.arange(50) < 47, np.nan, 1.0))
+
+
+@pytest.mark.parametrize("model, q", [("cv", 1e-3), ("ca", 1e-2)], ids=["cv", "ca"])
+def test_fast_equals_reference_with_poles_near_one(model, q):
+    """Small q: slow steady-state poles and a long transient, where roundoff would show."""
+    t, _, y = _trial(n=3000, dt=0.01, noise=0.1, seed=8)
+    fast = smooth_angle(t, y, model=model, q=q, r_deg2=0.01)
+    ref = smooth_angle(t, y, model=model, q=q, r_deg2=0.01, method="reference")
+    assert fast.params["exact_steps"] < 2000
+    np.testing.assert_allclose(fast.angle, ref.angle, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(fast.velocity, ref.velocity, rtol=0, atol=1e-6)
