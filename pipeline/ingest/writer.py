@@ -17,11 +17,17 @@ topic                     schema                one message per
 ``/events``               foxglove.Log          trial start/end, stimulation on/off, warnings
 ========================  ====================  ===================================================
 
+A silent scope channel is a warning event when its muscle is one the trial stimulates (or not a
+known muscle), and an info event when the trial leaves it unstimulated (the hamstrings channel
+of a quadriceps-only trial, DESIGN.md section 3): :func:`silence_expected`.
+
 Metadata ``session`` and ``trial:<id>`` (values are strings; non-strings JSON-encoded, see
 :data:`SESSION_STRING_KEYS` and :data:`TRIAL_STRING_KEYS`), and every raw input attached byte for
-byte. Serialisation builds the JSON text of a whole column at once from ``repr`` of its floats
-(shortest round-trip form, so values read back bit-identical) instead of one ``json.dumps`` per
-message.
+byte. ``trial:<id>`` also holds ``envelope_detection``: per channel the burst detection
+threshold, noise level and spread, resolution, isolated bursts dropped and the settings used
+(:class:`~pipeline.ingest.envelope.Envelope`). Serialisation builds the JSON text of a whole
+column at once from ``repr`` of its floats (shortest round-trip form, so values read back
+bit-identical) instead of one ``json.dumps`` per message.
 
 The file is reproducible: its bytes depend only on the input files' bytes and the tool version
 (the result cache and the crash-safety checks compare outputs). Every time in it comes from the
@@ -47,8 +53,8 @@ from pipeline.ingest.envelope import Envelope
 from pipeline.ingest.model import ControllerLog, ScopeCapture
 from pipeline.session import SessionManifest, TrialManifest
 
-__all__ = ["BLOCK_VALUES", "Event", "SESSION_STRING_KEYS", "TRIAL_STRING_KEYS", "TrialData",
-           "trial_events", "write_session"]
+__all__ = ["BLOCK_VALUES", "Event", "SESSION_STRING_KEYS", "STIMULATED", "TRIAL_STRING_KEYS",
+           "TrialData", "silence_expected", "trial_events", "write_session"]
 
 #: Most raw values in one ``/scope/<channel>`` message (even, so peak-detect pairs never split).
 BLOCK_VALUES = 4096
@@ -61,6 +67,10 @@ TRIAL_STRING_KEYS = frozenset({"id", "kind", "muscles", "log_file", "scope_file"
                                "setpoint_source"})
 MCAP_SCHEMA = "fes-mcap/1"
 LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4}
+#: Muscles stimulated per trial ``muscles`` code (DESIGN.md section 3; "i": isquiotibiais, the
+#: hamstrings), the agonist first.
+STIMULATED = {"q": ("quadriceps",), "q+i": ("quadriceps", "hamstrings"), "biceps": ("biceps",),
+              "triceps": ("triceps",), "biceps+triceps": ("biceps", "triceps")}
 _MEDIA_TYPES = {".toml": "application/toml", ".tsv": "text/tab-separated-values"}
 _dumps = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
 _LOCATED = re.compile(r"^(?P<file>.+?):(?P<line>\d+): (?P<message>.*)$", re.S)
@@ -159,14 +169,33 @@ def trial_events(trial: TrialData, folder: Path) -> list[Event]:
         scope = _rel(trial.capture.path, folder)
         for text in trial.capture.warnings:
             events.append(_located(text, "parser", float(t[0]), folder, None))
+        code = trial.manifest.muscles
         for channel, env in trial.envelopes.items():
+            muscle = trial.manifest.scope.channels[channel]
             for text in env.warnings:
-                events.append(Event(float(t[0]), LEVELS["warning"], "envelope",
-                                    f"{scope}: channel {channel}: {text}", scope))
+                if env.n_bursts == 0 and silence_expected(muscle, code):
+                    events.append(Event(float(t[0]), LEVELS["info"], "envelope",
+                                        f"{scope}: channel {channel}: {text} (expected: a "
+                                        f"{code!r} trial does not stimulate the {muscle})", scope))
+                else:
+                    events.append(Event(float(t[0]), LEVELS["warning"], "envelope",
+                                        f"{scope}: channel {channel} ({muscle}): {text}", scope))
         for text in trial.alignment.warnings:
             events.append(Event(float(t[0]), LEVELS["warning"], "alignment", f"{scope}: {text}",
                                 scope))
     return sorted(events, key=lambda e: e.t_s)
+
+
+def silence_expected(muscle: str, muscles: str) -> bool:
+    """Whether a channel of ``muscle`` may be silent in a trial stimulating ``muscles``.
+
+    Only a known muscle that the trial's ``muscles`` code does not stimulate (the hamstrings
+    channel of a ``q`` trial) may be silent; the agonist, any stimulated muscle, a muscle name
+    not in :data:`STIMULATED` or an unknown code make silence a data-quality warning.
+    """
+    known = {m for group in STIMULATED.values() for m in group}
+    name = muscle.strip().lower()
+    return muscles in STIMULATED and name in known and name not in STIMULATED[muscles]
 
 
 def write_session(out_path: str | os.PathLike, manifest: SessionManifest,
@@ -382,6 +411,10 @@ def _trial_metadata(trial: TrialData, folder: Path, window: tuple[int, int]) -> 
         "alignment_params": al.params if al else {},
         "log_dialect": {"sep": trial.log.sep, "decimal": trial.log.decimal},
         "n_bursts": {ch: env.n_bursts for ch, env in trial.envelopes.items()},
+        "envelope_detection": {ch: {
+            "detect_v": env.detect_v, "noise_level_v": env.noise_level_v, "noise_v": env.noise_v,
+            "resolution_v": env.resolution_v, "n_isolated": env.n_isolated, "params": env.params}
+            for ch, env in trial.envelopes.items()},
     }
     return _as_strings(values, TRIAL_STRING_KEYS)
 

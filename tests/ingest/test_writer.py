@@ -33,7 +33,13 @@ from pipeline.ingest import TRIAL_GAP_S, _to_ns
 from pipeline.ingest.align import align_capture
 from pipeline.ingest.envelope import burst_envelope
 from pipeline.ingest.model import ControllerLog, ScopeCapture, ScopeChannel
-from pipeline.ingest.writer import BLOCK_VALUES, TrialData, trial_events, write_session
+from pipeline.ingest.writer import (
+    BLOCK_VALUES,
+    TrialData,
+    silence_expected,
+    trial_events,
+    write_session,
+)
 from pipeline.session import read_manifest
 
 MANIFEST = """\
@@ -247,8 +253,46 @@ def test_events(session, tmp_path):
     assert on["line"] == 12  # row 11 (t = 1.0 s) of the log, after the header line
     ns = trials[0].start_ns + 1_000_000_000
     assert on["timestamp"] == {"sec": ns // 10**9, "nsec": ns % 10**9}
+    # C2 (hamstrings) is silent in a quadriceps-only trial: expected, so info, not a warning.
     silent = [e for e in events if e["name"] == "envelope"]
-    assert len(silent) == 1 and silent[0]["level"] == 3 and "C2" in silent[0]["message"]
+    assert len(silent) == 1 and silent[0]["level"] == 2 and "C2" in silent[0]["message"]
+    assert "expected" in silent[0]["message"] and silent[0]["file"] == "scope/t01.csv"
+
+
+@pytest.mark.parametrize("muscle, muscles, expected", [
+    ("hamstrings", "q", True),
+    ("Hamstrings", "q", True),
+    ("hamstrings", "q+i", False),
+    ("quadriceps", "q", False),
+    ("quadriceps", "q+i", False),
+    ("triceps", "biceps", True),
+    ("biceps", "biceps", False),
+    ("biceps", "triceps", True),
+    ("triceps", "biceps+triceps", False),
+    ("vastus lateralis", "q", False),  # not a muscle of the table: silence is unexplained
+])
+def test_which_silent_channels_are_expected(muscle, muscles, expected):
+    assert silence_expected(muscle, muscles) is expected
+
+
+@pytest.mark.parametrize("muscles, levels", [
+    ("q+i", {"C1": 3, "C2": 3}),  # both stimulated: both silences unexpected
+    ("q", {"C1": 3, "C2": 2}),    # the agonist must not be silent; the hamstrings may
+])
+def test_unexpected_silence_is_a_warning(session, muscles, levels):
+    manifest, trials = session
+    t01 = trials[1]
+    cap = t01.capture
+    quiet = replace(cap, channels={"C1": replace(cap.channels["C2"], name="C1"),
+                                   "C2": cap.channels["C2"]})
+    envs = {ch: burst_envelope(quiet.time_s(), quiet.channels[ch].vmin, quiet.channels[ch].vmax)
+            for ch in quiet.channels}
+    trial = replace(t01, manifest=replace(t01.manifest, muscles=muscles), capture=quiet,
+                    envelopes=envs, alignment=align_capture(t01.log, envs["C1"]))
+    events = [e for e in trial_events(trial, manifest.folder) if e.name == "envelope"]
+    assert {ch: e.level for e in events for ch in levels if f"channel {ch}" in e.message} == levels
+    warned = [e.message for e in events if e.level == 3]
+    assert "scope/t01.csv: channel C1 (quadriceps): no burst train above" in warned[0]
 
 
 def test_metadata_records(session, tmp_path):
@@ -286,6 +330,13 @@ def test_metadata_records(session, tmp_path):
     assert t["scope_format"] == "rohde_schwarz"
     assert json.loads(t["channels"]) == {"C1": "quadriceps", "C2": "hamstrings"}
     assert metadata["trial:ol"]["target_deg"] == "null"
+    detection = json.loads(t["envelope_detection"])
+    assert set(detection) == {"C1", "C2"}
+    env = trials[1].envelopes["C2"]
+    assert detection["C2"] == {"detect_v": env.detect_v, "noise_level_v": env.noise_level_v,
+                               "noise_v": env.noise_v, "resolution_v": env.resolution_v,
+                               "n_isolated": env.n_isolated, "params": env.params}
+    assert detection["C1"]["params"]["noise_k"] == 10.0
 
 
 def raw_files(folder):
