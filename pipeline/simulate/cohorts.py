@@ -23,6 +23,7 @@ from pipeline.simulate import writers
 from pipeline.simulate.engine import DRIVE_EVERY, DT_S, BatchSpec, run_batch
 from pipeline.simulate.instruments import (
     Goniometer,
+    electrode_vpp,
     force_fluctuation,
     goniometer_noise,
     peak_detect,
@@ -319,9 +320,8 @@ def _scope_capture(p: _Planned, tb, amp, draws, *, n_times: int, div_s: float, p
                    trigger_v: float):
     """Peak-detect acquisition of both electrode channels; t = 0 at the trigger burst."""
     rng = p.rng
-    skin_q = draws["skin_q"] * (1 + rng.normal(0.0, 0.01, tb.size))
-    vq = amp * skin_q
-    vh = amp * p.trial.ratio * draws["skin_h"]
+    vq = electrode_vpp(amp, draws["skin_q"], rng)
+    vh = electrode_vpp(amp * p.trial.ratio, draws["skin_h"], rng)
     hit = np.nonzero(vq / 2 >= trigger_v)[0]
     t_trig = float(tb[hit[0]] if hit.size else tb[0])
     window = 10 * div_s

@@ -11,7 +11,8 @@ import numpy as np
 
 from pipeline.simulate.stimulator import PULSE_PERIOD_S, PULSES_PER_BURST
 
-__all__ = ["Goniometer", "goniometer_noise", "force_fluctuation", "peak_detect", "quantise"]
+__all__ = ["Goniometer", "goniometer_noise", "force_fluctuation", "electrode_vpp", "peak_detect",
+           "quantise"]
 
 
 @dataclass(frozen=True)
@@ -78,6 +79,18 @@ def force_fluctuation(n_slots: int, slot_s: float, *, sd: float, tau_s: float,
     w = rng.normal(0.0, sd * np.sqrt(1 - a * a), n_slots)
     w[0] = rng.normal(0.0, sd)
     return lfilter([1.0], [1.0, -a], w)
+
+
+def electrode_vpp(amplitude_vpp, skin_scale: float, rng: np.random.Generator, *,
+                  burst_sd: float = 0.01) -> np.ndarray:
+    """Peak-to-peak voltage across the electrodes for each burst of amplitude ``amplitude_vpp``.
+
+    The stimulator's amplitude is calibrated on a 1 kOhm load; the skin-electrode impedance
+    scales it by ``skin_scale`` (about 0.8-0.97 here), and burst-to-burst variation adds a
+    relative noise of ``burst_sd``.
+    """
+    amp = np.asarray(amplitude_vpp, float)
+    return amp * skin_scale * (1.0 + rng.normal(0.0, burst_sd, amp.shape))
 
 
 def quantise(v, step):
