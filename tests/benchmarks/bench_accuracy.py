@@ -1,0 +1,325 @@
+"""Accuracy of the whole pipeline against the simulator's ground truth (souza2019 cohort).
+
+Generates the ``souza2019`` cohort (16 sessions, 46 closed-loop trials plus one open-loop test
+per session) with a fixed seed into a temporary folder, runs ``fes run`` on it in a subprocess
+(timed), and compares every trial of ``OUT/analysis/<volunteer>/<session>.json`` with the
+session's ``truth.json``:
+
+- response metrics (``emd_s, ppm_s, overshoot_deg, settling_s, delta_v_vpp, rise_time_s,
+  steady_error_deg``) against ``trials[i].metrics``. The truth computes them with the same
+  ``response_metrics`` on the noise-free angle, so a difference is the cost of the noise, the
+  quantisation, the smoothing and the baseline estimate; open-loop tests have ``emd_s`` only;
+- the open-loop test's first-order fit (Kp, Tp relative; delay absolute) against
+  ``trials[i].first_order`` where the truth marks it ``valid`` (noise-free fit >= 90 %);
+- the distribution of the replay r (recorded controller on the session's identified plant) and
+  of the ARX fit % (simulation; also the cross-validation fit on the next trial);
+- ``OUT/tables/trials.csv`` against analysis.json (the table must carry the same numbers).
+
+Per metric it prints N compared, N measured on one side only (truth None vs ours None: a
+disagreement on measurability), the median, 95th percentile and worst absolute error with its
+trial, and the fraction within the issue tolerance (issues 4, 5, 6). No assertion: the numbers
+are the result (``docs/ACCURACY.md``). Run with ``make bench`` or::
+
+    python tests/benchmarks/bench_accuracy.py [--seed 3] [--root DIR --out DIR] [--jobs N]
+
+``--root`` / ``--out`` reuse an existing cohort and run (no generation, no run).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+SEED = 3
+
+# Issue tolerances. Kp and Tp are relative (fraction of the truth), the rest absolute.
+TOLERANCES = {
+    "emd_s": 0.15,
+    "ppm_s": 0.1,
+    "overshoot_deg": 0.5,
+    "settling_s": 0.5,
+    "delta_v_vpp": 2.0,
+    "rise_time_s": None,
+    "steady_error_deg": None,
+    "kp_deg_per_v": 0.10,
+    "tp_s": 0.15,
+    "delay_s": 0.15,
+}
+RELATIVE = ("kp_deg_per_v", "tp_s")
+RESPONSE_METRICS = ("emd_s", "ppm_s", "overshoot_deg", "settling_s", "delta_v_vpp",
+                    "rise_time_s", "steady_error_deg")
+FIT_METRICS = ("kp_deg_per_v", "tp_s", "delay_s")
+UNITS = {"emd_s": "s", "ppm_s": "s", "overshoot_deg": "deg", "settling_s": "s",
+         "delta_v_vpp": "V", "rise_time_s": "s", "steady_error_deg": "deg",
+         "kp_deg_per_v": "rel", "tp_s": "rel", "delay_s": "s"}
+REPLAY_R_MIN = 0.95
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """One metric of one trial: truth, ours, and the reason when ours is None."""
+
+    trial: str
+    kind: str
+    metric: str
+    truth: float | None
+    ours: float | None
+    reason: str | None = None
+
+    @property
+    def error(self) -> float | None:
+        """Absolute error (relative for Kp, Tp); None unless both sides are measured."""
+        if self.truth is None or self.ours is None:
+            return None
+        if self.metric in RELATIVE:
+            return abs(self.ours - self.truth) / abs(self.truth)
+        return abs(self.ours - self.truth)
+
+
+def _load(path: Path) -> dict:
+    return json.loads(path.read_text(encoding="utf-8"))
+
+
+def compare_cohort(root: Path, out: Path) -> tuple[list[Comparison], list[dict]]:
+    """Every compared metric, and one record per trial (replay r, ARX fit, slips).
+
+    Sessions are the folders under ``root`` holding ``truth.json``; the analysis document is
+    ``out/analysis/<volunteer>/<session folder>.json`` (a missing one raises: the run failed).
+    """
+    rows: list[Comparison] = []
+    extras: list[dict] = []
+    for truth_path in sorted(Path(root).rglob("truth.json")):
+        truth = _load(truth_path)
+        doc_path = Path(out) / "analysis" / truth["volunteer"] / f"{truth_path.parent.name}.json"
+        doc = _load(doc_path)
+        ours = {t["trial"]: t for t in doc["trials"]}
+        for tt in truth["trials"]:
+            name = f"{truth['volunteer']}/{truth_path.parent.name}/{tt['id']}"
+            mine = ours.get(tt["id"])
+            if mine is None:
+                raise AssertionError(f"{doc_path}: trial {tt['id']!r} missing")
+            kind = tt["kind"]
+            m = mine.get("metrics") or {}
+            reasons = m.get("reasons") or {}
+            names = ("emd_s",) if kind == "open_loop" else RESPONSE_METRICS
+            for metric in names:
+                rows.append(Comparison(name, kind, metric, tt["metrics"].get(metric),
+                                       m.get(metric), reasons.get(metric)))
+            fo_truth = tt.get("first_order")
+            if kind == "open_loop" and fo_truth and fo_truth.get("valid"):
+                fo = mine.get("first_order") or {}
+                for metric in FIT_METRICS:
+                    rows.append(Comparison(name, kind, metric, fo_truth[metric], fo.get(metric),
+                                           (fo.get("reasons") or {}).get(metric)))
+            arx = mine.get("arx") or {}
+            replay = mine.get("replay") or {}
+            extras.append({
+                "trial": name, "kind": kind,
+                "replay_r": replay.get("r"),
+                "replay_reason": (replay.get("reasons") or {}).get("r"),
+                "arx_fit_pct": arx.get("fit_pct"),
+                "arx_val_fit_pct": (arx.get("validation") or {}).get("fit_pct"),
+                "arx_order": (arx.get("na"), arx.get("nb"), arx.get("nk")),
+                "slips": [s.get("t_s") for s in tt.get("slips", ())],
+                "saturated_fraction": tt.get("command_saturated_fraction"),
+            })
+    return rows, extras
+
+
+def summarize(rows: list[Comparison]) -> dict[str, dict]:
+    """Per metric: counts, error quantiles, worst trial, fraction within tolerance."""
+    out = {}
+    for metric in (*RESPONSE_METRICS, *FIT_METRICS):
+        mine = [r for r in rows if r.metric == metric]
+        both = [r for r in mine if r.error is not None]
+        errs = np.array([r.error for r in both])
+        worst = max(both, key=lambda r: r.error) if both else None
+        tol = TOLERANCES[metric]
+        out[metric] = {
+            "n_trials": len(mine),
+            "n_compared": len(both),
+            "n_both_none": sum(r.truth is None and r.ours is None for r in mine),
+            "n_truth_none": sum(r.truth is None and r.ours is not None for r in mine),
+            "n_ours_none": sum(r.truth is not None and r.ours is None for r in mine),
+            "median": float(np.median(errs)) if both else None,
+            "p95": float(np.percentile(errs, 95)) if both else None,
+            "worst": worst.error if worst else None,
+            "worst_trial": worst.trial if worst else None,
+            "worst_truth": worst.truth if worst else None,
+            "worst_ours": worst.ours if worst else None,
+            "tolerance": tol,
+            "within": (int(np.sum(errs <= tol + 1e-12)) if tol is not None and both else None),
+        }
+    return out
+
+
+def distribution(values) -> dict:
+    v = np.array([x for x in values if x is not None], float)
+    if v.size == 0:
+        return {"n": 0}
+    q = np.percentile(v, [0, 5, 50, 95, 100])
+    return {"n": int(v.size), "min": q[0], "p5": q[1], "median": q[2], "p95": q[3], "max": q[4]}
+
+
+def check_table(out: Path) -> list[str]:
+    """Differences between ``trials.csv`` and analysis.json for the compared columns."""
+    problems = []
+    table = Path(out) / "tables" / "trials.csv"
+    if not table.is_file():
+        return [f"{table} missing"]
+    docs = {}
+    for p in (Path(out) / "analysis").rglob("*.json"):
+        d = _load(p)
+        docs[(d["volunteer"], d["session"])] = {t["trial"]: t for t in d["trials"]}
+    with table.open(newline="", encoding="utf-8") as fh:
+        for row in csv.DictReader(fh):
+            t = docs[(row["volunteer"], row["session"])][row["trial"]]
+            pairs = [(k, (t.get("metrics") or {}).get(k)) for k in RESPONSE_METRICS]
+            pairs += [(k, (t.get("first_order") or {}).get(k)) for k in FIT_METRICS]
+            pairs += [("replay_r", (t.get("replay") or {}).get("r"))]
+            for col, want in pairs:
+                cell = row.get(col, "")
+                got = float(cell) if cell not in ("", None) else None
+                if (got is None) != (want is None) or (
+                        got is not None and not math.isclose(got, want, rel_tol=1e-9, abs_tol=1e-12)):
+                    problems.append(f"{row['volunteer']}/{row['session']}/{row['trial']} {col}: "
+                                    f"csv {cell!r}, analysis.json {want!r}")
+    return problems
+
+
+def _fmt(x, digits=3):
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def format_report(summary: dict, extras: list[dict]) -> str:
+    lines = ["metric            unit  N  one-sided  median     p95   worst  tol    within  "
+             "worst trial (truth -> ours)",
+             "                            truth/ours"]
+    for metric, s in summary.items():
+        tol = s["tolerance"]
+        within = "-" if s["within"] is None else f"{s['within']}/{s['n_compared']}"
+        worst = ("" if s["worst_trial"] is None else
+                 f"{s['worst_trial']} ({_fmt(s['worst_truth'])} -> {_fmt(s['worst_ours'])})")
+        lines.append(
+            f"{metric:17s} {UNITS[metric]:4s} {s['n_compared']:2d}  "
+            f"{s['n_truth_none']:2d}/{s['n_ours_none']:<2d}     {_fmt(s['median']):>6s}  "
+            f"{_fmt(s['p95']):>6s}  {_fmt(s['worst']):>6s}  {_fmt(tol, 2) if tol else '-':5s}  "
+            f"{within:7s} {worst}")
+    closed = [e for e in extras if e["kind"] == "closed_loop"]
+    r = distribution(e["replay_r"] for e in closed)
+    above = sum(e["replay_r"] is not None and e["replay_r"] > REPLAY_R_MIN for e in closed)
+    lines.append(
+        f"replay_r (closed loop, identified plant): n {r['n']}, min {_fmt(r.get('min'))}, "
+        f"p5 {_fmt(r.get('p5'))}, median {_fmt(r.get('median'))}, max {_fmt(r.get('max'))}; "
+        f"{above}/{len(closed)} above {REPLAY_R_MIN}")
+    for key, label in (("arx_fit_pct", "ARX fit % (simulation, own trial)"),
+                       ("arx_val_fit_pct", "ARX fit % (cross-validation, next trial)")):
+        d = distribution(e[key] for e in extras)
+        lines.append(f"{label}: n {d['n']}, min {_fmt(d.get('min'), 1)}, "
+                     f"p5 {_fmt(d.get('p5'), 1)}, median {_fmt(d.get('median'), 1)}, "
+                     f"max {_fmt(d.get('max'), 1)}")
+    return "\n".join(lines)
+
+
+def generate(root: Path, *, seed: int = SEED, cohort: str = "souza2019") -> list[Path]:
+    from pipeline.simulate import simulate_cohort
+
+    return simulate_cohort(cohort, root, seed=seed)
+
+
+def run_fes(root: Path, out: Path, *, jobs: int | None = None) -> float:
+    """``fes run ROOT --out OUT -q`` in a subprocess; returns its wall time (s)."""
+    cmd = [sys.executable, "-m", "pipeline.cli", "run", str(root), "--out", str(out), "-q"]
+    if jobs:
+        cmd += ["--jobs", str(jobs)]
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True,
+                          env={**os.environ, "MPLBACKEND": "Agg"})
+    seconds = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"fes run exited {proc.returncode}:\n{proc.stderr[-4000:]}")
+    return seconds
+
+
+def measure(root: Path | None = None, out: Path | None = None, *, seed: int = SEED,
+            jobs: int | None = None) -> dict:
+    """Generate (unless ``root``), run (unless ``out``), compare; returns everything printed."""
+    timings = {}
+    with tempfile.TemporaryDirectory(prefix="bench_accuracy_") as tmp:
+        if root is None:
+            root = Path(tmp) / "cohort"
+            t0 = time.perf_counter()
+            generate(root, seed=seed)
+            timings["simulate_s"] = time.perf_counter() - t0
+        if out is None:
+            out = Path(tmp) / "out"
+            timings["fes_run_s"] = run_fes(root, out, jobs=jobs)
+        rows, extras = compare_cohort(root, out)
+        table = check_table(out)
+    summary = summarize(rows)
+    n_sessions = len({r.trial.rsplit("/", 1)[0] for r in rows})
+    return {"rows": rows, "extras": extras, "summary": summary, "table_problems": table,
+            "timings": timings, "n_sessions": n_sessions,
+            "n_closed": sum(e["kind"] == "closed_loop" for e in extras),
+            "n_open": sum(e["kind"] == "open_loop" for e in extras)}
+
+
+def print_result(res: dict, seed: int) -> None:
+    print(f"\nsouza2019 cohort, seed {seed}: {res['n_sessions']} sessions, "
+          f"{res['n_closed']} closed-loop trials, {res['n_open']} open-loop tests")
+    if res["timings"]:
+        print("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in res["timings"].items()))
+    print(format_report(res["summary"], res["extras"]))
+    print("one-sided (truth None vs ours None) and worst cases:")
+    for r in res["rows"]:
+        if (r.truth is None) != (r.ours is None):
+            why = "" if r.reason is None else f" ({r.reason})"
+            print(f"  {r.trial} {r.metric}: truth {_fmt(r.truth)}, ours {_fmt(r.ours)}{why}")
+    low = [e for e in res["extras"] if e["kind"] == "closed_loop"
+           and (e["replay_r"] is None or e["replay_r"] <= REPLAY_R_MIN)]
+    for e in low:
+        note = f" (goniometer slip at {e['slips']} s)" if e["slips"] else ""
+        if e["replay_reason"]:
+            note += f" ({e['replay_reason']})"
+        print(f"  replay r {_fmt(e['replay_r'])} {e['trial']}{note}")
+    if res["table_problems"]:
+        print(f"trials.csv vs analysis.json: {len(res['table_problems'])} differences, e.g.")
+        for p in res["table_problems"][:5]:
+            print("  " + p)
+    else:
+        print("trials.csv carries exactly the analysis.json numbers")
+
+
+def test_bench_accuracy_souza2019():
+    print_result(measure(seed=SEED), SEED)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seed", type=int, default=SEED)
+    ap.add_argument("--root", type=Path, help="existing cohort (skip generation)")
+    ap.add_argument("--out", type=Path, help="existing fes run output (skip the run)")
+    ap.add_argument("--jobs", type=int)
+    ap.add_argument("--json", type=Path, help="also write the per-trial comparison here")
+    args = ap.parse_args(argv)
+    res = measure(args.root, args.out, seed=args.seed, jobs=args.jobs)
+    print_result(res, args.seed)
+    if args.json:
+        args.json.write_text(json.dumps(
+            {"summary": res["summary"], "extras": res["extras"], "timings": res["timings"],
+             "rows": [{**r.__dict__, "error": r.error} for r in res["rows"]]}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
