@@ -62,10 +62,24 @@ def test_a_session_does_not_depend_on_the_rest_of_the_cohort(example_root, tmp_p
 
 
 def test_committed_example_is_what_the_generator_writes(example_root, example_dir):
-    # datasets/example is `make example` (seed 1); regenerate it when the simulator changes
+    # datasets/example is `make example` (seed 1); regenerate it when the simulator changes.
+    # truth.json's metrics come from pipeline.analysis.metrics, so they are compared apart:
+    # a change of metric definitions alone must not fail this test.
     names = [str(n) for n in _files(example_root)]
-    _, mismatch, errors = filecmp.cmpfiles(example_root, example_dir, names, shallow=False)
+    data = [n for n in names if not n.endswith("truth.json")]
+    _, mismatch, errors = filecmp.cmpfiles(example_root, example_dir, data, shallow=False)
     assert mismatch == [] and errors == []
+
+    def without_metrics(path):
+        doc = json.loads(path.read_text())
+        metrics = [t.pop("metrics") for t in doc["trials"]]
+        return doc, metrics
+
+    for n in set(names) - set(data):
+        fresh, fresh_m = without_metrics(example_root / n)
+        committed, committed_m = without_metrics(example_dir / n)
+        assert fresh == committed, n
+        assert [sorted(m) for m in fresh_m] == [sorted(m) for m in committed_m]
     total = sum((example_dir / n).stat().st_size for n in names)
     assert total < 5e6
 
