@@ -18,7 +18,11 @@ Two residuals describe how well the result fits:
 
 - ``residual_s`` (seconds): RMS, over the stimulation on/off transitions of the log that fall
   inside the capture, of the time from each transition to the nearest transition of the same kind
-  in the aligned burst train (start of a train; end of a train = last onset + one burst period);
+  in the aligned burst train (start of a train; end of a train = last onset + one burst period).
+  A run of stimulation is taken from its first to after its last row whose command, times
+  ``scale``, the capture can show (above twice the envelope's ``detect_v``, in Vpp): a command
+  ramping up from 0 is seen from where it crosses the noise threshold, not from the row where
+  stimulation starts;
 - ``residual_vpp`` (volts peak-to-peak): RMS of ``env - scale * cmd`` over the compared log
   intervals, ``scale`` being the least-squares gain of measured over commanded amplitude.
 """
@@ -186,10 +190,15 @@ def align_capture(log: ControllerLog, envelope: Envelope, *, burst_hz: float = 5
         why = "no log interval with a non-zero command lies inside the capture"
         reasons.update(correlation=why, scale=why, residual_vpp=why)
 
-    residual_s, n_edges = _edge_residual(t, on, envelope, offset, period_burst_s,
+    # A burst only shows once its amplitude clears the capture's detection threshold: a train
+    # that starts with a ramp from 0 (the PI command, the stimulator's own start ramp) is seen
+    # late by how long the ramp takes to cross it, which says nothing about the clocks.
+    visible = on if gain is None else on & (gain * cmd > 2.0 * envelope.detect_v)
+    residual_s, n_edges = _edge_residual(t, on, visible, envelope, offset, period_burst_s,
                                          edge_gap_periods * period_burst_s)
     if residual_s is None:
-        reasons["residual_s"] = "no stimulation on/off transition of the log lies inside the capture"
+        reasons["residual_s"] = ("no stimulation on/off transition of the log (with an amplitude "
+                                 "above the capture's detection threshold) lies inside the capture")
     elif residual_s > warn_residual_s:
         warnings.append(f"poor capture/log alignment: on/off transitions differ by "
                         f"{residual_s:.3f} s RMS (> {warn_residual_s:g} s)")
@@ -254,8 +263,13 @@ def _plateau_middle(score: np.ndarray) -> int:
     return (top + end) // 2
 
 
-def _edge_residual(t, on, envelope: Envelope, offset_s, period_s, gap_s):
-    """RMS time from each log on/off transition to the nearest aligned train start/end."""
+def _edge_residual(t, on, visible, envelope: Envelope, offset_s, period_s, gap_s):
+    """RMS time from each log on/off transition to the nearest aligned train start/end.
+
+    The transitions of a stimulation run (rows where ``on``) are taken at its first and after its
+    last ``visible`` row (amplitude above the capture's threshold); a run with no visible row
+    has none.
+    """
     b = envelope.t_s + offset_s
     span0, span1 = envelope.span_s[0] + offset_s, envelope.span_s[1] + offset_s
     gap = np.flatnonzero(np.diff(b) > gap_s)
@@ -264,8 +278,19 @@ def _edge_residual(t, on, envelope: Envelope, offset_s, period_s, gap_s):
     # A train cut by the start or end of the capture says nothing about the stimulation edge.
     starts = starts[starts - span0 > period_s]
     ends = ends[span1 - ends > period_s]
-    log_on = t[1:][on[1:] & ~on[:-1]]
-    log_off = t[1:][~on[1:] & on[:-1]]
+    first = np.flatnonzero(on & ~np.r_[False, on[:-1]])
+    last = np.flatnonzero(on & ~np.r_[on[1:], False])
+    rows = np.flatnonzero(visible)
+    if rows.size:
+        shown_from = rows[np.minimum(np.searchsorted(rows, first), rows.size - 1)]
+        shown_to = rows[np.maximum(np.searchsorted(rows, last, side="right") - 1, 0)]
+        shown = (shown_from >= first) & (shown_from <= last)
+        # Like the transitions themselves: a run on from the first row has no on transition,
+        # one still on at the last row no off transition.
+        log_on = t[shown_from[shown & (first > 0)]]
+        log_off = t[shown_to[shown & (last < t.size - 1)] + 1]
+    else:
+        log_on = log_off = np.empty(0)
     diffs = []
     for log_edges, capture_edges in ((log_on, starts), (log_off, ends)):
         seen = log_edges[(log_edges > span0 + period_s) & (log_edges < span1 - period_s)]

@@ -20,10 +20,12 @@ Detection, in three steps:
    period (the capture too coarse to separate bursts, or bursts longer than half the period) is
    cut into consecutive windows of one period from its first active timestamp. Each burst's
    amplitude is ``vpp = max(vmax) - min(vmin)`` over it.
-3. *trains*: the stimulator never emits a lone burst, so a burst is kept only when it belongs to
-   a train of at least ``min_train_bursts`` bursts whose onsets follow each other one period
-   apart (within the onset timing uncertainty, see :func:`burst_envelope`); isolated
-   excursions (an electrical spike, a noise extreme) are dropped and counted in ``n_isolated``.
+3. *trains*: stimulation lasts many burst periods (one control period alone spans 1 to 5
+   bursts, and the amplitude changes little from one burst to the next), so a burst is kept
+   only when it belongs to a train of at least ``min_train_bursts`` bursts whose onsets follow
+   each other one period apart (within the onset timing uncertainty, see
+   :func:`burst_envelope`); isolated excursions (an electrical spike, a noise extreme) are
+   dropped and counted in ``n_isolated``.
 
 The excursion of noise alone differs between capture kinds (a normal sample is one Gaussian
 value; a peak-detect bin holds the extreme of many), which is why the threshold is a location

@@ -104,6 +104,25 @@ def test_isolated_spike_before_the_train_is_not_the_onset():
     assert abs(al.offset_s - true_offset) <= BURST_S
 
 
+def test_ramp_below_the_detection_threshold_is_not_an_edge_mismatch():
+    # Command ramping from 0 to 150 Vpp over 1 s: with a 10 V detection threshold (20 Vpp) the
+    # capture shows the train from about 0.15 s after the log's onset. That delay comes from the
+    # ramp, not from the clocks: the residual compares with the first row shown.
+    t = np.arange(0.0, 10.0, 0.05)
+    cmd = np.where((t >= 1.0) & (t < 6.0), np.round(np.minimum(150.0 * (t - 1.0), 150.0), 1), 0.0)
+    log = make_log(t, cmd)
+    env = bursts_of(log, offset_s=0.6, span_trial_s=(0.2, 9.0), scale=1.0)
+    shown = env.vpp > 20.0
+    env = Envelope(env.t_s[shown], env.vpp[shown], env.end_s[shown], env.span_s, 0.0, detect_v=10.0)
+    al = align_capture(log, env)
+    assert abs(al.offset_s - 0.6) <= BURST_S
+    assert al.n_edges == 2 and al.residual_s <= BURST_S
+    # Without the threshold (an envelope that says it saw everything above 0) the on edge
+    # is about 0.15 s off.
+    blind = Envelope(env.t_s, env.vpp, env.end_s, env.span_s, 0.0)
+    assert align_capture(log, blind).residual_s > 3 * BURST_S
+
+
 def test_log_without_stim_column_uses_the_command():
     log = open_loop()
     log = make_log(log.t_s, log.command_vpp, with_stim=False)
