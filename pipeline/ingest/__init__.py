@@ -21,11 +21,16 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from pipeline.errors import FormatError, ManifestError
+from pipeline.ingest.controller_log import read_controller_log
+from pipeline.ingest.rohde_schwarz import read_rohde_schwarz_csv
+from pipeline.ingest.scope import read_scope
+from pipeline.ingest.tektronix import read_tektronix_csv
 
 if TYPE_CHECKING:
     from pipeline.session import SessionManifest
 
-__all__ = ["IngestReport", "TrialReport", "check_session", "ingest_session"]
+__all__ = ["IngestReport", "TrialReport", "check_session", "ingest_session",
+           "read_controller_log", "read_rohde_schwarz_csv", "read_scope", "read_tektronix_csv"]
 
 logger = logging.getLogger("pipeline.ingest")
 
