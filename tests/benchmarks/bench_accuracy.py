@@ -56,6 +56,9 @@ TOLERANCES = {
     "tp_s": 0.15,
     "delay_s": 0.15,
 }
+# No issue gives a tolerance for these two; these values only decide which trials are listed and
+# explained (printed as "review" thresholds, never as acceptance).
+REVIEW = {"rise_time_s": 0.1, "steady_error_deg": 0.5}
 RELATIVE = ("kp_deg_per_v", "tp_s")
 RESPONSE_METRICS = ("emd_s", "ppm_s", "overshoot_deg", "settling_s", "delta_v_vpp",
                     "rise_time_s", "steady_error_deg")
@@ -76,6 +79,8 @@ class Comparison:
     truth: float | None
     ours: float | None
     reason: str | None = None
+    cause: str | None = None
+    detail: str = ""
 
     @property
     def error(self) -> float | None:
@@ -89,6 +94,119 @@ class Comparison:
 
 def _load(path: Path) -> dict:
     return json.loads(path.read_text(encoding="utf-8"))
+
+
+def _tolerance(metric: str) -> float:
+    tol = TOLERANCES[metric]
+    return REVIEW[metric] if tol is None else tol
+
+
+class _Trajectory:
+    """A trial's analysis.json trajectory (onset-relative grid) and the level uncertainty."""
+
+    def __init__(self, trial_doc: dict, baseline_s: float):
+        tj = trial_doc["trajectory"]
+        self.t = np.array(tj["t_s"], float)
+        self.theta = np.array(tj["smoothed_deg"], float)
+        self.u = np.array(tj["command_vpp"], float)
+        dt = float(trial_doc["log_period_s"])
+        n_pre = max(1, int(round(baseline_s / dt)))
+        r = float((trial_doc.get("smoothing") or {}).get("r") or 0.0)
+        # Two standard errors of a baseline averaged over the pre-stimulus samples: how far the
+        # relative angle of any estimator may sit from the truth's, whatever it does afterwards.
+        self.level_deg = 2.0 * math.sqrt(r / n_pre)
+
+    def near_edge(self, a_s: float, b_s: float, edge) -> float:
+        """Smallest distance (deg) of theta to ``edge(theta)`` = 0 between times a and b."""
+        lo, hi = sorted((a_s, b_s))
+        i0 = max(int(np.searchsorted(self.t, lo)) - 1, 0)
+        i1 = int(np.searchsorted(self.t, hi, side="right")) + 1
+        return float(np.min(np.abs(edge(self.theta[i0:i1]))))
+
+    def first_up(self, level: float) -> float | None:
+        """First up-crossing of ``level`` after onset, interpolated (s)."""
+        i = np.flatnonzero((self.t >= 0) & (self.theta >= level))
+        if i.size == 0:
+            return None
+        k = int(i[0])
+        if k == 0 or self.t[k - 1] < 0:
+            return float(max(self.t[k], 0.0))
+        y0, y1 = self.theta[k - 1], self.theta[k]
+        return float(self.t[k - 1] + (level - y0) / (y1 - y0) * (self.t[k] - self.t[k - 1]))
+
+
+def _classify(c: Comparison, tj: _Trajectory, m: dict, target: float | None, slips: list,
+              on_s: float, off_s: float, related: dict) -> Comparison:
+    """Attach the cause of an out-of-tolerance or one-sided comparison (None when fine).
+
+    Causes: ``slip`` (a goniometer slip, listed in truth.json, falls inside what the metric
+    reads: the recording is no longer the angle); ``noise-limited`` (between the two times the
+    smoothed angle stays within the baseline's level uncertainty of the definition's edge, so
+    the crossing time is not determined by the data); ``emd threshold`` (the truth's threshold
+    is 0.5 deg on a noise-free angle, ours ``max(0.5, 3 sigma)``: the error is the time the
+    angle takes between the two levels); ``follows ppm`` (delta V reads the command held at the
+    first passage: within the first-passage error the command moves by the difference).
+    """
+    from dataclasses import replace
+
+    tol = _tolerance(c.metric)
+    one_sided = (c.truth is None) != (c.ours is None)
+    if not one_sided and (c.error is None or c.error <= tol + 1e-12):
+        return c
+    rel = [s - on_s for s in slips if on_s <= s <= off_s]
+    ref = max(v for v in (c.truth, c.ours, 0.0) if v is not None)
+    if rel:
+        reads_to = {"emd_s": ref + 0.2, "ppm_s": ref, "rise_time_s": ref}.get(c.metric, math.inf)
+        if min(rel) <= reads_to:
+            return replace(c, cause="slip", detail=f"slip at {min(rel):.2f} s after onset")
+    if c.metric == "emd_s" and c.ours is not None and c.truth is not None:
+        h = float(m.get("emd_threshold_deg") or 0.5)
+        a, b = tj.first_up(0.5), tj.first_up(h)
+        if h > 0.5 and a is not None and b is not None:
+            shift = b - a
+            left = abs(c.ours - shift - c.truth)
+            if left <= TOLERANCES["emd_s"]:
+                return replace(c, cause="emd threshold", detail=(
+                    f"h {h:.2f} deg vs 0.5: angle takes {shift:.3f} s between them; "
+                    f"error at 0.5 deg {left:.3f} s"))
+        lo, hi = tj.first_up(0.5 - tj.level_deg), tj.first_up(h + tj.level_deg)
+        tol = TOLERANCES["emd_s"]
+        if lo is not None and hi is not None and lo - tol <= c.truth <= hi + tol:
+            return replace(c, cause="noise-limited", detail=(
+                f"truth within the times our angle takes from 0.5 - {tj.level_deg:.3f} deg to "
+                f"h + {tj.level_deg:.3f} deg ({lo:.3f}-{hi:.3f} s; threshold and baseline "
+                "uncertainty together)"))
+    if target is not None and c.metric in ("ppm_s", "rise_time_s", "settling_s") and not one_sided:
+        band = 0.05 * target
+        if c.metric == "ppm_s":
+            a, b, edge = c.truth, c.ours, (lambda th: th - target)
+        elif c.metric == "settling_s":
+            a, b, edge = c.truth, c.ours, (lambda th: np.abs(th - target) - band)
+        else:
+            t10 = tj.first_up(0.1 * target) or 0.0
+            a, b, edge = t10 + c.truth, t10 + c.ours, (lambda th: th - 0.9 * target)
+        dist = tj.near_edge(a, b, edge)
+        if dist <= tj.level_deg:
+            return replace(c, cause="noise-limited", detail=(
+                f"angle within {dist:.3f} deg of the edge (level uncertainty "
+                f"{tj.level_deg:.3f} deg) between the two times"))
+    if c.metric in ("overshoot_deg", "delta_v_vpp") and one_sided and target is not None:
+        if abs(float(np.max(tj.theta[(tj.t >= 0) & (tj.t <= off_s - on_s)])) - target) \
+                <= tj.level_deg:
+            return replace(c, cause="noise-limited", detail="peak within the level uncertainty "
+                           "of the target")
+    if c.metric == "delta_v_vpp" and not one_sided:
+        ppm = related.get("ppm_s")
+        if ppm is not None and ppm.truth is not None and ppm.ours is not None:
+            held = [tj.u[max(int(np.searchsorted(tj.t, x, side="right")) - 1, 0)]
+                    for x in (ppm.truth, ppm.ours)]
+            jump = abs(held[1] - held[0])
+            if abs(jump - c.error) <= 0.01 + 1e-6 * abs(c.truth):
+                why = ppm.cause or f"within tolerance ({ppm.error:.3f} s)"
+                return replace(c, cause="follows ppm", detail=(
+                    f"first-passage error {ppm.error:.3f} s ({why}); the held command differs "
+                    f"by {jump:.2f} V between the two times"))
+    return replace(c, cause="unexplained")
 
 
 def compare_cohort(root: Path, out: Path) -> tuple[list[Comparison], list[dict]]:
@@ -112,16 +230,24 @@ def compare_cohort(root: Path, out: Path) -> tuple[list[Comparison], list[dict]]
             kind = tt["kind"]
             m = mine.get("metrics") or {}
             reasons = m.get("reasons") or {}
+            tj = _Trajectory(mine, float(doc["params"]["metrics"]["baseline_s"]))
+            slips = [sl["t_s"] for sl in tt.get("slips", ())]
+            on_s, off_s = float(tt["stim_on_s"]), float(tt["stim_off_s"])
             names = ("emd_s",) if kind == "open_loop" else RESPONSE_METRICS
+            related: dict[str, Comparison] = {}
             for metric in names:
-                rows.append(Comparison(name, kind, metric, tt["metrics"].get(metric),
-                                       m.get(metric), reasons.get(metric)))
+                c = Comparison(name, kind, metric, tt["metrics"].get(metric), m.get(metric),
+                               reasons.get(metric))
+                c = _classify(c, tj, m, mine.get("target_deg"), slips, on_s, off_s, related)
+                related[metric] = c
+                rows.append(c)
             fo_truth = tt.get("first_order")
             if kind == "open_loop" and fo_truth and fo_truth.get("valid"):
                 fo = mine.get("first_order") or {}
                 for metric in FIT_METRICS:
-                    rows.append(Comparison(name, kind, metric, fo_truth[metric], fo.get(metric),
-                                           (fo.get("reasons") or {}).get(metric)))
+                    c = Comparison(name, kind, metric, fo_truth[metric], fo.get(metric),
+                                   (fo.get("reasons") or {}).get(metric))
+                    rows.append(_classify(c, tj, m, None, slips, on_s, off_s, related))
             arx = mine.get("arx") or {}
             replay = mine.get("replay") or {}
             extras.append({
@@ -137,30 +263,41 @@ def compare_cohort(root: Path, out: Path) -> tuple[list[Comparison], list[dict]]
     return rows, extras
 
 
+def _stats(mine: list[Comparison]) -> dict:
+    both = [r for r in mine if r.error is not None]
+    errs = np.array([r.error for r in both])
+    worst = max(both, key=lambda r: r.error) if both else None
+    tol = _tolerance(mine[0].metric) if mine else None
+    return {
+        "n_trials": len(mine),
+        "n_compared": len(both),
+        "n_both_none": sum(r.truth is None and r.ours is None for r in mine),
+        "n_truth_none": sum(r.truth is None and r.ours is not None for r in mine),
+        "n_ours_none": sum(r.truth is not None and r.ours is None for r in mine),
+        "median": float(np.median(errs)) if both else None,
+        "p95": float(np.percentile(errs, 95)) if both else None,
+        "worst": worst.error if worst else None,
+        "worst_trial": worst.trial if worst else None,
+        "worst_truth": worst.truth if worst else None,
+        "worst_ours": worst.ours if worst else None,
+        "within": int(np.sum(errs <= tol + 1e-12)) if both else None,
+    }
+
+
 def summarize(rows: list[Comparison]) -> dict[str, dict]:
-    """Per metric: counts, error quantiles, worst trial, fraction within tolerance."""
+    """Per metric: counts, error quantiles, worst trial, fraction within tolerance, for every
+    trial and for the trials without a goniometer slip in what the metric reads; and the
+    number of out-of-tolerance (or one-sided) comparisons per cause."""
     out = {}
     for metric in (*RESPONSE_METRICS, *FIT_METRICS):
         mine = [r for r in rows if r.metric == metric]
-        both = [r for r in mine if r.error is not None]
-        errs = np.array([r.error for r in both])
-        worst = max(both, key=lambda r: r.error) if both else None
-        tol = TOLERANCES[metric]
-        out[metric] = {
-            "n_trials": len(mine),
-            "n_compared": len(both),
-            "n_both_none": sum(r.truth is None and r.ours is None for r in mine),
-            "n_truth_none": sum(r.truth is None and r.ours is not None for r in mine),
-            "n_ours_none": sum(r.truth is not None and r.ours is None for r in mine),
-            "median": float(np.median(errs)) if both else None,
-            "p95": float(np.percentile(errs, 95)) if both else None,
-            "worst": worst.error if worst else None,
-            "worst_trial": worst.trial if worst else None,
-            "worst_truth": worst.truth if worst else None,
-            "worst_ours": worst.ours if worst else None,
-            "tolerance": tol,
-            "within": (int(np.sum(errs <= tol + 1e-12)) if tol is not None and both else None),
-        }
+        causes: dict[str, int] = {}
+        for r in mine:
+            if r.cause:
+                causes[r.cause] = causes.get(r.cause, 0) + 1
+        out[metric] = {**_stats(mine), "tolerance": TOLERANCES[metric],
+                       "review": REVIEW.get(metric), "causes": causes,
+                       "no_slip": _stats([r for r in mine if r.cause != "slip"])}
     return out
 
 
@@ -207,15 +344,24 @@ def format_report(summary: dict, extras: list[dict]) -> str:
              "worst trial (truth -> ours)",
              "                            truth/ours"]
     for metric, s in summary.items():
-        tol = s["tolerance"]
-        within = "-" if s["within"] is None else f"{s['within']}/{s['n_compared']}"
-        worst = ("" if s["worst_trial"] is None else
-                 f"{s['worst_trial']} ({_fmt(s['worst_truth'])} -> {_fmt(s['worst_ours'])})")
-        lines.append(
-            f"{metric:17s} {UNITS[metric]:4s} {s['n_compared']:2d}  "
-            f"{s['n_truth_none']:2d}/{s['n_ours_none']:<2d}     {_fmt(s['median']):>6s}  "
-            f"{_fmt(s['p95']):>6s}  {_fmt(s['worst']):>6s}  {_fmt(tol, 2) if tol else '-':5s}  "
-            f"{within:7s} {worst}")
+        for label, st in (("", s), ("  no slip", s["no_slip"])):
+            if label and st["n_compared"] == s["n_compared"]:
+                continue
+            tol = s["tolerance"] if s["tolerance"] is not None else s["review"]
+            mark = "" if s["tolerance"] is not None else "*"
+            within = "-" if st["within"] is None else f"{st['within']}/{st['n_compared']}"
+            worst = ("" if st["worst_trial"] is None else
+                     f"{st['worst_trial']} ({_fmt(st['worst_truth'])} -> {_fmt(st['worst_ours'])})")
+            lines.append(
+                f"{(label or metric):17s} {UNITS[metric]:4s} {st['n_compared']:2d}  "
+                f"{st['n_truth_none']:2d}/{st['n_ours_none']:<2d}     {_fmt(st['median']):>6s}  "
+                f"{_fmt(st['p95']):>6s}  {_fmt(st['worst']):>6s}  {_fmt(tol, 2) + mark:6s} "
+                f"{within:7s} {worst}")
+        if s["causes"]:
+            lines.append("    out of tolerance or one-sided, by cause: " + ", ".join(
+                f"{k} {v}" for k, v in sorted(s["causes"].items())))
+    lines.append("(* no issue tolerance: a review threshold that only lists outliers; rel = "
+                 "relative error; one-sided = measured by the truth only / by us only)")
     closed = [e for e in extras if e["kind"] == "closed_loop"]
     r = distribution(e["replay_r"] for e in closed)
     above = sum(e["replay_r"] is not None and e["replay_r"] > REPLAY_R_MIN for e in closed)
@@ -281,11 +427,13 @@ def print_result(res: dict, seed: int) -> None:
     if res["timings"]:
         print("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in res["timings"].items()))
     print(format_report(res["summary"], res["extras"]))
-    print("one-sided (truth None vs ours None) and worst cases:")
+    print("every comparison out of tolerance or measured on one side only, with its cause:")
     for r in res["rows"]:
-        if (r.truth is None) != (r.ours is None):
-            why = "" if r.reason is None else f" ({r.reason})"
-            print(f"  {r.trial} {r.metric}: truth {_fmt(r.truth)}, ours {_fmt(r.ours)}{why}")
+        if r.cause:
+            err = "" if r.error is None else f", error {_fmt(r.error)}"
+            why = "" if r.reason is None else f"; ours None: {r.reason}"
+            print(f"  {r.metric} {r.trial}: truth {_fmt(r.truth)}, ours {_fmt(r.ours)}{err}: "
+                  f"{r.cause} ({r.detail}{why})")
     low = [e for e in res["extras"] if e["kind"] == "closed_loop"
            and (e["replay_r"] is None or e["replay_r"] <= REPLAY_R_MIN)]
     for e in low:
