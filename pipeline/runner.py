@@ -43,7 +43,7 @@ from pipeline._cache import (
     sha256_json,
     temp_path,
 )
-from pipeline._executors import default_jobs, map_dask, map_processes, map_serial
+from pipeline._executors import Executor, default_jobs
 from pipeline.errors import FormatError, ManifestError
 
 logger = logging.getLogger("pipeline.runner")
@@ -139,11 +139,25 @@ class CohortContext:
         ``(volunteer, session)`` pairs, sorted.
     memo : dict
         Decoded analysis documents shared by the cohort stages.
+    executor : Executor or None
+        The run's workers, for cohort stages that fan out (one report page per volunteer);
+        None runs everything in this process.
     """
 
     out: Path
     sessions: tuple[tuple[str, str], ...]
     memo: dict = field(default_factory=dict, compare=False, repr=False)
+    executor: Executor | None = field(default=None, compare=False, repr=False)
+
+    def map(self, fn: Callable, tasks: list) -> list:
+        """``[fn(task) for task in tasks]`` on the run's workers; re-raises a task's error."""
+        executor = self.executor if self.executor is not None else Executor("local", jobs=1)
+        results: list = [None] * len(tasks)
+        for i, outcome in executor.map(fn, tasks):
+            if isinstance(outcome, BaseException):
+                raise outcome
+            results[i] = outcome
+        return results
 
     label = "cohort"
 
@@ -348,12 +362,44 @@ def _report_dir(ctx: CohortContext) -> Path:
     return ctx.out / "reports"
 
 
+def _volunteer_page(task: tuple[str, list[dict], dict]) -> tuple[str, str]:
+    """``(file name, HTML)`` of one volunteer's report (a task for the run's workers)."""
+    volunteer, docs, context = task
+    html = "pipeline.report.html"
+    tables = "pipeline.report.tables"
+    # The page reads only this volunteer's rows and within-session pairs, so its own tables are
+    # enough (and much smaller to ship to a worker than the cohort's).
+    page = _stage_function("report", html, "render_volunteer_report")(
+        volunteer, docs, trials_df=_stage_function("report", tables, "trials_table")(docs),
+        corr_df=_stage_function("report", tables, "correlation_table")(docs), context=context)
+    return _stage_function("report", html, "volunteer_filename")(volunteer), page
+
+
 def _report_worker(*, ctx, in_files, out_files, config):
-    build_reports = _stage_function("report", "pipeline.report", "build_reports")
+    # pipeline.report.build_reports renders the same pages one after the other; the volunteer
+    # pages are independent, so they go to the run's workers while this process renders the
+    # cohort page.
+    html = "pipeline.report.html"
     summary = _read_json(in_files.pop("sessions"))
     docs = ctx.load_docs(in_files)
     trials, correlations = _cohort_tables(ctx, docs)
-    pages = build_reports(docs, trials_df=trials, corr_df=correlations, run_doc=summary)
+    context = {"input_hashes": {f"{s['volunteer']}/{s['session']}": s["input_hash"]
+                                for s in summary["sessions"]}}
+    volunteers = list(dict.fromkeys(str(d.get("volunteer")) for d in docs))
+    tasks = [(v, [d for d in docs if d.get("volunteer") == v], context) for v in volunteers]
+    executor = ctx.executor if ctx.executor is not None else Executor("local", jobs=1)
+    pending = executor.map(_volunteer_page, tasks)  # submitted now, collected below
+    pages = {
+        "index.html": _stage_function("report", html, "render_index")(
+            volunteers, run_doc=summary, context=context),
+        "cohort.html": _stage_function("report", html, "render_cohort_report")(
+            docs, trials_df=trials, corr_df=correlations, run_doc=summary, context=context),
+    }
+    for _, outcome in pending:
+        if isinstance(outcome, BaseException):
+            raise outcome
+        name, text = outcome
+        pages[name] = text
     for name, text in pages.items():
         out_files[name].write_text(text, encoding="utf-8")
 
@@ -940,11 +986,11 @@ def run(
                         registry=registry if custom_registry else None, **p)
             for p in planned
         ]
-        results.extend(_run_sessions(tasks, jobs=jobs, executor=executor, scheduler=scheduler,
-                                     force=force, progress=progress))
-        results.sort(key=lambda r: (r.volunteer, r.session, r.path))
-        cohort = _run_cohort(out, results, cohort_stages, registry, slices, force=force,
-                             progress=progress)
+        with Executor(executor, jobs=jobs, scheduler=scheduler) as workers:
+            results.extend(_run_sessions(tasks, workers, force=force, progress=progress))
+            results.sort(key=lambda r: (r.volunteer, r.session, r.path))
+            cohort = _run_cohort(out, results, cohort_stages, registry, slices, workers,
+                                 force=force)
         report = RunReport(started=started, finished=_now(), sessions=results, cohort=cohort,
                            run_json=out / record_name, out=out)
         record = {
@@ -967,8 +1013,8 @@ def _log_result(result: SessionResult) -> None:
         logger.error("%s failed: %s", label, result.error)
 
 
-def _run_sessions(tasks: list[SessionTask], *, jobs: int, executor: str, scheduler: str | None,
-                  force: bool, progress: bool) -> list[SessionResult]:
+def _run_sessions(tasks: list[SessionTask], executor: Executor, *, force: bool,
+                  progress: bool) -> list[SessionResult]:
     """Check every session's cache here, then send the sessions with work to the executor."""
     from tqdm import tqdm
 
@@ -985,16 +1031,7 @@ def _run_sessions(tasks: list[SessionTask], *, jobs: int, executor: str, schedul
                 bar.update()
             else:
                 todo.append(task)
-        if not todo:
-            return results
-        workers = min(jobs, len(todo))
-        if executor == "dask":
-            outcomes = map_dask(process_session, todo, jobs=jobs, scheduler=scheduler)
-        elif workers == 1:
-            outcomes = map_serial(process_session, todo)
-        else:
-            outcomes = map_processes(process_session, todo, jobs=workers)
-        for i, outcome in outcomes:
+        for i, outcome in executor.map(process_session, todo):
             if isinstance(outcome, BaseException):
                 task = todo[i]
                 error = f"{type(outcome).__name__}: worker lost while processing this session ({outcome})"
@@ -1027,14 +1064,14 @@ def _write_summary(ctx: CohortContext, results: list[SessionResult]) -> None:
 
 
 def _run_cohort(out: Path, results: list[SessionResult], names: tuple[str, ...],
-                registry: Mapping[str, Stage], slices: dict, *, force: bool,
-                progress: bool) -> dict[str, dict]:
+                registry: Mapping[str, Stage], slices: dict, executor: Executor, *,
+                force: bool) -> dict[str, dict]:
     """Run the cohort stages over every session that has a valid analysis.json."""
     usable = tuple(sorted(
         (r.volunteer, r.session) for r in results
         if r.status != "failed" and (out / "analysis" / r.volunteer / f"{r.session}.json").is_file()
     ))
-    ctx = CohortContext(out, usable)
+    ctx = CohortContext(out, usable, executor=executor)
     _write_summary(ctx, results)
     cohort: dict[str, dict] = {}
     for name in names:
@@ -1105,12 +1142,11 @@ def validate(root: str | Path, *, jobs: int | None = None, progress: bool = Fals
     if not folders:
         raise UsageError(f"{root}: no session folder (holding a session.toml) found")
     jobs = min(default_jobs() if jobs is None else jobs, len(folders))
-    outcomes = (map_serial(_validate_one, folders) if jobs <= 1
-                else map_processes(_validate_one, folders, jobs=jobs))
     results: list[ValidateResult | None] = [None] * len(folders)
-    with tqdm(total=len(folders), desc="validate", unit="session", disable=not progress,
-              leave=False) as bar:
-        for i, outcome in outcomes:
+    with Executor("local", jobs=jobs) as executor, tqdm(
+            total=len(folders), desc="validate", unit="session", disable=not progress,
+            leave=False) as bar:
+        for i, outcome in executor.map(_validate_one, folders):
             if isinstance(outcome, BaseException):
                 outcome = ValidateResult(str(folders[i]), "failed",
                                          f"{type(outcome).__name__}: {outcome}")

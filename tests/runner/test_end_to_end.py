@@ -266,3 +266,22 @@ def test_view_saves_a_recording(reference, tmp_path):
     assert cli.main(["view", str(mcap), "--save", str(target)]) == 0
     assert target.stat().st_size > 0
     assert cli.main(["view", str(tmp_path / "missing.mcap")]) == 2
+
+
+def test_dask_scheduler_address_and_a_failing_task(corrupt_cohort, reference, tmp_path):
+    from distributed import LocalCluster
+
+    root, capture = corrupt_cohort
+    out = tmp_path / "out"
+    shutil.copytree(reference[0], out)
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster:
+        code = cli.main(["run", str(root), "--out", str(out), "--executor", "dask",
+                         "--scheduler", cluster.scheduler_address, "-q"])
+    assert code == 1
+    record = json.loads((out / "run.json").read_text())
+    assert record["executor"] == "dask"
+    failed = [s for s in record["sessions"] if s["status"] == "failed"]
+    assert [s["volunteer"] for s in failed] == ["VBAD"]
+    assert failed[0]["error"].startswith(f"{capture}:")
+    assert tables(out) == tables(reference[0])
