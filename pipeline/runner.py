@@ -8,7 +8,8 @@ files it writes and a ``stage_config(config)`` that copies only the settings it 
 Per session (in worker processes): ``ingest`` (session folder -> MCAP), ``analyze``
 (MCAP -> analysis.json), ``rerun`` (MCAP + analysis.json -> .rrd). Per cohort (in this
 process, after every session): ``tables`` (analysis.json files -> trials.csv, trials.parquet,
-correlations.csv) and ``report`` (analysis.json files -> HTML).
+correlations.csv) and ``report`` (analysis.json files -> HTML; the per-volunteer pages are
+rendered on the run's workers, :class:`pipeline._executors.Executor`).
 
 Caching (:mod:`pipeline._cache`): a stage is skipped when the SHA-256 of its input files, its
 config slice and the package version match its record under ``OUT/.cache/`` and its outputs still
