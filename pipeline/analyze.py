@@ -44,8 +44,11 @@ _DEFAULTS: dict[str, dict[str, Any]] = {
         "emd_hold_s": 0.2,
         "baseline_s": 0.5,
         "steady_window_s": 2.0,
-        # The capture refines the log's onset only when both agree this closely (log periods).
-        "onset_refine_max_periods": 1.0,
+        # The capture's first burst refines the log's onset only inside [row - early log periods,
+        # row + late burst periods]: the stimulator fires within one burst period of the row that
+        # switches it on, so a later "first" burst means the ramp's first bursts went undetected.
+        "onset_refine_early_periods": 1.0,
+        "onset_refine_late_bursts": 1.0,
     },
     "smoothing": {"model": "cv", "method": "auto"},
     "identify": {
@@ -175,9 +178,13 @@ class _Prepared:
         self.onset_source = "log"
         mp = params["metrics"]
         if self.env_t is not None and self.env_t.size:
-            first = float(self.env_t[0])
-            if abs(first - self.stim_on) <= mp["onset_refine_max_periods"] * self.dt:
-                self.stim_on, self.onset_source = first, "capture"
+            burst_hz = float((session.metadata.get("stimulator") or {}).get("burst_hz") or 50.0)
+            lo = self.stim_on - mp["onset_refine_early_periods"] * self.dt
+            hi = self.stim_on + mp["onset_refine_late_bursts"] / burst_hz
+            # Bursts before the window are noise (or another trial), not this onset.
+            k = int(np.searchsorted(self.env_t, lo, side="left"))
+            if k < self.env_t.size and self.env_t[k] <= hi:
+                self.stim_on, self.onset_source = float(self.env_t[k]), "capture"
         gonio = session.metadata.get("goniometer") or {}
         counts = (session.metadata.get("log_format") or {}).get("angle_unit") == "counts"
         self.quantisation_deg = float(gonio.get("deg_per_count", 0.0)) if counts else 0.0
@@ -187,7 +194,7 @@ class _Prepared:
 
 
 def _metrics(p: _Prepared, params: dict):
-    mp = {k: v for k, v in params["metrics"].items() if k != "onset_refine_max_periods"}
+    mp = {k: v for k, v in params["metrics"].items() if not k.startswith("onset_refine_")}
     mp["rise_limits"] = tuple(mp["rise_limits"])
     return response_metrics(
         p.t, p.angle, p.u, p.trial.target_deg, p.stim_on, p.stim_off,

@@ -145,3 +145,31 @@ def test_trial_without_stimulation_keeps_its_row_with_reasons():
     assert row["metrics"]["emd_s"] is None
     assert doc["plant"] is None
     assert all(t["replay"] is None or t["replay"]["r"] is None for t in doc["trials"])
+
+
+@pytest.mark.parametrize(
+    ("bursts_after_row_s", "expected_shift_s"),
+    [
+        ((0.012, 0.032, 0.052), 0.012),  # first burst 12 ms after the row: the onset
+        ((-2.0, 0.012, 0.032), 0.012),  # a noise burst 2 s before stimulation is skipped
+        ((0.04, 0.06, 0.08), 0.0),  # ramp's first bursts undetected: first seen 40 ms late
+    ],
+    ids=["first-burst", "noise-before", "late-first-burst"],
+)
+def test_capture_refines_the_onset_only_with_a_burst_one_burst_period_after_the_row(
+        bursts_after_row_s, expected_shift_s):
+    """A burst follows the row that switches the stimulator on within one burst period (50 Hz:
+    20 ms); a first detected burst later than that (still inside one log period) means the
+    ramp's first bursts went undetected, so the log's row stays the onset."""
+    import dataclasses
+
+    session = _session()
+    on = PRE_S  # t01's first row with the stimulation flag on
+    times = on + np.array(bursts_after_row_s)
+    envelope = pd.DataFrame({"muscle": ["quadriceps"] * times.size, "t_s": times,
+                             "vpp": np.full(times.size, 5.0)})
+    session.trials["t01"] = dataclasses.replace(session.trials["t01"], envelope=envelope)
+    session.metadata["stimulator"] = {"max_vpp": 242.0, "burst_hz": 50.0}
+    row = next(t for t in analyze_session(session)["trials"] if t["trial"] == "t01")
+    assert row["stim_on_s"] == pytest.approx(on + expected_shift_s, abs=1e-9)
+    assert row["onset_source"] == ("capture" if expected_shift_s else "log")
