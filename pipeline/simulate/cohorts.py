@@ -1,10 +1,13 @@
-"""The bundled cohorts: the Souza (2019) protocol and a small example, as session folders.
+"""The bundled cohorts: the Souza (2019) protocol, a small knee example and a small elbow cohort.
 
 ``simulate_cohort(cohort, out_dir, seed=...)`` builds the protocol (volunteers, sessions, trials),
 draws each volunteer's leg and instruments from its own random stream
 (``SeedSequence(seed, spawn_key=(volunteer, ...))``, so one volunteer's files do not depend on the
 others), integrates every trial of the cohort in one batch (:mod:`pipeline.simulate.engine`) and
 writes the folders with :mod:`pipeline.simulate.writers` (layouts in ``datasets/README.md``).
+Knee sessions simulate a leg (:mod:`pipeline.simulate.leg`); elbow sessions
+(``SessionDef.joint == "elbow"``) an arm (:mod:`pipeline.simulate.arm`, the Barbosa 2014 plants),
+with the biceps as agonist and the triceps as antagonist.
 """
 
 from __future__ import annotations
@@ -20,6 +23,8 @@ import numpy as np
 
 from pipeline.analysis.metrics import stimulation_window
 from pipeline.simulate import writers
+from pipeline.simulate.arm import ArmParams, arm_equilibrium_vpp, arm_linear_plant
+from pipeline.simulate.elbow import ElbowBatch, ElbowParams
 from pipeline.simulate.engine import DRIVE_EVERY, DT_S, BatchSpec, run_batch
 from pipeline.simulate.instruments import (
     Goniometer,
@@ -42,9 +47,9 @@ from pipeline.simulate.stimulator import burst_times_s
 from pipeline.simulate.truth import fit_first_order_truth, open_loop_emd, trial_metrics
 
 __all__ = ["simulate_cohort", "write_sessions", "COHORTS", "TrialDef", "SessionDef", "souza2019_protocol",
-           "example_protocol"]
+           "example_protocol", "elbow_protocol"]
 
-COHORTS = ("souza2019", "example")
+COHORTS = ("souza2019", "example", "elbow")
 MAX_VPP = 242.0
 BURST_HZ = 50.0
 PULSE_US = 300.0
@@ -54,6 +59,16 @@ OL_STIM_S = 5.0
 REST_S = 20 * 60.0
 SIM_VERSION = "fes-sim/1"
 SLOT_S = DT_S * DRIVE_EVERY
+#: (agonist, antagonist) per joint: the scope channels C1, C2 and the truth's skin-scale keys.
+MUSCLES = {"knee": ("quadriceps", "hamstrings"), "elbow": ("biceps", "triceps")}
+#: Open-loop amplitude: the one whose fresh steady state is this far above rest, deg (the elbow's
+#: is Barbosa's 45 deg target).
+OL_TARGET_DEG = {"knee": 25.0, "elbow": 45.0}
+#: The Barbosa plants are slow (dominant time constants 5-10 s): the elbow's open-loop step is held
+#: about as long as the source's 30 s contractions.
+ELBOW_OL_STIM_S = 30.0
+#: Closed-loop elbow trials: PI settings that settle these plants need about 30-40 s.
+ELBOW_CL_STIM_S = 45.0
 
 # Souza (2019) Tabela 3; the source's conditions, written as the manifest's condition string.
 _CONDITIONS = {1: "tetraplegic", 2: "tetraplegic", 3: "paraplegic", 4: "tetraplegic",
@@ -107,7 +122,11 @@ class TrialDef:
 
 @dataclass(frozen=True)
 class SessionDef:
-    """One session folder: who, when, which leg, how its logs are written, and its trials."""
+    """One session folder: who, when, which joint and side, how its logs are written, its trials.
+
+    ``nominal`` holds the leg's nominal values (knee) or ``barbosa=(current_ma, subject)``
+    (elbow, a key of :data:`pipeline.simulate.elbow.BARBOSA_PLANTS`).
+    """
 
     volunteer: str
     volunteer_no: int
@@ -126,6 +145,11 @@ class SessionDef:
     date_assigned: bool = False
     scope_times: int = 20000
     nominal: dict = field(default_factory=dict)
+    joint: str = "knee"
+
+    def __post_init__(self):
+        if self.joint not in MUSCLES:
+            raise ValueError(f"SessionDef.joint must be one of {sorted(MUSCLES)}, got {self.joint!r}")
 
 
 def _souza_rows() -> list[dict]:
@@ -188,6 +212,43 @@ def example_protocol() -> list[SessionDef]:
     return [s1, s2]
 
 
+def elbow_protocol() -> list[SessionDef]:
+    """Two healthy volunteers, one right-arm session each (Barbosa 2014 plants of subject 1 at
+    36 mA and subject 2 at 50 mA): a 30 s open-loop biceps step, then 45 s PI trials with the
+    biceps alone and with the triceps as antagonist (40 % of the biceps voltage), target 45 deg.
+    The PI settings (Kc Vpp/(deg s), Tc s) were chosen by a scan of the simulated arms: Tc near
+    the plants' dominant time constant, the slowest Kc that settles within the trial."""
+    def session(no, date, key, period, trials):
+        return SessionDef(
+            volunteer=f"E{no:02d}", volunteer_no=100 + no, name=f"{date}_right",
+            date=dt.date.fromisoformat(date), side="right", condition="healthy",
+            log_period_s=period, scope_times=10000, nominal={"barbosa": key}, joint="elbow",
+            trials=(TrialDef(id="ol", kind="open_loop", muscles="biceps", stim_s=ELBOW_OL_STIM_S),
+                    *trials))
+
+    def pi(tid, muscles, kc, tc, ratio=0.0):
+        return TrialDef(id=tid, kind="closed_loop", muscles=muscles, kc=kc, tc=tc,
+                        target_deg=45.0, ratio=ratio, stim_s=ELBOW_CL_STIM_S)
+
+    return [
+        session(1, "2014-02-10", (36, 1), 0.05,
+                (pi("t01", "biceps", 0.7, 6.5), pi("t02", "biceps+triceps", 0.7, 6.5, 0.4))),
+        session(2, "2014-02-12", (50, 2), 0.1,
+                (pi("t01", "biceps", 0.4, 6.5), pi("t02", "biceps+triceps", 0.7, 8.0, 0.4))),
+    ]
+
+
+def _draw_arm(nominal: dict, rng: np.random.Generator) -> ArmParams:
+    """An arm: the session's Barbosa plant as printed, electrode and physiology drawn around it."""
+    plant = ElbowParams.from_barbosa(
+        *nominal["barbosa"], delay_s=0.0, i_th_ma=float(rng.uniform(8.0, 12.0)),
+        load_kohm=float(rng.uniform(0.9, 1.1)), triceps_gain=float(rng.uniform(0.6, 1.0)))
+    return ArmParams(
+        plant=plant, emd_s=float(rng.uniform(0.2, 0.5)), fatigue_min=float(rng.uniform(0.5, 0.75)),
+        fatigue_tau_s=float(rng.uniform(60, 150)), recovery_tau_s=float(rng.uniform(400, 900)),
+        force_cv=float(rng.uniform(0.02, 0.05)), force_tau_s=float(rng.uniform(0.6, 1.6)))
+
+
 def _draw_leg(nominal: dict, rng: np.random.Generator) -> ShankParams:
     """A leg around the volunteer's nominal values: anthropometry, passive and muscle properties."""
     def jitter(v, sd):
@@ -215,7 +276,7 @@ class _Planned:
     session: int
     trial: TrialDef
     rng: np.random.Generator
-    leg: ShankParams
+    leg: ShankParams | ArmParams
     gon: Goniometer
     ts_s: float
     n_rows: int
@@ -238,7 +299,7 @@ def _plan(sessions: list[SessionDef], seed: int):
     for si, s in enumerate(sessions):
         side_key = 0 if s.side == "right" else 1
         leg_rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(s.volunteer_no, side_key)))
-        leg = _draw_leg(s.nominal, leg_rng)
+        leg = (_draw_arm if s.joint == "elbow" else _draw_leg)(s.nominal, leg_rng)
         srng = np.random.default_rng(np.random.SeedSequence(
             seed, spawn_key=(s.volunteer_no, side_key, s.date.toordinal())))
         gon = Goniometer(zero_count=int(srng.integers(470, 560)),
@@ -249,7 +310,8 @@ def _plan(sessions: list[SessionDef], seed: int):
                  "scope_noise_v": float(srng.uniform(0.03, 0.12)),
                  "tek_serial": f"C0{int(srng.integers(10000, 99999))}"}
         session_draws.append((leg, gon, draws))
-        v_ol = equilibrium_vpp(25.0, leg)
+        v_ol = (arm_equilibrium_vpp if s.joint == "elbow" else equilibrium_vpp)(
+            OL_TARGET_DEG[s.joint], leg)
         v_ol = MAX_VPP if math.isnan(v_ol) else min(MAX_VPP, 5.0 * math.ceil(v_ol / 5.0))
         fatigue = 1.0
         clock = dt.datetime.combine(s.date, dt.time(9, 0))
@@ -334,8 +396,17 @@ def _scope_capture(p: _Planned, tb, amp, draws, *, n_times: int, div_s: float, p
 
 
 def _write_session(root: Path, s: SessionDef, trials: list[_Planned], result, cols: np.ndarray,
-                   leg: ShankParams, gon: Goniometer, draws: dict, seed: int, cohort: str) -> Path:
+                   leg: ShankParams | ArmParams, gon: Goniometer, draws: dict, seed: int,
+                   cohort: str) -> Path:
     folder = root / s.volunteer / s.name
+    agonist, antagonist = MUSCLES[s.joint]
+    elbow = s.joint == "elbow"
+
+    def plant_at(theta_deg, fatigue=1.0, ratio=0.0):
+        if elbow:
+            return arm_linear_plant(theta_deg, leg, fatigue=fatigue, triceps_ratio=ratio)
+        return linearise(leg, theta_deg, fatigue=fatigue, ham_ratio=ratio).to_dict()
+
     folder.mkdir(parents=True, exist_ok=True)
     names = {**writers.DEFAULT_COLUMNS, **(s.columns or {})}
     manifest_trials, truth_trials = [], []
@@ -382,11 +453,10 @@ def _write_session(root: Path, s: SessionDef, trials: list[_Planned], result, co
                 folder / scope_name, t_s=t_scope, channels={"C1": c1, "C2": c2},
                 max_first=p.rng.random(s.scope_times) < 0.5)
             entry["scope"] = {"file": scope_name, "format": "rohde_schwarz",
-                              "channels": {"C1": "quadriceps", "C2": "hamstrings"}}
+                              "channels": {"C1": agonist, "C2": antagonist}}
             truth["metrics"] = trial_metrics(t, result.angle_true_deg[:n, c], out,
                                              tr.target_deg, t_on, t_off)
-            truth["plant_at_target"] = linearise(leg, tr.target_deg, fatigue=p.f0,
-                                                 ham_ratio=tr.ratio).to_dict()
+            truth["plant_at_target"] = plant_at(tr.target_deg, p.f0, tr.ratio)
         else:
             scope_name = f"{tr.id}_CH1.CSV"
             n_pairs = 1250
@@ -401,19 +471,20 @@ def _write_session(root: Path, s: SessionDef, trials: list[_Planned], result, co
                 trigger_point=int(round(-t0 / (dt_s / 2))), vertical_scale_v=50.0,
                 horizontal_scale_s=1.0, serial=draws["tek_serial"])
             entry["scope"] = {"file": scope_name, "format": "tektronix",
-                              "channels": {"CH1": "quadriceps"}}
+                              "channels": {"CH1": agonist}}
             rel = result.angle_true_deg[:n, c] - result.angle_true_deg[0, c]
             truth["open_loop_vpp"] = p.v_ol
             truth["metrics"] = {"emd_s": open_loop_emd(t, result.angle_true_deg[:n, c], out,
                                                          t_on, t_off)}
             truth["first_order"] = fit_first_order_truth(t, out, rel)
-            truth["plant_at_25deg"] = linearise(leg, 25.0, fatigue=p.f0).to_dict()
+            truth[f"plant_at_{OL_TARGET_DEG[s.joint]:.0f}deg"] = plant_at(OL_TARGET_DEG[s.joint],
+                                                                       p.f0)
         entry["log"] = log_name
         entry["start"] = p.start
         truth["scope"] = {"file": scope_name, "t0_trial_s": t_trig, "alignment_offset_s": t_trig,
                           "first_burst_trial_s": float(tb[0]), "dt_s": dt_s,
-                          "skin_scale_quadriceps": draws["skin_q"],
-                          "skin_scale_hamstrings": draws["skin_h"],
+                          f"skin_scale_{agonist}": draws["skin_q"],
+                          f"skin_scale_{antagonist}": draws["skin_h"],
                           "noise_sd_v": draws["scope_noise_v"]}
         truth["slips"] = [{"t_s": float(t[e["row"]]), "offset_deg": e["offset_deg"]}
                           for e in p.slips]
@@ -422,7 +493,7 @@ def _write_session(root: Path, s: SessionDef, trials: list[_Planned], result, co
         truth_trials.append(truth)
 
     manifest = {"schema": "fes-session/1", "volunteer": s.volunteer, "date": s.date,
-                "side": s.side, "joint": "knee", "condition": s.condition}
+                "side": s.side, "joint": s.joint, "condition": s.condition}
     if s.angle_unit == "counts":
         manifest["goniometer"] = {"deg_per_count": gon.deg_per_count, "zero_count": gon.zero_count}
     manifest["stimulator"] = {"max_vpp": MAX_VPP, "burst_hz": int(BURST_HZ), "pulse_us": int(PULSE_US)}
@@ -438,8 +509,9 @@ def _write_session(root: Path, s: SessionDef, trials: list[_Planned], result, co
         "schema": SIM_VERSION, "cohort": cohort, "seed": seed, "volunteer": s.volunteer,
         "session": s.name, "date_assigned": s.date_assigned,
         "integration": {"dt_s": 1e-3, "drive_update_s": 1e-2, "method": "semi-implicit Euler"},
-        "leg": {**leg.to_dict(), "rest_angle_deg": math.degrees(rest_angle_rad(leg))},
-        "plant_fresh_at_30deg": linearise(leg, 30.0).to_dict(),
+        **({"arm": leg.to_dict(), "plant_fresh_at_45deg": plant_at(45.0)} if elbow else
+           {"leg": {**leg.to_dict(), "rest_angle_deg": math.degrees(rest_angle_rad(leg))},
+            "plant_fresh_at_30deg": plant_at(30.0)}),
         "goniometer": {**gon.to_dict(), "quantisation_step_deg": gon.deg_per_count},
         "stimulator": {"max_vpp": MAX_VPP, "burst_hz": BURST_HZ, "pulse_us": PULSE_US,
                        "ramp_s": draws["ramp_s"], "controller": "PI I-P Tustin, no anti-windup"},
@@ -457,10 +529,11 @@ def simulate_cohort(cohort: str, out_dir, *, seed: int = 0) -> list[Path]:
 
     Parameters
     ----------
-    cohort : {"souza2019", "example"}
+    cohort : {"souza2019", "example", "elbow"}
         ``souza2019``: the 46 trials of Souza (2019), 11 volunteers, each session opening with
         its open-loop test; ``example``: 2 volunteers, one session each (open-loop test and two
-        closed-loop trials).
+        closed-loop trials); ``elbow``: 2 volunteers, one arm session each (biceps open-loop
+        step, PI trials with the biceps and with biceps + triceps; :func:`elbow_protocol`).
     out_dir : path-like
         Root folder; ``<volunteer>/<session>/`` folders are created in it.
     seed : int
@@ -473,15 +546,23 @@ def simulate_cohort(cohort: str, out_dir, *, seed: int = 0) -> list[Path]:
     """
     if cohort not in COHORTS:
         raise ValueError(f"cohort must be one of {COHORTS}, got {cohort!r}")
-    sessions = souza2019_protocol() if cohort == "souza2019" else example_protocol()
+    sessions = {"souza2019": souza2019_protocol, "example": example_protocol,
+                "elbow": elbow_protocol}[cohort]()
     return write_sessions(sessions, out_dir, seed=seed, cohort=cohort)
 
 
 def write_sessions(sessions: list[SessionDef], out_dir, *, seed: int, cohort: str) -> list[Path]:
     """Simulate and write the given sessions (any protocol) under ``out_dir``; see
-    :func:`simulate_cohort`. A session's files depend only on its own definition and the seed."""
+    :func:`simulate_cohort`. A session's files depend only on its own definition and the seed;
+    the sessions must share one joint (one batch integrates one plant model)."""
+    joints = {s.joint for s in sessions}
+    if len(joints) != 1:
+        raise ValueError(f"write_sessions: the sessions mix joints {sorted(joints)}; "
+                         "simulate each joint in its own call")
     planned, draws = _plan(sessions, int(seed))
-    result = run_batch(KneeBatch([p.leg for p in planned]), _batch(planned))
+    limbs = [p.leg for p in planned]
+    plant = ElbowBatch([a.plant for a in limbs]) if joints == {"elbow"} else KneeBatch(limbs)
+    result = run_batch(plant, _batch(planned))
     root = Path(out_dir)
     folders = []
     for si, s in enumerate(sessions):
