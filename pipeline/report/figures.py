@@ -333,7 +333,8 @@ def trends_figure(panels: Sequence[Mapping], *, title: str) -> Figure:
 @_plain_text
 def groups_figure(metrics: Sequence[tuple[str, str]], groups: Mapping[str, Mapping[str, np.ndarray]],
                   *, title: str) -> Figure:
-    """Box-and-points comparison of metrics between groups (quadriceps vs quadriceps+hamstrings).
+    """Box-and-points comparison of metrics between muscle groups (e.g. q vs q+i, biceps vs
+    biceps+triceps).
 
     Parameters
     ----------

@@ -148,6 +148,17 @@ def _kind(trial: Mapping) -> str | None:
     return kind.replace("_", " ") if isinstance(kind, str) else kind
 
 
+#: The limb a session's joint moves, for labels ("within-leg correlation"); other joints: "limb".
+_LIMB = {"knee": "leg", "elbow": "arm"}
+#: Spelled-out muscle group codes (DESIGN.md section 3) for headings; other codes print as is.
+_MUSCLE_NAMES = {"q": "quadriceps", "q+i": "quadriceps + hamstrings", "biceps": "biceps",
+                 "triceps": "triceps", "biceps+triceps": "biceps + triceps"}
+
+
+def _limb(doc: Mapping) -> str:
+    return _LIMB.get(doc.get("joint"), "limb")
+
+
 def _leg_label(doc: Mapping, trial: Mapping) -> str:
     side = {"right": "right", "left": "left"}.get(doc.get("side"), str(doc.get("side")))
     return f"{doc.get('volunteer')}/{side}/{trial.get('muscles')}"
@@ -241,7 +252,7 @@ def _trials_source_table(doc: Mapping) -> dict:
             notes.cell(m.get("rise_time_s"), reason("rise_time_s")),
             notes.cell(m.get("steady_error_deg"), reason("steady_error_deg")),
         ])
-    headers = ["Test", "v/leg/muscles", "kind", "Kc", "Tc (s)", "target (deg)", "EMD (s)",
+    headers = ["Test", f"v/{_limb(doc)}/muscles", "kind", "Kc", "Tc (s)", "target (deg)", "EMD (s)",
                "overshoot (deg)", "overshoot (% of target)", "first passage PPM (s)",
                "settling TA (s)", "ΔV commanded (Vpp)", "ΔV measured (Vpp)", "rise 10-90 % (s)",
                "steady error (deg)"]
@@ -449,6 +460,7 @@ def _session_view(doc: Mapping, corr_df: pd.DataFrame, ctx: Mapping, index: int)
     view = {
         "anchor": f"session-{index}",
         "name": doc.get("session"), "side": doc.get("side"), "joint": doc.get("joint"),
+        "limb": _limb(doc),
         "condition": doc.get("condition"), "label": label, "inclusion": inclusion,
         "closed_inclusion": _inclusion([doc], [closed]),
         "trials_table": _trials_source_table(doc),
@@ -470,7 +482,7 @@ def _session_view(doc: Mapping, corr_df: pd.DataFrame, ctx: Mapping, index: int)
     corr["img"] = None
     if corr["available"] and len(corr["ids"]) >= 3:  # two trials: the table says it all
         corr["img"] = figures.fig_to_data_uri(figures.heatmap_figure(
-            corr["ids"], corr["values"], title=f"{label}: within-leg correlation"))
+            corr["ids"], corr["values"], title=f"{label}: within-{_limb(doc)} correlation"))
     view["correlation"] = corr
     plant = _section(doc, "plant")
     source = next((t for t in trials if t.get("trial") == plant.get("source_trial")), None)
@@ -714,10 +726,13 @@ def render_cohort_report(docs: Sequence[Mapping], *, trials_df: pd.DataFrame,
         panels, title=f"Metrics vs controller settings, closed-loop trials, N = {len(closed)}")),
         "table": trends_table, "inclusion": _rows_inclusion(closed)}
     groups, groups_table = _groups(closed)
+    names = [_MUSCLE_NAMES.get(g, g) for g in groups]
+    coded = " vs ".join(f"{n} ({g})" for n, g in zip(names, groups, strict=True)) or "muscle groups"
     muscles = {"img": figures.fig_to_data_uri(figures.groups_figure(
-        _GROUP_METRICS, groups, title=f"Quadriceps (q) vs quadriceps + hamstrings (q+i), "
+        _GROUP_METRICS, groups, title=f"{coded[:1].upper()}{coded[1:]}, "
         f"N = {len(closed)} closed-loop trials")), "table": groups_table,
-        "inclusion": _rows_inclusion(closed)}
+        "inclusion": _rows_inclusion(closed),
+        "heading": (" vs ".join(names) or "muscle groups").capitalize()}
     plant_panels, plant_table = _plants(docs)
     n_plants = sum(1 for d in docs if _section(d, "plant"))
     plants = {"img": figures.fig_to_data_uri(figures.distributions_figure(
