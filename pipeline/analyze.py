@@ -30,6 +30,7 @@ from pipeline.design.pi import design_pi
 from pipeline.identify.arx import select_arx
 from pipeline.identify.convert import first_order_to_tf
 from pipeline.identify.first_order import fit_first_order
+from pipeline.ingest.writer import STIMULATED
 from pipeline.replay import recommend_pi, replay
 from pipeline.store import Session, Trial
 
@@ -123,8 +124,13 @@ def _series(x: np.ndarray, decimals: int = 6) -> list:
 
 
 def _agonist(trial: Trial) -> str | None:
-    channels = trial.params.get("channels") or {}
-    return next(iter(channels.values()), None)
+    """The captured muscle that drives the angle: the first muscle of the trial's ``muscles`` code
+    (quadriceps of ``q+i``, biceps of ``biceps+triceps``) when a channel records it, else the
+    capture's first channel (a muscle name outside ``STIMULATED``)."""
+    muscles = list((trial.params.get("channels") or {}).values())
+    agonist = STIMULATED.get(trial.muscles, ("",))[0]
+    named = (m for m in muscles if str(m).strip().lower() == agonist)
+    return next(named, next(iter(muscles), None))
 
 
 def _envelope(trial: Trial) -> tuple[np.ndarray | None, np.ndarray | None]:
