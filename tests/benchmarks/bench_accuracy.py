@@ -242,8 +242,12 @@ def compare_cohort(root: Path, out: Path) -> tuple[list[Comparison], list[dict]]
                 related[metric] = c
                 rows.append(c)
             fo_truth = tt.get("first_order")
+            fo = mine.get("first_order") or {}
+            if kind == "open_loop" and fo_truth and not fo_truth.get("valid"):
+                extras_fo = {k: (fo_truth[k], fo.get(k)) for k in (*FIT_METRICS, "fit_pct")}
+            else:
+                extras_fo = None
             if kind == "open_loop" and fo_truth and fo_truth.get("valid"):
-                fo = mine.get("first_order") or {}
                 for metric in FIT_METRICS:
                     c = Comparison(name, kind, metric, fo_truth[metric], fo.get(metric),
                                    (fo.get("reasons") or {}).get(metric))
@@ -259,6 +263,7 @@ def compare_cohort(root: Path, out: Path) -> tuple[list[Comparison], list[dict]]
                 "arx_order": (arx.get("na"), arx.get("nb"), arx.get("nk")),
                 "slips": [s.get("t_s") for s in tt.get("slips", ())],
                 "saturated_fraction": tt.get("command_saturated_fraction"),
+                "first_order_not_valid": extras_fo,
             })
     return rows, extras
 
@@ -434,6 +439,12 @@ def print_result(res: dict, seed: int) -> None:
             why = "" if r.reason is None else f"; ours None: {r.reason}"
             print(f"  {r.metric} {r.trial}: truth {_fmt(r.truth)}, ours {_fmt(r.ours)}{err}: "
                   f"{r.cause} ({r.detail}{why})")
+    for e in res["extras"]:
+        if e["first_order_not_valid"]:
+            fo = e["first_order_not_valid"]
+            print(f"  not first order (truth fit {fo['fit_pct'][0]:.1f} % < 90 %, not scored) "
+                  f"{e['trial']}: " + ", ".join(f"{k} {_fmt(a)} -> {_fmt(b)}"
+                                                for k, (a, b) in fo.items()))
     low = [e for e in res["extras"] if e["kind"] == "closed_loop"
            and (e["replay_r"] is None or e["replay_r"] <= REPLAY_R_MIN)]
     for e in low:
