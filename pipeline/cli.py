@@ -150,7 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="write a recording instead of opening the viewer")
 
     p = sub.add_parser("simulate", parents=[common], help="write a simulated cohort")
-    p.add_argument("--cohort", choices=("souza2019", "example"), required=True)
+    p.add_argument("--cohort", choices=("souza2019", "example", "elbow"), required=True)
     p.add_argument("--out", metavar="DIR", type=Path, required=True)
     p.add_argument("--seed", type=int, default=None)
 
