@@ -8,6 +8,7 @@ No timed assertions: the figures are printed for the report (``make bench``).
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -93,18 +94,26 @@ def test_bench_run(tmp_path):
         n = _copy_cohort(base, root, scale)
         out = tmp_path / f"out{scale}"
         cmd = _fes("run", str(root), "--out", str(out), "--quiet")
+        load_before = os.getloadavg()[0]
         cold, code, peaks, main_pid = _timed_run(cmd)
         warm, code_warm, _, _ = _timed_run(cmd)
+        # The machine is shared: the load average says how much other work ran meanwhile, and a
+        # warm run that still ran stages (the code changed in between) is not a warm figure.
+        load = max(load_before, os.getloadavg()[0])
+        record = json.loads((out / "run.json").read_text())
+        warm_ran = sum(e["action"] == "ran" for s in record["sessions"] for e in s["log"])
         workers = len(peaks) - 1  # children: pool workers (and multiprocessing's resource tracker)
         worker_peak = max((v for k, v in peaks.items() if k != main_pid), default=0)
         rows.append((scale, n, cold, warm, peaks.get(main_pid, 0), worker_peak, workers, code,
-                     code_warm))
+                     code_warm, warm_ran, load))
 
     print(f"souza2019: {rows[0][1]} sessions, {n_trials} trials; {os.cpu_count()} CPUs")
-    print("scale  sessions  cold_s  cold_s/session  warm_s  main_MB  worker_peak_MB  procs  exit")
-    for scale, n, cold, warm, main_rss, worker_rss, workers, code, code_warm in rows:
-        print(f"{scale:>4}x  {n:>8}  {cold:>6.1f}  {cold / n:>14.2f}  {warm:>6.2f}  "
-              f"{main_rss / 2**20:>7.0f}  {worker_rss / 2**20:>14.0f}  {workers:>5}  {code}/{code_warm}")
+    print("scale  sessions  cold_s  cold_s/session  warm_s  warm_ran  main_MB  worker_peak_MB  "
+          "procs  exit  load")
+    for scale, n, cold, warm, main_rss, worker_rss, workers, code, code_warm, ran, load in rows:
+        print(f"{scale:>4}x  {n:>8}  {cold:>6.1f}  {cold / n:>14.2f}  {warm:>6.2f}  {ran:>8}  "
+              f"{main_rss / 2**20:>7.0f}  {worker_rss / 2**20:>14.0f}  {workers:>5}  "
+              f"{code}/{code_warm}  {load:>4.1f}")
     cold1, n1 = rows[0][2], rows[0][1]
     for scale, n, cold, *_ in rows[1:]:
         per_session_ratio = (cold / n) / (cold1 / n1)
