@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import re
-from pathlib import Path
 
 import jsonschema
 import pandas as pd
@@ -15,6 +14,7 @@ import rerun.chunk as rc
 
 from pipeline._resources import load_schema
 from pipeline.analyze import _agonist, analyze_session, default_params
+from pipeline.report import build_reports
 from pipeline.runner import run
 from pipeline.simulate import simulate_cohort
 from pipeline.store import Trial, read_session
@@ -108,6 +108,10 @@ def test_default_delay_bound_is_flagged_not_silent(cohort):
     fo = doc["trials"][0]["first_order"]
     assert fo["delay_s"] == pytest.approx(default_params()["identify"]["delay_bounds_s"][1])
     assert any("upper bound" in w for w in fo["warnings"])
+    page = _plain(build_reports([doc])["E01.html"])
+    assert "delay at its upper bound 2 s: widen delay_bounds_s" in page
+    tuned = _plain((cohort["out"] / "reports/E01.html").read_text(encoding="utf-8"))
+    assert "upper bound" not in tuned
 
 
 def test_reports_speak_of_the_elbow(cohort):

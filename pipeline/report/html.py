@@ -16,7 +16,7 @@ The ``context`` mapping (all keys optional):
 ``input_hashes`` : dict
     ``"<volunteer>/<session>"`` -> input hash (from run.json).
 ``reference_trials`` : dict
-    ``"<volunteer>/<session>"`` -> trial id used as the reference of the within-leg correlation
+    ``"<volunteer>/<session>"`` -> trial id used as the reference of the within-leg (-arm) correlation
     table (default: the first closed-loop trial of the session, as the source's Tables 8, 10,
     17 and 19 do).
 """
@@ -225,7 +225,7 @@ def _metric_reason(trial: Mapping, section: str, key: str) -> str:
 
 
 def _trials_source_table(doc: Mapping) -> dict:
-    """The source's per-leg results layout (Tabelas 4, 6, 7, ...), with units."""
+    """The source's per-leg (per-arm) results layout (Tabelas 4, 6, 7, ...), with units."""
     notes = _Notes()
     rows = []
     for trial in doc.get("trials") or ():
@@ -282,10 +282,13 @@ def _fits_table(doc: Mapping) -> dict:
             notes.cell(arx.get("fit_pred_pct"), ar("fit_pred_pct"), 1),
             _text(val.get("trial")),
             notes.cell(val.get("fit_pct"), "no validation trial" if arx else ar("fit_pct"), 1),
+            # e.g. a delay at its bound: the estimate is the bound, not the plant's
+            _text("; ".join(fo.get("warnings") or ()) or "none"),
         ])
     headers = ["Test", "kind", "Kp (deg/Vpp)", "Tp (s)", "delay (s)", "fit (%)",
                "Kp 10-90 % rule (deg/Vpp)", "Tp rule (s)", "ARX na", "ARX nb", "ARX nk (samples)",
-               "ARX fit, simulation (%)", "ARX fit, 1-step (%)", "validated on", "validation fit (%)"]
+               "ARX fit, simulation (%)", "ARX fit, 1-step (%)", "validated on", "validation fit (%)",
+               "first-order fit warnings"]
     return _table(headers, rows, notes)
 
 
@@ -407,7 +410,7 @@ def _reference_trial(doc: Mapping, closed: Sequence[Mapping], ctx: Mapping) -> s
 
 
 def _correlation_section(doc: Mapping, corr_df: pd.DataFrame, ctx: Mapping) -> dict:
-    """Within-leg correlation against a reference trial (source Tables 5, 8, 10, 17, 19)."""
+    """Within-leg (-arm) correlation against a reference trial (source Tables 5, 8, 10, 17, 19)."""
     closed = [t for t in doc.get("trials") or () if t.get("kind") == "closed_loop"]
     reference = _reference_trial(doc, closed, ctx)
     vol, ses = doc.get("volunteer"), doc.get("session")
@@ -539,7 +542,7 @@ def _conventions(doc: Mapping) -> list[str]:
 
 def render_volunteer_report(volunteer: str, docs: Sequence[Mapping], *, trials_df: pd.DataFrame,
                             corr_df: pd.DataFrame, context: Mapping | None = None) -> str:
-    """HTML report of one volunteer: every session (leg) with its trials, fits, designs, replays.
+    """HTML report of one volunteer: every session (leg or arm) with its trials, fits, designs, replays.
 
     Parameters
     ----------
