@@ -969,6 +969,8 @@ def run(
             raise UsageError("OUT must differ from ROOT")
     elif "ingest" in session_stages:
         raise UsageError("the ingest stage needs ROOT (session folders)")
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"{out}: exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
 
     with _out_lock(out):

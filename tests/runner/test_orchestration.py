@@ -198,6 +198,14 @@ def test_usage_errors(tmp_path):
         run(tmp_path / "empty", tmp_path / "out")
     with pytest.raises(runner.UsageError, match="jobs"):
         runner.run(tmp_path / "empty", tmp_path / "out", jobs=0)
+    make_cohort(tmp_path / "root", 1)
+    (tmp_path / "file").write_text("")
+    with pytest.raises(runner.UsageError, match="not a folder"):
+        run(tmp_path / "root", tmp_path / "file")
+    with pytest.raises(runner.UsageError, match="differ"):
+        run(tmp_path / "root", tmp_path / "root")
+    with pytest.raises(runner.UsageError, match="dask"):
+        run(tmp_path / "root", tmp_path / "out", scheduler="tcp://127.0.0.1:1")
 
 
 def test_stale_temporary_files_are_removed_and_never_final(cohort):
