@@ -264,3 +264,14 @@ def test_process_pool_matches_serial_and_isolates_a_dying_worker(tmp_path):
     assert status == {"V00": "skipped", "V01": "ok", "V02": "failed", "V03": "skipped"}
     assert report.failed[0].error.startswith("BrokenProcessPool: worker lost")
     assert "V01" in (tmp_path / "pool" / "tables" / "trials.csv").read_text()
+
+
+def test_a_second_concurrent_run_on_the_same_out_is_refused(cohort):
+    fcntl = pytest.importorskip("fcntl")
+    root, _, out = cohort
+    out.mkdir()
+    with open(out / ".lock", "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a running fes run holds it
+        with pytest.raises(runner.UsageError, match="another fes run"):
+            run(root, out)
+    assert run(root, out).exit_code == 0  # released (a killed run releases it too)
