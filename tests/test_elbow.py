@@ -8,6 +8,7 @@ import json
 import re
 
 import jsonschema
+import numpy as np
 import pandas as pd
 import pytest
 import rerun.chunk as rc
@@ -17,6 +18,9 @@ from pipeline.analyze import _agonist, analyze_session, default_params
 from pipeline.report import build_reports
 from pipeline.runner import run
 from pipeline.simulate import simulate_cohort
+from pipeline.simulate.arm import ArmParams, arm_equilibrium_vpp, arm_linear_plant
+from pipeline.simulate.cohorts import elbow_protocol, example_protocol, write_sessions
+from pipeline.simulate.elbow import ElbowBatch, ElbowParams
 from pipeline.store import Trial, read_session
 
 # The elbow's apparent FOPDT delay (recruitment threshold + a slow second-order plant, about 3 s)
@@ -136,9 +140,12 @@ def test_rerun_recordings_name_the_arm_muscles(cohort):
         path = cohort["out"] / "rerun" / f"{key}.rrd"
         reader = rc.RrdReader(path)
         assert [r.recording_id for r in reader.recordings()] == [key]
-        entities = {chunk.entity_path for chunk in reader.store().stream()}
+        chunks = list(reader.store().stream())
+        entities = {chunk.entity_path for chunk in chunks}
         assert {"/joint/angle/raw", "/stim/measured/biceps", "/stim/measured/triceps"} <= entities
         assert not any(KNEE_WORDS.search(e) for e in entities), entities
+        text = " ".join(str(c.to_record_batch().to_pylist()) for c in chunks if c.is_static)
+        assert "elbow" in text and not KNEE_WORDS.search(text)
 
 
 def _trial(muscles: str, channels: dict) -> Trial:
@@ -155,3 +162,32 @@ def _trial(muscles: str, channels: dict) -> Trial:
 ])
 def test_agonist_channel_follows_the_muscles_code_not_the_channel_order(muscles, channels, expected):
     assert _agonist(_trial(muscles, channels)) == expected
+
+
+@pytest.mark.parametrize("key", [(36, 1), (50, 2)])
+def test_arm_equilibrium_and_gain_are_the_simulated_steady_state(key):
+    """Closed forms of ``pipeline.simulate.arm`` against the integrated Barbosa plant."""
+    arm = ArmParams(plant=ElbowParams.from_barbosa(*key, i_th_ma=10.0, load_kohm=1.1))
+    v_eq = arm_equilibrium_vpp(45.0, arm, fatigue=0.8)
+    batch = ElbowBatch([arm.plant])
+
+    def settle(vpp):
+        batch.y[:], batch.v[:] = 0.0, 0.0
+        drive = batch.drive(np.array([vpp]), np.array([0.4 * vpp]), 0.8)
+        for _ in range(20_000):  # 200 s at 10 ms: many dominant time constants (fixed point exact)
+            batch.step(*drive, 1e-2)
+        return float(batch.y[0])
+
+    lin = arm_linear_plant(45.0, arm, fatigue=0.8, triceps_ratio=0.4)
+    assert lin["triceps_above_threshold"]
+    y0 = settle(lin["v_eq_vpp"])
+    assert y0 == pytest.approx(45.0, abs=1e-3)
+    assert (settle(lin["v_eq_vpp"] + 1.0) - y0) == pytest.approx(lin["kp_deg_per_v"], rel=1e-3)
+    no_triceps = arm_linear_plant(45.0, arm, fatigue=0.8)
+    assert no_triceps["v_eq_vpp"] == pytest.approx(v_eq) and v_eq < lin["v_eq_vpp"]
+
+
+def test_one_batch_simulates_one_joint(tmp_path):
+    sessions = example_protocol()[:1] + elbow_protocol()[:1]
+    with pytest.raises(ValueError, match="mix joints"):
+        write_sessions(sessions, tmp_path, seed=0, cohort="mixed")

@@ -1,8 +1,8 @@
-"""Session simulator: a ground-truth leg, the Souza (2019) stimulator and instruments, and writers
-of the real file formats (``fes simulate``).
+"""Session simulator: a ground-truth leg (or arm), the Souza (2019) stimulator and instruments, and
+writers of the real file formats (``fes simulate``).
 
 The one public entry point is :func:`simulate_cohort`; the modules hold the pieces
-(``leg``, ``elbow``, ``stimulator``, ``instruments``, ``engine``, ``writers``, ``truth``,
+(``leg``, ``elbow``, ``arm``, ``stimulator``, ``instruments``, ``engine``, ``writers``, ``truth``,
 ``cohorts``).
 """
 
