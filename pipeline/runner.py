@@ -1016,6 +1016,33 @@ def _log_result(result: SessionResult) -> None:
         logger.error("%s failed: %s", label, result.error)
 
 
+def _prehash(tasks: list[SessionTask]) -> None:
+    """Hash every declared input and output of the sessions on a few threads.
+
+    hashlib releases the GIL on large buffers, so this spreads the cache check's dominant cost
+    (re-reading every file) over the cores; the digests land in the per-process memo that the
+    sequential checks then read.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    paths: set[Path] = set()
+    for task in tasks:
+        registry = task.registry if task.registry is not None else STAGES
+        ctx = SessionContext(task.out, task.volunteer, task.session, Path(task.path),
+                             task.manifest)
+        for name in task.stages:
+            with contextlib.suppress(Exception):  # the checks report what is wrong
+                paths.update(registry[name].inputs(ctx).values())
+                paths.update(registry[name].outputs(ctx).values())
+
+    def digest(path: Path) -> None:
+        with contextlib.suppress(OSError):
+            sha256_file(path)
+
+    with ThreadPoolExecutor(max_workers=max(2, default_jobs())) as pool:
+        list(pool.map(digest, sorted(p for p in paths if p.is_file())))
+
+
 def _run_sessions(tasks: list[SessionTask], executor: Executor, *, force: bool,
                   progress: bool) -> list[SessionResult]:
     """Check every session's cache here, then send the sessions with work to the executor."""
@@ -1026,6 +1053,8 @@ def _run_sessions(tasks: list[SessionTask], executor: Executor, *, force: bool,
     bar = tqdm(total=len(tasks), desc="sessions", unit="session", disable=not progress,
                dynamic_ncols=True, leave=False)
     try:
+        if not force:
+            _prehash(tasks)
         for task in tasks:
             check = process_session(replace(task, dry=True)) if not force else None
             if check is not None and not check.pending:
