@@ -923,7 +923,7 @@ def run(
     force : bool
         Run every stage regardless of the cache.
     progress : bool
-        Show a progress bar on stderr.
+        Show a progress bar on stderr (only when stderr is a terminal).
     config : dict, optional
         Stage settings keyed by stage name (e.g. ``{"analyze": {...}}``); only a stage's own key
         enters its cache key.
@@ -1050,8 +1050,9 @@ def _run_sessions(tasks: list[SessionTask], executor: Executor, *, force: bool,
 
     results: list[SessionResult] = []
     todo: list[SessionTask] = []
-    bar = tqdm(total=len(tasks), desc="sessions", unit="session", disable=not progress,
-               dynamic_ncols=True, leave=False)
+    # disable=None: tqdm shows the bar only when stderr is a terminal (no \r noise in logs)
+    bar = tqdm(total=len(tasks), desc="sessions", unit="session",
+               disable=None if progress else True, dynamic_ncols=True, leave=False)
     try:
         if not force:
             _prehash(tasks)
@@ -1176,8 +1177,8 @@ def validate(root: str | Path, *, jobs: int | None = None, progress: bool = Fals
     jobs = min(default_jobs() if jobs is None else jobs, len(folders))
     results: list[ValidateResult | None] = [None] * len(folders)
     with Executor("local", jobs=jobs) as executor, tqdm(
-            total=len(folders), desc="validate", unit="session", disable=not progress,
-            leave=False) as bar:
+            total=len(folders), desc="validate", unit="session",
+            disable=None if progress else True, leave=False) as bar:
         for i, outcome in executor.map(_validate_one, folders):
             if isinstance(outcome, BaseException):
                 outcome = ValidateResult(str(folders[i]), "failed",
