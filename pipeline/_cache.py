@@ -215,9 +215,11 @@ class StageMemory:
             else:
                 reasons.append("config changed")
         old_inputs = record.get("inputs", {})
-        changed = sorted(k for k in set(old_inputs) | set(inputs) if old_inputs.get(k) != inputs.get(k))
+        changed = sorted(k for k in set(old_inputs) | set(inputs)
+                         if old_inputs.get(k) != inputs.get(k))
         if changed:
-            shown = ", ".join(changed[:5]) + (f" and {len(changed) - 5} more" if len(changed) > 5 else "")
+            more = f" and {len(changed) - 5} more" if len(changed) > 5 else ""
+            shown = ", ".join(changed[:5]) + more
             reasons.append(f"inputs changed ({shown})")
         return "; ".join(reasons) or "cache key changed"
 
@@ -233,13 +235,17 @@ class StageMemory:
             "output_paths": {name: str(p) for name, p in sorted(out_files.items())},
             "seconds": round(seconds, 3),
         }
-        atomic_write_text(self.record_path, json.dumps(record, indent=1, sort_keys=True, default=str) + "\n")
+        self._write(record)
 
     def save_failure(self, decision: Decision, config: dict, error: str) -> None:
         """Record a data error (bad input file): rerunning on the same bytes cannot succeed."""
         record = {"stage": self.stage, "version": self.version, "key": decision.key,
                   "config": config, "inputs": decision.inputs, "error": error}
-        atomic_write_text(self.record_path, json.dumps(record, indent=1, sort_keys=True, default=str) + "\n")
+        self._write(record)
+
+    def _write(self, record: dict) -> None:
+        text = json.dumps(record, indent=1, sort_keys=True, default=str)
+        atomic_write_text(self.record_path, text + "\n")
 
     def forget(self) -> None:
         """Delete the record (the outputs it described are gone or stale)."""

@@ -79,7 +79,8 @@ def _numbers(text: str) -> list[float]:
     try:
         values = [float(v) for v in text.replace(",", " ").split()]
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected numbers separated by spaces, got {text!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"expected numbers separated by spaces, got {text!r}") from None
     if not values:
         raise argparse.ArgumentTypeError("expected at least one number")
     return values

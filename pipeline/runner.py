@@ -70,7 +70,7 @@ class StageUnavailable(RuntimeError):
 
 
 def _stage_function(stage: str, module: str, name: str) -> Callable:
-    """Import ``module.name`` for ``stage`` at call time, with an error that says what is missing."""
+    """Import ``module.name`` for ``stage`` when it runs; the error says what is missing."""
     try:
         return getattr(importlib.import_module(module), name)
     except (ImportError, AttributeError) as exc:
@@ -406,13 +406,16 @@ def _report_worker(*, ctx, in_files, out_files, config):
 
 
 STAGES: dict[str, Stage] = {
-    "ingest": Stage("ingest", "session", _ingest_inputs, _ingest_outputs, _ingest_worker, _no_config),
+    "ingest": Stage(
+        "ingest", "session", _ingest_inputs, _ingest_outputs, _ingest_worker, _no_config
+    ),
     "analyze": Stage(
         "analyze", "session", _analyze_inputs, _analyze_outputs, _analyze_worker, _analyze_config
     ),
     "rerun": Stage("rerun", "session", _rerun_inputs, _rerun_outputs, _rerun_worker, _no_config),
     "tables": Stage(
-        "tables", "cohort", CohortContext.analysis_inputs, _tables_outputs, _tables_worker, _no_config
+        "tables", "cohort", CohortContext.analysis_inputs, _tables_outputs, _tables_worker,
+        _no_config,
     ),
     "report": Stage("report", "cohort", _report_inputs, _report_outputs, _report_worker, _no_config,
                     output_dir=_report_dir),
@@ -443,7 +446,8 @@ def to_jsonable(obj):
 
 def dump_json(doc) -> str:
     """Deterministic JSON text: sorted keys, shortest round-trip floats, one trailing newline."""
-    return json.dumps(to_jsonable(doc), sort_keys=True, indent=1, ensure_ascii=False, allow_nan=False) + "\n"
+    return json.dumps(to_jsonable(doc), sort_keys=True, indent=1, ensure_ascii=False,
+                      allow_nan=False) + "\n"
 
 
 def _read_json(path: Path):
@@ -830,10 +834,11 @@ def _plan_from_root(root: Path) -> tuple[list[dict], list[SessionResult]]:
         except Exception as exc:
             error, frames = describe_error(exc)
             toml = folder / "session.toml"
+            toml_hash = {"session.toml": sha256_file(toml)} if toml.is_file() else None
             failed.append(SessionResult(
                 volunteer=folder.parent.name, session=folder.name, path=str(folder),
                 status="failed", error=error, traceback=frames or None,
-                input_hash=sha256_json({"session.toml": sha256_file(toml)}) if toml.is_file() else None,
+                input_hash=sha256_json(toml_hash) if toml_hash else None,
                 log=[StageLogEntry("manifest", "failed", error, 0.0).to_dict()],
             ))
     return planned, failed
@@ -999,8 +1004,9 @@ def run(
         record = {
             "version": __version__, "started": report.started, "finished": report.finished,
             "root": str(root) if root is not None else None, "out": str(out),
-            "requested_stages": list(session_stages + cohort_stages), "executor": executor, "jobs": jobs,
-            "force": force, "sessions": [r.to_dict() for r in results], "cohort": cohort,
+            "requested_stages": list(session_stages + cohort_stages), "executor": executor,
+            "jobs": jobs, "force": force, "sessions": [r.to_dict() for r in results],
+            "cohort": cohort,
         }
         atomic_write_text(report.run_json, json.dumps(record, indent=1) + "\n")
     return report
@@ -1067,7 +1073,8 @@ def _run_sessions(tasks: list[SessionTask], executor: Executor, *, force: bool,
         for i, outcome in executor.map(process_session, todo):
             if isinstance(outcome, BaseException):
                 task = todo[i]
-                error = f"{type(outcome).__name__}: worker lost while processing this session ({outcome})"
+                error = (f"{type(outcome).__name__}: worker lost while processing this "
+                         f"session ({outcome})")
                 outcome = SessionResult(task.volunteer, task.session, str(task.path), "failed",
                                         error=error)
             results.append(outcome)
@@ -1092,8 +1099,9 @@ def _write_summary(ctx: CohortContext, results: list[SessionResult]) -> None:
         for r in results
     ]
     text = json.dumps({"version": __version__, "sessions": sessions}, indent=1, sort_keys=True)
-    if not ctx.summary_path.is_file() or ctx.summary_path.read_text(encoding="utf-8") != text + "\n":
-        atomic_write_text(ctx.summary_path, text + "\n")
+    path = ctx.summary_path
+    if not path.is_file() or path.read_text(encoding="utf-8") != text + "\n":
+        atomic_write_text(path, text + "\n")
 
 
 def _run_cohort(out: Path, results: list[SessionResult], names: tuple[str, ...],

@@ -132,7 +132,8 @@ def test_reference_run_outputs_are_valid(reference, cohort):
     trials = pd.read_csv(out / "tables" / "trials.csv")
     assert len(trials) == n_trials
     assert list(trials.columns[:4]) == ["volunteer", "session", "trial", "kind"]
-    assert (out / "reports" / "index.html").is_file() and (out / "reports" / "cohort.html").is_file()
+    assert (out / "reports" / "index.html").is_file()
+    assert (out / "reports" / "cohort.html").is_file()
     record = json.loads((out / "run.json").read_text())
     assert {s["status"] for s in record["sessions"]} == {"ok"}
     assert all(set(s["stages"]) == {"ingest", "analyze", "rerun"} for s in record["sessions"])
@@ -182,7 +183,8 @@ def test_dask_executor_matches_local(reference, cohort, tmp_path):
     report = runner.run(cohort, out, jobs=2, executor="dask")
     assert report.exit_code == 0, [s.error for s in report.failed]
     ref_out = reference[0]
-    assert (out / "tables" / "trials.csv").read_bytes() == (ref_out / "tables" / "trials.csv").read_bytes()
+    trials_csv = "tables/trials.csv"
+    assert (out / trials_csv).read_bytes() == (ref_out / trials_csv).read_bytes()
     assert analysis_files(out) == analysis_files(ref_out)
 
 
@@ -244,7 +246,7 @@ def test_ingest_then_analyze_then_report(corrupt_cohort, reference, tmp_path, ca
     record = json.loads((out / "ingest.json").read_text())
     assert {s["volunteer"]: s["status"] for s in record["sessions"]}["VBAD"] == "failed"
     assert {s["status"] for s in record["sessions"] if s["volunteer"] != "VBAD"} == {"skipped"}
-    assert json.loads((out / "run.json").read_text()) == json.loads((ref_out / "run.json").read_text())
+    assert (out / "run.json").read_bytes() == (ref_out / "run.json").read_bytes()  # untouched
 
     first = sorted((out / "analysis").glob("*/*.json"))[0]
     first.unlink()
