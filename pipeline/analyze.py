@@ -4,8 +4,9 @@ Pure: takes a :class:`pipeline.store.Session` and a parameter dictionary, return
 dict (``schemas/analysis.schema.json``); the runner writes it. Per trial it runs
 
 1. the stimulation window (first/last log row with stimulation on; onset refined by the first
-   measured burst when a capture exists and agrees within one log period);
-2. the Kalman/RTS smoother (R from the pre-stimulus baseline plus the goniometer's quantisation);
+   measured burst when a capture has one within one burst period after that row);
+2. the Kalman/RTS smoother (R from the pre-stimulus baseline plus the goniometer's quantisation,
+   from the manifest for logs in counts, else the grid the logged degrees lie on);
 3. the response metrics of DOMAIN.md section 2;
 4. the first-order-plus-delay fit and the source's 10-90 % rule on the trial's own input;
 5. an ARX order/delay scan, cross-validated on the next trial of the same session;
@@ -153,6 +154,26 @@ def _zoh(t_grid: np.ndarray, t: np.ndarray, v: np.ndarray) -> np.ndarray:
     return out
 
 
+def _quantisation_step(angle_deg: np.ndarray, *, grid_tol: float = 0.1) -> float:
+    """The grid a log in degrees lies on (its ADC step, deg), or 0.0 when it lies on none.
+
+    A goniometer read through an ADC and logged in degrees holds ``count * deg_per_count``
+    rounded to the log's decimals, and only a log in counts tells the manifest its step. Without
+    the step, a baseline whose few samples all read the same count has zero variance and the
+    smoother gets R = 0 (no smoothing at all). The step is the mean of the differences between
+    neighbouring distinct values that are below 1.5 times the smallest one (adjacent counts,
+    whose printed differences vary by the rounding). It is accepted when every value lies
+    within ``grid_tol`` steps of the grid through the smallest value.
+    """
+    v = np.unique(angle_deg[np.isfinite(angle_deg)])
+    if v.size < 3:
+        return 0.0
+    d = np.diff(v)
+    step = float(np.mean(d[d < 1.5 * d.min()]))
+    k = (v - v[0]) / step
+    return step if float(np.max(np.abs(k - np.round(k)))) <= grid_tol else 0.0
+
+
 def _uniform(t: np.ndarray, dt: float) -> np.ndarray:
     n = int(math.floor((t[-1] - t[0]) / dt + 1e-9)) + 1
     return t[0] + dt * np.arange(n)
@@ -193,7 +214,8 @@ class _Prepared:
                 self.stim_on, self.onset_source = float(self.env_t[k]), "capture"
         gonio = session.metadata.get("goniometer") or {}
         counts = (session.metadata.get("log_format") or {}).get("angle_unit") == "counts"
-        self.quantisation_deg = float(gonio.get("deg_per_count", 0.0)) if counts else 0.0
+        self.quantisation_deg = (float(gonio.get("deg_per_count", 0.0)) if counts
+                                 else _quantisation_step(self.angle))
         base = (self.stim_on - mp["baseline_s"], self.stim_on)
         self.smoothed = smooth_angle(self.t, self.angle, quantisation_deg=self.quantisation_deg,
                                      baseline_window=base, **params["smoothing"])

@@ -173,3 +173,26 @@ def test_capture_refines_the_onset_only_with_a_burst_one_burst_period_after_the_
     row = next(t for t in analyze_session(session)["trials"] if t["trial"] == "t01")
     assert row["stim_on_s"] == pytest.approx(on + expected_shift_s, abs=1e-9)
     assert row["onset_source"] == ("capture" if expected_shift_s else "log")
+
+
+def test_log_in_degrees_gets_its_adc_step_into_the_measurement_noise():
+    """A goniometer logged in degrees lies on its ADC grid; when the few baseline samples all read
+    the same count, the baseline variance is 0 and only the step^2/12 keeps R from 0 (R = 0
+    means no smoothing: the 'smoothed' angle is the raw quantised one)."""
+    import dataclasses
+
+    step = 270.0 / 1024  # deg per count, 10-bit ADC
+    session = _session(noise_deg=0.02)
+    trial = session.trials["t01"]
+    angle = trial.angle.copy()
+    counts = np.round(angle["angle_deg"].to_numpy() / step)
+    angle["angle_deg"] = np.round(counts * step, 4)  # the log's 4 decimals
+    pre = trial.angle["t_s"].to_numpy() < PRE_S
+    assert np.ptp(angle["angle_deg"].to_numpy()[pre]) == 0.0  # the case this test is about
+    session.trials["t01"] = dataclasses.replace(trial, angle=angle)
+    doc = analyze_session(session)
+    smoothing = {t["trial"]: t["smoothing"] for t in doc["trials"]}
+    assert smoothing["t01"]["quantisation_deg"] == pytest.approx(step, rel=1e-4)
+    assert smoothing["t01"]["r"] >= step**2 / 12 * (1 - 1e-3)
+    # Continuous (unquantised) angles lie on no grid coarser than float rounding.
+    assert smoothing["t02"]["quantisation_deg"] < 1e-6
