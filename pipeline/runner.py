@@ -770,6 +770,24 @@ class RunReport:
         return rows
 
 
+_VERSIONED = ("numpy", "scipy", "pandas", "pyarrow", "control", "filterpy", "mcap", "rerun-sdk",
+              "jinja2", "matplotlib", "dask", "distributed")
+
+
+def _versions() -> dict[str, str | None]:
+    """Python and the installed versions of the libraries the results depend on."""
+    import platform
+    from importlib import metadata
+
+    versions: dict[str, str | None] = {"python": platform.python_version()}
+    for name in _VERSIONED:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    return versions
+
+
 def _now() -> str:
     return datetime.now(UTC).isoformat(timespec="seconds")
 
@@ -1002,7 +1020,8 @@ def run(
         report = RunReport(started=started, finished=_now(), sessions=results, cohort=cohort,
                            run_json=out / record_name, out=out)
         record = {
-            "version": __version__, "started": report.started, "finished": report.finished,
+            "version": __version__, "versions": _versions(),
+            "started": report.started, "finished": report.finished,
             "root": str(root) if root is not None else None, "out": str(out),
             "requested_stages": list(session_stages + cohort_stages), "executor": executor,
             "jobs": jobs, "force": force, "sessions": [r.to_dict() for r in results],

@@ -43,6 +43,7 @@ def test_first_run_writes_every_output_and_run_json(cohort):
             assert (out / path).is_file(), path
     record = json.loads((out / "run.json").read_text())
     assert {"version", "started", "finished", "sessions"} <= set(record)
+    assert record["versions"]["numpy"] and record["versions"]["python"]
     entry = record["sessions"][0]
     assert {"volunteer", "session", "path", "status", "error", "stages", "input_hash"} <= set(entry)
     assert entry["status"] == "ok" and entry["error"] is None
