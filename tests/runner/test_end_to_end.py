@@ -230,7 +230,7 @@ def test_validate_writes_nothing(corrupt_cohort, tmp_path, monkeypatch, capsys):
     root, capture = corrupt_cohort
     monkeypatch.chdir(tmp_path)
     before_root, before_cwd = snapshot(root), snapshot(tmp_path)
-    assert cli.main(["validate", str(root), "--jobs", "1"]) == 1
+    assert cli.main(["validate", str(root), "--jobs", "2"]) == 1
     err = capsys.readouterr().err
     assert str(capture) in err and "1 failed" in err
     assert snapshot(root) == before_root and snapshot(tmp_path) == before_cwd
