@@ -145,9 +145,14 @@ def _envelope(trial: Trial) -> tuple[np.ndarray | None, np.ndarray | None]:
     return rows["t_s"].to_numpy(float), rows["vpp"].to_numpy(float)
 
 
-def _zoh(t_grid: np.ndarray, t: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Zero-order hold of samples ``(t, v)`` on ``t_grid`` (NaN before the first sample)."""
-    idx = np.searchsorted(t, t_grid, side="right") - 1
+def _zoh(t_grid: np.ndarray, t: np.ndarray, v: np.ndarray, *, tol_s: float = 1e-6) -> np.ndarray:
+    """Zero-order hold of samples ``(t, v)`` on ``t_grid`` (NaN before the first sample).
+
+    A grid point within ``tol_s`` before a sample counts as at it: grids built as ``t0 + k dt``
+    land a rounding error short of log rows written with millisecond times (19.799999999999997
+    for the row at 19.8), and without the tolerance a fifth of the points held the previous row.
+    """
+    idx = np.searchsorted(t, t_grid + tol_s, side="right") - 1
     out = np.full(t_grid.shape, np.nan)
     ok = idx >= 0
     out[ok] = v[idx[ok]]

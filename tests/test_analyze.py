@@ -196,3 +196,23 @@ def test_log_in_degrees_gets_its_adc_step_into_the_measurement_noise():
     assert smoothing["t01"]["r"] >= step**2 / 12 * (1 - 1e-3)
     # Continuous (unquantised) angles lie on no grid coarser than float rounding.
     assert smoothing["t02"]["quantisation_deg"] < 1e-6
+
+
+def test_trajectory_command_is_the_log_row_at_each_grid_time():
+    """Grid times ``onset + k dt`` fall a rounding error short of rows logged at millisecond
+    times; the held command must be that row's, not the previous one's."""
+    import dataclasses
+
+    session = _session()
+    trial = session.trials["t01"]
+    t = np.round(trial.angle["t_s"].to_numpy(), 3) + 0.3  # rows at 1.3, 1.35, ... like a log
+    angle, command = trial.angle.copy(), trial.command.copy()
+    angle["t_s"], command["t_s"] = t, t
+    command["agonist_vpp"] = np.arange(t.size, dtype=float)  # the row number: any shift shows
+    command["on"] = t >= PRE_S + 0.3 - 1e-9
+    session.trials["t01"] = dataclasses.replace(trial, angle=angle, command=command)
+    row = next(x for x in analyze_session(session)["trials"] if x["trial"] == "t01")
+    grid = np.array(row["trajectory"]["t_s"]) + row["stim_on_s"]
+    nearest_row = np.rint((grid - t[0]) / DT)  # grid points sit on rows, up to rounding
+    assert np.allclose(t[nearest_row.astype(int)], grid, atol=1e-9)
+    assert np.array_equal(np.array(row["trajectory"]["command_vpp"]), nearest_row)
