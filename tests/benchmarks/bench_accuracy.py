@@ -186,6 +186,10 @@ def _classify(c: Comparison, tj: _Trajectory, m: dict, target: float | None, sli
             t10 = tj.first_up(0.1 * target) or 0.0
             a, b, edge = t10 + c.truth, t10 + c.ours, (lambda th: th - 0.9 * target)
         dist = tj.near_edge(a, b, edge)
+        if c.metric == "rise_time_s":
+            # The difference may sit at the 10 % end as well (truth's t10 is not recorded).
+            dist = min(dist, tj.near_edge(t10 - c.error, t10 + c.error,
+                                          lambda th: th - 0.1 * target))
         if dist <= tj.level_deg:
             return replace(c, cause="noise-limited", detail=(
                 f"angle within {dist:.3f} deg of the edge (level uncertainty "
