@@ -98,7 +98,7 @@ def test_bench_run(tmp_path):
         cold, code, peaks, main_pid = _timed_run(cmd)
         # Best of two warm runs: the first one after the other engineers changed any module
         # also recomputes the config slices (importing the analysis stack, ~1.5 s).
-        warm, code_warm, _, _ = min(_timed_run(cmd) for _ in range(2))
+        warm, code_warm, _, _ = min((_timed_run(cmd) for _ in range(2)), key=lambda r: r[0])
         # The machine is shared: the load average says how much other work ran meanwhile, and a
         # warm run that still ran stages (the code changed in between) is not a warm figure.
         load = max(load_before, os.getloadavg()[0])
