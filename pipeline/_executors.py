@@ -150,8 +150,10 @@ class Executor:
             from distributed import Client, LocalCluster
 
             if self.scheduler is None:
+                # Its nanny logs a warning for every worker it stops at close: noise on stderr.
                 self._cluster = LocalCluster(n_workers=self.jobs, threads_per_worker=1,
-                                             processes=True, dashboard_address=None)
+                                             processes=True, dashboard_address=None,
+                                             silence_logs=logging.ERROR)
                 self._client = Client(self._cluster)
                 # The workers are up but have not imported numpy yet: the limits still apply.
                 self._client.run(_worker_init)

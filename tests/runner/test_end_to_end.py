@@ -185,6 +185,7 @@ def test_dask_executor_matches_local(reference, cohort, tmp_path):
     ref_out = reference[0]
     trials_csv = "tables/trials.csv"
     assert (out / trials_csv).read_bytes() == (ref_out / trials_csv).read_bytes()
+    assert tables(out) == tables(ref_out)
     assert analysis_files(out) == analysis_files(ref_out)
 
 
