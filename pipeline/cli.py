@@ -115,7 +115,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="log why every stage ran or was skipped")
 
     parser = argparse.ArgumentParser(
-        prog="fes", description="Batch analysis of FES sessions (DESIGN.md section 6).")
+        prog="fes", description="Batch analysis of functional electrical stimulation sessions.",
+        epilog="Exit status: 0 success, 1 some session failed (the others completed), "
+               "2 usage error.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def add_exec(p):
