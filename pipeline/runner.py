@@ -495,6 +495,8 @@ def _run_stage(stage: Stage, ctx, config_slice: dict, *, force: bool, dry: bool
 
     With ``dry=True`` nothing runs: a needed run is returned as action ``"pending"``.
     """
+    if isinstance(config_slice, Exception):  # stage_config failed (see _config_slices)
+        raise config_slice
     t0 = time.perf_counter()
     in_files = stage.inputs(ctx)
     out_files = stage.outputs(ctx)
@@ -896,11 +898,16 @@ def _config_slices(out: Path, registry: Mapping[str, Stage], names: tuple[str, .
         memo = _read_json(memo_path)
         if memo["key"] == key:
             return memo["slices"]
-    # A round trip through JSON makes the slices exactly what a memoised run would read back.
-    slices = json.loads(json.dumps(to_jsonable(
-        {name: registry[name].stage_config(config) for name in names})))
-    atomic_write_text(memo_path, json.dumps({"key": key, "slices": slices}, indent=1,
-                                            sort_keys=True) + "\n")
+    slices: dict = {}
+    for name in names:
+        try:
+            # A JSON round trip makes a slice exactly what a memoised run reads back.
+            slices[name] = json.loads(json.dumps(to_jsonable(registry[name].stage_config(config))))
+        except Exception as exc:  # e.g. a stage that cannot be imported: its stage fails, later
+            slices[name] = exc
+    if not any(isinstance(v, Exception) for v in slices.values()):
+        atomic_write_text(memo_path, json.dumps({"key": key, "slices": slices}, indent=1,
+                                                sort_keys=True) + "\n")
     return slices
 
 

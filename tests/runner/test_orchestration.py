@@ -276,3 +276,20 @@ def test_a_second_concurrent_run_on_the_same_out_is_refused(cohort):
         with pytest.raises(runner.UsageError, match="another fes run"):
             run(root, out)
     assert run(root, out).exit_code == 0  # released (a killed run releases it too)
+
+
+def test_a_stage_that_cannot_be_imported_fails_its_stage_not_the_run(cohort):
+    from dataclasses import replace
+
+    root, _, out = cohort
+
+    def broken_config(config):
+        raise runner.StageUnavailable("stage 'analyze' needs pipeline.nowhere.params (gone)")
+
+    registry = {**FAKES, "analyze": replace(FAKES["analyze"], stage_config=broken_config)}
+    report = runner.run(root, out, jobs=1, registry=registry)
+    assert report.exit_code == 1
+    assert {s.status for s in report.sessions} == {"failed"}
+    assert all(s.error.startswith("StageUnavailable: stage 'analyze' needs") for s in report.sessions)
+    assert all(s.log[0]["action"] == "ran" for s in report.sessions)  # ingest still ran
+    assert (out / "mcap" / "V00" / "2019-05-03_right.mcap").is_file()
