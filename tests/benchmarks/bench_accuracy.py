@@ -258,6 +258,13 @@ def compare_cohort(root: Path, out: Path) -> tuple[list[Comparison], list[dict]]
                     rows.append(_classify(c, tj, m, None, slips, on_s, off_s, related))
             arx = mine.get("arx") or {}
             replay = mine.get("replay") or {}
+            emd = related["emd_s"]
+            emd_at_05 = None
+            if emd.truth is not None and emd.ours is not None:
+                h = float(m.get("emd_threshold_deg") or 0.5)
+                a, b = tj.first_up(0.5), tj.first_up(h)
+                shift = (b - a) if (h > 0.5 and a is not None and b is not None) else 0.0
+                emd_at_05 = abs(emd.ours - shift - emd.truth)
             extras.append({
                 "trial": name, "kind": kind,
                 "replay_r": replay.get("r"),
@@ -268,6 +275,7 @@ def compare_cohort(root: Path, out: Path) -> tuple[list[Comparison], list[dict]]
                 "slips": [s.get("t_s") for s in tt.get("slips", ())],
                 "saturated_fraction": tt.get("command_saturated_fraction"),
                 "first_order_not_valid": extras_fo,
+                "emd_at_05_error": emd_at_05,
             })
     return rows, extras
 
@@ -371,6 +379,14 @@ def format_report(summary: dict, extras: list[dict]) -> str:
                 f"{k} {v}" for k, v in sorted(s["causes"].items())))
     lines.append("(* no issue tolerance: a review threshold that only lists outliers; rel = "
                  "relative error; one-sided = measured by the truth only / by us only)")
+    e05 = [e["emd_at_05_error"] for e in extras if e["emd_at_05_error"] is not None]
+    if e05:
+        d = distribution(e05)
+        within = sum(x <= TOLERANCES["emd_s"] for x in e05)
+        lines.append(
+            f"emd_s at the truth's 0.5 deg threshold (ours minus the time our angle takes from "
+            f"0.5 deg to our h): median {_fmt(d['median'])}, p95 {_fmt(d['p95'])}, worst "
+            f"{_fmt(d['max'])}; {within}/{d['n']} within {TOLERANCES['emd_s']}")
     closed = [e for e in extras if e["kind"] == "closed_loop"]
     r = distribution(e["replay_r"] for e in closed)
     above = sum(e["replay_r"] is not None and e["replay_r"] > REPLAY_R_MIN for e in closed)
