@@ -194,11 +194,16 @@ def _classify(c: Comparison, tj: _Trajectory, m: dict, target: float | None, sli
             return replace(c, cause="noise-limited", detail=(
                 f"angle within {dist:.3f} deg of the edge (level uncertainty "
                 f"{tj.level_deg:.3f} deg) between the two times"))
-    if c.metric in ("overshoot_deg", "delta_v_vpp") and one_sided and target is not None:
-        if abs(float(np.max(tj.theta[(tj.t >= 0) & (tj.t <= off_s - on_s)])) - target) \
-                <= tj.level_deg:
+    if one_sided and target is not None:
+        window = tj.theta[(tj.t >= 0) & (tj.t < off_s - on_s)]
+        if c.metric in ("ppm_s", "overshoot_deg", "delta_v_vpp") and window.size \
+                and abs(float(window.max()) - target) <= tj.level_deg:
             return replace(c, cause="noise-limited", detail="peak within the level uncertainty "
                            "of the target")
+        if c.metric == "settling_s" and window.size \
+                and abs(abs(float(window[-1]) - target) - 0.05 * target) <= tj.level_deg:
+            return replace(c, cause="noise-limited", detail="end of stimulation within the level "
+                           "uncertainty of the band edge")
     if c.metric == "delta_v_vpp" and not one_sided:
         ppm = related.get("ppm_s")
         if ppm is not None and ppm.truth is not None and ppm.ours is not None:
