@@ -443,16 +443,18 @@ def measure(root: Path | None = None, out: Path | None = None, *, seed: int = SE
             timings["fes_run_s"] = run_fes(root, out, jobs=jobs)
         rows, extras = compare_cohort(root, out)
         table = check_table(out)
+        first = _load(next(Path(root).rglob("truth.json")))
+        origin = f"{first.get('cohort')} cohort, seed {first.get('seed')}"
     summary = summarize(rows)
     n_sessions = len({r.trial.rsplit("/", 1)[0] for r in rows})
     return {"rows": rows, "extras": extras, "summary": summary, "table_problems": table,
-            "timings": timings, "n_sessions": n_sessions,
+            "timings": timings, "n_sessions": n_sessions, "origin": origin,
             "n_closed": sum(e["kind"] == "closed_loop" for e in extras),
             "n_open": sum(e["kind"] == "open_loop" for e in extras)}
 
 
-def print_result(res: dict, seed: int) -> None:
-    print(f"\nsouza2019 cohort, seed {seed}: {res['n_sessions']} sessions, "
+def print_result(res: dict) -> None:
+    print(f"\n{res['origin']} (from truth.json): {res['n_sessions']} sessions, "
           f"{res['n_closed']} closed-loop trials, {res['n_open']} open-loop tests")
     if res["timings"]:
         print("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in res["timings"].items()))
@@ -486,7 +488,7 @@ def print_result(res: dict, seed: int) -> None:
 
 
 def test_bench_accuracy_souza2019():
-    print_result(measure(seed=SEED), SEED)
+    print_result(measure(seed=SEED))
 
 
 def main(argv=None) -> None:
@@ -498,7 +500,7 @@ def main(argv=None) -> None:
     ap.add_argument("--json", type=Path, help="also write the per-trial comparison here")
     args = ap.parse_args(argv)
     res = measure(args.root, args.out, seed=args.seed, jobs=args.jobs)
-    print_result(res, args.seed)
+    print_result(res)
     if args.json:
         args.json.write_text(json.dumps(
             {"summary": res["summary"], "extras": res["extras"], "timings": res["timings"],
