@@ -135,16 +135,25 @@ class _Trajectory:
         return float(self.t[k - 1] + (level - y0) / (y1 - y0) * (self.t[k] - self.t[k - 1]))
 
 
+def _threshold_shift(tj: _Trajectory, h_ours: float, h_truth: float) -> float | None:
+    """Time our smoothed angle takes from the truth's onset threshold to ours (s)."""
+    if abs(h_ours - h_truth) <= 1e-3:
+        return 0.0
+    a, b = tj.first_up(h_truth), tj.first_up(h_ours)
+    return None if a is None or b is None else b - a
+
+
 def _classify(c: Comparison, tj: _Trajectory, m: dict, target: float | None, slips: list,
-              on_s: float, off_s: float, related: dict) -> Comparison:
+              on_s: float, off_s: float, related: dict, truth_h: float = 0.5) -> Comparison:
     """Attach the cause of an out-of-tolerance or one-sided comparison (None when fine).
 
     Causes: ``slip`` (a goniometer slip, listed in truth.json, falls inside what the metric
     reads: the recording is no longer the angle); ``noise-limited`` (between the two times the
     smoothed angle stays within the baseline's level uncertainty of the definition's edge, so
-    the crossing time is not determined by the data); ``emd threshold`` (the truth's threshold
-    is 0.5 deg on a noise-free angle, ours ``max(0.5, 3 sigma)``: the error is the time the
-    angle takes between the two levels); ``follows ppm`` (delta V reads the command held at the
+    the crossing time is not determined by the data); ``emd threshold`` (the truth's onset
+    threshold differs from ours, ``max(0.5, 3 sigma)`` of the recording: a truth.json without
+    ``emd_threshold_deg`` used 0.5 deg, sigma being 0 on the noise-free angle; the error is the
+    time our angle takes between the two levels); ``follows ppm`` (delta V reads the command held at the
     first passage: within the first-passage error the command moves by the difference).
     """
     from dataclasses import replace
@@ -161,21 +170,20 @@ def _classify(c: Comparison, tj: _Trajectory, m: dict, target: float | None, sli
             return replace(c, cause="slip", detail=f"slip at {min(rel):.2f} s after onset")
     if c.metric == "emd_s" and c.ours is not None and c.truth is not None:
         h = float(m.get("emd_threshold_deg") or 0.5)
-        a, b = tj.first_up(0.5), tj.first_up(h)
-        if h > 0.5 and a is not None and b is not None:
-            shift = b - a
+        shift = _threshold_shift(tj, h, truth_h)
+        if shift:
             left = abs(c.ours - shift - c.truth)
             if left <= TOLERANCES["emd_s"]:
                 return replace(c, cause="emd threshold", detail=(
-                    f"h {h:.2f} deg vs 0.5: angle takes {shift:.3f} s between them; "
-                    f"error at 0.5 deg {left:.3f} s"))
-        lo, hi = tj.first_up(0.5 - tj.level_deg), tj.first_up(h + tj.level_deg)
+                    f"h {h:.2f} deg vs the truth's {truth_h:.2f}: angle takes {shift:.3f} s "
+                    f"between them; error at the truth's threshold {left:.3f} s"))
+        lo = tj.first_up(min(h, truth_h) - tj.level_deg)
+        hi = tj.first_up(max(h, truth_h) + tj.level_deg)
         tol = TOLERANCES["emd_s"]
         if lo is not None and hi is not None and lo - tol <= c.truth <= hi + tol:
             return replace(c, cause="noise-limited", detail=(
-                f"truth within the times our angle takes from 0.5 - {tj.level_deg:.3f} deg to "
-                f"h + {tj.level_deg:.3f} deg ({lo:.3f}-{hi:.3f} s; threshold and baseline "
-                "uncertainty together)"))
+                f"truth within the times our angle takes to cross both thresholds -+ the level "
+                f"uncertainty {tj.level_deg:.3f} deg ({lo:.3f}-{hi:.3f} s)"))
     if target is not None and c.metric in ("ppm_s", "rise_time_s", "settling_s") and not one_sided:
         band = 0.05 * target
         if c.metric == "ppm_s":
@@ -241,13 +249,15 @@ def compare_cohort(root: Path, out: Path) -> tuple[list[Comparison], list[dict]]
             reasons = m.get("reasons") or {}
             tj = _Trajectory(mine, float(doc["params"]["metrics"]["baseline_s"]))
             slips = [sl["t_s"] for sl in tt.get("slips", ())]
+            truth_h = float(tt.get("emd_threshold_deg", 0.5))
             on_s, off_s = float(tt["stim_on_s"]), float(tt["stim_off_s"])
             names = ("emd_s",) if kind == "open_loop" else RESPONSE_METRICS
             related: dict[str, Comparison] = {}
             for metric in names:
                 c = Comparison(name, kind, metric, tt["metrics"].get(metric), m.get(metric),
                                reasons.get(metric))
-                c = _classify(c, tj, m, mine.get("target_deg"), slips, on_s, off_s, related)
+                c = _classify(c, tj, m, mine.get("target_deg"), slips, on_s, off_s, related,
+                              truth_h=truth_h)
                 related[metric] = c
                 rows.append(c)
             fo_truth = tt.get("first_order")
@@ -264,12 +274,10 @@ def compare_cohort(root: Path, out: Path) -> tuple[list[Comparison], list[dict]]
             arx = mine.get("arx") or {}
             replay = mine.get("replay") or {}
             emd = related["emd_s"]
-            emd_at_05 = None
+            emd_at_truth_h = None
             if emd.truth is not None and emd.ours is not None:
-                h = float(m.get("emd_threshold_deg") or 0.5)
-                a, b = tj.first_up(0.5), tj.first_up(h)
-                shift = (b - a) if (h > 0.5 and a is not None and b is not None) else 0.0
-                emd_at_05 = abs(emd.ours - shift - emd.truth)
+                shift = _threshold_shift(tj, float(m.get("emd_threshold_deg") or 0.5), truth_h)
+                emd_at_truth_h = abs(emd.ours - (shift or 0.0) - emd.truth)
             extras.append({
                 "trial": name, "kind": kind,
                 "replay_r": replay.get("r"),
@@ -280,7 +288,9 @@ def compare_cohort(root: Path, out: Path) -> tuple[list[Comparison], list[dict]]
                 "slips": [s.get("t_s") for s in tt.get("slips", ())],
                 "saturated_fraction": tt.get("command_saturated_fraction"),
                 "first_order_not_valid": extras_fo,
-                "emd_at_05_error": emd_at_05,
+                "emd_at_truth_threshold_error": emd_at_truth_h,
+                "truth_emd_threshold_deg": truth_h,
+                "truth_has_threshold": "emd_threshold_deg" in tt,
             })
     return rows, extras
 
@@ -384,8 +394,9 @@ def format_report(summary: dict, extras: list[dict]) -> str:
                 f"{k} {v}" for k, v in sorted(s["causes"].items())))
     lines.append("(* no issue tolerance: a review threshold that only lists outliers; rel = "
                  "relative error; one-sided = measured by the truth only / by us only)")
-    e05 = [e["emd_at_05_error"] for e in extras if e["emd_at_05_error"] is not None]
-    if e05:
+    e05 = [e["emd_at_truth_threshold_error"] for e in extras
+           if e["emd_at_truth_threshold_error"] is not None]
+    if e05 and not all(e["truth_has_threshold"] for e in extras):
         d = distribution(e05)
         within = sum(x <= TOLERANCES["emd_s"] for x in e05)
         lines.append(
