@@ -119,6 +119,11 @@ def test_bench_run(tmp_path):
     cold1, n1 = rows[0][2], rows[0][1]
     for scale, n, cold, *_ in rows[1:]:
         per_session_ratio = (cold / n) / (cold1 / n1)
-        marginal = (cold - cold1) / (n - n1)
         print(f"growth {scale}x vs 1x: cost per session ratio {per_session_ratio:.2f} "
-              f"(1.00 = linear), marginal {marginal:.2f} s/session vs {cold1 / n1:.2f} at 1x")
+              f"(1.00 = proportional; below 1 when a fixed start-up cost is spread wider)")
+    # Linear growth = a constant marginal cost per added session (plus a fixed start-up cost).
+    marginals = [(b[2] - a[2]) / (b[1] - a[1]) for a, b in zip(rows[:-1], rows[1:], strict=True)]
+    print("marginal s/session between consecutive scales: "
+          + ", ".join(f"{m:.2f}" for m in marginals)
+          + f" (spread {max(marginals) / min(marginals) - 1:.0%}); "
+          f"fixed cost {rows[0][2] - marginals[0] * rows[0][1]:.1f} s")
