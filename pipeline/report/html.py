@@ -118,6 +118,15 @@ class _Notes:
         return {"text": text, "note": note, "cls": cls + (" na" if _is_missing(value) else "")}
 
 
+# Kp, Tp, delay and fit of a first-order model (a trial's fit or the session plant), with digits.
+_FIT_CELLS = (("kp_deg_per_v", 3), ("tp_s", 2), ("delay_s", 2), ("fit_pct", 1))
+
+
+def _cells(notes: _Notes, section: Mapping, keys, reason) -> list[dict]:
+    """One cell per ``(key, digits)`` of ``section``; ``reason(key)`` explains a missing value."""
+    return [notes.cell(section.get(key), reason(key), digits) for key, digits in keys]
+
+
 def _text(value) -> dict:
     return {"text": _DASH if _is_missing(value) else str(value), "note": None, "cls": "text"}
 
@@ -242,15 +251,10 @@ def _trials_source_table(doc: Mapping) -> dict:
             notes.cell(ctrl.get("kc") if pi else None, ctrl_reason),
             notes.cell(ctrl.get("tc") if pi else None, ctrl_reason),
             notes.cell(trial.get("target_deg"), "no target (open loop)"),
-            notes.cell(m.get("emd_s"), reason("emd_s")),
-            notes.cell(m.get("overshoot_deg"), reason("overshoot_deg"), 1),
-            notes.cell(m.get("overshoot_pct"), reason("overshoot_pct"), 1),
-            notes.cell(m.get("ppm_s"), reason("ppm_s")),
-            notes.cell(m.get("settling_s"), reason("settling_s")),
-            notes.cell(m.get("delta_v_vpp"), reason("delta_v_vpp"), 1),
-            notes.cell(m.get("delta_v_measured_vpp"), reason("delta_v_measured_vpp"), 1),
-            notes.cell(m.get("rise_time_s"), reason("rise_time_s")),
-            notes.cell(m.get("steady_error_deg"), reason("steady_error_deg")),
+            *_cells(notes, m, (("emd_s", 2), ("overshoot_deg", 1), ("overshoot_pct", 1),
+                               ("ppm_s", 2), ("settling_s", 2), ("delta_v_vpp", 1),
+                               ("delta_v_measured_vpp", 1), ("rise_time_s", 2),
+                               ("steady_error_deg", 2)), reason),
         ])
     headers = ["Test", f"v/{_limb(doc)}/muscles", "kind", "Kc", "Tc (s)", "target (deg)", "EMD (s)",
                "overshoot (deg)", "overshoot (% of target)", "first passage PPM (s)",
@@ -269,12 +273,7 @@ def _fits_table(doc: Mapping) -> dict:
         ar = lambda key, t=trial: _metric_reason(t, "arx", key)  # noqa: E731
         rows.append([
             _text(trial.get("trial")), _text(_kind(trial)),
-            notes.cell(fo.get("kp_deg_per_v"), fr("kp_deg_per_v"), 3),
-            notes.cell(fo.get("tp_s"), fr("tp_s")),
-            notes.cell(fo.get("delay_s"), fr("delay_s")),
-            notes.cell(fo.get("fit_pct"), fr("fit_pct"), 1),
-            notes.cell(fo.get("kp_rule_deg_per_v"), fr("kp_rule_deg_per_v"), 3),
-            notes.cell(fo.get("tp_rule_s"), fr("tp_rule_s")),
+            *_cells(notes, fo, _FIT_CELLS + (("kp_rule_deg_per_v", 3), ("tp_rule_s", 2)), fr),
             notes.cell(arx.get("na") if arx else None, ar("na")),
             notes.cell(arx.get("nb") if arx else None, ar("nb")),
             notes.cell(arx.get("nk") if arx else None, ar("nk")),
@@ -301,13 +300,8 @@ def _plant_table(doc: Mapping) -> dict | None:
     r = lambda key: reasons.get(key, _NO_REASON)  # noqa: E731
     rows = [[
         _text(plant.get("source_trial")),
-        notes.cell(plant.get("kp_deg_per_v"), r("kp_deg_per_v"), 3),
-        notes.cell(plant.get("tp_s"), r("tp_s")),
-        notes.cell(plant.get("delay_s"), r("delay_s")),
-        notes.cell(plant.get("fit_pct"), r("fit_pct"), 1),
-        notes.cell(plant.get("kp_rule_deg_per_v"), r("kp_rule_deg_per_v"), 3),
-        notes.cell(plant.get("tp_rule_s"), r("tp_rule_s")),
-        notes.cell(plant.get("rule_fit_pct"), r("rule_fit_pct"), 1),
+        *_cells(notes, plant, _FIT_CELLS + (("kp_rule_deg_per_v", 3), ("tp_rule_s", 2),
+                                            ("rule_fit_pct", 1)), r),
     ]]
     headers = ["identified on", "Kp (deg/Vpp)", "Tp (s)", "delay (s)", "fit (%)",
                "Kp rule (deg/Vpp)", "Tp rule (s)", "rule fit (%)"]
@@ -352,9 +346,7 @@ def _recommended_table(doc: Mapping) -> dict | None:
         notes.cell(rec.get("kc"), why, 3), notes.cell(rec.get("tc"), why, 3),
         notes.cell(rec.get("pm_deg"), why, 0), notes.cell(rec.get("wc_tp"), why, 2),
         _text(rec.get("criterion")),
-        notes.cell(pred.get("ppm_s"), r("ppm_s")),
-        notes.cell(pred.get("overshoot_deg"), r("overshoot_deg"), 1),
-        notes.cell(pred.get("settling_s"), r("settling_s")),
+        *_cells(notes, pred, (("ppm_s", 2), ("overshoot_deg", 1), ("settling_s", 2)), r),
         _text(len(rec.get("candidates") or ())),
     ]]
     headers = ["Kc", "Tc (s)", "phase margin (deg)", "ωc·Tp", "criterion",
@@ -665,10 +657,8 @@ def _plants(docs: Sequence[Mapping]) -> tuple[list[tuple[str, list]], dict]:
         delay.append(plant.get("delay_s"))
         rows.append([_text(doc.get("volunteer")), _text(doc.get("session")),
                      _text(plant.get("source_trial")),
-                     notes.cell(plant.get("kp_deg_per_v"), reason or reasons.get("kp_deg_per_v", _NO_REASON), 3),
-                     notes.cell(plant.get("tp_s"), reason or reasons.get("tp_s", _NO_REASON)),
-                     notes.cell(plant.get("delay_s"), reason or reasons.get("delay_s", _NO_REASON)),
-                     notes.cell(plant.get("fit_pct"), reason or reasons.get("fit_pct", _NO_REASON), 1)])
+                     *_cells(notes, plant, _FIT_CELLS,
+                             lambda key, why=reason, rs=reasons: why or rs.get(key, _NO_REASON))])
     panels = [("Kp (deg/Vpp)", kp), ("Tp (s)", tp), ("delay (s)", delay)]
     return panels, _table(["volunteer", "session", "identified on", "Kp (deg/Vpp)", "Tp (s)",
                            "delay (s)", "fit (%)"], rows, notes)
