@@ -88,10 +88,23 @@ def default_params() -> dict:
     return copy.deepcopy(_DEFAULTS)
 
 
-def _merge(base: dict, override: dict | None) -> dict:
-    out = copy.deepcopy(base)
-    for section, values in (override or {}).items():
-        if section not in out:
+def resolve_params(overrides: dict | None = None) -> dict:
+    """:func:`default_params` with ``overrides`` applied section by section, validated.
+
+    Parameters
+    ----------
+    overrides : dict, optional
+        ``{section: {key: value}}``, e.g. ``{"identify": {"delay_bounds_s": [0.0, 6.0]}}``
+        (what ``fes run --params FILE.toml`` reads).
+
+    Raises
+    ------
+    ValueError
+        An unknown section or key, named with the allowed ones.
+    """
+    out = default_params()
+    for section, values in (overrides or {}).items():
+        if section not in out or not isinstance(values, dict):
             raise ValueError(f"unknown analysis parameter section {section!r}; "
                              f"expected one of {sorted(out)}")
         unknown = set(values) - set(out[section])
@@ -362,7 +375,7 @@ def analyze_session(session: Session, *, params: dict | None = None) -> dict:
         The ``analysis.json`` document (``schemas/analysis.schema.json``), JSON-ready: no NaN,
         null values carry their reason in the nearest ``reasons`` object.
     """
-    params = _merge(_DEFAULTS, params)
+    params = resolve_params(params)
     meta = session.metadata
     max_vpp = float((meta.get("stimulator") or {}).get("max_vpp", 242.0))
     prepared, failures = [], {}

@@ -127,6 +127,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--scheduler", metavar="ADDRESS", default=None,
                        help="Dask scheduler address (tcp://host:8786); default: a LocalCluster")
         p.add_argument("--force", action="store_true", help="ignore the cache, recompute all")
+        p.add_argument("--params", metavar="FILE.toml", type=Path, default=None,
+                       help="analysis thresholds and conventions overriding the defaults, by "
+                            "section ([metrics] [smoothing] [identify] [design] [replay])")
 
     p = sub.add_parser("run", parents=[common], help="the whole pipeline: ROOT -> OUT")
     p.add_argument("root", metavar="ROOT", type=Path)
@@ -192,12 +195,33 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _load_params(path: Path | None) -> dict | None:
+    """The ``--params`` TOML file, validated against the analysis defaults (usage error if not)."""
+    if path is None:
+        return None
+    import tomllib
+
+    from pipeline.analyze import resolve_params
+
+    try:
+        with open(path, "rb") as fh:
+            overrides = tomllib.load(fh)
+        resolve_params(overrides)
+    except OSError as exc:
+        raise _Usage(f"--params {path}: {exc.strerror}") from None
+    except (tomllib.TOMLDecodeError, ValueError) as exc:
+        raise _Usage(f"--params {path}: {exc}") from None
+    return overrides
+
+
 def _run_command(args, *, root, out, stages, record_name) -> int:
     from pipeline import runner
 
+    overrides = _load_params(getattr(args, "params", None))
+    config = None if overrides is None else {"analyze": overrides}
     report = runner.run(root, out, stages=stages, jobs=args.jobs, executor=args.executor,
                         scheduler=args.scheduler, force=args.force, progress=not args.quiet,
-                        record_name=record_name)
+                        record_name=record_name, config=config)
     print(runner.format_summary(report, failures_only=args.quiet), file=sys.stderr)
     return EXIT_FAILED if report.exit_code else EXIT_OK
 

@@ -276,11 +276,8 @@ def _ingest_worker(*, ctx, in_files, out_files, config):
 
 
 def _analyze_config(config: dict) -> dict:
-    default_params = _stage_function("analyze", "pipeline.analyze", "default_params")
-    params = default_params()
-    for section, values in config.get("analyze", {}).items():  # section-wise, like analyze
-        params[section] = {**params.get(section, {}), **values}
-    return {"params": params}
+    resolve_params = _stage_function("analyze", "pipeline.analyze", "resolve_params")
+    return {"params": resolve_params(config.get("analyze"))}
 
 
 def _analyze_inputs(ctx: SessionContext) -> dict[str, Path]:

@@ -129,3 +129,30 @@ def test_simulate_writes_the_example_cohort_layout(tmp_path, example_dir):
     assert session_files(out) == session_files(example_dir) != []
     assert (out / "V01" / "2019-05-03_right" / "session.toml").read_bytes() == (
         example_dir / "V01" / "2019-05-03_right" / "session.toml").read_bytes()
+
+
+def test_params_file_reaches_the_analysis_and_a_bad_key_is_a_usage_error(
+        tmp_path, example_dir, capsys):
+    good = tmp_path / "params.toml"
+    good.write_text("[identify]\ndelay_bounds_s = [0.0, 6.0]\n[metrics]\nsettling_band = 0.02\n")
+    out = tmp_path / "out"
+    assert cli.main(["analyze", str(out), "--params", str(good), "-q"]) == 2  # no MCAP yet
+    assert cli.main(["ingest", str(example_dir), "--out", str(out), "-q"]) == 0
+    assert cli.main(["analyze", str(out), "--params", str(good), "-q"]) == 0
+    docs = sorted((out / "analysis").rglob("*.json"))
+    assert docs
+    params = json.loads(docs[0].read_text())["params"]
+    assert params["identify"]["delay_bounds_s"] == [0.0, 6.0]
+    assert params["metrics"]["settling_band"] == 0.02
+    assert params["metrics"]["emd_hold_s"] == 0.2  # untouched defaults stay
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[metrics]\nsettling_bnd = 0.02\n")
+    capsys.readouterr()
+    assert cli.main(["analyze", str(out), "--params", str(bad), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert str(bad) in err and "settling_bnd" in err and "settling_band" in err
+    broken = tmp_path / "broken.toml"
+    broken.write_text("[metrics\n")
+    assert cli.main(["analyze", str(out), "--params", str(broken), "-q"]) == 2
+    assert str(broken) in capsys.readouterr().err
