@@ -10,6 +10,9 @@ returning the arrays the reader produced. It then checks that
   (and, when given, exactly the ``expected`` values written in the file);
 - a truncated last row (its last two fields cut off) fails naming that line;
 - a non-numeric cell fails naming its line.
+
+``pulse_train`` is the electrode voltage of biphasic stimulation bursts, shared by the envelope,
+writer and end-to-end tests.
 """
 
 from __future__ import annotations
@@ -121,6 +124,27 @@ def _check_reader(read, tmp_path: Path, render, extract, *, first_data_line: int
         read(path)
     assert_format_error(exc_info, path, bad_line, "'1.2.3x'", "expected a number")
     return first_result
+
+
+PULSE_S = 300e-6       # each phase of a biphasic pulse
+PULSE_PERIOD_S = 1e-3  # in-burst pulse rate 1 kHz
+
+
+def _pulse_train(t_s, onsets_s, vpp, *, n_pulses=5):
+    """Electrode voltage: at each onset a burst of ``n_pulses`` biphasic pulses of +-vpp/2."""
+    vpp = np.asarray(vpp)
+    k = np.searchsorted(onsets_s, t_s, side="right") - 1
+    since = t_s - onsets_s[np.maximum(k, 0)]
+    in_burst = (k >= 0) & (since < n_pulses * PULSE_PERIOD_S)
+    phase = np.mod(since, PULSE_PERIOD_S)
+    sign = np.where(phase < PULSE_S, 1.0, np.where(phase < 2 * PULSE_S, -1.0, 0.0))
+    return np.where(in_burst, sign * 0.5 * vpp[np.maximum(k, 0)], 0.0)
+
+
+@pytest.fixture(scope="session")
+def pulse_train():
+    """``pulse_train(t_s, onsets_s, vpp, n_pulses=5)``: +-vpp/2 phases of 300 us, 1 ms apart."""
+    return _pulse_train
 
 
 @pytest.fixture

@@ -12,18 +12,8 @@ from pipeline.ingest import _prepare
 from pipeline.ingest.envelope import Envelope, burst_envelope
 from pipeline.session import discover_sessions, read_manifest
 
-PULSE_S = 300e-6       # each phase of a biphasic pulse
+PULSE_S = 300e-6       # each phase of a biphasic pulse (as the conftest pulse_train)
 PULSE_PERIOD_S = 1e-3  # in-burst pulse rate 1 kHz
-
-
-def pulse_train(t_s, onsets_s, vpp, *, n_pulses=5):
-    """Electrode voltage: at each onset a burst of ``n_pulses`` biphasic pulses of +-vpp/2."""
-    k = np.searchsorted(onsets_s, t_s, side="right") - 1
-    since = t_s - onsets_s[np.maximum(k, 0)]
-    in_burst = (k >= 0) & (since < n_pulses * PULSE_PERIOD_S)
-    phase = np.mod(since, PULSE_PERIOD_S)
-    sign = np.where(phase < PULSE_S, 1.0, np.where(phase < 2 * PULSE_S, -1.0, 0.0))
-    return np.where(in_burst, sign * 0.5 * vpp[np.maximum(k, 0)], 0.0)
 
 
 def peak_detect(fine_t, fine_v, per_bin):
@@ -39,7 +29,7 @@ ONSETS = 0.05 + np.arange(50) * 0.02             # 50 bursts at 50 Hz from t = 0
 RAMP = np.linspace(10.0, 240.0, ONSETS.size)     # amplitude ramp, Vpp
 
 
-def test_normal_capture_exact_onsets_and_amplitudes():
+def test_normal_capture_exact_onsets_and_amplitudes(pulse_train):
     v = pulse_train(T, ONSETS, RAMP)
     env = burst_envelope(T, v, burst_hz=50.0)
     assert env.n_bursts == ONSETS.size
@@ -55,7 +45,7 @@ def test_normal_capture_exact_onsets_and_amplitudes():
     assert env.detect_v == 1.0 and env.noise_v == 0.0 and env.n_isolated == 0
 
 
-def test_noise_and_dc_offset():
+def test_noise_and_dc_offset(pulse_train):
     rng = np.random.default_rng(3)
     sigma = 0.1
     v = pulse_train(T, ONSETS, RAMP) + 2.5 + rng.normal(0.0, sigma, T.size)
@@ -68,7 +58,7 @@ def test_noise_and_dc_offset():
 
 
 @pytest.mark.parametrize("per_bin", [200, 800], ids=["2ms-bins", "8ms-bins"])
-def test_peak_detect_capture(per_bin):
+def test_peak_detect_capture(per_bin, pulse_train):
     t, vmin, vmax = peak_detect(T, pulse_train(T, ONSETS, RAMP), per_bin)
     env = burst_envelope(t, vmin, vmax)
     assert env.n_bursts == ONSETS.size
@@ -78,7 +68,7 @@ def test_peak_detect_capture(per_bin):
     np.testing.assert_allclose(env.vpp, RAMP, rtol=1e-12)
 
 
-def test_bursts_longer_than_half_the_period_are_cut_at_the_burst_period():
+def test_bursts_longer_than_half_the_period_are_cut_at_the_burst_period(pulse_train):
     # 15 pulses (about 15 ms) every 20 ms: the 5 ms rests between bursts are shorter than the
     # 10 ms gap, so the run is one long block cut into 20 ms windows from its first pulse.
     v = pulse_train(T, ONSETS, RAMP, n_pulses=15)
@@ -96,14 +86,14 @@ def test_silent_channel_gives_empty_envelope_and_a_warning():
     assert len(env.warnings) == 1 and "silent channel" in env.warnings[0]
 
 
-def test_threshold_is_what_separates_signal_from_silence():
+def test_threshold_is_what_separates_signal_from_silence(pulse_train):
     small = np.full(ONSETS.size, 3.0)  # +-1.5 V pulses
     v = pulse_train(T, ONSETS, small)
     assert burst_envelope(T, v, threshold_v=1.0).n_bursts == ONSETS.size
     assert burst_envelope(T, v, threshold_v=2.0).n_bursts == 0
 
 
-def test_large_capture_is_handled():
+def test_large_capture_is_handled(pulse_train):
     t = np.arange(1_000_000) / 50_000.0  # 20 s at 50 kHz
     onsets = 1.0 + np.arange(900) * 0.02
     amps = np.full(onsets.size, 120.0)
@@ -147,7 +137,7 @@ STIM_ONSETS = STIM_ON_S + 0.004 + 0.02 * np.arange(250)
 STIM_VPP = np.clip(20.0 + 100.0 * np.sin(np.pi * np.arange(250) / 200.0), 20.0, None)
 
 
-def noisy_normal(sigma, seed):
+def noisy_normal(pulse_train, sigma, seed):
     """Normal capture, 50 kHz from -1 s to 9 s."""
     rng = np.random.default_rng(seed)
     t = -1.0 + np.arange(500_000) / 50_000.0
@@ -182,15 +172,15 @@ def noisy_peak_detect(sigma, seed, per_bin, *, bin_s=0.004, t0_s=-4.0, t1_s=36.0
     return t, vmin, vmax
 
 
-CAPTURES = {"normal": lambda s, seed: noisy_normal(s, seed),
-            "peak-detect-simulator": lambda s, seed: noisy_peak_detect(s, seed, None),
-            "peak-detect-400": lambda s, seed: noisy_peak_detect(s, seed, 400)}
+CAPTURES = {"normal": noisy_normal,
+            "peak-detect-simulator": lambda _train, s, seed: noisy_peak_detect(s, seed, None),
+            "peak-detect-400": lambda _train, s, seed: noisy_peak_detect(s, seed, 400)}
 
 
 @pytest.mark.parametrize("sigma", [0.3, 0.5], ids=["sd0.3V", "sd0.5V"])
 @pytest.mark.parametrize("kind", list(CAPTURES))
-def test_noise_gives_no_burst_outside_stimulation_and_every_real_one_inside(kind, sigma):
-    t, vmin, vmax = CAPTURES[kind](sigma, seed=11)
+def test_noise_gives_no_burst_outside_stimulation_and_every_real_one_inside(kind, sigma, pulse_train):
+    t, vmin, vmax = CAPTURES[kind](pulse_train, sigma, seed=11)
     env = burst_envelope(t, vmin, vmax)
     # Every burst found, each at its own onset (within a sample or a bin), none outside.
     dt = t[1] - t[0]
@@ -204,11 +194,11 @@ def test_noise_gives_no_burst_outside_stimulation_and_every_real_one_inside(kind
     assert np.any((legacy.t_s < STIM_ON_S) | (legacy.t_s > STIM_OFF_S)), kind
 
 
-def test_noise_level_and_spread_of_gaussian_noise():
+def test_noise_level_and_spread_of_gaussian_noise(pulse_train):
     # Normal capture of N(0, sigma): its excursions are |n|, whose median is Phi^-1(0.75) sigma;
     # measured on the stimulated capture (so from its quiet part).
     sigma = 0.3
-    t, v, _ = noisy_normal(sigma, seed=2)
+    t, v, _ = noisy_normal(pulse_train, sigma, seed=2)
     env = burst_envelope(t, v)
     median = stats.norm.ppf(0.75) * sigma
     assert env.noise_level_v == pytest.approx(median, rel=0.02)
@@ -257,7 +247,7 @@ def test_short_train_near_motor_threshold_is_kept_a_lone_spike_is_not(sigma):
     assert burst_envelope(t, vmin, vmax, min_train_bursts=6).n_bursts == 0
 
 
-def test_train_rule_counts_chains_of_bursts_one_period_apart():
+def test_train_rule_counts_chains_of_bursts_one_period_apart(pulse_train):
     # Noise-free: a pair, a triple, a lone burst, and two bursts 1.5 periods apart.
     onsets = np.array([0.1, 0.12, 0.3, 0.32, 0.34, 0.6, 0.8, 0.83])
     v = pulse_train(T, onsets, np.full(onsets.size, 50.0))

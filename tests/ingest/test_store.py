@@ -60,15 +60,6 @@ scope = { file = "capturas/t01.csv", format = "rohde_schwarz", channels = { C1 =
 """
 
 
-def bursts(fine_t, onsets, vpp):
-    """Biphasic +-vpp/2 pulses, 300 us per phase, 5 per burst at 1 kHz."""
-    k = np.searchsorted(onsets, fine_t, side="right") - 1
-    since = fine_t - onsets[np.maximum(k, 0)]
-    phase = np.mod(since, 1e-3)
-    sign = np.where(phase < 3e-4, 1.0, np.where(phase < 6e-4, -1.0, 0.0))
-    return np.where((k >= 0) & (since < 5e-3), sign * 0.5 * vpp[np.maximum(k, 0)], 0.0)
-
-
 def command_at(t_log, command, t):
     row = np.searchsorted(t_log, t, side="right") - 1
     return np.where(row >= 0, command[np.maximum(row, 0)], 0.0)
@@ -83,13 +74,13 @@ def write_log(path, t, angle, command, setpoint):
     path.write_bytes(("\r\n".join(lines) + "\r\n").encode("utf-8"))
 
 
-def write_tektronix_env(path, rng, t_log, command):
+def write_tektronix_env(path, rng, t_log, command, pulse_train):
     """Legacy TDS/TBS peak-detect (Pt Fmt ENV): 2500 rows alternating min and max, 4 ms apart."""
     interval, trigger, n = 4e-3, 250, 2500
     fine = (np.arange(n // 2 * 800) / 100_000.0) + (-trigger * interval)  # 10 us under each pair
     onsets = np.arange(0.0, 10.0, 0.02) + 0.003
     amp = 0.92 * command_at(t_log, command, onsets)
-    wave = bursts(fine, onsets - OL_OFFSET_S, amp) + rng.normal(0, 0.05, fine.size)
+    wave = pulse_train(fine, onsets - OL_OFFSET_S, amp) + rng.normal(0, 0.05, fine.size)
     blocks = wave.reshape(-1, 800)
     pairs = np.c_[blocks.min(axis=1), blocks.max(axis=1)].ravel()
     keys = [("Record Length", f"{n:.6e}"), ("Sample Interval", f"{interval:.6e}"),
@@ -106,13 +97,13 @@ def write_tektronix_env(path, rng, t_log, command):
     path.write_bytes(("\r\n".join(rows) + "\r\n").encode())
 
 
-def write_rohde_schwarz_peak(path, rng, t_log, command):
+def write_rohde_schwarz_peak(path, rng, t_log, command, pulse_train):
     """RTB peak-detect: two rows per 2 ms timestamp (min/max in either order), C2 silent."""
     n_times, dt, t0 = 10_000, 2e-3, -0.2
     fine = t0 + np.arange(n_times * 200) / 100_000.0
     onsets = np.arange(0.0, 20.0, 0.02) + 0.012
     amp = 1.05 * command_at(t_log, command, onsets)
-    wave = (bursts(fine, onsets - T01_OFFSET_S, amp) + rng.normal(0, 0.05, fine.size)).reshape(-1, 200)
+    wave = (pulse_train(fine, onsets - T01_OFFSET_S, amp) + rng.normal(0, 0.05, fine.size)).reshape(-1, 200)
     lo, hi = wave.min(axis=1), wave.max(axis=1)
     swap = rng.random(n_times) < 0.5
     c1 = np.where(swap[:, None], np.c_[hi, lo], np.c_[lo, hi]).ravel()
@@ -133,7 +124,7 @@ def copy_session(src, dst):
 
 
 @pytest.fixture(scope="module")
-def session_dir(tmp_path_factory):
+def session_dir(tmp_path_factory, pulse_train):
     rng = np.random.default_rng(7)
     folder = tmp_path_factory.mktemp("cohort") / "V03" / "2019-05-03_right"
     (folder / "capturas").mkdir(parents=True)
@@ -142,14 +133,14 @@ def session_dir(tmp_path_factory):
     t = np.round(np.arange(100) * 0.1, 2)
     cmd = np.where((t >= 1.0) & (t < 6.0), 160.0, 0.0)
     write_log(folder / "ol_log.csv", t, 5.0 + 0.2 * np.cumsum(cmd > 0), cmd, np.zeros(t.size))
-    write_tektronix_env(folder / "ol_CH1.CSV", rng, t, cmd)
+    write_tektronix_env(folder / "ol_CH1.CSV", rng, t, cmd, pulse_train)
 
     t2 = np.round(np.arange(400) * 0.05, 2)
     cmd2 = np.where((t2 >= 0.5) & (t2 < 18.0), np.minimum(10.0 * t2 + 20 * np.sin(t2), 220.0), 0.0)
     cmd2 = np.round(cmd2, 1)
     write_log(folder / "t01_log.csv", t2, 30 * (1 - np.exp(-np.maximum(t2 - 1, 0))), cmd2,
               np.where(t2 >= 0.5, 30.0, 0.0))
-    write_rohde_schwarz_peak(folder / "capturas" / "t01.csv", rng, t2, cmd2)
+    write_rohde_schwarz_peak(folder / "capturas" / "t01.csv", rng, t2, cmd2, pulse_train)
     return folder
 
 

@@ -79,15 +79,6 @@ TOPICS = {"/joint/angle": "fes.JointAngle", "/stim/command": "fes.StimCommand",
           "/scope/C2": "fes.WaveformBlock", "/events": "foxglove.Log"}
 
 
-def burst_wave(t_s, onsets_s, vpp):
-    """+vpp/2 then -vpp/2, 300 us each, five times per burst (1 ms apart)."""
-    k = np.searchsorted(onsets_s, t_s, side="right") - 1
-    since = t_s - onsets_s[np.maximum(k, 0)]
-    phase = np.mod(since, 1e-3)
-    sign = np.where(phase < 3e-4, 1.0, np.where(phase < 6e-4, -1.0, 0.0))
-    return np.where((k >= 0) & (since < 5e-3), sign * 0.5 * np.asarray(vpp)[np.maximum(k, 0)], 0.0)
-
-
 def make_log(path, t, command, *, counts=None, setpoint=None, antagonist=None):
     return ControllerLog(path=path, t_s=t, angle_deg=(counts - 500) * 0.25, angle_raw=counts,
                          command_vpp=command, antagonist_vpp=antagonist, setpoint_deg=setpoint,
@@ -95,7 +86,7 @@ def make_log(path, t, command, *, counts=None, setpoint=None, antagonist=None):
 
 
 @pytest.fixture(scope="module")
-def session(tmp_path_factory):
+def session(tmp_path_factory, pulse_train):
     folder = tmp_path_factory.mktemp("cohort") / "V09" / "2020-02-03_left"
     (folder / "scope").mkdir(parents=True)
     (folder / "session.toml").write_text(MANIFEST)
@@ -113,7 +104,7 @@ def session(tmp_path_factory):
     log_ol = make_log(ol.log, t, cmd, counts=np.round(500 + 40 * (cmd > 0)).astype(float))
     tc = -0.5 + np.arange(60_000) / 10_000.0
     onsets = 1.0 + 0.004 + 0.02 * np.arange(250) - 1.2
-    v = burst_wave(tc, onsets, np.full(onsets.size, 140.0))
+    v = pulse_train(tc, onsets, np.full(onsets.size, 140.0))
     cap_ol = ScopeCapture(path=ol.scope.file, format="tektronix_legacy", t0_s=-0.5, dt_s=1e-4,
                           n_times=tc.size, peak_detect=False,
                           channels={"CH1": ScopeChannel("CH1", "V", v, v, v)})
@@ -127,7 +118,7 @@ def session(tmp_path_factory):
     fine = -0.2 + np.arange(2_000_000) / 100_000.0
     on2 = 0.5 + 0.01 + 0.02 * np.arange(875)
     amp2 = np.minimum(8.0 * on2, 200.0)
-    wave = burst_wave(fine, on2 - 0.3, amp2).reshape(-1, 200)
+    wave = pulse_train(fine, on2 - 0.3, amp2).reshape(-1, 200)
     vmin, vmax = wave.min(axis=1), wave.max(axis=1)
     swap = rng.random(vmin.size) < 0.5  # min/max order in the file is not guaranteed
     pairs = np.where(swap[:, None], np.c_[vmax, vmin], np.c_[vmin, vmax]).ravel()
