@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from functools import lru_cache
+from functools import cache
 from importlib import resources
 from pathlib import Path
 
@@ -24,7 +24,7 @@ def resource_dir(name: str) -> Path:
     return Path(str(resources.files(_PACKAGE_NAMES[name])))
 
 
-@lru_cache(maxsize=None)
+@cache
 def load_schema(schema_name: str) -> dict:
     """Load ``schemas/<schema_name>.json`` (e.g. ``fes.JointAngle`` or ``session.schema``)."""
     path = resource_dir("schemas") / f"{schema_name}.json"

@@ -201,7 +201,7 @@ def _load_params(path: Path | None) -> dict | None:
         return None
     import tomllib
 
-    from pipeline.analyze import resolve_params
+    from pipeline.params import resolve_params
 
     try:
         with open(path, "rb") as fh:

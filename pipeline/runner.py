@@ -276,7 +276,7 @@ def _ingest_worker(*, ctx, in_files, out_files, config):
 
 
 def _analyze_config(config: dict) -> dict:
-    resolve_params = _stage_function("analyze", "pipeline.analyze", "resolve_params")
+    resolve_params = _stage_function("analyze", "pipeline.params", "resolve_params")
     return {"params": resolve_params(config.get("analyze"))}
 
 

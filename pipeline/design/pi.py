@@ -201,7 +201,7 @@ def design_pi(kp: float, tp: float, *, pm_deg=DEFAULT_PM_DEG, wc_tp=DEFAULT_WC_T
             kc = kc_max if capped else kc_formula
             _, pm0, _, _, wgc, _ = ct.stability_margins(pi_loop(kp, tp, kc, tc))
             rows.append(PiRow(pm_deg=mf, wc_tp=x, wc=float(wc), kc=float(kc), tc=float(tc),
-                              kc_formula=float(kc_formula), kc_capped=capped,
+                              kc_formula=float(kc_formula), kc_capped=bool(capped),
                               pm_check_deg=float(pm0 - np.degrees(wgc * delay_s)),
                               wc_check=float(wgc)))
     params = {"kp": kp, "tp": tp, "delay_s": delay_s, "kc_max": kc_max, "pm_deg": pms,
