@@ -16,10 +16,10 @@ time.
 
 from __future__ import annotations
 
-import time
 from itertools import product
 
 import numpy as np
+from _util import wall_time
 from scipy import signal
 
 from pipeline.identify import fit_arx, select_arx
@@ -53,15 +53,8 @@ def _sippy_candidate(u, y, na, nb, nk):
 def run(n: int = N_SAMPLES) -> dict:
     u, y = make_data(n)
     n_models = len(list(product(*GRID.values())))
-    ours = []
-    for _ in range(REPEATS):
-        t0 = time.perf_counter()
-        sel = select_arx(u, y, **GRID, dt_s=0.01)
-        ours.append(time.perf_counter() - t0)
-    t_ours = min(ours)
-    t0 = time.perf_counter()
-    sippy = [_sippy_candidate(u, y, *c) for c in SUBSET]
-    t_subset = time.perf_counter() - t0
+    t_ours, sel = wall_time(lambda: select_arx(u, y, **GRID, dt_s=0.01), REPEATS)
+    t_subset, sippy = wall_time(lambda: [_sippy_candidate(u, y, *c) for c in SUBSET])
     t_sippy = t_subset * n_models / len(SUBSET)
     worst = 0.0
     for (na, nb, nk), (num, den, _) in zip(SUBSET, sippy, strict=True):

@@ -17,10 +17,10 @@ from __future__ import annotations
 import datetime
 import json
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
+from _util import wall_time
 
 REPEATS = 3
 N_ROWS = 3_000
@@ -140,20 +140,11 @@ def bare_loop(path: Path, manifest, trial) -> int:
                                    "file": e.file, "line": e.line, "trial": tid, "t_s": e.t_s})
         w.add_metadata("session", _session_metadata(manifest, [trial]))
         w.add_metadata(f"trial:{tid}", _trial_metadata(trial, manifest.folder, (start, start)))
-        for p in _raw_inputs(manifest, [trial]):
-            w.add_attachment(create_time=0, log_time=start, name=_rel(p, manifest.folder),
+        for p, ns in _raw_inputs(manifest, [trial]):
+            w.add_attachment(create_time=ns, log_time=ns, name=_rel(p, manifest.folder),
                              media_type="text/csv", data=p.read_bytes())
         w.finish()
     return n
-
-
-def _best_of(fn, repeats: int = REPEATS) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def run() -> dict:
@@ -167,8 +158,8 @@ def run() -> dict:
         counts = write_session(ours_path, manifest, [trial])
         n_bare = bare_loop(bare_path, manifest, trial)
         assert sum(counts.values()) == n_bare, (counts, n_bare)
-        ours = _best_of(lambda: write_session(ours_path, manifest, [trial]))
-        bare = _best_of(lambda: bare_loop(bare_path, manifest, trial))
+        ours, _ = wall_time(lambda: write_session(ours_path, manifest, [trial]), REPEATS)
+        bare, _ = wall_time(lambda: bare_loop(bare_path, manifest, trial), REPEATS)
         sizes = ours_path.stat().st_size / 1e6, bare_path.stat().st_size / 1e6
     result = {"messages": n_bare, "ours_s": ours, "bare_s": bare, "ratio": bare / ours}
     print(f"\nMCAP writing, one trial: {N_ROWS:,} log rows, {N_SAMPLES:,} scope samples, "

@@ -12,10 +12,10 @@ time.
 from __future__ import annotations
 
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
+from _util import wall_time
 
 N_ROWS = 1_000_000
 REPEATS = 3
@@ -34,15 +34,6 @@ def write_rs_peak_detect(path: Path, n_rows: int = N_ROWS, seed: int = 0) -> Non
         np.savetxt(fh, np.column_stack((t, c1, c2)), fmt=("%.5E", "%.6E", "%.5E"), delimiter=",")
 
 
-def _best_of(fn, repeats: int = REPEATS) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - start)
-    return best
-
-
 def run(n_rows: int = N_ROWS) -> dict:
     """Generate the file, time each parser, return MB/s figures and the ratio."""
     import pandas as pd
@@ -56,9 +47,9 @@ def run(n_rows: int = N_ROWS) -> dict:
         mb = path.stat().st_size / 1e6
         capture = read_rohde_schwarz_csv(path)
         assert capture.peak_detect and capture.n_times == n_rows // 2
-        ours = _best_of(lambda: read_rohde_schwarz_csv(path))
-        pandas_s = _best_of(lambda: pd.read_csv(path, engine="c").to_numpy())
-        arrow_s = _best_of(lambda: pacsv.read_csv(path))
+        ours, _ = wall_time(lambda: read_rohde_schwarz_csv(path), REPEATS)
+        pandas_s, _ = wall_time(lambda: pd.read_csv(path, engine="c").to_numpy(), REPEATS)
+        arrow_s, _ = wall_time(lambda: pacsv.read_csv(path), REPEATS)
     baseline, name = min((pandas_s, "pandas.read_csv(engine='c')"), (arrow_s, "pyarrow.csv.read_csv"))
     result = {"mb": mb, "ours_mb_s": mb / ours, "pandas_mb_s": mb / pandas_s,
               "pyarrow_mb_s": mb / arrow_s, "baseline": name, "ratio": baseline / ours}

@@ -11,10 +11,9 @@ Run with ``make bench`` or ``python tests/benchmarks/bench_replay.py``.
 
 from __future__ import annotations
 
-import time
-
 import control as ct
 import numpy as np
+from _util import wall_time
 
 from pipeline.design.pi import design_pi
 from pipeline.identify.convert import first_order_to_tf
@@ -23,28 +22,19 @@ from pipeline.replay import recommend_pi, replay
 DT, N, KC, TC, REPEATS = 0.05, 3000, 2.0, 1.5, 5
 
 
-def _best(fn):
-    times = []
-    for _ in range(REPEATS):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return min(times), out
-
-
 def run() -> dict:
     g = first_order_to_tf(0.6, 0.9, 0.3, DT)
     t = np.arange(N) * DT
     ref = np.full(N, 30.0)
-    ours_s, res = _best(lambda: replay(g, {"type": "pi", "kc": KC, "tc": TC}, ref, dt_s=DT,
-                                       max_vpp=1e9, reference_before_deg=0.0))
+    ours_s, res = wall_time(lambda: replay(g, {"type": "pi", "kc": KC, "tc": TC}, ref, dt_s=DT,
+                                           max_vpp=1e9, reference_before_deg=0.0), REPEATS)
     c = ct.c2d(ct.tf([KC * TC, KC], [1.0, 0.0]), DT, method="tustin")
     ci = ct.c2d(ct.tf([KC], [1.0, 0.0]), DT, method="tustin")
-    base_s, y = _best(lambda: ct.forced_response(ct.feedback(g, c) * ci, t, ref).outputs)
+    base_s, y = wall_time(lambda: ct.forced_response(ct.feedback(g, c) * ci, t, ref).outputs, REPEATS)
     assert np.max(np.abs(res.angle_deg - y)) < 1e-8
     g10 = first_order_to_tf(0.6, 0.9, 0.3, 0.1)
-    rec_s, _ = _best(lambda: recommend_pi(g10, dt_s=0.1, target_deg=30.0, duration_s=30.0,
-                                          design=design_pi(0.6, 0.9)))
+    rec_s, _ = wall_time(lambda: recommend_pi(g10, dt_s=0.1, target_deg=30.0, duration_s=30.0,
+                                              design=design_pi(0.6, 0.9)), REPEATS)
     return {"replay_s": ours_s, "forced_response_s": base_s, "ratio": base_s / ours_s,
             "recommend_s": rec_s}
 

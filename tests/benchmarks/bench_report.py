@@ -12,11 +12,11 @@ Prints, never asserts a time. Run with ``make bench`` or ``python tests/benchmar
 from __future__ import annotations
 
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 import rerun as rr
+from _util import wall_time
 
 from pipeline.analysis import correlation
 from pipeline.report.tables import correlation_table
@@ -37,19 +37,13 @@ def _docs(n_trials: int) -> list[dict]:
     return [{"volunteer": "V01", "session": "s", "trials": trials}]
 
 
-def _timed(fn):
-    t0 = time.perf_counter()
-    out = fn()
-    return time.perf_counter() - t0, out
-
-
 def run() -> dict:
     docs = _docs(N_TRIALS)
-    fast_s, fast = _timed(lambda: correlation_table(docs))
+    fast_s, fast = wall_time(lambda: correlation_table(docs))
     matrix = correlation.correlation_matrix
     try:
         del correlation.correlation_matrix
-        slow_s, slow = _timed(lambda: correlation_table(docs))
+        slow_s, slow = wall_time(lambda: correlation_table(docs))
     finally:
         correlation.correlation_matrix = matrix
     assert np.allclose(fast["r"], slow["r"], rtol=1e-9, atol=1e-12)
@@ -74,8 +68,8 @@ def run() -> dict:
             rec.flush()
             rec.disconnect()
 
-        bulk_s, _ = _timed(bulk)
-        loop_s, _ = _timed(per_sample)
+        bulk_s, _ = wall_time(bulk)
+        loop_s, _ = wall_time(per_sample)
     return {"corr_fast_s": fast_s, "corr_slow_s": slow_s, "corr_ratio": slow_s / fast_s,
             "pairs": len(fast), "rrd_bulk_s": bulk_s, "rrd_loop_s": loop_s,
             "rrd_ratio": loop_s / bulk_s}

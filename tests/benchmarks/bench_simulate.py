@@ -12,10 +12,10 @@ time.
 from __future__ import annotations
 
 import csv
-import time
 from pathlib import Path
 
 import numpy as np
+from _util import wall_time
 
 from pipeline.simulate.engine import BatchSpec, run_batch
 from pipeline.simulate.leg import KneeBatch, ShankParams
@@ -42,12 +42,9 @@ def test_bench_batched_simulation():
     kc = [float(r["Kc"]) for r in rows]
     tc = [float(r["Tc"]) for r in rows]
     leg = ShankParams(b_nms=3.0, tau_act_s=1.5, m_max_nm=18.0)
-    t0 = time.perf_counter()
-    batch = run_batch(KneeBatch([leg] * len(kc)), _spec(kc, tc))
-    t_batch = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    single = [run_batch(KneeBatch([leg]), _spec([k], [t])) for k, t in zip(kc, tc, strict=True)]
-    t_single = time.perf_counter() - t0
+    t_batch, batch = wall_time(lambda: run_batch(KneeBatch([leg] * len(kc)), _spec(kc, tc)))
+    t_single, single = wall_time(lambda: [run_batch(KneeBatch([leg]), _spec([k], [t]))
+                                          for k, t in zip(kc, tc, strict=True)])
     diff = max(float(np.max(np.abs(batch.angle_true_deg[:, i] - s.angle_true_deg[:, 0])))
                for i, s in enumerate(single))
     print(f"\nsimulate: {len(kc)} trials x {N_ROWS * TS:.0f} s: batched {t_batch:.2f} s, "

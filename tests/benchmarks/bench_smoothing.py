@@ -18,10 +18,10 @@ a time.
 
 from __future__ import annotations
 
-import time
 import tracemalloc
 
 import numpy as np
+from _util import wall_time
 
 REPEATS = 3
 DT_S = 0.01
@@ -56,15 +56,6 @@ def filterpy_smooth(y: np.ndarray) -> np.ndarray:
     return xs[:, 0, 0]
 
 
-def _best_of(fn, repeats: int = REPEATS) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - start)
-    return best
-
-
 def run() -> dict:
     from pipeline.analysis.smoothing import smooth_angle
 
@@ -73,25 +64,19 @@ def run() -> dict:
 
     result = {}
     t5, y5 = make_record(10**5)
-    start = time.perf_counter()
-    ref5 = filterpy_smooth(y5)
-    fp5 = time.perf_counter() - start
-    ours5 = _best_of(lambda: ours(t5, y5))
+    fp5, ref5 = wall_time(lambda: filterpy_smooth(y5))
+    ours5, _ = wall_time(lambda: ours(t5, y5), REPEATS)
     result["diff_deg"] = float(np.max(np.abs(ours(t5, y5).angle - ref5)))
     result["ratio_1e5"] = fp5 / ours5
 
     t6, y6 = make_record(10**6)
-    ours6 = _best_of(lambda: ours(t6, y6))
+    ours6, _ = wall_time(lambda: ours(t6, y6), REPEATS)
     result["ratio_1e6"] = 10 * fp5 / ours6
-    start = time.perf_counter()
-    sm = smooth_angle(t6, y6, r_deg2=R, method="fast")
-    q_search6 = time.perf_counter() - start
+    q_search6, sm = wall_time(lambda: smooth_angle(t6, y6, r_deg2=R, method="fast"))
 
     t7, y7 = make_record(10**7)
     tracemalloc.start()
-    start = time.perf_counter()
-    ours(t7, y7)
-    ours7 = time.perf_counter() - start
+    ours7, _ = wall_time(lambda: ours(t7, y7))
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     result["peak_gb_1e7"] = peak / 1e9
