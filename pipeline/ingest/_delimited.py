@@ -22,6 +22,7 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 
 from pipeline.errors import FormatError
+from pipeline.ingest.model import ScopeChannel
 
 BOM = b"\xef\xbb\xbf"
 SEPARATORS = ("\t", ";", ",")  # sniffing preference: a tab or ';' file may hold ',' decimals
@@ -240,6 +241,28 @@ def sniff_dialect(src: TextFile, header: int, *, sep: str | None = None,
     return Dialect(sep, decimal, origin_text)
 
 
+def header_fields(src: TextFile, header: int) -> tuple[Dialect, list[str], int]:
+    """Dialect of an oscilloscope table sniffed at its header line, and that line's fields.
+
+    Returns
+    -------
+    dialect : Dialect
+        Sniffed from the header and the first data lines (the instrument's own file: no settings).
+    named : list of str
+        The header's fields without the empty ones a trailing separator leaves.
+    n_fields : int
+        Number of fields including those empty ones (what :func:`padded_names` fills up to).
+    """
+    dialect = sniff_dialect(src, header, origin="the file")
+    fields = split_fields(src.line(header), dialect.sep)
+    return dialect, strip_trailing_empty(fields), len(fields)
+
+
+def padded_names(names: list[str], n_fields: int) -> list[str]:
+    """``names`` followed by placeholders (``_empty5``...) up to one name per field of a row."""
+    return list(names) + [f"_empty{i}" for i in range(len(names), n_fields)]
+
+
 class Block:
     """A parsed run of data rows.
 
@@ -396,17 +419,20 @@ def _diagnose(src: TextFile, first: int, names: list[str], dialect: Dialect, num
                                                    f"expected a number in every {name!r} cell")
 
 
-def min_max_pairs(samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-timestamp (min, max) of a peak-detect channel holding two values per timestamp.
+def scope_channel(name: str, unit: str, samples: np.ndarray, peak_detect: bool) -> ScopeChannel:
+    """One channel of a capture; a peak-detect one gets the per-timestamp (min, max) of its pairs.
 
     Parameters
     ----------
-    samples : ndarray of shape (2 * n_times,)
-        Values in file order; each consecutive pair belongs to one timestamp, in either order.
-
-    Returns
-    -------
-    vmin, vmax : ndarray of shape (n_times,)
+    name, unit : str
+    samples : ndarray of shape (n_times,) or, peak-detect, (2 * n_times,)
+        Values in file order; with ``peak_detect`` each consecutive pair belongs to one
+        timestamp, in either order.
+    peak_detect : bool
     """
-    first, second = samples[0::2], samples[1::2]
-    return np.minimum(first, second), np.maximum(first, second)
+    if peak_detect:
+        first, second = samples[0::2], samples[1::2]
+        vmin, vmax = np.minimum(first, second), np.maximum(first, second)
+    else:
+        vmin = vmax = samples
+    return ScopeChannel(name=name, unit=unit, samples=samples, vmin=vmin, vmax=vmax)

@@ -17,13 +17,12 @@ from pipeline.errors import FormatError
 from pipeline.ingest._delimited import (
     Block,
     TextFile,
-    min_max_pairs,
+    header_fields,
+    padded_names,
     read_block,
-    sniff_dialect,
-    split_fields,
-    strip_trailing_empty,
+    scope_channel,
 )
-from pipeline.ingest.model import ScopeCapture, ScopeChannel
+from pipeline.ingest.model import ScopeCapture
 
 __all__ = ["read_rohde_schwarz_csv"]
 
@@ -57,9 +56,7 @@ def read_rohde_schwarz_csv(path) -> ScopeCapture:
     """
     src = TextFile.open(path)
     header = src.content_lines(0, 1)[0]
-    dialect = sniff_dialect(src, header, origin="the file")
-    fields = split_fields(src.line(header), dialect.sep)
-    named = strip_trailing_empty(fields)
+    dialect, named, n_fields = header_fields(src, header)
     matches = [_CHANNEL.match(f) for f in named[1:]]
     if not named or not _TIME.match(named[0]) or len(named) < 2 or not all(matches):
         raise FormatError(src.path, header + 1, "expected the Rohde & Schwarz header 'in s,C1 in V"
@@ -68,7 +65,7 @@ def read_rohde_schwarz_csv(path) -> ScopeCapture:
     units = [m.group(2) for m in matches]
     if len(set(channels)) != len(channels):
         raise FormatError(src.path, header + 1, f"channel names repeat in the header: {channels}")
-    names = ["t_s"] + channels + [f"_empty{i}" for i in range(len(named), len(fields))]
+    names = padded_names(["t_s"] + channels, n_fields)
     first = header + 1
     block = read_block(src, first, names, dialect, numeric=["t_s"] + channels,
                        expect=dialect.sep.join(named))
@@ -88,11 +85,8 @@ def read_rohde_schwarz_csv(path) -> ScopeCapture:
     if n_times < 2 or times[-1] == times[0]:
         raise FormatError(src.path, first + 1, "expected at least two distinct timestamps")
     dt_s = (float(times[-1]) - float(times[0])) / (n_times - 1)
-    out = {}
-    for name, unit in zip(channels, units, strict=True):
-        samples = block.columns[name]
-        vmin, vmax = min_max_pairs(samples) if peak else (samples, samples)
-        out[name] = ScopeChannel(name=name, unit=unit, samples=samples, vmin=vmin, vmax=vmax)
+    out = {name: scope_channel(name, unit, block.columns[name], peak)
+           for name, unit in zip(channels, units, strict=True)}
     return ScopeCapture(path=src.path, format="rohde_schwarz", t0_s=float(times[0]), dt_s=dt_s,
                         n_times=int(n_times), peak_detect=peak, channels=out)
 

@@ -25,14 +25,14 @@ import numpy as np
 from pipeline.errors import FormatError, PipelineWarning
 from pipeline.ingest._delimited import (
     TextFile,
+    header_fields,
     is_number,
-    min_max_pairs,
+    padded_names,
     read_block,
-    sniff_dialect,
+    scope_channel,
     split_fields,
-    strip_trailing_empty,
 )
-from pipeline.ingest.model import ScopeCapture, ScopeChannel
+from pipeline.ingest.model import ScopeCapture
 
 __all__ = ["read_tektronix_csv"]
 
@@ -101,13 +101,11 @@ def _pair_dt(t_file: np.ndarray, interval_s: float) -> float:
 
 
 def _read_legacy(src: TextFile, start: int, fmt: str) -> ScopeCapture:
-    dialect = sniff_dialect(src, start, origin="the file")
-    row = strip_trailing_empty(split_fields(src.line(start), dialect.sep))
-    n_fields = len(split_fields(src.line(start), dialect.sep))
+    dialect, row, n_fields = header_fields(src, start)
     if len(row) != 5:
         raise FormatError(src.path, start + 1, "expected 5 fields 'key,value,,time,value' (legacy "
                                                f"Tektronix), got {len(row)}")
-    names = ["key", "value", "_blank", "time_s", "value_v"] + [f"_empty{i}" for i in range(5, n_fields)]
+    names = padded_names(["key", "value", "_blank", "time_s", "value_v"], n_fields)
     block = read_block(src, start, names, dialect, numeric=["time_s", "value_v"],
                        text=("key", "value"), expect="key,value,,time,value")
     keys, values = block.columns["key"], block.columns["value"]
@@ -127,10 +125,7 @@ def _read_legacy(src: TextFile, start: int, fmt: str) -> ScopeCapture:
     trigger = _number(src, header, lines, "Trigger Point", dialect.decimal)
     if not interval_s > 0:
         raise FormatError(src.path, lines["Sample Interval"], f"Sample Interval must be > 0 s, got {interval_s}")
-    if n_record != block.n_rows:
-        raise FormatError(src.path, block.row_line(block.n_rows - 1),
-                          f"header Record Length is {n_record:g} but the file has {block.n_rows} data rows "
-                          "(truncated file?)")
+    _check_record_length(src, block, n_record)
     t_file = block.columns["time_s"]
     samples = block.columns["value_v"]
     peak = header.get("Pt Fmt", "Y").upper() == "ENV"
@@ -148,7 +143,7 @@ def _read_legacy(src: TextFile, start: int, fmt: str) -> ScopeCapture:
                          "half a sample; using the header")
     name = header["Source"]
     unit = header.get("Vertical Units", "V")
-    channel = _channel(name, unit, samples, peak)
+    channel = scope_channel(name, unit, samples, peak)
     return _capture(src, fmt, float(rebuilt[0]), dt_s, channel.vmin.size, peak, {name: channel},
                     header, warns)
 
@@ -169,24 +164,19 @@ def _read_new(src: TextFile) -> ScopeCapture:
     if table_line is None:
         raise FormatError(src.path, None, "Tektronix new-style CSV without a 'TIME,CH1,...' row "
                                           "after its header block")
-    dialect = sniff_dialect(src, table_line, origin="the file")
-    fields = split_fields(src.line(table_line), dialect.sep)
-    channels_named = strip_trailing_empty(fields)[1:]
+    dialect, named, n_fields = header_fields(src, table_line)
+    channels_named = named[1:]
     if not channels_named or any(not c for c in channels_named):
         raise FormatError(src.path, table_line + 1, "expected 'TIME' then one name per channel "
                                                     f"(CH1, CH2...), got {src.line(table_line)!r}")
-    names = ["TIME"] + channels_named + [f"_empty{i}" for i in range(len(channels_named) + 1, len(fields))]
+    names = padded_names(["TIME"] + channels_named, n_fields)
     block = read_block(src, table_line + 1, names, dialect, numeric=["TIME"] + channels_named,
                        expect=",".join(["TIME"] + channels_named))
     if block.n_rows < 2:
         raise FormatError(src.path, table_line + 2, "expected at least two data rows")
     t_file = block.columns["TIME"]
     if "Record Length" in header:
-        n_record = _number(src, header, lines, "Record Length", dialect.decimal)
-        if n_record != block.n_rows:
-            raise FormatError(src.path, block.row_line(block.n_rows - 1),
-                              f"header Record Length is {n_record:g} but the file has {block.n_rows} data "
-                              "rows (truncated file?)")
+        _check_record_length(src, block, _number(src, header, lines, "Record Length", dialect.decimal))
     peak = header.get("Point Format", "Y").upper() == "ENV"
     interval_s = None
     if "Sample Interval" in header:
@@ -201,10 +191,17 @@ def _read_new(src: TextFile) -> ScopeCapture:
     if not dt_s > 0:
         raise FormatError(src.path, table_line + 2, f"time does not increase (sample interval {float(dt_s)!r} s)")
     unit = header.get("Vertical Units", "V")
-    channels = {c: _channel(c, unit, block.columns[c], peak) for c in channels_named}
+    channels = {c: scope_channel(c, unit, block.columns[c], peak) for c in channels_named}
     n_times = next(iter(channels.values())).vmin.size
     return _capture(src, "tektronix_new", float(t_file[0]), float(dt_s), n_times, peak, channels,
                     header, [])
+
+
+def _check_record_length(src: TextFile, block, n_record: float) -> None:
+    if n_record != block.n_rows:
+        raise FormatError(src.path, block.row_line(block.n_rows - 1),
+                          f"header Record Length is {n_record:g} but the file has {block.n_rows} data rows "
+                          "(truncated file?)")
 
 
 def _check_even(src: TextFile, block) -> None:
@@ -212,14 +209,6 @@ def _check_even(src: TextFile, block) -> None:
         raise FormatError(src.path, block.row_line(block.n_rows - 1),
                           "peak-detect (ENV) capture with an odd number of samples: expected "
                           "alternating min and max values, the last one is unpaired")
-
-
-def _channel(name: str, unit: str, samples: np.ndarray, peak: bool) -> ScopeChannel:
-    if peak:
-        vmin, vmax = min_max_pairs(samples)
-    else:
-        vmin = vmax = samples
-    return ScopeChannel(name=name, unit=unit, samples=samples, vmin=vmin, vmax=vmax)
 
 
 def _capture(src, fmt, t0_s, dt_s, n_times, peak, channels, header, warns) -> ScopeCapture:
