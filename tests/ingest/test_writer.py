@@ -151,11 +151,24 @@ def read_all(path):
     return summary, msgs, metadata, attachments
 
 
-def test_topics_schemas_and_every_message_valid(session, tmp_path):
+class Mcap(NamedTuple):
+    path: Path
+    counts: dict  # messages per topic, as write_session reported them
+    contents: tuple  # read_all(path)
+
+
+@pytest.fixture(scope="module")
+def mcap(session, tmp_path_factory) -> Mcap:
+    """The fixture session written once, and what the official reader reads back."""
     manifest, trials = session
-    out = tmp_path / "out" / "V09" / "2020-02-03_left.mcap"
+    out = tmp_path_factory.mktemp("written") / "s.mcap"
     counts = write_session(out, manifest, trials)
-    summary, msgs, _, _ = read_all(out)
+    return Mcap(out, counts, read_all(out))
+
+
+def test_topics_schemas_and_every_message_valid(mcap):
+    counts = mcap.counts
+    summary, msgs, _, _ = mcap.contents
 
     topics = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
     assert topics == TOPICS  # the silent hamstrings channel has no /stim/hamstrings/vpp
@@ -177,11 +190,9 @@ def test_topics_schemas_and_every_message_valid(session, tmp_path):
         last[channel.topic] = message.log_time
 
 
-def test_rows_blocks_and_times(session, tmp_path):
-    manifest, trials = session
-    out = tmp_path / "s.mcap"
-    write_session(out, manifest, trials)
-    _, msgs, _, _ = read_all(out)
+def test_rows_blocks_and_times(session, mcap):
+    _, trials = session
+    _, msgs, _, _ = mcap.contents
     by = defaultdict(list)
     for _, channel, message in msgs:
         doc = json.loads(message.data)
@@ -229,11 +240,9 @@ def test_alignment_recovers_the_injected_offsets(session):
     assert trials[1].alignment.offset_s == pytest.approx(0.3, abs=0.02)
 
 
-def test_events(session, tmp_path):
-    manifest, trials = session
-    out = tmp_path / "s.mcap"
-    write_session(out, manifest, trials)
-    _, msgs, _, _ = read_all(out)
+def test_events(session, mcap):
+    _, trials = session
+    _, msgs, _, _ = mcap.contents
     events = [json.loads(m.data) for _, c, m in msgs if c.topic == "/events"]
     names = [(e["trial"], e["name"]) for e in events]
     for tid in ("ol", "t01"):
@@ -286,11 +295,9 @@ def test_unexpected_silence_is_a_warning(session, muscles, levels):
     assert "scope/t01.csv: channel C1 (quadriceps): no burst train above" in warned[0]
 
 
-def test_metadata_records(session, tmp_path):
-    manifest, trials = session
-    out = tmp_path / "s.mcap"
-    write_session(out, manifest, trials)
-    _, _, metadata, _ = read_all(out)
+def test_metadata_records(session, mcap):
+    _, trials = session
+    _, _, metadata, _ = mcap.contents
     assert set(metadata) == {"session", "trial:ol", "trial:t01"}
     s = metadata["session"]
     assert {k: s[k] for k in ("volunteer", "session", "date", "side", "joint", "condition",
@@ -340,11 +347,9 @@ def raw_files(folder):
             "scope/t01.csv": (folder / "scope" / "t01.csv", "text/csv", "t01")}
 
 
-def test_attachments_byte_for_byte(session, tmp_path):
+def test_attachments_byte_for_byte(session, mcap):
     manifest, trials = session
-    out = tmp_path / "s.mcap"
-    write_session(out, manifest, trials)
-    _, _, _, attachments = read_all(out)
+    _, _, _, attachments = mcap.contents
     expected = raw_files(manifest.folder)
     starts = {t.id: t.start_ns for t in trials}
     assert set(attachments) == set(expected)
@@ -387,10 +392,9 @@ class Written(NamedTuple):
 
 
 @pytest.fixture(scope="module")
-def written(session, tmp_path_factory) -> Written:
+def written(session, mcap) -> Written:
     manifest, trials = session
-    out = tmp_path_factory.mktemp("written") / "s.mcap"
-    counts = write_session(out, manifest, trials)
+    out, counts = mcap.path, mcap.counts
     with open(out, "rb") as fh:
         reader = make_reader(fh)
         summary = reader.get_summary()
