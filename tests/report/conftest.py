@@ -9,12 +9,10 @@ quadriceps + hamstrings; left: open loop + two closed-loop trials, and a documen
 from __future__ import annotations
 
 import importlib
-import json
 import math
 import sys
 import types
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -271,37 +269,14 @@ def run_doc(docs):
     return make_run_doc(docs)
 
 
-def build_example(example_dir: Path, out: Path):
-    """Ingest and analyse the committed example cohort: (sessions, analysis docs), or skip."""
-    from pipeline.analyze import analyze_session
-    from pipeline.ingest import ingest_session
-    from pipeline.runner import dump_json
-    from pipeline.session import discover_sessions, read_manifest
-    from pipeline.store import read_session
-
-    folders = discover_sessions(example_dir) if example_dir.is_dir() else []
-    if not folders:
-        pytest.skip(f"no example cohort at {example_dir} (make example)")
-    sessions, docs = [], []
-    for folder in folders:
-        manifest = read_manifest(folder)
-        path = out / "mcap" / manifest.volunteer / f"{manifest.name}.mcap"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        ingest_session(manifest, path)
-        session = read_session(path)
-        sessions.append(session)
-        docs.append(json.loads(dump_json(analyze_session(session))))
-    return sessions, docs
-
-
 @pytest.fixture(scope="session")
-def example_rendered(example_dir, tmp_path_factory):
+def example_rendered(example_analyzed):
     """The example cohort's reports, rendered by the real stages (ingest, analyze, tables)."""
     from pipeline.report import build_reports, write_pages
     from pipeline.report.tables import correlation_table, trials_table
 
-    out = tmp_path_factory.mktemp("example-out")
-    sessions, docs = build_example(example_dir, out)
+    out, made = example_analyzed
+    sessions, docs = [s for s, _ in made], [d for _, d in made]
     trials_df, corr_df = trials_table(docs), correlation_table(docs)
     pages = build_reports(docs, trials_df=trials_df, corr_df=corr_df)
     write_pages(out / "reports", pages)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -17,27 +16,12 @@ REL = "/analysis/angle_from_baseline"
 
 
 @pytest.fixture(scope="module")
-def recordings(example_dir, tmp_path_factory):
-    from pipeline.analyze import analyze_session
-    from pipeline.ingest import ingest_session
-    from pipeline.runner import dump_json
-    from pipeline.session import discover_sessions, read_manifest
-    from pipeline.store import read_session
-
-    folders = discover_sessions(example_dir) if example_dir.is_dir() else []
-    if not folders:
-        pytest.skip(f"no example cohort at {example_dir} (make example)")
-    out = tmp_path_factory.mktemp("example-rerun")
+def recordings(example_analyzed):
+    out, analyzed = example_analyzed
     made = []
-    for folder in folders:
-        manifest = read_manifest(folder)
-        mcap = out / "mcap" / manifest.volunteer / f"{manifest.name}.mcap"
-        mcap.parent.mkdir(parents=True, exist_ok=True)
-        ingest_session(manifest, mcap)
-        session = read_session(mcap)
-        doc = json.loads(dump_json(analyze_session(session)))
-        rrd = write_session_recording(session, doc,
-                                      out / "rerun" / manifest.volunteer / f"{manifest.name}.rrd")
+    for session, doc in analyzed:
+        rrd = write_session_recording(
+            session, doc, out / "rerun" / session.volunteer / f"{session.name}.rrd")
         made.append((session, doc, rrd))
     return made
 
