@@ -10,7 +10,8 @@ dict (``schemas/analysis.schema.json``); the runner writes it. Per trial it runs
 3. the response metrics of DOMAIN.md section 2;
 4. the first-order-plus-delay fit and the source's 10-90 % rule on the trial's own input;
 5. an ARX order/delay scan, cross-validated on the next trial of the same session;
-6. a replay of the recorded controller on the session's plant (the open-loop test's fit).
+6. a replay of the recorded controller on the session's plant (the open-loop test's fit), and
+   another on the trial's own first-order fit.
 
 and per session the PI design table on that plant and a recommended (Kc, Tc), whose replay is
 stored beside each closed-loop trial so a report can overlay recorded and recommended responses.
@@ -264,19 +265,20 @@ def _trajectory(p: _Prepared, baseline: float, replays: dict[str, tuple | None])
     return out
 
 
+def _plant_doc(trial_id: str, fit) -> dict:
+    d = fit.to_dict()
+    return {"source_trial": trial_id, "model": "first_order_plus_delay",
+            "kp_deg_per_v": d["kp_deg_per_v"], "tp_s": d["tp_s"], "delay_s": d["delay_s"],
+            "fit_pct": d["fit_pct"], "kp_rule_deg_per_v": d["kp_rule_deg_per_v"],
+            "tp_rule_s": d["tp_rule_s"], "rule_fit_pct": d["rule_fit_pct"],
+            "reasons": d["reasons"]}
+
+
 def _session_plant(prepared: list[_Prepared], fits: dict[str, Any]) -> dict | None:
     """The open-loop test's first-order fit (the source's per-session plant)."""
     for p in prepared:
-        if p.trial.kind == "open_loop":
-            fo = fits.get(p.trial.id)
-            if fo is None:
-                continue
-            d = fo.to_dict()
-            return {"source_trial": p.trial.id, "model": "first_order_plus_delay",
-                    "kp_deg_per_v": d["kp_deg_per_v"], "tp_s": d["tp_s"], "delay_s": d["delay_s"],
-                    "fit_pct": d["fit_pct"], "kp_rule_deg_per_v": d["kp_rule_deg_per_v"],
-                    "tp_rule_s": d["tp_rule_s"], "rule_fit_pct": d["rule_fit_pct"],
-                    "reasons": d["reasons"]}
+        if p.trial.kind == "open_loop" and fits.get(p.trial.id) is not None:
+            return _plant_doc(p.trial.id, fits[p.trial.id])
     return None
 
 
@@ -344,6 +346,10 @@ def analyze_session(session: Session, *, params: dict | None = None) -> dict:
         nxt = by_id[order[(i + 1) % len(order)]] if len(order) > 1 else None
         validation = None if nxt is None else (nxt, thetas[nxt.trial.id])
         replay_doc, recorded_replay = _replay_recorded(p, theta, plant, params, max_vpp)
+        # The same replay on the trial's own fit separates "the session plant does not predict
+        # this trial" (fatigue, a drifting leg) from "no first-order loop explains it".
+        own_doc, own_replay = _replay_recorded(p, theta, _plant_doc(tid, fits[tid]), params,
+                                               max_vpp)
         recommended_replay = None
         if rec is not None and rec.kc is not None and p.trial.kind == "closed_loop":
             rel = np.arange(0.0, p.stim_off - p.stim_on - 0.5 * p.dt, p.dt)
@@ -376,7 +382,9 @@ def analyze_session(session: Session, *, params: dict | None = None) -> dict:
             "first_order": fits[tid].to_dict(),
             "arx": _arx(p, theta, validation, params),
             "replay": replay_doc,
+            "replay_own": own_doc,
             "trajectory": _trajectory(p, m.baseline_deg, {"replay_deg": recorded_replay,
+                                                          "replay_own_deg": own_replay,
                                                           "recommended_deg": recommended_replay}),
         })
     for tid, why in failures.items():
@@ -413,6 +421,6 @@ def _failed_trial(trial: Trial, why: str) -> dict:
         "target_deg": trial.target_deg, "antagonist_ratio": trial.params.get("antagonist_ratio"),
         "controller": trial.controller or None, "log_period_s": trial.log_period_s,
         "stim_on_s": None, "stim_off_s": None, "error": why, "metrics": metrics,
-        "first_order": None, "arx": None, "replay": None,
+        "first_order": None, "arx": None, "replay": None, "replay_own": None,
         "trajectory": {"t_s": [], "angle_deg": [], "smoothed_deg": [], "command_vpp": []},
     }

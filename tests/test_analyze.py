@@ -102,6 +102,8 @@ def test_open_loop_rows_have_only_emd_and_fits(doc):
 def test_replay_of_the_recorded_controller_reproduces_the_trial(doc):
     for trial in doc["trials"][1:]:
         assert trial["replay"]["r"] > 0.99, trial["replay"]
+        assert trial["replay_own"]["r"] > 0.99, trial["replay_own"]
+        assert trial["replay_own"]["plant_trial"] == trial["trial"]
         assert trial["replay"]["rmse_deg"] < 1.0
         traj = trial["trajectory"]
         assert len(traj["replay_deg"]) == len(traj["t_s"])

@@ -26,7 +26,7 @@ TRIALS_COLUMNS = (
 TRIALS_EXTRA_COLUMNS = (
     "condition", "controller_type", "overshoot_pct", "delta_v_source", "fo_rule_fit_pct",
     "arx_fit_pred_pct", "arx_validation_trial", "arx_validation_fit_pct", "replay_plant",
-    "log_period_s", "stim_on_s", "stim_off_s", "version",
+    "replay_own_r", "replay_own_rmse_deg", "log_period_s", "stim_on_s", "stim_off_s", "version",
 )
 
 #: The contract columns of ``OUT/tables/correlations.csv``, then the extras.
@@ -85,6 +85,8 @@ def _trial_row(doc: Mapping, trial: Mapping) -> dict:
         "replay_r": replay.get("r"),
         "replay_rmse_deg": replay.get("rmse_deg"),
         "replay_plant": replay.get("plant"),
+        "replay_own_r": _section(trial, "replay_own").get("r"),
+        "replay_own_rmse_deg": _section(trial, "replay_own").get("rmse_deg"),
         "condition": doc.get("condition"),
         "controller_type": controller.get("type"),
         "log_period_s": trial.get("log_period_s"),
