@@ -44,7 +44,12 @@ from pipeline.simulate.leg import (
     rest_angle_rad,
 )
 from pipeline.simulate.stimulator import burst_times_s
-from pipeline.simulate.truth import fit_first_order_truth, open_loop_emd, trial_metrics
+from pipeline.simulate.truth import (
+    emd_threshold,
+    fit_first_order_truth,
+    open_loop_emd,
+    trial_metrics,
+)
 
 __all__ = ["simulate_cohort", "write_sessions", "COHORTS", "TrialDef", "SessionDef", "souza2019_protocol",
            "example_protocol", "elbow_protocol"]
@@ -440,7 +445,9 @@ def _write_session(root: Path, s: SessionDef, trials: list[_Planned], result, co
                  "start": p.start.isoformat(), "log_period_s": p.ts_s, "stim_on_s": t_on,
                  "stim_off_s": t_off, "stim_duration_s": tr.stim_s,
                  "fatigue_start": p.f0, "fatigue_end": p.f_end,
-                 "latency_s": p.latency_s, "total_delay_s": p.latency_s + leg.emd_s}
+                 "latency_s": p.latency_s, "total_delay_s": p.latency_s + leg.emd_s,
+                 # The recording's onset threshold, which the EMD truth uses (emd_threshold).
+                 "emd_threshold_deg": emd_threshold(t, angle_meas, t_on)}
         if tr.kind == "closed_loop":
             entry.update(target_deg=tr.target_deg, antagonist_ratio=tr.ratio,
                          controller={"type": "pi", "kc": tr.kc, "tc": tr.tc})
@@ -455,7 +462,7 @@ def _write_session(root: Path, s: SessionDef, trials: list[_Planned], result, co
             entry["scope"] = {"file": scope_name, "format": "rohde_schwarz",
                               "channels": {"C1": agonist, "C2": antagonist}}
             truth["metrics"] = trial_metrics(t, result.angle_true_deg[:n, c], out,
-                                             tr.target_deg, t_on, t_off)
+                                             tr.target_deg, t_on, t_off, recorded_deg=angle_meas)
             truth["plant_at_target"] = plant_at(tr.target_deg, p.f0, tr.ratio)
         else:
             scope_name = f"{tr.id}_CH1.CSV"
@@ -475,7 +482,7 @@ def _write_session(root: Path, s: SessionDef, trials: list[_Planned], result, co
             rel = result.angle_true_deg[:n, c] - result.angle_true_deg[0, c]
             truth["open_loop_vpp"] = p.v_ol
             truth["metrics"] = {"emd_s": open_loop_emd(t, result.angle_true_deg[:n, c], out,
-                                                         t_on, t_off)}
+                                                         t_on, t_off, recorded_deg=angle_meas)}
             truth["first_order"] = fit_first_order_truth(t, out, rel)
             truth[f"plant_at_{OL_TARGET_DEG[s.joint]:.0f}deg"] = plant_at(OL_TARGET_DEG[s.joint],
                                                                        p.f0)

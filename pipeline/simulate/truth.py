@@ -10,29 +10,59 @@ import math
 
 import numpy as np
 
-__all__ = ["trial_metrics", "open_loop_emd", "fit_first_order_truth", "METRIC_NAMES"]
+__all__ = ["trial_metrics", "open_loop_emd", "emd_threshold", "fit_first_order_truth",
+           "METRIC_NAMES"]
 
 METRIC_NAMES = ("emd_s", "ppm_s", "overshoot_deg", "settling_s", "delta_v_vpp", "rise_time_s",
                 "steady_error_deg")
 
 
-def trial_metrics(t_s, angle_deg, command_vpp, target_deg, stim_on_s, stim_off_s) -> dict:
-    """Metrics of one trial, as a dict of the ``METRIC_NAMES`` (None where undefined)."""
+def emd_threshold(t_s, recorded_deg, stim_on_s, *, baseline_s: float = 0.5,
+                  emd_min_deg: float = 0.5, emd_sigma_mult: float = 3.0) -> float:
+    """The movement-onset threshold DOMAIN.md gives a recording, degrees.
+
+    ``max(emd_min_deg, emd_sigma_mult * sigma)`` with sigma the population standard deviation of
+    the RECORDED angle over ``[t_on - baseline_s, t_on)`` (the first 3 finite samples when that is
+    empty), as :func:`pipeline.analysis.metrics.response_metrics` computes it. The noise-free
+    angle has sigma 0, so without this the truth's EMD would use 0.5 deg where the recording's
+    definition says up to 1.1 deg, and the comparison would measure the threshold, not the
+    estimator (souza2019 seed 3: 59/62 EMDs within 0.15 s, 62/62 with the recording's threshold).
+    """
+    t = np.asarray(t_s, float)
+    y = np.asarray(recorded_deg, float)
+    finite = np.isfinite(y)
+    idx = np.flatnonzero(finite & (t >= stim_on_s - baseline_s) & (t < stim_on_s))
+    if idx.size == 0:
+        idx = np.flatnonzero(finite)[:3]
+    return max(emd_min_deg, emd_sigma_mult * float(np.std(y[idx])))
+
+
+def trial_metrics(t_s, angle_deg, command_vpp, target_deg, stim_on_s, stim_off_s, *,
+                  recorded_deg=None) -> dict:
+    """Metrics of one trial, as a dict of the ``METRIC_NAMES`` (None where undefined).
+
+    EMD uses the onset threshold of ``recorded_deg`` (the angle as logged) when given, see
+    :func:`emd_threshold`; else 0.5 deg."""
     from pipeline.analysis.metrics import response_metrics
 
     angle = np.asarray(angle_deg, float)
+    h = 0.5 if recorded_deg is None else emd_threshold(t_s, recorded_deg, stim_on_s)
     m = response_metrics(t_s, angle, command_vpp, target_deg, stim_on_s, stim_off_s,
-                         smoothed_deg=angle, angle_signal="raw")
+                         smoothed_deg=angle, angle_signal="raw", emd_min_deg=h)
     return {name: getattr(m, name) for name in METRIC_NAMES}
 
 
-def open_loop_emd(t_s, angle_deg, command_vpp, stim_on_s, stim_off_s) -> float | None:
-    """Electromechanical delay of an open-loop test (the one response metric defined there)."""
+def open_loop_emd(t_s, angle_deg, command_vpp, stim_on_s, stim_off_s, *,
+                  recorded_deg=None) -> float | None:
+    """Electromechanical delay of an open-loop test (the one response metric defined there),
+    with the threshold of ``recorded_deg`` when given (:func:`emd_threshold`)."""
     from pipeline.analysis.metrics import response_metrics
 
     angle = np.asarray(angle_deg, float)
+    h = 0.5 if recorded_deg is None else emd_threshold(t_s, recorded_deg, stim_on_s)
     m = response_metrics(t_s, angle, command_vpp, None, stim_on_s, stim_off_s,
-                         smoothed_deg=angle, kind="open_loop", angle_signal="raw")
+                         smoothed_deg=angle, kind="open_loop", angle_signal="raw",
+                         emd_min_deg=h)
     return m.emd_s
 
 
