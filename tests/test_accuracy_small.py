@@ -12,8 +12,8 @@ Asserted, per comparison, the issue tolerances (EMD 0.15 s, first passage 0.1 s,
 the truth marks first order): an error beyond its tolerance, or a metric measured on one side
 only, must have a cause the data prove (``docs/ACCURACY.md``): a goniometer slip listed in
 truth.json, a crossing where the angle runs along the definition's edge within the baseline's
-level uncertainty, the EMD threshold difference, or a voltage rise that follows the first
-passage's held command. Anything else fails. The worst error per metric is printed (``-s``).
+level uncertainty, an EMD threshold that differs from the truth's, or a voltage rise that follows
+the first passage's held command. Anything else fails. The worst error per metric is printed (``-s``).
 """
 
 from __future__ import annotations
@@ -96,17 +96,15 @@ def test_comparison_covers_the_sessions(comparison):
 
 
 def test_typical_errors_are_far_inside_the_tolerances(comparison):
-    """Medians: a systematic bias (a shifted onset, a wrong baseline) moves every trial. Half the
-    tolerance: EMD's median here is 0.05 s because the truth's onset threshold is 0.5 deg where
-    the recording's is up to 1.07 deg (docs/ACCURACY.md, finding A1); the others sit below a
-    third."""
+    """Medians: a systematic bias (a shifted onset, a wrong baseline, a truth defined apart from
+    the recording, as the EMD threshold was: docs/ACCURACY.md) moves every trial."""
     bench, rows, _ = comparison
     summary = bench.summarize(rows)
     for metric, tol in bench.TOLERANCES.items():
         if tol is None:
             continue
         median = summary[metric]["no_slip"]["median"]
-        assert median is not None and median <= tol / 2, (metric, median, tol)
+        assert median is not None and median <= tol / 3, (metric, median, tol)
 
 
 def test_open_loop_plants_and_replay(comparison):
