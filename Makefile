@@ -8,8 +8,8 @@ OUT    ?= out
 
 .PHONY: run test bench lint clean example
 
-$(PY):
-	$(PYTHON) -m venv $(VENV)
+.venv/bin/python:
+	$(PYTHON) -m venv .venv
 	$(PY) -m pip install --quiet --upgrade pip
 
 $(STAMP): pyproject.toml | $(PY)
