@@ -193,10 +193,10 @@ def _report(rows):
 
 def test_metrics_match_simulator_truth(example_dir):
     if not example_dir.is_dir():
-        pytest.skip(f"example cohort not generated yet ({example_dir} missing; `make example`)")
+        pytest.fail(f"example cohort not generated yet ({example_dir} missing; `make example`)")
     rows = evaluate_cohort(example_dir)
     if not rows:
-        pytest.skip(f"no session under {example_dir} has a truth.json with per-trial metrics")
+        pytest.fail(f"no session under {example_dir} has a truth.json with per-trial metrics")
     _report(rows)
     failures = [
         f"{r['trial']} {r['metric']}: truth {r['want']}, measured {r['got']} "

@@ -24,7 +24,7 @@ def _truth_first_order(truth: dict, trial_id: str) -> dict | None:
 
 def _open_loop_cases(example_dir):
     if not example_dir.is_dir():
-        pytest.skip(f"{example_dir} not generated yet (simulator owner: `make example`)")
+        pytest.fail(f"{example_dir} not generated yet (simulator owner: `make example`)")
     from pipeline.analysis.metrics import stimulation_window
     from pipeline.analysis.smoothing import smooth_angle
     from pipeline.ingest.controller_log import read_controller_log
@@ -54,7 +54,7 @@ def _open_loop_cases(example_dir):
             fit = fit_first_order(log.t_s - t_on, log.command_vpp, sm.angle - base)
             cases.append((f"{folder.name}/{trial.id}", fit, expected))
     if not cases:
-        pytest.skip(f"no open-loop trial with a first-order truth in {example_dir}")
+        pytest.fail(f"no open-loop trial with a first-order truth in {example_dir}")
     return cases
 
 

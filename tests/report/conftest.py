@@ -10,9 +10,7 @@ from __future__ import annotations
 
 import importlib
 import math
-import sys
 import types
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -204,41 +202,10 @@ def make_run_doc(docs) -> dict:
             "finished": "2026-12-13T12:00:09Z", "sessions": sessions}
 
 
-@dataclass(frozen=True)
-class _Corr:
-    r: float | None
-    n: int
-    reason: str | None = None
-
-
-def _double_trial_correlation(t_a_s, theta_a_deg, t_b_s, theta_b_deg, *, dt_s=None):
-    """Test double of pipeline.analysis.correlation.trial_correlation: Pearson r on the common grid."""
-    lo, hi = max(t_a_s[0], t_b_s[0]), min(t_a_s[-1], t_b_s[-1])
-    keep = (t_a_s >= lo) & (t_a_s <= hi)
-    a = theta_a_deg[keep]
-    b = np.interp(t_a_s[keep], t_b_s, theta_b_deg)
-    if a.size < 3 or np.ptp(a) == 0 or np.ptp(b) == 0:
-        return _Corr(None, int(a.size), "undefined")
-    return _Corr(float(np.corrcoef(a, b)[0, 1]), int(a.size))
-
-
-def _install_correlation(monkeypatch):
-    """The real correlation module when it exists, else a local test double."""
-    try:
-        module = importlib.import_module("pipeline.analysis.correlation")
-        if hasattr(module, "trial_correlation"):
-            return module
-    except ImportError:
-        pass
-    fake = types.ModuleType("pipeline.analysis.correlation")
-    fake.trial_correlation = _double_trial_correlation
-    monkeypatch.setitem(sys.modules, "pipeline.analysis.correlation", fake)
-    return fake
-
-
-@pytest.fixture(autouse=True)
-def correlation_module(monkeypatch):
-    return _install_correlation(monkeypatch)
+@pytest.fixture
+def correlation_module():
+    """The real correlation module (tests patch it to exercise the table's fallback path)."""
+    return importlib.import_module("pipeline.analysis.correlation")
 
 
 @pytest.fixture(scope="session")
@@ -249,9 +216,7 @@ def rendered(tmp_path_factory):
 
     docs = make_docs()
     run_doc = make_run_doc(docs)
-    with pytest.MonkeyPatch.context() as mp:
-        _install_correlation(mp)
-        trials_df, corr_df = trials_table(docs), correlation_table(docs)
+    trials_df, corr_df = trials_table(docs), correlation_table(docs)
     pages = build_reports(docs, trials_df=trials_df, corr_df=corr_df, run_doc=run_doc)
     folder = tmp_path_factory.mktemp("reports")
     write_pages(folder, pages)

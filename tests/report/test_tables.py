@@ -118,8 +118,6 @@ def test_spearman_monotone_and_undefined_cases():
 
 
 def test_vectorised_and_pairwise_paths_agree(docs, correlation_module, monkeypatch):
-    if not hasattr(correlation_module, "correlation_matrix"):
-        pytest.skip("pipeline.analysis.correlation.correlation_matrix not available (test double)")
     fast = correlation_table(docs)
     monkeypatch.delattr(correlation_module, "correlation_matrix")
     slow = correlation_table(docs)
@@ -129,8 +127,6 @@ def test_vectorised_and_pairwise_paths_agree(docs, correlation_module, monkeypat
 
 def test_unusable_trajectory_gives_reason_not_crash(docs, correlation_module):
     """A trajectory that does not cover the onset: its pairs get NaN and a reason, the rest r."""
-    if not hasattr(correlation_module, "correlation_matrix"):
-        pytest.skip("needs the real pipeline.analysis.correlation (it rejects such trajectories)")
     traj = docs[0]["trials"][1]["trajectory"]
     keep = [i for i, t in enumerate(traj["t_s"]) if t >= 2.0]
     for key in list(traj):
