@@ -26,6 +26,7 @@ import numpy as np
 
 from pipeline import __version__
 from pipeline.analysis.metrics import response_metrics, stimulation_window
+from pipeline.analysis.slips import detect_slips
 from pipeline.analysis.smoothing import smooth_angle
 from pipeline.design.pi import design_pi
 from pipeline.identify.arx import select_arx
@@ -359,6 +360,7 @@ def analyze_session(session: Session, *, params: dict | None = None) -> dict:
                          pi_form=params["replay"]["pi_form"])
             recommended_replay = (rel, res)
         controller = p.trial.controller or None
+        slips = detect_slips(p.t, p.angle, smoothed=p.smoothed)
         trials.append({
             "trial": tid,
             "kind": p.trial.kind,
@@ -386,7 +388,15 @@ def analyze_session(session: Session, *, params: dict | None = None) -> dict:
             "trajectory": _trajectory(p, m.baseline_deg, {"replay_deg": recorded_replay,
                                                           "replay_own_deg": own_replay,
                                                           "recommended_deg": recommended_replay}),
+            "slips": [s.to_dict() for s in slips],
         })
+        # Flagged, not corrected: every metric read after a slip is off by its step.
+        during = [s for s in slips if p.stim_on <= s.time_s <= p.stim_off]
+        if during:
+            trials[-1].setdefault("warnings", []).extend(
+                f"suspected goniometer slip at {s.time_s:.3f} s: step {s.step_deg:+.2f} deg "
+                f"(score {s.score:+.1f}); metrics read after it are off by the step"
+                for s in during)
     for tid, why in failures.items():
         trials.append(_failed_trial(session.trials[tid], why))
 

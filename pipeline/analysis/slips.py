@@ -29,8 +29,8 @@ import numpy as np
 
 __all__ = ["Slip", "detect_slips", "DEFAULT_SLIP_PARAMS"]
 
-DEFAULT_SLIP_PARAMS = {"window_rows": 8, "z_min": 9.0, "min_step_deg": 0.5,
-                       "fit_rms_factor": 2.0, "r_floor_deg2": 0.005, "degree": 1}
+DEFAULT_SLIP_PARAMS = {"window_rows": 8, "z_min": 10.0, "min_step_deg": 0.5,
+                       "fit_rms_factor": 2.6, "r_floor_deg2": 0.005, "degree": 1}
 
 
 @dataclass(frozen=True)
@@ -110,14 +110,18 @@ def detect_slips(t_s, angle_deg, *, smoothed=None, r_deg2: float | None = None,
         Rows fitted by a line on each side of a boundary (default 8: 0.16-0.4 s at 20-50 ms rows,
         short enough that the leg's angle is close to a line over it).
     z_min : float
-        Minimum ``|step| / sd(step)`` (default 8: the largest clean-trial score on souza2019
-        seeds 1-3 is below it, see README).
+        Minimum ``|step| / sd(step)`` (default 10: on souza2019 seeds 1-3 no clean trial has a
+        smooth-sided boundary scoring above it, while 9 of the 19 slips do; see README).
     min_step_deg : float
         Minimum ``|step|``, degrees (default 0.5; the simulated slips are 0.8-2.5 deg).
     fit_rms_factor : float
-        Maximum RMS residual of each side's line, in units of ``sqrt(r)`` (default 2).
+        Maximum RMS residual of each side's line, in units of ``sqrt(r)`` (default 2.6; pure
+        noise exceeds 2 in 5e-4 of the windows, a curving transient often does).
     r_floor_deg2 : float
         Lower bound on ``r``, deg^2 (default 0.005): a baseline on one ADC count reads r ~ 0.
+    degree : int
+        Degree of the polynomial fitted on each side (default 1, a line: on souza2019 a
+        quadratic's larger extrapolation variance lost more slips than its smaller bias saved).
 
     Returns
     -------

@@ -27,6 +27,7 @@ TRIALS_EXTRA_COLUMNS = (
     "condition", "controller_type", "overshoot_pct", "delta_v_source", "fo_rule_fit_pct",
     "arx_fit_pred_pct", "arx_validation_trial", "arx_validation_fit_pct", "replay_plant",
     "replay_own_r", "replay_own_rmse_deg", "log_period_s", "stim_on_s", "stim_off_s", "version",
+    "n_slips",
 )
 
 #: The contract columns of ``OUT/tables/correlations.csv``, then the extras.
@@ -37,7 +38,7 @@ _STRING_COLUMNS = {
     "volunteer", "session", "trial", "kind", "side", "joint", "muscles", "condition",
     "controller_type", "delta_v_source", "arx_validation_trial", "replay_plant", "version",
 }
-_INT_COLUMNS = {"arx_na", "arx_nb", "arx_nk"}
+_INT_COLUMNS = {"arx_na", "arx_nb", "arx_nk", "n_slips"}
 _METRIC_KEYS = (
     "emd_s", "ppm_s", "overshoot_deg", "settling_s", "delta_v_vpp", "delta_v_measured_vpp",
     "rise_time_s", "steady_error_deg", "overshoot_pct", "delta_v_source",
@@ -93,6 +94,8 @@ def _trial_row(doc: Mapping, trial: Mapping) -> dict:
         "stim_on_s": trial.get("stim_on_s"),
         "stim_off_s": trial.get("stim_off_s"),
         "version": doc.get("version"),
+        # Failed trials and documents written before slip detection carry no slips list.
+        "n_slips": len(trial["slips"]) if isinstance(trial.get("slips"), list) else None,
     }
     row.update({key: metrics.get(key) for key in _METRIC_KEYS})
     return row
