@@ -103,3 +103,23 @@ def test_example_cohort_against_truth(example_dir):
     dt = float(np.median(np.diff(t)))
     assert abs(found[0].time_s - truth_slips[0]["t_s"]) <= dt
     assert found[0].step_deg == pytest.approx(truth_slips[0]["offset_deg"], abs=0.4)
+
+
+def test_analysis_documents_carry_slips_and_warnings(example_analyzed):
+    """analyze_session writes every trial's slips; only V02 t02's slip (during stimulation) warns."""
+    from pipeline.report.tables import trials_table
+
+    _, made = example_analyzed
+    docs = [doc for _, doc in made]
+    by_trial = {(d["volunteer"], t["trial"]): t for d in docs for t in d["trials"]}
+    flagged = {key: t["slips"] for key, t in by_trial.items() if t["slips"]}
+    assert list(flagged) == [("V02", "t02")]
+    (slip,) = flagged[("V02", "t02")]
+    assert slip["t_s"] == pytest.approx(11.2) and slip["step_deg"] < 0
+    warning = by_trial[("V02", "t02")]["warnings"]
+    assert len(warning) == 1 and "11.200 s" in warning[0]
+    assert all("warnings" not in t for key, t in by_trial.items() if key != ("V02", "t02"))
+    table = trials_table(docs)
+    rows = zip(table["volunteer"], table["trial"], table["n_slips"], strict=True)
+    counts = {(v, t): int(n) for v, t, n in rows}
+    assert counts == {key: int(key == ("V02", "t02")) for key in by_trial}
