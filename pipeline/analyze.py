@@ -360,7 +360,7 @@ def analyze_session(session: Session, *, params: dict | None = None) -> dict:
                          pi_form=params["replay"]["pi_form"])
             recommended_replay = (rel, res)
         controller = p.trial.controller or None
-        slips = detect_slips(p.t, p.angle, smoothed=p.smoothed)
+        slips = detect_slips(p.t, p.angle, smoothed=p.smoothed, **params["slips"])
         trials.append({
             "trial": tid,
             "kind": p.trial.kind,

@@ -9,6 +9,10 @@ from __future__ import annotations
 import copy
 from typing import Any
 
+#: Defaults of :func:`pipeline.analysis.slips.detect_slips` (documented there).
+SLIP_DEFAULTS = {"window_rows": 8, "z_min": 10.0, "min_step_deg": 0.5, "fit_rms_factor": 2.6,
+                 "r_floor_deg2": 0.005, "degree": 1}
+
 _DEFAULTS: dict[str, dict[str, Any]] = {
     "metrics": {
         "settling_band": 0.05,
@@ -44,6 +48,8 @@ _DEFAULTS: dict[str, dict[str, Any]] = {
         # The source designs on Kp/(Tp s + 1) without dead time; the replays include the delay.
         "design_with_delay": False,
     },
+    # Suspected goniometer slips are flagged (pipeline/analysis/slips.py), never corrected.
+    "slips": SLIP_DEFAULTS,
     "replay": {
         "anti_windup": False,
         "pi_form": "ip",

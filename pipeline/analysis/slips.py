@@ -27,10 +27,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.params import SLIP_DEFAULTS
+
 __all__ = ["Slip", "detect_slips", "DEFAULT_SLIP_PARAMS"]
 
-DEFAULT_SLIP_PARAMS = {"window_rows": 8, "z_min": 10.0, "min_step_deg": 0.5,
-                       "fit_rms_factor": 2.6, "r_floor_deg2": 0.005, "degree": 1}
+DEFAULT_SLIP_PARAMS = SLIP_DEFAULTS
 
 
 @dataclass(frozen=True)
