@@ -156,3 +156,62 @@ def test_params_file_reaches_the_analysis_and_a_bad_key_is_a_usage_error(
     broken.write_text("[metrics\n")
     assert cli.main(["analyze", str(out), "--params", str(broken), "-q"]) == 2
     assert str(broken) in capsys.readouterr().err
+
+
+def _corrupt_truncated_row(folder):
+    log = folder / "t01_log.csv"
+    lines = log.read_text(encoding="utf-8").splitlines(keepends=True)
+    lines[9] = lines[9].rsplit(";", 2)[0] + "\n"  # drop the last two fields of line 10
+    log.write_text("".join(lines), encoding="utf-8")
+    return "t01_log.csv:10:"
+
+
+def _corrupt_non_numeric(folder):
+    log = folder / "t01_log.csv"
+    lines = log.read_text(encoding="utf-8").splitlines(keepends=True)
+    fields = lines[11].split(";")
+    fields[1] = "12,3a"
+    lines[11] = ";".join(fields)
+    log.write_text("".join(lines), encoding="utf-8")
+    return "t01_log.csv:12:"
+
+
+def _corrupt_unknown_key(folder):
+    toml = folder / "session.toml"
+    toml.write_text(toml.read_text(encoding="utf-8").replace(
+        'side = "right"', 'side = "right"\nsidee = "left"'), encoding="utf-8")
+    return "sidee"
+
+
+def _corrupt_escaping_path(folder):
+    toml = folder / "session.toml"
+    toml.write_text(toml.read_text(encoding="utf-8").replace(
+        'log = "t01_log.csv"', 'log = "../../V02/2019-05-23_right/t01_log.csv"'), encoding="utf-8")
+    return "trials[1].log"
+
+
+@pytest.mark.parametrize("corrupt", [_corrupt_truncated_row, _corrupt_non_numeric,
+                                     _corrupt_unknown_key, _corrupt_escaping_path],
+                         ids=["truncated-row", "non-numeric-cell", "unknown-key", "escaping-path"])
+def test_bad_session_is_named_without_traceback_and_writes_no_mcap(tmp_path, example_dir, corrupt):
+    """Issue 2: a clear error naming file and line or key, no traceback, no output file, and the
+    other session of the batch still ingested."""
+    import shutil
+
+    root = tmp_path / "root"
+    shutil.copytree(example_dir, root)
+    bad = root / "V01" / "2019-05-03_right"
+    where = corrupt(bad)
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "pipeline.cli", "ingest", str(root), "--out",
+                           str(out), "-q"], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 1, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert where in proc.stderr, proc.stderr
+    record = json.loads((out / "ingest.json").read_text())
+    failed = [s for s in record["sessions"] if s["status"] == "failed"]
+    assert [s["session"] for s in failed] == ["2019-05-03_right"]
+    assert where in failed[0]["error"]
+    assert not (out / "mcap" / "V01").exists() or not any((out / "mcap" / "V01").iterdir())
+    assert (out / "mcap" / "V02" / "2019-05-23_right.mcap").is_file()
+    assert not list(out.rglob("*.tmp*"))
