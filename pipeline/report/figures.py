@@ -127,6 +127,10 @@ def overlay_figure(trials: Sequence[Mapping], *, title: str) -> Figure:
         if angle is not None and angle.size == t.size:
             ax_a.plot(t, angle, color=color(i), lw=1.2, label=label)
             drawn += 1
+            slips = _slip_times(trial)
+            if slips.size:
+                ax_a.plot(slips, np.interp(slips, t, angle), ls="none", marker="x", ms=7,
+                          mew=1.6, color=color(i), label=f"{label} suspected slip")
         command = _series(traj, "command_vpp")
         if command is not None and command.size == t.size:
             ax_v.plot(t, command, color=color(i), lw=1.0, label=f"{label} commanded")
@@ -147,6 +151,16 @@ def overlay_figure(trials: Sequence[Mapping], *, title: str) -> Figure:
         ax_a.legend(fontsize=7, ncols=min(6, drawn), loc="lower right")
     _suptitle(fig, title)
     return fig
+
+
+def _slip_times(trial: Mapping) -> np.ndarray:
+    """Suspected goniometer slips of a trial, in seconds from stimulation onset (the overlay's axis)."""
+    onset = trial.get("stim_on_s")
+    times = [s.get("t_s") for s in trial.get("slips") or () if isinstance(s, Mapping)]
+    times = [t for t in times if isinstance(t, int | float)]
+    if onset is None or not times:
+        return np.empty(0)
+    return np.asarray(times, dtype=float) - float(onset)
 
 
 @_plain_text

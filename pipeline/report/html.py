@@ -374,23 +374,49 @@ def _failed_trials(doc: Mapping) -> list[str]:
 
 
 def _replay_table(doc: Mapping) -> dict:
+    """Recorded controller replayed on the session plant and on the trial's own first-order fit."""
     notes = _Notes()
     rows = []
     for trial in doc.get("trials") or ():
         if trial.get("kind") != "closed_loop":
             continue
-        rep = _section(trial, "replay")
+        rep, own = _section(trial, "replay"), _section(trial, "replay_own")
         rr = lambda key, t=trial: _metric_reason(t, "replay", key)  # noqa: E731
+        ro = lambda key, t=trial: _metric_reason(t, "replay_own", key)  # noqa: E731
         saturated = rep.get("saturated_fraction")
         rows.append([_text(trial.get("trial")), _text(rep.get("plant")),
                      _text(rep.get("plant_trial")),
                      notes.cell(rep.get("r"), rr("r"), 3),
                      notes.cell(rep.get("rmse_deg"), rr("rmse_deg")),
+                     notes.cell(own.get("r"), ro("r"), 3),
+                     notes.cell(own.get("rmse_deg"), ro("rmse_deg")),
                      notes.cell(None if saturated is None else 100.0 * saturated,
                                 "not reported", 1),
                      _text(rep.get("message"))])
-    return _table(["Test", "plant", "plant identified on", "r (replay vs measured)", "RMSE (deg)",
-                   "saturated (% of samples)", "replay message"], rows, notes)
+    return _table(["Test", "plant", "plant identified on", "r, session plant",
+                   "RMSE, session plant (deg)", "r, own fit", "RMSE, own fit (deg)",
+                   "saturated on session plant (% of samples)", "replay message"], rows, notes)
+
+
+def _data_quality(doc: Mapping) -> dict:
+    """Every suspected goniometer slip (flagged, not corrected) and every trial warning."""
+    rows, warnings = [], []
+    cell = _Notes().cell  # the detector always gives all three numbers: no footnotes needed
+    for trial in doc.get("trials") or ():
+        if not isinstance(trial, Mapping):
+            continue
+        onset = trial.get("stim_on_s")
+        for slip in trial.get("slips") or ():
+            t_s = slip.get("t_s")
+            rel = None if _is_missing(t_s) or _is_missing(onset) else t_s - onset
+            step = slip.get("step_deg")
+            rows.append([_text(trial.get("trial")), cell(t_s, 3), cell(rel, 3),
+                         {**cell(step), "text": _DASH if _is_missing(step) else f"{step:+.2f}"},
+                         cell(slip.get("score"), 1)])
+        warnings += [f"{trial.get('trial')}: {w}" for w in trial.get("warnings") or ()]
+    return {"slips": _table(["Test", "time (s, trial clock)", "time from onset (s)",
+                             "step (deg)", "score"], rows) if rows else None,
+            "warnings": warnings}
 
 
 def _reference_trial(doc: Mapping, closed: Sequence[Mapping], ctx: Mapping) -> str | None:
@@ -465,6 +491,7 @@ def _session_view(doc: Mapping, corr_df: pd.DataFrame, ctx: Mapping, index: int)
         "recommended_table": _recommended_table(doc),
         "recommended_reason": _missing_reason(doc, "recommended"),
         "replay_table": _replay_table(doc),
+        "data_quality": _data_quality(doc),
         "excluded": _excluded_rows(doc),
         "failed_trials": _failed_trials(doc),
         "params": _params_rows(doc.get("params")),

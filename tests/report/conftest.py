@@ -3,7 +3,8 @@
 Two volunteers: ``V01`` with two legs (right: open loop + three closed-loop trials, one of them
 quadriceps + hamstrings; left: open loop + two closed-loop trials, and a document without
 ``arx``/``replay``/``pi_design``/``recommended``), and a volunteer named
-``<script>alert(1)</script>`` whose session has a metric that never settles.
+``<script>alert(1)</script>`` whose session has a metric that never settles. Right-leg ``t02`` has a
+suspected goniometer slip, a warning with markup in it and a replay on its own fit.
 """
 
 from __future__ import annotations
@@ -117,6 +118,21 @@ def _closed_trial(trial_id, *, kc, tc, muscles="q", target=30.0, emd=0.6, tau=0.
     return tr
 
 
+#: A warning with markup in it: the page must show it as text.
+SLIP_WARNING = ("suspected goniometer slip at 11.200 s: step -1.43 deg (score -10.1); "
+                "metrics read after it are off by the step <b>bold</b>")
+
+
+def _add_slip(trial):
+    """A suspected goniometer slip, its warning and the replay on the trial's own fit."""
+    trial["slips"] = [{"t_s": 11.2, "step_deg": -1.43, "score": -10.15}]
+    trial["warnings"] = [SLIP_WARNING]
+    trial["replay_own"] = {"plant": "first_order", "plant_trial": trial["trial"], "r": 0.995,
+                           "rmse_deg": 0.97, "reasons": {}}
+    trial["trajectory"]["replay_own_deg"] = (0.99 * np.asarray(trial["trajectory"]["smoothed_deg"])
+                                             ).tolist()
+
+
 def _params():
     return {
         "metrics": {"settling_band": 0.05, "rise_limits": [0.1, 0.9], "emd_hold_s": 0.2,
@@ -158,6 +174,7 @@ def make_docs() -> list[dict]:
         _closed_trial("t03", kc=2.15, tc=4.98, muscles="q+i", emd=0.7, tau=1.0, zeta=0.7, seed=3,
                       ratio=0.065),
     ])
+    _add_slip(right["trials"][2])
     left = _doc("V01", "2019-05-31_left", "left", [
         _open_loop_trial("ol", 11),
         _closed_trial("t01", kc=2.17, tc=3.01, emd=1.3, tau=1.1, zeta=0.5, seed=4, replay=False,

@@ -6,6 +6,7 @@ import base64
 import re
 from html.parser import HTMLParser
 
+import numpy as np
 import pytest
 
 from pipeline.report import build_reports
@@ -242,3 +243,41 @@ def test_degenerate_cohorts_render(docs):
     v01 = _parse(pages["V01.html"]).plain
     assert "Within-leg correlation: not available. needs at least two closed-loop trials" in v01
     assert "Fatigue view: not available" in v01
+
+
+def test_slips_warnings_and_own_fit_replay(rendered):
+    (warning,) = rendered.docs[0]["trials"][2]["warnings"]
+    page = rendered.pages["V01.html"]
+    right = page[page.index('id="session-0"'):page.index('id="session-1"')]
+    text = _parse(right).plain
+    assert "<b>bold</b>" not in page and "&lt;b&gt;bold&lt;/b&gt;" in page
+    assert f"t02: {warning}" in text
+    # the slip table: trial clock 11.2 s is 10.2 s after the 1.0 s onset
+    assert re.search(r"<td class=\"text\">t02</td><td class=\"num\">11\.20</td>"
+                     r"<td class=\"num\">10\.20</td><td class=\"num\">-1\.43</td>"
+                     r"<td class=\"num\">-10\.15</td>", right)
+    # t02 replayed on the session plant (r 0.970, RMSE 1.30) and on its own fit (0.995, 0.97)
+    assert re.search(r"<td class=\"num\">0\.970</td><td class=\"num\">1\.30</td>"
+                     r"<td class=\"num\">0\.995</td><td class=\"num\">0\.97</td>", right)
+    assert "whether a first-order loop explains the trial at all" in text
+    # t01 has no replay_own: its own-fit cells say why instead of inventing a number
+    assert "analysis.json has no replay_own for this trial" in text
+    left = _parse(page[page.index('id="session-1"'):]).plain
+    assert "No suspected goniometer slips." in left and "No trial warnings." in left
+
+
+def test_slip_marker_on_overlay(docs):
+    from pipeline.report import figures
+
+    trial = docs[0]["trials"][2]
+    assert figures._slip_times(trial).tolist() == pytest.approx([10.2])
+    fig = figures.overlay_figure([trial], title="slip")
+    markers = [ln for ln in fig.axes[0].lines if ln.get_marker() == "x"]
+    assert len(markers) == 1
+    x, y = markers[0].get_data()
+    t = np.asarray(trial["trajectory"]["t_s"])
+    assert x.tolist() == pytest.approx([10.2])
+    assert y[0] == pytest.approx(np.interp(10.2, t, trial["trajectory"]["smoothed_deg"]))
+    # a trial without slips draws no marker
+    fig = figures.overlay_figure([docs[0]["trials"][1]], title="no slip")
+    assert not [ln for ln in fig.axes[0].lines if ln.get_marker() == "x"]
