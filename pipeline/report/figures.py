@@ -110,7 +110,8 @@ def overlay_figure(trials: Sequence[Mapping], *, title: str) -> Figure:
     ----------
     trials : sequence of dict
         analysis.json trial entries; their ``trajectory`` (``t_s`` from onset, ``smoothed_deg``
-        or ``angle_deg`` relative to baseline, ``command_vpp``, ``envelope_vpp``) is drawn.
+        or ``angle_deg`` relative to baseline, ``command_vpp``, ``envelope_vpp``) is drawn, with
+        a small cross on the angle at each of their ``slips`` (``t_s`` on the trial clock).
     title : str
         Figure title (rendered as plain text, never as markup).
     """
