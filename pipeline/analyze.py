@@ -136,12 +136,11 @@ class _Prepared:
         self.t = trial.angle["t_s"].to_numpy(float)
         self.angle = trial.angle["angle_deg"].to_numpy(float)
         cmd = trial.command
-        # Commands are logged on the same rows as angles; re-key by time to be safe.
-        self.u = np.interp(self.t, cmd["t_s"].to_numpy(float), cmd["agonist_vpp"].to_numpy(float))
+        # Commands are logged on the same rows as angles; held, as the stimulator holds them.
+        self.u = _zoh(self.t, cmd["t_s"].to_numpy(float), cmd["agonist_vpp"].to_numpy(float))
         self.stim = _zoh(self.t, cmd["t_s"].to_numpy(float), cmd["on"].to_numpy(float))
         self.dt = trial.log_period_s
         self.env_t, self.env_v = _envelope(trial)
-        self.reasons: dict[str, str] = {}
         self.stim_on, self.stim_off = stimulation_window(self.t, self.stim, self.u,
                                                          log_period_s=self.dt)
         self.onset_source = "log"
@@ -212,9 +211,19 @@ def _closed_loop_reference(p: _Prepared, grid: np.ndarray) -> np.ndarray:
     return np.where(grid >= 0.0, float(p.trial.target_deg), 0.0)
 
 
+def _replay_loop(p: _Prepared, tf, controller: dict, params: dict, max_vpp: float):
+    """``controller`` against ``tf`` for this trial's target, from onset to t_off: (rel_t, result)."""
+    rel = np.arange(0.0, p.stim_off - p.stim_on - 0.5 * p.dt, p.dt)
+    rp = params["replay"]
+    res = replay(tf, controller, _closed_loop_reference(p, rel), dt_s=p.dt, max_vpp=max_vpp,
+                 anti_windup=rp["anti_windup"], pi_form=rp["pi_form"],
+                 antagonist_ratio=float(p.trial.params.get("antagonist_ratio") or 0.0))
+    return rel, res
+
+
 def _replay_recorded(p: _Prepared, theta: np.ndarray, plant: dict | None, params: dict,
                      max_vpp: float):
-    """Replay of the trial's own controller on the session plant, from onset to t_off."""
+    """The trial's recorded controller replayed on ``plant`` and compared with the trial."""
     reasons = {}
     if p.trial.kind != "closed_loop":
         return {"plant": None, "r": None, "rmse_deg": None,
@@ -225,12 +234,7 @@ def _replay_recorded(p: _Prepared, theta: np.ndarray, plant: dict | None, params
         why = "no identified plant for this session"
         return {"plant": None, "r": None, "rmse_deg": None,
                 "reasons": {"r": why, "rmse_deg": why}}, None
-    rel = np.arange(0.0, p.stim_off - p.stim_on - 0.5 * p.dt, p.dt)
-    ref = _closed_loop_reference(p, rel)
-    rp = params["replay"]
-    res = replay(tf, controller, ref, dt_s=p.dt, max_vpp=max_vpp,
-                 anti_windup=rp["anti_windup"], pi_form=rp["pi_form"],
-                 antagonist_ratio=float(p.trial.params.get("antagonist_ratio") or 0.0))
+    rel, res = _replay_loop(p, tf, controller, params, max_vpp)
     recorded = np.interp(rel + p.stim_on, p.t, theta)
     r = _pearson(res.angle_deg, recorded) if res.success else None
     rmse = (float(np.sqrt(np.nanmean((res.angle_deg - recorded) ** 2)))
@@ -348,17 +352,14 @@ def analyze_session(session: Session, *, params: dict | None = None) -> dict:
         validation = None if nxt is None else (nxt, thetas[nxt.trial.id])
         replay_doc, recorded_replay = _replay_recorded(p, theta, plant, params, max_vpp)
         # The same replay on the trial's own fit separates "the session plant does not predict
-        # this trial" (fatigue, a drifting leg) from "no first-order loop explains it".
+        # this trial" (fatigue, a slipped goniometer) from "no first-order loop explains it".
         own_doc, own_replay = _replay_recorded(p, theta, _plant_doc(tid, fits[tid]), params,
                                                max_vpp)
         recommended_replay = None
         if rec is not None and rec.kc is not None and p.trial.kind == "closed_loop":
-            rel = np.arange(0.0, p.stim_off - p.stim_on - 0.5 * p.dt, p.dt)
-            res = replay(_plant_tf(plant, p.dt), {"type": "pi", "kc": rec.kc, "tc": rec.tc},
-                         _closed_loop_reference(p, rel), dt_s=p.dt, max_vpp=max_vpp,
-                         anti_windup=params["replay"]["anti_windup"],
-                         pi_form=params["replay"]["pi_form"])
-            recommended_replay = (rel, res)
+            recommended_replay = _replay_loop(p, _plant_tf(plant, p.dt),
+                                              {"type": "pi", "kc": rec.kc, "tc": rec.tc},
+                                              params, max_vpp)
         controller = p.trial.controller or None
         slips = detect_slips(p.t, p.angle, smoothed=p.smoothed, **params["slips"])
         trials.append({
