@@ -75,26 +75,23 @@ def parse_range(text: str) -> list[float]:
     return values
 
 
-def _numbers(text: str) -> list[float]:
+def _number_list(text: str, convert, example: str) -> list:
     try:
-        values = [float(v) for v in text.replace(",", " ").split()]
+        values = [convert(v) for v in text.replace(",", " ").split()]
     except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected numbers separated by spaces, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected {example}, got {text!r}") from None
     if not values:
-        raise argparse.ArgumentTypeError("expected at least one number")
+        raise argparse.ArgumentTypeError(f"expected {example}, got nothing")
     return values
+
+
+def _numbers(text: str) -> list[float]:
+    return _number_list(text, float, "numbers separated by spaces")
 
 
 def _complex_numbers(text: str) -> list[complex]:
-    try:
-        values = [complex(v.replace("i", "j")) for v in text.replace(",", " ").split()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected poles such as '0.8 0.7+0.2j 0.7-0.2j', got {text!r}") from None
-    if not values:
-        raise argparse.ArgumentTypeError("expected at least one pole")
-    return values
+    return _number_list(text, lambda v: complex(v.replace("i", "j")),
+                        "poles such as '0.8 0.7+0.2j 0.7-0.2j'")
 
 
 def _positive_int(text: str) -> int:
