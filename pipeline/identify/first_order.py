@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import optimize, signal
 
+from .plant import FirstOrderPlant
 from .validation import fit_percent
 
 __all__ = ["FirstOrderFit", "fit_first_order", "simulate_first_order"]
@@ -123,6 +124,13 @@ class FirstOrderFit:
                 raise ValueError(f"delay {self.delay} outside delay_bounds_s {(lo, hi)}")
         if self.cov is not None and self.cov.shape != (3, 3):
             raise ValueError(f"cov must have shape (3, 3), got {self.cov.shape}")
+
+    @property
+    def plant(self) -> FirstOrderPlant | None:
+        """The fitted plant as a :class:`pipeline.identify.plant.FirstOrderPlant` (None unfitted)."""
+        if self.kp is None:
+            return None
+        return FirstOrderPlant(self.kp, self.tp, self.delay, cov=self.cov)
 
     def to_dict(self) -> dict:
         """Plain-JSON form matching the ``first_order`` object of ``analysis.json``."""

@@ -1,0 +1,569 @@
+"""Identified plants as result objects: the interface design, replay and reports build on.
+
+Every plant maps the agonist amplitude (Vpp, zero-order held at the log period) to the angle
+relative to its pre-stimulus baseline (degrees), starting at rest. Each exposes
+
+* its parameters by name (``.values``), their covariance (``.cov``, in the order of ``.names``)
+  and standard errors (``.se``);
+* ``delay_s``, the dead time in seconds;
+* ``simulate(u_vpp, dt_s)``: the sampled response. For the continuous plants it is exact under a
+  zero-order hold for any delay, fractional multiples of ``dt_s`` included (see
+  :func:`zoh_delay_filter`);
+* ``frequency_response(w_rad_s)``: the complex response, the delay included exactly
+  (``e^{-j w delay}``, not a Padé approximation);
+* ``sample(rng, n)``: ``n`` plants drawn from ``N(values, cov)`` (draws outside the parameter
+  domain, e.g. a negative time constant or an unstable ARX, are redrawn);
+* ``to_tf(dt_s)`` (linear plants) and ``stepper(dt_s)`` (every plant, an object with ``reset()``
+  and ``step(u_vpp)`` as :func:`pipeline.replay.replay` accepts), for closed-loop replays.
+
+Classes: :class:`FirstOrderPlant` ``K e^{-theta s}/(T s + 1)``, :class:`SecondOrderPlant`
+``K e^{-theta s}/(s^2/wn^2 + 2 zeta s/wn + 1)``, :class:`ArxPlant` (MATLAB ``nk`` = total input
+delay in samples; ``delay_s = (nk - 1) dt``, the dead time beyond the hold's one sample) and
+:class:`HammersteinPlant` (a dead zone below ``threshold_vpp``, an optional fixed saturation, then
+one of the continuous linear plants).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import ClassVar
+
+import control
+import numpy as np
+from scipy import linalg, signal
+
+__all__ = ["ArxPlant", "FirstOrderPlant", "HammersteinPlant", "Plant", "SecondOrderPlant",
+           "zoh_delay_filter"]
+
+
+def zoh_delay_filter(a_mat, b_vec, c_vec, delay_s: float, dt_s: float):
+    """Exact discretisation of ``C (sI - A)^-1 B e^{-delay s}`` under a zero-order hold.
+
+    With ``delay = (m + f) dt`` (integer ``m``, ``0 <= f < 1``) the delayed held input over the
+    period ``[k dt, (k+1) dt)`` is ``u[k-m-1]`` for its first ``f dt`` and ``u[k-m]`` for the rest,
+    so ``x[k+1] = Ad x[k] + G0 u[k-m] + G1 u[k-m-1]`` with ``Ad = e^{A dt}``,
+    ``G0 = int_0^{(1-f)dt} e^{As} ds B`` and ``G1 = e^{A(1-f)dt} int_0^{f dt} e^{As} ds B`` (the
+    modified z-transform); continuous in the delay, which is what lets a least-squares fit move it.
+
+    Parameters
+    ----------
+    a_mat : array_like of shape (n, n)
+    b_vec, c_vec : array_like of shape (n,)
+    delay_s : float
+        Dead time, s (>= 0).
+    dt_s : float
+        Sample period, s (> 0).
+
+    Returns
+    -------
+    b, a : ndarray
+        Filter coefficients in ascending powers of q^-1 (``scipy.signal.lfilter`` form), ``a[0] ==
+        1`` and ``b[0] == 0`` (strictly proper: the angle at a sample does not see that sample's
+        input).
+    """
+    if not delay_s >= 0:
+        raise ValueError(f"delay_s must be >= 0 s, got {delay_s!r}")
+    if not dt_s > 0:
+        raise ValueError(f"dt_s must be > 0 s, got {dt_s!r}")
+    a_mat = np.atleast_2d(np.asarray(a_mat, dtype=float))
+    n = a_mat.shape[0]
+    b_vec = np.asarray(b_vec, dtype=float).reshape(n)
+    c_vec = np.asarray(c_vec, dtype=float).reshape(n)
+    steps = delay_s / dt_s
+    m = int(math.floor(steps + 1e-9))
+    f = min(max(steps - m, 0.0), 1.0)
+    aug = np.zeros((n + 1, n + 1))
+    aug[:n, :n], aug[:n, n] = a_mat, b_vec
+
+    def hold(tau):
+        e = linalg.expm(aug * tau)
+        return e[:n, :n], e[:n, n]
+
+    ad, _ = hold(dt_s)
+    e_late, g0 = hold((1.0 - f) * dt_s)
+    _, g_early = hold(f * dt_s)
+    g1 = e_late @ g_early
+    den = np.poly(ad).real
+    # C adj(zI - Ad) G via the characteristic polynomial (Faddeev-LeVerrier, n is 1 or 2 here).
+    num0, num1 = np.zeros(n + 1), np.zeros(n + 1)
+    mk = np.eye(n)
+    for k in range(1, n + 1):
+        num0[k], num1[k] = c_vec @ mk @ g0, c_vec @ mk @ g1
+        mk = ad @ mk + den[k] * np.eye(n)
+    b = np.zeros(m + n + 2)
+    b[m:m + n + 1] += num0
+    b[m + 1:m + n + 2] += num1
+    return b, den
+
+
+@dataclass(frozen=True)
+class Plant:
+    """Common part of every identified plant (not instantiated itself).
+
+    Attributes
+    ----------
+    cov : ndarray of shape (n_params, n_params) or None
+        Covariance of the parameters in the order of ``names``; None when not estimable (then
+        ``se`` is all None and ``sample`` raises).
+    """
+
+    kind: ClassVar[str] = ""
+    names: ClassVar[tuple[str, ...]] = ()
+
+    @property
+    def theta(self) -> np.ndarray:
+        """Parameter vector in the order of ``names`` (the order of ``cov``)."""
+        return np.array([getattr(self, n) for n in self.names], dtype=float)
+
+    @property
+    def values(self) -> dict:
+        """``{name: value}`` of the fitted parameters."""
+        return {n: float(v) for n, v in zip(self.names, self.theta, strict=True)}
+
+    @property
+    def se(self) -> dict:
+        """``{name: standard error}`` from the diagonal of ``cov`` (None without ``cov``)."""
+        cov = getattr(self, "cov", None)
+        if cov is None:
+            return dict.fromkeys(self.names)
+        d = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+        return {n: float(v) for n, v in zip(self.names, d, strict=True)}
+
+    def _with_theta(self, theta: np.ndarray) -> Plant:
+        return replace(self, **dict(zip(self.names, (float(v) for v in theta), strict=True)))
+
+    def _valid(self, theta: np.ndarray) -> bool:  # noqa: ARG002  (subclasses read it)
+        return True
+
+    def sample(self, rng: np.random.Generator, n: int, *, max_rounds: int = 100) -> list:
+        """``n`` plants drawn from ``N(values, cov)``, each inside the parameter domain.
+
+        Parameters
+        ----------
+        rng : numpy.random.Generator
+        n : int
+            Number of plants.
+        max_rounds : int, default 100
+            Draws outside the domain are redrawn, at most this many rounds.
+
+        Returns
+        -------
+        list of Plant
+            Same class, each with this plant's ``cov``.
+        """
+        cov = getattr(self, "cov", None)
+        if cov is None:
+            raise ValueError(f"{type(self).__name__} has no covariance: cannot sample")
+        out = []
+        for _ in range(max_rounds):
+            draws = rng.multivariate_normal(self.theta, cov, size=n, method="eigh")
+            out.extend(self._with_theta(t) for t in draws if self._valid(t))
+            if len(out) >= n:
+                return out[:n]
+        raise ValueError(f"fewer than {n} of {n * max_rounds} draws from the covariance of "
+                         f"{type(self).__name__} are valid plants (the covariance is too wide)")
+
+    def to_dict(self) -> dict:
+        """Plain-JSON form: ``model``, each parameter and its ``<name>_se``, ``delay_s``."""
+        out = {"model": self.kind}
+        se = self.se
+        for n, v in self.values.items():
+            out[n] = v
+            out[_se_name(n)] = se[n]
+        out["delay_s"] = self.delay_s
+        return out
+
+
+def _se_name(name: str) -> str:
+    """``kp_deg_per_v`` -> ``kp_se_deg_per_v``: the SE carries its parameter's unit."""
+    for unit in ("_deg_per_v", "_rad_s", "_vpp", "_s"):
+        if name.endswith(unit):
+            return name[: -len(unit)] + "_se" + unit
+    return name + "_se"
+
+
+class _ContinuousPlant(Plant):
+    """A continuous rational plant ``C (sI - A)^-1 B`` followed by a pure delay."""
+
+    def _abc(self):
+        raise NotImplementedError
+
+    def _rational(self, s: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def filter(self, dt_s: float):
+        """``(b, a)`` in ascending powers of q^-1: the exact ZOH discretisation at ``dt_s``."""
+        return zoh_delay_filter(*self._abc(), self.delay_s, dt_s)
+
+    def simulate(self, u_vpp, dt_s: float) -> np.ndarray:
+        """Response to the zero-order-held input ``u_vpp`` from rest (u = 0 before), degrees.
+
+        Parameters
+        ----------
+        u_vpp : array_like of shape (n_samples,)
+            Input at each sample, held until the next, Vpp.
+        dt_s : float
+            Sample period, s.
+
+        Returns
+        -------
+        ndarray of shape (n_samples,)
+            Angle at the sample instants, degrees (exact for any delay).
+        """
+        b, a = self.filter(dt_s)
+        return signal.lfilter(b, a, np.asarray(u_vpp, dtype=float))
+
+    def frequency_response(self, w_rad_s) -> np.ndarray:
+        """``G(j w) e^{-j w delay}`` at the angular frequencies ``w_rad_s`` (rad/s), complex."""
+        w = np.asarray(w_rad_s, dtype=float)
+        return self._rational(1j * w) * np.exp(-1j * w * self.delay_s)
+
+    @property
+    def dc_gain(self) -> float:
+        """Static gain, deg/Vpp."""
+        return float(np.real(self._rational(np.array(0.0))))
+
+    def to_tf(self, dt_s: float) -> control.TransferFunction:
+        """Return the exact discretisation as a python-control transfer function (``dt_s``)."""
+        b, a = self.filter(dt_s)
+        # q^-1 coefficients -> positive powers of z: pad both to the same length.
+        n = max(b.size, a.size)
+        return control.tf(np.pad(b, (0, n - b.size)), np.pad(a, (0, n - a.size)), dt_s)
+
+    def stepper(self, dt_s: float) -> _Stepper:
+        """One-period stepping object for :func:`pipeline.replay.replay`."""
+        b, a = self.filter(dt_s)
+        return _Stepper(b, a)
+
+
+class _Stepper:
+    """``reset()`` / ``step(u_vpp) -> angle at the end of the period`` over an lfilter state."""
+
+    def __init__(self, b, a, nonlinearity=None):
+        # b[0] == 0, so b[1:] gives y[k+1] from u[k]: the angle at the end of the period.
+        self.b, self.a = np.asarray(b[1:], float), np.asarray(a, float)
+        self.nonlinearity = nonlinearity
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to rest."""
+        self.zi = np.zeros(max(self.a.size, self.b.size) - 1)
+
+    def step(self, u_vpp: float, antagonist_vpp: float = 0.0) -> float:  # noqa: ARG002
+        """Apply ``u_vpp`` for one period; the angle at its end, degrees (antagonist ignored)."""
+        u = float(u_vpp) if self.nonlinearity is None else float(self.nonlinearity(u_vpp))
+        y, self.zi = signal.lfilter(self.b, self.a, [u], zi=self.zi)
+        return float(y[0])
+
+
+@dataclass(frozen=True)
+class FirstOrderPlant(_ContinuousPlant):
+    """``kp e^{-delay s} / (tp s + 1)``.
+
+    Attributes
+    ----------
+    kp_deg_per_v : float
+        Static gain, deg/Vpp.
+    tp_s : float
+        Time constant, s (> 0).
+    delay_s : float
+        Dead time, s (>= 0).
+    cov : ndarray of shape (3, 3) or None
+        Covariance of (kp_deg_per_v, tp_s, delay_s).
+    """
+
+    kp_deg_per_v: float
+    tp_s: float
+    delay_s: float
+    cov: np.ndarray | None = field(default=None, compare=False)
+
+    kind: ClassVar[str] = "first_order"
+    names: ClassVar[tuple[str, ...]] = ("kp_deg_per_v", "tp_s", "delay_s")
+
+    def __post_init__(self):
+        _check_cov(self)
+        if not (math.isfinite(self.kp_deg_per_v) and self.tp_s > 0 and self.delay_s >= 0):
+            raise ValueError(f"first-order plant needs finite kp, tp > 0 and delay >= 0, got "
+                             f"{self.kp_deg_per_v}, {self.tp_s}, {self.delay_s}")
+
+    def _valid(self, theta):
+        return bool(theta[1] > 0 and theta[2] >= 0)
+
+    def _abc(self):
+        return [[-1.0 / self.tp_s]], [1.0], [self.kp_deg_per_v / self.tp_s]
+
+    def _rational(self, s):
+        return self.kp_deg_per_v / (self.tp_s * s + 1.0)
+
+
+@dataclass(frozen=True)
+class SecondOrderPlant(_ContinuousPlant):
+    """``kp e^{-delay s} / (s^2/wn^2 + 2 zeta s/wn + 1)`` (Barbosa 2014's class, DC gain ``kp``).
+
+    Attributes
+    ----------
+    kp_deg_per_v : float
+        Static gain, deg/Vpp.
+    wn_rad_s : float
+        Natural frequency, rad/s (> 0).
+    zeta : float
+        Damping ratio (> 0; overdamped values > 1 allowed, as three of Barbosa's nine fits are).
+    delay_s : float
+        Dead time, s (>= 0).
+    cov : ndarray of shape (4, 4) or None
+        Covariance of (kp_deg_per_v, wn_rad_s, zeta, delay_s).
+    """
+
+    kp_deg_per_v: float
+    wn_rad_s: float
+    zeta: float
+    delay_s: float
+    cov: np.ndarray | None = field(default=None, compare=False)
+
+    kind: ClassVar[str] = "second_order"
+    names: ClassVar[tuple[str, ...]] = ("kp_deg_per_v", "wn_rad_s", "zeta", "delay_s")
+
+    def __post_init__(self):
+        _check_cov(self)
+        if not (math.isfinite(self.kp_deg_per_v) and self.wn_rad_s > 0 and self.zeta > 0
+                and self.delay_s >= 0):
+            raise ValueError(f"second-order plant needs finite kp, wn > 0, zeta > 0 and delay "
+                             f">= 0, got {self.kp_deg_per_v}, {self.wn_rad_s}, {self.zeta}, "
+                             f"{self.delay_s}")
+
+    def _valid(self, theta):
+        return bool(theta[1] > 0 and theta[2] > 0 and theta[3] >= 0)
+
+    def _abc(self):
+        wn, z = self.wn_rad_s, self.zeta
+        return ([[0.0, 1.0], [-wn * wn, -2.0 * z * wn]], [0.0, 1.0],
+                [self.kp_deg_per_v * wn * wn, 0.0])
+
+    def _rational(self, s):
+        wn = self.wn_rad_s
+        return self.kp_deg_per_v / (s * s / (wn * wn) + 2.0 * self.zeta * s / wn + 1.0)
+
+
+@dataclass(frozen=True)
+class ArxPlant(Plant):
+    """``A(q) y = B(q) q^-nk u``: the deterministic part of an ARX model at its sample period.
+
+    Attributes
+    ----------
+    a : ndarray of shape (na + 1,)
+        Ascending powers of q^-1, ``a[0] == 1``; stable (roots of ``z^na A`` inside the unit
+        circle) for a plant a session may use.
+    b : ndarray of shape (nb,)
+        ``b[j]`` multiplies ``u(t - nk - j)``, deg/Vpp.
+    nk : int
+        Total input delay in samples (MATLAB; SIPPY's is ``nk - 1``), >= 1.
+    dt_s : float
+        The sample period the model holds at, s.
+    cov : ndarray of shape (na + nb, na + nb) or None
+        Covariance of ``[a1..a_na, b0..b_(nb-1)]``.
+    """
+
+    a: np.ndarray
+    b: np.ndarray
+    nk: int
+    dt_s: float
+    cov: np.ndarray | None = field(default=None, compare=False)
+
+    kind: ClassVar[str] = "arx"
+
+    def __post_init__(self):
+        a = np.asarray(self.a, dtype=float)
+        b = np.asarray(self.b, dtype=float)
+        object.__setattr__(self, "a", a)
+        object.__setattr__(self, "b", b)
+        if a.ndim != 1 or a.size < 1 or a[0] != 1.0 or b.ndim != 1 or b.size < 1:
+            raise ValueError(f"ARX plant needs a (a[0] == 1) and non-empty b, got {a}, {b}")
+        if isinstance(self.nk, bool) or int(self.nk) != self.nk or self.nk < 1:
+            raise ValueError(f"ARX plant nk must be an int >= 1 (strictly proper), got {self.nk}")
+        if not self.dt_s > 0:
+            raise ValueError(f"dt_s must be > 0 s, got {self.dt_s}")
+        _check_cov(self)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """``a1..a_na, b0..b_(nb-1)``."""
+        return (tuple(f"a{i}" for i in range(1, self.a.size))
+                + tuple(f"b{j}" for j in range(self.b.size)))
+
+    @property
+    def theta(self) -> np.ndarray:
+        """``[a1..a_na, b0..b_(nb-1)]``."""
+        return np.concatenate([self.a[1:], self.b])
+
+    @property
+    def delay_s(self) -> float:
+        """Dead time beyond the hold's one sample, ``(nk - 1) dt``, s."""
+        return (int(self.nk) - 1) * self.dt_s
+
+    @property
+    def stable(self) -> bool:
+        """All poles strictly inside the unit circle."""
+        return self.a.size == 1 or bool(np.max(np.abs(np.roots(self.a))) < 1.0)
+
+    @property
+    def dc_gain(self) -> float:
+        """``B(1)/A(1)``, deg/Vpp (inf for a pole at z = 1)."""
+        s = float(np.sum(self.a))
+        return float(np.sum(self.b)) / s if s != 0 else math.inf
+
+    def _with_theta(self, theta):
+        na = self.a.size - 1
+        return replace(self, a=np.concatenate([[1.0], theta[:na]]), b=np.asarray(theta[na:]))
+
+    def _valid(self, theta):
+        na = self.a.size - 1
+        return na == 0 or bool(np.max(np.abs(np.roots(np.concatenate([[1.0], theta[:na]]))))
+                               < 1.0)
+
+    def _check_dt(self, dt_s):
+        if not math.isclose(dt_s, self.dt_s, rel_tol=1e-6):
+            raise ValueError(f"an ARX model holds only at its own sample period {self.dt_s} s, "
+                             f"got dt_s={dt_s}")
+
+    def filter(self, dt_s: float):
+        """``(b, a)`` in ascending powers of q^-1 (``dt_s`` must be the model's period)."""
+        self._check_dt(dt_s)
+        return np.concatenate([np.zeros(int(self.nk)), self.b]), self.a
+
+    def simulate(self, u_vpp, dt_s: float) -> np.ndarray:
+        """Simulate (not 1-step predict) from rest, degrees; ``dt_s`` must be ``self.dt_s``."""
+        b, a = self.filter(dt_s)
+        return signal.lfilter(b, a, np.asarray(u_vpp, dtype=float))
+
+    def frequency_response(self, w_rad_s) -> np.ndarray:
+        """``B(e^{-jw dt}) e^{-jw nk dt} / A(e^{-jw dt})``: the delay is exact in samples."""
+        z1 = np.exp(-1j * np.asarray(w_rad_s, dtype=float) * self.dt_s)
+        num = np.polyval(self.b[::-1], z1) * z1 ** int(self.nk)
+        return num / np.polyval(self.a[::-1], z1)
+
+    def to_tf(self, dt_s: float) -> control.TransferFunction:
+        """python-control discrete transfer function (``dt_s`` must be the model's period)."""
+        b, a = self.filter(dt_s)
+        n = max(b.size, a.size)
+        return control.tf(np.pad(b, (0, n - b.size)), np.pad(a, (0, n - a.size)), dt_s)
+
+    def stepper(self, dt_s: float) -> _Stepper:
+        """One-period stepping object for :func:`pipeline.replay.replay`."""
+        return _Stepper(*self.filter(dt_s))
+
+    def to_dict(self) -> dict:
+        """Plain-JSON form: polynomials, ``nk``, ``delay_s``, coefficient SEs."""
+        se = self.se
+        return {"model": self.kind, "na": self.a.size - 1, "nb": self.b.size, "nk": int(self.nk),
+                "a": self.a.tolist(), "b": self.b.tolist(), "dt_s": self.dt_s,
+                "delay_s": self.delay_s, "dc_gain_deg_per_v": self.dc_gain,
+                "se": [se[n] for n in self.names], "stable": self.stable}
+
+
+@dataclass(frozen=True)
+class HammersteinPlant(Plant):
+    """A dead zone below ``threshold_vpp`` (and an optional saturation) before linear dynamics.
+
+    ``y = G[ max(min(u, saturation_vpp) - threshold_vpp, 0) ]``: every stimulated muscle has a
+    voltage below which it recruits nothing (DOMAIN.md section 3). ``linear.kp_deg_per_v`` is then
+    the gain per Vpp *above* the threshold.
+
+    Attributes
+    ----------
+    linear : FirstOrderPlant or SecondOrderPlant
+        The dynamics after the static nonlinearity (its own ``cov`` is ignored; the joint
+        covariance is ``cov``).
+    threshold_vpp : float
+        Recruitment threshold, Vpp (>= 0).
+    saturation_vpp : float or None
+        Input level above which nothing more is recruited, Vpp (fixed, not fitted), or None.
+    cov : ndarray or None
+        Covariance of ``linear.names + ("threshold_vpp",)``.
+    """
+
+    linear: _ContinuousPlant
+    threshold_vpp: float
+    saturation_vpp: float | None = None
+    cov: np.ndarray | None = field(default=None, compare=False)
+
+    kind: ClassVar[str] = "hammerstein"
+
+    def __post_init__(self):
+        if not isinstance(self.linear, FirstOrderPlant | SecondOrderPlant):
+            raise ValueError("Hammerstein linear part must be a FirstOrderPlant or "
+                             f"SecondOrderPlant, got {type(self.linear).__name__}")
+        if not self.threshold_vpp >= 0:
+            raise ValueError(f"threshold_vpp must be >= 0 Vpp, got {self.threshold_vpp}")
+        if self.saturation_vpp is not None and not self.saturation_vpp > self.threshold_vpp:
+            raise ValueError(f"saturation_vpp must exceed threshold_vpp, got "
+                             f"{self.saturation_vpp} <= {self.threshold_vpp}")
+        _check_cov(self)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The linear part's names, then ``threshold_vpp``."""
+        return (*self.linear.names, "threshold_vpp")
+
+    @property
+    def theta(self) -> np.ndarray:
+        """The linear part's parameters, then the threshold."""
+        return np.append(self.linear.theta, self.threshold_vpp)
+
+    @property
+    def delay_s(self) -> float:
+        """The linear part's dead time, s."""
+        return self.linear.delay_s
+
+    @property
+    def linear_kind(self) -> str:
+        """``"first_order"`` or ``"second_order"``."""
+        return self.linear.kind
+
+    def _with_theta(self, theta):
+        return replace(self, linear=self.linear._with_theta(theta[:-1]),
+                       threshold_vpp=float(theta[-1]))
+
+    def _valid(self, theta):
+        sat = self.saturation_vpp
+        return bool(self.linear._valid(theta[:-1]) and theta[-1] >= 0
+                    and (sat is None or theta[-1] < sat))
+
+    def effective_input(self, u_vpp) -> np.ndarray:
+        """Apply the static nonlinearity ``max(min(u, saturation) - threshold, 0)``, Vpp."""
+        u = np.asarray(u_vpp, dtype=float)
+        if self.saturation_vpp is not None:
+            u = np.minimum(u, self.saturation_vpp)
+        return np.maximum(u - self.threshold_vpp, 0.0)
+
+    def simulate(self, u_vpp, dt_s: float) -> np.ndarray:
+        """Response from rest, degrees (the linear part's exact ZOH after the nonlinearity)."""
+        return self.linear.simulate(self.effective_input(u_vpp), dt_s)
+
+    def frequency_response(self, w_rad_s) -> np.ndarray:
+        """Small-signal response above the threshold (and below saturation): the linear part's."""
+        return self.linear.frequency_response(w_rad_s)
+
+    def stepper(self, dt_s: float) -> _Stepper:
+        """One-period stepping object (nonlinearity included) for :func:`pipeline.replay.replay`."""
+        b, a = self.linear.filter(dt_s)
+        return _Stepper(b, a, nonlinearity=lambda u: self.effective_input(u)[()])
+
+    def to_dict(self) -> dict:
+        """Plain-JSON form: the linear part's fields, threshold and its SE, saturation."""
+        out = Plant.to_dict(self)
+        out["linear_model"] = self.linear.kind
+        out["saturation_vpp"] = self.saturation_vpp
+        return out
+
+
+def _check_cov(plant: Plant) -> None:
+    cov = plant.cov
+    if cov is None:
+        return
+    cov = np.asarray(cov, dtype=float)
+    d = len(plant.names)
+    if cov.shape != (d, d) or not np.all(np.isfinite(cov)):
+        raise ValueError(f"{type(plant).__name__} cov must be a finite ({d}, {d}) matrix, got "
+                         f"shape {cov.shape}")
+    object.__setattr__(plant, "cov", cov)
