@@ -337,9 +337,10 @@ def _cohort_tables(ctx: CohortContext, docs: list[dict]):
 
 def _tables_worker(*, ctx, in_files, out_files, config):
     trials, correlations = _cohort_tables(ctx, ctx.load_docs(in_files))
-    trials.to_csv(out_files["trials_csv"], index=False, lineterminator="\n")
+    write_csv = _stage_function("tables", "pipeline.report.tables", "write_csv")
+    write_csv(trials, out_files["trials_csv"])
     trials.to_parquet(out_files["trials_parquet"], index=False)
-    correlations.to_csv(out_files["correlations_csv"], index=False, lineterminator="\n")
+    write_csv(correlations, out_files["correlations_csv"])
 
 
 # report ------------------------------------------------------------------------------------

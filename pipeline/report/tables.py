@@ -250,3 +250,25 @@ def pair_lookup(corr_df: pd.DataFrame) -> dict[tuple, tuple[float, int, str | No
         reason = row.reason if has_reason and not pd.isna(row.reason) else None
         out[(a, b)] = out[(b, a)] = (float(row.r), int(row.n), reason)
     return out
+
+
+def csv_text(frame: pd.DataFrame) -> str:
+    """Return the CSV text of a cohort table, as ``OUT/tables/*.csv`` hold it.
+
+    Parameters
+    ----------
+    frame : DataFrame
+        :func:`trials_table` or :func:`correlation_table`.
+
+    Returns
+    -------
+    str
+        Header and one line per row, newline line ends, missing values as empty cells.
+    """
+    return frame.to_csv(index=False, lineterminator="\n")
+
+
+def write_csv(frame: pd.DataFrame, path) -> None:
+    """Write :func:`csv_text` of ``frame`` to ``path`` (the one place cohort CSVs are written)."""
+    with open(path, "w", encoding="utf-8", newline="") as fh:
+        fh.write(csv_text(frame))
