@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import os
+import site
+import sys
+import tempfile
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
-# CI clones the repository next to a copy of shared/, exactly as the work tree is laid out here.
-SHARED = REPO.parent / "shared"
+# Real files the tests read (captures, source tables), with their provenance in tests/data/README.md.
+TEST_DATA = REPO / "tests" / "data"
 
 
 @pytest.fixture(scope="session")
@@ -17,10 +21,9 @@ def repo_dir() -> Path:
 
 
 @pytest.fixture(scope="session")
-def shared_dir() -> Path:
-    if not SHARED.is_dir():
-        pytest.fail(f"expected the shared/ folder beside the repository at {SHARED}")
-    return SHARED
+def test_data_dir() -> Path:
+    """``tests/data``: committed real inputs (see its README for where each file comes from)."""
+    return TEST_DATA
 
 
 @pytest.fixture(scope="session")
@@ -58,3 +61,77 @@ def example_analyzed(example_dir, tmp_path_factory):
         session = read_session(path)
         made.append((session, json.loads(dump_json(analyze_session(session)))))
     return out, made
+
+
+# ---------------------------------------------------------------------------------------------
+# The suite is self-contained (issue 12): a user's clone has nothing beside it, so a test that
+# reads ``../shared`` or any other neighbour passes here and fails there. An audit hook (PEP 578)
+# sees every ``open``/``os.listdir``/``os.scandir`` of the test process; a path is allowed in the
+# repository, a temporary folder, the Python installation (prefixes and ``sys.path``), the
+# operating system's folders and the user's cache/config folders (matplotlib, npm, fontconfig).
+# Anything else fails the run at the end. Subprocesses are not watched (the CLI tests run the same
+# code in-process elsewhere). The hook stays for the whole process: audit hooks cannot be removed.
+EVENTS = frozenset({"open", "os.listdir", "os.scandir"})
+_SYSTEM = ("/usr", "/lib", "/lib64", "/bin", "/sbin", "/etc", "/proc", "/sys", "/dev", "/run",
+           "/var/lib", "/var/cache", "/opt", "/snap")
+_USER = (".cache", ".config", ".local", ".npm", ".matplotlib", ".fontconfig", ".pyenv")
+
+
+def allowed_roots(repo: Path) -> tuple[str, ...]:
+    """The folders whose files the suite may read (absolute, without trailing separators)."""
+    home = Path.home()
+    roots = {str(repo), tempfile.gettempdir(), "/tmp", "/var/tmp", *_SYSTEM,
+             sys.prefix, sys.base_prefix, sys.exec_prefix, *site.getsitepackages(),
+             *(str(home / d) for d in _USER)}
+    roots.update(p for p in sys.path if p and os.path.isabs(p) and not _is_parent_of(p, repo))
+    return tuple(sorted(os.path.abspath(r) for r in roots))
+
+
+def _is_parent_of(path: str, repo: Path) -> bool:
+    # a sys.path entry that contains the repository (e.g. the work folder) must not allow its
+    # neighbours
+    folder = os.path.abspath(path)
+    return folder != str(repo) and str(repo).startswith(folder.rstrip(os.sep) + os.sep)
+
+
+def is_outside(path: str, roots: tuple[str, ...]) -> bool:
+    """True when ``path`` (made absolute against the working folder) is under none of ``roots``."""
+    full = os.path.abspath(path)
+    return not any(full == r or full.startswith(r.rstrip(os.sep) + os.sep) for r in roots)
+
+
+class OutsideReads:
+    """Records the paths outside the allowed roots that the process opens or lists."""
+
+    def __init__(self, repo: Path):
+        self.roots = allowed_roots(repo)
+        self.paths: set[str] = set()
+
+    def __call__(self, event: str, args: tuple) -> None:
+        if event not in EVENTS or not args:
+            return
+        path = args[0]
+        if isinstance(path, bytes):
+            path = os.fsdecode(path)
+        if isinstance(path, (str, os.PathLike)):
+            path = os.fspath(path)
+            if path and is_outside(path, self.roots):
+                self.paths.add(os.path.abspath(path))
+
+
+OUTSIDE_READS = OutsideReads(REPO)
+sys.addaudithook(OUTSIDE_READS)
+
+
+@pytest.fixture(scope="session")
+def outside_reads() -> OutsideReads:
+    """The hook recording reads outside the repository (for the test that proves it works)."""
+    return OUTSIDE_READS
+
+
+def pytest_sessionfinish(session, exitstatus):  # noqa: ARG001  (pytest's hook signature)
+    if OUTSIDE_READS.paths:
+        listed = "\n  ".join(sorted(OUTSIDE_READS.paths)[:20])
+        print(f"\nthe suite read {len(OUTSIDE_READS.paths)} path(s) outside the repository "
+              f"(copy what a test needs into tests/data with its provenance):\n  {listed}")
+        session.exitstatus = 1

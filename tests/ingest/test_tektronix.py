@@ -59,8 +59,8 @@ def resave(lines):
     return out
 
 
-def test_real_tds1012b_file(shared_dir):
-    path = shared_dir / REAL
+def test_real_tds1012b_file(test_data_dir):
+    path = test_data_dir / REAL
     cap = read_tektronix_csv(path)
     assert cap.format == "tektronix_legacy"
     assert cap.n_times == 2500 and not cap.peak_detect

@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import csv
 import filecmp
+import io
 import json
 import math
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -165,9 +167,10 @@ SOURCE_COLUMNS = {"emd_s": "emd_s", "ppm_s": "ppm_s", "overshoot_deg": "overshoo
                   "settling_s": "settling_s", "delta_v_vpp": "delta_v_V"}
 
 
-def _cohort(souza_root, shared_dir):
-    src = {int(r["test"]): r for r in csv.DictReader(
-        (shared_dir / "reference/souza2019_tests.csv").open(encoding="utf-8"))}
+def _cohort(souza_root):
+    text = resources.files("pipeline.simulate").joinpath("data/souza2019_tests.csv").read_text(
+        encoding="utf-8")
+    src = {int(r["test"]): r for r in csv.DictReader(io.StringIO(text))}
     sim = {}
     for f in souza_root.glob("*/*/truth.json"):
         for t in json.loads(f.read_text())["trials"]:
@@ -181,8 +184,8 @@ def _values(rows, key):
     return np.array([math.nan if v in (None, "") else float(v) for v in rows(key)])
 
 
-def test_souza2019_metric_distributions_against_the_source(souza_root, shared_dir):
-    src, sim = _cohort(souza_root, shared_dir)
+def test_souza2019_metric_distributions_against_the_source(souza_root):
+    src, sim = _cohort(souza_root)
     tests = sorted(src)
     report = {}
     for name, col in SOURCE_COLUMNS.items():
@@ -204,17 +207,17 @@ def test_souza2019_metric_distributions_against_the_source(souza_root, shared_di
     assert ppm[3] < ppm[0] <= 3 * ppm[3] and ppm[1] >= 1.0
 
 
-def test_ip_law_bounds_first_passage_by_tc(souza_root, shared_dir):
+def test_ip_law_bounds_first_passage_by_tc(souza_root):
     # at the first passage u = Kc (integral of e) - Kc Tc r >= 0 and e <= r, hence ppm > Tc
-    src, sim = _cohort(souza_root, shared_dir)
+    src, sim = _cohort(souza_root)
     for i, t in sim.items():
         ppm = t["metrics"]["ppm_s"]
         if ppm is not None:
             assert ppm > float(src[i]["Tc"]), i
 
 
-def test_souza2019_trends(souza_root, shared_dir):
-    src, sim = _cohort(souza_root, shared_dir)
+def test_souza2019_trends(souza_root):
+    src, sim = _cohort(souza_root)
     tests = sorted(sim)
     kc = np.array([float(src[i]["Kc"]) for i in tests])
     tc = np.array([float(src[i]["Tc"]) for i in tests])
