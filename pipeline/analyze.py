@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from pipeline import __version__
-from pipeline.analysis.metrics import response_metrics, stimulation_window
+from pipeline.analysis.metrics import METRIC_NAMES, response_metrics, stimulation_window
 from pipeline.analysis.slips import detect_slips
 from pipeline.analysis.smoothing import smooth_angle
 from pipeline.design.pi import design_pi
@@ -422,8 +422,7 @@ def analyze_session(session: Session, *, params: dict | None = None) -> dict:
 
 def _failed_trial(trial: Trial, why: str) -> dict:
     """A trial that could not be analysed keeps its row, every value empty with the reason."""
-    names = ("emd_s", "ppm_s", "overshoot_deg", "overshoot_pct", "settling_s", "delta_v_vpp",
-             "delta_v_measured_vpp", "rise_time_s", "steady_error_deg")
+    names = METRIC_NAMES
     metrics = {n: None for n in names}
     metrics["delta_v_source"] = None
     metrics["reasons"] = {n: why for n in names}

@@ -22,6 +22,10 @@ _DEFAULTS: dict[str, dict[str, Any]] = {
         "emd_hold_s": 0.2,
         "baseline_s": 0.5,
         "steady_window_s": 2.0,
+        # First-peak overshoot (the source's UM): a peak ends once the angle falls this fraction
+        # of the target below it. Late oscillation: a stay in the band this long is "settled".
+        "first_peak_drop": 0.05,
+        "settled_hold_s": 2.0,
         # The capture's first burst refines the log's onset only inside [row - early log periods,
         # row + late burst periods]: the stimulator fires within one burst period of the row that
         # switches it on, so a later "first" burst means the ramp's first bursts went undetected.

@@ -43,7 +43,10 @@ METRIC_NAMES = (
     "ppm_s",
     "overshoot_deg",
     "overshoot_pct",
+    "overshoot_first_peak_deg",
     "settling_s",
+    "settling_first_entry_s",
+    "late_oscillation_s",
     "delta_v_vpp",
     "delta_v_measured_vpp",
     "rise_time_s",
@@ -64,13 +67,24 @@ class ResponseMetrics:
     ppm_s : float or None
         First passage (PPM): first time theta >= target, seconds after t_on.
     overshoot_deg, overshoot_pct : float or None
-        max(theta - target) over [ppm, t_off], floored at 0, degrees and percent of target.
+        Maximum overshoot: max(theta - target) over [ppm, t_off], floored at 0, degrees and
+        percent of target. A trial that oscillates late reports the oscillation here.
+    overshoot_first_peak_deg : float or None
+        First-peak overshoot, the source's UM ("ultrapassagem da meta"): theta - target at the
+        first peak after ppm, floored at 0, degrees. The first peak is the running maximum of
+        theta from ppm until theta has fallen ``first_peak_drop * target`` below it (or, if it
+        never falls that far before t_off, the maximum over [ppm, t_off]).
     settling_s : float or None
-        Start of the final interval (lasting to t_off) with abs(theta - target) <=
-        settling_band * target, seconds after t_on.
+        Settling, final entry (the source's TA as its tables imply): start of the final
+        interval (lasting to t_off) with abs(theta - target) <= settling_band * target, seconds
+        after t_on.
     settling_first_entry_s : float or None
-        First entry into the same band, seconds after t_on (the source's TA was read off plots;
-        this brackets it from below).
+        Settling, first entry: first entry into the same band, seconds after t_on (the source's
+        TA was read off plots; this brackets it from below).
+    late_oscillation_s : float or None
+        Time the angle leaves the band again after it first settled, seconds after t_on. "First
+        settled" is the first stay in the band that lasts ``settled_hold_s``; None with a reason
+        when the angle never settles that long or never leaves the band afterwards.
     delta_v_vpp : float or None
         Commanded agonist amplitude of the last stimulation row minus that at ppm, Vpp.
     delta_v_measured_vpp : float or None
@@ -104,12 +118,14 @@ class ResponseMetrics:
     sigma_baseline_deg: float
     emd_threshold_deg: float
     settling_first_entry_s: float | None = None
+    overshoot_first_peak_deg: float | None = None
+    late_oscillation_s: float | None = None
     delta_v_source: str = "commanded"
     reasons: dict = field(default_factory=dict)
     params: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        unknown = set(self.reasons) - set(METRIC_NAMES) - {"settling_first_entry_s"}
+        unknown = set(self.reasons) - set(METRIC_NAMES)
         if unknown:
             raise ValueError(f"reasons for unknown metrics: {sorted(unknown)}")
         for name in METRIC_NAMES:
@@ -125,8 +141,9 @@ class ResponseMetrics:
         for name in ("baseline_deg", "sigma_baseline_deg", "emd_threshold_deg"):
             if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"{name} must be finite, got {getattr(self, name)}")
-        if self.overshoot_deg is not None and self.overshoot_deg < 0:
-            raise ValueError(f"overshoot_deg must be >= 0, got {self.overshoot_deg}")
+        for name in ("overshoot_deg", "overshoot_first_peak_deg"):
+            if getattr(self, name) is not None and getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.delta_v_source not in ("commanded", "measured"):
             raise ValueError(
                 f"delta_v_source must be 'commanded' or 'measured', got {self.delta_v_source!r}"
@@ -135,7 +152,6 @@ class ResponseMetrics:
     def as_dict(self) -> dict:
         """Metric values, ``delta_v_source`` and ``reasons`` as plain JSON-ready types."""
         out = {name: getattr(self, name) for name in METRIC_NAMES}
-        out["settling_first_entry_s"] = self.settling_first_entry_s
         out["delta_v_source"] = self.delta_v_source
         out["baseline_deg"] = self.baseline_deg
         out["sigma_baseline_deg"] = self.sigma_baseline_deg
@@ -239,6 +255,8 @@ def response_metrics(
     emd_hold_s: float = 0.2,
     baseline_s: float = 0.5,
     steady_window_s: float = 2.0,
+    first_peak_drop: float = 0.05,
+    settled_hold_s: float = 2.0,
     kind: str = "closed_loop",
     angle_signal: str = "smoothed",
     baseline_signal: str = "smoothed",
@@ -277,6 +295,12 @@ def response_metrics(
         Length of the pre-stimulus baseline window, seconds.
     steady_window_s : float
         Length of the steady-state window at the end of stimulation, seconds.
+    first_peak_drop : float
+        Fall from the running maximum, as a fraction of the target, that ends the first peak
+        (``overshoot_first_peak_deg``; 0.05 = the settling band's half-width, 1.5 deg at 30 deg).
+    settled_hold_s : float
+        Time the angle must stay in the settling band to count as settled before a later exit
+        is a late oscillation (``late_oscillation_s``), seconds.
     kind : {"closed_loop", "open_loop"}
         For open-loop trials only ``emd_s`` is computed.
     angle_signal : {"smoothed", "raw"}
@@ -290,44 +314,16 @@ def response_metrics(
     -------
     ResponseMetrics
     """
-    t = np.asarray(t_s, dtype=float)
-    y = np.asarray(angle_deg, dtype=float)
-    u = np.asarray(command_vpp, dtype=float)
-    if t.ndim != 1 or y.shape != t.shape or u.shape != t.shape:
-        raise ValueError(
-            f"t_s, angle_deg and command_vpp must be 1-D of equal length, got {t.shape}, "
-            f"{y.shape}, {u.shape}"
-        )
-    if t.size < 2 or np.any(np.diff(t) <= 0):
-        raise ValueError("t_s must hold at least 2 strictly increasing times")
-    if kind not in KINDS:
-        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
-    if angle_signal not in ("smoothed", "raw"):
-        raise ValueError(f"angle_signal must be 'smoothed' or 'raw', got {angle_signal!r}")
-    if baseline_signal not in ("recorded", "smoothed"):
-        raise ValueError(
-            f"baseline_signal must be 'recorded' or 'smoothed', got {baseline_signal!r}"
-        )
-    if not stim_off_s > stim_on_s:
-        raise ValueError(f"stim_off_s ({stim_off_s}) must be after stim_on_s ({stim_on_s})")
-    if kind == "closed_loop" and (target_deg is None or not target_deg > 0):
-        raise ValueError(f"target_deg must be > 0 for a closed-loop trial, got {target_deg}")
-    if not 0 < settling_band < 1:
-        raise ValueError(f"settling_band must be in (0, 1), got {settling_band}")
-    if not 0 < rise_limits[0] < rise_limits[1] <= 1:
-        raise ValueError(f"rise_limits must satisfy 0 < low < high <= 1, got {rise_limits}")
-    for name, value in (
-        ("emd_hold_s", emd_hold_s),
-        ("baseline_s", baseline_s),
-        ("steady_window_s", steady_window_s),
-        ("emd_min_deg", emd_min_deg),
-        ("emd_sigma_mult", emd_sigma_mult),
-    ):
-        if not value >= 0:
-            raise ValueError(f"{name} must be >= 0, got {value}")
-    if (envelope_t_s is None) != (envelope_vpp is None):
-        raise ValueError("envelope_t_s and envelope_vpp must be given together")
-
+    t, y, u = _validated(t_s, angle_deg, command_vpp, target_deg, stim_on_s, stim_off_s,
+                         kind=kind, angle_signal=angle_signal, baseline_signal=baseline_signal,
+                         settling_band=settling_band, rise_limits=rise_limits,
+                         nonnegative={"emd_hold_s": emd_hold_s, "baseline_s": baseline_s,
+                                      "steady_window_s": steady_window_s,
+                                      "emd_min_deg": emd_min_deg,
+                                      "emd_sigma_mult": emd_sigma_mult,
+                                      "first_peak_drop": first_peak_drop,
+                                      "settled_hold_s": settled_hold_s},
+                         envelope_given=(envelope_t_s is not None, envelope_vpp is not None))
     t_on, t_off = float(stim_on_s), float(stim_off_s)
     finite = np.isfinite(y)
     base_idx = np.flatnonzero(finite & (t >= t_on - baseline_s) & (t < t_on))
@@ -358,6 +354,8 @@ def response_metrics(
         "emd_hold_s": emd_hold_s,
         "baseline_s": baseline_s,
         "steady_window_s": steady_window_s,
+        "first_peak_drop": first_peak_drop,
+        "settled_hold_s": settled_hold_s,
         "kind": kind,
         "angle_signal": angle_signal,
         "baseline_signal": baseline_signal,
@@ -370,7 +368,6 @@ def response_metrics(
         "amplitude_hold": "zero-order hold (last row at or before the time)",
     }
     values: dict[str, float | None] = dict.fromkeys(METRIC_NAMES)
-    values["settling_first_entry_s"] = None
     reasons: dict[str, str] = {}
 
     theta_s = ys - baseline
@@ -386,7 +383,6 @@ def response_metrics(
     if kind == "open_loop":
         for name in METRIC_NAMES[1:]:
             reasons[name] = "open-loop trial"
-        reasons["settling_first_entry_s"] = "open-loop trial"
     else:
         if angle_signal == "smoothed":
             tt, th = t, theta_s
@@ -400,11 +396,10 @@ def response_metrics(
             j0,
             j1,
             float(target_deg),
-            t_on,
-            t_off,
-            settling_band,
-            rise_limits,
-            steady_window_s,
+            (t_on, t_off),
+            {"band": settling_band, "rise_limits": rise_limits,
+             "steady_window_s": steady_window_s, "first_peak_drop": first_peak_drop,
+             "settled_hold_s": settled_hold_s},
             values,
             reasons,
         )
@@ -419,6 +414,45 @@ def response_metrics(
         reasons=reasons,
         params=params,
     )
+
+
+def _validated(t_s, angle_deg, command_vpp, target_deg, stim_on_s, stim_off_s, *, kind,
+               angle_signal, baseline_signal, settling_band, rise_limits, nonnegative,
+               envelope_given):
+    """Check every argument of :func:`response_metrics`; return the three input arrays."""
+    t = np.asarray(t_s, dtype=float)
+    y = np.asarray(angle_deg, dtype=float)
+    u = np.asarray(command_vpp, dtype=float)
+    if t.ndim != 1 or y.shape != t.shape or u.shape != t.shape:
+        raise ValueError(
+            f"t_s, angle_deg and command_vpp must be 1-D of equal length, got {t.shape}, "
+            f"{y.shape}, {u.shape}"
+        )
+    if t.size < 2 or np.any(np.diff(t) <= 0):
+        raise ValueError("t_s must hold at least 2 strictly increasing times")
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+    if angle_signal not in ("smoothed", "raw"):
+        raise ValueError(f"angle_signal must be 'smoothed' or 'raw', got {angle_signal!r}")
+    if baseline_signal not in ("recorded", "smoothed"):
+        raise ValueError(
+            f"baseline_signal must be 'recorded' or 'smoothed', got {baseline_signal!r}"
+        )
+    if not stim_off_s > stim_on_s:
+        raise ValueError(f"stim_off_s ({stim_off_s}) must be after stim_on_s ({stim_on_s})")
+    if kind == "closed_loop" and (target_deg is None or not target_deg > 0):
+        raise ValueError(f"target_deg must be > 0 for a closed-loop trial, got {target_deg}")
+    if not 0 < settling_band < 1:
+        raise ValueError(f"settling_band must be in (0, 1), got {settling_band}")
+    if not 0 < rise_limits[0] < rise_limits[1] <= 1:
+        raise ValueError(f"rise_limits must satisfy 0 < low < high <= 1, got {rise_limits}")
+    for name, value in nonnegative.items():
+        if not value >= 0:
+            raise ValueError(f"{name} must be >= 0, got {value}")
+    if envelope_given[0] != envelope_given[1]:
+        raise ValueError("envelope_t_s and envelope_vpp must be given together")
+
+    return t, y, u
 
 
 def _emd(t, theta, i0, i1, h, hold_s, t_on, reasons):
@@ -443,49 +477,38 @@ def _emd(t, theta, i0, i1, h, hold_s, t_on, reasons):
     return None
 
 
-def _closed_loop(
-    t, th, i0, i1, target, t_on, t_off, band, rise_limits, steady_window_s, values, reasons
-):
+def _closed_loop(t, th, i0, i1, target, window, opts, values, reasons):
+    """PPM, overshoots, rise, settling, late oscillation and steady error into ``values``."""
+    t_on, t_off = window
     t_ppm = _first_up(t, th, i0, i1, target, t_on)
     if t_ppm is None:
-        for name in ("ppm_s", "overshoot_deg", "overshoot_pct"):
+        for name in ("ppm_s", "overshoot_deg", "overshoot_pct", "overshoot_first_peak_deg"):
             reasons[name] = "target never reached"
     else:
         values["ppm_s"] = t_ppm - t_on
-        sel = (t >= t_ppm) & (t <= t_off)
-        over = max(float(np.max(th[sel] - target)), 0.0) if np.any(sel) else 0.0
+        sel = np.flatnonzero((t >= t_ppm) & (t <= t_off))
+        over = max(float(np.max(th[sel] - target)), 0.0) if sel.size else 0.0
         values["overshoot_deg"] = over
         values["overshoot_pct"] = 100.0 * over / target
+        values["overshoot_first_peak_deg"] = _first_peak(th[sel], target,
+                                                         opts["first_peak_drop"] * target)
 
-    lo_level, hi_level = rise_limits[0] * target, rise_limits[1] * target
-    t_lo = _first_up(t, th, i0, i1, lo_level, t_on)
-    t_hi = _first_up(t, th, i0, i1, hi_level, t_on)
+    rise_limits = opts["rise_limits"]
+    t_lo = _first_up(t, th, i0, i1, rise_limits[0] * target, t_on)
+    t_hi = _first_up(t, th, i0, i1, rise_limits[1] * target, t_on)
     if t_hi is None:
         reasons["rise_time_s"] = f"{100 * rise_limits[1]:g} % of target never reached"
     else:
         values["rise_time_s"] = t_hi - t_lo
 
-    half = band * target
-    win_t, win = t[i0 : i1 + 1], th[i0 : i1 + 1] - target
-    inside = np.abs(win) <= half
-    never = f"never settles within {100 * band:g} % of target"
-    if not np.any(inside):
-        reasons["settling_s"] = never
-        reasons["settling_first_entry_s"] = f"never enters the {100 * band:g} % band"
-    else:
-        first = int(np.flatnonzero(inside)[0])
-        values["settling_first_entry_s"] = _band_entry(win_t, win, first, half) - t_on
-        if not inside[-1]:
-            reasons["settling_s"] = never + " (outside the band at the end of stimulation)"
-        else:
-            outside = np.flatnonzero(~inside)
-            entry = 0 if outside.size == 0 else int(outside[-1]) + 1
-            values["settling_s"] = _band_entry(win_t, win, entry, half) - t_on
+    _settling(t[i0 : i1 + 1], th[i0 : i1 + 1] - target, opts["band"] * target, t_on,
+              opts["settled_hold_s"], values, reasons, f"{100 * opts['band']:g} %")
 
-    start = t_off - steady_window_s
+    start = t_off - opts["steady_window_s"]
     if start < t_on:
         reasons["steady_error_deg"] = (
-            f"stimulation ({t_off - t_on:.3g} s) shorter than the steady window ({steady_window_s} s)"
+            f"stimulation ({t_off - t_on:.3g} s) shorter than the steady window "
+            f"({opts['steady_window_s']} s)"
         )
     else:
         sel = (t >= start) & (t < t_off)
@@ -493,6 +516,61 @@ def _closed_loop(
             reasons["steady_error_deg"] = "no sample in the steady window"
         else:
             values["steady_error_deg"] = float(np.mean(th[sel] - target))
+
+
+def _first_peak(theta, target, drop):
+    """Overshoot of the first peak of ``theta`` (samples from the first passage on), degrees.
+
+    The first peak is the running maximum up to the first sample at least ``drop`` below it; if
+    no sample falls that far, the maximum of all samples.
+    """
+    if theta.size == 0:
+        return 0.0
+    running = np.maximum.accumulate(theta)
+    fallen = np.flatnonzero(theta <= running - drop)
+    peak = running[fallen[0]] if fallen.size else running[-1]
+    return max(float(peak - target), 0.0)
+
+
+def _settling(win_t, win, half, t_on, hold_s, values, reasons, band_text):
+    """Store the final entry, first entry and late exit of the band ``abs(win) <= half``."""
+    inside = np.abs(win) <= half
+    never = f"never settles within {band_text} of target"
+    if not np.any(inside):
+        reasons["settling_s"] = never
+        reasons["settling_first_entry_s"] = f"never enters the {band_text} band"
+        reasons["late_oscillation_s"] = f"never enters the {band_text} band"
+        return
+    first = int(np.flatnonzero(inside)[0])
+    values["settling_first_entry_s"] = _band_entry(win_t, win, first, half) - t_on
+    if not inside[-1]:
+        reasons["settling_s"] = never + " (outside the band at the end of stimulation)"
+    else:
+        outside = np.flatnonzero(~inside)
+        entry = 0 if outside.size == 0 else int(outside[-1]) + 1
+        values["settling_s"] = _band_entry(win_t, win, entry, half) - t_on
+    # Runs of consecutive in-band samples: [starts[k], ends[k]) in sample indices.
+    edges = np.diff(np.r_[0, inside.astype(np.int8), 0])
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    for s, e in zip(starts, ends, strict=True):
+        t_in = _band_entry(win_t, win, int(s), half)
+        t_out = float(win_t[-1]) if e == inside.size else _band_exit(win_t, win, int(e), half)
+        if t_out - t_in < hold_s - 1e-9:
+            continue
+        if e == inside.size:
+            reasons["late_oscillation_s"] = (
+                f"stays within the {band_text} band from its first settling "
+                f"({t_in - t_on:.3g} s) to the end of stimulation")
+        else:
+            values["late_oscillation_s"] = t_out - t_on
+        return
+    reasons["late_oscillation_s"] = f"never stays within the {band_text} band for {hold_s:g} s"
+
+
+def _band_exit(t, err, i, half):
+    """Interpolated time the error leaves [-half, half] between samples i-1 (inside) and i."""
+    edge = half if err[i] > half else -half
+    return _crossing_time(t, err, i, edge)
 
 
 def _band_entry(t, err, i, half):

@@ -316,7 +316,7 @@ def trends_figure(panels: Sequence[Mapping], *, title: str) -> Figure:
     ----------
     panels : sequence of dict
         Keys ``x``, ``y`` (arrays), ``groups`` (label per point, for colours), ``xlabel``,
-        ``ylabel``, ``stat`` (:class:`pipeline.report.stats.SpearmanResult`).
+        ``ylabel``, ``stat`` (:class:`pipeline.analysis.cohort.SpearmanResult`).
     """
     fig, axes = new_figure(10, 7.5, nrows=2, ncols=2, squeeze=False)
     for ax, panel in zip(axes.ravel(), panels, strict=False):

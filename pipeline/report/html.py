@@ -38,7 +38,7 @@ from markupsafe import Markup
 
 from pipeline._resources import resource_dir
 from pipeline.report import figures
-from pipeline.report.stats import spearman
+from pipeline.analysis.cohort import spearman
 from pipeline.report.tables import pair_lookup
 
 _DASH = "—"

@@ -379,3 +379,94 @@ def test_noisy_quantised_closed_loop_matches_noise_free_metrics():
         m = response_metrics(t, noisy, u, 30.0, 0.0, 30.0, smoothing={"quantisation_deg": 0.35})
         for name, tol in tolerances.items():
             assert getattr(m, name) == pytest.approx(getattr(truth, name), abs=tol), (seed, name)
+
+
+# ---------------------------------------------------------------------------------------------
+# First-peak overshoot (the source's UM), late oscillation, settling first/final entry (issue 16)
+
+
+def _late_oscillation_trial(dt=0.01, t_end=30.5, t_osc=26.0, amp=8.3, f_hz=0.5):
+    """Second-order step to 30 deg with a 3.4 deg first peak, then a sine from ``t_osc`` on."""
+    os_frac = 3.4 / 30.0
+    zeta = -math.log(os_frac) / math.sqrt(math.pi**2 + math.log(os_frac) ** 2)
+    wn = 2.0
+    t = _grid(dt, t_end)
+    y = _second_order(t, 30.0, zeta, wn)
+    y = y + np.where(t >= t_osc, amp * np.sin(2 * math.pi * f_hz * (t - t_osc)), 0.0)
+    return t, y, zeta, wn
+
+
+def test_first_peak_overshoot_is_the_sources_um_and_the_maximum_reports_the_late_oscillation():
+    t, y, zeta, wn = _late_oscillation_trial()
+    m = _metrics(t, y, 30.0, 30.5)
+    # The issue's case: 3.4 deg at the first peak, 8.3 deg at the late oscillation's crest.
+    assert m.overshoot_first_peak_deg == pytest.approx(3.4, abs=1e-3)
+    assert m.overshoot_deg == pytest.approx(8.3, abs=1e-3)
+    # Closed form of the step part's peak time: pi / (wn sqrt(1 - zeta^2)); the settling band
+    # is first entered (from above, after the peak) at the envelope's 1.5 deg crossing or earlier.
+    assert m.ppm_s < math.pi / (wn * math.sqrt(1 - zeta**2))
+
+
+def test_late_oscillation_is_the_first_band_exit_after_settling_closed_form():
+    t, y, zeta, wn = _late_oscillation_trial()
+    m = _metrics(t, y, 30.0, 30.5)
+    # The step part is settled to ~1e-9 deg by 26 s, so the sine leaves the 1.5 deg band when
+    # 8.3 sin(2 pi 0.5 (t - 26)) = 1.5.
+    expected = 26.0 + math.asin(1.5 / 8.3) / (2 * math.pi * 0.5)
+    assert m.late_oscillation_s == pytest.approx(expected, abs=2e-3)
+    # The oscillation keeps the trial out of the band at the end: no final settling; the first
+    # entry is that of the step response (its 95 % crossing), before the first peak.
+    assert m.settling_s is None and "outside the band at the end" in m.reasons["settling_s"]
+    step = _metrics(t, _second_order(t, 30.0, zeta, wn), 30.0, 30.5)
+    assert m.settling_first_entry_s == pytest.approx(step.settling_first_entry_s)
+    assert m.settling_first_entry_s < m.ppm_s
+
+
+def test_no_late_oscillation_has_a_reason_and_first_peak_equals_maximum():
+    dt, zeta, wn = 0.001, 0.3, 2.0
+    t = _grid(dt, 20.0)
+    y = _second_order(t, 30.0, zeta, wn)
+    m = _metrics(t, y, 30.0, 20.0)
+    peak = 30.0 * math.exp(-zeta * math.pi / math.sqrt(1 - zeta**2))
+    assert m.overshoot_first_peak_deg == pytest.approx(peak, abs=1e-4)
+    assert m.overshoot_first_peak_deg == pytest.approx(m.overshoot_deg)
+    assert m.late_oscillation_s is None
+    assert m.reasons["late_oscillation_s"].startswith("stays within the 5 % band from its first")
+    # Final entry: the 1.5 deg envelope crossing bounds it; first entry is the 95 % crossing.
+    assert m.settling_first_entry_s < m.ppm_s < m.settling_s
+
+
+def test_first_peak_ignores_dips_smaller_than_the_drop():
+    # Rise to 30.5, dip to 29.8 (a 0.7 deg fall, under the 1.5 deg drop), then peak at 33.4:
+    # the first peak is the 33.4 deg one; with a 0.5 deg drop it is the 30.5 deg one.
+    t = _grid(0.01, 20.0)
+    knots_t = [-1.0, 0.0, 2.0, 3.0, 5.0, 8.0, 20.0]
+    knots_y = [0.0, 0.0, 30.5, 29.8, 33.4, 30.0, 30.0]
+    y = np.interp(t, knots_t, knots_y)
+    assert _metrics(t, y, 30.0, 20.0).overshoot_first_peak_deg == pytest.approx(3.4, abs=1e-6)
+    small = _metrics(t, y, 30.0, 20.0, first_peak_drop=0.5 / 30.0)
+    assert small.overshoot_first_peak_deg == pytest.approx(0.5, abs=1e-6)
+
+
+def test_a_short_stay_in_the_band_is_not_settling_for_the_late_oscillation():
+    # In the band from 2 to 3 s only (shorter than settled_hold_s = 2 s), then out for good.
+    t = _grid(0.01, 20.0)
+    y = np.interp(t, [-1.0, 0.0, 2.0, 3.0, 4.0, 20.0], [0.0, 0.0, 30.0, 30.0, 36.0, 36.0])
+    m = _metrics(t, y, 30.0, 20.0)
+    assert m.late_oscillation_s is None
+    assert m.reasons["late_oscillation_s"] == "never stays within the 5 % band for 2 s"
+    assert _metrics(t, y, 30.0, 20.0, settled_hold_s=0.5).late_oscillation_s == pytest.approx(
+        3.0 + 1.5 / 6.0, abs=1e-6)
+
+
+def test_new_metrics_are_none_with_reasons_on_open_loop_and_unreached_targets():
+    t = _grid(0.01, 10.0)
+    y = _first_order(t, 20.0, 1.0)
+    m = _metrics(t, y, 30.0, 10.0)
+    assert m.overshoot_first_peak_deg is None
+    assert m.reasons["overshoot_first_peak_deg"] == "target never reached"
+    assert m.reasons["late_oscillation_s"] == "never enters the 5 % band"
+    ol = _metrics(t, y, None, 10.0, kind="open_loop")
+    for name in ("overshoot_first_peak_deg", "late_oscillation_s", "settling_first_entry_s"):
+        assert getattr(ol, name) is None and ol.reasons[name] == "open-loop trial"
+    assert set(METRIC_NAMES) <= set(m.as_dict())

@@ -11,7 +11,7 @@ import pytest
 
 from pipeline.report import build_reports
 from pipeline.report.html import render_index, volunteer_filename
-from pipeline.report.stats import spearman
+from pipeline.analysis.cohort import spearman
 
 XSS = "<script>alert(1)</script>"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 from scipy import stats as sps
 
-from pipeline.report.stats import spearman
+from pipeline.analysis.cohort import spearman
 from pipeline.report.tables import (
     CORRELATION_COLUMNS,
     TRIALS_COLUMNS,
