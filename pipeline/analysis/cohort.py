@@ -40,6 +40,7 @@ __all__ = [
     "SpearmanResult",
     "spearman",
     "cohort_trends",
+    "cohort_tables",
     "group_medians",
     "holm",
     "muscle_group",
@@ -511,6 +512,35 @@ def group_medians(
     for c in ("group", "metric", "reason"):
         frame[c] = frame[c].astype("string")
     return frame
+
+
+def cohort_tables(
+    trials: pd.DataFrame,
+    *,
+    metrics: Sequence[str] = DEFAULT_METRICS,
+    level: float = 0.95,
+) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """``trends.csv`` and ``groups.csv`` of a cohort's trials table (the tables stage).
+
+    Parameters
+    ----------
+    trials : DataFrame
+        ``OUT/tables/trials.csv`` as a frame (every trial; only closed-loop rows with a
+        ``kc`` and ``tc``, i.e. PI controllers, enter the trends, and closed-loop rows the
+        groups).
+    metrics : sequence of str
+        Metric columns (:data:`DEFAULT_METRICS`).
+    level : float
+        Confidence level of the trend intervals.
+
+    Returns
+    -------
+    (trends, groups) : tuple of DataFrame
+        :func:`cohort_trends` and :func:`group_medians` of the closed-loop trials.
+    """
+    closed = trials[trials["kind"] == "closed_loop"].reset_index(drop=True)
+    return (cohort_trends(closed, metrics=metrics, level=level),
+            group_medians(closed, metrics=metrics))
 
 
 # ---------------------------------------------------------------------------------------------

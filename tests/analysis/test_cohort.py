@@ -182,3 +182,20 @@ def test_source_correlations_package_data():
     assert len(corr) == 28
     row = corr[(corr["test_a"] == 39) & (corr["test_b"] == 40)]
     assert row["correlation"].iloc[0] == pytest.approx(0.4516766)
+
+
+def test_cohort_tables_use_closed_loop_pi_rows_only():
+    from pipeline.analysis.cohort import cohort_tables
+
+    frame = _synthetic()
+    frame["kind"] = "closed_loop"
+    frame["muscles"] = "q"
+    extra = pd.DataFrame({"volunteer": ["V00", "V01"], "kind": ["open_loop", "closed_loop"],
+                          "kc": [np.nan, np.nan], "tc": [np.nan, np.nan], "ppm_s": [np.nan, 5.0],
+                          "muscles": ["q", "q+i"]})
+    trends, groups = cohort_tables(pd.concat([frame, extra], ignore_index=True),
+                                   metrics=["ppm_s"])
+    assert set(trends.loc[trends["method"] == "mixedlm", "n_trials"]) == {48}
+    # The RST-like closed-loop row (no Kc/Tc) is in the groups, not in the trends.
+    assert groups.set_index("group").loc["q+i", "n_trials"] == 1
+    assert groups.set_index("group").loc["q", "n_trials"] == 48
