@@ -13,7 +13,13 @@ session's ``truth.json``:
   ``trials[i].first_order`` where the truth marks it ``valid`` (noise-free fit >= 90 %);
 - the distribution of the replay r (recorded controller on the session's identified plant) and
   of the ARX fit % (simulation; also the cross-validation fit on the next trial);
-- ``OUT/tables/trials.csv`` against analysis.json (the table must carry the same numbers).
+- ``OUT/tables/trials.csv`` against analysis.json (the table must carry the same numbers);
+- the **physical truth** (``trials[i].physical`` where truth.json has it): every trial's own
+  first-order-plus-delay fit (Kp, Tp, delay; the open-loop test's is the session plant) against the
+  leg's true transport delay, its tangent small-signal gain at the trial's operating point and the
+  first-order equivalent time constant of its linearisation; and, for the open-loop tests, the
+  estimator on the noise-free angle against the same physical values (what no noise reduction can
+  remove: the structure of a first-order model of this leg).
 
 Per metric it prints N compared, N measured on one side only (truth None vs ours None: a
 disagreement on measurability), the median, 95th percentile and worst absolute error with its
@@ -55,18 +61,31 @@ TOLERANCES = {
     "kp_deg_per_v": 0.10,
     "tp_s": 0.15,
     "delay_s": 0.15,
+    # Compared only where truth.json has them (OPTIONAL_METRICS).
+    "overshoot_first_peak_deg": 0.5,
+    "settling_first_entry_s": 0.5,
+    "delta_v_measured_vpp": 2.0,
+    "late_oscillation_s": None,
 }
 # No issue gives a tolerance for these two; these values only decide which trials are listed and
 # explained (printed as "review" thresholds, never as acceptance).
-REVIEW = {"rise_time_s": 0.1, "steady_error_deg": 0.5}
+REVIEW = {"rise_time_s": 0.1, "steady_error_deg": 0.5, "late_oscillation_s": 0.5}
 RELATIVE = ("kp_deg_per_v", "tp_s")
 RESPONSE_METRICS = ("emd_s", "ppm_s", "overshoot_deg", "settling_s", "delta_v_vpp",
                     "rise_time_s", "steady_error_deg")
+#: Metrics scored only where truth.json's ``trials[i].metrics`` has them (the source's UM, the
+#: first settling, the measured ΔV the source compares, the late oscillation).
+OPTIONAL_METRICS = ("overshoot_first_peak_deg", "settling_first_entry_s", "delta_v_measured_vpp",
+                    "late_oscillation_s")
 FIT_METRICS = ("kp_deg_per_v", "tp_s", "delay_s")
 UNITS = {"emd_s": "s", "ppm_s": "s", "overshoot_deg": "deg", "settling_s": "s",
          "delta_v_vpp": "V", "rise_time_s": "s", "steady_error_deg": "deg",
-         "kp_deg_per_v": "rel", "tp_s": "rel", "delay_s": "s"}
+         "kp_deg_per_v": "rel", "tp_s": "rel", "delay_s": "s",
+         "overshoot_first_peak_deg": "deg", "settling_first_entry_s": "s",
+         "delta_v_measured_vpp": "V", "late_oscillation_s": "s"}
 REPLAY_R_MIN = 0.95
+#: Our first-order keys -> the keys of ``truth.json``'s ``trials[i].physical``.
+PHYSICAL = {"kp_deg_per_v": "kp_deg_per_v", "tp_s": "tp_equivalent_s", "delay_s": "delay_s"}
 
 
 @dataclass(frozen=True)
@@ -204,7 +223,8 @@ def _classify(c: Comparison, tj: _Trajectory, m: dict, target: float | None, sli
                 f"{tj.level_deg:.3f} deg) between the two times"))
     if one_sided and target is not None:
         window = tj.theta[(tj.t >= 0) & (tj.t < off_s - on_s)]
-        if c.metric in ("ppm_s", "overshoot_deg", "delta_v_vpp") and window.size \
+        if c.metric in ("ppm_s", "overshoot_deg", "overshoot_first_peak_deg", "delta_v_vpp",
+                        "delta_v_measured_vpp") and window.size \
                 and abs(float(window.max()) - target) <= tj.level_deg:
             return replace(c, cause="noise-limited", detail="peak within the level uncertainty "
                            "of the target")
@@ -251,7 +271,8 @@ def compare_cohort(root: Path, out: Path) -> tuple[list[Comparison], list[dict]]
             slips = [sl["t_s"] for sl in tt.get("slips", ())]
             truth_h = float(tt.get("emd_threshold_deg", 0.5))
             on_s, off_s = float(tt["stim_on_s"]), float(tt["stim_off_s"])
-            names = ("emd_s",) if kind == "open_loop" else RESPONSE_METRICS
+            names = ("emd_s",) if kind == "open_loop" else (
+                *RESPONSE_METRICS, *(k for k in OPTIONAL_METRICS if k in tt["metrics"]))
             related: dict[str, Comparison] = {}
             for metric in names:
                 c = Comparison(name, kind, metric, tt["metrics"].get(metric), m.get(metric),
@@ -295,6 +316,63 @@ def compare_cohort(root: Path, out: Path) -> tuple[list[Comparison], list[dict]]
     return rows, extras
 
 
+def compare_physical(root: Path, out: Path) -> list[dict]:
+    """Every trial's first-order fit against the leg's physical truth (module docstring).
+
+    One record per (trial, parameter): ``kind``, ``metric``, ``physical``, ``ours`` (the fit of
+    the noisy record), ``noise_free`` (the open-loop estimator on the noise-free angle, None for
+    closed-loop trials) and ``operating_point_deg``. Trials whose truth.json has no ``physical``
+    entry (written before it existed, or an elbow) are skipped.
+    """
+    records = []
+    for truth_path in sorted(Path(root).rglob("truth.json")):
+        truth = _load(truth_path)
+        doc = _load(Path(out) / "analysis" / truth["volunteer"] / f"{truth_path.parent.name}.json")
+        ours = {t["trial"]: t for t in doc["trials"]}
+        for tt in truth["trials"]:
+            phys = tt.get("physical")
+            if not phys:
+                continue
+            fo = (ours.get(tt["id"]) or {}).get("first_order") or {}
+            free = tt.get("first_order") or {}
+            for metric, key in PHYSICAL.items():
+                records.append({
+                    "trial": f"{truth['volunteer']}/{truth_path.parent.name}/{tt['id']}",
+                    "kind": tt["kind"], "metric": metric, "physical": phys.get(key),
+                    "ours": fo.get(metric), "noise_free": free.get(metric),
+                    "operating_point_deg": phys.get("operating_point_deg")})
+    return records
+
+
+def summarize_physical(records: list[dict]) -> list[dict]:
+    """Per kind, parameter and estimate (ours / noise-free): N, signed median, |error| quantiles.
+
+    Kp and Tp errors are relative (``(estimate - physical) / physical``), the delay's absolute
+    (seconds); ``within`` counts |error| within the issue tolerance.
+    """
+    out = []
+    for kind in ("open_loop", "closed_loop"):
+        for metric in PHYSICAL:
+            for which in ("ours", "noise_free"):
+                errs = []
+                for r in records:
+                    if r["kind"] != kind or r["metric"] != metric:
+                        continue
+                    if r[which] is None or r["physical"] is None:
+                        continue
+                    e = r[which] - r["physical"]
+                    errs.append(e / abs(r["physical"]) if metric in RELATIVE else e)
+                if not errs:
+                    continue
+                a = np.abs(errs)
+                out.append({"kind": kind, "metric": metric, "estimate": which, "n": len(errs),
+                            "median_signed": float(np.median(errs)),
+                            "median_abs": float(np.median(a)),
+                            "p95_abs": float(np.percentile(a, 95)),
+                            "within": int(np.sum(a <= TOLERANCES[metric] + 1e-12))})
+    return out
+
+
 def _stats(mine: list[Comparison]) -> dict:
     both = [r for r in mine if r.error is not None]
     errs = np.array([r.error for r in both])
@@ -321,8 +399,10 @@ def summarize(rows: list[Comparison]) -> dict[str, dict]:
     trial and for the trials without a goniometer slip in what the metric reads; and the
     number of out-of-tolerance (or one-sided) comparisons per cause."""
     out = {}
-    for metric in (*RESPONSE_METRICS, *FIT_METRICS):
+    for metric in (*RESPONSE_METRICS, *OPTIONAL_METRICS, *FIT_METRICS):
         mine = [r for r in rows if r.metric == metric]
+        if not mine:
+            continue
         causes: dict[str, int] = {}
         for r in mine:
             if r.cause:
@@ -453,6 +533,7 @@ def measure(root: Path | None = None, out: Path | None = None, *, seed: int = SE
             out = Path(tmp) / "out"
             timings["fes_run_s"] = run_fes(root, out, jobs=jobs)
         rows, extras = compare_cohort(root, out)
+        physical = summarize_physical(compare_physical(root, out))
         table = check_table(out)
         first = _load(next(Path(root).rglob("truth.json")))
         origin = f"{first.get('cohort')} cohort, seed {first.get('seed')}"
@@ -460,6 +541,7 @@ def measure(root: Path | None = None, out: Path | None = None, *, seed: int = SE
     n_sessions = len({r.trial.rsplit("/", 1)[0] for r in rows})
     return {"rows": rows, "extras": extras, "summary": summary, "table_problems": table,
             "timings": timings, "n_sessions": n_sessions, "origin": origin,
+            "physical": physical,
             "n_closed": sum(e["kind"] == "closed_loop" for e in extras),
             "n_open": sum(e["kind"] == "open_loop" for e in extras)}
 
@@ -470,6 +552,17 @@ def print_result(res: dict) -> None:
     if res["timings"]:
         print("time: " + ", ".join(f"{k} {v:.1f} s" for k, v in res["timings"].items()))
     print(format_report(res["summary"], res["extras"]))
+    if res["physical"]:
+        print("against the physical truth (true delay, tangent gain at the operating point, "
+              "first-order equivalent Tp; Kp, Tp relative):")
+        print("  kind         param         estimate     N  signed median  median |e|  p95 |e|"
+              "  within tol")
+        for p in res["physical"]:
+            print(f"  {p['kind']:12s} {p['metric']:13s} {p['estimate']:10s} {p['n']:3d}  "
+                  f"{p['median_signed']:+13.3f}  {p['median_abs']:10.3f}  {p['p95_abs']:7.3f}"
+                  f"  {p['within']}/{p['n']}")
+    else:
+        print("against the physical truth: truth.json has no trials[].physical")
     print("every comparison out of tolerance or measured on one side only, with its cause:")
     for r in res["rows"]:
         if r.cause:
