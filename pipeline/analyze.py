@@ -32,7 +32,6 @@ from pipeline.design.pi import design_pi
 from pipeline.identify.arx import select_arx
 from pipeline.identify.convert import first_order_to_tf
 from pipeline.identify.first_order import fit_first_order
-from pipeline.ingest.writer import STIMULATED
 from pipeline.params import default_params, resolve_params  # noqa: F401  (re-exported)
 from pipeline.replay import recommend_pi, replay
 from pipeline.store import Session, Trial
@@ -61,18 +60,8 @@ def _series(x: np.ndarray, decimals: int = 6) -> list:
     return [None if not math.isfinite(v) else v for v in np.round(x, decimals).tolist()]
 
 
-def _agonist(trial: Trial) -> str | None:
-    """The captured muscle that drives the angle: the first muscle of the trial's ``muscles`` code
-    (quadriceps of ``q+i``, biceps of ``biceps+triceps``) when a channel records it, else the
-    capture's first channel (a muscle name outside ``STIMULATED``)."""
-    muscles = list((trial.params.get("channels") or {}).values())
-    agonist = STIMULATED.get(trial.muscles, ("",))[0]
-    named = (m for m in muscles if str(m).strip().lower() == agonist)
-    return next(named, next(iter(muscles), None))
-
-
 def _envelope(trial: Trial) -> tuple[np.ndarray | None, np.ndarray | None]:
-    muscle = _agonist(trial)
+    muscle = trial.agonist
     env = trial.envelope
     if muscle is None or env.empty:
         return None, None
@@ -146,7 +135,7 @@ class _Prepared:
         self.onset_source = "log"
         mp = params["metrics"]
         if self.env_t is not None and self.env_t.size:
-            burst_hz = float((session.metadata.get("stimulator") or {}).get("burst_hz") or 50.0)
+            burst_hz = session.stimulator("burst_hz")
             lo = self.stim_on - mp["onset_refine_early_periods"] * self.dt
             hi = self.stim_on + mp["onset_refine_late_bursts"] / burst_hz
             # Bursts before the window are noise (or another trial), not this onset.
@@ -306,7 +295,7 @@ def analyze_session(session: Session, *, params: dict | None = None) -> dict:
     """
     params = resolve_params(params)
     meta = session.metadata
-    max_vpp = float((meta.get("stimulator") or {}).get("max_vpp", 242.0))
+    max_vpp = session.stimulator("max_vpp")
     prepared, failures = [], {}
     for trial in session.trials.values():
         try:

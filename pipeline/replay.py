@@ -36,6 +36,8 @@ from dataclasses import dataclass, field
 import control as ct
 import numpy as np
 
+from pipeline.constants import DEFAULT_MAX_VPP
+
 __all__ = ["ReplayResult", "replay", "pi_polynomials", "PiCandidate", "PiRecommendation",
            "recommend_pi"]
 
@@ -182,7 +184,7 @@ def _is_leg(plant) -> bool:
     return callable(getattr(plant, "reset", None)) and callable(getattr(plant, "step", None))
 
 
-def replay(plant, controller: dict, reference_deg, *, dt_s: float, max_vpp: float = 242.0,
+def replay(plant, controller: dict, reference_deg, *, dt_s: float, max_vpp: float = DEFAULT_MAX_VPP,
            anti_windup: bool = False, ramp_vpp_per_s: float | None = None,
            ramp_s: float | None = None, antagonist_ratio: float = 0.0,
            input_delay_s: float = 0.0, y0_deg: float = 0.0, pi_form: str = "ip",
@@ -205,7 +207,7 @@ def replay(plant, controller: dict, reference_deg, *, dt_s: float, max_vpp: floa
         Setpoint at each sample, degrees (same frame as the angle).
     dt_s : float
         Sample period, s.
-    max_vpp : float, default 242.0
+    max_vpp : float, default :data:`pipeline.constants.DEFAULT_MAX_VPP` (242 Vpp)
         Stimulator saturation (transformer limit), Vpp.
     anti_windup : bool, default False
         Controller memory holds the clipped output instead of its own (the source has none).
@@ -416,7 +418,7 @@ class PiRecommendation:
 
 def recommend_pi(plant, *, dt_s: float, target_deg: float, duration_s: float,
                  kp: float | None = None, tp: float | None = None, design=None,
-                 max_vpp: float = 242.0, overshoot_max_deg: float = 2.0,
+                 max_vpp: float = DEFAULT_MAX_VPP, overshoot_max_deg: float = 2.0,
                  pre_stim_s: float = 1.0, metrics_kwargs: dict | None = None,
                  **replay_kwargs) -> PiRecommendation:
     """Replay every row of a PI tuning table against ``plant`` and pick one.
@@ -443,7 +445,7 @@ def recommend_pi(plant, *, dt_s: float, target_deg: float, duration_s: float,
         First-order plant (deg/Vpp, s) for ``design_pi(kp, tp)`` when ``design`` is None.
     design : PiDesign, optional
         Table to replay (default: ``design_pi(kp, tp)`` with its defaults).
-    max_vpp : float, default 242.0
+    max_vpp : float, default :data:`pipeline.constants.DEFAULT_MAX_VPP` (242 Vpp)
     overshoot_max_deg : float, default 2.0
         Overshoot bound of the criterion, degrees.
     pre_stim_s : float, default 1.0

@@ -19,6 +19,7 @@ from pathlib import Path, PurePosixPath, PureWindowsPath
 import jsonschema
 
 from pipeline._resources import load_schema
+from pipeline.constants import DEFAULT_STIMULATOR, MUSCLE_CODES, agonist_channel
 from pipeline.errors import ManifestError
 
 __all__ = [
@@ -43,8 +44,6 @@ DEFAULT_COLUMNS = {
     "antagonist": "antagonist_vpp",
     "stim": "stim",
 }
-#: ``[stimulator]`` values used when the manifest omits them.
-DEFAULT_STIMULATOR = {"max_vpp": 242.0, "burst_hz": 50, "pulse_us": 300}
 _DEFAULT_LOG_FORMAT = {"sep": None, "decimal": None, "angle_unit": "deg"}
 
 
@@ -118,6 +117,14 @@ class TrialManifest:
             raise ValueError(f"closed_loop trial {self.id!r} needs target_deg and controller")
         if not self.log.is_absolute():
             raise ValueError(f"TrialManifest.log must be absolute, got {self.log}")
+        if self.scope is not None and self.agonist_channel is None:
+            raise ValueError(agonist_channel(self.muscles, self.scope.channels)[1])
+
+    @property
+    def agonist_channel(self) -> str | None:
+        """The scope channel recording the agonist (:func:`pipeline.constants.agonist_channel`);
+        None without a capture."""
+        return None if self.scope is None else agonist_channel(self.muscles, self.scope.channels)[0]
 
 
 @dataclass(frozen=True)
@@ -403,6 +410,12 @@ def _semantic_problems(doc: dict, folder: Path) -> list[tuple[str | None, str]]:
         scope = trial.get("scope")
         if isinstance(scope, dict) and isinstance(scope.get("file"), str):
             _check_path(scope["file"], f"trials[{i}].scope.file", folder, problems)
+        if isinstance(scope, dict) and isinstance(scope.get("channels"), dict) and scope["channels"] \
+                and trial.get("muscles") in MUSCLE_CODES:
+            channel, reason = agonist_channel(trial["muscles"], scope["channels"])
+            if channel is None:
+                problems.append((f"trials[{i}].scope.channels", f"{reason}; the capture is aligned "
+                                 "on the agonist's channel, so one channel must name it"))
         for name in ("target_deg", "antagonist_ratio"):
             value = trial.get(name)
             if isinstance(value, float) and not math.isfinite(value):

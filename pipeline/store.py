@@ -16,8 +16,22 @@ import pandas as pd
 from mcap.decoder import DecoderFactory
 from mcap.reader import make_reader
 
+from pipeline.constants import (
+    MUSCLE_CODES,
+    SESSION_RECORD,
+    SESSION_STRING_KEYS,
+    TOPIC_ANGLE,
+    TOPIC_COMMAND,
+    TOPIC_EVENTS,
+    TOPIC_SETPOINT,
+    TRIAL_RECORD_PREFIX,
+    TRIAL_STRING_KEYS,
+    agonist_channel,
+    envelope_muscle,
+    scope_channel_name,
+    topic_part,
+)
 from pipeline.errors import FormatError
-from pipeline.ingest.writer import SESSION_STRING_KEYS, TRIAL_STRING_KEYS
 
 
 @dataclass(frozen=True)
@@ -94,7 +108,30 @@ class Trial:
 
     @property
     def controller(self) -> dict:
+        """The recorded controller (``{"type": "pi", "kc", "tc"}``...); ``{}`` for open loop."""
         return self.params.get("controller") or {}
+
+    @property
+    def agonist(self) -> str | None:
+        """The muscle that drives the angle, as its scope channel names it (the envelope's
+        ``muscle``): the first muscle of the trial's ``muscles`` code (quadriceps of ``q+i``,
+        biceps of ``biceps+triceps``), when a channel records it; None otherwise
+        (:attr:`agonist_reason` says why). The one definition of the agonist (ingest aligns
+        the capture on this channel through :func:`pipeline.constants.agonist_channel`)."""
+        channels = self.params.get("channels") or {}
+        channel, _ = agonist_channel(self.muscles, channels)
+        return None if channel is None else topic_part(channels[channel])
+
+    @property
+    def agonist_reason(self) -> str | None:
+        """Why :attr:`agonist` is None (None when it is not)."""
+        return agonist_channel(self.muscles, self.params.get("channels") or {})[1]
+
+    @property
+    def muscle_label(self) -> str:
+        """The ``muscles`` code spelled out (``quadriceps + hamstrings``), or the code as is."""
+        code = MUSCLE_CODES.get(self.muscles)
+        return code.label if code else self.muscles
 
     @property
     def log_period_s(self) -> float:
@@ -133,13 +170,28 @@ class Session:
     def name(self) -> str:
         return self.metadata.get("session", self.path.stem)
 
+    def stimulator(self, key: str) -> float:
+        """A ``[stimulator]`` setting recorded at ingest (``max_vpp``, ``burst_hz``, ``pulse_us``).
+
+        Raises
+        ------
+        FormatError
+            The MCAP's ``session`` record lacks it (ingest always writes every setting, its
+            defaults filled in, so a missing one means the file was not written by this tool).
+        """
+        value = (self.metadata.get("stimulator") or {}).get(key)
+        if not isinstance(value, int | float) or isinstance(value, bool):
+            raise FormatError(self.path, None, f"session metadata: stimulator.{key} is "
+                              f"{value!r}; expected a number (written by fes ingest)")
+        return float(value)
+
 
 def read_session(path: str | Path, *, trials: list[str] | None = None) -> Session:
     """Read one session MCAP into a :class:`Session`.
 
     Messages are decoded by the official ``mcap`` reader with a JSON decoder; metadata values
     are decoded back to Python (JSON for every key but the plain-string ones of
-    :data:`pipeline.ingest.writer.TRIAL_STRING_KEYS` / ``SESSION_STRING_KEYS``).
+    :data:`pipeline.constants.TRIAL_STRING_KEYS` / ``SESSION_STRING_KEYS``).
 
     Parameters
     ----------
@@ -164,10 +216,11 @@ def read_session(path: str | Path, *, trials: list[str] | None = None) -> Sessio
         reader = make_reader(fh, decoder_factories=[_JsonDecoderFactory()])
         metadata, params = None, {}
         for record in reader.iter_metadata():
-            if record.name == "session":
+            if record.name == SESSION_RECORD:
                 metadata = _decode(record.metadata, SESSION_STRING_KEYS)
-            elif record.name.startswith("trial:"):
-                params[record.name[len("trial:"):]] = _decode(record.metadata, TRIAL_STRING_KEYS)
+            elif record.name.startswith(TRIAL_RECORD_PREFIX):
+                params[record.name[len(TRIAL_RECORD_PREFIX):]] = _decode(record.metadata,
+                                                                         TRIAL_STRING_KEYS)
         if metadata is None:
             raise FormatError(path, None, "no 'session' metadata record: not a fes-pipeline MCAP")
         order = [t for t in metadata.get("trials", list(params)) if t in params]
@@ -222,13 +275,14 @@ def _trial(tid: str, params: dict, topics: dict[str, list[dict]]) -> Trial:
     envelope = []
     scope = {}
     for topic, msgs in topics.items():
-        if topic.startswith("/stim/") and topic.endswith("/vpp"):
+        muscle, channel = envelope_muscle(topic), scope_channel_name(topic)
+        if muscle is not None:
             df = _frame(msgs, {"t_s": float, "vpp": float})
-            df.insert(0, "muscle", topic[len("/stim/"):-len("/vpp")])
+            df.insert(0, "muscle", muscle)
             envelope.append(df)
-        elif topic.startswith("/scope/"):
+        elif channel is not None:
             blocks = sorted(msgs, key=lambda m: m["t0_s"])
-            scope[topic[len("/scope/"):]] = ScopeTrace(
+            scope[channel] = ScopeTrace(
                 t0_s=float(blocks[0]["t0_s"]), dt_s=float(blocks[0]["dt_s"]),
                 unit=blocks[0]["unit"],
                 samples=np.concatenate([np.asarray(b["samples"], dtype=float) for b in blocks]),
@@ -238,11 +292,11 @@ def _trial(tid: str, params: dict, topics: dict[str, list[dict]]) -> Trial:
                       "vpp": np.array([], dtype=float)})
     return Trial(
         id=tid, kind=params.get("kind", ""), params=params,
-        angle=_frame(topics.get("/joint/angle", []), {"t_s": float, "angle_deg": float, "raw": float}),
-        command=_frame(topics.get("/stim/command", []),
+        angle=_frame(topics.get(TOPIC_ANGLE, []), {"t_s": float, "angle_deg": float, "raw": float}),
+        command=_frame(topics.get(TOPIC_COMMAND, []),
                        {"t_s": float, "agonist_vpp": float, "antagonist_vpp": float, "on": bool}),
-        setpoint=_frame(topics.get("/controller/setpoint", []), {"t_s": float, "target_deg": float}),
+        setpoint=_frame(topics.get(TOPIC_SETPOINT, []), {"t_s": float, "target_deg": float}),
         envelope=envelope, scope=scope,
         events=[{k: e[k] for k in ("t_s", "level", "name", "message", "file", "line")}
-                for e in sorted(topics.get("/events", []), key=lambda e: e["t_s"])],
+                for e in sorted(topics.get(TOPIC_EVENTS, []), key=lambda e: e["t_s"])],
     )

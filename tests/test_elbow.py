@@ -14,7 +14,7 @@ import pytest
 import rerun.chunk as rc
 
 from pipeline._resources import load_schema
-from pipeline.analyze import _agonist, analyze_session, default_params
+from pipeline.analyze import analyze_session, default_params
 from pipeline.report import build_reports
 from pipeline.runner import run
 from pipeline.simulate import simulate_cohort
@@ -158,10 +158,10 @@ def _trial(muscles: str, channels: dict) -> Trial:
     ("biceps+triceps", {"C1": "triceps", "C2": "biceps"}, "biceps"),
     ("biceps", {"C1": "biceps", "C2": "triceps"}, "biceps"),
     ("q+i", {"C1": "hamstrings", "C2": "quadriceps"}, "quadriceps"),
-    ("q", {"CH1": "Vastus"}, "Vastus"),  # a muscle name outside the codes: the first channel
+    ("q", {"CH1": "Vastus"}, None),  # no channel records the agonist: none (no silent fallback)
 ])
 def test_agonist_channel_follows_the_muscles_code_not_the_channel_order(muscles, channels, expected):
-    assert _agonist(_trial(muscles, channels)) == expected
+    assert _trial(muscles, channels).agonist == expected
 
 
 @pytest.mark.parametrize("key", [(36, 1), (50, 2)])

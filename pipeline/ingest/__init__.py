@@ -181,20 +181,11 @@ def _prepare(manifest: SessionManifest) -> list:
             for name in tm.scope.channels:
                 ch = capture.channels[name]
                 envelopes[name] = burst_envelope(t_s, ch.vmin, ch.vmax, burst_hz=burst_hz)
-            alignment = align_capture(trial_log, _agonist(envelopes), burst_hz=burst_hz)
+            alignment = align_capture(trial_log, envelopes[tm.agonist_channel], burst_hz=burst_hz)
         trial = TrialData(tm, trial_log, capture, envelopes, alignment, start_ns)
         trials.append(trial)
         cursor_ns = trial.end_ns + round(TRIAL_GAP_S * 1e9)
     return trials
-
-
-def _agonist(envelopes: dict):
-    """The envelope to align on: the strongest channel (the antagonist runs at a fraction of
-    the agonist), or the first one when all are silent."""
-    live = [e for e in envelopes.values() if e.n_bursts]
-    if not live:
-        return next(iter(envelopes.values()))
-    return max(live, key=lambda e: float(np.median(e.vpp)))
 
 
 def _check_finite(trial_log) -> None:

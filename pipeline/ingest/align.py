@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pipeline.constants import DEFAULT_BURST_HZ
 from pipeline.ingest.envelope import Envelope
 from pipeline.ingest.model import ControllerLog
 
@@ -107,7 +108,7 @@ def stimulation_on(log: ControllerLog) -> np.ndarray:
     return np.asarray(log.command_vpp) > 0
 
 
-def align_capture(log: ControllerLog, envelope: Envelope, *, burst_hz: float = 50.0,
+def align_capture(log: ControllerLog, envelope: Envelope, *, burst_hz: float = DEFAULT_BURST_HZ,
                   search_s: float = 1.0, step_s: float | None = None,
                   min_train_bursts: int = 3, edge_gap_periods: float = 2.5,
                   warn_residual_s: float = 0.25, warn_correlation: float = 0.8) -> Alignment:
@@ -119,7 +120,7 @@ def align_capture(log: ControllerLog, envelope: Envelope, *, burst_hz: float = 5
         The trial's controller log (``t_s`` from trial start, ``command_vpp``, ``stim``).
     envelope : Envelope
         The measured bursts of the agonist channel, on the capture clock.
-    burst_hz : float, default 50.0
+    burst_hz : float, default :data:`pipeline.constants.DEFAULT_BURST_HZ` (50 Hz)
         Burst repetition rate, Hz.
     search_s : float, default 1.0
         Half-width of the refinement search around the coarse offset, seconds.

@@ -42,6 +42,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pipeline.constants import DEFAULT_BURST_HZ
+
 __all__ = ["Envelope", "burst_envelope"]
 
 #: Scale of the median absolute deviation that estimates a Gaussian standard deviation.
@@ -119,7 +121,7 @@ class Envelope:
         return int(self.t_s.shape[0])
 
 
-def burst_envelope(t_s, vmin, vmax=None, *, burst_hz: float = 50.0, threshold_v: float = 1.0,
+def burst_envelope(t_s, vmin, vmax=None, *, burst_hz: float = DEFAULT_BURST_HZ, threshold_v: float = 1.0,
                    noise_k: float = 10.0, min_train_bursts: int = 2,
                    gap_fraction: float = 0.5) -> Envelope:
     """Find the stimulation bursts in a capture and measure each one's peak-to-peak amplitude.
@@ -132,7 +134,7 @@ def burst_envelope(t_s, vmin, vmax=None, *, burst_hz: float = 50.0, threshold_v:
         Per-timestamp minimum, volts (the samples themselves for a normal capture).
     vmax : array_like of shape (n_times,), optional
         Per-timestamp maximum, volts (peak-detect captures). None: a normal capture, ``vmin``.
-    burst_hz : float, default 50.0
+    burst_hz : float, default :data:`pipeline.constants.DEFAULT_BURST_HZ` (50 Hz)
         Burst repetition rate, Hz (``[stimulator].burst_hz``).
     threshold_v : float, default 1.0
         Smallest detection threshold, volts of excursion from the baseline, whatever the noise:

@@ -22,7 +22,7 @@ known muscle), and an info event when the trial leaves it unstimulated (the hams
 of a quadriceps-only trial, DESIGN.md section 3): :func:`silence_expected`.
 
 Metadata ``session`` and ``trial:<id>`` (values are strings; non-strings JSON-encoded, see
-:data:`SESSION_STRING_KEYS` and :data:`TRIAL_STRING_KEYS`), and every raw input attached byte for
+:data:`pipeline.constants.SESSION_STRING_KEYS` and ``TRIAL_STRING_KEYS``), and every raw input attached byte for
 byte. ``trial:<id>`` also holds ``envelope_detection``: per channel the burst detection
 threshold, noise level and spread, resolution, isolated bursts dropped and the settings used
 (:class:`~pipeline.ingest.envelope.Envelope`). Serialisation builds the JSON text of a whole
@@ -51,26 +51,30 @@ from pipeline._resources import load_schema
 from pipeline.ingest.align import Alignment, stimulation_on
 from pipeline.ingest.envelope import Envelope
 from pipeline.ingest.model import ControllerLog, ScopeCapture
+from pipeline.constants import (
+    KNOWN_MUSCLES,
+    MCAP_SCHEMA,
+    SESSION_RECORD,
+    SESSION_STRING_KEYS,
+    STIMULATED,
+    TOPIC_ANGLE,
+    TOPIC_COMMAND,
+    TOPIC_EVENTS,
+    TOPIC_SETPOINT,
+    TRIAL_STRING_KEYS,
+    envelope_topic,
+    normalise_muscle,
+    scope_topic,
+    trial_record,
+)
 from pipeline.session import SessionManifest, TrialManifest
 
-__all__ = ["BLOCK_VALUES", "Event", "SESSION_STRING_KEYS", "STIMULATED", "TRIAL_STRING_KEYS",
-           "TrialData", "silence_expected", "trial_events", "write_session"]
+__all__ = ["BLOCK_VALUES", "Event", "TrialData", "silence_expected", "trial_events",
+           "write_session"]
 
 #: Most raw values in one ``/scope/<channel>`` message (even, so peak-detect pairs never split).
 BLOCK_VALUES = 4096
-#: Keys of the ``session`` metadata record stored as plain strings; every other value is JSON.
-SESSION_STRING_KEYS = frozenset({"schema", "volunteer", "session", "date", "side", "joint",
-                                 "condition", "tool_version"})
-#: Keys of a ``trial:<id>`` metadata record stored as plain strings; every other value is JSON.
-TRIAL_STRING_KEYS = frozenset({"id", "kind", "muscles", "log_file", "scope_file", "scope_format",
-                               "capture_format", "alignment_method", "antagonist_source",
-                               "setpoint_source"})
-MCAP_SCHEMA = "fes-mcap/1"
 LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4}
-#: Muscles stimulated per trial ``muscles`` code (DESIGN.md section 3; "i": isquiotibiais, the
-#: hamstrings), the agonist first.
-STIMULATED = {"q": ("quadriceps",), "q+i": ("quadriceps", "hamstrings"), "biceps": ("biceps",),
-              "triceps": ("triceps",), "biceps+triceps": ("biceps", "triceps")}
 _MEDIA_TYPES = {".toml": "application/toml", ".tsv": "text/tab-separated-values"}
 _dumps = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
 _LOCATED = re.compile(r"^(?P<file>.+?):(?P<line>\d+): (?P<message>.*)$", re.S)
@@ -191,11 +195,10 @@ def silence_expected(muscle: str, muscles: str) -> bool:
 
     Only a known muscle that the trial's ``muscles`` code does not stimulate (the hamstrings
     channel of a ``q`` trial) may be silent; the agonist, any stimulated muscle, a muscle name
-    not in :data:`STIMULATED` or an unknown code make silence a data-quality warning.
+    not in :data:`pipeline.constants.STIMULATED` or an unknown code make silence a data-quality warning.
     """
-    known = {m for group in STIMULATED.values() for m in group}
-    name = muscle.strip().lower()
-    return muscles in STIMULATED and name in known and name not in STIMULATED[muscles]
+    name = normalise_muscle(muscle)
+    return muscles in STIMULATED and name in KNOWN_MUSCLES and name not in STIMULATED[muscles]
 
 
 def write_session(out_path: str | os.PathLike, manifest: SessionManifest,
@@ -276,9 +279,9 @@ def _write(fh, manifest: SessionManifest, trials: list[TrialData]) -> dict[str, 
     for cid, ns, i in zip(channel[order].tolist(), log_time[order].tolist(), order.tolist(), strict=True):
         add(channel_id=cid, log_time=ns, data=datas[i], publish_time=ns)
 
-    writer.add_metadata("session", _session_metadata(manifest, trials))
+    writer.add_metadata(SESSION_RECORD, _session_metadata(manifest, trials))
     for trial in trials:
-        writer.add_metadata(f"trial:{trial.id}",
+        writer.add_metadata(trial_record(trial.id),
                             _trial_metadata(trial, manifest.folder, windows[trial.id]))
     attached = set()
     for path, ns in _raw_inputs(manifest, trials):
@@ -303,19 +306,19 @@ def _trial_messages(trial: TrialData, folder: Path):
     t = _num(log.t_s)
     log_time = trial.start_ns + _ns(log.t_s)
     raw = _num(log.angle_raw) if log.angle_raw is not None else ["null"] * log.n_rows
-    yield ("/joint/angle", "fes.JointAngle", {"unit": "deg"}, log_time, _encode(
+    yield (TOPIC_ANGLE, "fes.JointAngle", {"unit": "deg"}, log_time, _encode(
         f'{head},"t_s":{a},"angle_deg":{b},"raw":{c}}}'
         for a, b, c in zip(t, _num(log.angle_deg), raw, strict=True)))
 
     antagonist = _antagonist(trial)
     on = np.where(stimulation_on(log), "true", "false").tolist()
-    yield ("/stim/command", "fes.StimCommand", {"unit": "Vpp"}, log_time, _encode(
+    yield (TOPIC_COMMAND, "fes.StimCommand", {"unit": "Vpp"}, log_time, _encode(
         f'{head},"t_s":{a},"agonist_vpp":{b},"antagonist_vpp":{c},"on":{d}}}'
         for a, b, c, d in zip(t, _num(log.command_vpp), _num(antagonist), on, strict=True)))
 
     setpoint = _setpoint(trial)
     if setpoint is not None:
-        yield ("/controller/setpoint", "fes.Setpoint", {"unit": "deg"}, log_time, _encode(
+        yield (TOPIC_SETPOINT, "fes.Setpoint", {"unit": "deg"}, log_time, _encode(
             f'{head},"t_s":{a},"target_deg":{b}}}' for a, b in zip(t, _num(setpoint), strict=True)))
 
     if trial.capture is not None:
@@ -326,7 +329,7 @@ def _trial_messages(trial: TrialData, folder: Path):
                 continue
             t_trial = env.t_s + offset
             ch = json.dumps(name)
-            yield (f"/stim/{_topic_part(muscles[name])}/vpp", "fes.StimEnvelope", {"unit": "Vpp"},
+            yield (envelope_topic(muscles[name]), "fes.StimEnvelope", {"unit": "Vpp"},
                    trial.start_ns + _ns(t_trial), _encode(
                        f'{head},"t_s":{a},"vpp":{b},"channel":{ch}}}'
                        for a, b in zip(_num(t_trial), _num(env.vpp), strict=True)))
@@ -341,7 +344,7 @@ def _trial_messages(trial: TrialData, folder: Path):
             plain = values.tolist()
             tail = (f',"dt_s":{cap.dt_s!r},"unit":{json.dumps(channel.unit)},'
                     f'"peak_detect":{"true" if cap.peak_detect else "false"},"samples":')
-            yield (f"/scope/{_topic_part(name)}", "fes.WaveformBlock", {"unit": channel.unit},
+            yield (scope_topic(name), "fes.WaveformBlock", {"unit": channel.unit},
                    trial.start_ns + _ns(t0), _encode(
                        f'{head},"t0_s":{a}{tail}{_dumps(plain[i:i + BLOCK_VALUES])}}}'
                        for a, i in zip(_num(t0), starts.tolist(), strict=True)))
@@ -349,7 +352,7 @@ def _trial_messages(trial: TrialData, folder: Path):
     events = trial_events(trial, folder)
     ev_t = np.array([e.t_s for e in events])
     ev_ns = trial.start_ns + _ns(ev_t)
-    yield ("/events", "foxglove.Log", {}, ev_ns, [json.dumps({
+    yield (TOPIC_EVENTS, "foxglove.Log", {}, ev_ns, [json.dumps({
         "timestamp": {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000},
         "level": e.level, "message": e.message, "name": e.name, "file": e.file, "line": e.line,
         "trial": trial.id, "t_s": e.t_s}).encode() for e, ns in zip(events, ev_ns.tolist(), strict=True)])
@@ -457,11 +460,6 @@ def _num(values) -> list[str]:
 
 def _encode(strings) -> list[bytes]:
     return [s.encode() for s in strings]
-
-
-def _topic_part(name: str) -> str:
-    """A channel or muscle name usable as one topic level (``/`` and spaces replaced)."""
-    return re.sub(r"[^A-Za-z0-9_.-]", "_", name)
 
 
 def _rel(path, folder: Path) -> str:

@@ -37,6 +37,7 @@ import pandas as pd
 from markupsafe import Markup
 
 from pipeline._resources import resource_dir
+from pipeline.constants import MUSCLE_CODES
 from pipeline.report import figures
 from pipeline.analysis.cohort import spearman
 from pipeline.report.tables import pair_lookup
@@ -159,9 +160,6 @@ def _kind(trial: Mapping) -> str | None:
 
 #: The limb a session's joint moves, for labels ("within-leg correlation"); other joints: "limb".
 _LIMB = {"knee": "leg", "elbow": "arm"}
-#: Spelled-out muscle group codes (DESIGN.md section 3) for headings; other codes print as is.
-_MUSCLE_NAMES = {"q": "quadriceps", "q+i": "quadriceps + hamstrings", "biceps": "biceps",
-                 "triceps": "triceps", "biceps+triceps": "biceps + triceps"}
 
 
 def _limb(doc: Mapping) -> str:
@@ -240,7 +238,7 @@ def _trials_source_table(doc: Mapping) -> dict:
     for trial in doc.get("trials") or ():
         m = _section(trial, "metrics")
         ctrl = _section(trial, "controller")
-        pi = ctrl.get("type", "pi") == "pi" and bool(ctrl)
+        pi = ctrl.get("type") == "pi"
         ctrl_reason = ("open loop: no controller" if not ctrl
                        else f"{ctrl.get('type')} controller has no Kc/Tc")
         reason = lambda key, t=trial: _metric_reason(t, "metrics", key)  # noqa: E731
@@ -746,7 +744,7 @@ def render_cohort_report(docs: Sequence[Mapping], *, trials_df: pd.DataFrame,
         panels, title=f"Metrics vs controller settings, closed-loop trials, N = {len(closed)}")),
         "table": trends_table, "inclusion": _rows_inclusion(closed)}
     groups, groups_table = _groups(closed)
-    names = [_MUSCLE_NAMES.get(g, g) for g in groups]
+    names = [MUSCLE_CODES[g].label if g in MUSCLE_CODES else g for g in groups]
     coded = " vs ".join(f"{n} ({g})" for n, g in zip(names, groups, strict=True)) or "muscle groups"
     muscles = {"img": figures.fig_to_data_uri(figures.groups_figure(
         _GROUP_METRICS, groups, title=f"{coded[:1].upper()}{coded[1:]}, "

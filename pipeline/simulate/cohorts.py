@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.analysis.metrics import stimulation_window
+from pipeline.constants import DEFAULT_BURST_HZ, DEFAULT_MAX_VPP, DEFAULT_PULSE_US
 from pipeline.simulate import writers
 from pipeline.simulate.arm import ArmParams, arm_equilibrium_vpp, arm_linear_plant
 from pipeline.simulate.elbow import ElbowBatch, ElbowParams
@@ -55,9 +56,9 @@ __all__ = ["simulate_cohort", "write_sessions", "COHORTS", "TrialDef", "SessionD
            "example_protocol", "elbow_protocol"]
 
 COHORTS = ("souza2019", "example", "elbow")
-MAX_VPP = 242.0
-BURST_HZ = 50.0
-PULSE_US = 300.0
+MAX_VPP = DEFAULT_MAX_VPP
+BURST_HZ = DEFAULT_BURST_HZ
+PULSE_US = DEFAULT_PULSE_US
 PRE_STIM_S = 1.0
 POST_STIM_S = 2.0
 OL_STIM_S = 5.0

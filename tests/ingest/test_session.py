@@ -280,3 +280,12 @@ def test_invalid_toml_and_missing_file(tmp_path):
     with pytest.raises(ManifestError, match="file not found"):
         read_manifest(tmp_path / "none" / "session.toml")
 
+
+
+def test_scope_must_record_the_agonist(tmp_path):
+    """The capture is aligned on the agonist's channel (pipeline.constants.agonist_channel)."""
+    text = edit("channels = { C1 = \"quadriceps\", C2 = \"hamstrings\" }",
+                "channels = { C1 = \"vastus\", C2 = \"hamstrings\" }")
+    err = problem(tmp_path, text)
+    assert err.key == "trials[1].scope.channels"
+    assert "agonist 'quadriceps' of muscles 'q+i'" in err.message and "C1 = 'vastus'" in err.message
