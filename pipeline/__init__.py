@@ -22,10 +22,15 @@ _EXPORTS = {
     "select_arx": "pipeline.identify.arx",
     "design_pi": "pipeline.design.pi",
     "design_rst": "pipeline.design.rst",
-    "replay": "pipeline.replay",
 }
 
-__all__ = sorted(_EXPORTS) + ["__version__"]
+# ``replay`` is bound eagerly: the submodule ``pipeline.replay`` (an ordinary module) would
+# otherwise become this package's ``replay`` attribute the first time anything imports it, and
+# ``from pipeline import replay`` would then return the module instead of the function
+# (DESIGN.md section 7). Costs the numpy import (python-control still loads lazily).
+from pipeline.replay import replay  # noqa: E402, F401
+
+__all__ = sorted([*_EXPORTS, "replay"]) + ["__version__"]
 
 
 def __getattr__(name: str):

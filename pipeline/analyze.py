@@ -33,7 +33,8 @@ from pipeline.identify.arx import select_arx
 from pipeline.identify.convert import first_order_to_tf
 from pipeline.identify.first_order import fit_first_order
 from pipeline.params import default_params, resolve_params  # noqa: F401  (re-exported)
-from pipeline.replay import recommend_pi, replay
+from pipeline.design.recommend import recommend_pi
+from pipeline.replay import replay
 from pipeline.store import Session, Trial
 
 SCHEMA = "fes-analysis/1"

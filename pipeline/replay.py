@@ -2,22 +2,15 @@
 
 Timing at sample k (period ``dt_s``, the trial's log period): the angle ``y[k]`` is measured, the
 controller computes its output ``v[k]`` from ``r[k], y[k]`` and its memory, the stimulator applies
-``u[k] = clip(v[k], 0, ceiling[k]) * ramp_gain[k]`` during ``[t_k, t_k+1)``, and the plant receives
+``u[k] = clip(v[k], lo, ceiling[k]) * ramp_gain[k]`` during ``[t_k, t_k+1)``, and the plant receives
 ``u[k - n_delay]`` (zero before the start).  So a discrete plant must be strictly proper.
 
-Controllers (all run as one RST recursion ``S(q^-1) v = T(q^-1) r - R(q^-1) y``; the loop starts
-at rest: past outputs 0, past angles the first angle, past setpoints ``reference_before_deg``):
-
-* ``{"type": "pi", "kc", "tc"}``: ``C(s) = Kc (Tc s + 1)/s`` discretised with Tustin
-  (:func:`pi_polynomials`).  ``pi_form="ip"`` (default) is the source's law, the setpoint entering
-  only through the integrator::
-
-      v[k] = v[k-1] + Kc (Ts/2)(r[k] + r[k-1]) - Kc (Ts/2 + Tc) y[k] + Kc (Tc - Ts/2) y[k-1]
-
-  ``"error"`` applies the same C(z) to ``e = r - y``; ``"isa"`` reads (Kc, Tc) as ``Kc (1 + 1/(Tc s))``.
-* ``{"type": "rst", "r", "s", "t"}``: ascending powers of q^-1 (:mod:`pipeline.design.rst`).
-* ``{"type": "lqr", "k", "n"}``: ``v = n r - k x`` on the state of a ``control.StateSpace`` plant
-  (full state, no observer, as in the sources; :mod:`pipeline.design.lqr`).
+The laws are the classes of :mod:`pipeline.controllers` (PI in three forms, RST, LQR), each run as
+a batch recursion; the loop starts at rest: past outputs 0, past angles the first angle, past
+setpoints ``reference_before_deg``.  :func:`replay_batch` runs a whole batch (every candidate on
+every plant draw) in one loop over time, vectorised over the batch: the clip, the ramp and the
+anti-windup are elementwise, so each element is the loop :func:`replay` runs alone (equal to
+1e-9, tests/design/test_replay_batch.py).
 
 Without anti-windup (the source has none) the recursion remembers its own unclipped output ``v``,
 so it winds up while the output is saturated; with ``anti_windup=True`` it remembers the clipped
@@ -27,21 +20,16 @@ output instead (Landau & Zito's anti-windup for RST; for the incremental PI this
 from __future__ import annotations
 
 import math
-import operator
-import sys
-import types
 from collections import deque
 from dataclasses import dataclass, field
 
-import control as ct
 import numpy as np
 
 from pipeline.constants import DEFAULT_MAX_VPP
+from pipeline.controllers import Controller, controller_from_spec, pi_polynomials
 
-__all__ = ["ReplayResult", "replay", "pi_polynomials", "PiCandidate", "PiRecommendation",
-           "recommend_pi"]
-
-PI_FORMS = ("ip", "error", "isa")
+__all__ = ["ReplayResult", "BatchReplayResult", "PlantBatch", "replay", "replay_batch",
+           "pi_polynomials"]
 
 
 @dataclass(frozen=True)
@@ -57,18 +45,21 @@ class ReplayResult:
     angle_deg : ndarray of shape (n_samples,)
         Plant output (measured angle), degrees; NaN after a divergence.
     command_vpp : ndarray of shape (n_samples,)
-        Agonist amplitude the stimulator puts out (after clipping and ramp), Vpp.
+        What the stimulator puts out (after clipping and ramp), in ``command_unit`` (Vpp for the
+        amplitude laws; the LQR's pulse width in us).
     controller_output_vpp : ndarray of shape (n_samples,)
-        Controller output before the stimulator's limits, Vpp.
+        Controller output before the stimulator's limits, ``command_unit``.
     antagonist_vpp : ndarray of shape (n_samples,)
         Antagonist amplitude, ``antagonist_ratio * command_vpp``, Vpp.
     saturated : ndarray of bool, shape (n_samples,)
-        True where the controller output was outside ``[0, ceiling]``.
+        True where the controller output was outside the law's limits.
     success : bool
         False if the loop diverged (non-finite angle); the arrays are then NaN from there on.
     message : str
     params : dict
         Every keyword used, the delay in samples and the controller.
+    command_unit : str
+        ``"Vpp"`` or ``"us"`` (:attr:`pipeline.controllers.Controller.unit`).
     """
 
     t_s: np.ndarray
@@ -81,6 +72,7 @@ class ReplayResult:
     success: bool
     message: str
     params: dict = field(default_factory=dict)
+    command_unit: str = "Vpp"
 
     def __post_init__(self):
         if self.t_s.ndim != 1 or self.t_s.size == 0:
@@ -96,146 +88,204 @@ class ReplayResult:
             raise ValueError(f"saturated must be a bool array, got {self.saturated.dtype}")
 
 
-def pi_polynomials(kc: float, tc: float, *, dt_s: float, form: str = "ip"):
-    """The discrete PI law as RST polynomials ``(r, s, t)``, ascending powers of q^-1.
+@dataclass(frozen=True)
+class BatchReplayResult:
+    """Trajectories of :func:`replay_batch`, batch axes first, time last.
 
-    Tustin, ``s = (2/Ts)(1 - q^-1)/(1 + q^-1)``, ``S = 1 - q^-1`` in every form:
+    Attributes
+    ----------
+    t_s, reference_deg : ndarray of shape (n_samples,)
+    angle_deg, command, controller_output : ndarray of shape (*batch, n_samples)
+        As in :class:`ReplayResult` (``command`` in ``command_unit``); NaN after a divergence.
+    saturated : ndarray of bool, shape (*batch, n_samples)
+    success : ndarray of bool, shape batch
+    diverged_s : ndarray of shape batch
+        Time of the first non-finite angle, s (NaN where the loop stayed finite).
+    command_unit : str
+    params : dict
+    """
 
-    * ``"ip"``:    ``T = Kc Ts/2 (1 + q^-1)``, ``R = Kc (Tc + Ts/2) - Kc (Tc - Ts/2) q^-1``
-    * ``"error"``: ``T = R = Kc (Tc + Ts/2) - Kc (Tc - Ts/2) q^-1``
-    * ``"isa"``:   ``T = R = Kc (1 + Ts/(2 Tc)) - Kc (1 - Ts/(2 Tc)) q^-1``
+    t_s: np.ndarray
+    reference_deg: np.ndarray
+    angle_deg: np.ndarray
+    command: np.ndarray
+    controller_output: np.ndarray
+    saturated: np.ndarray
+    success: np.ndarray
+    diverged_s: np.ndarray
+    command_unit: str = "Vpp"
+    params: dict = field(default_factory=dict)
+
+
+def _is_lti(plant) -> bool:
+    import control as ct  # python-control only when an LTI plant is given
+
+    return isinstance(plant, ct.LTI)
+
+
+def _check_discrete(plant, dt_s: float):
+    import control as ct
+
+    if not plant.issiso():
+        raise ValueError("plant must be SISO (one input: agonist amplitude, one output: angle)")
+    if plant.isctime() or plant.dt is True or not math.isclose(plant.dt, dt_s, rel_tol=1e-9):
+        raise ValueError(f"plant must be discrete with dt == dt_s = {dt_s} s, got dt = "
+                         f"{plant.dt!r} (discretise with control.c2d or pipeline.identify)")
+    if isinstance(plant, ct.StateSpace):
+        if np.any(np.asarray(plant.D) != 0):
+            raise ValueError("plant must be strictly proper (D = 0): the angle measured at a "
+                             "sample cannot depend on the command computed from it")
+        return "ss"
+    num = np.atleast_1d(np.squeeze(np.asarray(plant.num[0][0], float)))
+    den = np.atleast_1d(np.squeeze(np.asarray(plant.den[0][0], float)))
+    if num.size >= den.size and np.any(num[: num.size - den.size + 1] != 0):
+        raise ValueError("plant must be strictly proper (D = 0): the angle measured at a "
+                         "sample cannot depend on the command computed from it")
+    return "tf"
+
+
+class PlantBatch:
+    """Discrete SISO LTI plants of one period, simulated side by side.
+
+    Transfer functions run as difference equations ``y[k] = -sum a_i y[k-i] + sum b_i w[k-i]``
+    over the lags where some plant of the batch has a non-zero coefficient (so a long delay costs
+    nothing and delays of any length share the batch); state spaces run as ``x[k+1] = A x[k] +
+    B w[k]``, ``y = C x`` (what an LQR's state feedback needs). All plants of one batch are of
+    one kind.
 
     Parameters
     ----------
-    kc : float
-        Integral gain, Vpp/(deg s) (``"isa"``: proportional gain, Vpp/deg).
-    tc : float
-        Zero time constant (``"isa"``: integral time), s, > 0.
+    plants : sequence of control.TransferFunction or control.StateSpace
+        Strictly proper, ``dt == dt_s``.
     dt_s : float
-        Control period, s.
-    form : {"ip", "error", "isa"}
     """
-    if form not in PI_FORMS:
-        raise ValueError(f"pi_form must be one of {PI_FORMS}, got {form!r}")
-    for name, v in (("kc", kc), ("tc", tc), ("dt_s", dt_s)):
-        if not (np.isfinite(v) and v > 0):
-            raise ValueError(f"PI {name} must be a finite number > 0, got {v!r}")
-    h = dt_s / 2.0
-    s = np.array([1.0, -1.0])
-    if form == "isa":
-        r = kc * np.array([1.0 + h / tc, -(1.0 - h / tc)])
-        return r, s, r.copy()
-    r = kc * np.array([tc + h, -(tc - h)])
-    t = kc * h * np.array([1.0, 1.0]) if form == "ip" else r.copy()
-    return r, s, t
+
+    def __init__(self, plants, dt_s: float):
+        plants = list(plants)
+        if not plants:
+            raise ValueError("PlantBatch needs at least one plant")
+        kinds = {_check_discrete(p, dt_s) for p in plants}
+        if len(kinds) != 1:
+            raise ValueError("a PlantBatch holds transfer functions or state spaces, not both")
+        self.kind = kinds.pop()
+        self.size = len(plants)
+        self.shape = (self.size,)
+        if self.kind == "ss":
+            nx = {p.nstates for p in plants}
+            if len(nx) != 1:
+                raise ValueError(f"state-space plants of one batch need one state count, got {nx}")
+            self.n_states = nx.pop()
+            self.a = np.stack([np.asarray(p.A, float) for p in plants])
+            self.b = np.stack([np.asarray(p.B, float)[:, 0] for p in plants])
+            self.c = np.stack([np.asarray(p.C, float)[0] for p in plants])
+            return
+        self.n_states = None
+        coeffs = []
+        for p in plants:
+            den = np.atleast_1d(np.squeeze(np.asarray(p.den[0][0], float)))
+            num = np.atleast_1d(np.squeeze(np.asarray(p.num[0][0], float)))
+            num = np.concatenate([np.zeros(den.size - num.size), num]) / den[0]
+            coeffs.append((den[1:] / den[0], num[1:]))
+        order = max(a.size for a, _ in coeffs)
+        # (order, size): row i multiplies the value i + 1 samples back
+        self.a = np.stack([np.pad(a, (0, order - a.size)) for a, _ in coeffs], axis=-1)
+        self.b = np.stack([np.pad(b, (0, order - b.size)) for _, b in coeffs], axis=-1)
+        self.order = order
+
+    def reset(self, shape) -> None:
+        """Zero state; ``shape == ()`` runs one plant on Python floats."""
+        one = tuple(shape) == ()
+        if one and self.size != 1:
+            raise ValueError("a batch of several plants needs a batch shape")
+        if self.kind == "ss":
+            self._a, self._b, self._c = ((m[0] for m in (self.a, self.b, self.c)) if one
+                                         else (self.a, self.b, self.c))
+            self.x = np.zeros(self.n_states if one else (*shape, self.n_states))
+            return
+        zero = 0.0 if one else np.zeros(shape)
+
+        def terms(m):
+            lags = np.flatnonzero(np.any(m != 0, axis=1))
+            return [(int(i), float(m[i, 0]) if one else m[i]) for i in lags]
+        self._a_terms, self._b_terms = terms(self.a), terms(self.b)
+        self.y_hist = deque([zero] * self.order, maxlen=max(self.order, 1))
+        self.w_hist = deque([zero] * self.order, maxlen=max(self.order, 1))
+
+    def output(self):
+        """Angle at this sample (before the offset)."""
+        if self.kind == "ss":
+            return self.x @ self._c if self.x.ndim == 1 else np.einsum("...i,...i->...",
+                                                                        self._c, self.x)
+        y = 0.0
+        for i, c in self._b_terms:
+            y = y + c * self.w_hist[i]
+        for i, c in self._a_terms:
+            y = y - c * self.y_hist[i]
+        return y
+
+    def state(self):
+        """Plant state (state spaces only; None for transfer functions)."""
+        return self.x if self.kind == "ss" else None
+
+    def advance(self, y, w) -> None:
+        """Take input ``w`` for one period (``y`` is this sample's output, before the offset)."""
+        if self.kind == "ss":
+            ax = (self._a @ self.x if self.x.ndim == 1
+                  else np.einsum("...ij,...j->...i", self._a, self.x))
+            self.x = ax + self._b * np.asarray(w)[..., None] if self.x.ndim > 1 \
+                else ax + self._b * w
+            return
+        self.y_hist.appendleft(y)
+        self.w_hist.appendleft(w)
 
 
-def _controller(controller: dict, dt_s: float, pi_form: str):
-    """Normalise a controller dict to ``("rst", r, s, t)`` or ``("lqr", k, n)``."""
-    if not isinstance(controller, dict) or "type" not in controller:
-        raise ValueError(f"controller must be a dict with a 'type' key, got {controller!r}")
-    kind = controller["type"]
-    if kind == "pi":
-        missing = {"kc", "tc"} - set(controller)
-        if missing:
-            raise ValueError(f"PI controller needs keys kc and tc; missing {sorted(missing)}")
-        return ("rst", *pi_polynomials(float(controller["kc"]), float(controller["tc"]),
-                                       dt_s=dt_s, form=pi_form))
-    if kind == "rst":
-        missing = {"r", "s", "t"} - set(controller)
-        if missing:
-            raise ValueError(f"RST controller needs keys r, s, t; missing {sorted(missing)}")
-        r, s, t = (np.atleast_1d(np.asarray(controller[k], dtype=float)) for k in "rst")
-        for name, arr in (("r", r), ("s", s), ("t", t)):
-            if arr.ndim != 1 or arr.size == 0 or not np.all(np.isfinite(arr)):
-                raise ValueError(f"RST {name} must be a non-empty finite 1-D sequence")
-        if s[0] == 0:
-            raise ValueError("RST s[0] must be non-zero (the law divides by it)")
-        return "rst", r, s, t
-    if kind == "lqr":
-        missing = {"k", "n"} - set(controller)
-        if missing:
-            raise ValueError(f"LQR controller needs keys k and n; missing {sorted(missing)}")
-        k = np.asarray(controller["k"], dtype=float).ravel()
-        return "lqr", k, float(controller["n"])
-    raise ValueError(f"controller type must be 'pi', 'rst' or 'lqr', got {kind!r}")
+class _LegPlant:
+    """A leg object (``reset()``, ``step(u) -> angle``) as a batch of one."""
 
+    kind, size, shape = "leg", 1, (1,)
 
-class _LinearPlant:
-    """Discrete strictly proper SISO state-space update in numpy."""
+    def __init__(self, leg, antagonist_ratio: float, n: int):
+        self.leg, self.ratio, self.n, self.k = leg, antagonist_ratio, n, 0
 
-    def __init__(self, plant, dt_s: float):
-        if not plant.issiso():
-            raise ValueError("plant must be SISO (one input: agonist amplitude, one output: angle)")
-        if plant.isctime() or plant.dt is True or not math.isclose(plant.dt, dt_s, rel_tol=1e-9):
-            raise ValueError(f"plant must be discrete with dt == dt_s = {dt_s} s, got dt = "
-                             f"{plant.dt!r} (discretise with control.c2d or pipeline.identify)")
-        sys = plant if isinstance(plant, ct.StateSpace) else ct.ss(plant)
-        self.a, self.b = np.asarray(sys.A, float), np.asarray(sys.B, float)[:, 0]
-        self.c = np.asarray(sys.C, float)[0]
-        if np.any(np.asarray(sys.D) != 0):
-            raise ValueError("plant must be strictly proper (D = 0): the angle measured at a "
-                             "sample cannot depend on the command computed from it")
-        self.is_state_space = isinstance(plant, ct.StateSpace)
-        self.x = np.zeros(self.a.shape[0])
+    def reset(self, shape) -> None:  # noqa: ARG002 (always one leg)
+        self.leg.reset()
+        self.y, self.k = 0.0, 0
+
+    def output(self):
+        return self.y
+
+    def state(self):
+        return None
+
+    def advance(self, y, w) -> None:  # noqa: ARG002
+        self.k += 1
+        if self.k < self.n:
+            self.y = float(self.leg.step(w, antagonist_vpp=self.ratio * w) if self.ratio > 0
+                           else self.leg.step(w))
 
 
 def _is_leg(plant) -> bool:
     return callable(getattr(plant, "reset", None)) and callable(getattr(plant, "step", None))
 
 
-def replay(plant, controller: dict, reference_deg, *, dt_s: float, max_vpp: float = DEFAULT_MAX_VPP,
-           anti_windup: bool = False, ramp_vpp_per_s: float | None = None,
-           ramp_s: float | None = None, antagonist_ratio: float = 0.0,
-           input_delay_s: float = 0.0, y0_deg: float = 0.0, pi_form: str = "ip",
-           reference_before_deg: float | None = None) -> ReplayResult:
-    """Run ``controller`` in closed loop with ``plant`` at the log period.
+@dataclass(frozen=True)
+class _Loop:
+    """Checked loop settings shared by :func:`replay` and :func:`replay_batch`."""
 
-    Parameters
-    ----------
-    plant : control.TransferFunction or control.StateSpace, or leg object
-        Discrete SISO plant from agonist amplitude (Vpp) to angle (degrees) with ``dt == dt_s``
-        and no direct feed-through (e.g. ``pipeline.identify.convert.first_order_to_tf``), or an
-        object with ``reset()`` and ``step(u_vpp) -> angle_deg`` that applies ``u_vpp`` for one
-        period and returns the angle at its end (called ``step(u_vpp, antagonist_vpp=...)`` when
-        ``antagonist_ratio > 0``); its angles are relative to the reset position, so the angle
-        at sample 0 is 0.
-    controller : dict
-        ``{"type": "pi", "kc", "tc"}``, ``{"type": "rst", "r", "s", "t"}`` or
-        ``{"type": "lqr", "k", "n"}`` (module docstring).
-    reference_deg : array_like of shape (n_samples,)
-        Setpoint at each sample, degrees (same frame as the angle).
-    dt_s : float
-        Sample period, s.
-    max_vpp : float, default :data:`pipeline.constants.DEFAULT_MAX_VPP` (242 Vpp)
-        Stimulator saturation (transformer limit), Vpp.
-    anti_windup : bool, default False
-        Controller memory holds the clipped output instead of its own (the source has none).
-    ramp_vpp_per_s : float, optional
-        Start ramp as a ceiling ``min(max_vpp, ramp_vpp_per_s * t)``; counts as saturation.
-    ramp_s : float, optional
-        Start ramp as the pulse generator's DAC gain ``min(1, t / ramp_s)`` multiplying the clipped
-        output (``pipeline.simulate.stimulator.output_vpp``); not a saturation.
-    antagonist_ratio : float, default 0.0
-        Antagonist amplitude as a fraction of the agonist's, in [0, 1].  Linear plants take only
-        the agonist; the antagonist is recorded (and passed to leg objects).
-    input_delay_s : float, default 0.0
-        Extra transport delay before the plant, s; must be a whole number of samples.
-    y0_deg : float, default 0.0
-        Angle offset added to a linear plant's output (the angle at rest without stimulation);
-        must be 0 for leg objects, whose ``reset()`` sets their start.
-    pi_form : {"ip", "error", "isa"}, default "ip"
-        Discrete PI structure for ``"pi"`` controllers (:func:`pi_polynomials`).
-    reference_before_deg : float, optional
-        Setpoint the controller remembers from before the first sample.  None (default) means
-        ``reference_deg[0]``: the target is set before stimulation starts, as in the source's GUI
-        and the simulator; 0.0 makes the setpoint a step at sample 0 (python-control's
-        zero-initial-condition convention).  Past angles are the first angle, past outputs 0.
+    dt_s: float
+    ref: np.ndarray
+    max_vpp: float
+    anti_windup: bool
+    ramp_vpp_per_s: float | None
+    ramp_s: float | None
+    antagonist_ratio: float
+    n_delay: int
+    y0_deg: float
+    r_before: float
 
-    Returns
-    -------
-    ReplayResult
-    """
+
+def _loop(dt_s, reference_deg, max_vpp, anti_windup, ramp_vpp_per_s, ramp_s, antagonist_ratio,
+          input_delay_s, y0_deg, reference_before_deg) -> _Loop:
     dt_s = float(dt_s)
     if not (np.isfinite(dt_s) and dt_s > 0):
         raise ValueError(f"dt_s must be a finite number > 0 s, got {dt_s!r}")
@@ -254,289 +304,215 @@ def replay(plant, controller: dict, reference_deg, *, dt_s: float, max_vpp: floa
     if input_delay_s < 0 or not math.isclose(n_delay * dt_s, input_delay_s, abs_tol=1e-9 * dt_s):
         raise ValueError(f"input_delay_s must be a non-negative whole number of samples of "
                          f"dt_s = {dt_s} s, got {input_delay_s!r}")
-    kind, *law = _controller(controller, dt_s, pi_form)
+    r_before = ref[0] if reference_before_deg is None else float(reference_before_deg)
+    return _Loop(dt_s, ref, float(max_vpp), bool(anti_windup), ramp_vpp_per_s, ramp_s,
+                 float(antagonist_ratio), n_delay, float(y0_deg), float(r_before))
 
-    leg = lin = None
-    if isinstance(plant, ct.LTI):
-        lin = _LinearPlant(plant, dt_s)
-        if kind == "lqr":
-            if not lin.is_state_space or lin.a.shape[0] != law[0].size:
-                raise ValueError(f"an LQR controller needs a control.StateSpace plant with "
-                                 f"{law[0].size} states (the states its gain refers to)")
-    elif _is_leg(plant):
-        if kind == "lqr":
-            raise ValueError("an LQR controller needs a control.StateSpace plant, not a leg object")
-        if y0_deg != 0.0:
-            raise ValueError("y0_deg must be 0 for a leg object (its reset() sets the start)")
-        leg = plant
-        leg.reset()
-    else:
-        raise TypeError(f"plant must be a discrete control.TransferFunction/StateSpace or an "
-                        f"object with reset() and step(u_vpp); got {type(plant).__name__}")
 
-    n = ref.size
-    t_s = np.arange(n) * dt_s
-    angle = np.full(n, np.nan)
-    out = np.full(n, np.nan)
-    cmd = np.full(n, np.nan)
-    sat = np.zeros(n, dtype=bool)
-    ceiling = np.full(n, float(max_vpp))
-    if ramp_vpp_per_s is not None:
-        ceiling = np.minimum(ceiling, ramp_vpp_per_s * t_s)
-    gain = np.ones(n) if ramp_s is None else np.clip(t_s / ramp_s, 0.0, 1.0)
-    if kind == "rst":
-        # plain floats: the polynomials are short and numpy's per-call overhead would dominate
-        r_poly, s_poly, t_poly = (arr.tolist() for arr in law)
-        s0, s_tail = s_poly[0], s_poly[1:]
-        r_before = ref[0] if reference_before_deg is None else float(reference_before_deg)
-        r_mem = deque([r_before] * len(t_poly), maxlen=len(t_poly))   # r[k], r[k-1], ...
-        y_mem = None  # filled with the first angle: the leg was at rest before the start
-        v_mem = deque([0.0] * len(s_tail), maxlen=max(len(s_tail), 1))
-    else:
-        k_gain, n_ref = law
-    ref_l, ceil_l, gain_l = ref.tolist(), ceiling.tolist(), gain.tolist()
-    pipe = deque([0.0] * n_delay)
-    y_next = 0.0
-    success, message = True, "ok"
+def _simulate(plant, law: Controller, loop: _Loop, shape):
+    """Run the loop over time: ``shape == ()`` on floats, else on arrays of ``shape``.
+
+    Returns arrays of shape ``(*shape, n)`` and the ``alive``/``diverged_s`` arrays of ``shape``.
+    """
+    n = loop.ref.size
+    one = shape == ()
+    t_s = np.arange(n) * loop.dt_s
+    lo, hi = law.limits(loop.max_vpp)
+    ceiling = np.full(n, hi)
+    if loop.ramp_vpp_per_s is not None:
+        ceiling = np.minimum(ceiling, loop.ramp_vpp_per_s * t_s / law.output_scale)
+    gain = np.ones(n) if loop.ramp_s is None else np.clip(t_s / loop.ramp_s, 0.0, 1.0)
+    angle, out, cmd = (np.full((n, *shape), np.nan) for _ in range(3))
+    sat = np.zeros((n, *shape), dtype=bool)
+    alive = np.ones(shape, dtype=bool)
+    diverged = np.full(shape, np.nan)
+    plant.reset(shape)
+    pipe = deque([0.0 if one else np.zeros(shape)] * loop.n_delay)
+    clip = _clip_float if one else _clip_array
+    y_raw = plant.output()
+    state = law.start(shape, dt_s=loop.dt_s, r_before=loop.r_before,
+                      y_before=y_raw + loop.y0_deg)
+    ref_l, ceil_l, gain_l = loop.ref.tolist(), ceiling.tolist(), gain.tolist()
     with np.errstate(over="ignore", invalid="ignore"):  # divergence is reported, not warned
         for k in range(n):
-            y_k = float(lin.c @ lin.x) + y0_deg if leg is None else y_next
-            if not math.isfinite(y_k):
-                success = False
-                message = f"the angle diverged (non-finite) at t = {t_s[k]:.6g} s"
-                break
-            angle[k] = y_k
-            if kind == "rst":
-                r_mem.appendleft(ref_l[k])
-                if y_mem is None:
-                    y_mem = deque([y_k] * len(r_poly), maxlen=len(r_poly))
-                y_mem.appendleft(y_k)
-                v = (sum(map(operator.mul, t_poly, r_mem)) - sum(map(operator.mul, r_poly, y_mem))
-                     - sum(map(operator.mul, s_tail, v_mem))) / s0
-            else:
-                v = n_ref * ref_l[k] - float(k_gain @ lin.x)
+            if k:
+                y_raw = plant.output()
+            y = y_raw + loop.y0_deg
+            if one:
+                if not math.isfinite(y):
+                    alive[()], diverged[()] = False, t_s[k]
+                    break
+            elif not np.all(np.isfinite(y)):
+                bad = alive & ~np.isfinite(y)
+                diverged[bad] = t_s[k]
+                alive &= ~bad
+                if not alive.any():
+                    break
+            v = law.step(state, ref_l[k], y, plant.state())
             top = ceil_l[k]
-            clipped = min(max(v, 0.0), top)
-            sat[k] = v < 0.0 or v > top
-            out[k] = v
+            clipped = clip(v, lo, top)
             applied = clipped * gain_l[k]
-            cmd[k] = applied
-            if kind == "rst" and s_tail:
-                v_mem.appendleft(clipped if anti_windup else v)
-            pipe.append(applied)
-            u_in = pipe.popleft()
-            if leg is None:
-                lin.x = lin.a @ lin.x + lin.b * u_in
-            elif k + 1 < n:
-                y_next = float(leg.step(u_in, antagonist_vpp=antagonist_ratio * u_in)
-                               if antagonist_ratio > 0 else leg.step(u_in))
-    params = {"dt_s": dt_s, "max_vpp": float(max_vpp), "anti_windup": bool(anti_windup),
-              "ramp_vpp_per_s": ramp_vpp_per_s, "ramp_s": ramp_s,
-              "antagonist_ratio": float(antagonist_ratio), "input_delay_s": float(input_delay_s),
-              "input_delay_samples": n_delay, "y0_deg": float(y0_deg), "pi_form": pi_form,
-              "reference_before_deg": reference_before_deg,
-              "controller": {k: (np.asarray(v).tolist() if isinstance(v, (list, tuple, np.ndarray))
-                                 else v) for k, v in controller.items()},
-              "plant": "leg object" if leg is not None else type(plant).__name__}
-    return ReplayResult(t_s=t_s, reference_deg=ref.copy(), angle_deg=angle, command_vpp=cmd,
-                        controller_output_vpp=out, antagonist_vpp=antagonist_ratio * cmd,
-                        saturated=sat, success=success, message=message, params=params)
+            angle[k], out[k], cmd[k] = y, v, applied
+            sat[k] = (v < lo) | (v > top)
+            law.remember(state, v, clipped, loop.anti_windup)
+            if loop.n_delay:
+                pipe.append(applied)
+                applied = pipe.popleft()
+            plant.advance(y_raw, applied)
+    if not one and not alive.all():  # NaN from each element's divergence on, as alone
+        dead = t_s >= diverged[..., None]
+        for arr in (angle, out, cmd):
+            np.moveaxis(arr, 0, -1)[dead] = np.nan
+        np.moveaxis(sat, 0, -1)[dead] = False
+    def move(a):
+        return np.moveaxis(a, 0, -1)
+    return t_s, move(angle), move(cmd), move(out), move(sat), alive, diverged
 
 
-@dataclass(frozen=True)
-class PiCandidate:
-    """One tuning-table row replayed against the plant, with its predicted metrics.
-
-    ``band_entry_s`` (``settling_first_entry_s``: first entry into the settling band, i.e. the
-    first passage of ``(1 - settling_band) * target`` for a response rising from rest), ``ppm_s``,
-    ``overshoot_deg``, ``settling_s``, ``rise_time_s`` and ``steady_error_deg`` come from
-    :func:`pipeline.analysis.metrics.response_metrics` on the replayed trajectory (None with the
-    reason in ``reasons`` when not measurable); ``eligible`` says whether the row meets the bound.
-    """
-
-    pm_deg: float
-    wc_tp: float
-    kc: float
-    tc: float
-    kc_capped: bool
-    band_entry_s: float | None
-    ppm_s: float | None
-    overshoot_deg: float | None
-    settling_s: float | None
-    rise_time_s: float | None
-    steady_error_deg: float | None
-    saturated_fraction: float
-    eligible: bool
-    reasons: dict = field(default_factory=dict)
-
-    def to_dict(self) -> dict:
-        return {k: (dict(v) if isinstance(v, dict) else v) for k, v in self.__dict__.items()}
+def _clip_float(v, lo, hi):
+    return min(max(v, lo), hi)
 
 
-@dataclass(frozen=True)
-class PiRecommendation:
-    """Result of :func:`recommend_pi`.
-
-    Attributes
-    ----------
-    kc, tc : float or None
-        Chosen setting (None when no row meets the criterion; see ``reason``).
-    pm_deg, wc_tp : float or None
-        Tuning-table coordinates of the chosen row.
-    criterion : str
-        The rule applied, with its bound.
-    predicted : dict
-        The chosen row's predicted ``band_entry_s``, ``ppm_s``, ``overshoot_deg``, ``settling_s``,
-        ``rise_time_s``, ``steady_error_deg`` (empty when nothing is chosen).
-    candidates : tuple of PiCandidate
-        Every row, in table order.
-    reason : str or None
-        Why nothing was chosen.
-    params : dict
-    """
-
-    kc: float | None
-    tc: float | None
-    pm_deg: float | None
-    wc_tp: float | None
-    criterion: str
-    predicted: dict
-    candidates: tuple[PiCandidate, ...]
-    reason: str | None = None
-    params: dict = field(default_factory=dict)
-
-    def __post_init__(self):
-        if (self.kc is None) != (self.tc is None) or ((self.kc is None) == (self.reason is None)):
-            raise ValueError("PiRecommendation needs kc and tc together, or a reason for neither")
-
-    def to_dict(self) -> dict:
-        """The ``recommended`` object of analysis.json, plus every candidate."""
-        return {"kc": self.kc, "tc": self.tc, "pm_deg": self.pm_deg, "wc_tp": self.wc_tp,
-                "criterion": self.criterion, "predicted": dict(self.predicted),
-                "reason": self.reason, "candidates": [c.to_dict() for c in self.candidates]}
+def _clip_array(v, lo, hi):
+    return np.minimum(np.maximum(v, lo), hi)
 
 
-def recommend_pi(plant, *, dt_s: float, target_deg: float, duration_s: float,
-                 kp: float | None = None, tp: float | None = None, design=None,
-                 max_vpp: float = DEFAULT_MAX_VPP, overshoot_max_deg: float = 2.0,
-                 pre_stim_s: float = 1.0, metrics_kwargs: dict | None = None,
-                 **replay_kwargs) -> PiRecommendation:
-    """Replay every row of a PI tuning table against ``plant`` and pick one.
-
-    Criterion: the fastest first passage of ``(1 - settling_band) * target`` (smallest
-    ``band_entry_s``; a noise-free well-damped response approaches the target itself only
-    asymptotically, so its ``ppm_s`` is undefined) among rows with ``overshoot_deg <=
-    overshoot_max_deg`` (a row that never reaches the target has no overshoot); ties go to the
-    smaller overshoot, then the smaller Kc.  The replay starts at rest with a step setpoint ``target_deg`` at t = 0 (the
-    stimulation onset) held for ``duration_s``; ``pre_stim_s`` of the rest angle is prepended so
-    the metrics' baseline window sees the leg at rest, as in a recorded trial.
+def replay_batch(plants, controller, reference_deg, *, dt_s: float, max_vpp: float = DEFAULT_MAX_VPP,
+                 anti_windup: bool = False, ramp_vpp_per_s: float | None = None,
+                 ramp_s: float | None = None, antagonist_ratio: float = 0.0,
+                 input_delay_s: float = 0.0, y0_deg: float = 0.0, pi_form: str = "ip",
+                 reference_before_deg: float | None = None) -> BatchReplayResult:
+    """Replay a batch of controllers on a batch of plants in one loop over time.
 
     Parameters
     ----------
-    plant
-        As for :func:`replay`.
-    dt_s : float
-        Log period, s.
-    target_deg : float
-        Setpoint, degrees above rest, > 0.
-    duration_s : float
-        Stimulation time, s.
-    kp, tp : float, optional
-        First-order plant (deg/Vpp, s) for ``design_pi(kp, tp)`` when ``design`` is None.
-    design : PiDesign, optional
-        Table to replay (default: ``design_pi(kp, tp)`` with its defaults).
-    max_vpp : float, default :data:`pipeline.constants.DEFAULT_MAX_VPP` (242 Vpp)
-    overshoot_max_deg : float, default 2.0
-        Overshoot bound of the criterion, degrees.
-    pre_stim_s : float, default 1.0
-        Rest before onset given to the metrics, s.
-    metrics_kwargs : dict, optional
-        Extra keywords for ``response_metrics`` (thresholds; ``settling_band``, default 0.05, also
-        sets the passage level of the criterion).
-    **replay_kwargs
-        ``anti_windup``, ``ramp_vpp_per_s``, ``ramp_s``, ``antagonist_ratio``, ``input_delay_s``,
-        ``y0_deg``, ``pi_form`` for :func:`replay`.
+    plants : PlantBatch or sequence of control.TransferFunction / control.StateSpace
+        ``P`` discrete strictly proper plants (the last batch axis).
+    controller : Controller or dict
+        One law whose parameters may be arrays broadcasting against ``(P,)``, e.g.
+        ``pipeline.controllers.stack(candidates)`` of batch shape ``(C, 1)``: the result then has
+        batch shape ``(C, P)`` (every candidate on every plant).
+    reference_deg, dt_s, max_vpp, anti_windup, ramp_vpp_per_s, ramp_s, antagonist_ratio, \
+input_delay_s, y0_deg, pi_form, reference_before_deg
+        As for :func:`replay` (one setpoint sequence and one set of limits for the batch; linear
+        plants take only the agonist, so ``antagonist_ratio`` is only recorded).
 
     Returns
     -------
-    PiRecommendation
+    BatchReplayResult
     """
-    from pipeline.analysis.metrics import response_metrics
-    from pipeline.design.pi import design_pi
-
-    if design is None:
-        if kp is None or tp is None:
-            raise ValueError("recommend_pi needs design= or both kp= and tp=")
-        design = design_pi(kp, tp)
-    if not (np.isfinite(target_deg) and target_deg > 0):
-        raise ValueError(f"target_deg must be > 0 degrees, got {target_deg!r}")
-    if not (np.isfinite(duration_s) and duration_s > dt_s):
-        raise ValueError(f"duration_s must exceed dt_s = {dt_s} s, got {duration_s!r}")
-    if not (np.isfinite(overshoot_max_deg) and overshoot_max_deg >= 0):
-        raise ValueError(f"overshoot_max_deg must be >= 0 degrees, got {overshoot_max_deg!r}")
-    n = int(round(duration_s / dt_s))
-    n_pre = max(int(round(pre_stim_s / dt_s)), 3)
-    y0 = float(replay_kwargs.get("y0_deg", 0.0))
-    t_pre = -dt_s * np.arange(n_pre, 0, -1)
-    metrics_kwargs = dict(metrics_kwargs or {})
-    band = float(metrics_kwargs.get("settling_band", 0.05))
-    criterion = (f"fastest first passage of {100 * (1 - band):g} % of the target (min "
-                 f"band_entry_s) among rows with overshoot_deg <= {overshoot_max_deg:g} deg "
-                 "(no overshoot if the target is never reached); ties: smaller overshoot, then "
-                 "smaller Kc")
-    names = ("band_entry_s", "ppm_s", "overshoot_deg", "settling_s", "rise_time_s",
-             "steady_error_deg")
-    candidates = []
-    for row in design.rows:
-        res = replay(plant, {"type": "pi", "kc": row.kc, "tc": row.tc},
-                     np.full(n, y0 + float(target_deg)), dt_s=dt_s, max_vpp=max_vpp,
-                     **replay_kwargs)
-        reasons = {}
-        if res.success:
-            angle = np.concatenate([np.full(n_pre, y0), res.angle_deg])
-            # a replay is noise-free: the metrics use the angle itself as the smoothed angle
-            m = response_metrics(np.concatenate([t_pre, res.t_s]), angle,
-                                 np.concatenate([np.zeros(n_pre), res.command_vpp]),
-                                 target_deg, 0.0, n * dt_s,
-                                 **{"smoothed_deg": angle, **metrics_kwargs})
-            values = {k: getattr(m, "settling_first_entry_s" if k == "band_entry_s" else k)
-                      for k in names}
-            reasons.update(m.reasons)
-        else:
-            values = dict.fromkeys(names)
-            reasons["replay"] = res.message
-        overshoot = 0.0 if values["ppm_s"] is None else values["overshoot_deg"]
-        eligible = (values["band_entry_s"] is not None and overshoot is not None
-                    and overshoot <= overshoot_max_deg)
-        candidates.append(PiCandidate(pm_deg=row.pm_deg, wc_tp=row.wc_tp, kc=row.kc, tc=row.tc,
-                                      kc_capped=row.kc_capped, saturated_fraction=float(
-                                          np.mean(res.saturated)), eligible=eligible,
-                                      reasons=reasons, **values))
-    params = {"dt_s": dt_s, "target_deg": float(target_deg), "duration_s": float(duration_s),
-              "max_vpp": float(max_vpp), "overshoot_max_deg": float(overshoot_max_deg),
-              "pre_stim_s": n_pre * dt_s, "metrics_kwargs": metrics_kwargs,
-              "replay": dict(replay_kwargs), "design": dict(design.params)}
-    pool = [c for c in candidates if c.eligible]
-    if not pool:
-        return PiRecommendation(kc=None, tc=None, pm_deg=None, wc_tp=None, criterion=criterion,
-                                predicted={}, candidates=tuple(candidates), params=params,
-                                reason=f"no row reaches {target_deg:g} deg with overshoot <= "
-                                       f"{overshoot_max_deg:g} deg within {duration_s:g} s")
-    best = min(pool, key=lambda c: (c.band_entry_s, c.overshoot_deg or 0.0, c.kc))
-    predicted = {k: getattr(best, k) for k in names}
-    return PiRecommendation(kc=best.kc, tc=best.tc, pm_deg=best.pm_deg, wc_tp=best.wc_tp,
-                            criterion=criterion, predicted=predicted,
-                            candidates=tuple(candidates), params=params)
+    loop = _loop(dt_s, reference_deg, max_vpp, anti_windup, ramp_vpp_per_s, ramp_s,
+                 antagonist_ratio, input_delay_s, y0_deg, reference_before_deg)
+    law = controller_from_spec(controller, pi_form=pi_form)
+    batch = plants if isinstance(plants, PlantBatch) else PlantBatch(plants, loop.dt_s)
+    _check_law_plant(law, batch)
+    shape = np.broadcast_shapes(law.batch_shape, batch.shape)
+    t_s, angle, cmd, out, sat, alive, diverged = _simulate(batch, law, loop, shape)
+    return BatchReplayResult(t_s=t_s, reference_deg=loop.ref.copy(), angle_deg=angle,
+                             command=cmd * law.output_scale,
+                             controller_output=out * law.output_scale, saturated=sat,
+                             success=alive, diverged_s=diverged, command_unit=law.unit,
+                             params={**_params(loop, law), "plants": batch.size})
 
 
-class _CallableModule(types.ModuleType):
-    """``pipeline.replay`` is both this module (DESIGN.md section 2) and the function (section 7):
-    importing the submodule makes the package attribute the module, so ``from pipeline import
-    replay`` would return the module once anything imported ``pipeline.replay``. Calling the module
-    runs :func:`replay`, so both readings of the contract work."""
-
-    def __call__(self, *args, **kwargs):
-        return replay(*args, **kwargs)
+def _check_law_plant(law: Controller, plant) -> None:
+    if not law.needs_state:
+        return
+    if getattr(plant, "kind", None) != "ss" or plant.n_states != law.n_states:
+        raise ValueError(f"an LQR controller needs a control.StateSpace plant with "
+                         f"{law.n_states} states (the states its gain refers to)")
 
 
-sys.modules[__name__].__class__ = _CallableModule
+def _params(loop: _Loop, law: Controller) -> dict:
+    return {"dt_s": loop.dt_s, "max_vpp": loop.max_vpp, "anti_windup": loop.anti_windup,
+            "ramp_vpp_per_s": loop.ramp_vpp_per_s, "ramp_s": loop.ramp_s,
+            "antagonist_ratio": loop.antagonist_ratio,
+            "input_delay_s": loop.n_delay * loop.dt_s, "input_delay_samples": loop.n_delay,
+            "y0_deg": loop.y0_deg, "reference_before_deg": loop.r_before,
+            "controller": law.to_spec(), "limits": list(law.limits(loop.max_vpp)),
+            "command_unit": law.unit}
+
+
+def replay(plant, controller, reference_deg, *, dt_s: float, max_vpp: float = DEFAULT_MAX_VPP,
+           anti_windup: bool = False, ramp_vpp_per_s: float | None = None,
+           ramp_s: float | None = None, antagonist_ratio: float = 0.0,
+           input_delay_s: float = 0.0, y0_deg: float = 0.0, pi_form: str = "ip",
+           reference_before_deg: float | None = None) -> ReplayResult:
+    """Run ``controller`` in closed loop with ``plant`` at the log period.
+
+    Parameters
+    ----------
+    plant : control.TransferFunction or control.StateSpace, or leg object
+        Discrete SISO plant from agonist amplitude (Vpp) to angle (degrees) with ``dt == dt_s``
+        and no direct feed-through (e.g. ``pipeline.identify.convert.first_order_to_tf``), or an
+        object with ``reset()`` and ``step(u_vpp) -> angle_deg`` that applies ``u_vpp`` for one
+        period and returns the angle at its end (called ``step(u_vpp, antagonist_vpp=...)`` when
+        ``antagonist_ratio > 0``); its angles are relative to the reset position, so the angle
+        at sample 0 is 0.
+    controller : dict or Controller
+        ``{"type": "pi", "kc", "tc"[, "form"]}``, ``{"type": "rst", "r", "s", "t"}``,
+        ``{"type": "lqr", "k", "n"[, "pulse_unit_s", "max_pulse_us"]}`` or any law registered in
+        :mod:`pipeline.controllers`.
+    reference_deg : array_like of shape (n_samples,)
+        Setpoint at each sample, degrees (same frame as the angle).
+    dt_s : float
+        Sample period, s.
+    max_vpp : float, default :data:`pipeline.constants.DEFAULT_MAX_VPP` (242 Vpp)
+        Stimulator saturation (transformer limit), Vpp; amplitude laws only (an LQR clips its
+        pulse width to its own ``max_pulse_us``).
+    anti_windup : bool, default False
+        Controller memory holds the clipped output instead of its own (the source has none).
+    ramp_vpp_per_s : float, optional
+        Start ramp as a ceiling ``min(max_vpp, ramp_vpp_per_s * t)``; counts as saturation.
+    ramp_s : float, optional
+        Start ramp as the pulse generator's DAC gain ``min(1, t / ramp_s)`` multiplying the clipped
+        output (``pipeline.simulate.stimulator.output_vpp``); not a saturation.
+    antagonist_ratio : float, default 0.0
+        Antagonist amplitude as a fraction of the agonist's, in [0, 1].  Linear plants take only
+        the agonist; the antagonist is recorded (and passed to leg objects).
+    input_delay_s : float, default 0.0
+        Extra transport delay before the plant, s; must be a whole number of samples.
+    y0_deg : float, default 0.0
+        Angle offset added to a linear plant's output (the angle at rest without stimulation);
+        must be 0 for leg objects, whose ``reset()`` sets their start.
+    pi_form : {"ip", "error", "isa"}, default "ip"
+        Discrete PI structure for a ``"pi"`` spec without its own ``"form"``
+        (:class:`pipeline.controllers.PiController`).
+    reference_before_deg : float, optional
+        Setpoint the controller remembers from before the first sample.  None (default) means
+        ``reference_deg[0]``: the target is set before stimulation starts, as in the source's GUI
+        and the simulator; 0.0 makes the setpoint a step at sample 0 (python-control's
+        zero-initial-condition convention).  Past angles are the first angle, past outputs 0.
+
+    Returns
+    -------
+    ReplayResult
+    """
+    loop = _loop(dt_s, reference_deg, max_vpp, anti_windup, ramp_vpp_per_s, ramp_s,
+                 antagonist_ratio, input_delay_s, y0_deg, reference_before_deg)
+    law = controller_from_spec(controller, pi_form=pi_form)
+    if law.batch_shape not in ((), (1,)):
+        raise ValueError(f"replay runs one controller; got a batch of shape {law.batch_shape} "
+                         "(use replay_batch)")
+    if _is_lti(plant):
+        stepper = PlantBatch([plant], loop.dt_s)
+    elif _is_leg(plant):
+        if loop.y0_deg != 0.0:
+            raise ValueError("y0_deg must be 0 for a leg object (its reset() sets the start)")
+        stepper = _LegPlant(plant, loop.antagonist_ratio, loop.ref.size)
+    else:
+        raise TypeError(f"plant must be a discrete control.TransferFunction/StateSpace or an "
+                        f"object with reset() and step(u_vpp); got {type(plant).__name__}")
+    _check_law_plant(law, stepper)
+    t_s, angle, cmd, out, sat, alive, diverged = _simulate(stepper, law, loop, ())
+    success = bool(alive)
+    message = "ok" if success else f"the angle diverged (non-finite) at t = {float(diverged):.6g} s"
+    cmd = cmd * law.output_scale
+    params = {**_params(loop, law), "pi_form": pi_form,
+              "reference_before_deg": reference_before_deg,
+              "plant": "leg object" if stepper.kind == "leg" else type(plant).__name__}
+    return ReplayResult(t_s=t_s, reference_deg=loop.ref.copy(), angle_deg=angle,
+                        command_vpp=cmd, controller_output_vpp=out * law.output_scale,
+                        antagonist_vpp=loop.antagonist_ratio * cmd, saturated=sat,
+                        success=success, message=message, params=params,
+                        command_unit=law.unit)

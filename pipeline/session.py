@@ -20,6 +20,7 @@ import jsonschema
 
 from pipeline._resources import load_schema
 from pipeline.constants import DEFAULT_STIMULATOR, MUSCLE_CODES, agonist_channel
+from pipeline.controllers import controller_from_spec
 from pipeline.errors import ManifestError
 
 __all__ = [
@@ -448,11 +449,10 @@ def _as_date(value) -> _dt.date:
 
 
 def _controller(spec: dict | None) -> dict | None:
+    """Return the manifest's controller normalised by its law (:mod:`pipeline.controllers`)."""
     if spec is None:
         return None
-    if spec["type"] == "pi":
-        return {"type": "pi", "kc": float(spec["kc"]), "tc": float(spec["tc"])}
-    return {"type": "rst", **{k: [float(x) for x in spec[k]] for k in ("r", "s", "t")}}
+    return controller_from_spec(spec).to_spec()
 
 
 def _build(path: Path, folder: Path, doc: dict, volunteer_info: dict) -> SessionManifest:

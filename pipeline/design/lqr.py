@@ -81,7 +81,7 @@ class OperatingPoint:
 
 def operating_point(theta_v0_rad: float = np.pi / 6, *,
                     params: ShankParams = ShankParams()) -> OperatingPoint:
-    """Holding torque and both linear slopes of the shank model at ``theta_v0_rad`` (rad, > 0)."""
+    """Return the holding torque and both linear slopes of the shank model at ``theta_v0_rad`` (rad, > 0)."""
     if not (np.isfinite(theta_v0_rad) and theta_v0_rad > 0):
         raise ValueError(f"theta_v0_rad must be > 0 rad (the secant is undefined at 0), "
                          f"got {theta_v0_rad!r}")
@@ -170,10 +170,11 @@ class LqrDesign:
             raise ValueError("LqrDesign gains are not finite")
 
     def to_controller(self) -> dict:
-        """Controller dict for :func:`pipeline.replay.replay`: ``{"type": "lqr", "k", "n"}``."""
+        """Return the controller dict for :func:`pipeline.replay.replay` (:class:`pipeline.controllers.LqrController`)."""
         return {"type": "lqr", "k": self.k.tolist(), "n": float(self.n)}
 
     def to_dict(self) -> dict:
+        """Return the gains, poles and parameters, JSON-ready."""
         return {**self.to_controller(), "poles_re": np.real(self.poles).tolist(),
                 "poles_im": np.imag(self.poles).tolist(), "dt_s": self.dt_s,
                 "params": {k: (np.asarray(v).tolist() if isinstance(v, np.ndarray) else v)

@@ -70,6 +70,7 @@ class PiRow:
     wc_check: float
 
     def to_dict(self) -> dict:
+        """Return the row as a dict."""
         return asdict(self)
 
 

@@ -80,7 +80,7 @@ class RstDesign:
                 "convention": "ascending powers of q^-1; S u = T r - R y; T = P(1)/B(1)"}
 
     def to_controller(self) -> dict:
-        """Controller dict for :func:`pipeline.replay.replay`: ``{"type": "rst", "r", "s", "t"}``."""
+        """Return ``{"type": "rst", "r", "s", "t"}`` for :func:`pipeline.replay.replay`."""
         return {"type": "rst", "r": self.r.tolist(), "s": self.s.tolist(), "t": self.t.tolist()}
 
     def to_text(self) -> str:

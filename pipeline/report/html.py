@@ -38,6 +38,7 @@ from markupsafe import Markup
 
 from pipeline._resources import resource_dir
 from pipeline.constants import MUSCLE_CODES
+from pipeline.controllers import table_gains
 from pipeline.report import figures
 from pipeline.analysis.cohort import spearman
 from pipeline.report.tables import pair_lookup
@@ -238,16 +239,14 @@ def _trials_source_table(doc: Mapping) -> dict:
     for trial in doc.get("trials") or ():
         m = _section(trial, "metrics")
         ctrl = _section(trial, "controller")
-        pi = ctrl.get("type") == "pi"
-        ctrl_reason = ("open loop: no controller" if not ctrl
-                       else f"{ctrl.get('type')} controller has no Kc/Tc")
+        gains, ctrl_reason = table_gains(ctrl)
         reason = lambda key, t=trial: _metric_reason(t, "metrics", key)  # noqa: E731
         rows.append([
             _text(trial.get("trial")),
             _text(_leg_label(doc, trial)),
             _text(_kind(trial)),
-            notes.cell(ctrl.get("kc") if pi else None, ctrl_reason),
-            notes.cell(ctrl.get("tc") if pi else None, ctrl_reason),
+            notes.cell(gains["kc"], ctrl_reason),
+            notes.cell(gains["tc"], ctrl_reason),
             notes.cell(trial.get("target_deg"), "no target (open loop)"),
             *_cells(notes, m, (("emd_s", 2), ("overshoot_deg", 1), ("overshoot_pct", 1),
                                ("ppm_s", 2), ("settling_s", 2), ("delta_v_vpp", 1),

@@ -13,6 +13,8 @@ from collections.abc import Iterable, Mapping
 import numpy as np
 import pandas as pd
 
+from pipeline.controllers import table_gains
+
 #: The contract columns of ``OUT/tables/trials.csv``, in order (DESIGN.md section 5).
 TRIALS_COLUMNS = (
     "volunteer", "session", "trial", "kind", "side", "joint", "muscles", "kc", "tc",
@@ -65,8 +67,7 @@ def _trial_row(doc: Mapping, trial: Mapping) -> dict:
         "side": doc.get("side"),
         "joint": doc.get("joint"),
         "muscles": trial.get("muscles"),
-        "kc": controller.get("kc") if controller.get("type") == "pi" else None,
-        "tc": controller.get("tc") if controller.get("type") == "pi" else None,
+        **table_gains(controller)[0],
         "target_deg": trial.get("target_deg"),
         "antagonist_ratio": trial.get("antagonist_ratio"),
         "kp_deg_per_v": fo.get("kp_deg_per_v"),

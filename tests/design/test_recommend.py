@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from pipeline.design.pi import design_pi
+from pipeline.design.recommend import recommend_pi
 from pipeline.identify.convert import first_order_to_tf
-from pipeline.replay import recommend_pi, replay
+from pipeline.replay import replay
 
 DT = 0.1
 KP, TP, DELAY = 0.6, 0.9, 0.3
@@ -77,7 +78,7 @@ def test_public_api_and_default_table(plant):
     import pipeline
 
     assert pipeline.design_pi is design_pi
-    # pipeline.replay is the module once imported; calling it runs the function (DESIGN.md s. 7)
+    # pipeline.replay is an ordinary module; the package attribute is the function (DESIGN.md 7)
     from pipeline import replay as api_replay
 
     res = api_replay(plant, {"type": "pi", "kc": 2.0, "tc": 0.9}, np.full(50, 30.0), dt_s=DT)

@@ -155,10 +155,18 @@ def test_lqr_replay_on_the_shank_model_equals_the_discrete_closed_loop():
     np.testing.assert_allclose(res.angle_deg, y, atol=1e-9)
     assert not res.saturated.any()
     assert res.angle_deg[-1] == pytest.approx(30.0, abs=0.05)  # nbar: unit static gain
-    # the note's cheap-control design under a hypothetical 500 us cap (5 units of 100 us)
+    # the note's cheap-control design under a hypothetical 500 us cap (5 units of 100 us): the
+    # LQR clips its own pulse width in us, whatever the amplitude limit max_vpp says
     fast = design_lqr(plant_c, [1, 0.5, 1e-5], 1e-5, dt_s=0.01)
     capped = replay(fast.sys, fast.to_controller(), np.full(n, 30.0), dt_s=0.01, max_vpp=5.0)
-    assert capped.saturated.any() and capped.command_vpp.max() == 5.0
+    assert capped.command_unit == "us" and capped.params["limits"] == [0.0, 5.0]
+    assert capped.saturated.any() and capped.command_vpp.max() == pytest.approx(500.0)
+    lower = replay(fast.sys, {**fast.to_controller(), "max_pulse_us": 300.0}, np.full(n, 30.0),
+                   dt_s=0.01, max_vpp=1e9)
+    assert lower.command_vpp.max() == pytest.approx(300.0)
+    np.testing.assert_allclose(lower.command_vpp, np.clip(lower.controller_output_vpp, 0, 300))
+    assert res.command_unit == "us"
+    np.testing.assert_allclose(res.command_vpp, res.controller_output_vpp)  # never clipped
     with pytest.raises(ValueError, match="StateSpace plant"):
         replay(ct.tf(plant), des.to_controller(), np.full(n, 30.0), dt_s=0.01)
 
