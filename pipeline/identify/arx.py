@@ -277,7 +277,7 @@ def simulate_arx(a, b, nk: int, u, *, y_init=None) -> np.ndarray:
 
 
 def _simulation_fit(a, b, nk, u, y, n0) -> float:
-    """Simulation fit over samples n0.., the first n0 measured samples as initial conditions.
+    """Return the simulation fit over samples n0.., the first n0 samples as initial conditions.
 
     Same as :func:`simulate_arx` on ``u[n0:]``, but filters the delayed input ``u(t - nk)`` with
     B alone: the nk leading zeros of q^-nk B would cost lfilter one multiply-add each per sample.
@@ -293,7 +293,7 @@ def _simulation_fit(a, b, nk, u, y, n0) -> float:
 
 
 def arx_validation_fit_pct(fit: ArxFit, u, y) -> float | None:
-    """Simulation fit percent of an identified model on other data (cross-validation).
+    """Return the simulation fit percent of a model on other data (cross-validation).
 
     The first ``n0 = max(na, nk + nb - 1)`` validation samples serve as initial conditions, and
     the fit is computed on the rest. None when the simulation diverges or ``y`` is constant.

@@ -216,8 +216,8 @@ def _crossing_time(t, y, level, rising):
     return float(t[k - 1] + (level - y0) / (y1 - y0) * (t[k] - t[k - 1]))
 
 
-def _rule(t, u, y, dt, p):
-    """The source's Kp and Tp; returns values dict and reasons dict."""
+def _rule(t, u, y, p):
+    """Apply the source's Kp and Tp rule; return the values dict and the reasons dict."""
     out = dict.fromkeys(("kp_rule", "tp_rule", "t10_s", "t90_s", "delta_theta_deg",
                          "delta_v_vpp", "stim_on_s", "stim_off_s"))
     reasons = {}
@@ -280,6 +280,34 @@ def _grid_start(u, y, dt, lo_d, hi_d, lo_tp, hi_tp, n_delay, n_tp):
     return best[1:]
 
 
+def _check_options(lo_d, hi_d, lo_tp, hi_tp, kp_variant, rise_divisor, plateau_s, baseline_s):
+    if not 0.0 <= lo_d <= hi_d:
+        raise ValueError(f"delay_bounds_s must satisfy 0 <= low <= high, got {(lo_d, hi_d)}")
+    if not 0.0 < lo_tp < hi_tp:
+        raise ValueError(f"tp_bounds_s must satisfy 0 < low < high, got {(lo_tp, hi_tp)}")
+    if kp_variant not in ("plateau", "rise"):
+        raise ValueError(f"kp_variant must be 'plateau' or 'rise', got {kp_variant!r}")
+    if not rise_divisor > 0:
+        raise ValueError(f"rise_divisor must be > 0, got {rise_divisor}")
+    if not plateau_s > 0:
+        raise ValueError(f"plateau_s must be > 0 s, got {plateau_s}")
+    if not baseline_s >= 0:
+        raise ValueError(f"baseline_s must be >= 0 s, got {baseline_s}")
+
+
+def _bound_warnings(delay, tp, delay_bounds, tp_bounds, bound_tol) -> list[str]:
+    (lo_d, hi_d), (lo_tp, hi_tp) = delay_bounds, tp_bounds
+    out = []
+    span_d, span_tp = hi_d - lo_d, math.log(hi_tp / lo_tp)
+    if span_d > 0 and hi_d - delay <= bound_tol * span_d:
+        out.append(f"delay at its upper bound {hi_d:.3g} s: widen delay_bounds_s")
+    if lo_d > 0 and span_d > 0 and delay - lo_d <= bound_tol * span_d:
+        out.append(f"delay at its lower bound {lo_d:.3g} s")
+    if math.log(hi_tp / tp) <= bound_tol * span_tp or math.log(tp / lo_tp) <= bound_tol * span_tp:
+        out.append(f"Tp {tp:.3g} s at a bound of tp_bounds_s={(lo_tp, hi_tp)}")
+    return out
+
+
 def fit_first_order(t_s, u_vpp, y_deg, *, delay_bounds_s=(0.0, 2.0), tp_bounds_s=(1e-3, 60.0),
                     u_on_vpp: float = 0.0, baseline_s: float = 0.5, plateau_s: float = 0.5,
                     rise_divisor: float = 2.2, kp_variant: str = "plateau",
@@ -330,18 +358,7 @@ def fit_first_order(t_s, u_vpp, y_deg, *, delay_bounds_s=(0.0, 2.0), tp_bounds_s
     t, u, y = _check_arrays(t_s, u_vpp, y_deg)
     lo_d, hi_d = (float(v) for v in delay_bounds_s)
     lo_tp, hi_tp = (float(v) for v in tp_bounds_s)
-    if not 0.0 <= lo_d <= hi_d:
-        raise ValueError(f"delay_bounds_s must satisfy 0 <= low <= high, got {delay_bounds_s}")
-    if not 0.0 < lo_tp < hi_tp:
-        raise ValueError(f"tp_bounds_s must satisfy 0 < low < high, got {tp_bounds_s}")
-    if kp_variant not in ("plateau", "rise"):
-        raise ValueError(f"kp_variant must be 'plateau' or 'rise', got {kp_variant!r}")
-    if not rise_divisor > 0:
-        raise ValueError(f"rise_divisor must be > 0, got {rise_divisor}")
-    if not plateau_s > 0:
-        raise ValueError(f"plateau_s must be > 0 s, got {plateau_s}")
-    if not baseline_s >= 0:
-        raise ValueError(f"baseline_s must be >= 0 s, got {baseline_s}")
+    _check_options(lo_d, hi_d, lo_tp, hi_tp, kp_variant, rise_divisor, plateau_s, baseline_s)
     params = {"delay_bounds_s": (lo_d, hi_d), "tp_bounds_s": (lo_tp, hi_tp),
               "u_on_vpp": u_on_vpp, "baseline_s": baseline_s, "plateau_s": plateau_s,
               "rise_divisor": rise_divisor, "kp_variant": kp_variant,
@@ -352,7 +369,7 @@ def fit_first_order(t_s, u_vpp, y_deg, *, delay_bounds_s=(0.0, 2.0), tp_bounds_s
               "fit_pct": "simulation, NRMSE over all samples"}
     t, u, y, dt, resampled = _uniform(t, u, y, uniform_rtol)
     params["dt_s"] = dt
-    rule, reasons = _rule(t, u, y, dt, params)
+    rule, reasons = _rule(t, u, y, params)
     warnings = []
 
     rule_fit = None
@@ -396,13 +413,7 @@ def fit_first_order(t_s, u_vpp, y_deg, *, delay_bounds_s=(0.0, 2.0), tp_bounds_s
         dof = t.size - 3
         if dof > 0 and np.linalg.cond(jtj) < 1e12:
             cov = (2.0 * res.cost / dof) * np.linalg.inv(jtj)
-        span_d, span_tp = hi_d_eff - lo_d, math.log(hi_tp / lo_tp)
-        if span_d > 0 and hi_d_eff - delay <= bound_tol * span_d:
-            warnings.append(f"delay at its upper bound {hi_d_eff:.3g} s: widen delay_bounds_s")
-        if lo_d > 0 and span_d > 0 and delay - lo_d <= bound_tol * span_d:
-            warnings.append(f"delay at its lower bound {lo_d:.3g} s")
-        if math.log(hi_tp / tp) <= bound_tol * span_tp or math.log(tp / lo_tp) <= bound_tol * span_tp:
-            warnings.append(f"Tp {tp:.3g} s at a bound of tp_bounds_s={tp_bounds_s}")
+        warnings += _bound_warnings(delay, tp, (lo_d, hi_d_eff), (lo_tp, hi_tp), bound_tol)
         if not success:
             warnings.append(f"optimiser did not converge: {message}")
 

@@ -31,7 +31,7 @@ from typing import ClassVar
 
 import control
 import numpy as np
-from scipy import linalg, signal
+from scipy import signal
 
 __all__ = ["ArxPlant", "FirstOrderPlant", "HammersteinPlant", "Plant", "SecondOrderPlant",
            "zoh_delay_filter"]
@@ -73,18 +73,15 @@ def zoh_delay_filter(a_mat, b_vec, c_vec, delay_s: float, dt_s: float):
     steps = delay_s / dt_s
     m = int(math.floor(steps + 1e-9))
     f = min(max(steps - m, 0.0), 1.0)
-    aug = np.zeros((n + 1, n + 1))
-    aug[:n, :n], aug[:n, n] = a_mat, b_vec
-
-    def hold(tau):
-        e = linalg.expm(aug * tau)
-        return e[:n, :n], e[:n, n]
-
-    ad, _ = hold(dt_s)
-    e_late, g0 = hold((1.0 - f) * dt_s)
-    _, g_early = hold(f * dt_s)
-    g1 = e_late @ g_early
-    den = np.poly(ad).real
+    if n > 2:
+        raise ValueError(f"zoh_delay_filter handles plants of order 1 or 2, got {n}")
+    ad = _expm_small(a_mat, dt_s)
+    e_late = _expm_small(a_mat, (1.0 - f) * dt_s)
+    # int_0^tau e^{As} ds B = A^-1 (e^{A tau} - I) B (A is invertible: every pole is stable).
+    g0 = np.linalg.solve(a_mat, (e_late - np.eye(n)) @ b_vec)
+    g1 = e_late @ np.linalg.solve(a_mat, (_expm_small(a_mat, f * dt_s) - np.eye(n)) @ b_vec)
+    den = (np.array([1.0, -ad[0, 0]]) if n == 1 else
+           np.array([1.0, -(ad[0, 0] + ad[1, 1]), ad[0, 0] * ad[1, 1] - ad[0, 1] * ad[1, 0]]))
     # C adj(zI - Ad) G via the characteristic polynomial (Faddeev-LeVerrier, n is 1 or 2 here).
     num0, num1 = np.zeros(n + 1), np.zeros(n + 1)
     mk = np.eye(n)
@@ -95,6 +92,26 @@ def zoh_delay_filter(a_mat, b_vec, c_vec, delay_s: float, dt_s: float):
     b[m:m + n + 1] += num0
     b[m + 1:m + n + 2] += num1
     return b, den
+
+
+def _expm_small(a_mat: np.ndarray, t: float) -> np.ndarray:
+    """``e^{A t}`` of a 1x1 or 2x2 matrix in closed form (Cayley-Hamilton).
+
+    For 2x2, with ``s = tr(A)/2`` and ``d = sqrt(s^2 - det A)`` (complex when underdamped),
+    ``e^{At} = e^{st} (cosh(dt) I + sinh(dt)/d (A - sI))``; ``sinh(dt)/d -> t`` as ``d -> 0``
+    (critical damping) is taken from its series. scipy's Padé ``expm`` costs ~100x more here, and
+    the fits call this thousands of times.
+    """
+    if a_mat.shape[0] == 1:
+        return np.exp(a_mat * t)
+    s = 0.5 * (a_mat[0, 0] + a_mat[1, 1])
+    det = a_mat[0, 0] * a_mat[1, 1] - a_mat[0, 1] * a_mat[1, 0]
+    d = np.sqrt(complex(s * s - det))
+    x = d * t
+    ch = np.cosh(x)
+    sh = t * (1.0 + x * x / 6.0 + x ** 4 / 120.0) if abs(x) < 1e-4 else np.sinh(x) / d
+    out = math.exp(s * t) * (ch * np.eye(2) + sh * (a_mat - s * np.eye(2)))
+    return out.real
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,316 @@
+"""The session plant: a model class chosen by held-back trials, and the gain drift through the session.
+
+**Class choice** (DOMAIN.md section 3). Every candidate class (first order, second order, ARX,
+Hammerstein) is scored by leave-one-trial-out cross-validation: fitted on the session's other
+trials together (:func:`pipeline.identify.pooled.fit_pooled`, each trial from its own initial
+conditions), then *simulated* from rest on the held-back trial; its score is the mean simulation
+fit percent over the held-back trials. The simplest class within ``margin_pct`` fit points of the
+best wins, in the order first order < second order < ARX < Hammerstein: so the Hammerstein
+model is chosen only when it beats every linear model on held-back trials by more than the
+margin. The Hammerstein candidate's linear part is whichever of first or second order scored
+better. The chosen class is then refitted on every trial: that is the session plant design and
+replay use. A session with one trial has nothing to hold back: first order, with the reason.
+
+Inside a fold the ARX orders are chosen on the training trials' simulation fit (the held-back
+trial is never seen), the delay by the scan of :mod:`pipeline.identify.delay_arx`.
+
+**Drift.** The session's class (first order when ARX was chosen: its delay is continuous) is refitted
+with a gain trend per minute of stimulation (``drift=True``), whose SE gives a 95 % interval
+(``1.96 SE``, asymptotic normal). Each trial's own gain and delay, the other parameters held at the
+session plant's, show the same drift trial by trial.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import optimize
+
+from .delay_arx import ArxDelaySelection, select_arx_delay_first
+from .plant import ArxPlant, HammersteinPlant, Plant
+from .pooled import (
+    PlantFit,
+    as_experiments,
+    covariance,
+    fit_pooled,
+    jacobian,
+    simulate_experiments,
+)
+from .validation import fit_percent
+
+__all__ = ["CLASSES", "DriftResult", "SessionPlant", "fit_drift", "select_session_plant"]
+
+#: Candidate classes, simplest first (the order ties are broken in).
+CLASSES = ("first_order", "second_order", "arx", "hammerstein")
+Z95 = 1.959963984540054
+
+
+@dataclass(frozen=True)
+class SessionPlant:
+    """The chosen class, its fit on every trial, and the cross-validation table.
+
+    Attributes
+    ----------
+    model : str
+        The chosen class (one of :data:`CLASSES`).
+    plant : Plant or None
+        The session plant (parameters, covariance, SEs), fitted on every trial.
+    fit : PlantFit or ArxDelaySelection or None
+        The final fit's result object.
+    table : tuple of dict
+        One row per candidate class: ``model``, ``cv_fit_pct`` (mean held-back simulation fit),
+        ``by_trial`` (held-back fit per trial), ``reason`` (why it has no score, or None).
+    hammerstein_linear : str or None
+        Linear part of the Hammerstein candidate.
+    reasons : dict
+    warnings : tuple of str
+    params : dict
+    """
+
+    model: str
+    plant: Plant | None
+    fit: PlantFit | ArxDelaySelection | None
+    table: tuple
+    hammerstein_linear: str | None = None
+    reasons: dict = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
+    params: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        """Plain-JSON form (the ``session_plant`` object of ``analysis.json``)."""
+        return {"model": self.model,
+                "plant": None if self.plant is None else self.plant.to_dict(),
+                "fit": None if self.fit is None else _fit_summary(self.fit),
+                "selection": f"leave-one-trial-out simulation fit; simplest class within "
+                             f"{self.params.get('margin_pct')} points of the best",
+                "table": [dict(r) for r in self.table],
+                "hammerstein_linear": self.hammerstein_linear, "reasons": dict(self.reasons),
+                "warnings": list(self.warnings)}
+
+
+def _fit_summary(fit) -> dict:
+    if isinstance(fit, ArxDelaySelection):
+        return {"fit_pct": fit.fit_pct, "fit_pred_pct_one_step": fit.fit_pred_pct,
+                "nk": fit.nk, "arx_delay_s": fit.arx_delay_s, "warnings": list(fit.warnings)}
+    return {"fit_pct": fit.fit_pct, "fit_pct_by_trial": dict(fit.fit_pct_by_experiment),
+            "sigma_deg": fit.sigma_deg, "warnings": list(fit.warnings)}
+
+
+def _fit_class(model, train, fit_kw, arx_kw, linear):
+    """(plant, fit) of one class on the training trials; raises ValueError when impossible."""
+    if model == "arx":
+        sel = select_arx_delay_first(train, train, **arx_kw)
+        if sel.plant is None:
+            raise ValueError(sel.reasons.get("plant", "no ARX model"))
+        return sel.plant, sel
+    kw = dict(fit_kw, linear=linear) if model == "hammerstein" else fit_kw
+    fit = fit_pooled(train, model, **kw)
+    if fit.plant is None:
+        raise ValueError(fit.reasons.get("plant", "no plant"))
+    return fit.plant, fit
+
+
+def _held_out_fit(plant, e) -> float | None:
+    sim = simulate_experiments(plant, [e])[0]
+    v = fit_percent(e.y_deg, sim)
+    return v if math.isfinite(v) else None
+
+
+def _cv_row(model, exps, fit_kw, arx_kw, linear):
+    by_trial, reason = {}, None
+    for j, held in enumerate(exps):
+        train = exps[:j] + exps[j + 1:]
+        try:
+            plant, _ = _fit_class(model, train, fit_kw, arx_kw, linear)
+        except ValueError as exc:
+            by_trial[held.label] = None
+            reason = f"trial {held.label} held back: {exc}"
+            continue
+        by_trial[held.label] = _held_out_fit(plant, held)
+    scores = [v for v in by_trial.values() if v is not None]
+    if len(scores) < len(exps):
+        reason = reason or "a held-back simulation diverged"
+        return {"model": model, "cv_fit_pct": None, "by_trial": by_trial, "reason": reason}
+    return {"model": model, "cv_fit_pct": float(np.mean(scores)), "by_trial": by_trial,
+            "reason": None}
+
+
+def select_session_plant(experiments, *, classes=CLASSES, margin_pct: float = 1.0,
+                         fit_kw: dict | None = None, arx_kw: dict | None = None) -> SessionPlant:
+    """Choose the session's model class by held-back trials and fit it on every trial.
+
+    Parameters
+    ----------
+    experiments : list of Experiment
+        The session's trials (recorded angle relative to each trial's baseline).
+    classes : iterable of str, default :data:`CLASSES`
+        Candidate classes.
+    margin_pct : float, default 1.0
+        The simplest class within this many fit points of the best mean held-back fit wins.
+    fit_kw : dict, optional
+        Keywords of :func:`pipeline.identify.pooled.fit_pooled` (bounds, saturation).
+    arx_kw : dict, optional
+        Keywords of :func:`pipeline.identify.delay_arx.select_arx_delay_first`.
+
+    Returns
+    -------
+    SessionPlant
+    """
+    exps = as_experiments(experiments)
+    asked = set(classes)
+    if not asked or asked - set(CLASSES):
+        raise ValueError(f"classes must be a non-empty subset of {CLASSES}, got {sorted(asked)}")
+    classes = [c for c in CLASSES if c in asked]
+    fit_kw, arx_kw = dict(fit_kw or {}), dict(arx_kw or {})
+    params = {"classes": classes, "margin_pct": margin_pct, "fit": fit_kw, "arx": arx_kw,
+              "score": "mean held-back simulation fit percent (leave one trial out)"}
+    if len({round(e.dt_s, 12) for e in exps}) > 1 and "arx" in classes:
+        classes.remove("arx")
+        params["arx_excluded"] = "trials at different sample periods: one ARX cannot hold all"
+    if len(exps) < 2:
+        plant, fit = _fit_class("first_order", exps, fit_kw, arx_kw, "first_order")
+        why = "a single trial: no trial to hold back, first order by default"
+        return SessionPlant("first_order", plant, fit, (), reasons={"model": why},
+                            params=params)
+    rows = {}
+    for c in ("first_order", "second_order", "arx"):
+        if c in classes:
+            rows[c] = _cv_row(c, exps, fit_kw, arx_kw, c)
+    linear = "first_order"
+    so, fo = rows.get("second_order"), rows.get("first_order")
+    if so and so["cv_fit_pct"] is not None and (fo is None or fo["cv_fit_pct"] is None
+                                                or so["cv_fit_pct"] > fo["cv_fit_pct"]):
+        linear = "second_order"
+    if "hammerstein" in classes:
+        rows["hammerstein"] = _cv_row("hammerstein", exps, fit_kw, arx_kw, linear)
+    table = tuple(rows[c] for c in classes)
+    scored = [r for r in table if r["cv_fit_pct"] is not None]
+    if not scored:
+        raise ValueError("no model class could be fitted and validated on this session")
+    best = max(r["cv_fit_pct"] for r in scored)
+    chosen = next(r["model"] for r in scored if r["cv_fit_pct"] >= best - margin_pct)
+    plant, fit = _fit_class(chosen, exps, fit_kw, arx_kw, linear)
+    return SessionPlant(chosen, plant, fit, table,
+                        hammerstein_linear=linear if "hammerstein" in classes else None,
+                        warnings=tuple(getattr(fit, "warnings", ())), params=params)
+
+
+@dataclass(frozen=True)
+class DriftResult:
+    """Gain drift through a session.
+
+    Attributes
+    ----------
+    model : str
+        Class the drift was fitted with.
+    gain_trend_pct_per_min : float or None
+        Relative gain change per minute of stimulation, percent of the session's starting gain.
+    gain_trend_se_pct_per_min : float or None
+    gain_trend_ci95_pct_per_min : tuple of float or None
+        ``trend -/+ 1.96 SE``.
+    per_trial : tuple of dict
+        ``trial``, ``stim_mid_min`` (session stimulation time at the trial's middle),
+        ``kp_deg_per_v``, ``kp_se_deg_per_v``, ``delay_s``, ``delay_se_s``: the trial's own gain
+        and delay, the other parameters held at the session plant's.
+    reasons : dict
+    params : dict
+    """
+
+    model: str
+    gain_trend_pct_per_min: float | None
+    gain_trend_se_pct_per_min: float | None
+    gain_trend_ci95_pct_per_min: tuple | None
+    per_trial: tuple
+    reasons: dict = field(default_factory=dict)
+    params: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        """Plain-JSON form (the ``drift`` object of ``analysis.json``)."""
+        ci = self.gain_trend_ci95_pct_per_min
+        return {"model": self.model, "gain_trend_pct_per_min": self.gain_trend_pct_per_min,
+                "gain_trend_se_pct_per_min": self.gain_trend_se_pct_per_min,
+                "gain_trend_ci95_pct_per_min": None if ci is None else list(ci),
+                "per_trial": [dict(r) for r in self.per_trial], "reasons": dict(self.reasons)}
+
+
+def _continuous(plant: Plant, exps, fit_kw) -> Plant:
+    """Return the plant itself, or a first-order refit of an ARX (no continuous delay)."""
+    if isinstance(plant, ArxPlant):
+        return fit_pooled(exps, "first_order", **fit_kw).plant
+    return plant
+
+
+def _trial_gain_delay(plant: Plant, e, hi_delay_s):
+    """Refit the trial's own (gain, delay), with SEs, the other parameters held."""
+    lin = plant.linear if isinstance(plant, HammersteinPlant) else plant
+    theta = plant.theta
+    i_delay = len(lin.names) - 1
+
+    def resid(x):
+        t = theta.copy()
+        t[0], t[i_delay] = x
+        return simulate_experiments(plant._with_theta(t), [e])[0] - e.y_deg
+
+    x0 = np.array([theta[0], min(theta[i_delay], hi_delay_s)])
+    res = optimize.least_squares(resid, x0, bounds=([-np.inf, 0.0], [np.inf, hi_delay_s]),
+                                 x_scale="jac", diff_step=1e-6)
+    dof = e.y_deg.size - 2
+    jac = jacobian(resid, res.x, np.array([np.inf, hi_delay_s]))
+    cov = covariance(jac, 2.0 * res.cost / dof if dof > 0 else math.nan)
+    se = (None, None) if cov is None else tuple(float(math.sqrt(max(v, 0.0)))
+                                                for v in np.diag(cov))
+    return float(res.x[0]), se[0], float(res.x[1]), se[1]
+
+
+def fit_drift(experiments, plant: Plant, *, u_on_vpp: float = 0.0,
+              fit_kw: dict | None = None) -> DriftResult:
+    """Gain trend per minute of stimulation, and each trial's own gain and delay.
+
+    Parameters
+    ----------
+    experiments : list of Experiment
+        The session's trials in session order, ``stim_before_s`` set (the drift clock).
+    plant : Plant
+        The session plant (an ARX is replaced by the first-order fit of the same trials).
+    u_on_vpp : float, default 0.0
+        Stimulation counts as on where ``u > u_on_vpp``.
+    fit_kw : dict, optional
+        Keywords of :func:`pipeline.identify.pooled.fit_pooled`.
+
+    Returns
+    -------
+    DriftResult
+    """
+    exps = as_experiments(experiments)
+    fit_kw = dict(fit_kw or {})
+    cont = _continuous(plant, exps, fit_kw)
+    model = cont.kind
+    kw = dict(fit_kw, u_on_vpp=u_on_vpp)
+    if isinstance(cont, HammersteinPlant):
+        kw.update(linear=cont.linear.kind, saturation_vpp=cont.saturation_vpp)
+    reasons, trend = {}, fit_pooled(exps, model, drift=True, start=np.append(cont.theta, 0.0),
+                                    **kw)
+    pct = se = ci = None
+    if trend.gain_trend_per_min is None:
+        reasons["gain_trend_pct_per_min"] = "drift fit failed"
+    else:
+        pct = 100.0 * trend.gain_trend_per_min
+        if trend.gain_trend_se_per_min is None:
+            reasons["gain_trend_se_pct_per_min"] = trend.reasons.get("cov", "no covariance")
+        else:
+            se = 100.0 * trend.gain_trend_se_per_min
+            ci = (pct - Z95 * se, pct + Z95 * se)
+    hi = float(fit_kw.get("delay_bounds_s", (0.0, 2.0))[1])
+    rows = []
+    for e in exps:
+        k, k_se, d, d_se = _trial_gain_delay(cont, e, min(hi, e.dt_s * (e.y_deg.size - 3)))
+        mid = (e.stim_before_s + 0.5 * e.stim_s) / 60.0
+        rows.append({"trial": e.label, "stim_mid_min": mid, "kp_deg_per_v": k,
+                     "kp_se_deg_per_v": k_se, "delay_s": d, "delay_se_s": d_se})
+    return DriftResult(model, pct, se, ci, tuple(rows), reasons=reasons,
+                       params={"clock": "session stimulation time, minutes (u > u_on_vpp)",
+                               "u_on_vpp": u_on_vpp, "ci": "trend -/+ 1.96 SE",
+                               "per_trial": "gain and delay refitted per trial, the other "
+                                            "parameters held at the session plant's"})
