@@ -25,36 +25,28 @@ from typing import Any
 import numpy as np
 
 from pipeline import __version__
-from pipeline.analysis.metrics import METRIC_NAMES, response_metrics, stimulation_window
+from pipeline.analysis import metrics as _metrics_module
+from pipeline.analysis.metrics import response_metrics, stimulation_window
 from pipeline.analysis.slips import detect_slips
 from pipeline.analysis.smoothing import smooth_angle
 from pipeline.design.pi import design_pi
+from pipeline.design.recommend import recommend_pi
+from pipeline.document import (
+    SCHEMA,  # noqa: F401  (re-exported: the analysis document's schema id)
+    Alignment,
+    SessionAnalysis,
+    Smoothing,
+    Trajectory,
+    TrialAnalysis,
+    Values,
+    Window,
+)
 from pipeline.identify.arx import select_arx
 from pipeline.identify.convert import first_order_to_tf
 from pipeline.identify.first_order import fit_first_order
 from pipeline.params import default_params, resolve_params  # noqa: F401  (re-exported)
-from pipeline.design.recommend import recommend_pi
 from pipeline.replay import replay
 from pipeline.store import Session, Trial
-
-SCHEMA = "fes-analysis/1"
-
-def _json(value):
-    """numpy -> plain Python, non-finite floats -> None (JSON has no NaN)."""
-    if isinstance(value, dict):
-        return {str(k): _json(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _json(value.tolist())
-    if isinstance(value, (np.bool_, bool)):
-        return bool(value)
-    if isinstance(value, (np.integer, int)):
-        return int(value)
-    if isinstance(value, (np.floating, float)):
-        f = float(value)
-        return f if math.isfinite(f) else None
-    return value
 
 
 def _series(x: np.ndarray, decimals: int = 6) -> list:
@@ -87,7 +79,7 @@ def _zoh(t_grid: np.ndarray, t: np.ndarray, v: np.ndarray, *, tol_s: float = 1e-
 
 
 def _quantisation_step(angle_deg: np.ndarray, *, grid_tol: float = 0.1) -> float:
-    """The grid a log in degrees lies on (its ADC step, deg), or 0.0 when it lies on none.
+    """Return the grid a log in degrees lies on (its ADC step, deg), or 0.0 when on none.
 
     A goniometer read through an ADC and logged in degrees holds ``count * deg_per_count``
     rounded to the log's decimals, and only a log in counts tells the manifest its step. Without
@@ -173,7 +165,7 @@ def _arx_data(p: _Prepared, theta: np.ndarray, dt: float):
     return _zoh(grid, p.t, p.u), np.interp(grid, p.t, theta)
 
 
-def _arx(p: _Prepared, theta: np.ndarray, validation, params: dict) -> dict:
+def _arx(p: _Prepared, theta: np.ndarray, validation, params: dict) -> Values:
     ip = params["identify"]
     u, y = _arx_data(p, theta, p.dt)
     val = None
@@ -188,7 +180,7 @@ def _arx(p: _Prepared, theta: np.ndarray, validation, params: dict) -> dict:
                          {"trial": validation[0].trial.id, "fit_pct": sel.val_fit_pct})
     out["criterion"] = sel.criterion
     out["n_candidates"] = len(sel.candidates)
-    return out
+    return Values(out)
 
 
 def _plant_tf(plant: dict | None, dt: float):
@@ -202,7 +194,7 @@ def _closed_loop_reference(p: _Prepared, grid: np.ndarray) -> np.ndarray:
 
 
 def _replay_loop(p: _Prepared, tf, controller: dict, params: dict, max_vpp: float):
-    """``controller`` against ``tf`` for this trial's target, from onset to t_off: (rel_t, result)."""
+    """Replay ``controller`` on ``tf`` for this trial's target, onset to t_off: (rel_t, result)."""
     rel = np.arange(0.0, p.stim_off - p.stim_on - 0.5 * p.dt, p.dt)
     rp = params["replay"]
     res = replay(tf, controller, _closed_loop_reference(p, rel), dt_s=p.dt, max_vpp=max_vpp,
@@ -213,7 +205,7 @@ def _replay_loop(p: _Prepared, tf, controller: dict, params: dict, max_vpp: floa
 
 def _replay_recorded(p: _Prepared, theta: np.ndarray, plant: dict | None, params: dict,
                      max_vpp: float):
-    """The trial's recorded controller replayed on ``plant`` and compared with the trial."""
+    """Replay the trial's recorded controller on ``plant`` and compare it with the trial."""
     reasons = {}
     if p.trial.kind != "closed_loop":
         return {"plant": None, "r": None, "rmse_deg": None,
@@ -238,7 +230,7 @@ def _replay_recorded(p: _Prepared, theta: np.ndarray, plant: dict | None, params
             "success": res.success, "message": res.message, "reasons": reasons}, (rel, res)
 
 
-def _trajectory(p: _Prepared, baseline: float, replays: dict[str, tuple | None]) -> dict:
+def _trajectory(p: _Prepared, baseline: float, replays: dict[str, tuple | None]) -> Trajectory:
     # Whole multiples of the log period from onset, so trials of one lab share the grid.
     k0 = math.ceil((p.t[0] - p.stim_on) / p.dt - 1e-9)
     k1 = math.floor((p.t[-1] - p.stim_on) / p.dt + 1e-9)
@@ -257,7 +249,7 @@ def _trajectory(p: _Prepared, baseline: float, replays: dict[str, tuple | None])
             continue
         rel, res = rep
         out[name] = _series(np.interp(grid_rel, rel, res.angle_deg, left=np.nan, right=np.nan))
-    return out
+    return Trajectory(**out)
 
 
 def _plant_doc(trial_id: str, fit) -> dict:
@@ -270,15 +262,77 @@ def _plant_doc(trial_id: str, fit) -> dict:
 
 
 def _session_plant(prepared: list[_Prepared], fits: dict[str, Any]) -> dict | None:
-    """The open-loop test's first-order fit (the source's per-session plant)."""
+    """Return the open-loop test's first-order fit (the source's per-session plant)."""
     for p in prepared:
         if p.trial.kind == "open_loop" and fits.get(p.trial.id) is not None:
             return _plant_doc(p.trial.id, fits[p.trial.id])
     return None
 
 
-def analyze_session(session: Session, *, params: dict | None = None) -> dict:
-    """Analyse one session read from its MCAP.
+def _trial(p: _Prepared, params: dict, *, metrics, fit, theta, validation, plant, rec,
+           max_vpp: float) -> TrialAnalysis:
+    """Build the typed analysis of one prepared trial from the stages' result objects."""
+    tid = p.trial.id
+    replay_doc, recorded_replay = _replay_recorded(p, theta, plant, params, max_vpp)
+    # The same replay on the trial's own fit separates "the session plant does not predict
+    # this trial" (fatigue, a slipped goniometer) from "no first-order loop explains it".
+    own_doc, own_replay = _replay_recorded(p, theta, _plant_doc(tid, fit), params, max_vpp)
+    recommended_replay = None
+    if rec is not None and rec.kc is not None and p.trial.kind == "closed_loop":
+        recommended_replay = _replay_loop(p, _plant_tf(plant, p.dt),
+                                          {"type": "pi", "kc": rec.kc, "tc": rec.tc},
+                                          params, max_vpp)
+    slips = detect_slips(p.t, p.angle, smoothed=p.smoothed, **params["slips"])
+    # Flagged, not corrected: every metric read after a slip is off by its step.
+    warnings = tuple(
+        f"suspected goniometer slip at {s.time_s:.3f} s: step {s.step_deg:+.2f} deg "
+        f"(score {s.score:+.1f}); metrics read after it are off by the step"
+        for s in slips if p.stim_on <= s.time_s <= p.stim_off)
+    tp = p.trial.params
+    return TrialAnalysis(
+        trial=tid, kind=p.trial.kind, muscles=p.trial.muscles, target_deg=p.trial.target_deg,
+        antagonist_ratio=tp.get("antagonist_ratio"),
+        controller=Values.from_json(p.trial.controller or None),
+        window=Window(p.stim_on, p.stim_off, p.onset_source, p.dt, int(p.t.size)),
+        alignment=Alignment(tp.get("alignment_offset_s"), tp.get("alignment_residual_s"),
+                            tp.get("alignment_residual_vpp")),
+        smoothing=Smoothing(p.smoothed.params.get("model"), p.smoothed.q, p.smoothed.r,
+                            p.smoothed.loglik, p.quantisation_deg,
+                            tuple(tuple(g) for g in p.smoothed.gaps)),
+        metrics=Values.of(metrics), first_order=Values.of(fit),
+        arx=_arx(p, theta, validation, params),
+        replay=Values(replay_doc), replay_own=Values(own_doc),
+        trajectory=_trajectory(p, metrics.baseline_deg, {"replay_deg": recorded_replay,
+                                                         "replay_own_deg": own_replay,
+                                                         "recommended_deg": recommended_replay}),
+        slips=tuple(s.to_dict() for s in slips), warnings=warnings)
+
+
+def _design(plant: dict | None, prepared: list[_Prepared], params: dict, max_vpp: float):
+    """``(pi_design, recommended, recommendation)`` on the session plant (Nones without one)."""
+    if plant is None or not plant["kp_deg_per_v"] or not plant["tp_s"]:
+        return None, None, None
+    dp = params["design"]
+    design = design_pi(plant["kp_deg_per_v"], plant["tp_s"], pm_deg=dp["pm_deg"],
+                       wc_tp=dp["wc_tp"], kc_max=dp["kc_max"],
+                       delay_s=plant["delay_s"] if dp["design_with_delay"] else 0.0)
+    closed = [p for p in prepared if p.trial.kind == "closed_loop" and p.trial.target_deg]
+    if not closed:
+        return Values.of(design), None, None
+    dt = float(np.median([p.dt for p in closed]))
+    target = float(np.median([p.trial.target_deg for p in closed]))
+    duration = float(np.median([p.stim_off - p.stim_on for p in closed]))
+    rec = recommend_pi(_plant_tf(plant, dt), dt_s=dt, target_deg=target,
+                       duration_s=duration, design=design, max_vpp=max_vpp,
+                       overshoot_max_deg=params["replay"]["overshoot_max_deg"],
+                       anti_windup=params["replay"]["anti_windup"],
+                       pi_form=params["replay"]["pi_form"])
+    recommended = {**rec.to_dict(), "dt_s": dt, "target_deg": target, "duration_s": duration}
+    return Values.of(design), Values(recommended), rec
+
+
+def analyze(session: Session, *, params: dict | None = None) -> SessionAnalysis:
+    """Analyse one session read from its MCAP into the typed document.
 
     Parameters
     ----------
@@ -290,9 +344,8 @@ def analyze_session(session: Session, *, params: dict | None = None) -> dict:
 
     Returns
     -------
-    dict
-        The ``analysis.json`` document (``schemas/analysis.schema.json``), JSON-ready: no NaN,
-        null values carry their reason in the nearest ``reasons`` object.
+    SessionAnalysis
+        Its :meth:`~pipeline.document.SessionAnalysis.to_json` is the ``analysis.json`` document.
     """
     params = resolve_params(params)
     meta = session.metadata
@@ -312,115 +365,54 @@ def analyze_session(session: Session, *, params: dict | None = None) -> dict:
         fits[p.trial.id] = _first_order(p, thetas[p.trial.id], params)
 
     plant = _session_plant(prepared, fits)
-    design_doc, recommended, rec = None, None, None
-    closed = [p for p in prepared if p.trial.kind == "closed_loop" and p.trial.target_deg]
-    if plant is not None and plant["kp_deg_per_v"] and plant["tp_s"]:
-        dp = params["design"]
-        design = design_pi(plant["kp_deg_per_v"], plant["tp_s"], pm_deg=dp["pm_deg"],
-                           wc_tp=dp["wc_tp"], kc_max=dp["kc_max"],
-                           delay_s=plant["delay_s"] if dp["design_with_delay"] else 0.0)
-        design_doc = design.to_dict()
-        if closed:
-            dt = float(np.median([p.dt for p in closed]))
-            target = float(np.median([p.trial.target_deg for p in closed]))
-            duration = float(np.median([p.stim_off - p.stim_on for p in closed]))
-            rec = recommend_pi(_plant_tf(plant, dt), dt_s=dt, target_deg=target,
-                               duration_s=duration, design=design, max_vpp=max_vpp,
-                               overshoot_max_deg=params["replay"]["overshoot_max_deg"],
-                               anti_windup=params["replay"]["anti_windup"],
-                               pi_form=params["replay"]["pi_form"])
-            recommended = rec.to_dict()
-            recommended.update({"dt_s": dt, "target_deg": target, "duration_s": duration})
-
-    by_id = {p.trial.id: p for p in prepared}
-    order = [p.trial.id for p in prepared]
+    design_doc, recommended, rec = _design(plant, prepared, params, max_vpp)
     trials = []
-    for i, tid in enumerate(order):
-        p = by_id[tid]
-        m, theta = metrics[tid], thetas[tid]
-        nxt = by_id[order[(i + 1) % len(order)]] if len(order) > 1 else None
+    for i, p in enumerate(prepared):
+        tid = p.trial.id
+        nxt = prepared[(i + 1) % len(prepared)] if len(prepared) > 1 else None
         validation = None if nxt is None else (nxt, thetas[nxt.trial.id])
-        replay_doc, recorded_replay = _replay_recorded(p, theta, plant, params, max_vpp)
-        # The same replay on the trial's own fit separates "the session plant does not predict
-        # this trial" (fatigue, a slipped goniometer) from "no first-order loop explains it".
-        own_doc, own_replay = _replay_recorded(p, theta, _plant_doc(tid, fits[tid]), params,
-                                               max_vpp)
-        recommended_replay = None
-        if rec is not None and rec.kc is not None and p.trial.kind == "closed_loop":
-            recommended_replay = _replay_loop(p, _plant_tf(plant, p.dt),
-                                              {"type": "pi", "kc": rec.kc, "tc": rec.tc},
-                                              params, max_vpp)
-        controller = p.trial.controller or None
-        slips = detect_slips(p.t, p.angle, smoothed=p.smoothed, **params["slips"])
-        trials.append({
-            "trial": tid,
-            "kind": p.trial.kind,
-            "muscles": p.trial.muscles,
-            "target_deg": p.trial.target_deg,
-            "antagonist_ratio": p.trial.params.get("antagonist_ratio"),
-            "controller": controller,
-            "log_period_s": p.dt,
-            "n_samples": int(p.t.size),
-            "stim_on_s": p.stim_on,
-            "stim_off_s": p.stim_off,
-            "onset_source": p.onset_source,
-            "alignment": {"offset_s": p.trial.params.get("alignment_offset_s"),
-                          "residual_s": p.trial.params.get("alignment_residual_s"),
-                          "residual_vpp": p.trial.params.get("alignment_residual_vpp")},
-            "smoothing": {"model": p.smoothed.params.get("model"), "q": p.smoothed.q,
-                          "r": p.smoothed.r, "loglik": p.smoothed.loglik,
-                          "quantisation_deg": p.quantisation_deg,
-                          "gaps": [list(g) for g in p.smoothed.gaps]},
-            "metrics": m.as_dict(),
-            "first_order": fits[tid].to_dict(),
-            "arx": _arx(p, theta, validation, params),
-            "replay": replay_doc,
-            "replay_own": own_doc,
-            "trajectory": _trajectory(p, m.baseline_deg, {"replay_deg": recorded_replay,
-                                                          "replay_own_deg": own_replay,
-                                                          "recommended_deg": recommended_replay}),
-            "slips": [s.to_dict() for s in slips],
-        })
-        # Flagged, not corrected: every metric read after a slip is off by its step.
-        during = [s for s in slips if p.stim_on <= s.time_s <= p.stim_off]
-        if during:
-            trials[-1].setdefault("warnings", []).extend(
-                f"suspected goniometer slip at {s.time_s:.3f} s: step {s.step_deg:+.2f} deg "
-                f"(score {s.score:+.1f}); metrics read after it are off by the step"
-                for s in during)
-    for tid, why in failures.items():
-        trials.append(_failed_trial(session.trials[tid], why))
-
-    doc = {
-        "schema": SCHEMA,
-        "version": __version__,
-        "volunteer": session.volunteer,
-        "session": session.name,
-        "date": meta.get("date"),
-        "joint": meta.get("joint"),
-        "side": meta.get("side"),
-        "condition": meta.get("condition") or None,
-        "params": params,
-        "plant": plant,
-        "pi_design": design_doc,
-        "recommended": recommended,
-        "failed_trials": failures,
-        "trials": trials,
-    }
-    return _json(doc)
+        trials.append(_trial(p, params, metrics=metrics[tid], fit=fits[tid], theta=thetas[tid],
+                             validation=validation, plant=plant, rec=rec, max_vpp=max_vpp))
+    trials.extend(_failed_trial(session.trials[tid], why) for tid, why in failures.items())
+    return SessionAnalysis(
+        volunteer=session.volunteer, session=session.name, date=meta.get("date"),
+        joint=meta.get("joint"), side=meta.get("side"),
+        condition=meta.get("condition") or None, params=params,
+        plant=Values.from_json(plant), pi_design=design_doc, recommended=recommended,
+        failed_trials=failures, trials=tuple(trials), version=__version__)
 
 
-def _failed_trial(trial: Trial, why: str) -> dict:
-    """A trial that could not be analysed keeps its row, every value empty with the reason."""
-    names = METRIC_NAMES
+def analyze_session(session: Session, *, params: dict | None = None) -> dict:
+    """Analyse one session read from its MCAP into its ``analysis.json`` document.
+
+    Parameters
+    ----------
+    session : Session
+        From :func:`pipeline.read_session`.
+    params : dict, optional
+        Overrides of :func:`default_params`, by section (``{"metrics": {"settling_band": 0.02}}``).
+        Unknown sections or keys raise ``ValueError``.
+
+    Returns
+    -------
+    dict
+        ``analyze(session, params=params).to_json()``: the document of
+        ``schemas/analysis.schema.json``, JSON-ready (no NaN; a null value carries its reason in
+        the nearest ``reasons`` object), checked against the schema.
+    """
+    return analyze(session, params=params).to_json()
+
+
+def _failed_trial(trial: Trial, why: str) -> TrialAnalysis:
+    """Keep the row of a trial that could not be analysed, every value empty with the reason."""
+    # Read when called, so a metric added to the result object is empty here too.
+    names = _metrics_module.METRIC_NAMES
     metrics = {n: None for n in names}
     metrics["delta_v_source"] = None
     metrics["reasons"] = {n: why for n in names}
-    return {
-        "trial": trial.id, "kind": trial.kind, "muscles": trial.muscles,
-        "target_deg": trial.target_deg, "antagonist_ratio": trial.params.get("antagonist_ratio"),
-        "controller": trial.controller or None, "log_period_s": trial.log_period_s,
-        "stim_on_s": None, "stim_off_s": None, "error": why, "metrics": metrics,
-        "first_order": None, "arx": None, "replay": None, "replay_own": None,
-        "trajectory": {"t_s": [], "angle_deg": [], "smoothed_deg": [], "command_vpp": []},
-    }
+    return TrialAnalysis(
+        trial=trial.id, kind=trial.kind, muscles=trial.muscles, target_deg=trial.target_deg,
+        antagonist_ratio=trial.params.get("antagonist_ratio"),
+        controller=Values.from_json(trial.controller or None),
+        window=Window(None, None, None, trial.log_period_s), metrics=Values(metrics),
+        error=why)

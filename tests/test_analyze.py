@@ -218,3 +218,83 @@ def test_trajectory_command_is_the_log_row_at_each_grid_time():
     nearest_row = np.rint((grid - t[0]) / DT)  # grid points sit on rows, up to rounding
     assert np.allclose(t[nearest_row.astype(int)], grid, atol=1e-9)
     assert np.array_equal(np.array(row["trajectory"]["command_vpp"]), nearest_row)
+
+
+def test_failed_trial_row_has_every_metric_empty_with_the_reason_and_a_csv_row():
+    from pipeline.analysis.metrics import METRIC_NAMES
+    from pipeline.document import SessionAnalysis
+    from pipeline.report.tables import trials_table
+
+    session = _session()
+    ol = session.trials["ol"]
+    ol.command["on"] = False
+    ol.command["agonist_vpp"] = 0.0
+    doc = analyze_session(session)
+    row = next(t for t in doc["trials"] if t["trial"] == "ol")
+    assert {n: row["metrics"][n] for n in METRIC_NAMES} == dict.fromkeys(METRIC_NAMES)
+    assert row["metrics"]["reasons"] == {n: row["error"] for n in METRIC_NAMES}
+    typed = SessionAnalysis.from_json(doc).trial("ol")
+    assert typed.error == row["error"] and typed.first_order is None
+    assert typed.reason("first_order") == row["error"]
+    csv_row = trials_table([doc]).set_index("trial").loc["ol"]
+    assert csv_row["volunteer"] == "V01" and csv_row["kind"] == "open_loop"
+    assert csv_row[["emd_s", "kp_deg_per_v", "arx_fit_pct"]].isna().all()
+    assert doc["failed_trials"] == {"ol": row["error"]}
+
+
+def test_a_new_metric_costs_its_result_object_and_one_columns_row(monkeypatch):
+    """Issue 11 acceptance: a metric is added in metrics.py and COLUMNS, nothing else.
+
+    The fake metric ``fake_s`` is given to the result object (``METRIC_NAMES`` and an attribute
+    of ``ResponseMetrics``: what metrics.py would hold) and one row to ``COLUMNS``. It must then
+    appear in analysis.json (which still validates against the unchanged schema), in trials.csv
+    (rounded to the row's digits) and in the report's trials table (header and cell), and a
+    failed trial must carry it empty with its reason.
+    """
+    import dataclasses
+
+    from pipeline import columns
+    from pipeline.analysis import metrics
+    from pipeline.report import build_reports
+    from pipeline.report.tables import correlation_table, csv_text, trials_table
+
+    # pipeline/analysis/metrics.py: the metric's name, its field and its computation (here a
+    # stand-in: EMD plus one second, where the result object is built).
+    @dataclasses.dataclass(frozen=True)
+    class WithFake(metrics.ResponseMetrics):
+        fake_s: float | None = None
+
+        def __post_init__(self):
+            if "fake_s" not in self.reasons:
+                object.__setattr__(self, "fake_s", self.emd_s + 1.0)
+            super().__post_init__()
+
+    monkeypatch.setattr(metrics, "METRIC_NAMES", (*metrics.METRIC_NAMES, "fake_s"))
+    monkeypatch.setattr(metrics, "ResponseMetrics", WithFake)
+    # pipeline/columns.py: one row.
+    row = columns.Column("fake_s", "fake delay", "s", 3, "A fake metric for the test.",
+                         **columns.metric("fake_s", shown=2))
+    monkeypatch.setattr(columns, "COLUMNS", (*columns.COLUMNS, row))
+
+    session = _session()
+    session.trials["t02"].command["on"] = False  # a failed trial carries the metric too
+    session.trials["t02"].command["agonist_vpp"] = 0.0
+    doc = analyze_session(session)  # validated against schemas/analysis.schema.json
+    by_id = {t["trial"]: t for t in doc["trials"]}
+    fake = by_id["t01"]["metrics"]["emd_s"] + 1.0
+    assert by_id["t01"]["metrics"]["fake_s"] == fake
+    assert by_id["ol"]["metrics"]["reasons"]["fake_s"] == "open-loop trial"
+    assert by_id["t02"]["metrics"]["fake_s"] is None
+    assert by_id["t02"]["metrics"]["reasons"]["fake_s"] == by_id["t02"]["error"]
+
+    table = trials_table([doc])
+    assert list(table.columns)[-1] == "fake_s"
+    lines = csv_text(table).splitlines()
+    assert lines[0].endswith(",fake_s")
+    t01 = next(line for line in lines if line.startswith("V01,S1,t01,"))
+    assert t01.endswith(f",{round(fake, 3)}")
+
+    pages = build_reports([doc], trials_df=table, corr_df=correlation_table([doc]))
+    page = pages["V01.html"]
+    assert "<th>fake delay (s)</th>" in page or "fake delay (s)</th>" in page
+    assert f">{fake:.2f}<" in page

@@ -38,7 +38,6 @@ from markupsafe import Markup
 
 from pipeline._resources import resource_dir
 from pipeline.constants import MUSCLE_CODES
-from pipeline.controllers import table_gains
 from pipeline.report import figures
 from pipeline.analysis.cohort import spearman
 from pipeline.report.tables import pair_lookup
@@ -234,29 +233,24 @@ def _metric_reason(trial: Mapping, section: str, key: str) -> str:
 
 def _trials_source_table(doc: Mapping) -> dict:
     """The source's per-leg (per-arm) results layout (Tabelas 4, 6, 7, ...), with units."""
+    from pipeline.columns import report_columns
+    from pipeline.document import SessionAnalysis
+
+    typed = SessionAnalysis.from_json(doc, check=False)
+    cols = report_columns()  # headers and digits from pipeline.columns.COLUMNS
     notes = _Notes()
     rows = []
-    for trial in doc.get("trials") or ():
-        m = _section(trial, "metrics")
-        ctrl = _section(trial, "controller")
-        gains, ctrl_reason = table_gains(ctrl)
-        reason = lambda key, t=trial: _metric_reason(t, "metrics", key)  # noqa: E731
+    for trial, typed_trial in zip(doc.get("trials") or (), typed.trials, strict=True):
         rows.append([
             _text(trial.get("trial")),
             _text(_leg_label(doc, trial)),
             _text(_kind(trial)),
-            notes.cell(gains["kc"], ctrl_reason),
-            notes.cell(gains["tc"], ctrl_reason),
-            notes.cell(trial.get("target_deg"), "no target (open loop)"),
-            *_cells(notes, m, (("emd_s", 2), ("overshoot_deg", 1), ("overshoot_pct", 1),
-                               ("ppm_s", 2), ("settling_s", 2), ("delta_v_vpp", 1),
-                               ("delta_v_measured_vpp", 1), ("rise_time_s", 2),
-                               ("steady_error_deg", 2)), reason),
+            *(notes.cell(col.value(typed, typed_trial),
+                         (col.reason(typed, typed_trial) if col.reason else None)
+                         or _metric_reason(trial, "metrics", col.key), col.shown)
+              for col in cols),
         ])
-    headers = ["Test", f"v/{_limb(doc)}/muscles", "kind", "Kc", "Tc (s)", "target (deg)", "EMD (s)",
-               "overshoot (deg)", "overshoot (% of target)", "first passage PPM (s)",
-               "settling TA (s)", "ΔV commanded (Vpp)", "ΔV measured (Vpp)", "rise 10-90 % (s)",
-               "steady error (deg)"]
+    headers = ["Test", f"v/{_limb(doc)}/muscles", "kind", *(col.header for col in cols)]
     return _table(headers, rows, notes)
 
 

@@ -13,38 +13,18 @@ from collections.abc import Iterable, Mapping
 import numpy as np
 import pandas as pd
 
-from pipeline.controllers import table_gains
+from pipeline import columns as _columns
+from pipeline.document import as_documents
 
 #: The contract columns of ``OUT/tables/trials.csv``, in order (DESIGN.md section 5).
-TRIALS_COLUMNS = (
-    "volunteer", "session", "trial", "kind", "side", "joint", "muscles", "kc", "tc",
-    "target_deg", "antagonist_ratio", "emd_s", "ppm_s", "overshoot_deg", "settling_s",
-    "delta_v_vpp", "delta_v_measured_vpp", "rise_time_s", "steady_error_deg", "kp_deg_per_v",
-    "tp_s", "delay_s", "fo_fit_pct", "kp_rule_deg_per_v", "tp_rule_s", "arx_na", "arx_nb",
-    "arx_nk", "arx_fit_pct", "replay_r", "replay_rmse_deg",
-)
+TRIALS_COLUMNS = tuple(c.key for c in _columns.COLUMNS if c.contract)
 
 #: Extra columns after the contract ones.
-TRIALS_EXTRA_COLUMNS = (
-    "condition", "controller_type", "overshoot_pct", "delta_v_source", "fo_rule_fit_pct",
-    "arx_fit_pred_pct", "arx_validation_trial", "arx_validation_fit_pct", "replay_plant",
-    "replay_own_r", "replay_own_rmse_deg", "log_period_s", "stim_on_s", "stim_off_s", "version",
-    "n_slips",
-)
+TRIALS_EXTRA_COLUMNS = tuple(c.key for c in _columns.COLUMNS if not c.contract)
 
 #: The contract columns of ``OUT/tables/correlations.csv``, then the extras.
-CORRELATION_COLUMNS = ("volunteer_a", "trial_a", "volunteer_b", "trial_b", "r", "n")
-CORRELATION_EXTRA_COLUMNS = ("session_a", "session_b", "reason")
-
-_STRING_COLUMNS = {
-    "volunteer", "session", "trial", "kind", "side", "joint", "muscles", "condition",
-    "controller_type", "delta_v_source", "arx_validation_trial", "replay_plant", "version",
-}
-_INT_COLUMNS = {"arx_na", "arx_nb", "arx_nk", "n_slips"}
-_METRIC_KEYS = (
-    "emd_s", "ppm_s", "overshoot_deg", "settling_s", "delta_v_vpp", "delta_v_measured_vpp",
-    "rise_time_s", "steady_error_deg", "overshoot_pct", "delta_v_source",
-)
+CORRELATION_COLUMNS = tuple(c.key for c in _columns.CORRELATION_COLUMNS if c.contract)
+CORRELATION_EXTRA_COLUMNS = tuple(c.key for c in _columns.CORRELATION_COLUMNS if not c.contract)
 
 
 def _section(mapping: Mapping | None, key: str) -> Mapping:
@@ -53,79 +33,13 @@ def _section(mapping: Mapping | None, key: str) -> Mapping:
     return value if isinstance(value, Mapping) else {}
 
 
-def _trial_row(doc: Mapping, trial: Mapping) -> dict:
-    controller = _section(trial, "controller")
-    metrics = _section(trial, "metrics")
-    fo = _section(trial, "first_order")
-    arx = _section(trial, "arx")
-    replay = _section(trial, "replay")
-    row = {
-        "volunteer": doc.get("volunteer"),
-        "session": doc.get("session"),
-        "trial": trial.get("trial"),
-        "kind": trial.get("kind"),
-        "side": doc.get("side"),
-        "joint": doc.get("joint"),
-        "muscles": trial.get("muscles"),
-        **table_gains(controller)[0],
-        "target_deg": trial.get("target_deg"),
-        "antagonist_ratio": trial.get("antagonist_ratio"),
-        "kp_deg_per_v": fo.get("kp_deg_per_v"),
-        "tp_s": fo.get("tp_s"),
-        "delay_s": fo.get("delay_s"),
-        "fo_fit_pct": fo.get("fit_pct"),
-        "kp_rule_deg_per_v": fo.get("kp_rule_deg_per_v"),
-        "tp_rule_s": fo.get("tp_rule_s"),
-        "fo_rule_fit_pct": fo.get("rule_fit_pct"),
-        "arx_na": arx.get("na"),
-        "arx_nb": arx.get("nb"),
-        "arx_nk": arx.get("nk"),
-        "arx_fit_pct": arx.get("fit_pct"),
-        "arx_fit_pred_pct": arx.get("fit_pred_pct"),
-        "arx_validation_trial": _section(arx, "validation").get("trial"),
-        "arx_validation_fit_pct": _section(arx, "validation").get("fit_pct"),
-        "replay_r": replay.get("r"),
-        "replay_rmse_deg": replay.get("rmse_deg"),
-        "replay_plant": replay.get("plant"),
-        "replay_own_r": _section(trial, "replay_own").get("r"),
-        "replay_own_rmse_deg": _section(trial, "replay_own").get("rmse_deg"),
-        "condition": doc.get("condition"),
-        "controller_type": controller.get("type"),
-        "log_period_s": trial.get("log_period_s"),
-        "stim_on_s": trial.get("stim_on_s"),
-        "stim_off_s": trial.get("stim_off_s"),
-        "version": doc.get("version"),
-        # Failed trials and documents written before slip detection carry no slips list.
-        "n_slips": len(trial["slips"]) if isinstance(trial.get("slips"), list) else None,
-    }
-    row.update({key: metrics.get(key) for key in _METRIC_KEYS})
-    return row
-
-
-def trials_table(analysis_docs: Iterable[Mapping]) -> pd.DataFrame:
-    """One row per trial of every analysis document, cohort-wide.
-
-    Parameters
-    ----------
-    analysis_docs : iterable of dict
-        ``fes-analysis/1`` documents (one per session), in the order the rows should appear.
-
-    Returns
-    -------
-    DataFrame
-        Columns :data:`TRIALS_COLUMNS` in that order, then :data:`TRIALS_EXTRA_COLUMNS`.
-        Units are in the names (``emd_s`` seconds, ``overshoot_deg`` degrees, ``delta_v_vpp``
-        volts peak-to-peak, ``kp_deg_per_v`` degrees per Vpp). A value that was not measured is
-        missing (NaN / NA, an empty cell in CSV); its reason stays in analysis.json. ``kc`` and
-        ``tc`` are set only for PI controllers; open-loop rows carry only ``emd_s`` and the fits.
-    """
-    rows = [_trial_row(doc, trial) for doc in analysis_docs for trial in doc.get("trials") or ()]
-    columns = TRIALS_COLUMNS + TRIALS_EXTRA_COLUMNS
-    frame = pd.DataFrame.from_records(rows, columns=list(columns))
-    for name in columns:
-        if name in _STRING_COLUMNS:
+def _typed(frame: pd.DataFrame, spec) -> pd.DataFrame:
+    """Give every column of ``spec`` its dtype: string, nullable Int64 or float64."""
+    for col in spec:
+        name = col.key
+        if col.kind == "text":
             frame[name] = frame[name].astype("string")
-        elif name in _INT_COLUMNS:
+        elif col.kind == "int":
             frame[name] = pd.array(
                 [None if v is None or (isinstance(v, float) and math.isnan(v)) else int(v)
                  for v in frame[name]],
@@ -136,10 +50,34 @@ def trials_table(analysis_docs: Iterable[Mapping]) -> pd.DataFrame:
     return frame
 
 
-def _trajectory(trial: Mapping, signal: str) -> tuple[np.ndarray, np.ndarray] | None:
+def trials_table(analysis_docs: Iterable[Mapping]) -> pd.DataFrame:
+    """One row per trial of every analysis document, cohort-wide.
+
+    Parameters
+    ----------
+    analysis_docs : iterable of SessionAnalysis or dict
+        ``fes-analysis/1`` documents (one per session), in the order the rows should appear.
+
+    Returns
+    -------
+    DataFrame
+        One column per :data:`pipeline.columns.COLUMNS` entry, in its order:
+        :data:`TRIALS_COLUMNS`, then :data:`TRIALS_EXTRA_COLUMNS`.
+        Units are in the names (``emd_s`` seconds, ``overshoot_deg`` degrees, ``delta_v_vpp``
+        volts peak-to-peak, ``kp_deg_per_v`` degrees per Vpp). A value that was not measured is
+        missing (NaN / NA, an empty cell in CSV); its reason stays in analysis.json. ``kc`` and
+        ``tc`` are set only for PI controllers; open-loop rows carry only ``emd_s`` and the fits.
+    """
+    spec = _columns.COLUMNS
+    rows = [{c.key: c.value(doc, trial) for c in spec}
+            for doc in as_documents(analysis_docs) for trial in doc.trials]
+    frame = pd.DataFrame.from_records(rows, columns=[c.key for c in spec])
+    return _typed(frame, spec)
+
+
+def _trajectory(trial, signal: str) -> tuple[np.ndarray, np.ndarray] | None:
     """Finite (t_s, value) samples of one trajectory series, or None when absent."""
-    traj = _section(trial, "trajectory")
-    t, y = traj.get("t_s"), traj.get(signal)
+    t, y = trial.trajectory.t_s, trial.trajectory.series(signal)
     if not t or not y or len(t) != len(y):
         return None
     t_arr = np.array([math.nan if v is None else v for v in t], dtype=float)
@@ -161,7 +99,7 @@ def correlation_table(
 
     Parameters
     ----------
-    analysis_docs : iterable of dict
+    analysis_docs : iterable of SessionAnalysis or dict
         ``fes-analysis/1`` documents.
     signal : str, default "smoothed_deg"
         Trajectory series to correlate: the Kalman-smoothed angle relative to baseline, on
@@ -183,13 +121,13 @@ def correlation_table(
     from pipeline.analysis import correlation
 
     entries = []
-    for doc in analysis_docs:
-        for trial in doc.get("trials") or ():
-            if trial.get("kind") not in kinds:
+    for doc in as_documents(analysis_docs):
+        for trial in doc.trials:
+            if trial.kind not in kinds:
                 continue
             series = _trajectory(trial, signal)
             if series is not None:
-                entries.append(((doc.get("volunteer"), doc.get("session"), trial.get("trial")), series))
+                entries.append(((doc.volunteer, doc.session, trial.trial), series))
     if dt_s is None and entries:
         dt_s = max(float(np.median(np.diff(t))) for _, (t, _) in entries)
     matrix = _matrix(correlation, entries, dt_s)
@@ -208,11 +146,11 @@ def correlation_table(
                 "trial_b": key_b[2], "r": r, "n": n, "session_a": key_a[1],
                 "session_b": key_b[1], "reason": reason,
             })
-    columns = list(CORRELATION_COLUMNS + CORRELATION_EXTRA_COLUMNS)
-    frame = pd.DataFrame.from_records(rows, columns=columns)
-    for name in ("volunteer_a", "trial_a", "volunteer_b", "trial_b", "session_a", "session_b",
-                 "reason"):
-        frame[name] = frame[name].astype("string")
+    spec = _columns.CORRELATION_COLUMNS
+    frame = pd.DataFrame.from_records(rows, columns=[c.key for c in spec])
+    for col in spec:
+        if col.kind == "text":
+            frame[col.key] = frame[col.key].astype("string")
     frame["r"] = frame["r"].astype("float64")
     frame["n"] = frame["n"].astype("int64")
     return frame
@@ -253,6 +191,45 @@ def pair_lookup(corr_df: pd.DataFrame) -> dict[tuple, tuple[float, int, str | No
     return out
 
 
+#: First characters that make a spreadsheet read a cell as a formula (OWASP "CSV Injection":
+#: ``=``, ``+``, ``-``, ``@``, tab and carriage return).
+_FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+
+
+def neutralise_formula(text: str) -> str:
+    """Return ``text`` prefixed with ``'`` when a spreadsheet would run it as a formula.
+
+    A volunteer id, trial id or error message is data; ``=HYPERLINK(...)`` in one would be run
+    by the spreadsheet a reader opens trials.csv in. OWASP's remedy: prefix such cells with a
+    single quote, which spreadsheets show as text.
+    """
+    return "'" + text if text.startswith(_FORMULA_START) else text
+
+
+def _text_cell(value):
+    """Return a text cell as written: formulas neutralised, line ends inside it made LF.
+
+    Python's csv writer (under pandas) quotes a field with a line feed in it but not one with a
+    bare carriage return, which readers then take for the end of the row.
+    """
+    if not isinstance(value, str):
+        return value
+    return neutralise_formula(value).replace("\r\n", "\n").replace("\r", "\n")
+
+
+def _csv_frame(frame: pd.DataFrame) -> pd.DataFrame:
+    """``frame`` as written: floats rounded to their column's digits, text cells neutralised."""
+    spec = {c.key: c for c in (*_columns.COLUMNS, *_columns.CORRELATION_COLUMNS)}
+    out = frame.copy()
+    for name in out.columns:
+        col = spec.get(name)
+        if col is not None and col.digits is not None:
+            out[name] = out[name].round(col.digits)
+        elif pd.api.types.is_string_dtype(out[name]) or out[name].dtype == object:
+            out[name] = out[name].map(_text_cell)
+    return out
+
+
 def csv_text(frame: pd.DataFrame) -> str:
     """Return the CSV text of a cohort table, as ``OUT/tables/*.csv`` hold it.
 
@@ -264,9 +241,12 @@ def csv_text(frame: pd.DataFrame) -> str:
     Returns
     -------
     str
-        Header and one line per row, newline line ends, missing values as empty cells.
+        Header and one line per row, newline line ends, missing values as empty cells. Floats
+        are rounded to their column's ``digits`` (:data:`pipeline.columns.COLUMNS`; the frame
+        keeps full precision), and text cells a spreadsheet would read as a formula are
+        prefixed with ``'`` (:func:`neutralise_formula`).
     """
-    return frame.to_csv(index=False, lineterminator="\n")
+    return _csv_frame(frame).to_csv(index=False, lineterminator="\n")
 
 
 def write_csv(frame: pd.DataFrame, path) -> None:

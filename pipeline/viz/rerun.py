@@ -211,8 +211,16 @@ def _log_analysis(cols: _Columns, trial_id: str, offset: float, doc_trial: Mappi
             ok = np.isfinite(smoothed)
             value = float(np.interp(float(delay), t_rel[ok], smoothed[ok]))
         cols.point(f"{_REL}/markers/{name}", at, value)
-        label = name.replace("_", " ") + ("" if key is None else f" ({key} = {float(delay):.3g} s)")
+        label = name.replace("_", " ") + ("" if key is None else _metric_label(key, delay))
         cols.text(at, "INFO", f"{trial_id}: {label}")
+
+
+def _metric_label(key: str, value: float) -> str:
+    """`` (EMD = 1.09 s)``: the metric's label and unit from :data:`pipeline.columns.COLUMNS`."""
+    from pipeline.columns import column
+
+    col = column(key)
+    return f" ({col.label} = {float(value):.3g}{' ' + col.unit if col.unit else ''})"
 
 
 def log_session(rec: rr.RecordingStream, session: Session,

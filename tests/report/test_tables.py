@@ -125,7 +125,7 @@ def test_vectorised_and_pairwise_paths_agree(docs, correlation_module, monkeypat
     assert (fast["n"] == slow["n"]).all()
 
 
-def test_unusable_trajectory_gives_reason_not_crash(docs, correlation_module):
+def test_unusable_trajectory_gives_reason_not_crash(docs):
     """A trajectory that does not cover the onset: its pairs get NaN and a reason, the rest r."""
     traj = docs[0]["trials"][1]["trajectory"]
     keep = [i for i, t in enumerate(traj["t_s"]) if t >= 2.0]
@@ -136,3 +136,49 @@ def test_unusable_trajectory_gives_reason_not_crash(docs, correlation_module):
     assert math.isfinite(good["r"]) and pd.isna(good["reason"])
     bad = df.loc[("t01", "t02")]
     assert math.isnan(bad["r"]) and "after onset" in bad["reason"]
+
+
+def test_csv_rounds_each_column_to_its_digits(docs):
+    from pipeline.columns import column
+    from pipeline.report.tables import csv_text
+
+    df = trials_table(docs)
+    df.loc[1, "delta_v_vpp"] = 4.599999999999994  # float noise of a difference of two rows
+    df.loc[1, "kp_deg_per_v"] = 0.250621298330478
+    text = csv_text(df)
+    header, row = csv_rows(text)[0], csv_rows(text)[2]
+    assert row[header.index("delta_v_vpp")] == "4.6"
+    assert row[header.index("kp_deg_per_v")] == f"{0.250621298330478:.{column('kp_deg_per_v').digits}f}"
+    assert df.loc[1, "kp_deg_per_v"] == 0.250621298330478  # the frame keeps full precision
+
+
+def csv_rows(text):
+    import csv
+    import io
+
+    return list(csv.reader(io.StringIO(text)))
+
+
+@pytest.mark.parametrize("cell", ["=HYPERLINK(\"http://x\")", "+1+2", "-2+3", "@SUM(A1)",
+                                  "\t=1", "\r=1"])
+def test_csv_neutralises_formula_cells(docs, cell, tmp_path):
+    """Issue 13 finding 10 (CSV injection): text a spreadsheet would run is prefixed with '."""
+    from pipeline.report.tables import csv_text, write_csv
+
+    docs[0]["volunteer"] = cell
+    docs[0]["trials"][1]["muscles"] = cell
+    df = trials_table(docs)
+    rows = csv_rows(csv_text(df))
+    header = rows[0]
+    first = rows[1]
+    written = "'" + cell.replace("\r", "\n")  # a bare CR would end the row for a reader
+    assert first[header.index("volunteer")] == written
+    assert rows[2][header.index("muscles")] == written
+    # Numbers (negative ones too) and ordinary text are written as they are.
+    assert all(not c.startswith("'") for r in rows[1 + len(docs[0]["trials"]):] for c in r)
+    assert df["volunteer"].iloc[0] == cell  # only the file is neutralised, not the table
+    corr = correlation_table(docs)
+    assert csv_rows(csv_text(corr))[1][0] == written
+    out = tmp_path / "trials.csv"
+    write_csv(df, out)
+    assert out.read_text(encoding="utf-8") == csv_text(df)
