@@ -101,7 +101,8 @@ def test_typical_errors_are_far_inside_the_tolerances(comparison):
     bench, rows, _ = comparison
     summary = bench.summarize(rows)
     for metric, tol in bench.TOLERANCES.items():
-        if tol is None:
+        # Optional metrics (OPTIONAL_METRICS) are scored only where truth.json has them.
+        if tol is None or (metric in bench.OPTIONAL_METRICS and metric not in summary):
             continue
         median = summary[metric]["no_slip"]["median"]
         assert median is not None and median <= tol / 3, (metric, median, tol)

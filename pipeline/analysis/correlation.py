@@ -33,7 +33,16 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import stats
 
-__all__ = ["TrialCorrelation", "CorrelationMatrix", "trial_correlation", "correlation_matrix",
+#: The comparison rule in one sentence, for the report and the tables' documentation.
+CORRELATION_RULE = (
+    "Pearson r of the two trials' smoothed angles, aligned at stimulation onset and resampled on "
+    "the log grid, over their common stimulation window (from onset to the shorter of the two "
+    "stimulation ends; the relaxation after stimulation is left out). r_shape: Lin's concordance "
+    "of the trajectories divided by their targets; n_eff: the number of independent samples "
+    "behind r (Bartlett's correction for autocorrelation), n: grid points."
+)
+
+__all__ = ["CORRELATION_RULE", "TrialCorrelation", "CorrelationMatrix", "trial_correlation", "correlation_matrix",
            "pairwise_correlations", "effective_n"]
 
 
