@@ -34,6 +34,7 @@ from pipeline.design.recommend import recommend_pi
 from pipeline.document import (
     SCHEMA,  # noqa: F401  (re-exported: the analysis document's schema id)
     Alignment,
+    ReplayComparison,
     SessionAnalysis,
     Smoothing,
     Trajectory,
@@ -204,30 +205,28 @@ def _replay_loop(p: _Prepared, tf, controller: dict, params: dict, max_vpp: floa
 
 
 def _replay_recorded(p: _Prepared, theta: np.ndarray, plant: dict | None, params: dict,
-                     max_vpp: float):
+                     max_vpp: float) -> tuple[ReplayComparison, tuple | None]:
     """Replay the trial's recorded controller on ``plant`` and compare it with the trial."""
-    reasons = {}
     if p.trial.kind != "closed_loop":
-        return {"plant": None, "r": None, "rmse_deg": None,
-                "reasons": {"r": "open-loop trial", "rmse_deg": "open-loop trial"}}, None
-    controller = p.trial.controller
+        return ReplayComparison.not_run("open-loop trial"), None
     tf = _plant_tf(plant, p.dt)
     if tf is None:
-        why = "no identified plant for this session"
-        return {"plant": None, "r": None, "rmse_deg": None,
-                "reasons": {"r": why, "rmse_deg": why}}, None
-    rel, res = _replay_loop(p, tf, controller, params, max_vpp)
+        return ReplayComparison.not_run("no identified plant for this session"), None
+    rel, res = _replay_loop(p, tf, p.trial.controller, params, max_vpp)
     recorded = np.interp(rel + p.stim_on, p.t, theta)
     r = _pearson(res.angle_deg, recorded) if res.success else None
     rmse = (float(np.sqrt(np.nanmean((res.angle_deg - recorded) ** 2)))
             if res.success else None)
+    reasons = {}
     if r is None:
         reasons["r"] = res.message if not res.success else "replay or record is constant"
     if rmse is None:
         reasons["rmse_deg"] = res.message
-    return {"plant": plant["model"], "plant_trial": plant["source_trial"], "r": r,
-            "rmse_deg": rmse, "saturated_fraction": float(np.mean(res.saturated)),
-            "success": res.success, "message": res.message, "reasons": reasons}, (rel, res)
+    comparison = ReplayComparison(
+        r=r, rmse_deg=rmse, reasons=reasons, plant=plant["model"],
+        plant_trial=plant["source_trial"], saturated_fraction=float(np.mean(res.saturated)),
+        success=bool(res.success), message=res.message)
+    return comparison, (rel, res)
 
 
 def _trajectory(p: _Prepared, baseline: float, replays: dict[str, tuple | None]) -> Trajectory:
@@ -301,7 +300,7 @@ def _trial(p: _Prepared, params: dict, *, metrics, fit, theta, validation, plant
                             tuple(tuple(g) for g in p.smoothed.gaps)),
         metrics=Values.of(metrics), first_order=Values.of(fit),
         arx=_arx(p, theta, validation, params),
-        replay=Values(replay_doc), replay_own=Values(own_doc),
+        replay=replay_doc, replay_own=own_doc,
         trajectory=_trajectory(p, metrics.baseline_deg, {"replay_deg": recorded_replay,
                                                          "replay_own_deg": own_replay,
                                                          "recommended_deg": recommended_replay}),

@@ -36,7 +36,8 @@ Adding things
 - **A new section of a trial** (say ``second_order``): add a field to :class:`TrialAnalysis`
   (a :class:`Values` when it is a result object's dict, else a small frozen dataclass with
   ``to_json`` / ``from_json``), one line in :meth:`TrialAnalysis.to_json` and one in
-  :meth:`TrialAnalysis.from_json` (the ``_SECTIONS`` tuple does both for :class:`Values`), set
+  :meth:`TrialAnalysis.from_json` (an entry in ``_SECTIONS`` does both for a section type with
+  ``to_json`` / ``from_json``), set
   it in ``pipeline/analyze.py`` and declare it in ``schemas/analysis.schema.json``.
 """
 
@@ -55,7 +56,7 @@ from pipeline.errors import FormatError
 
 SCHEMA = "fes-analysis/1"
 
-__all__ = ["SCHEMA", "Alignment", "SessionAnalysis", "Smoothing", "TrialAnalysis", "Trajectory",
+__all__ = ["SCHEMA", "Alignment", "ReplayComparison", "SessionAnalysis", "Smoothing", "TrialAnalysis", "Trajectory",
            "Values", "Window", "validate"]
 
 
@@ -204,6 +205,80 @@ class Values:
 
 
 @dataclass(frozen=True)
+class ReplayComparison:
+    """A trial's recorded controller replayed on a plant and compared with the recorded angle.
+
+    Attributes
+    ----------
+    r : float or None
+        Pearson correlation of the replayed and recorded angle from onset to offset.
+    rmse_deg : float or None
+        RMS difference of the two, degrees.
+    reasons : mapping
+        Why ``r`` or ``rmse_deg`` is None (open-loop trial, no plant, a failed replay).
+    plant : str or None
+        Plant model replayed on (None when the replay was not run).
+    plant_trial : str or None
+        Trial the plant was identified on.
+    saturated_fraction : float or None
+        Fraction of replay samples at the stimulator limit.
+    success : bool or None
+        Whether the replay ran to the end.
+    message : str or None
+        The replay's own message.
+    """
+
+    r: float | None
+    rmse_deg: float | None
+    reasons: Mapping[str, str] = field(default_factory=dict)
+    plant: str | None = None
+    plant_trial: str | None = None
+    saturated_fraction: float | None = None
+    success: bool | None = None
+    message: str | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "reasons", MappingProxyType(dict(self.reasons)))
+        for name in ("r", "rmse_deg"):
+            if getattr(self, name) is None and not self.reasons.get(name):
+                raise ValueError(f"replay {name} is None without a reason")
+
+    @classmethod
+    def not_run(cls, why: str) -> ReplayComparison:
+        """Return the comparison of a replay that could not be run, and why."""
+        return cls(None, None, {"r": why, "rmse_deg": why})
+
+    def get(self, key: str, default=None):
+        """Return the member ``key`` (``default`` when it has none)."""
+        return self.to_json().get(key, default)
+
+    def reason(self, key: str) -> str | None:
+        """Return why ``key`` is None, or None if no reason is recorded."""
+        return self.reasons.get(key)
+
+    def to_json(self) -> dict:
+        """Return the ``replay`` / ``replay_own`` object (members of a replay not run left out)."""
+        out = {"plant": self.plant, "r": self.r, "rmse_deg": self.rmse_deg,
+               "reasons": dict(self.reasons)}
+        ran = {"plant_trial": self.plant_trial, "saturated_fraction": self.saturated_fraction,
+               "success": self.success, "message": self.message}
+        out.update({k: v for k, v in ran.items() if v is not None})
+        return out
+
+    @classmethod
+    def from_json(cls, data: Mapping | None) -> ReplayComparison | None:
+        """Read a ``replay`` object (None stays None)."""
+        if data is None:
+            return None
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise FormatError("analysis.json", None, f"replay: unknown members {sorted(unknown)}")
+        return cls(**{k: v for k, v in data.items() if k != "reasons"},
+                   reasons=data.get("reasons") or {})
+
+
+@dataclass(frozen=True)
 class Window:
     """The stimulation window of a trial on the log clock.
 
@@ -339,8 +414,9 @@ class Trajectory:
         return cls(**{k: v for k, v in data.items()})
 
 
-#: The trial sections that are a result object's JSON (:class:`Values`), in document order.
-_SECTIONS = ("controller", "metrics", "first_order", "arx", "replay", "replay_own")
+#: The trial sections that are a result object's JSON, and their types, in document order.
+_SECTIONS = {"controller": Values, "metrics": Values, "first_order": Values, "arx": Values,
+             "replay": ReplayComparison, "replay_own": ReplayComparison}
 
 
 @dataclass(frozen=True)
@@ -365,8 +441,9 @@ class TrialAnalysis:
         :class:`~pipeline.analysis.metrics.ResponseMetrics` (every metric, None with a reason).
     first_order, arx : Values or None
         The first-order-plus-delay and ARX fits; None for a failed trial.
-    replay, replay_own : Values or None
-        The recorded controller replayed on the session plant and on the trial's own fit.
+    replay, replay_own : ReplayComparison or None
+        The recorded controller replayed on the session plant and on the trial's own fit
+        (None for a failed trial).
     trajectory : Trajectory
         Onset-aligned series (empty for a failed trial).
     alignment : Alignment or None
@@ -393,8 +470,8 @@ class TrialAnalysis:
     metrics: Values
     first_order: Values | None = None
     arx: Values | None = None
-    replay: Values | None = None
-    replay_own: Values | None = None
+    replay: ReplayComparison | None = None
+    replay_own: ReplayComparison | None = None
     trajectory: Trajectory = field(default_factory=Trajectory)
     alignment: Alignment | None = None
     smoothing: Smoothing | None = None
@@ -461,7 +538,7 @@ class TrialAnalysis:
         extra = {k: v for k, v in data.items() if k not in known}
         window = Window(data.get("stim_on_s"), data.get("stim_off_s"), data.get("onset_source"),
                         data["log_period_s"], data.get("n_samples"))
-        sections = {name: Values.from_json(data.get(name)) for name in _SECTIONS}
+        sections = {name: kind.from_json(data.get(name)) for name, kind in _SECTIONS.items()}
         return cls(trial=data["trial"], kind=data["kind"], muscles=data["muscles"],
                    target_deg=data.get("target_deg"),
                    antagonist_ratio=data.get("antagonist_ratio"), window=window,
