@@ -313,8 +313,8 @@ def _design(plant: dict | None, prepared: list[_Prepared], params: dict, max_vpp
         return None, None, None
     dp = params["design"]
     design = design_pi(plant["kp_deg_per_v"], plant["tp_s"], pm_deg=dp["pm_deg"],
-                       wc_tp=dp["wc_tp"], kc_max=dp["kc_max"],
-                       delay_s=plant["delay_s"] if dp["design_with_delay"] else 0.0)
+                       wc_tp=dp["wc_tp"], kc_max=dp["kc_max"], delay_s=plant["delay_s"],
+                       basis="delayed" if dp["design_with_delay"] else "delay_free")
     closed = [p for p in prepared if p.trial.kind == "closed_loop" and p.trial.target_deg]
     if not closed:
         return Values.of(design), None, None

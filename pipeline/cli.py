@@ -169,6 +169,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wc-tp", type=parse_range, default=None, metavar="1.5:4:0.5",
                    help="crossover frequency times Tp")
     p.add_argument("--kc-max", type=float, default=None, help="cap on Kc")
+    p.add_argument("--delay-free", action="store_true",
+                   help="the source's formulas without the delay (margins still on the delayed "
+                        "plant)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
     p = design.add_parser("rst", parents=[common], help="RST by pole placement")
@@ -290,7 +293,8 @@ def _cmd_design_pi(args) -> int:
                                 ("kc_max", args.kc_max), ("delay_s", args.delay))
               if v is not None}
     try:
-        result = design_pi(args.kp, args.tp, **kwargs)
+        result = design_pi(args.kp, args.tp, basis="delay_free" if args.delay_free else "delayed",
+                           **kwargs)
     except ValueError as exc:
         raise _Usage(str(exc)) from exc
     _print_design(result, as_json=args.json)

@@ -49,8 +49,9 @@ _DEFAULTS: dict[str, dict[str, Any]] = {
         "wc_tp": [1.5, 2.0, 2.5, 3.0, 3.5, 4.0],
         "kc_max": 4.0,
         "pi_form": "C(s) = Kc (Tc s + 1)/s, I-P discrete law (Tustin)",
-        # The source designs on Kp/(Tp s + 1) without dead time; the replays include the delay.
-        "design_with_delay": False,
+        # Design on the session plant with its delay (issue 15); False: the source's delay-free
+        # formulas (margins still reported on the delayed plant, labelled delay-free).
+        "design_with_delay": True,
     },
     # Suspected goniometer slips are flagged (pipeline/analysis/slips.py), never corrected.
     "slips": SLIP_DEFAULTS,

@@ -32,6 +32,8 @@ class PiCandidate:
     ``overshoot_deg``, ``settling_s``, ``rise_time_s`` and ``steady_error_deg`` come from
     :func:`pipeline.analysis.metrics.response_metrics` on the replayed trajectory (None with the
     reason in ``reasons`` when not measurable); ``eligible`` says whether the row meets the bound.
+    ``pm_deg``/``wc_tp`` are the table's grid coordinates; ``pm_check_deg``, ``gm_db`` and
+    ``wc_check`` the margins of the loop on the plant with its delay.
     """
 
     pm_deg: float
@@ -39,6 +41,9 @@ class PiCandidate:
     kc: float
     tc: float
     kc_capped: bool
+    pm_check_deg: float
+    gm_db: float
+    wc_check: float
     band_entry_s: float | None
     ppm_s: float | None
     overshoot_deg: float | None
@@ -62,8 +67,14 @@ class PiRecommendation:
     ----------
     kc, tc : float or None
         Chosen setting (None when no row meets the criterion; see ``reason``).
-    pm_deg, wc_tp : float or None
-        Tuning-table coordinates of the chosen row.
+    pm_deg : float or None
+        Phase margin of the chosen loop on the plant with its delay, degrees.
+    gm_db : float or None
+        Its gain margin, dB.
+    wc_rad_s : float or None
+        Its gain crossover, rad/s.
+    pm_requested_deg, wc_tp : float or None
+        Tuning-table coordinates of the chosen row (the margin requested, on the design's basis).
     criterion : str
         The rule applied, with its bound.
     predicted : dict
@@ -85,6 +96,9 @@ class PiRecommendation:
     candidates: tuple[PiCandidate, ...]
     reason: str | None = None
     params: dict = field(default_factory=dict)
+    gm_db: float | None = None
+    wc_rad_s: float | None = None
+    pm_requested_deg: float | None = None
 
     def __post_init__(self):
         if (self.kc is None) != (self.tc is None) or ((self.kc is None) == (self.reason is None)):
@@ -92,7 +106,11 @@ class PiRecommendation:
 
     def to_dict(self) -> dict:
         """Return the ``recommended`` object of analysis.json, with every candidate."""
-        return {"kc": self.kc, "tc": self.tc, "pm_deg": self.pm_deg, "wc_tp": self.wc_tp,
+        return {"kc": self.kc, "tc": self.tc, "pm_deg": self.pm_deg, "gm_db": self.gm_db,
+                "wc_rad_s": self.wc_rad_s, "pm_requested_deg": self.pm_requested_deg,
+                "wc_tp": self.wc_tp, "margins": "on the session plant with its delay",
+                "margin_reasons": ({"gm_db": "infinite: the loop's phase never reaches -180 deg"}
+                                   if self.gm_db == float("inf") else {}),
                 "criterion": self.criterion, "predicted": dict(self.predicted),
                 "reason": self.reason, "candidates": [c.to_dict() for c in self.candidates]}
 
@@ -192,7 +210,9 @@ def recommend_pi(plant, *, dt_s: float, target_deg: float, duration_s: float,
         eligible = (values["band_entry_s"] is not None and overshoot is not None
                     and overshoot <= overshoot_max_deg)
         candidates.append(PiCandidate(pm_deg=row.pm_deg, wc_tp=row.wc_tp, kc=row.kc, tc=row.tc,
-                                      kc_capped=row.kc_capped, saturated_fraction=float(
+                                      kc_capped=row.kc_capped, pm_check_deg=row.pm_check_deg,
+                                      gm_db=row.gm_db, wc_check=row.wc_check,
+                                      saturated_fraction=float(
                                           np.mean(res.saturated[i, 0])), eligible=eligible,
                                       reasons=reasons, **values))
     params = {"dt_s": dt_s, "target_deg": float(target_deg), "duration_s": float(duration_s),
@@ -207,8 +227,9 @@ def recommend_pi(plant, *, dt_s: float, target_deg: float, duration_s: float,
                                        f"{overshoot_max_deg:g} deg within {duration_s:g} s")
     best = min(pool, key=lambda c: (c.band_entry_s, c.overshoot_deg or 0.0, c.kc))
     predicted = {k: getattr(best, k) for k in names}
-    return PiRecommendation(kc=best.kc, tc=best.tc, pm_deg=best.pm_deg, wc_tp=best.wc_tp,
+    return PiRecommendation(kc=best.kc, tc=best.tc, pm_deg=best.pm_check_deg, wc_tp=best.wc_tp,
                             criterion=criterion, predicted=predicted,
-                            candidates=tuple(candidates), params=params)
+                            candidates=tuple(candidates), params=params, gm_db=best.gm_db,
+                            wc_rad_s=best.wc_check, pm_requested_deg=best.pm_deg)
 
 

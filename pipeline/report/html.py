@@ -300,13 +300,17 @@ def _plant_table(doc: Mapping) -> dict | None:
 
 
 _PI_ORDER = ("pm_deg", "wc_tp", "wc", "wc_rad_s", "kc", "kc_formula", "tc", "tc_s", "kc_capped",
-             "pm_check_deg", "wc_check")
+             "pm_check_deg", "wc_check", "gm_db")
 _PI_HEADERS = {"pm_deg": "phase margin (deg)", "wc_tp": "ωc·Tp", "wc": "ωc (rad/s)",
                "wc_rad_s": "ωc (rad/s)", "kc": "Kc (Vpp/(deg·s))", "kc_formula": "Kc formula",
                "tc": "Tc (s)", "tc_s": "Tc (s)", "kc_capped": "Kc capped",
-               "pm_check_deg": "verified margin (deg)", "wc_check": "verified ωc (rad/s)"}
+               "pm_check_deg": "phase margin, delayed plant (deg)",
+               "wc_check": "ωc, delayed plant (rad/s)", "gm_db": "gain margin, delayed plant (dB)"}
+#: Headers of the requested coordinates when the table was designed without the delay.
+_PI_DELAY_FREE = {"pm_deg": "phase margin requested, delay-free (deg)",
+                  "wc": "ωc requested, delay-free (rad/s)"}
 
-_PI_DIGITS = {"pm_deg": 0, "wc_tp": 2, "pm_check_deg": 1}
+_PI_DIGITS = {"pm_deg": 0, "wc_tp": 2, "pm_check_deg": 1, "gm_db": 1}
 
 
 def _pi_table(doc: Mapping) -> dict | None:
@@ -321,7 +325,9 @@ def _pi_table(doc: Mapping) -> dict | None:
     for row in rows:
         out.append([notes.cell(row.get(k), _NO_REASON, _PI_DIGITS.get(k, 3))
                     if not isinstance(row.get(k), str) else _text(row.get(k)) for k in keys])
-    return _table([_PI_HEADERS.get(k, k) for k in keys], out, notes)
+    names = {**_PI_HEADERS, **(_PI_DELAY_FREE if _section(pi, "params").get("basis")
+                               == "delay_free" else {})}
+    return _table([names.get(k, k) for k in keys], out, notes)
 
 
 def _recommended_table(doc: Mapping) -> dict | None:
@@ -335,12 +341,14 @@ def _recommended_table(doc: Mapping) -> dict | None:
     r = lambda key: reasons.get(key, why)  # noqa: E731
     rows = [[
         notes.cell(rec.get("kc"), why, 3), notes.cell(rec.get("tc"), why, 3),
-        notes.cell(rec.get("pm_deg"), why, 0), notes.cell(rec.get("wc_tp"), why, 2),
+        notes.cell(rec.get("pm_deg"), why, 1), notes.cell(rec.get("gm_db"), why, 1),
+        notes.cell(rec.get("wc_rad_s"), why, 3), notes.cell(rec.get("wc_tp"), why, 2),
         _text(rec.get("criterion")),
         *_cells(notes, pred, (("ppm_s", 2), ("overshoot_deg", 1), ("settling_s", 2)), r),
         _text(len(rec.get("candidates") or ())),
     ]]
-    headers = ["Kc", "Tc (s)", "phase margin (deg)", "ωc·Tp", "criterion",
+    headers = ["Kc", "Tc (s)", "phase margin, delayed plant (deg)",
+               "gain margin, delayed plant (dB)", "ωc, delayed plant (rad/s)", "ωc·Tp", "criterion",
                "predicted first passage (s)", "predicted overshoot (deg)", "predicted settling (s)",
                "candidates replayed"]
     return _table(headers, rows, notes)

@@ -50,17 +50,33 @@ def test_note_numeric_example_table():
         assert rows[(mf, x)].kc == pytest.approx(kc, abs=5e-4)
 
 
-def test_capped_rows_keep_the_cap_and_report_their_actual_margin():
+def test_capped_rows_are_solved_at_the_cap_for_the_requested_margin():
     kp, tp = 0.5, 2.0
     design = design_pi(kp, tp)  # kc_max = 4 (the source's safety limit)
     capped = [r for r in design.rows if r.kc_capped]
     assert capped and all(r.kc == 4.0 and r.kc_formula > 4.0 for r in capped)
-    for r in capped:
+    for r in capped:  # python-control is the oracle of the capped loop's margins
         _, pm, _, _, wgc, _ = ct.stability_margins(pi_loop(kp, tp, 4.0, r.tc))
-        assert r.pm_check_deg == pytest.approx(pm, abs=1e-9)
-        assert r.wc_check == pytest.approx(wgc, abs=1e-9)
+        assert pm == pytest.approx(r.pm_deg, abs=1e-6)
+        assert r.wc_check == pytest.approx(wgc, abs=1e-6)
         assert r.wc_check < r.wc  # less gain, lower crossover
     assert all(r.kc <= 4.0 for r in design.rows)
+    # at the cap one margin is one controller: the other grid points say which row it is
+    assert len({r.pm_deg for r in capped}) == len(capped)
+    same = [e for e in design.excluded if "at the cap this margin is the row" in e["reason"]]
+    assert len(design.rows) + len(design.excluded) == 60 and same
+
+
+def test_delay_free_basis_keeps_the_source_rows():
+    kp, tp = 0.5, 2.0
+    old = design_pi(kp, tp, basis="delay_free")
+    # MF 90 deg cancels the pole (Tc = Tp): capped at 4, every wc gives one controller
+    assert len(old.rows) + len(old.excluded) == 60
+    assert all("at the cap this margin is the row" in e["reason"] for e in old.excluded)
+    for r in (r for r in old.rows if r.kc_capped):  # the source's practice: the formula's Tc
+        _, pm, _, _, wgc, _ = ct.stability_margins(pi_loop(kp, tp, 4.0, r.tc))
+        assert r.pm_check_deg == pytest.approx(pm, abs=1e-6)
+        assert r.wc_check == pytest.approx(wgc, abs=1e-6)
 
 
 def test_dead_time_is_compensated_and_verified():

@@ -86,7 +86,9 @@ def test_public_api_and_default_table(plant):
                                                                 "tc": 0.9}, np.full(50, 30.0),
                                                          dt_s=DT).angle_deg)
     rec = recommend_pi(plant, kp=KP, tp=TP, dt_s=DT, target_deg=30.0, duration_s=20.0)
-    assert len(rec.candidates) == 60 and rec.params["design"]["kc_max"] == 4.0
+    design = design_pi(KP, TP)
+    assert len(rec.candidates) == len(design.rows) and rec.params["design"]["kc_max"] == 4.0
+    assert len(design.rows) + len(design.excluded) == 60  # every grid point, or why not
     assert all(c.kc <= 4.0 for c in rec.candidates)
     with pytest.raises(ValueError, match="design= or both kp= and tp="):
         recommend_pi(plant, kp=KP, dt_s=DT, target_deg=30.0, duration_s=20.0)
