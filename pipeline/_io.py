@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Mapping
 from pathlib import Path
 
 
@@ -18,7 +19,7 @@ def to_jsonable(obj):
     Parameters
     ----------
     obj : object
-        Mappings, sequences, numbers, strings, None, numpy scalars and arrays, paths.
+        Mappings (read-only views too), sequences, numbers, strings, None, numpy scalars and arrays, paths.
 
     Returns
     -------
@@ -31,7 +32,7 @@ def to_jsonable(obj):
     TypeError
         For any other type (naming it), rather than writing its ``repr``.
     """
-    if isinstance(obj, dict):
+    if isinstance(obj, Mapping):
         return {str(k): to_jsonable(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
         return [to_jsonable(v) for v in obj]

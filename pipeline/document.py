@@ -43,7 +43,6 @@ Adding things
 
 from __future__ import annotations
 
-import copy
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, fields
@@ -130,22 +129,13 @@ def _first_non_number(series) -> int | None:
     return None
 
 
-def _frozen(value):
-    """Return a deep copy of JSON data whose mappings are read-only views."""
-    if isinstance(value, Mapping):
-        return MappingProxyType({str(k): _frozen(v) for k, v in value.items()})
-    if isinstance(value, list | tuple):
-        return tuple(_frozen(v) for v in value)
-    return value
+def _owned(value) -> Mapping:
+    """Return a read-only view of a private plain-JSON copy of ``value`` (one normaliser pass).
 
-
-def _thawed(value):
-    """Plain JSON data (dicts and lists) from :func:`_frozen` data."""
-    if isinstance(value, Mapping):
-        return {k: _thawed(v) for k, v in value.items()}
-    if isinstance(value, tuple | list):
-        return [_thawed(v) for v in value]
-    return value
+    The copy's nested objects are plain dicts and lists no one else holds; ``to_json`` hands
+    out another copy, so nothing a reader does to its result reaches the document.
+    """
+    return MappingProxyType(to_jsonable(value))
 
 
 @dataclass(frozen=True, eq=False)
@@ -162,7 +152,7 @@ class Values:
     data: Mapping[str, Any]
 
     def __post_init__(self):
-        object.__setattr__(self, "data", _frozen(to_jsonable(_thawed(self.data))))
+        object.__setattr__(self, "data", _owned(self.data))
 
     @classmethod
     def of(cls, result) -> Values:
@@ -196,10 +186,10 @@ class Values:
 
     def to_json(self) -> dict:
         """Return the section as plain JSON data."""
-        return _thawed(self.data)
+        return to_jsonable(self.data)
 
     def __eq__(self, other) -> bool:
-        return isinstance(other, Values) and _thawed(self.data) == _thawed(other.data)
+        return isinstance(other, Values) and self.data == other.data
 
     __hash__ = None
 
@@ -481,9 +471,9 @@ class TrialAnalysis:
     extra: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
-        object.__setattr__(self, "extra", _frozen(self.extra))
+        object.__setattr__(self, "extra", _owned(self.extra))
         if self.slips is not None:
-            object.__setattr__(self, "slips", tuple(_frozen(dict(s)) for s in self.slips))
+            object.__setattr__(self, "slips", tuple(_owned(s) for s in self.slips))
         object.__setattr__(self, "warnings", tuple(self.warnings))
 
     @property
@@ -523,10 +513,10 @@ class TrialAnalysis:
         optional = {"n_samples": w.n_samples, "onset_source": w.onset_source,
                     "alignment": None if self.alignment is None else self.alignment.to_json(),
                     "smoothing": None if self.smoothing is None else self.smoothing.to_json(),
-                    "slips": None if self.slips is None else _thawed(self.slips),
+                    "slips": None if self.slips is None else to_jsonable(self.slips),
                     "warnings": list(self.warnings) or None, "error": self.error}
         out.update({k: v for k, v in optional.items() if v is not None})
-        out.update(_thawed(self.extra))
+        out.update(to_jsonable(self.extra))
         return out
 
     @classmethod
@@ -595,9 +585,9 @@ class SessionAnalysis:
     extra: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
-        object.__setattr__(self, "extra", _frozen(self.extra))
+        object.__setattr__(self, "extra", _owned(self.extra))
         object.__setattr__(self, "trials", tuple(self.trials))
-        object.__setattr__(self, "params", _frozen(to_jsonable(_thawed(self.params))))
+        object.__setattr__(self, "params", _owned(self.params))
         object.__setattr__(self, "failed_trials", MappingProxyType(dict(self.failed_trials)))
 
     def trial(self, trial_id: str) -> TrialAnalysis:
@@ -621,12 +611,12 @@ class SessionAnalysis:
         """
         doc = {"schema": self.schema, "version": self.version, "volunteer": self.volunteer,
                "session": self.session, "date": self.date, "joint": self.joint,
-               "side": self.side, "condition": self.condition, "params": _thawed(self.params),
+               "side": self.side, "condition": self.condition, "params": to_jsonable(self.params),
                "plant": None if self.plant is None else self.plant.to_json(),
                "pi_design": None if self.pi_design is None else self.pi_design.to_json(),
                "recommended": None if self.recommended is None else self.recommended.to_json(),
                "failed_trials": dict(self.failed_trials),
-               "trials": [t.to_json() for t in self.trials], **_thawed(self.extra)}
+               "trials": [t.to_json() for t in self.trials], **to_jsonable(self.extra)}
         doc = to_jsonable(doc)
         if check:
             validate(doc, source=f"{self.volunteer}/{self.session} analysis")
@@ -660,7 +650,7 @@ class SessionAnalysis:
         extra = {k: v for k, v in doc.items() if k not in known}
         return cls(volunteer=doc["volunteer"], session=doc["session"], joint=doc["joint"],
                    side=doc["side"], date=doc.get("date"), condition=doc.get("condition"),
-                   params=copy.deepcopy(doc.get("params") or {}),
+                   params=doc.get("params") or {},
                    plant=Values.from_json(doc.get("plant")),
                    pi_design=Values.from_json(doc.get("pi_design")),
                    recommended=Values.from_json(doc.get("recommended")),
