@@ -33,12 +33,14 @@ Adding things
   change here, and the schema accepts it (the metrics object admits any further number-or-null
   member). Then add a row to :data:`pipeline.columns.COLUMNS` to put it in trials.csv and the
   report.
-- **A new section of a trial** (say ``second_order``): add a field to :class:`TrialAnalysis`
-  (a :class:`Values` when it is a result object's dict, else a small frozen dataclass with
-  ``to_json`` / ``from_json``), one line in :meth:`TrialAnalysis.to_json` and one in
-  :meth:`TrialAnalysis.from_json` (an entry in ``_SECTIONS`` does both for a section type with
-  ``to_json`` / ``from_json``), set
-  it in ``pipeline/analyze.py`` and declare it in ``schemas/analysis.schema.json``.
+- **A new section of a trial** (say ``second_order``): add a field ``second_order: Values |
+  None = None`` to :class:`TrialAnalysis` (a :class:`Values` when it is a result object's
+  ``to_dict()``, else a small frozen dataclass with ``to_json`` / ``from_json``) and its entry
+  ``"second_order": Values`` in ``_SECTIONS`` (that writes and reads it); set it in
+  ``pipeline/analyze.py`` (``second_order=Values.of(fit)``) and declare it in
+  ``schemas/analysis.schema.json``. A session-level section is the same with
+  :class:`SessionAnalysis` and ``_SESSION_SECTIONS``. Existing documents without it read as
+  None, which :meth:`TrialAnalysis.reason` explains.
 """
 
 from __future__ import annotations
@@ -539,6 +541,10 @@ class TrialAnalysis:
                    error=data.get("error"), extra=extra, **sections)
 
 
+#: The session sections that are a result object's JSON, and their types, in document order.
+_SESSION_SECTIONS = {"plant": Values, "pi_design": Values, "recommended": Values}
+
+
 @dataclass(frozen=True)
 class SessionAnalysis:
     """The analysis of one session: ``OUT/analysis/<volunteer>/<session>.json``, typed.
@@ -612,9 +618,8 @@ class SessionAnalysis:
         doc = {"schema": self.schema, "version": self.version, "volunteer": self.volunteer,
                "session": self.session, "date": self.date, "joint": self.joint,
                "side": self.side, "condition": self.condition, "params": to_jsonable(self.params),
-               "plant": None if self.plant is None else self.plant.to_json(),
-               "pi_design": None if self.pi_design is None else self.pi_design.to_json(),
-               "recommended": None if self.recommended is None else self.recommended.to_json(),
+               **{name: None if getattr(self, name) is None else getattr(self, name).to_json()
+                  for name in _SESSION_SECTIONS},
                "failed_trials": dict(self.failed_trials),
                "trials": [t.to_json() for t in self.trials], **to_jsonable(self.extra)}
         doc = to_jsonable(doc)
@@ -645,15 +650,13 @@ class SessionAnalysis:
         if check:
             validate(doc, source=source)
         known = {"schema", "version", "volunteer", "session", "date", "joint", "side",
-                 "condition", "params", "plant", "pi_design", "recommended", "failed_trials",
-                 "trials"}
+                 "condition", "params", "failed_trials", "trials", *_SESSION_SECTIONS}
         extra = {k: v for k, v in doc.items() if k not in known}
         return cls(volunteer=doc["volunteer"], session=doc["session"], joint=doc["joint"],
                    side=doc["side"], date=doc.get("date"), condition=doc.get("condition"),
                    params=doc.get("params") or {},
-                   plant=Values.from_json(doc.get("plant")),
-                   pi_design=Values.from_json(doc.get("pi_design")),
-                   recommended=Values.from_json(doc.get("recommended")),
+                   **{name: kind.from_json(doc.get(name))
+                      for name, kind in _SESSION_SECTIONS.items()},
                    failed_trials=doc.get("failed_trials") or {},
                    trials=tuple(TrialAnalysis.from_json(t) for t in doc.get("trials") or ()),
                    version=doc.get("version", ""), schema=doc.get("schema", SCHEMA), extra=extra)
