@@ -566,10 +566,11 @@ class SessionAnalysis:
     failed_trials : mapping
         Trial id -> why it could not be analysed (those trials are in ``trials`` with ``error``).
     trials : tuple of TrialAnalysis
-    version : str
-        The pipeline version that wrote the document.
-    schema : str
-        ``"fes-analysis/1"``.
+    version : str or None
+        The pipeline version that wrote the document (None only when read from a document
+        without one, which does not validate).
+    schema : str or None
+        ``"fes-analysis/1"`` (as ``version``: never assumed for a document that lacks it).
     extra : mapping
         Top-level members this version does not know, kept as :attr:`TrialAnalysis.extra` is.
     """
@@ -586,8 +587,8 @@ class SessionAnalysis:
     pi_design: Values | None = None
     recommended: Values | None = None
     failed_trials: Mapping[str, str] = field(default_factory=dict)
-    version: str = ""
-    schema: str = SCHEMA
+    version: str | None = None
+    schema: str | None = SCHEMA
     extra: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
@@ -659,7 +660,7 @@ class SessionAnalysis:
                       for name, kind in _SESSION_SECTIONS.items()},
                    failed_trials=doc.get("failed_trials") or {},
                    trials=tuple(TrialAnalysis.from_json(t) for t in doc.get("trials") or ()),
-                   version=doc.get("version", ""), schema=doc.get("schema", SCHEMA), extra=extra)
+                   version=doc.get("version"), schema=doc.get("schema"), extra=extra)
 
 
 def as_documents(docs: Sequence[Mapping | SessionAnalysis] | Any, *,
