@@ -24,12 +24,9 @@ run: $(STAMP)
 	MPLBACKEND=Agg $(VENV)/bin/fes run datasets/example --out $(OUT)
 	@echo "Reports: $(OUT)/reports/index.html   Rerun recordings: $(OUT)/rerun/"
 
-# Debian's chromium for the report browser test; installs it where missing, never fails the build.
-.PHONY: chromium
-chromium:
-	@command -v chromium >/dev/null 2>&1 || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; } >/dev/null 2>&1 || echo "chromium not installed: the browser tests will skip"
-
-test: $(STAMP_TEST) chromium
+# Installs nothing outside .venv: the report browser test finds Chromium where it is installed
+# and otherwise skips with one line.
+test: $(STAMP_TEST)
 	MPLBACKEND=Agg $(PY) -m pytest -q -W error::pipeline.errors.PipelineWarning tests
 
 bench: $(STAMP_TEST)

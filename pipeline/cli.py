@@ -18,6 +18,9 @@ from pathlib import Path
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
+# The seed datasets/example was generated with (Makefile: make example).
+_DEFAULT_SEED = 1
+
 
 class _TqdmHandler(logging.Handler):
     def emit(self, record: logging.LogRecord) -> None:
@@ -104,63 +107,109 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def build_parser() -> argparse.ArgumentParser:
+_ROOT_HELP = ("folder holding the session folders (each with a session.toml), searched at any "
+              "depth")
+_OUT_HELP = ("output folder (created; mcap/, analysis/, tables/, reports/, rerun/, run.json); "
+             "it mirrors ROOT: outputs of sessions no longer in ROOT are removed")
+_OUT_READ_HELP = "output folder of an earlier fes run / fes ingest"
+
+
+def _verbosity(quiet: str) -> argparse.ArgumentParser:
+    """Return the ``-q``/``-v`` options, for the commands that log stage decisions."""
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("-q", "--quiet", action="store_true",
-                        help="no progress bar, no summary of successful sessions, errors only")
+    common.add_argument("-q", "--quiet", action="store_true", help=quiet)
     common.add_argument("-v", "--verbose", action="count", default=0,
                         help="log why every stage ran or was skipped")
+    return common
+
+
+def _quiet_only(text: str) -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("-q", "--quiet", action="store_true", help=text)
+    return common
+
+
+def _add_exec(p: argparse.ArgumentParser) -> None:
+    from pipeline.params import Params
+
+    sections = " ".join(f"[{s}]" for s in Params.SECTIONS)
+    p.add_argument("--jobs", type=_positive_int, default=None,
+                   help="worker processes (default: CPU count)")
+    p.add_argument("--executor", choices=("local", "dask"), default="local",
+                   help="local process pool (default) or a Dask cluster")
+    p.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                   help="Dask scheduler address (tcp://host:8786); default: a LocalCluster")
+    p.add_argument("--force", action="store_true", help="ignore the cache, recompute all")
+    p.add_argument("--params", metavar="FILE.toml", type=Path, default=None,
+                   help=f"analysis parameters overriding the defaults, by section: {sections} "
+                        "(every key, its default and meaning: docs/parameters.md); checked "
+                        "before anything runs")
+
+
+def _add_pipeline_commands(sub) -> None:
+    run_flags = _verbosity("no progress bar, no summary of successful sessions, errors only")
+    p = sub.add_parser("run", parents=[run_flags], help="the whole pipeline: ROOT -> OUT",
+                       description="Ingest, analyse and report every session under ROOT.")
+    p.add_argument("root", metavar="ROOT", type=Path, help=_ROOT_HELP)
+    p.add_argument("--out", metavar="OUT", type=Path, required=True, help=_OUT_HELP)
+    _add_exec(p)
+
+    p = sub.add_parser("ingest", parents=[run_flags], help="session folders -> OUT/mcap")
+    p.add_argument("root", metavar="ROOT", type=Path, help=_ROOT_HELP)
+    p.add_argument("--out", metavar="OUT", type=Path, required=True, help=_OUT_HELP)
+    _add_exec(p)
+
+    p = sub.add_parser("analyze", parents=[run_flags], help="OUT/mcap -> OUT/analysis")
+    p.add_argument("out", metavar="OUT", type=Path, help=_OUT_READ_HELP)
+    _add_exec(p)
+
+    p = sub.add_parser("report", parents=[run_flags],
+                       help="OUT/analysis -> OUT/tables, OUT/reports, OUT/rerun")
+    p.add_argument("out", metavar="OUT", type=Path,
+                   help=_OUT_READ_HELP + " that fes analyze has analysed")
+    _add_exec(p)
+
+    p = sub.add_parser("validate", parents=[_quiet_only("print failures only")],
+                       help="check manifests and files without writing anything")
+    p.add_argument("root", metavar="ROOT", type=Path,
+                   help=_ROOT_HELP + "; or one session folder or its session.toml")
+    p.add_argument("--jobs", type=_positive_int, default=None,
+                   help="worker processes (default: CPU count)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the ``fes`` argument parser (DESIGN.md section 6)."""
+    from pipeline import __version__
 
     parser = argparse.ArgumentParser(
         prog="fes", description="Batch analysis of functional electrical stimulation sessions.",
         epilog="Exit status: 0 success, 1 some session failed (the others completed), "
                "2 usage error.")
+    parser.add_argument("--version", action="version", version=f"fes {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_pipeline_commands(sub)
 
-    def add_exec(p):
-        p.add_argument("--jobs", type=_positive_int, default=None,
-                       help="worker processes (default: CPU count)")
-        p.add_argument("--executor", choices=("local", "dask"), default="local")
-        p.add_argument("--scheduler", metavar="ADDRESS", default=None,
-                       help="Dask scheduler address (tcp://host:8786); default: a LocalCluster")
-        p.add_argument("--force", action="store_true", help="ignore the cache, recompute all")
-        p.add_argument("--params", metavar="FILE.toml", type=Path, default=None,
-                       help="analysis thresholds and conventions overriding the defaults, by "
-                            "section ([metrics] [smoothing] [identify] [design] [replay])")
-
-    p = sub.add_parser("run", parents=[common], help="the whole pipeline: ROOT -> OUT")
-    p.add_argument("root", metavar="ROOT", type=Path)
-    p.add_argument("--out", metavar="OUT", type=Path, required=True)
-    add_exec(p)
-
-    p = sub.add_parser("ingest", parents=[common], help="session folders -> OUT/mcap")
-    p.add_argument("root", metavar="ROOT", type=Path)
-    p.add_argument("--out", metavar="OUT", type=Path, required=True)
-    add_exec(p)
-
-    p = sub.add_parser("analyze", parents=[common], help="OUT/mcap -> OUT/analysis")
-    p.add_argument("out", metavar="OUT", type=Path)
-    add_exec(p)
-
-    p = sub.add_parser("report", parents=[common],
-                       help="OUT/analysis -> OUT/tables, OUT/reports, OUT/rerun")
-    p.add_argument("out", metavar="OUT", type=Path)
-    add_exec(p)
-
-    p = sub.add_parser("view", parents=[common], help="open a session MCAP in the Rerun viewer")
-    p.add_argument("mcap", metavar="MCAP", type=Path)
+    p = sub.add_parser("view", help="open a session MCAP in the Rerun viewer (needs a display)")
+    p.add_argument("mcap", metavar="MCAP", type=Path, help="OUT/mcap/<volunteer>/<session>.mcap")
     p.add_argument("--save", metavar="FILE.rrd", type=Path, default=None,
-                   help="write a recording instead of opening the viewer")
+                   help="write a Rerun recording instead of opening the viewer (no display "
+                        "needed; open it later with: rerun FILE.rrd)")
 
-    p = sub.add_parser("simulate", parents=[common], help="write a simulated cohort")
-    p.add_argument("--cohort", choices=("souza2019", "example", "elbow"), required=True)
-    p.add_argument("--out", metavar="DIR", type=Path, required=True)
-    p.add_argument("--seed", type=int, default=None)
+    p = sub.add_parser("simulate", parents=[_quiet_only("print nothing on success")],
+                       help="write a simulated cohort")
+    p.add_argument("--cohort", choices=("souza2019", "example", "elbow"), required=True,
+                   help="which cohort: souza2019 (the source's 8 volunteers), example (the "
+                        "2 sessions in datasets/example), elbow")
+    p.add_argument("--out", metavar="DIR", type=Path, required=True,
+                   help="folder to write the session folders into (created; must not be a file)")
+    p.add_argument("--seed", type=int, default=_DEFAULT_SEED,
+                   help=f"seed of every random draw (default {_DEFAULT_SEED}: with it, "
+                        "--cohort example reproduces datasets/example byte for byte)")
 
     p = sub.add_parser("design", help="controller design")
     design = p.add_subparsers(dest="design", required=True, metavar="METHOD")
 
-    p = design.add_parser("pi", parents=[common], help="PI by the frequency-response method")
+    p = design.add_parser("pi", help="PI by the frequency-response method")
     p.add_argument("--kp", type=float, required=True, help="plant gain, deg/Vpp")
     p.add_argument("--tp", type=float, required=True, help="plant time constant, s")
     p.add_argument("--delay", type=float, default=None, help="plant dead time, s")
@@ -174,7 +223,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "plant)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
-    p = design.add_parser("rst", parents=[common], help="RST by pole placement")
+    p = design.add_parser("rst", help="RST by pole placement")
     p.add_argument("--a", type=_numbers, required=True, metavar='"1 -1.46 0.50"',
                    help="A(q^-1), ascending powers")
     p.add_argument("--b", type=_numbers, required=True, metavar='"0 -0.16 -0.17"',
@@ -188,48 +237,44 @@ def build_parser() -> argparse.ArgumentParser:
                    help="impose an integrator in S (library default: yes)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
 
-    p = sub.add_parser("validate", parents=[common],
-                       help="check manifests and files without writing anything")
-    p.add_argument("root", metavar="ROOT", type=Path)
-    p.add_argument("--jobs", type=_positive_int, default=None)
     return parser
 
 
-def _load_params(path: Path | None) -> dict | None:
-    """The ``--params`` TOML file, validated against the analysis defaults (usage error if not)."""
-    if path is None:
-        return None
-    import tomllib
+def _load_params(path: Path | None):
+    """Read ``--params FILE.toml`` into checked :class:`~pipeline.params.Params` (usage error if not)."""
+    from pipeline.params import Params, ParamsError
 
-    from pipeline.params import resolve_params
+    if path is None:
+        return Params()
+    import tomllib
 
     try:
         with open(path, "rb") as fh:
             overrides = tomllib.load(fh)
-        resolve_params(overrides)
+        return Params.from_overrides(overrides, source=f"--params {path}")
     except OSError as exc:
         raise _Usage(f"--params {path}: {exc.strerror}") from None
-    except (tomllib.TOMLDecodeError, ValueError) as exc:
-        raise _Usage(f"--params {path}: {exc}") from None
-    return overrides
+    except tomllib.TOMLDecodeError as exc:
+        raise _Usage(f"--params {path}: not valid TOML: {exc}") from None
+    except ParamsError as exc:
+        raise _Usage(str(exc)) from None
 
 
 def _run_command(args, *, root, out, stages, record_name) -> int:
-    from pipeline import runner
+    from pipeline import run
 
-    overrides = _load_params(getattr(args, "params", None))
-    config = None if overrides is None else {"analyze": overrides}
-    report = runner.run(root, out, stages=stages, jobs=args.jobs, executor=args.executor,
-                        scheduler=args.scheduler, force=args.force, progress=not args.quiet,
-                        record_name=record_name, config=config)
-    print(runner.format_summary(report, failures_only=args.quiet), file=sys.stderr)
+    params = _load_params(getattr(args, "params", None))
+    report = run.run(root, out, stages=stages, jobs=args.jobs, executor=args.executor,
+                     scheduler=args.scheduler, force=args.force, progress=not args.quiet,
+                     record_name=record_name, params=params)
+    print(run.format_summary(report, failures_only=args.quiet), file=sys.stderr)
     return EXIT_FAILED if report.exit_code else EXIT_OK
 
 
 def _cmd_run(args) -> int:
-    from pipeline import runner
+    from pipeline import run
 
-    code = _run_command(args, root=args.root, out=args.out, stages=runner.ALL_STAGES,
+    code = _run_command(args, root=args.root, out=args.out, stages=run.ALL_STAGES,
                         record_name="run.json")
     if not args.quiet:
         print(f"reports: {args.out / 'reports' / 'index.html'}", file=sys.stderr)
@@ -252,9 +297,9 @@ def _cmd_report(args) -> int:
 
 
 def _cmd_validate(args) -> int:
-    from pipeline import runner
+    from pipeline import run
 
-    results = runner.validate(args.root, jobs=args.jobs, progress=not args.quiet)
+    results = run.validate(args.root, jobs=args.jobs, progress=not args.quiet)
     for r in results:
         for w in r.warnings:
             print(f"{r.path}: warning: {w}", file=sys.stderr)
@@ -267,22 +312,40 @@ def _cmd_validate(args) -> int:
     return EXIT_FAILED if failed else EXIT_OK
 
 
+def _has_display() -> bool:
+    """Whether a viewer window can open here (X11 or Wayland on Linux; always elsewhere)."""
+    import os
+
+    if not sys.platform.startswith("linux"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
 def _cmd_view(args) -> int:
+    if not args.mcap.is_file():
+        raise _Usage(f"{args.mcap}: no such file" if not args.mcap.exists()
+                     else f"{args.mcap}: not a file (expected OUT/mcap/<volunteer>/<session>.mcap)")
+    if args.save is None and not _has_display():
+        raise _Usage("no display to open the Rerun viewer on (DISPLAY and WAYLAND_DISPLAY are "
+                     f"unset); write a recording instead: fes view {args.mcap} --save FILE.rrd")
+    if args.save is not None and args.save.is_dir():
+        raise _Usage(f"--save {args.save}: is a folder; give a file name ending in .rrd")
     from pipeline.viz.rerun import view_session
 
-    if not args.mcap.is_file():
-        raise _Usage(f"{args.mcap}: no such file")
-    view_session(args.mcap, save=args.save)
+    written = view_session(args.mcap, save=args.save)
+    if written is not None:
+        print(f"wrote {written} (open it with: rerun {written})", file=sys.stderr)
     return EXIT_OK
 
 
 def _cmd_simulate(args) -> int:
+    if args.out.exists() and not args.out.is_dir():
+        raise _Usage(f"--out {args.out}: is a file; --out is the folder to write the cohort into")
     from pipeline.simulate import simulate_cohort
 
-    kwargs = {} if args.seed is None else {"seed": args.seed}
-    simulate_cohort(args.cohort, args.out, **kwargs)
+    simulate_cohort(args.cohort, args.out, seed=args.seed)
     if not args.quiet:
-        print(f"cohort {args.cohort} written to {args.out}", file=sys.stderr)
+        print(f"cohort {args.cohort} (seed {args.seed}) written to {args.out}", file=sys.stderr)
     return EXIT_OK
 
 
@@ -302,7 +365,7 @@ def _cmd_design_pi(args) -> int:
 
 
 def _print_design(result, *, as_json: bool) -> None:
-    from pipeline.runner import to_jsonable
+    from pipeline._io import to_jsonable
 
     print(json.dumps(to_jsonable(result.to_dict()), allow_nan=False) if as_json
           else result.to_text())
@@ -336,7 +399,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     _configure_logging(quiet=getattr(args, "quiet", False), verbose=getattr(args, "verbose", 0))
     command = args.design if args.command == "design" else args.command
-    from pipeline.runner import UsageError
+    from pipeline.run import UsageError
 
     try:
         return _COMMANDS[command](args)

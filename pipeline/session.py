@@ -18,6 +18,7 @@ from pathlib import Path, PurePosixPath, PureWindowsPath
 
 import jsonschema
 
+from pipeline._io import to_jsonable
 from pipeline._resources import load_schema
 from pipeline.constants import DEFAULT_STIMULATOR, MUSCLE_CODES, agonist_channel
 from pipeline.controllers import controller_from_spec
@@ -267,17 +268,6 @@ def _load_toml(path: Path) -> dict:
         raise ManifestError(path, None, f"invalid TOML: {exc}") from None
 
 
-def _to_json(value):
-    """Turn TOML dates/times into ISO strings so the JSON Schema can check them."""
-    if isinstance(value, dict):
-        return {k: _to_json(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_to_json(v) for v in value]
-    if isinstance(value, (_dt.date, _dt.time)):  # datetime is a date subclass
-        return value.isoformat()
-    return value
-
-
 _FORMATS = jsonschema.FormatChecker(formats=())
 
 
@@ -325,7 +315,7 @@ def _schema_problems(doc: dict, schema_name: str) -> list[tuple[str | None, str]
     """Validate ``doc`` against a schema; return (dotted key, message) pairs, sorted by key."""
     validator = jsonschema.Draft202012Validator(load_schema(schema_name), format_checker=_FORMATS)
     problems = []
-    for err in validator.iter_errors(_to_json(doc)):
+    for err in validator.iter_errors(to_jsonable(doc)):
         problems.extend(_describe(err))
     # One problem per key and message, in document order.
     return sorted(set(problems), key=lambda p: (p[0] or "", p[1]))

@@ -42,9 +42,9 @@ def example_analyzed(example_dir, tmp_path_factory):
     """
     import json
 
+    from pipeline._io import dump_json
     from pipeline.analyze import analyze_session
     from pipeline.ingest import ingest_session
-    from pipeline.runner import dump_json
     from pipeline.session import discover_sessions, read_manifest
     from pipeline.store import read_session
 

@@ -91,7 +91,7 @@ def test_design_rst_json_poles_and_p(capsys):
     ids=["missing-out", "unknown-command", "bad-number", "no-poles", "poles-and-p", "jobs-0",
          "bad-executor"],
 )
-def test_argparse_usage_errors_exit_2(argv, capsys):
+def test_argparse_usage_errors_exit_2(argv):
     with pytest.raises(SystemExit) as exc:
         cli.main(argv)
     assert exc.value.code == 2
@@ -215,3 +215,94 @@ def test_bad_session_is_named_without_traceback_and_writes_no_mcap(tmp_path, exa
     assert not (out / "mcap" / "V01").exists() or not any((out / "mcap" / "V01").iterdir())
     assert (out / "mcap" / "V02" / "2019-05-23_right.mcap").is_file()
     assert not list(out.rglob("*.tmp*"))
+
+
+# --------------------------------------------------------------------------------------------
+# Issue 12: one-line errors with a next step, through the real console script.
+
+
+def _fes(*args, env=None, timeout=120):
+    import os
+
+    full_env = {**os.environ, **(env or {})}
+    return subprocess.run([sys.executable, "-m", "pipeline.cli", *map(str, args)],
+                          capture_output=True, text=True, timeout=timeout, env=full_env)
+
+
+def _one_line_error(proc, *fragments):
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    for fragment in fragments:
+        assert fragment in lines[0], lines[0]
+
+
+def test_view_without_a_display_says_so_at_once_and_suggests_save(tmp_path, example_analyzed):
+    mcap = next((example_analyzed[0] / "mcap").rglob("*.mcap"))
+    proc = _fes("view", mcap, env={"DISPLAY": "", "WAYLAND_DISPLAY": ""}, timeout=30)
+    _one_line_error(proc, "no display", "--save")
+    rrd = tmp_path / "s.rrd"
+    proc = _fes("view", mcap, "--save", rrd, env={"DISPLAY": "", "WAYLAND_DISPLAY": ""})
+    assert proc.returncode == 0, proc.stderr
+    assert f"wrote {rrd}" in proc.stderr and rrd.stat().st_size > 0
+
+
+def test_simulate_into_a_file_is_a_usage_error(tmp_path):
+    target = tmp_path / "a_file"
+    target.write_text("keep me")
+    _one_line_error(_fes("simulate", "--cohort", "example", "--out", target), str(target),
+                    "is a file")
+    assert target.read_text() == "keep me"
+
+
+def test_report_before_analyze_says_to_run_analyze(tmp_path, example_dir):
+    out = tmp_path / "out"
+    assert cli.main(["ingest", str(example_dir), "--out", str(out), "-q"]) == 0
+    _one_line_error(_fes("report", out), "no analysis found", f"fes analyze {out}")
+
+
+def test_report_on_a_missing_folder_says_no_such_folder(tmp_path):
+    _one_line_error(_fes("report", tmp_path / "nonexistent"), "no such folder")
+    (tmp_path / "plain").mkdir()
+    _one_line_error(_fes("report", tmp_path / "plain"), "not a fes output folder")
+
+
+def test_validate_accepts_a_session_toml(example_dir):
+    toml = example_dir / "V01" / "2019-05-03_right" / "session.toml"
+    proc = _fes("validate", toml)
+    assert proc.returncode == 0, proc.stderr
+    assert "1 session(s) checked, 0 failed" in proc.stderr
+
+
+def test_a_mistyped_parameter_is_a_usage_error_and_deletes_nothing(tmp_path, example_analyzed):
+    import shutil
+
+    out = tmp_path / "out"
+    shutil.copytree(example_analyzed[0], out)
+    before = sorted(p.relative_to(out) for p in out.rglob("*") if p.is_file())
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[metrics]\nsettling_band = "5%"\n')
+    proc = _fes("analyze", out, "--params", bad)
+    _one_line_error(proc, str(bad), "metrics.settling_band", "expected a finite number", "'5%'")
+    assert sorted(p.relative_to(out) for p in out.rglob("*") if p.is_file()) == before
+
+
+def test_help_texts_explain_root_out_and_params():
+    text = _fes("run", "--help").stdout
+    assert "ROOT" in text and "session.toml" in text and "mirrors ROOT" in text
+    for section in ("metrics", "smoothing", "identify", "design", "slips", "replay"):
+        assert f"[{section}]" in text
+    simulate = _fes("simulate", "--help").stdout
+    assert "datasets/example" in simulate and "default 1" in simulate
+    assert "--out" in simulate and "folder to write" in simulate
+    for command in (["simulate"], ["design", "pi"], ["view"], ["validate"]):
+        assert "--verbose" not in _fes(*command, "--help").stdout, command
+    assert "--verbose" in _fes("report", "--help").stdout
+
+
+def test_version():
+    from pipeline import __version__
+
+    proc = _fes("--version")
+    assert proc.returncode == 0 and proc.stdout.strip() == f"fes {__version__}"

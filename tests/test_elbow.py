@@ -16,7 +16,7 @@ import rerun.chunk as rc
 from pipeline._resources import load_schema
 from pipeline.analyze import analyze_session, default_params
 from pipeline.report import build_reports
-from pipeline.runner import run
+from pipeline.run import run
 from pipeline.simulate import simulate_cohort
 from pipeline.simulate.arm import ArmParams, arm_equilibrium_vpp, arm_linear_plant
 from pipeline.simulate.cohorts import elbow_protocol, example_protocol, write_sessions
@@ -37,7 +37,7 @@ def cohort(tmp_path_factory):
     root = tmp_path_factory.mktemp("elbow")
     folders = simulate_cohort("elbow", root / "data", seed=0)
     report = run(root / "data", root / "out", jobs=1,
-                 config={"analyze": {"identify": {"delay_bounds_s": DELAY_BOUNDS_S}}})
+                 params={"identify": {"delay_bounds_s": DELAY_BOUNDS_S}})
     docs, truths = {}, {}
     for folder in folders:
         key = f"{folder.parent.name}/{folder.name}"

@@ -47,6 +47,7 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from pipeline import __version__
+from pipeline._io import atomic_path
 from pipeline._resources import load_schema
 from pipeline.ingest.align import Alignment, stimulation_on
 from pipeline.ingest.envelope import Envelope
@@ -220,18 +221,10 @@ def write_session(out_path: str | os.PathLike, manifest: SessionManifest,
     dict of str to int
         Messages written per topic.
     """
-    out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_path.with_name(f".{out_path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as fh:
-            counts = _write(fh, manifest, trials)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, out_path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_path(out_path) as tmp, open(tmp, "wb") as fh:
+        counts = _write(fh, manifest, trials)
+        fh.flush()
+        os.fsync(fh.fileno())
     return counts
 
 

@@ -11,7 +11,6 @@ Typical use by the runner (``fes report OUT``)::
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -53,19 +52,6 @@ def build_reports(docs: Sequence[Mapping], *, trials_df=None, corr_df=None,
 
 def write_pages(folder: str | Path, pages: Mapping[str, str]) -> list[Path]:
     """Write ``pages`` into ``folder``, each to a temporary name first, then renamed."""
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    written = []
-    for name, text in pages.items():
-        target = folder / name
-        # open(..., "x") honours the umask, unlike mkstemp's 0600: reports are meant to be shared.
-        tmp = folder / f".{name}.{os.getpid()}.tmp"
-        try:
-            with open(tmp, "x", encoding="utf-8") as fh:
-                fh.write(text)
-            os.replace(tmp, target)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
-        written.append(target)
-    return written
+    from pipeline._io import atomic_write_text
+
+    return [atomic_write_text(Path(folder) / name, text) for name, text in pages.items()]

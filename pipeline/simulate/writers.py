@@ -9,10 +9,11 @@ from __future__ import annotations
 import datetime as dt
 import json
 import math
-import os
 from pathlib import Path
 
 import numpy as np
+
+from pipeline._io import atomic_write_text, to_jsonable
 
 __all__ = ["DEFAULT_COLUMNS", "write_controller_log", "write_tektronix_csv",
            "write_rohde_schwarz_csv", "write_session_toml", "write_volunteer_toml", "write_json",
@@ -20,15 +21,6 @@ __all__ = ["DEFAULT_COLUMNS", "write_controller_log", "write_tektronix_csv",
 
 DEFAULT_COLUMNS = {"time": "t_s", "angle": "angle_deg", "command": "command_vpp",
                    "setpoint": "setpoint_deg", "antagonist": "antagonist_vpp", "stim": "stim"}
-
-
-def _atomic_write(path: Path, text: str, *, newline: str = "\n") -> Path:
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "w", encoding="utf-8", newline=newline) as fh:
-        fh.write(text)
-    os.replace(tmp, path)
-    return path
 
 
 def _fmt(values, spec: str, decimal: str) -> np.ndarray:
@@ -84,7 +76,7 @@ def write_controller_log(path, *, t_s, angle, command_vpp, setpoint_deg=None, an
     for _, c in cols[1:]:
         body = np.char.add(np.char.add(body, sep), c)
     lines = [f"# {c}" for c in comments] + [sep.join(name for name, _ in cols)] + body.tolist()
-    return _atomic_write(path, "\n".join(lines) + "\n")
+    return atomic_write_text(path, "\n".join(lines) + "\n")
 
 
 def _tek_time(t: np.ndarray, header_rows: int) -> list[str]:
@@ -127,7 +119,7 @@ def write_tektronix_csv(path, *, samples, sample_interval_s: float, trigger_poin
     for i in range(n):
         key, val = header[i] if i < len(header) else ("", "")
         lines.append(f"{key},{val},,{times[i]},{values[i]},")
-    return _atomic_write(path, "\r\n".join(lines) + "\r\n", newline="")
+    return atomic_write_text(path, "\r\n".join(lines) + "\r\n")
 
 
 def write_rohde_schwarz_csv(path, *, t_s, channels: dict, max_first) -> Path:
@@ -159,7 +151,7 @@ def write_rohde_schwarz_csv(path, *, t_s, channels: dict, max_first) -> Path:
     rows[0::2] = row_a
     rows[1::2] = row_b
     header = ",".join(["in s"] + [f"{c} in V" for c in names])
-    return _atomic_write(path, header + "\n" + "\n".join(rows.tolist()) + "\n")
+    return atomic_write_text(path, header + "\n" + "\n".join(rows.tolist()) + "\n")
 
 
 def _toml_value(v) -> str:
@@ -211,31 +203,15 @@ def toml_text(doc: dict, comments: tuple[str, ...] = ()) -> str:
 
 def write_session_toml(path, manifest: dict, *, comments: tuple[str, ...] = ()) -> Path:
     """``session.toml`` (schema ``fes-session/1``) from a dict in manifest key order."""
-    return _atomic_write(path, toml_text(manifest, comments))
+    return atomic_write_text(path, toml_text(manifest, comments))
 
 
 def write_volunteer_toml(path, info: dict) -> Path:
     """Optional ``volunteer.toml`` (id, condition, notes)."""
-    return _atomic_write(path, toml_text(info))
-
-
-def _clean(obj):
-    if isinstance(obj, dict):
-        return {str(k): _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    if isinstance(obj, (np.floating, float)):
-        v = float(obj)
-        return None if not math.isfinite(v) else float(f"{v:.6g}")
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    if isinstance(obj, (dt.date, dt.datetime)):
-        return obj.isoformat()
-    return obj
+    return atomic_write_text(path, toml_text(info))
 
 
 def write_json(path, doc: dict) -> Path:
     """JSON with floats at 6 significant digits and NaN written as null (deterministic)."""
-    return _atomic_write(path, json.dumps(_clean(doc), indent=1, ensure_ascii=False) + "\n")
+    text = json.dumps(to_jsonable(doc, significant_digits=6), indent=1, ensure_ascii=False)
+    return atomic_write_text(path, text + "\n")

@@ -30,7 +30,6 @@ trials follow each other as they were recorded. Entities:
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -38,6 +37,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from pipeline._io import atomic_path
 from pipeline.store import Session
 
 #: Application id of every recording.
@@ -266,19 +266,14 @@ def write_session_recording(session: Session, analysis_doc: Mapping | None,
         ``out_path``.
     """
     out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_path.with_name(f".{out_path.name}.{os.getpid()}.tmp")
     rec = _recording(session)
-    try:
-        rec.save(tmp, default_blueprint=session_blueprint())
-        log_session(rec, session, analysis_doc)
-        rec.flush()
-        rec.disconnect()
-        os.replace(tmp, out_path)
-    except BaseException:
-        rec.disconnect()
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_path(out_path) as tmp:
+        try:
+            rec.save(tmp, default_blueprint=session_blueprint())
+            log_session(rec, session, analysis_doc)
+            rec.flush()
+        finally:
+            rec.disconnect()
     return out_path
 
 

@@ -13,7 +13,8 @@ import os
 from dataclasses import replace
 from pathlib import Path
 
-from pipeline import runner
+from pipeline import run as runner
+from pipeline._io import dump_json, read_json
 from pipeline.errors import FormatError
 
 MANIFEST = """schema = "fes-session/1"
@@ -51,7 +52,7 @@ def make_cohort(root: Path, n: int) -> list[Path]:
     return folders
 
 
-def fake_ingest(*, ctx, in_files, out_files, config):
+def fake_ingest(*, ctx, in_files, out_files, config):  # noqa: ARG001 - worker signature
     data = b""
     for name in sorted(in_files):
         path = in_files.pop(name)
@@ -66,19 +67,19 @@ def fake_ingest(*, ctx, in_files, out_files, config):
 def fake_analyze(*, ctx, in_files, out_files, config):
     data = in_files.pop("mcap").read_bytes()
     if b"BUG" in data:
-        {}["missing"]  # noqa: B018 - an unexpected exception inside a stage
+        {}["missing"]
     doc = {"volunteer": ctx.volunteer, "session": ctx.session, "bytes": len(data),
            "gain": config["params"]["gain"] * 1.5}
-    out_files["analysis"].write_text(runner.dump_json(doc))
+    out_files["analysis"].write_text(dump_json(doc))
 
 
-def fake_rerun(*, ctx, in_files, out_files, config):
+def fake_rerun(*, ctx, in_files, out_files, config):  # noqa: ARG001 - worker signature
     in_files.pop("mcap")
     in_files.pop("analysis")
     out_files["rrd"].write_bytes(b"rrd")
 
 
-def fake_tables(*, ctx, in_files, out_files, config):
+def fake_tables(*, ctx, in_files, out_files, config):  # noqa: ARG001 - worker signature
     docs = ctx.load_docs(in_files)
     lines = ["volunteer,session,bytes,gain"] + [
         f"{d['volunteer']},{d['session']},{d['bytes']},{d['gain']}" for d in docs]
@@ -86,16 +87,17 @@ def fake_tables(*, ctx, in_files, out_files, config):
         out_files[name].write_text("\n".join(lines) + "\n")
 
 
-def fake_report(*, ctx, in_files, out_files, config):
-    summary = runner._read_json(in_files.pop("sessions"))
+def fake_report(*, ctx, in_files, out_files, config):  # noqa: ARG001 - worker signature
+    summary = read_json(in_files.pop("sessions"))
     failed = [s["volunteer"] for s in summary["sessions"] if s["status"] == "failed"]
     docs = ctx.load_docs(in_files)
     for name in ["index.html", "cohort.html"] + [f"{d['volunteer']}.html" for d in docs]:
         out_files[name].write_text(f"<html>{name} {len(docs)} failed: {failed}</html>")
 
 
-def analyze_config(config):
-    return {"params": {"gain": 2.0, **config.get("analyze", {})}}
+def analyze_config(params):
+    # a stand-in "gain" read from a real parameter, so that --params changes the cache key
+    return {"params": {"gain": params.metrics.settling_band * 40}}
 
 
 FAKES = {

@@ -22,8 +22,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline import cli, runner
-from pipeline._cache import is_temp_name
+from pipeline import cli
+from pipeline import run as runner
+from pipeline._io import is_temp_name
 from pipeline._resources import load_schema
 from pipeline.session import discover_sessions, read_manifest
 from pipeline.store import read_session

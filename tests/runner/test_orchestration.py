@@ -12,10 +12,10 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import runner
+from pipeline import run as runner
 
 sys.path.insert(0, str(Path(__file__).parent))  # spawned workers inherit sys.path
-from runner_fakes import FAKES, make_cohort  # noqa: E402
+from runner_fakes import FAKES, make_cohort
 
 
 def run(root, out, **kwargs):
@@ -83,21 +83,28 @@ def test_changing_one_file_reruns_only_that_session_and_the_cohort(cohort):
 def test_config_slice_and_force_invalidate(cohort):
     root, _, out = cohort
     run(root, out)
-    report = run(root, out, config={"analyze": {"gain": 3.0}})
+    report = run(root, out, params={"metrics": {"settling_band": 0.075}})
     got = actions(report)
     assert got[("V00/2019-05-03_right", "ingest")] == "skipped"
     assert got[("V00/2019-05-03_right", "analyze")] == "ran"
     reason = next(r["reason"] for r in report.stage_log() if r["stage"] == "analyze")
     assert reason == "config changed (params)"
-    report = run(root, out, config={"analyze": {"gain": 3.0}}, force=True)
+    report = run(root, out, params={"metrics": {"settling_band": 0.075}}, force=True)
     assert set(actions(report).values()) == {"ran"}
     assert all(r["reason"] == "forced (--force)" for r in report.stage_log())
 
 
-def test_config_with_a_global_key_is_refused(cohort):
+def test_an_unknown_or_mistyped_parameter_is_refused_before_anything_is_touched(cohort):
     root, _, out = cohort
-    with pytest.raises(runner.UsageError, match="not stage names"):
-        run(root, out, config={"jobs": 4})
+    run(root, out)
+    before = sorted((p.relative_to(out), p.read_bytes()) for p in out.rglob("*") if p.is_file())
+    with pytest.raises(runner.UsageError, match="unknown section"):
+        run(root, out, params={"jobs": 4})
+    with pytest.raises(runner.UsageError,
+                       match=r"metrics.settling_band: expected a finite number, got '5%'"):
+        run(root, out, params={"metrics": {"settling_band": "5%"}})
+    after = sorted((p.relative_to(out), p.read_bytes()) for p in out.rglob("*") if p.is_file())
+    assert after == before
 
 
 def test_missing_or_tampered_output_is_recomputed(cohort):
@@ -152,7 +159,7 @@ def test_format_error_fails_one_session_verbatim_others_complete(cohort):
     assert actions(fixed)[("V01/2019-05-03_right", "ingest")] == "ran"
 
 
-def test_unexpected_exception_names_type_and_project_frame(cohort, monkeypatch):
+def test_unexpected_exception_names_type_and_project_frame(cohort):
     root, folders, out = cohort
     (folders[0] / "ol_log.csv").write_text("BUG\n")
     report = run(root, out)
@@ -160,7 +167,7 @@ def test_unexpected_exception_names_type_and_project_frame(cohort, monkeypatch):
     assert failed.volunteer == "V00"
     assert failed.error.startswith("KeyError: 'missing'")
     assert failed.log[-1]["stage"] == "analyze" and failed.log[-1]["action"] == "failed"
-    assert failed.traceback and any("pipeline/runner.py" in line for line in failed.traceback)
+    assert failed.traceback and any("pipeline/run/engine.py" in line for line in failed.traceback)
     assert report.exit_code == 1
     # not a data error: retried on the next run (the code may have been fixed)
     again = run(root, out)
@@ -283,7 +290,7 @@ def test_a_stage_that_cannot_be_imported_fails_its_stage_not_the_run(cohort):
 
     root, _, out = cohort
 
-    def broken_config(config):
+    def broken_config(params):  # noqa: ARG001 - stage_config signature
         raise runner.StageUnavailable("stage 'analyze' needs pipeline.nowhere.params (gone)")
 
     registry = {**FAKES, "analyze": replace(FAKES["analyze"], stage_config=broken_config)}

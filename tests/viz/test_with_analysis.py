@@ -18,7 +18,7 @@ REL = "/analysis/angle_from_baseline"
 
 @pytest.fixture
 def analysed(session):
-    from pipeline.runner import dump_json
+    from pipeline._io import dump_json
 
     doc = json.loads(dump_json(analyze_session(session)))
     jsonschema.validate(doc, load_schema("analysis.schema"))

@@ -17,7 +17,7 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 
-logger = logging.getLogger("pipeline.runner")
+logger = logging.getLogger("pipeline.run")
 
 # Several worker processes on few cores: one BLAS/OpenMP thread each avoids oversubscription and
 # keeps floating-point reductions identical whichever executor ran the task.
@@ -30,7 +30,7 @@ def _worker_init() -> None:
 
 
 def default_jobs() -> int:
-    """Number of CPUs this process may use."""
+    """Return the number of CPUs this process may use."""
     try:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
@@ -101,9 +101,12 @@ class Executor:
         return self._collect(fn, tasks, futures)
 
     def _collect(self, fn, tasks, futures) -> Iterator[tuple[int, object]]:
-        """A worker that dies (killed, out of memory, a crash in native code) breaks the pool and
+        """Yield the outcomes; retry the tasks of a broken pool one by one.
+
+        A worker that dies (killed, out of memory, a crash in native code) breaks the pool and
         every task still in it. Those tasks are retried one by one, each in a fresh single-worker
-        pool, so that only the task that kills its worker fails (with the pool error)."""
+        pool, so that only the task that kills its worker fails (with the pool error).
+        """
         broken: list[int] = []
         for future in as_completed(futures):
             try:

@@ -1,4 +1,4 @@
-"""Content hashing, atomic writes and per-stage cache records for the runner.
+"""Content hashing and per-stage cache records for the runner.
 
 The cache follows MNE-BIDS-Pipeline's ``ConditionalStepMemory`` (STYLE.md section 2.6): the key of
 one stage of one session is the SHA-256 of the stage name, the package version, the stage's own
@@ -14,22 +14,18 @@ that the next run detects.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
-import os
-import re
 from dataclasses import dataclass
 from pathlib import Path
+
+from pipeline._io import atomic_write_text
 
 _CHUNK_BYTES = 1 << 20
 # (resolved path) -> ((size, mtime_ns, inode), sha256): saves re-reading a file twice in one process
 # (an MCAP is the output of ingest and the input of analyze and rerun).
 _HASH_MEMO: dict[str, tuple[tuple[int, int, int], str]] = {}
-
-# Temporary names: ".<stem>.tmp<pid><suffix>" beside the final file (same file system, so
-# os.replace is atomic); the suffix is kept because some writers choose a format by extension.
-_TEMP_RE = re.compile(r"^\..+\.tmp\d+(\.[^.]+)?$")
-
 
 def sha256_file(path: str | Path) -> str:
     """SHA-256 (hex) of a file's bytes, memoised on (size, mtime, inode) within this process."""
@@ -55,38 +51,8 @@ def sha256_json(obj) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
-def temp_path(final: str | Path) -> Path:
-    """A temporary name beside ``final``, unique to this process."""
-    final = Path(final)
-    return final.with_name(f".{final.stem}.tmp{os.getpid()}{final.suffix}")
-
-
-def is_temp_name(name: str) -> bool:
-    """True for names made by :func:`temp_path` (left behind by a killed run)."""
-    return bool(_TEMP_RE.match(name))
-
-
-def commit(tmp: str | Path, final: str | Path) -> None:
-    """Rename a finished temporary file onto its final name (atomic on one file system)."""
-    os.replace(tmp, final)
-
-
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary name, so ``path`` is never partial."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temp_path(path)
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-        commit(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def atomic_write_text(path: str | Path, text: str) -> None:
-    """Text variant of :func:`atomic_write_bytes` (UTF-8, ``\\n`` line ends)."""
-    atomic_write_bytes(path, text.encode("utf-8"))
+class MissingInput(FileNotFoundError):
+    """A declared input of a stage does not exist (an earlier stage has not run or failed)."""
 
 
 @dataclass(frozen=True)
@@ -106,6 +72,12 @@ class Decision:
     error : str or None
         On a skip: the data error this stage raised before on exactly these inputs (see
         :meth:`StageMemory.save_failure`); the stage is then failed again without running.
+    previous_outputs : tuple of Path
+        The outputs the last record lists (removed when a new run no longer writes them).
+    warnings : tuple of str
+        On a skip: the warnings the stage raised when it ran (carried into ``run.json``).
+    facts : dict or None
+        On a skip: what the worker returned when it ran (e.g. the trials it could not analyse).
     """
 
     run: bool
@@ -113,6 +85,9 @@ class Decision:
     key: str
     inputs: dict
     error: str | None = None
+    previous_outputs: tuple[Path, ...] = ()
+    warnings: tuple[str, ...] = ()
+    facts: dict | None = None
 
 
 class StageMemory:
@@ -134,12 +109,19 @@ class StageMemory:
         self.version = version
 
     def _load(self) -> dict | None:
+        # Any unreadable record (missing, corrupt, or a path the OS refuses) is "no record".
         try:
             with open(self.record_path, encoding="utf-8") as fh:
                 record = json.load(fh)
-        except (FileNotFoundError, json.JSONDecodeError, UnicodeDecodeError):
+        except (OSError, ValueError):
             return None
         return record if isinstance(record, dict) else None
+
+    def recorded_outputs(self) -> list[Path]:
+        """Return the output paths of the current record (none when there is no readable record)."""
+        record = self._load() or {}
+        paths = record.get("output_paths", {})
+        return [Path(p) for p in paths.values()] if isinstance(paths, dict) else []
 
     def check(self, in_files: dict, config: dict, out_files: dict, *, force: bool,
               dynamic_dir: Path | None = None) -> Decision:
@@ -161,21 +143,25 @@ class StageMemory:
         """
         missing = sorted(name for name, p in in_files.items() if not Path(p).is_file())
         if missing:
-            raise FileNotFoundError(
-                f"stage {self.stage!r}: input file(s) missing: "
+            raise MissingInput(
+                f"stage {self.stage}: input file(s) missing: "
                 + ", ".join(str(in_files[name]) for name in missing)
-            )
+                + " (written by an earlier stage: run fes run ROOT --out OUT, or the stage "
+                "that writes it, first)")
         inputs = {name: sha256_file(p) for name, p in sorted(in_files.items())}
         key = sha256_json(
             {"stage": self.stage, "version": self.version, "config": config, "inputs": inputs}
         )
 
+        record = self._load()
+        previous = tuple(self.recorded_outputs()) if record is not None else ()
+
         def decide(run: bool, reason: str) -> Decision:
-            return Decision(run=run, reason=reason, key=key, inputs=inputs)
+            return Decision(run=run, reason=reason, key=key, inputs=inputs,
+                            previous_outputs=previous)
 
         if force:
             return decide(True, "forced (--force)")
-        record = self._load()
         if record is None:
             return decide(True, "no cache record (first run)")
         if record.get("key") != key:
@@ -198,7 +184,10 @@ class StageMemory:
                 return decide(True, f"output {name} missing ({path})")
             if sha256_file(path) != recorded_outputs[name]:
                 return decide(True, f"output {name} changed since it was written ({path})")
-        return decide(False, "cache hit: inputs, config and version unchanged, outputs verified")
+        return Decision(run=False, key=key, inputs=inputs, previous_outputs=previous,
+                        reason="cache hit: inputs, config and version unchanged, outputs verified",
+                        warnings=tuple(record.get("warnings") or ()),
+                        facts=record.get("facts") or None)
 
     def _why_changed(self, record: dict, config: dict, inputs: dict) -> str:
         reasons = []
@@ -223,8 +212,12 @@ class StageMemory:
             reasons.append(f"inputs changed ({shown})")
         return "; ".join(reasons) or "cache key changed"
 
-    def save(self, decision: Decision, config: dict, out_files: dict, *, seconds: float) -> None:
-        """Record a successful run (call after every output was renamed into place)."""
+    def save(self, decision: Decision, config: dict, out_files: dict, *, seconds: float,
+             warnings: list[str] | tuple[str, ...] = (), facts: dict | None = None) -> None:
+        """Record a successful run (call after every output was renamed into place).
+
+        ``warnings`` and ``facts`` (what the worker returned) are replayed on a cache hit.
+        """
         record = {
             "stage": self.stage,
             "version": self.version,
@@ -234,6 +227,8 @@ class StageMemory:
             "outputs": {name: sha256_file(p) for name, p in sorted(out_files.items())},
             "output_paths": {name: str(p) for name, p in sorted(out_files.items())},
             "seconds": round(seconds, 3),
+            "warnings": list(warnings),
+            "facts": facts,
         }
         self._write(record)
 
@@ -249,4 +244,5 @@ class StageMemory:
 
     def forget(self) -> None:
         """Delete the record (the outputs it described are gone or stale)."""
-        self.record_path.unlink(missing_ok=True)
+        with contextlib.suppress(OSError, ValueError):  # an unusable path holds no record
+            self.record_path.unlink(missing_ok=True)
