@@ -61,9 +61,9 @@ def test_tables_match_the_goldens(example_analyzed):
 def _regenerate() -> None:  # pragma: no cover - a maintenance command
     import tempfile
 
+    from pipeline._io import dump_json
     from pipeline.analyze import analyze_session
     from pipeline.ingest import ingest_session
-    from pipeline.runner import dump_json
     from pipeline.session import discover_sessions, read_manifest
     from pipeline.store import read_session
 
