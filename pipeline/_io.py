@@ -19,7 +19,9 @@ import re
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 
-_TEMP_RE = re.compile(r"^\..+\.tmp\d+(\.[^.]+)?$")
+# The one scheme, plus ``.<name>.<pid>.tmp``: what the writers of version 0.1.0 made, which a
+# killed run of that version may have left in an OUT that this version now cleans.
+_TEMP_RE = re.compile(r"^\..+(\.tmp\d+(\.[^.]+)?|\.\d+\.tmp)$")
 
 
 def temp_path(final: str | Path) -> Path:

@@ -198,7 +198,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("simulate", parents=[_quiet_only("print nothing on success")],
                        help="write a simulated cohort")
     p.add_argument("--cohort", choices=("souza2019", "example", "elbow"), required=True,
-                   help="which cohort: souza2019 (the source's 8 volunteers), example (the "
+                   help="which cohort: souza2019 (the source's protocol, 16 sessions of 11 "
+                        "volunteers), example (the "
                         "2 sessions in datasets/example), elbow")
     p.add_argument("--out", metavar="DIR", type=Path, required=True,
                    help="folder to write the session folders into (created; must not be a file)")
