@@ -382,22 +382,11 @@ def analyze(session: Session, *, params: dict | None = None) -> SessionAnalysis:
 
 
 def analyze_session(session: Session, *, params: dict | None = None) -> dict:
-    """Analyse one session read from its MCAP into its ``analysis.json`` document.
+    """Analyse one session into its ``analysis.json`` document: :func:`analyze`, as JSON.
 
-    Parameters
-    ----------
-    session : Session
-        From :func:`pipeline.read_session`.
-    params : dict, optional
-        Overrides of :func:`default_params`, by section (``{"metrics": {"settling_band": 0.02}}``).
-        Unknown sections or keys raise ``ValueError``.
-
-    Returns
-    -------
-    dict
-        ``analyze(session, params=params).to_json()``: the document of
-        ``schemas/analysis.schema.json``, JSON-ready (no NaN; a null value carries its reason in
-        the nearest ``reasons`` object), checked against the schema.
+    Takes the arguments of :func:`analyze` and returns ``analyze(...).to_json()``: the document
+    of ``schemas/analysis.schema.json``, JSON-ready (no NaN; a null value carries its reason in
+    the nearest ``reasons`` object), checked against the schema.
     """
     return analyze(session, params=params).to_json()
 

@@ -136,17 +136,35 @@ def test_unknown_parameter_is_rejected_by_name():
         analyze_session(_session(), params={"metrics": {"settling_bnd": 0.02}})
 
 
+def _without_stimulation(session: Session, trial_id: str) -> Session:
+    """``session`` with trial ``trial_id``'s stimulator never on: that trial cannot be analysed."""
+    trial = session.trials[trial_id]
+    trial.command["on"] = False
+    trial.command["agonist_vpp"] = 0.0
+    return session
+
+
 def test_trial_without_stimulation_keeps_its_row_with_reasons():
-    session = _session()
-    ol = session.trials["ol"]
-    ol.command["on"] = False
-    ol.command["agonist_vpp"] = 0.0
-    doc = analyze_session(session)
+    from pipeline.analysis.metrics import METRIC_NAMES
+    from pipeline.document import SessionAnalysis
+    from pipeline.report.tables import trials_table
+
+    doc = analyze_session(_without_stimulation(_session(), "ol"))
     row = next(t for t in doc["trials"] if t["trial"] == "ol")
     assert "stimulation never starts" in row["error"]
-    assert row["metrics"]["emd_s"] is None
+    assert doc["failed_trials"] == {"ol": row["error"]}
     assert doc["plant"] is None
     assert all(t["replay"] is None or t["replay"]["r"] is None for t in doc["trials"])
+    # Every metric of the result object is there, empty, with the trial's error as its reason.
+    assert {n: row["metrics"][n] for n in METRIC_NAMES} == dict.fromkeys(METRIC_NAMES)
+    assert row["metrics"]["reasons"] == dict.fromkeys(METRIC_NAMES, row["error"])
+    typed = SessionAnalysis.from_json(doc).trial("ol")
+    assert typed.error == row["error"] and typed.first_order is None
+    assert typed.reason("first_order") == row["error"]
+    # Its trials.csv row keeps the protocol and leaves every measured cell empty.
+    csv_row = trials_table([doc]).set_index("trial").loc["ol"]
+    assert csv_row["volunteer"] == "V01" and csv_row["kind"] == "open_loop"
+    assert csv_row[["emd_s", "kp_deg_per_v", "arx_fit_pct", "n_slips"]].isna().all()
 
 
 @pytest.mark.parametrize(
@@ -220,28 +238,6 @@ def test_trajectory_command_is_the_log_row_at_each_grid_time():
     assert np.array_equal(np.array(row["trajectory"]["command_vpp"]), nearest_row)
 
 
-def test_failed_trial_row_has_every_metric_empty_with_the_reason_and_a_csv_row():
-    from pipeline.analysis.metrics import METRIC_NAMES
-    from pipeline.document import SessionAnalysis
-    from pipeline.report.tables import trials_table
-
-    session = _session()
-    ol = session.trials["ol"]
-    ol.command["on"] = False
-    ol.command["agonist_vpp"] = 0.0
-    doc = analyze_session(session)
-    row = next(t for t in doc["trials"] if t["trial"] == "ol")
-    assert {n: row["metrics"][n] for n in METRIC_NAMES} == dict.fromkeys(METRIC_NAMES)
-    assert row["metrics"]["reasons"] == {n: row["error"] for n in METRIC_NAMES}
-    typed = SessionAnalysis.from_json(doc).trial("ol")
-    assert typed.error == row["error"] and typed.first_order is None
-    assert typed.reason("first_order") == row["error"]
-    csv_row = trials_table([doc]).set_index("trial").loc["ol"]
-    assert csv_row["volunteer"] == "V01" and csv_row["kind"] == "open_loop"
-    assert csv_row[["emd_s", "kp_deg_per_v", "arx_fit_pct"]].isna().all()
-    assert doc["failed_trials"] == {"ol": row["error"]}
-
-
 def test_a_new_metric_costs_its_result_object_and_one_columns_row(monkeypatch):
     """Issue 11 acceptance: a metric is added in metrics.py and COLUMNS, nothing else.
 
@@ -276,10 +272,9 @@ def test_a_new_metric_costs_its_result_object_and_one_columns_row(monkeypatch):
                          **columns.metric("fake_s", shown=2))
     monkeypatch.setattr(columns, "COLUMNS", (*columns.COLUMNS, row))
 
-    session = _session()
-    session.trials["t02"].command["on"] = False  # a failed trial carries the metric too
-    session.trials["t02"].command["agonist_vpp"] = 0.0
-    doc = analyze_session(session)  # validated against schemas/analysis.schema.json
+    # t02 fails: a failed trial carries the metric too. The document is validated against
+    # schemas/analysis.schema.json, unchanged.
+    doc = analyze_session(_without_stimulation(_session(), "t02"))
     by_id = {t["trial"]: t for t in doc["trials"]}
     fake = by_id["t01"]["metrics"]["emd_s"] + 1.0
     assert by_id["t01"]["metrics"]["fake_s"] == fake
