@@ -1,8 +1,11 @@
 """Cohort tables built from analysis.json documents (DESIGN.md section 5).
 
-``trials_table`` flattens every trial of every document into one row; ``correlation_table``
-correlates the onset-aligned smoothed trajectories of every pair of trials. Both are pure: the
-runner writes them to ``OUT/tables/``.
+``trials_table`` flattens every trial of every document into one row, one column per entry of
+:data:`pipeline.columns.COLUMNS` (a new column is a row there, not a change here);
+``correlation_table`` correlates the onset-aligned smoothed trajectories of every pair of
+trials. Both are pure and take typed documents (:class:`pipeline.document.SessionAnalysis`) or
+their JSON. :func:`write_csv` is the one writer of ``OUT/tables/*.csv``: floats rounded to their
+column's digits, formula-like text neutralised, written atomically.
 """
 
 from __future__ import annotations
@@ -25,12 +28,6 @@ TRIALS_EXTRA_COLUMNS = tuple(c.key for c in _columns.COLUMNS if not c.contract)
 #: The contract columns of ``OUT/tables/correlations.csv``, then the extras.
 CORRELATION_COLUMNS = tuple(c.key for c in _columns.CORRELATION_COLUMNS if c.contract)
 CORRELATION_EXTRA_COLUMNS = tuple(c.key for c in _columns.CORRELATION_COLUMNS if not c.contract)
-
-
-def _section(mapping: Mapping | None, key: str) -> Mapping:
-    """``mapping[key]`` when it is a mapping, else an empty one (missing and null sections)."""
-    value = (mapping or {}).get(key)
-    return value if isinstance(value, Mapping) else {}
 
 
 def _typed(frame: pd.DataFrame, spec) -> pd.DataFrame:
@@ -250,6 +247,11 @@ def csv_text(frame: pd.DataFrame) -> str:
 
 
 def write_csv(frame: pd.DataFrame, path) -> None:
-    """Write :func:`csv_text` of ``frame`` to ``path`` (the one place cohort CSVs are written)."""
-    with open(path, "w", encoding="utf-8", newline="") as fh:
-        fh.write(csv_text(frame))
+    """Write :func:`csv_text` of ``frame`` to ``path`` (the one place cohort CSVs are written).
+
+    Through a temporary name (:func:`pipeline._io.atomic_write_text`): ``path`` is never
+    half-written.
+    """
+    from pipeline._io import atomic_write_text
+
+    atomic_write_text(path, csv_text(frame))
