@@ -528,10 +528,13 @@ class TrialAnalysis:
                  "stim_on_s", "stim_off_s", "trajectory", "n_samples", "onset_source",
                  "alignment", "smoothing", "slips", "warnings", "error", *_SECTIONS}
         extra = {k: v for k, v in data.items() if k not in known}
+        trial_id, kind, muscles, period = _required(
+            data, ("trial", "kind", "muscles", "log_period_s"), "analysis.json",
+            f"trial {data.get('trial')!r}")
         window = Window(data.get("stim_on_s"), data.get("stim_off_s"), data.get("onset_source"),
-                        data["log_period_s"], data.get("n_samples"))
+                        period, data.get("n_samples"))
         sections = {name: kind.from_json(data.get(name)) for name, kind in _SECTIONS.items()}
-        return cls(trial=data["trial"], kind=data["kind"], muscles=data["muscles"],
+        return cls(trial=trial_id, kind=kind, muscles=muscles,
                    target_deg=data.get("target_deg"),
                    antagonist_ratio=data.get("antagonist_ratio"), window=window,
                    trajectory=Trajectory.from_json(data.get("trajectory") or {}),
@@ -653,14 +656,24 @@ class SessionAnalysis:
         known = {"schema", "version", "volunteer", "session", "date", "joint", "side",
                  "condition", "params", "failed_trials", "trials", *_SESSION_SECTIONS}
         extra = {k: v for k, v in doc.items() if k not in known}
-        return cls(volunteer=doc["volunteer"], session=doc["session"], joint=doc["joint"],
-                   side=doc["side"], date=doc.get("date"), condition=doc.get("condition"),
+        volunteer, session, joint, side = _required(
+            doc, ("volunteer", "session", "joint", "side"), source)
+        return cls(volunteer=volunteer, session=session, joint=joint,
+                   side=side, date=doc.get("date"), condition=doc.get("condition"),
                    params=doc.get("params") or {},
                    **{name: kind.from_json(doc.get(name))
                       for name, kind in _SESSION_SECTIONS.items()},
                    failed_trials=doc.get("failed_trials") or {},
                    trials=tuple(TrialAnalysis.from_json(t) for t in doc.get("trials") or ()),
                    version=doc.get("version"), schema=doc.get("schema"), extra=extra)
+
+
+def _required(data: Mapping, keys: Sequence[str], source: str, where: str = "") -> list:
+    """Return the values of ``keys`` in ``data`` (FormatError naming the first one missing)."""
+    missing = [k for k in keys if k not in data]
+    if missing:
+        raise FormatError(source, None, f"{where}{': ' if where else ''}no {missing[0]!r} member")
+    return [data[k] for k in keys]
 
 
 def as_documents(docs: Sequence[Mapping | SessionAnalysis] | Any, *,

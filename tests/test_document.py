@@ -69,6 +69,16 @@ def test_schema_violations_name_the_member(golden_docs):
         validate(doc)
 
 
+def test_unchecked_reading_names_a_missing_member(golden_docs):
+    doc = copy.deepcopy(golden_docs[0])
+    del doc["trials"][2]["log_period_s"]
+    with pytest.raises(FormatError, match="trial 't02': no 'log_period_s' member"):
+        SessionAnalysis.from_json(doc, check=False)
+    del doc["side"]
+    with pytest.raises(FormatError, match="V01.json: no 'side' member"):
+        SessionAnalysis.from_json(doc, check=False, source="V01.json")
+
+
 def test_to_json_checks_what_it_writes(golden_docs):
     typed = SessionAnalysis.from_json(golden_docs[0])
     import dataclasses
