@@ -193,10 +193,12 @@ COLUMNS: tuple[Column, ...] = (
            **metric("emd_s", contract=True, shown=2)),
     Column("ppm_s", "first passage PPM", "s", 3, "First time the angle reaches the target.",
            **metric("ppm_s", contract=True, shown=2)),
-    Column("overshoot_deg", "overshoot", "deg", 3, "Largest excess over the target after PPM.",
+    Column("overshoot_deg", "overshoot, maximum", "deg", 3,
+           "Largest excess over the target after PPM (a late oscillation counts; not the "
+           "source's UM, which is overshoot_first_peak_deg).",
            **metric("overshoot_deg", contract=True, shown=1)),
-    Column("settling_s", "settling TA", "s", 3,
-           "Start of the final stay within the settling band of the target.",
+    Column("settling_s", "settling, final entry (TA)", "s", 3,
+           "Start of the final stay within the settling band of the target (the source's TA).",
            **metric("settling_s", contract=True, shown=2)),
     Column("delta_v_vpp", "ΔV commanded", "Vpp", 3,
            "Commanded agonist amplitude at t_off minus that at PPM.",
@@ -240,12 +242,22 @@ COLUMNS: tuple[Column, ...] = (
            member("replay", "r"), member_reason("replay", "r"), contract=True),
     Column("replay_rmse_deg", "replay RMSE", "deg", 3, "RMS difference of that replay.",
            member("replay", "rmse_deg"), member_reason("replay", "rmse_deg"), contract=True),
+    Column("overshoot_first_peak_deg", "overshoot, first peak (UM)", "deg", 3,
+           "Excess over the target at the first peak after PPM (the source's UM).",
+           **metric("overshoot_first_peak_deg", contract=True, shown=1)),
+    Column("late_oscillation_s", "late oscillation", "s", 3,
+           "Time the angle leaves the settling band again after it first settled.",
+           **metric("late_oscillation_s", contract=True, shown=2)),
     # Extras, after the contract columns.
     Column("condition", "condition", None, None, "Volunteer's condition.", _session("condition"),
            kind="text"),
     Column("controller_type", "controller", None, None, "Recorded control law.",
            _controller_type, kind="text"),
-    Column("overshoot_pct", "overshoot", "% of target", 2, "Overshoot in percent of the target.",
+    Column("settling_first_entry_s", "settling, first entry", "s", 3,
+           "First entry into the settling band of the target.",
+           **metric("settling_first_entry_s", shown=2)),
+    Column("overshoot_pct", "overshoot, maximum", "% of target", 2,
+           "Maximum overshoot in percent of the target.",
            **metric("overshoot_pct", shown=1)),
     Column("delta_v_source", "ΔV source", None, None, "Source of delta_v_vpp.",
            **metric("delta_v_source", kind="text")),
@@ -277,8 +289,9 @@ COLUMNS: tuple[Column, ...] = (
 
 #: The report's trials table shows these first, in this order (the source's Tabelas 4, 6, 7),
 #: then any other column with ``shown`` set, in ``COLUMNS`` order.
-REPORT_ORDER = ("kc", "tc", "target_deg", "emd_s", "overshoot_deg", "overshoot_pct", "ppm_s",
-                "settling_s", "delta_v_vpp", "delta_v_measured_vpp", "rise_time_s",
+REPORT_ORDER = ("kc", "tc", "target_deg", "emd_s", "overshoot_first_peak_deg", "overshoot_deg",
+                "overshoot_pct", "ppm_s", "settling_s", "settling_first_entry_s",
+                "late_oscillation_s", "delta_v_measured_vpp", "delta_v_vpp", "rise_time_s",
                 "steady_error_deg")
 
 #: The columns of ``OUT/tables/correlations.csv`` (computed by ``correlation_table``).
@@ -296,6 +309,14 @@ CORRELATION_COLUMNS: tuple[Column, ...] = (
     Column("session_a", "session A", None, None, "Session of the first trial.", kind="text"),
     Column("session_b", "session B", None, None, "Session of the second trial.", kind="text"),
     Column("reason", "reason", None, None, "Why r is missing.", kind="text"),
+    Column("window_s", "common window", "s", 3,
+           "End of the common stimulation window the pair was compared on, after onset."),
+    Column("r_shape", "r shape", None, 4,
+           "Lin's concordance of the two trajectories divided by their targets."),
+    Column("n_eff", "effective N", None, 2,
+           "Independent samples behind r (Bartlett's correction for autocorrelation)."),
+    Column("p_eff", "p (effective N)", None, None,
+           "Two-sided p of r on n_eff - 2 degrees of freedom."),
 )
 
 

@@ -331,10 +331,11 @@ def pairwise_correlations(
     dt_s : float, optional
         Common grid step; default the largest median sampling step over all trajectories (so a
         pair's r equals ``trial_correlation(..., dt_s=dt_s)`` with that step).
-    windows_s : mapping key -> float, optional
-        Stimulation duration of each trajectory, seconds (every key, or None for record ends).
-    targets_deg : mapping key -> float, optional
-        Target of each trajectory, degrees, for ``r_shape``.
+    windows_s : mapping key -> float or None, optional
+        Stimulation duration of each trajectory, seconds (every key; a None value, or no
+        mapping, means that trajectory's record end).
+    targets_deg : mapping key -> float or None, optional
+        Target of each trajectory, degrees, for ``r_shape`` (NaN for pairs with a None).
 
     Returns
     -------
@@ -388,9 +389,10 @@ def pairwise_correlations(
         if targets_deg is None:
             r_shape = np.full((m, m), np.nan)
         else:
-            tg = np.array([float(targets_deg[k]) for k in keys])
-            if not np.all(tg > 0):
-                raise ValueError("targets_deg must all be > 0 deg")
+            tg = np.array([np.nan if targets_deg[k] is None else float(targets_deg[k])
+                           for k in keys])
+            if np.any(tg[np.isfinite(tg)] <= 0):
+                raise ValueError("targets_deg must be > 0 deg (or None)")
             ta, tb = tg[:, None], tg[None, :]
             diff = (sa / n + mu[:, None]) / ta - (sb / n + mu[None, :]) / tb
             r_shape = (2 * cov / n / (ta * tb)) / (

@@ -92,7 +92,11 @@ def correlation_table(
     kinds: tuple[str, ...] = ("closed_loop",),
     dt_s: float | None = None,
 ) -> pd.DataFrame:
-    """Pairwise correlation of onset-aligned trajectories across all trials (each pair once).
+    """Pairwise correlation of trajectories across all trials (each pair once), docs/statistics.md.
+
+    Each pair is compared on its common stimulation window (onset to the shorter of the two
+    stimulation ends), onset-aligned, on the log grid
+    (:data:`pipeline.analysis.correlation.CORRELATION_RULE`).
 
     Parameters
     ----------
@@ -112,8 +116,9 @@ def correlation_table(
     DataFrame
         Columns :data:`CORRELATION_COLUMNS` (``r`` Pearson correlation factor of
         :func:`pipeline.analysis.correlation.trial_correlation`, ``n`` the number of common grid
-        points), then ``session_a``, ``session_b``, ``reason`` (why ``r`` is missing); one row
-        per unordered pair, ``a`` before ``b`` in document and trial order.
+        points), then ``session_a``, ``session_b``, ``reason`` (why ``r`` is missing),
+        ``window_s``, ``r_shape``, ``n_eff``, ``p_eff``; one row per unordered pair, ``a``
+        before ``b`` in document and trial order.
     """
     from pipeline.analysis import correlation
 
@@ -123,57 +128,74 @@ def correlation_table(
             if trial.kind not in kinds:
                 continue
             series = _trajectory(trial, signal)
-            if series is not None:
-                entries.append(((doc.volunteer, doc.session, trial.trial), series))
+            if series is None:
+                continue
+            window = (None if trial.stim_on_s is None or trial.stim_off_s is None
+                      else trial.stim_off_s - trial.stim_on_s)
+            entries.append(((doc.volunteer, doc.session, trial.trial), series, window,
+                            trial.target_deg))
     if dt_s is None and entries:
-        dt_s = max(float(np.median(np.diff(t))) for _, (t, _) in entries)
+        dt_s = max(float(np.median(np.diff(e[1][0]))) for e in entries)
     matrix = _matrix(correlation, entries, dt_s)
     rows = []
-    for i, (key_a, (t_a, y_a)) in enumerate(entries):
+    for i, (key_a, _, _, _) in enumerate(entries):
         for j in range(i + 1, len(entries)):
-            key_b, (t_b, y_b) = entries[j]
+            key_b = entries[j][0]
             if matrix is not None:
-                r, n = matrix[0][i, j], int(matrix[1][i, j])
-                reason = None if math.isfinite(r) else "undefined: fewer than 3 common grid " \
-                    "points or a constant trajectory"
+                values = {k: float(getattr(matrix, k)[i, j])
+                          for k in ("r", "window_s", "r_shape", "n_eff", "p_eff")}
+                values["n"] = int(matrix.n[i, j])
+                values["reason"] = None if math.isfinite(values["r"]) else \
+                    "undefined: fewer than 3 common grid points or a constant trajectory"
             else:
-                r, n, reason = _pair(correlation.trial_correlation, t_a, y_a, t_b, y_b, dt_s)
+                values = _pair(correlation.trial_correlation, entries[i], entries[j], dt_s)
             rows.append({
                 "volunteer_a": key_a[0], "trial_a": key_a[2], "volunteer_b": key_b[0],
-                "trial_b": key_b[2], "r": r, "n": n, "session_a": key_a[1],
-                "session_b": key_b[1], "reason": reason,
+                "trial_b": key_b[2], "session_a": key_a[1], "session_b": key_b[1], **values,
             })
     spec = _columns.CORRELATION_COLUMNS
     frame = pd.DataFrame.from_records(rows, columns=[c.key for c in spec])
     for col in spec:
         if col.kind == "text":
             frame[col.key] = frame[col.key].astype("string")
-    frame["r"] = frame["r"].astype("float64")
+        elif col.kind == "float":
+            frame[col.key] = pd.to_numeric(frame[col.key]).astype("float64")
     frame["n"] = frame["n"].astype("int64")
     return frame
 
 
 def _matrix(correlation, entries, dt_s):
-    """All pairs at once via ``correlation_matrix`` (vectorised), or None to go pair by pair."""
-    func = getattr(correlation, "correlation_matrix", None)
+    """All pairs at once via ``pairwise_correlations`` (vectorised), or None to go pair by pair."""
+    func = getattr(correlation, "pairwise_correlations", None)
     if func is None or len(entries) < 2:
         return None
     try:
-        _, r, n = func({i: series for i, (_, series) in enumerate(entries)}, dt_s=dt_s)
+        return func({i: e[1] for i, e in enumerate(entries)}, dt_s=dt_s,
+                    windows_s={i: e[2] for i, e in enumerate(entries)},
+                    targets_deg={i: e[3] for i, e in enumerate(entries)})
     except ValueError:
         return None  # one unusable trajectory: the pairwise path records which pairs fail
-    return r, n
 
 
-def _pair(trial_correlation, t_a, y_a, t_b, y_b, dt_s) -> tuple[float, int, str | None]:
+def _pair(trial_correlation, entry_a, entry_b, dt_s) -> dict:
+    """Return one pair's ``r``, ``n``, ``reason``, ``window_s``, ``r_shape``, ``n_eff``, ``p_eff``.
+
+    An unusable trajectory gives NaN values and its error as the reason.
+    """
+    (_, (t_a, y_a), w_a, g_a), (_, (t_b, y_b), w_b, g_b) = entry_a, entry_b
+    empty = {"r": math.nan, "n": 0, "window_s": math.nan, "r_shape": math.nan,
+             "n_eff": math.nan, "p_eff": math.nan}
+    targets = (g_a, g_b) if g_a is not None and g_b is not None else (None, None)
     try:
-        res = trial_correlation(t_a, y_a, t_b, y_b, dt_s=dt_s)
+        res = trial_correlation(t_a, y_a, t_b, y_b, dt_s=dt_s, window_a_s=w_a, window_b_s=w_b,
+                                target_a_deg=targets[0], target_b_deg=targets[1])
     except ValueError as exc:
-        return math.nan, 0, str(exc)
-    r = getattr(res, "r", None)
-    if r is None:
-        return math.nan, int(res.n), getattr(res, "reason", None) or "undefined"
-    return float(r), int(res.n), None
+        return {**empty, "reason": str(exc)}
+    values = {k: math.nan if getattr(res, k) is None else float(getattr(res, k))
+              for k in ("r", "window_s", "r_shape", "n_eff", "p_eff")}
+    values["n"] = int(res.n)
+    values["reason"] = None if res.r is not None else (res.reason or "undefined")
+    return values
 
 
 def pair_lookup(corr_df: pd.DataFrame) -> dict[tuple, tuple[float, int, str | None]]:

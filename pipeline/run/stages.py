@@ -294,12 +294,14 @@ def tables_inputs(ctx: CohortContext) -> dict[str, Path]:
 
 
 def tables_outputs(ctx: CohortContext) -> dict[str, Path]:
-    """trials.csv, trials.parquet and correlations.csv under ``OUT/tables``."""
+    """trials.csv, trials.parquet, correlations.csv, trends.csv and groups.csv in ``OUT/tables``."""
     tables = ctx.out / "tables"
     return {
         "trials_csv": tables / "trials.csv",
         "trials_parquet": tables / "trials.parquet",
         "correlations_csv": tables / "correlations.csv",
+        "trends_csv": tables / "trends.csv",
+        "groups_csv": tables / "groups.csv",
     }
 
 
@@ -314,13 +316,18 @@ def cohort_tables(ctx: CohortContext, docs: list[dict]):
 
 
 def tables_worker(*, ctx, in_files, out_files, config):  # noqa: ARG001 - the worker signature
-    """analysis.json files -> the cohort tables (:mod:`pipeline.report.tables`)."""
+    """analysis.json files -> the cohort tables and statistics (docs/statistics.md)."""
+    from pipeline.analysis.cohort import cohort_tables as cohort_statistics
     from pipeline.report.tables import write_csv
 
     trials, correlations = cohort_tables(ctx, ctx.load_docs(in_files))
     write_csv(trials, out_files["trials_csv"])
     trials.to_parquet(out_files["trials_parquet"], index=False)
     write_csv(correlations, out_files["correlations_csv"])
+    # The report reads these and computes none of them.
+    trends, groups = cohort_statistics(trials)
+    write_csv(trends, out_files["trends_csv"])
+    write_csv(groups, out_files["groups_csv"])
 
 
 # report ------------------------------------------------------------------------------------

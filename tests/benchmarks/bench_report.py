@@ -1,7 +1,7 @@
 """Report and Rerun stages: the bulk paths against their one-at-a-time baselines.
 
 1. ``correlation_table`` of 120 closed-loop trials (7,140 pairs) through the vectorised
-   ``correlation_matrix`` vs the same table pair by pair with ``trial_correlation`` (equal r
+   ``pairwise_correlations`` vs the same table pair by pair with ``trial_correlation`` (equal r
    checked to 1e-9).
 2. A 20,000-sample series written to an .rrd with one ``send_columns`` call (what
    ``write_session_recording`` does) vs per-sample ``set_time`` + ``log`` on a RecordingStream.
@@ -40,12 +40,12 @@ def _docs(n_trials: int) -> list[dict]:
 def run() -> dict:
     docs = _docs(N_TRIALS)
     fast_s, fast = wall_time(lambda: correlation_table(docs))
-    matrix = correlation.correlation_matrix
+    matrix = correlation.pairwise_correlations
     try:
-        del correlation.correlation_matrix
+        del correlation.pairwise_correlations
         slow_s, slow = wall_time(lambda: correlation_table(docs))
     finally:
-        correlation.correlation_matrix = matrix
+        correlation.pairwise_correlations = matrix
     assert np.allclose(fast["r"], slow["r"], rtol=1e-9, atol=1e-12)
 
     t = np.arange(N_SAMPLES) * 0.01

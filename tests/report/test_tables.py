@@ -21,7 +21,8 @@ DESIGN_COLUMNS = (
     "volunteer, session, trial, kind, side, joint, muscles, kc, tc, target_deg, antagonist_ratio, "
     "emd_s, ppm_s, overshoot_deg, settling_s, delta_v_vpp, delta_v_measured_vpp, rise_time_s, "
     "steady_error_deg, kp_deg_per_v, tp_s, delay_s, fo_fit_pct, kp_rule_deg_per_v, tp_rule_s, "
-    "arx_na, arx_nb, arx_nk, arx_fit_pct, replay_r, replay_rmse_deg"
+    "arx_na, arx_nb, arx_nk, arx_fit_pct, replay_r, replay_rmse_deg, overshoot_first_peak_deg, "
+    "late_oscillation_s"
 ).split(", ")
 
 
@@ -119,9 +120,10 @@ def test_spearman_monotone_and_undefined_cases():
 
 def test_vectorised_and_pairwise_paths_agree(docs, correlation_module, monkeypatch):
     fast = correlation_table(docs)
-    monkeypatch.delattr(correlation_module, "correlation_matrix")
+    monkeypatch.delattr(correlation_module, "pairwise_correlations")
     slow = correlation_table(docs)
-    np.testing.assert_allclose(fast["r"], slow["r"], rtol=1e-9, atol=1e-12)
+    for name in ("r", "r_shape", "n_eff", "p_eff", "window_s"):
+        np.testing.assert_allclose(fast[name], slow[name], rtol=1e-9, atol=1e-12)
     assert (fast["n"] == slow["n"]).all()
 
 
@@ -182,3 +184,22 @@ def test_csv_neutralises_formula_cells(docs, cell, tmp_path):
     out = tmp_path / "trials.csv"
     write_csv(df, out)
     assert out.read_text(encoding="utf-8") == csv_text(df)
+
+
+def test_correlation_table_compares_on_the_common_stimulation_window(docs):
+    """A copy of a trial stimulated 10 s (relaxing afterwards) correlates at 1 with the 20 s one
+    over the first 10 s; the record-end rule would mix its relaxation in (issue 16)."""
+    base = docs[0]["trials"][1]
+    traj = base["trajectory"]
+    t = np.asarray(traj["t_s"], float)
+    y = np.asarray(traj["smoothed_deg"], float)
+    at_off = float(np.interp(10.0, t, y))
+    short = {**base, "trial": "short", "stim_off_s": base["stim_on_s"] + 10.0, "trajectory": {
+        **traj, "smoothed_deg": np.where(t <= 10.0, y, at_off * np.exp(-(t - 10.0) / 0.4)).tolist()}}
+    docs[0]["trials"] = [base, short]
+    row = correlation_table(docs[:1]).iloc[0]
+    assert row["r"] == pytest.approx(1.0, abs=1e-9) and row["r_shape"] == pytest.approx(1.0)
+    assert row["window_s"] == pytest.approx(10.0, abs=1e-6)
+    dt = base["log_period_s"]
+    assert row["n"] == int(round(10.0 / dt)) + 1
+    assert 2 < row["n_eff"] < row["n"]
