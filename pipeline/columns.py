@@ -37,8 +37,8 @@ from pipeline.document import SessionAnalysis, TrialAnalysis
 
 Getter = Callable[[SessionAnalysis, TrialAnalysis], Any]
 
-__all__ = ["COLUMNS", "CORRELATION_COLUMNS", "REPORT_ORDER", "Column", "column", "member",
-           "metric", "report_columns"]
+__all__ = ["COLUMNS", "CORRELATION_COLUMNS", "REPORT_ORDER", "Column", "column",
+           "markdown_table", "member", "metric", "report_columns"]
 
 
 @dataclass(frozen=True)
@@ -333,3 +333,25 @@ def report_columns() -> list[Column]:
     shown = [c for c in COLUMNS if c.shown is not None]
     rank = {key: i for i, key in enumerate(REPORT_ORDER)}
     return sorted(shown, key=lambda c: rank.get(c.key, len(rank)))
+
+
+def markdown_table(spec=None) -> str:
+    """Return a Markdown table of ``spec`` (default :data:`COLUMNS`): the columns' reference.
+
+    ``python -m pipeline.columns`` prints it for trials.csv (and ``correlations`` for
+    correlations.csv), so the documentation of the CSV never has to list the columns by hand.
+    """
+    spec = COLUMNS if spec is None else spec
+    rows = ["| column | label | unit | decimals | contract | description |",
+            "|---|---|---|---|---|---|"]
+    rows += [f"| `{c.key}` | {c.label} | {c.unit or ''} | "
+             f"{'' if c.digits is None else c.digits} | {'yes' if c.contract else ''} | "
+             f"{c.description} |" for c in spec]
+    return "\n".join(rows) + "\n"
+
+
+if __name__ == "__main__":  # pragma: no cover - a documentation helper
+    import sys
+
+    sys.stdout.write(markdown_table(CORRELATION_COLUMNS if sys.argv[1:] == ["correlations"]
+                                    else None))

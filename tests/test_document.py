@@ -119,3 +119,13 @@ def test_columns_are_unique_with_units_and_digits():
         column("emd")
     with pytest.raises(ValueError, match="digits are for float columns"):
         type(COLUMNS[0])("x", "x", None, 2, "x", kind="text")
+
+
+def test_markdown_reference_lists_every_column_once():
+    from pipeline.columns import CORRELATION_COLUMNS, markdown_table
+
+    text = markdown_table()
+    assert [line.split("|")[1].strip(" `") for line in text.splitlines()[2:]] == \
+        [c.key for c in COLUMNS]
+    assert "| `emd_s` | EMD | s | 3 | yes |" in text
+    assert "`reason`" in markdown_table(CORRELATION_COLUMNS)
