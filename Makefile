@@ -30,7 +30,7 @@ test: $(STAMP_TEST)
 	MPLBACKEND=Agg $(PY) -m pytest -q -W error::pipeline.errors.PipelineWarning tests
 
 bench: $(STAMP_TEST)
-	MPLBACKEND=Agg $(PY) -m pytest -q -s tests/benchmarks -p no:cacheprovider -o testpaths=tests/benchmarks -o norecursedirs= -o python_files='bench_*.py'
+	MPLBACKEND=Agg $(PY) -m pytest -q -s tests/benchmarks -p no:cacheprovider -o testpaths=tests/benchmarks -o norecursedirs= -o python_files='bench_*.py' -o timeout=1800
 
 lint: $(STAMP_TEST)
 	$(VENV)/bin/ruff check pipeline tests

@@ -121,14 +121,15 @@ def test_console_script_exit_status(tmp_path):
 
 def test_simulate_writes_the_example_cohort_layout(tmp_path, example_dir):
     out = tmp_path / "example"
-    assert cli.main(["simulate", "--cohort", "example", "--out", str(out), "--seed", "1",
-                     "-q"]) == 0
+    # no --seed: the default is the seed datasets/example was made with, so it is reproduced
+    assert cli.main(["simulate", "--cohort", "example", "--out", str(out), "-q"]) == 0
+
     def session_files(root):  # what lives in the volunteer folders (not READMEs beside them)
         return sorted(p.relative_to(root).as_posix() for p in root.glob("*/**/*") if p.is_file())
 
     assert session_files(out) == session_files(example_dir) != []
-    assert (out / "V01" / "2019-05-03_right" / "session.toml").read_bytes() == (
-        example_dir / "V01" / "2019-05-03_right" / "session.toml").read_bytes()
+    for name in session_files(out):
+        assert (out / name).read_bytes() == (example_dir / name).read_bytes(), name
 
 
 def test_params_file_reaches_the_analysis_and_a_bad_key_is_a_usage_error(

@@ -49,9 +49,6 @@ from mcap.writer import CompressionType, Writer
 from pipeline import __version__
 from pipeline._io import atomic_path
 from pipeline._resources import load_schema
-from pipeline.ingest.align import Alignment, stimulation_on
-from pipeline.ingest.envelope import Envelope
-from pipeline.ingest.model import ControllerLog, ScopeCapture
 from pipeline.constants import (
     KNOWN_MUSCLES,
     MCAP_SCHEMA,
@@ -68,6 +65,9 @@ from pipeline.constants import (
     scope_topic,
     trial_record,
 )
+from pipeline.ingest.align import Alignment, stimulation_on
+from pipeline.ingest.envelope import Envelope
+from pipeline.ingest.model import ControllerLog, ScopeCapture
 from pipeline.session import SessionManifest, TrialManifest
 
 __all__ = ["BLOCK_VALUES", "Event", "TrialData", "silence_expected", "trial_events",
