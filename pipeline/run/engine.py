@@ -37,6 +37,7 @@ from pipeline.run.cache import StageMemory, sha256_file, sha256_json
 from pipeline.run.executors import Executor, default_jobs
 from pipeline.run.plan import (
     SessionTask,
+    check_names,
     orphans,
     plan_from_out,
     plan_from_root,
@@ -679,7 +680,9 @@ def _validate_one(folder: Path) -> ValidateResult:
     sink: list[str] = []
     with _capture(sink):
         try:
-            check_session(read_manifest(folder))
+            manifest = read_manifest(folder)
+            check_names(manifest)  # what fes run would refuse, validate reports
+            check_session(manifest)
             status, error = "ok", None
         except Exception as exc:
             status, error = "failed", describe_error(exc)[0]

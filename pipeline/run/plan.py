@@ -81,6 +81,12 @@ def name_problem(value) -> str | None:
     return None
 
 
+def check_names(manifest) -> None:
+    """Raise ``ManifestError`` when the volunteer or session name cannot be an output name."""
+    _check_name(manifest.volunteer, manifest.path, "volunteer")
+    _check_name(manifest.name, manifest.path, "session folder")
+
+
 def _check_name(value, manifest_path: Path, key: str) -> None:
     problem = name_problem(value)
     if problem is not None:
@@ -117,9 +123,8 @@ def plan_from_root(root: Path) -> tuple[list[dict], list[SessionResult]]:
         folder = Path(folder)
         try:
             manifest = read_manifest(folder)
-            _check_name(manifest.volunteer, manifest.path, "volunteer")
+            check_names(manifest)
             name = manifest.name
-            _check_name(name, manifest.path, "session folder")
             key = (manifest.volunteer, name)
             if key in seen:
                 raise ManifestError(

@@ -223,3 +223,14 @@ def test_a_copied_out_never_touches_the_original(cohort, tmp_path):
     (folders[1] / "t01_log.csv").write_text("CORRUPT\n")  # and one session fails
     run(root, copy)
     assert _files(out) == before
+
+
+def test_validate_reports_a_volunteer_id_that_cannot_be_a_folder(tmp_path):
+    from pipeline.run import validate
+
+    root = tmp_path / "root"
+    folders = make_cohort(root, 1)
+    toml = folders[0] / "session.toml"
+    toml.write_text(toml.read_text().replace('volunteer = "V00"', 'volunteer = "V\\u0000"'))
+    results = validate(root, jobs=1)
+    assert results[0].status == "failed" and "cannot be used as a folder name" in results[0].error
