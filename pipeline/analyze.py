@@ -9,9 +9,11 @@ dict (``schemas/analysis.schema.json``); the runner writes it. Per trial it runs
    from the manifest for logs in counts, else the grid the logged degrees lie on);
 3. the response metrics of DOMAIN.md section 2;
 4. the first-order-plus-delay fit and the source's 10-90 % rule on the trial's own input;
-5. an ARX order/delay scan, cross-validated on the next trial of the same session;
-6. a replay of the recorded controller on the session's plant (the open-loop test's fit), and
-   another on the trial's own first-order fit.
+5. a delay-true ARX on the recorded angle (delay scan, then orders cross-validated on the next
+   trial of the same session; :mod:`pipeline.identify.delay_arx`);
+6. a replay of the recorded controller on the session plant (the model class chosen by held-back
+   trials, fitted on every trial: :mod:`pipeline.identify.session_plant`), and another on the
+   trial's own first-order fit.
 
 and per session the PI design table on that plant and a recommended (Kc, Tc), whose replay is
 stored beside each closed-loop trial so a report can overlay recorded and recommended responses.
@@ -42,9 +44,11 @@ from pipeline.document import (
     Values,
     Window,
 )
-from pipeline.identify.arx import select_arx
 from pipeline.identify.convert import first_order_to_tf
 from pipeline.identify.first_order import fit_first_order
+from pipeline.identify.plant import HammersteinPlant, Plant
+from pipeline.identify.pooled import Experiment
+from pipeline.identify.session_plant import identify_session
 from pipeline.params import default_params, resolve_params  # noqa: F401  (re-exported)
 from pipeline.replay import replay
 from pipeline.store import Session, Trial
@@ -161,30 +165,44 @@ def _first_order(p: _Prepared, theta: np.ndarray, params: dict):
                            baseline_s=params["metrics"]["baseline_s"])
 
 
-def _arx_data(p: _Prepared, theta: np.ndarray, dt: float):
-    grid = _uniform(p.t, dt)
-    return _zoh(grid, p.t, p.u), np.interp(grid, p.t, theta)
-
-
-def _arx(p: _Prepared, theta: np.ndarray, validation, params: dict) -> Values:
+def _identify(prepared: list[_Prepared], metrics: dict, fits: dict, params: dict):
+    """Identify the session plant, drift and per-trial ARX on the **recorded** angle."""
     ip = params["identify"]
-    u, y = _arx_data(p, theta, p.dt)
-    val = None
-    if validation is not None:
-        vp, vtheta = validation
-        if abs(vp.dt - p.dt) <= 1e-6 * p.dt:
-            val = _arx_data(vp, vtheta, p.dt)
-    sel = select_arx(u, y, na=ip["arx_na"], nb=ip["arx_nb"], nk=ip["arx_nk"],
-                     criterion=ip["arx_criterion"], validation=val, dt_s=p.dt)
-    out = sel.best.to_dict()
-    out["validation"] = (None if validation is None else
-                         {"trial": validation[0].trial.id, "fit_pct": sel.val_fit_pct})
-    out["criterion"] = sel.criterion
-    out["n_candidates"] = len(sel.candidates)
-    return Values(out)
+    exps, before, skipped = [], 0.0, {}
+    for p in prepared:
+        grid = _uniform(p.t, p.dt)
+        u = _zoh(grid, p.t, p.u)
+        y = np.interp(grid, p.t, p.angle) - metrics[p.trial.id].baseline_deg
+        if not (np.all(np.isfinite(u)) and np.all(np.isfinite(y))):
+            skipped[p.trial.id] = "angle or command not finite on the log grid"
+            continue
+        exps.append(Experiment(u, y, p.dt, label=p.trial.id, stim_before_s=before))
+        before += exps[-1].stim_s
+    if not exps:
+        return None, dict(skipped, session="no trial to identify on")
+    try:
+        ident = identify_session(
+            exps, classes=ip["session_classes"], margin_pct=ip["class_margin_pct"],
+            fit_kw={"delay_bounds_s": tuple(ip["delay_bounds_s"])},
+            arx_kw={"na": ip["arx_na"], "nb": ip["arx_nb"], "nk": ip["arx_nk"],
+                    "parsimony_pct": ip["arx_parsimony_pct"]},
+            first_order_delays={tid: f.delay for tid, f in fits.items()})
+    except ValueError as exc:
+        return None, dict(skipped, session=str(exc))
+    return ident, skipped
 
 
-def _plant_tf(plant: dict | None, dt: float):
+def _arx_values(ident, skipped: dict, tid: str) -> Values:
+    if ident is None or tid in skipped:
+        why = skipped.get(tid) or skipped.get("session", "no identification")
+        return Values({"nk": None, "reasons": {"nk": why, "fit_pct": why}})
+    return Values(ident.arx_dict(tid))
+
+
+def _plant_tf(plant: dict | Plant | None, dt: float):
+    if isinstance(plant, Plant):
+        # Replay steps a nonlinear plant; linear ones run as difference equations.
+        return plant.stepper(dt) if isinstance(plant, HammersteinPlant) else plant.to_tf(dt)
     if plant is None or plant.get("kp_deg_per_v") is None:
         return None
     return first_order_to_tf(plant["kp_deg_per_v"], plant["tp_s"], plant["delay_s"], dt)
@@ -204,7 +222,7 @@ def _replay_loop(p: _Prepared, tf, controller: dict, params: dict, max_vpp: floa
     return rel, res
 
 
-def _replay_recorded(p: _Prepared, theta: np.ndarray, plant: dict | None, params: dict,
+def _replay_recorded(p: _Prepared, theta: np.ndarray, plant: dict | Plant | None, params: dict,
                      max_vpp: float) -> tuple[ReplayComparison, tuple | None]:
     """Replay the trial's recorded controller on ``plant`` and compare it with the trial."""
     if p.trial.kind != "closed_loop":
@@ -222,9 +240,11 @@ def _replay_recorded(p: _Prepared, theta: np.ndarray, plant: dict | None, params
         reasons["r"] = res.message if not res.success else "replay or record is constant"
     if rmse is None:
         reasons["rmse_deg"] = res.message
+    name, source = ((plant.kind, "session (pooled)") if isinstance(plant, Plant)
+                    else (plant["model"], plant["source_trial"]))
     comparison = ReplayComparison(
-        r=r, rmse_deg=rmse, reasons=reasons, plant=plant["model"],
-        plant_trial=plant["source_trial"], saturated_fraction=float(np.mean(res.saturated)),
+        r=r, rmse_deg=rmse, reasons=reasons, plant=name,
+        plant_trial=source, saturated_fraction=float(np.mean(res.saturated)),
         success=bool(res.success), message=res.message)
     return comparison, (rel, res)
 
@@ -268,11 +288,13 @@ def _session_plant(prepared: list[_Prepared], fits: dict[str, Any]) -> dict | No
     return None
 
 
-def _trial(p: _Prepared, params: dict, *, metrics, fit, theta, validation, plant, rec,
+def _trial(p: _Prepared, params: dict, *, metrics, fit, theta, ident, plant, rec,
            max_vpp: float) -> TrialAnalysis:
     """Build the typed analysis of one prepared trial from the stages' result objects."""
     tid = p.trial.id
-    replay_doc, recorded_replay = _replay_recorded(p, theta, plant, params, max_vpp)
+    ident, skipped = ident
+    session_plant = None if ident is None else ident.session.plant
+    replay_doc, recorded_replay = _replay_recorded(p, theta, session_plant, params, max_vpp)
     # The same replay on the trial's own fit separates "the session plant does not predict
     # this trial" (fatigue, a slipped goniometer) from "no first-order loop explains it".
     own_doc, own_replay = _replay_recorded(p, theta, _plant_doc(tid, fit), params, max_vpp)
@@ -299,7 +321,8 @@ def _trial(p: _Prepared, params: dict, *, metrics, fit, theta, validation, plant
                             p.smoothed.loglik, p.quantisation_deg,
                             tuple(tuple(g) for g in p.smoothed.gaps)),
         metrics=Values.of(metrics), first_order=Values.of(fit),
-        arx=_arx(p, theta, validation, params),
+        arx=_arx_values(ident, skipped, tid),
+        drift=None if ident is None else Values.from_json(ident.drift_row(tid)),
         replay=replay_doc, replay_own=own_doc,
         trajectory=_trajectory(p, metrics.baseline_deg, {"replay_deg": recorded_replay,
                                                          "replay_own_deg": own_replay,
@@ -364,21 +387,31 @@ def analyze(session: Session, *, params: dict | None = None) -> SessionAnalysis:
         fits[p.trial.id] = _first_order(p, thetas[p.trial.id], params)
 
     plant = _session_plant(prepared, fits)
+    ident = _identify(prepared, metrics, fits, params)
     design_doc, recommended, rec = _design(plant, prepared, params, max_vpp)
     trials = []
-    for i, p in enumerate(prepared):
+    for p in prepared:
         tid = p.trial.id
-        nxt = prepared[(i + 1) % len(prepared)] if len(prepared) > 1 else None
-        validation = None if nxt is None else (nxt, thetas[nxt.trial.id])
         trials.append(_trial(p, params, metrics=metrics[tid], fit=fits[tid], theta=thetas[tid],
-                             validation=validation, plant=plant, rec=rec, max_vpp=max_vpp))
+                             ident=ident, plant=plant, rec=rec, max_vpp=max_vpp))
     trials.extend(_failed_trial(session.trials[tid], why) for tid, why in failures.items())
     return SessionAnalysis(
         volunteer=session.volunteer, session=session.name, date=meta.get("date"),
         joint=meta.get("joint"), side=meta.get("side"),
         condition=meta.get("condition") or None, params=params,
         plant=Values.from_json(plant), pi_design=design_doc, recommended=recommended,
+        **_identification_values(*ident),
         failed_trials=failures, trials=tuple(trials), version=__version__)
+
+
+def _identification_values(ident, skipped: dict) -> dict:
+    """``session_plant`` and ``drift`` of the document (empty with the reason when none)."""
+    if ident is None:
+        why = skipped.get("session", "no identification")
+        return {"session_plant": Values({"model": None, "plant": None,
+                                         "reasons": {"model": why}}), "drift": None}
+    d = ident.to_dict()
+    return {"session_plant": Values(d["session_plant"]), "drift": Values.from_json(d["drift"])}
 
 
 def analyze_session(session: Session, *, params: dict | None = None) -> dict:

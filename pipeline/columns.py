@@ -167,6 +167,48 @@ def _controller_type(_session: SessionAnalysis, trial: TrialAnalysis) -> str | N
     return None if trial.controller is None else trial.controller.get("type")
 
 
+def _plant(key: str) -> Getter:
+    """Return a getter of the session plant's ``key`` (``model``, ``cv_fit_pct`` or a parameter)."""
+    def get(session: SessionAnalysis, _trial: TrialAnalysis):
+        sp = session.session_plant
+        if sp is None:
+            return None
+        if key == "model":
+            return sp.get("model")
+        if key == "cv_fit_pct":
+            rows = [r for r in sp.get("table") or () if r.get("model") == sp.get("model")]
+            return rows[0].get("cv_fit_pct") if rows else None
+        plant = sp.get("plant") or {}
+        if key == "kp_deg_per_v" and plant.get("model") == "arx":
+            return plant.get("dc_gain_deg_per_v")
+        return plant.get(key)
+    get.__name__ = f"session_plant.{key}"
+    return get
+
+
+def _plant_reason(session: SessionAnalysis, _trial: TrialAnalysis) -> str | None:
+    sp = session.session_plant
+    return session.reason("session_plant") if sp is None else sp.reason("model")
+
+
+def _drift(key: str) -> Getter:
+    def get(session: SessionAnalysis, _trial: TrialAnalysis):
+        return None if session.drift is None else session.drift.get(key)
+    return get
+
+
+def _drift_reason(session: SessionAnalysis, _trial: TrialAnalysis) -> str | None:
+    d = session.drift
+    return session.reason("drift") if d is None else d.reason("gain_trend_pct_per_min")
+
+
+def _drift_ci(i: int) -> Getter:
+    def get(session: SessionAnalysis, _trial: TrialAnalysis):
+        ci = None if session.drift is None else session.drift.get("gain_trend_ci95_pct_per_min")
+        return None if ci is None else ci[i]
+    return get
+
+
 _TEXT = {"kind": "text", "contract": True}
 
 #: The columns of ``OUT/tables/trials.csv``, in order.
@@ -263,8 +305,10 @@ COLUMNS: tuple[Column, ...] = (
            **metric("delta_v_source", kind="text")),
     Column("fo_rule_fit_pct", "rule fit", "%", 2, "Simulation fit of the rule's model.",
            member("first_order", "rule_fit_pct"), member_reason("first_order", "rule_fit_pct")),
-    Column("arx_fit_pred_pct", "ARX fit, 1-step", "%", 2, "1-step prediction fit of the ARX model.",
-           member("arx", "fit_pred_pct"), member_reason("arx", "fit_pred_pct")),
+    Column("arx_fit_one_step_pct", "ARX one-step prediction fit", "%", 2,
+           "One-step prediction fit of the ARX model (about 100 % for any model on a smooth "
+           "angle: not a simulation fit).",
+           member("arx", "fit_pred_pct_one_step"), member_reason("arx", "fit_pred_pct_one_step")),
     Column("arx_validation_trial", "validated on", None, None,
            "Trial the ARX model was cross-validated on.", _validation("trial"), kind="text"),
     Column("arx_validation_fit_pct", "validation fit", "%", 2,
@@ -276,6 +320,54 @@ COLUMNS: tuple[Column, ...] = (
            member("replay_own", "r"), member_reason("replay_own", "r")),
     Column("replay_own_rmse_deg", "own-fit replay RMSE", "deg", 3, "RMS difference of that replay.",
            member("replay_own", "rmse_deg"), member_reason("replay_own", "rmse_deg")),
+    # Identification (pipeline/identify/, issue 14): SEs beside their parameters.
+    Column("kp_se_deg_per_v", "Kp SE", "deg/Vpp", 5, "Standard error of the first-order Kp.",
+           member("first_order", "kp_se_deg_per_v"), member_reason("first_order", "kp_se_deg_per_v")),
+    Column("tp_se_s", "Tp SE", "s", 4, "Standard error of the first-order Tp.",
+           member("first_order", "tp_se_s"), member_reason("first_order", "tp_se_s")),
+    Column("delay_se_s", "delay SE", "s", 4, "Standard error of the first-order delay.",
+           member("first_order", "delay_se_s"), member_reason("first_order", "delay_se_s")),
+    Column("arx_delay_s", "ARX delay", "s", 4,
+           "ARX dead time beyond the hold's sample, (arx_nk - 1) * log period.",
+           member("arx", "arx_delay_s"), member_reason("arx", "arx_delay_s")),
+    Column("session_model", "session plant", None, None,
+           "Model class of the session plant, chosen by leave-one-trial-out simulation fit.",
+           _plant("model"), _plant_reason, kind="text"),
+    Column("session_cv_fit_pct", "session plant CV fit", "%", 2,
+           "Mean held-back simulation fit of the chosen class.", _plant("cv_fit_pct")),
+    Column("session_kp_deg_per_v", "session Kp", "deg/Vpp", 5,
+           "Static gain of the session plant (DC gain of an ARX; per Vpp above the threshold "
+           "of a Hammerstein).", _plant("kp_deg_per_v"), _plant_reason),
+    Column("session_kp_se_deg_per_v", "session Kp SE", "deg/Vpp", 5,
+           "Standard error of the session plant's gain.", _plant("kp_se_deg_per_v")),
+    Column("session_delay_s", "session delay", "s", 4, "Dead time of the session plant.",
+           _plant("delay_s"), _plant_reason),
+    Column("session_delay_se_s", "session delay SE", "s", 4,
+           "Standard error of the session plant's dead time.", _plant("delay_se_s")),
+    Column("session_threshold_vpp", "session threshold", "Vpp", 2,
+           "Recruitment threshold of a Hammerstein session plant.", _plant("threshold_vpp")),
+    Column("session_threshold_se_vpp", "session threshold SE", "Vpp", 2,
+           "Standard error of the recruitment threshold.", _plant("threshold_se_vpp")),
+    Column("trial_kp_deg_per_v", "trial Kp", "deg/Vpp", 5,
+           "The trial's own gain, the session plant's other parameters held (the drift).",
+           member("drift", "kp_deg_per_v"), member_reason("drift", "kp_deg_per_v")),
+    Column("trial_kp_se_deg_per_v", "trial Kp SE", "deg/Vpp", 5,
+           "Standard error of the trial's own gain.", member("drift", "kp_se_deg_per_v")),
+    Column("trial_delay_s", "trial delay", "s", 4,
+           "The trial's own delay, the session plant's other parameters held.",
+           member("drift", "delay_s"), member_reason("drift", "delay_s")),
+    Column("trial_delay_se_s", "trial delay SE", "s", 4,
+           "Standard error of the trial's own delay.", member("drift", "delay_se_s")),
+    Column("trial_stim_mid_min", "stimulation clock", "min", 3,
+           "Session stimulation time at the middle of the trial (the drift clock).",
+           member("drift", "stim_mid_min")),
+    Column("gain_trend_pct_per_min", "gain trend", "% per min", 2,
+           "Session gain change per minute of stimulation (fatigue), percent of the starting gain.",
+           _drift("gain_trend_pct_per_min"), _drift_reason),
+    Column("gain_trend_ci95_lo_pct_per_min", "gain trend 95 % CI low", "% per min", 2,
+           "Lower end of the gain trend's 95 % interval.", _drift_ci(0)),
+    Column("gain_trend_ci95_hi_pct_per_min", "gain trend 95 % CI high", "% per min", 2,
+           "Upper end of the gain trend's 95 % interval.", _drift_ci(1)),
     Column("log_period_s", "log period", "s", 4, "Log sample period.", _trial("log_period_s")),
     Column("stim_on_s", "stimulation on", "s", 3, "Stimulation onset on the log clock.",
            _trial("stim_on_s")),

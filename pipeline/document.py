@@ -408,7 +408,7 @@ class Trajectory:
 
 #: The trial sections that are a result object's JSON, and their types, in document order.
 _SECTIONS = {"controller": Values, "metrics": Values, "first_order": Values, "arx": Values,
-             "replay": ReplayComparison, "replay_own": ReplayComparison}
+             "replay": ReplayComparison, "replay_own": ReplayComparison, "drift": Values}
 
 
 @dataclass(frozen=True)
@@ -436,6 +436,9 @@ class TrialAnalysis:
     replay, replay_own : ReplayComparison or None
         The recorded controller replayed on the session plant and on the trial's own fit
         (None for a failed trial).
+    drift : Values or None
+        The trial's own gain and delay with SEs, the other parameters held at the session
+        plant's (a :class:`~pipeline.identify.session_plant.DriftResult` row).
     trajectory : Trajectory
         Onset-aligned series (empty for a failed trial).
     alignment : Alignment or None
@@ -464,6 +467,7 @@ class TrialAnalysis:
     arx: Values | None = None
     replay: ReplayComparison | None = None
     replay_own: ReplayComparison | None = None
+    drift: Values | None = None
     trajectory: Trajectory = field(default_factory=Trajectory)
     alignment: Alignment | None = None
     smoothing: Smoothing | None = None
@@ -545,7 +549,8 @@ class TrialAnalysis:
 
 
 #: The session sections that are a result object's JSON, and their types, in document order.
-_SESSION_SECTIONS = {"plant": Values, "pi_design": Values, "recommended": Values}
+_SESSION_SECTIONS = {"plant": Values, "pi_design": Values, "recommended": Values,
+                     "session_plant": Values, "drift": Values}
 
 
 @dataclass(frozen=True)
@@ -566,6 +571,13 @@ class SessionAnalysis:
         The session plant (the open-loop test's first-order fit); None when none was identified.
     pi_design, recommended : Values or None
         The PI design table on that plant and the recommended (Kc, Tc).
+    session_plant : Values or None
+        The model class chosen by held-back trials, its plant fitted on every trial (parameters
+        with SEs) and the cross-validation table
+        (:class:`~pipeline.identify.session_plant.SessionPlant`): what the replays run on.
+    drift : Values or None
+        The gain trend per minute of stimulation with its 95 % CI and the per-trial gains and
+        delays (:class:`~pipeline.identify.session_plant.DriftResult`).
     failed_trials : mapping
         Trial id -> why it could not be analysed (those trials are in ``trials`` with ``error``).
     trials : tuple of TrialAnalysis
@@ -589,6 +601,8 @@ class SessionAnalysis:
     plant: Values | None = None
     pi_design: Values | None = None
     recommended: Values | None = None
+    session_plant: Values | None = None
+    drift: Values | None = None
     failed_trials: Mapping[str, str] = field(default_factory=dict)
     version: str | None = None
     schema: str | None = SCHEMA

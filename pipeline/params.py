@@ -82,6 +82,12 @@ def _non_decreasing(value) -> str | None:
     return None if value[0] <= value[1] else "a pair [low, high] with low <= high"
 
 
+def _classes(value) -> str | None:
+    known = ("first_order", "second_order", "arx", "hammerstein")
+    ok = value and all(v in known for v in value)
+    return None if ok else f"a non-empty list of {', '.join(known)}"
+
+
 @dataclass(frozen=True)
 class MetricsParams:
     """``[metrics]``: response metrics (:func:`pipeline.analysis.metrics.response_metrics`)."""
@@ -123,7 +129,7 @@ class SmoothingParams:
 
 @dataclass(frozen=True)
 class IdentifyParams:
-    """``[identify]``: first-order-plus-delay and ARX identification."""
+    """``[identify]``: first-order fit, delay-true ARX and the session plant (pipeline/identify/)."""
 
     delay_bounds_s: list[float] = param([0.0, 2.0], ge=0, length=2, check=_non_decreasing)
     """Search range of the first-order fit's dead time, seconds."""
@@ -135,10 +141,15 @@ class IdentifyParams:
     """ARX orders of A(q^-1) searched."""
     arx_nb: list[int] = param([1, 2, 3, 4], ge=1, le=20)
     """ARX orders of B(q^-1) searched."""
-    arx_nk: list[int] = param(list(range(1, 11)), ge=0, le=200)
-    """ARX input delays searched, samples."""
-    arx_criterion: str = param("aic", choices=("aic", "fpe"))
-    """Order-selection criterion: Akaike's information criterion or final prediction error."""
+    arx_nk: list[int] = param(list(range(1, 42)), ge=1, le=400)
+    """ARX total input delays scanned (delay first), samples (MATLAB nk; 2 s at 50 ms rows)."""
+    arx_parsimony_pct: float = param(1.0, ge=0)
+    """ARX orders: the smallest model within this many points of the best validation fit."""
+    session_classes: list[str] = param(["first_order", "second_order", "arx", "hammerstein"],
+                                       check=_classes)
+    """Model classes the session plant is chosen from (leave-one-trial-out simulation fit)."""
+    class_margin_pct: float = param(1.0, ge=0)
+    """The simplest class within this many fit points of the best becomes the session plant."""
 
 
 @dataclass(frozen=True)

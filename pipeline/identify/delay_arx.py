@@ -100,6 +100,8 @@ class ArxDelaySelection:
                 "a": None if p is None else p.a.tolist(), "b": None if p is None else p.b.tolist(),
                 "se": None if p is None else [p.se[n] for n in p.names],
                 "dt_s": self.dt_s, "val_fit_pct": self.val_fit_pct, "fit_pct": self.fit_pct,
+                "validation": {"trial": self.params.get("validation_trials"),
+                               "fit_pct": self.val_fit_pct},
                 "fit_pred_pct_one_step": self.fit_pred_pct,
                 "selection": f"cross-validated simulation fit, smallest within "
                              f"{self.params.get('parsimony_pct')} points of the best",
@@ -268,7 +270,9 @@ def select_arx_delay_first(estimation, validation=None, *, dt_s: float | None = 
               "data": "recorded angle relative to baseline (never the RTS-smoothed angle)",
               "validation": "another trial, simulation from rest" if validation is not None
               else "estimation trials, simulation from rest",
-              "delay_convention": DELAY_CONVENTION}
+              "delay_convention": DELAY_CONVENTION,
+              "validation_trials": ", ".join(e.label for e in val) if validation is not None
+              else None}
     warnings = [] if validation is not None else [
         "no other trial to validate on: orders chosen on the estimation trials' simulation fit"]
     scan_data = (est + [e for e in val if all(e is not x for x in est)] if delay_data == "all"

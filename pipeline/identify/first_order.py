@@ -134,7 +134,11 @@ class FirstOrderFit:
 
     def to_dict(self) -> dict:
         """Plain-JSON form matching the ``first_order`` object of ``analysis.json``."""
+        se = dict.fromkeys(("kp_deg_per_v", "tp_s", "delay_s")) if self.plant is None \
+            else self.plant.se
         return {"kp_deg_per_v": self.kp, "tp_s": self.tp, "delay_s": self.delay,
+                "kp_se_deg_per_v": se["kp_deg_per_v"], "tp_se_s": se["tp_s"],
+                "delay_se_s": se["delay_s"],
                 "fit_pct": self.fit_pct, "kp_rule_deg_per_v": self.kp_rule,
                 "tp_rule_s": self.tp_rule, "rule_fit_pct": self.rule_fit_pct,
                 "t10_s": self.t10_s, "t90_s": self.t90_s, "reasons": dict(self.reasons),

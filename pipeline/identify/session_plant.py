@@ -40,7 +40,8 @@ from .pooled import (
 )
 from .validation import fit_percent
 
-__all__ = ["CLASSES", "DriftResult", "SessionPlant", "fit_drift", "select_session_plant"]
+__all__ = ["CLASSES", "DriftResult", "SessionIdentification", "SessionPlant", "fit_drift",
+           "identify_session", "select_session_plant"]
 
 #: Candidate classes, simplest first (the order ties are broken in).
 CLASSES = ("first_order", "second_order", "arx", "hammerstein")
@@ -314,3 +315,92 @@ def fit_drift(experiments, plant: Plant, *, u_on_vpp: float = 0.0,
                                "u_on_vpp": u_on_vpp, "ci": "trend -/+ 1.96 SE",
                                "per_trial": "gain and delay refitted per trial, the other "
                                             "parameters held at the session plant's"})
+
+
+@dataclass(frozen=True)
+class SessionIdentification:
+    """Everything :func:`identify_session` finds for one session.
+
+    Attributes
+    ----------
+    session : SessionPlant
+        The chosen class and the session plant.
+    drift : DriftResult or None
+        Gain trend and per-trial gain and delay (None when nothing could be fitted, reason in
+        ``reasons["drift"]``).
+    arx : dict
+        Trial label -> :class:`pipeline.identify.delay_arx.ArxDelaySelection` (estimated on the
+        trial, orders validated on the next trial of the session) or the reason it failed (str).
+    reasons : dict
+    """
+
+    session: SessionPlant
+    drift: DriftResult | None
+    arx: dict
+    reasons: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        """``{"session_plant": ..., "drift": ...}`` for ``analysis.json``."""
+        session = self.session.to_dict()
+        session["reasons"].update(self.reasons)
+        return {"session_plant": session,
+                "drift": None if self.drift is None else self.drift.to_dict()}
+
+    def arx_dict(self, label: str) -> dict:
+        """Return the trial's ARX object for ``analysis.json`` (empty with the reason on failure)."""
+        sel = self.arx.get(label)
+        if isinstance(sel, ArxDelaySelection):
+            return sel.to_dict()
+        why = sel or "no ARX for this trial"
+        return {"nk": None, "arx_delay_s": None, "val_fit_pct": None,
+                "reasons": {"nk": why, "arx_delay_s": why, "val_fit_pct": why}}
+
+    def drift_row(self, label: str) -> dict | None:
+        """Return the trial's own gain and delay (the drift table's row), or None."""
+        rows = {} if self.drift is None else {r["trial"]: r for r in self.drift.per_trial}
+        return rows.get(label)
+
+
+def identify_session(experiments, *, classes=CLASSES, margin_pct: float = 1.0,
+                     fit_kw: dict | None = None, arx_kw: dict | None = None,
+                     first_order_delays: dict | None = None) -> SessionIdentification:
+    """Session plant, drift and per-trial delay-true ARX of one session's trials.
+
+    Parameters
+    ----------
+    experiments : list of Experiment
+        The session's trials in session order (recorded angle relative to each trial's baseline,
+        ``stim_before_s`` the stimulation before each).
+    classes, margin_pct, fit_kw
+        As in :func:`select_session_plant`.
+    arx_kw : dict, optional
+        Keywords of :func:`pipeline.identify.delay_arx.select_arx_delay_first`.
+    first_order_delays : dict, optional
+        Trial label -> that trial's first-order delay, s (the ARX delay's cross-check).
+
+    Returns
+    -------
+    SessionIdentification
+    """
+    exps = as_experiments(experiments)
+    fit_kw, arx_kw = dict(fit_kw or {}), dict(arx_kw or {})
+    reasons = {}
+    session = select_session_plant(exps, classes=classes, margin_pct=margin_pct, fit_kw=fit_kw,
+                                   arx_kw=arx_kw)
+    drift = None
+    if session.plant is None:
+        reasons["drift"] = "no session plant"
+    else:
+        drift = fit_drift(exps, session.plant, fit_kw=fit_kw)
+    arx = {}
+    delays = first_order_delays or {}
+    for i, e in enumerate(exps):
+        nxt = exps[(i + 1) % len(exps)] if len(exps) > 1 else None
+        if nxt is not None and not math.isclose(nxt.dt_s, e.dt_s, rel_tol=1e-6):
+            nxt = None
+        try:
+            arx[e.label] = select_arx_delay_first(e, nxt, first_order_delay_s=delays.get(e.label),
+                                                  **arx_kw)
+        except ValueError as exc:
+            arx[e.label] = str(exc)
+    return SessionIdentification(session, drift, arx, reasons)
