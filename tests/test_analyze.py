@@ -154,7 +154,11 @@ def test_trial_without_stimulation_keeps_its_row_with_reasons():
     assert "stimulation never starts" in row["error"]
     assert doc["failed_trials"] == {"ol": row["error"]}
     assert doc["plant"] is None
-    assert all(t["replay"] is None or t["replay"]["r"] is None for t in doc["trials"])
+    # The session plant is pooled over the trials that were analysed (the closed-loop ones), so
+    # their replays still run; the failed trial has none.
+    assert doc["session_plant"]["model"] is not None
+    assert row["replay"] is None and row["drift"] is None
+    assert all(t["replay"]["r"] is not None for t in doc["trials"] if t["kind"] == "closed_loop")
     # Every metric of the result object is there, empty, with the trial's error as its reason.
     assert {n: row["metrics"][n] for n in METRIC_NAMES} == dict.fromkeys(METRIC_NAMES)
     assert row["metrics"]["reasons"] == dict.fromkeys(METRIC_NAMES, row["error"])
