@@ -307,3 +307,30 @@ def test_version():
 
     proc = _fes("--version")
     assert proc.returncode == 0 and proc.stdout.strip() == f"fes {__version__}"
+
+
+def test_a_failed_trial_is_counted_and_warned_about_but_the_run_succeeds(tmp_path, example_dir):
+    import re
+    import shutil
+
+    root = tmp_path / "root"
+    session = root / "V01" / "2019-05-03_right"
+    shutil.copytree(example_dir / "V01" / "2019-05-03_right", session)
+    toml = session / "session.toml"
+    # t02 without its capture, and a log in which the stimulator is never switched on
+    toml.write_text(re.sub(r'(?m)^scope = \{ file = "t02_scope.csv".*\n', "",
+                           toml.read_text(encoding="utf-8")), encoding="utf-8")
+    log = session / "t02_log.csv"
+    lines = log.read_text(encoding="utf-8").splitlines(keepends=True)
+    body = [";".join([*row.split(";")[:2], "0,00", row.split(";")[3], "0,00", "0\n"])
+            for row in lines[3:]]
+    log.write_text("".join(lines[:3] + body), encoding="utf-8")
+    out = tmp_path / "out"
+    proc = _fes("run", root, "--out", out, "--jobs", "1", timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert "ok, 1 trial failed: t02: stimulation never starts" in proc.stderr
+    assert "warning: 1 trial(s) could not be analysed" in proc.stderr
+    record = json.loads((out / "run.json").read_text())
+    assert record["failed_trials"] == 1
+    assert list(record["sessions"][0]["failed_trials"]) == ["t02"]

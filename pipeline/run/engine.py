@@ -39,6 +39,7 @@ from pipeline.run.plan import (
     SessionTask,
     check_names,
     orphans,
+    output_kinds,
     plan_from_out,
     plan_from_root,
     prune_empty_dirs,
@@ -553,10 +554,10 @@ def _plan(setup: _Setup) -> tuple[list[dict], list[SessionResult]]:
     return planned, []
 
 
-def _mirror_root(out: Path, planned: list[dict]) -> list[str]:
+def _mirror_root(out: Path, planned: list[dict], kinds: tuple[str, ...]) -> list[str]:
     """Remove the outputs of sessions that are no longer in ROOT (OUT mirrors ROOT)."""
     keep = {(p["volunteer"], p["session"]) for p in planned}
-    removed = _remove(orphans(out, keep))
+    removed = _remove(orphans(out, keep, kinds))
     for path in removed:
         logger.info("removed %s (its session is no longer in ROOT)", path)
     return removed
@@ -641,7 +642,8 @@ def run(
     with _out_lock(out):
         for path in remove_stale_temps(out):
             logger.info("removed the temporary file %s left by an interrupted run", path)
-        removed = _mirror_root(out, planned) if setup.root is not None else []
+        kinds = output_kinds(setup.registry, out)
+        removed = _mirror_root(out, planned, kinds) if setup.root is not None else []
         names = setup.session_stages + setup.cohort_stages
         slices = _config_slices(setup.registry, names, setup.params)
         tasks = [SessionTask(out=out, stages=setup.session_stages, slices=slices, force=force,
@@ -652,7 +654,7 @@ def run(
             results.sort(key=lambda r: (r.volunteer, r.session, r.path))
             cohort = run_cohort(out, results, setup.cohort_stages, setup.registry, slices,
                                 workers, force=force)
-        prune_empty_dirs(out)
+        prune_empty_dirs(out, kinds)
         report = RunReport(started=started, finished=now(), sessions=results, cohort=cohort,
                            run_json=out / record_name, out=out, removed=removed)
         atomic_write_text(report.run_json, dump_json(_record(setup, report, executor, force)))

@@ -18,9 +18,6 @@ from pipeline.errors import ManifestError
 from pipeline.run.cache import sha256_file, sha256_json
 from pipeline.run.record import SessionResult, StageLogEntry, describe_error
 
-#: The per-session output folders (DESIGN.md section 5), ``OUT/<kind>/<volunteer>/<session>.*``.
-SESSION_OUTPUT_KINDS = ("mcap", "analysis", "rerun")
-
 # A name becomes a folder and, with a suffix and a temporary-name prefix, a file name: keep it
 # well inside the 255-byte limit of common file systems.
 MAX_NAME_BYTES = 200
@@ -149,15 +146,29 @@ def plan_from_out(out: Path) -> list[dict]:
     ]
 
 
-def orphans(out: Path, keep: set[tuple[str, str]]) -> list[Path]:
+def output_kinds(registry: Mapping, out: Path) -> tuple[str, ...]:
+    """Return the per-session output folders of the session stages (``OUT/<kind>/<v>/<s>.*``)."""
+    from pipeline.run.stages import SessionContext
+
+    probe = SessionContext(out, "volunteer", "session", out)
+    kinds = []
+    for stage in registry.values():
+        if stage.scope == "session":
+            for path in stage.outputs(probe).values():
+                kind = Path(path).relative_to(out).parts[0]
+                kinds += [kind] if kind not in kinds else []
+    return tuple(kinds)
+
+
+def orphans(out: Path, keep: set[tuple[str, str]], kinds: tuple[str, ...]) -> list[Path]:
     """List the outputs and cache records under ``out`` of sessions not in ``keep`` (sorted).
 
     ``keep`` holds ``(volunteer, session)`` pairs; a session output is
-    ``OUT/<kind>/<volunteer>/<session>.<ext>`` and its records
+    ``OUT/<kind>/<volunteer>/<session>.<ext>`` for each of ``kinds`` and its records
     ``OUT/.cache/sessions/<volunteer>/<session>/``.
     """
     found = []
-    for kind in SESSION_OUTPUT_KINDS:
+    for kind in kinds:
         for path in (out / kind).glob("*/*"):
             if (path.is_file() and not is_temp_name(path.name)
                     and (path.parent.name, path.stem) not in keep):
@@ -169,9 +180,9 @@ def orphans(out: Path, keep: set[tuple[str, str]]) -> list[Path]:
     return sorted(found)
 
 
-def prune_empty_dirs(out: Path) -> None:
+def prune_empty_dirs(out: Path, kinds: tuple[str, ...]) -> None:
     """Remove empty per-volunteer folders (left by removed or failed sessions)."""
-    for top in (*SESSION_OUTPUT_KINDS, ".cache/sessions"):
+    for top in (*kinds, ".cache/sessions"):
         base = out / top
         if not base.is_dir():
             continue
