@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.constants import DEFAULT_MAX_VPP
+
 from .plant import HammersteinPlant, Plant
 from .pooled import Experiment
 
@@ -76,7 +78,7 @@ def simulate_sessions(plants: list[Plant], *, dt_s: float = 0.05, seed: int = 0,
                       ol_vpp=120.0, ol_s: float = 5.0, closed_loop: tuple = ((2.0, 1.5, 30.0),),
                       cl_s: float = 30.0, pre_s: float = 1.0, post_s: float = 2.0,
                       drift_per_min=0.0, noise_sd_deg: float = NOISE_SD_DEG,
-                      quant_deg: float = QUANT_DEG, max_vpp: float = 242.0):
+                      quant_deg: float = QUANT_DEG, max_vpp: float = DEFAULT_MAX_VPP):
     """Simulate one session per plant: an open-loop step, then PI trials.
 
     Parameters
