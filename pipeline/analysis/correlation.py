@@ -152,25 +152,36 @@ def effective_n(a, b) -> float:
 
 def _acf(x, lags):
     """Biased sample autocorrelation of each row of ``x`` at lags 1..lags (centred per row)."""
+    from scipy import fft
+
     x = x - x.mean(axis=1, keepdims=True)
     n = x.shape[1]
-    nfft = 1 << int(2 * n - 1).bit_length()
-    f = np.fft.rfft(x, nfft, axis=1)
-    ac = np.fft.irfft(f * np.conj(f), nfft, axis=1)[:, : lags + 1]
+    # Zero padding to n + lags keeps the circular products of lags <= ``lags`` free of wrap-around.
+    nfft = fft.next_fast_len(n + lags + 1, real=True)
+    f = fft.rfft(x, nfft, axis=1)
+    ac = fft.irfft(f * np.conj(f), nfft, axis=1)[:, : lags + 1]
     with np.errstate(invalid="ignore", divide="ignore"):
         return ac[:, 1:] / ac[:, :1]
 
 
 def _n_eff(a, rows):
     """Bartlett's effective N of series ``a`` against each row of ``rows`` (same length)."""
-    n = a.size
-    lags = n // 5
+    return _n_eff_from_acf(*_acfs(np.vstack([a[None, :], rows])), first=1)[0, 1:]
+
+
+def _acfs(x):
+    """Autocorrelations of each row of ``x`` at lags 1..n//5, and n (the row length)."""
+    n = x.shape[1]
+    return _acf(x, n // 5), n
+
+
+def _n_eff_from_acf(rho, n, first):
+    """Effective N of rows ``rho[:first]`` (autocorrelations) against every row of ``rho``."""
+    lags = rho.shape[1]
     if lags == 0:
-        return np.full(rows.shape[0], float(n))
+        return np.full((first, rho.shape[0]), float(n))
     weights = (n - np.arange(1, lags + 1)) / n
-    rho_a = _acf(a[None, :], lags)[0]
-    rho_b = _acf(rows, lags)
-    inv = 1.0 / n + (2.0 / n) * (rho_b * (weights * rho_a)).sum(axis=1)
+    inv = 1.0 / n + (2.0 / n) * ((rho[:first] * weights) @ rho.T)
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.clip(1.0 / inv, 0.0, float(n))
 
@@ -368,15 +379,21 @@ def pairwise_correlations(
     n = np.minimum.outer(lengths, lengths)
     cross = np.empty((m, m))
     n_eff = np.full((m, m), np.nan)
-    for i in range(m):
-        # Pairs in which i is the shorter (or equal) record are summed over i's length.
-        L = lengths[i]
-        shorter = lengths >= L
-        cross[i, shorter] = Y[shorter, :L] @ Y[i, :L]
-        cross[shorter, i] = cross[i, shorter]
+    for L in np.unique(lengths):
+        # Pairs whose shorter (or equal) window has L points are summed over the first L points:
+        # one batch for every trajectory of that length against every one at least as long.
+        short = np.flatnonzero(lengths == L)
+        longer = np.flatnonzero(lengths >= L)
+        block = Y[longer, :L]
+        cross[np.ix_(short, longer)] = Y[short, :L] @ block.T
+        cross[np.ix_(longer, short)] = cross[np.ix_(short, longer)].T
         if L >= 3:
-            n_eff[i, shorter] = _n_eff(Y[i, :L], Y[shorter, :L])
-            n_eff[shorter, i] = n_eff[i, shorter]
+            # Autocorrelations over the window centre each prefix on its own mean.
+            rho, _ = _acfs(block)
+            order = np.r_[np.searchsorted(longer, short), np.arange(longer.size)]
+            ne = _n_eff_from_acf(rho[order], int(L), first=short.size)[:, short.size:]
+            n_eff[np.ix_(short, longer)] = ne
+            n_eff[np.ix_(longer, short)] = ne.T
     rows = np.arange(m)
     sa = S1[rows[:, None], n]
     sb = S1[rows[None, :], n]
