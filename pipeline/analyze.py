@@ -22,6 +22,7 @@ stored beside each closed-loop trial so a report can overlay recorded and recomm
 from __future__ import annotations
 
 import math
+import warnings as _warnings
 from typing import Any
 
 import numpy as np
@@ -32,6 +33,7 @@ from pipeline.analysis.metrics import response_metrics, stimulation_window
 from pipeline.analysis.slips import detect_slips
 from pipeline.analysis.smoothing import smooth_angle
 from pipeline.design.pi import design_pi
+from pipeline.design.readback import ControllerMismatchWarning, fit_controller
 from pipeline.design.recommend import recommend_pi
 from pipeline.document import (
     SCHEMA,  # noqa: F401  (re-exported: the analysis document's schema id)
@@ -309,6 +311,11 @@ def _trial(p: _Prepared, params: dict, *, metrics, fit, theta, ident, plant, rec
         f"suspected goniometer slip at {s.time_s:.3f} s: step {s.step_deg:+.2f} deg "
         f"(score {s.score:+.1f}); metrics read after it are off by the step"
         for s in slips if p.stim_on <= s.time_s <= p.stim_off)
+    controller_fit = _controller_fit(p, params, max_vpp)
+    if controller_fit is not None and controller_fit.warnings:
+        warnings += controller_fit.warnings
+        for text in controller_fit.warnings:  # run.json collects the stage's warnings
+            _warnings.warn(f"trial {tid}: {text}", ControllerMismatchWarning, stacklevel=2)
     tp = p.trial.params
     return TrialAnalysis(
         trial=tid, kind=p.trial.kind, muscles=p.trial.muscles, target_deg=p.trial.target_deg,
@@ -324,10 +331,27 @@ def _trial(p: _Prepared, params: dict, *, metrics, fit, theta, ident, plant, rec
         arx=_arx_values(ident, skipped, tid),
         drift=None if ident is None else Values.from_json(ident.drift_row(tid)),
         replay=replay_doc, replay_own=own_doc,
+        controller_fit=None if controller_fit is None else Values.of(controller_fit),
         trajectory=_trajectory(p, metrics.baseline_deg, {"replay_deg": recorded_replay,
                                                          "replay_own_deg": own_replay,
                                                          "recommended_deg": recommended_replay}),
         slips=tuple(s.to_dict() for s in slips), warnings=warnings)
+
+
+def _controller_fit(p: _Prepared, params: dict, max_vpp: float):
+    """Read the PI controller back from a closed-loop trial's log (None for other trials)."""
+    controller = p.trial.controller
+    if p.trial.kind != "closed_loop" or not controller or controller.get("type") != "pi":
+        return None
+    sp = p.trial.setpoint
+    setpoint = (_zoh(p.t, sp["t_s"].to_numpy(float), sp["target_deg"].to_numpy(float))
+                if not sp.empty else np.full(p.t.shape, float(p.trial.target_deg)))
+    setpoint = np.where(np.isfinite(setpoint), setpoint, setpoint[np.isfinite(setpoint)][0]
+                        if np.isfinite(setpoint).any() else float(p.trial.target_deg))
+    # the replays' form is what the analysis assumes the stimulator ran: check it too
+    manifest = {"form": params["replay"]["pi_form"], **controller}
+    return fit_controller(p.t, p.u, p.angle, setpoint, stim=p.stim > 0, max_vpp=max_vpp,
+                          manifest=manifest, **params["readback"])
 
 
 def _design(plant: dict | None, prepared: list[_Prepared], params: dict, max_vpp: float):

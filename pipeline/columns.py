@@ -290,6 +290,17 @@ COLUMNS: tuple[Column, ...] = (
     Column("late_oscillation_s", "late oscillation", "s", 3,
            "Time the angle leaves the settling band again after it first settled.",
            **metric("late_oscillation_s", contract=True, shown=2)),
+    Column("controller_fit_form", "controller read back", None, None,
+           "PI form read back from the log (ip: the printed I-P law, error, isa; "
+           "pipeline/design/readback.py).",
+           member("controller_fit", "form"), member_reason("controller_fit", "form"),
+           kind="text", contract=True),
+    Column("controller_fit_kc", "Kc read back", None, 4,
+           "Kc read back from the log in that form (CI in analysis.json).",
+           member("controller_fit", "kc"), member_reason("controller_fit", "kc"), contract=True),
+    Column("controller_fit_tc", "Tc read back", "s", 4,
+           "Tc read back from the log in that form (CI in analysis.json).",
+           member("controller_fit", "tc"), member_reason("controller_fit", "tc"), contract=True),
     # Extras, after the contract columns.
     Column("condition", "condition", None, None, "Volunteer's condition.", _session("condition"),
            kind="text"),

@@ -408,7 +408,8 @@ class Trajectory:
 
 #: The trial sections that are a result object's JSON, and their types, in document order.
 _SECTIONS = {"controller": Values, "metrics": Values, "first_order": Values, "arx": Values,
-             "replay": ReplayComparison, "replay_own": ReplayComparison, "drift": Values}
+             "replay": ReplayComparison, "replay_own": ReplayComparison, "drift": Values,
+             "controller_fit": Values}
 
 
 @dataclass(frozen=True)
@@ -439,6 +440,9 @@ class TrialAnalysis:
     drift : Values or None
         The trial's own gain and delay with SEs, the other parameters held at the session
         plant's (a :class:`~pipeline.identify.session_plant.DriftResult` row).
+    controller_fit : Values or None
+        The controller read back from the log
+        (:class:`~pipeline.design.readback.ControllerFit`; None for open-loop and failed trials).
     trajectory : Trajectory
         Onset-aligned series (empty for a failed trial).
     alignment : Alignment or None
@@ -468,6 +472,7 @@ class TrialAnalysis:
     replay: ReplayComparison | None = None
     replay_own: ReplayComparison | None = None
     drift: Values | None = None
+    controller_fit: Values | None = None
     trajectory: Trajectory = field(default_factory=Trajectory)
     alignment: Alignment | None = None
     smoothing: Smoothing | None = None

@@ -198,6 +198,24 @@ class ReplayParams:
     """Largest predicted overshoot of a recommended PI, degrees."""
 
 
+@dataclass(frozen=True)
+class ReadbackParams:
+    """``[readback]``: the controller read back from each log (:mod:`pipeline.design.readback`)."""
+
+    confidence: float = param(0.95, gt=0, lt=1)
+    """Confidence level of the intervals on Kc, Tc and b."""
+    manifest_rel_tol: float = param(0.02, ge=0)
+    """Relative difference below which the manifest agrees whatever the CI (manifests print two
+    or three significant digits)."""
+    min_rows: int = param(10, ge=3)
+    """Fewest usable log rows for a fit."""
+    min_r2: float = param(0.99, gt=0, le=1)
+    """Least share of the command's variance the law must explain (else: not this controller)."""
+    skip_s: float = param(2.0, ge=0)
+    """Rows this long after the onset are left out of the fit (the stimulator's start ramp
+    scales the output there), seconds."""
+
+
 CONVENTIONS: dict[str, dict[str, str]] = {
     "identify": {
         "arx_delay_convention": "nk = total input delay in samples (MATLAB)",
@@ -218,6 +236,7 @@ class Params:
     design: DesignParams = field(default_factory=DesignParams)
     slips: SlipsParams = field(default_factory=SlipsParams)
     replay: ReplayParams = field(default_factory=ReplayParams)
+    readback: ReadbackParams = field(default_factory=ReadbackParams)
 
     SECTIONS: ClassVar[tuple[str, ...]] = ()  # filled below from the fields
 

@@ -22,7 +22,7 @@ DESIGN_COLUMNS = (
     "emd_s, ppm_s, overshoot_deg, settling_s, delta_v_vpp, delta_v_measured_vpp, rise_time_s, "
     "steady_error_deg, kp_deg_per_v, tp_s, delay_s, fo_fit_pct, kp_rule_deg_per_v, tp_rule_s, "
     "arx_na, arx_nb, arx_nk, arx_fit_pct, replay_r, replay_rmse_deg, overshoot_first_peak_deg, "
-    "late_oscillation_s"
+    "late_oscillation_s, controller_fit_form, controller_fit_kc, controller_fit_tc"
 ).split(", ")
 
 
