@@ -241,7 +241,10 @@ def _fail(result: SessionResult, task: SessionTask, registry, i: int, exc: Excep
         name, "skipped" if cached else "failed",
         "failed before on the same inputs, config and version" if cached else result.error,
         seconds).to_dict())
-    for later in task.stages[i:]:
+    # Every later session stage of the registry, requested or not: their outputs were made from
+    # what just failed (``fes analyze`` failing a session also removes its stale .rrd).
+    session_stages = [n for n, s in registry.items() if s.scope == "session"]
+    for later in session_stages[session_stages.index(name):]:
         # a data error's record stays: it is what lets the next run skip the parse
         keep = later == name and isinstance(exc, CachedFailure | FormatError | ManifestError)
         result.removed += _discard_outputs(registry[later], ctx, forget=not keep)

@@ -234,3 +234,16 @@ def test_validate_reports_a_volunteer_id_that_cannot_be_a_folder(tmp_path):
     toml.write_text(toml.read_text().replace('volunteer = "V00"', 'volunteer = "V\\u0000"'))
     results = validate(root, jobs=1)
     assert results[0].status == "failed" and "cannot be used as a folder name" in results[0].error
+
+
+def test_a_session_failing_in_fes_analyze_loses_its_later_outputs_too(cohort):
+    root, folders, out = cohort
+    run(root, out)
+    rrd = out / "rerun" / "V01" / "2019-05-03_right.rrd"
+    assert rrd.is_file()
+    mcap = out / "mcap" / "V01" / "2019-05-03_right.mcap"
+    mcap.write_bytes(mcap.read_bytes() + b"BUG")  # analyze now fails on it
+    report = runner.run(None, out, jobs=1, registry=FAKES, stages=("analyze",))
+    assert [s.volunteer for s in report.failed] == ["V01"]
+    assert not rrd.exists()  # made from the analysis that is gone
+    assert (out / "rerun" / "V00" / "2019-05-03_right.rrd").is_file()
