@@ -189,6 +189,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_pipeline_commands(sub)
 
+    p = sub.add_parser("init", help="draft a commented session.toml from a session folder's files")
+    p.add_argument("folder", metavar="FOLDER", type=Path,
+                   help="a session folder holding controller logs (and captures); its "
+                        "session.toml is written there, never over an existing one")
+
     p = sub.add_parser("view", help="open a session MCAP in the Rerun viewer (needs a display)")
     p.add_argument("mcap", metavar="MCAP", type=Path, help="OUT/mcap/<volunteer>/<session>.mcap")
     p.add_argument("--save", metavar="FILE.rrd", type=Path, default=None,
@@ -313,6 +318,30 @@ def _cmd_validate(args) -> int:
     return EXIT_FAILED if failed else EXIT_OK
 
 
+def _cmd_init(args) -> int:
+    from pipeline._io import atomic_write_text
+    from pipeline.errors import FormatError
+    from pipeline.init import draft_manifest
+    from pipeline.session import MANIFEST_NAME
+
+    folder = args.folder
+    if not folder.is_dir():
+        raise _Usage(f"{folder}: no such folder (give the session folder holding the logs)")
+    target = folder / MANIFEST_NAME
+    if target.exists():
+        raise _Usage(f"{target} exists; fes init never overwrites it (move it away to draft anew, "
+                     f"or check it with: fes validate {folder})")
+    try:
+        draft = draft_manifest(folder)
+    except FormatError as exc:
+        raise _Usage(f"{exc} (fes init reads the logs directly inside FOLDER)") from None
+    atomic_write_text(target, draft.text)
+    for note in draft.notes:
+        print(f"note: {note}", file=sys.stderr)
+    print(f"wrote {target} ({len(draft.trials)} trial(s)); check it, then: fes validate {folder}")
+    return EXIT_OK
+
+
 def _has_display() -> bool:
     """Whether a viewer window can open here (X11 or Wayland on Linux; always elsewhere)."""
     import os
@@ -390,7 +419,7 @@ class _Usage(Exception):
 
 
 _COMMANDS = {"run": _cmd_run, "ingest": _cmd_ingest, "analyze": _cmd_analyze,
-             "report": _cmd_report, "validate": _cmd_validate, "view": _cmd_view,
+             "report": _cmd_report, "validate": _cmd_validate, "init": _cmd_init, "view": _cmd_view,
              "simulate": _cmd_simulate, "pi": _cmd_design_pi, "rst": _cmd_design_rst}
 
 
