@@ -31,7 +31,8 @@ import pytest
 
 from pipeline.session import discover_sessions
 
-SESSIONS = (48, 96)
+# FES_BENCH_SESSIONS="16,32" runs smaller sizes (a loaded machine); the second doubles the first.
+SESSIONS = tuple(int(v) for v in os.environ.get("FES_BENCH_SESSIONS", "48,96").split(","))
 PER_VOLUNTEER = 4
 BASELINE = os.environ.get("FES_BENCH_BASELINE")
 
