@@ -422,7 +422,10 @@ def distribution(values) -> dict:
 
 
 def check_table(out: Path) -> list[str]:
-    """Differences between ``trials.csv`` and analysis.json for the compared columns."""
+    """Differences between ``trials.csv`` and analysis.json (rounded to the column's digits)."""
+    from pipeline.columns import COLUMNS
+
+    digits = {c.key: c.digits for c in COLUMNS}
     problems = []
     table = Path(out) / "tables" / "trials.csv"
     if not table.is_file():
@@ -440,6 +443,8 @@ def check_table(out: Path) -> list[str]:
             for col, want in pairs:
                 cell = row.get(col, "")
                 got = float(cell) if cell not in ("", None) else None
+                if want is not None and digits.get(col) is not None:
+                    want = round(want, digits[col])  # trials.csv rounds to the column's digits
                 if (got is None) != (want is None) or (
                         got is not None and not math.isclose(got, want, rel_tol=1e-9, abs_tol=1e-12)):
                     problems.append(f"{row['volunteer']}/{row['session']}/{row['trial']} {col}: "
