@@ -1,12 +1,15 @@
-"""report stage: cohort tables, figures and self-contained HTML reports.
+"""report stage: cohort tables, per-session figures and self-contained HTML reports.
 
-Typical use by the runner (``fes report OUT``)::
+The run (``fes run``) builds the pieces in stages: the ``figures`` stage renders each session's
+figures (:func:`pipeline.report.figures.session_figures`, cached per session, on the run's
+workers), the ``tables`` stage writes ``OUT/tables/``, and the ``report`` stage only assembles
+pages from those (:mod:`pipeline.report.html`, sections in :mod:`pipeline.report.sections`).
+
+:func:`build_reports` does all of it in one call (tests, notebooks)::
 
     from pipeline.report import build_reports, write_pages
-    from pipeline.report.tables import trials_table, correlation_table
-    trials_df, corr_df = trials_table(docs), correlation_table(docs)
-    pages = build_reports(docs, trials_df=trials_df, corr_df=corr_df, run_doc=run_doc)
-    write_pages(out / "reports", pages)      # index.html, cohort.html, <volunteer>.html
+    pages = build_reports(docs, run_doc=run_doc)   # tables and figures made when not given
+    write_pages(out / "reports", pages)           # index.html, cohort.html, <volunteer>.html
 """
 
 from __future__ import annotations
@@ -15,7 +18,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 
-def build_reports(docs: Sequence[Mapping], *, trials_df=None, corr_df=None,
+def build_reports(docs: Sequence[Mapping], *, trials_df=None, corr_df=None, trends_df=None,
+                  groups_df=None, figures: Mapping | None = None,
                   run_doc: Mapping | None = None, context: Mapping | None = None) -> dict[str, str]:
     """Render every page: ``{file name: HTML}`` for index, cohort and each volunteer.
 
@@ -23,30 +27,42 @@ def build_reports(docs: Sequence[Mapping], *, trials_df=None, corr_df=None,
     ----------
     docs : sequence of dict
         All analysis.json documents of the run.
-    trials_df, corr_df : DataFrame, optional
-        :func:`~pipeline.report.tables.trials_table` and
-        :func:`~pipeline.report.tables.correlation_table` of ``docs`` (computed when omitted).
+    trials_df, corr_df, trends_df, groups_df : DataFrame, optional
+        The tables stage's ``trials.csv``, ``correlations.csv``, ``trends.csv`` and
+        ``groups.csv`` of ``docs``; each is computed here, as that stage does, when omitted.
+    figures : dict, optional
+        ``(volunteer, session)`` -> that session's figures from the figures stage
+        (:func:`pipeline.report.figures.session_figures`); rendered here when omitted.
     run_doc : dict, optional
-        run.json; its input hashes are printed in the reports and its failed sessions on the index.
+        The run summary; its input hashes are printed in the reports and its failed sessions
+        on the index.
     context : dict, optional
         See :mod:`pipeline.report.html`.
     """
+    from pipeline.analysis import cohort
     from pipeline.report import html, tables
 
     trials_df = tables.trials_table(docs) if trials_df is None else trials_df
     corr_df = tables.correlation_table(docs) if corr_df is None else corr_df
+    closed = trials_df[trials_df["kind"] == "closed_loop"] if len(trials_df) else trials_df
+    trends_df = cohort.cohort_trends(closed) if trends_df is None else trends_df
+    groups_df = cohort.group_medians(closed) if groups_df is None else groups_df
     ctx = dict(context or {})
     hashes = {f"{s.get('volunteer')}/{s.get('session')}": s.get("input_hash")
               for s in (run_doc or {}).get("sessions") or () if isinstance(s, Mapping)}
     ctx["input_hashes"] = {**hashes, **ctx.get("input_hashes", {})}
     volunteers = list(dict.fromkeys(str(d.get("volunteer")) for d in docs))
     pages = {"index.html": html.render_index(volunteers, run_doc=run_doc, context=ctx),
-             "cohort.html": html.render_cohort_report(docs, trials_df=trials_df, corr_df=corr_df,
-                                                      run_doc=run_doc, context=ctx)}
+             "cohort.html": html.render_cohort_report(
+                 docs, trials_df=trials_df, corr_df=corr_df, trends_df=trends_df,
+                 groups_df=groups_df, run_doc=run_doc, context=ctx)}
+    figures = figures or {}
     for volunteer in volunteers:
+        own = [d for d in docs if str(d.get("volunteer")) == volunteer]
+        figs = {str(d.get("session")): figures[(volunteer, str(d.get("session")))]
+                for d in own if (volunteer, str(d.get("session"))) in figures}
         pages[html.volunteer_filename(volunteer)] = html.render_volunteer_report(
-            volunteer, [d for d in docs if d.get("volunteer") == volunteer],
-            trials_df=trials_df, corr_df=corr_df, context=ctx)
+            volunteer, own, corr_df=corr_df, figures=figs, context=ctx)
     return pages
 
 

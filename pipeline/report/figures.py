@@ -27,13 +27,16 @@ MAX_DPI = 100
 #: Width cap of embedded figures, pixels.
 MAX_WIDTH_PX = 1000
 
+#: Fewest values for which a histogram or a box plot is drawn; fewer are shown as dots.
+MIN_N_SUMMARY = 5
+
 _COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
            "#7f7f7f", "#bcbd22", "#17becf")
 
 
 def new_figure(width_in: float, height_in: float, *, nrows: int = 1, ncols: int = 1,
                sharex: bool = False, squeeze: bool = True):
-    """A pyplot-free figure and its axes (``Figure.subplots``)."""
+    """Create a pyplot-free figure and its axes (``Figure.subplots``)."""
     fig = Figure(figsize=(width_in, height_in), layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(nrows, ncols, sharex=sharex, squeeze=squeeze)
@@ -67,6 +70,36 @@ def fig_to_data_uri(fig: Figure, *, dpi: int = MAX_DPI, max_width_px: int = MAX_
     return "data:image/png;base64," + base64.b64encode(out.getvalue()).decode("ascii")
 
 
+def axis_labels(fig: Figure) -> list[str]:
+    """Return the labels of every visible axis of ``fig`` (x, y and colour bars), in order.
+
+    The report prints them with each figure (``data-axes``) so that a reader, a screen reader and
+    the browser test see every axis and its unit without decoding the image.
+    """
+    labels = []
+    for ax in fig.axes:
+        if not ax.get_visible():
+            continue
+        for label in (ax.get_xlabel(), ax.get_ylabel()):
+            if label and label not in labels:
+                labels.append(label)
+    return labels
+
+
+def figure_entry(fig: Figure, alt: str) -> dict:
+    """Render ``fig`` for a page: ``{"img": data URI, "alt": alt, "axes": axis labels}``.
+
+    Parameters
+    ----------
+    fig : Figure
+        The figure; closed once rendered.
+    alt : str
+        Text alternative of the image (what it shows, and N).
+    """
+    axes = axis_labels(fig)
+    return {"img": fig_to_data_uri(fig), "alt": alt, "axes": axes}
+
+
 def _series(traj: Mapping, key: str) -> np.ndarray | None:
     values = traj.get(key)
     if not values:
@@ -92,7 +125,7 @@ def _suptitle(fig: Figure, title: str) -> None:
 
 
 def color(i: int) -> str:
-    """The i-th colour of the report palette."""
+    """Return the i-th colour of the report palette."""
     return _COLORS[i % len(_COLORS)]
 
 
@@ -135,8 +168,8 @@ def overlay_figure(trials: Sequence[Mapping], *, title: str) -> Figure:
         command = _series(traj, "command_vpp")
         if command is not None and command.size == t.size:
             ax_v.plot(t, command, color=color(i), lw=1.0, label=f"{label} commanded")
-        envelope = _series(traj, "envelope_vpp")
-        if envelope is not None and envelope.size == t.size:
+        envelope = _measured_envelope(trial, t, _series(traj, "envelope_vpp"))
+        if envelope is not None:
             ax_v.plot(t, envelope, color=color(i), lw=0.8, ls="--", label=f"{label} measured")
         if trial.get("target_deg") is not None:
             ax_a.axhline(trial["target_deg"], color=color(i), lw=0.6, ls=":")
@@ -154,6 +187,20 @@ def overlay_figure(trials: Sequence[Mapping], *, title: str) -> Figure:
     return fig
 
 
+def _measured_envelope(trial: Mapping, t: np.ndarray, envelope: np.ndarray | None):
+    """Return the measured burst amplitude on the grid, blank once stimulation has stopped.
+
+    analysis.json holds the last burst's amplitude on every later grid point (a zero-order
+    hold); after ``stim_off_s`` the capture has no bursts, so nothing is drawn there.
+    """
+    if envelope is None or envelope.size != t.size:
+        return None
+    on, off = trial.get("stim_on_s"), trial.get("stim_off_s")
+    if isinstance(on, int | float) and isinstance(off, int | float):
+        envelope = np.where(t < off - on, envelope, math.nan)
+    return envelope if np.isfinite(envelope).any() else None
+
+
 def _slip_times(trial: Mapping) -> np.ndarray:
     """Suspected goniometer slips of a trial, in seconds from stimulation onset (the overlay's axis)."""
     onset = trial.get("stim_on_s")
@@ -164,24 +211,57 @@ def _slip_times(trial: Mapping) -> np.ndarray:
     return np.asarray(times, dtype=float) - float(onset)
 
 
+def correlation_scale(values: np.ndarray) -> tuple[float, float]:
+    """Colour limits of a correlation heatmap from its off-diagonal finite values.
+
+    The range of the data, widened to at least 0.02 so that a uniform matrix still has a scale;
+    the diagonal (1 by definition) is left out so that it does not stretch the scale.
+    """
+    values = np.asarray(values, dtype=float)
+    off = values[~np.eye(values.shape[0], dtype=bool)] if values.ndim == 2 else values.ravel()
+    off = off[np.isfinite(off)]
+    if not off.size:
+        return -1.0, 1.0
+    lo, hi = float(off.min()), float(off.max())
+    if hi - lo < 0.02:
+        mid = (hi + lo) / 2
+        lo, hi = mid - 0.01, mid + 0.01
+    return lo, hi
+
+
+#: Largest matrix whose values are written in the cells of the cohort heatmap.
+MAX_ANNOTATED = 20
+
+
 @_plain_text
 def heatmap_figure(labels: Sequence[str], matrix: np.ndarray, *, title: str) -> Figure:
-    """Correlation matrix as a heatmap with the value written in each cell (NaN = blank)."""
+    """Correlation matrix as a heatmap, its colour scale from the data (:func:`correlation_scale`).
+
+    Values are written in the cells (white on dark cells) up to :data:`MAX_ANNOTATED` trials;
+    the diagonal is 1 by definition and is painted at the top of the scale. NaN = blank.
+    """
     n = len(labels)
-    size = min(12.0, max(5.0, 0.45 * n + 2.5))
+    size = min(14.0, max(5.0, 0.5 * n + 2.5))
     fig, ax = new_figure(size, size * 0.85)
     if n == 0:
         _no_data(ax)
         _suptitle(fig, title)
         return fig
     values = np.asarray(matrix, dtype=float)
-    im = ax.imshow(np.ma.masked_invalid(values), vmin=-1.0, vmax=1.0, cmap="RdBu_r")
-    ax.set_xticks(range(n), labels=list(labels), rotation=90, fontsize=7)
-    ax.set_yticks(range(n), labels=list(labels), fontsize=7)
-    if n <= 24:
+    lo, hi = correlation_scale(values)
+    cmap = matplotlib.colormaps["viridis"]
+    im = ax.imshow(np.ma.masked_invalid(np.clip(values, lo, hi)), vmin=lo, vmax=hi, cmap=cmap)
+    fontsize = 8 if n <= 12 else 6
+    ax.set_xticks(range(n), labels=list(labels), rotation=90, fontsize=fontsize)
+    ax.set_yticks(range(n), labels=list(labels), fontsize=fontsize)
+    ax.set_xlabel("trial (volunteer/session/trial)")
+    ax.set_ylabel("trial (volunteer/session/trial)")
+    if n <= MAX_ANNOTATED:
         for i, j in zip(*np.nonzero(np.isfinite(values)), strict=True):
-            ax.text(j, i, f"{values[i, j]:.2f}", ha="center", va="center", fontsize=6)
-    fig.colorbar(im, ax=ax, shrink=0.8, label="r")
+            shade = (min(max(values[i, j], lo), hi) - lo) / (hi - lo)
+            ax.text(j, i, f"{values[i, j]:.2f}", ha="center", va="center", fontsize=fontsize,
+                    color="black" if shade > 0.55 else "white")
+    fig.colorbar(im, ax=ax, shrink=0.8, label="correlation factor r (unitless)")
     _suptitle(fig, title)
     return fig
 
@@ -196,7 +276,7 @@ def simulate_first_order(u: np.ndarray, *, kp: float, tp: float, delay_s: float,
 
 
 def simulate_arx(u: np.ndarray, *, a: Sequence[float], b: Sequence[float], nk: int) -> np.ndarray:
-    """Simulation (not one-step prediction) of ``A(q) y = q^-nk B(q) u`` from rest."""
+    """Simulate (not predict one step ahead) ``A(q) y = q^-nk B(q) u`` from rest."""
     return signal.lfilter(np.concatenate([np.zeros(int(nk)), np.asarray(b, dtype=float)]),
                           np.asarray(a, dtype=float), u)
 
@@ -284,7 +364,12 @@ def replay_figure(trials: Sequence[Mapping], *, title: str) -> Figure:
 @_plain_text
 def fatigue_figure(labels: Sequence[str], commanded: Sequence[float | None],
                    measured: Sequence[float | None], *, title: str) -> Figure:
-    """Voltage rise ΔV per trial in trial order (commanded and, where captured, measured)."""
+    """Voltage rise ΔV per trial in trial order (commanded and, where captured, measured).
+
+    ΔV is the amplitude at the end of stimulation minus the amplitude when the target was
+    first reached: below the zero line the controller lowered the amplitude while holding the
+    target (no fatigue to compensate, or an overshoot being corrected).
+    """
     fig, ax = new_figure(10, 3.2)
     x = np.arange(len(labels))
     cmd = np.array([math.nan if v is None else v for v in commanded], dtype=float)
@@ -299,6 +384,7 @@ def fatigue_figure(labels: Sequence[str], commanded: Sequence[float | None],
                 ax.text(xi - 0.2, 0, "n/a", ha="center", va="bottom", fontsize=6, rotation=90)
             if not math.isfinite(m):
                 ax.text(xi + 0.2, 0, "n/a", ha="center", va="bottom", fontsize=6, rotation=90)
+        ax.axhline(0.0, color="0.2", lw=0.8)
         ax.legend(fontsize=7)
         ax.set_xticks(x, labels=list(labels), rotation=45, ha="right", fontsize=7)
     ax.set_ylabel("ΔV (Vpp)")
@@ -310,15 +396,23 @@ def fatigue_figure(labels: Sequence[str], commanded: Sequence[float | None],
 
 @_plain_text
 def trends_figure(panels: Sequence[Mapping], *, title: str) -> Figure:
-    """Scatter panels of a metric against a controller setting, with Spearman rho, p and N.
+    """Scatter panels of a metric against a controller setting, titled with rho, p and N.
 
     Parameters
     ----------
     panels : sequence of dict
         Keys ``x``, ``y`` (arrays), ``groups`` (label per point, for colours), ``xlabel``,
-        ``ylabel``, ``stat`` (:class:`pipeline.analysis.cohort.SpearmanResult`).
+        ``ylabel`` (with units), and the statistic of a row of ``OUT/tables/trends.csv``:
+        ``method``, ``rho`` (None or NaN when it could not be computed), ``p``, ``n``,
+        ``reason``.
+    title : str
+        Figure title.
     """
-    fig, axes = new_figure(10, 7.5, nrows=2, ncols=2, squeeze=False)
+    ncols = 2 if len(panels) <= 4 else 3
+    nrows = max(1, math.ceil(len(panels) / ncols))
+    fig, axes = new_figure(10, 3.2 * nrows + 0.8, nrows=nrows, ncols=ncols, squeeze=False)
+    for ax in axes.ravel()[len(panels):]:
+        ax.set_visible(False)
     for ax, panel in zip(axes.ravel(), panels, strict=False):
         x = np.asarray(panel["x"], dtype=float)
         y = np.asarray(panel["y"], dtype=float)
@@ -330,12 +424,14 @@ def trends_figure(panels: Sequence[Mapping], *, title: str) -> Figure:
             ax.scatter(x[sel], y[sel], s=18, color=color(gi), label=str(name))
         if not keep.any():
             _no_data(ax, "no complete pairs")
-        stat = panel["stat"]
-        if stat.rho is None:
-            text = f"rho n/a ({stat.reason}), N = {stat.n}"
+        rho, p, n, reason = (panel.get(k) for k in ("rho", "p", "n", "reason"))
+        method = panel.get("method", "Spearman")
+        if rho is None or not math.isfinite(rho):
+            text = f"{method}: n/a ({reason}), N = {n}"
         else:
-            text = f"Spearman rho = {stat.rho:.2f}, p = {stat.p:.3g}, N = {stat.n}"
-        ax.set_title(text, fontsize=8)
+            p_text = "n/a" if p is None or not math.isfinite(p) else f"{p:.3g}"
+            text = f"{method} rho = {rho:.2f}, p (Holm) = {p_text}, N = {n}"
+        ax.set_title(textwrap.fill(text, 60), fontsize=7)
         ax.set_xlabel(panel["xlabel"], fontsize=8)
         ax.set_ylabel(panel["ylabel"], fontsize=8)
         ax.grid(alpha=0.3)
@@ -348,28 +444,39 @@ def trends_figure(panels: Sequence[Mapping], *, title: str) -> Figure:
 @_plain_text
 def groups_figure(metrics: Sequence[tuple[str, str]], groups: Mapping[str, Mapping[str, np.ndarray]],
                   *, title: str) -> Figure:
-    """Box-and-points comparison of metrics between muscle groups (e.g. q vs q+i, biceps vs
-    biceps+triceps).
+    """Compare metrics between muscle groups (e.g. q vs q+i, biceps vs biceps+triceps).
+
+    A group with at least :data:`MIN_N_SUMMARY` values gets a box plot behind its points; a
+    smaller group shows its points only (a box of 2-4 values draws quartiles the data cannot
+    support).
 
     Parameters
     ----------
-    metrics : sequence of (key, axis label)
+    metrics : sequence of (key, axis label with unit)
     groups : dict group name -> dict metric key -> values (NaN dropped)
+    title : str
+        Figure title.
     """
     fig, axes = new_figure(10, 3.4, ncols=max(1, len(metrics)), squeeze=False)
     names = list(groups)
-    for ax, (key, label) in zip(axes.ravel(), metrics, strict=True):
+    if not metrics:
+        _no_data(axes[0, 0], "no closed-loop trials")
+    for ax, (key, label) in zip(axes.ravel(), metrics, strict=False):
         data = [np.asarray(groups[g].get(key, []), dtype=float) for g in names]
         data = [d[np.isfinite(d)] for d in data]
         if not any(d.size for d in data):
             _no_data(ax)
         else:
-            ax.boxplot([d if d.size else [math.nan] for d in data], widths=0.5)
+            boxed = [d if d.size >= MIN_N_SUMMARY else [math.nan] for d in data]
+            if any(d.size >= MIN_N_SUMMARY for d in data):
+                ax.boxplot(boxed, widths=0.5)
             for gi, d in enumerate(data):
-                ax.scatter(np.full(d.size, gi + 1.0), d, s=12, color=color(gi), zorder=3)
+                ax.scatter(np.full(d.size, gi + 1.0), d, s=14, color=color(gi), zorder=3)
             ax.set_xticks(range(1, len(names) + 1),
                           labels=[f"{n}\nN={d.size}" for n, d in zip(names, data, strict=True)])
-        ax.set_title(label, fontsize=8)
+            ax.set_xlim(0.4, len(names) + 0.6)
+        ax.set_ylabel(label, fontsize=8)
+        ax.set_xlabel("muscle group", fontsize=8)
         ax.grid(alpha=0.3, axis="y")
     _suptitle(fig, title)
     return fig
@@ -377,18 +484,78 @@ def groups_figure(metrics: Sequence[tuple[str, str]], groups: Mapping[str, Mappi
 
 @_plain_text
 def distributions_figure(panels: Sequence[tuple[str, Sequence[float]]], *, title: str) -> Figure:
-    """Histogram with the individual values marked, one panel per identified parameter."""
+    """Distribution of each identified parameter: one panel per parameter.
+
+    With at least :data:`MIN_N_SUMMARY` values a histogram with the values marked below it;
+    with fewer, the values as dots only (a histogram of 2-4 values shows bins, not a
+    distribution).
+    """
     fig, axes = new_figure(10, 3.2, ncols=max(1, len(panels)), squeeze=False)
     for ax, (label, values) in zip(axes.ravel(), panels, strict=True):
         v = np.asarray([math.nan if x is None else x for x in values], dtype=float)
         v = v[np.isfinite(v)]
         if not v.size:
             _no_data(ax)
-        else:
+        elif v.size >= MIN_N_SUMMARY:
             ax.hist(v, bins=min(10, max(3, v.size)), color=color(0), alpha=0.6)
             ax.plot(v, np.zeros(v.size), "|", color="k", ms=14)
+            ax.set_ylabel("sessions (count)", fontsize=8)
+        else:
+            ax.plot(v, np.zeros(v.size), "o", color=color(0), ms=7, alpha=0.8)
+            ax.set_yticks([])
+            ax.set_ylabel("one dot per session", fontsize=8)
         ax.set_xlabel(label, fontsize=8)
         ax.set_title(f"N = {v.size}", fontsize=8)
         ax.grid(alpha=0.3)
     _suptitle(fig, title)
     return fig
+
+
+#: The figures of a session section, in page order (ids of :func:`session_figures`).
+SESSION_FIGURES = ("overlay", "model", "replay", "fatigue")
+
+
+def session_figures(doc: Mapping, *, label: str) -> dict[str, dict | None]:
+    """Render every figure of one session's part of a volunteer page (the ``figures`` stage).
+
+    Parameters
+    ----------
+    doc : dict
+        The session's analysis document (``fes-analysis/1``).
+    label : str
+        Session label used in the titles ("V01 / 2019-05-03_right (right knee)").
+
+    Returns
+    -------
+    dict
+        :data:`SESSION_FIGURES` id -> :func:`figure_entry` (``None`` where the session has
+        nothing to draw: no model source trial, no replay, no closed-loop trial), plus
+        ``"model_trial"``: the trial the model figure shows.
+    """
+    trials = [t for t in doc.get("trials") or () if isinstance(t, Mapping)]
+    closed = [t for t in trials if t.get("kind") == "closed_loop"]
+    ids = ", ".join(str(t.get("trial")) for t in trials)
+    out: dict[str, dict | None] = {"overlay": figure_entry(
+        overlay_figure(trials, title=f"{label}: angle and voltage from onset"),
+        f"angle and electrode voltage of {len(trials)} trials ({ids}) from stimulation onset")}
+    plant = doc.get("plant") if isinstance(doc.get("plant"), Mapping) else {}
+    source = next((t for t in trials if t.get("trial") == plant.get("source_trial")), None)
+    source = source or next((t for t in trials if t.get("kind") == "open_loop"), None)
+    out["model_trial"] = source.get("trial") if source else None
+    out["model"] = figure_entry(
+        model_figure(source, plant, title=f"{label}: measured vs model on {source.get('trial')}"),
+        f"measured angle of trial {source.get('trial')} against the first-order and ARX "
+        "models") if source else None
+    has_replay = any((t.get("trajectory") or {}).get(k) for t in closed
+                     for k in ("replay_deg", "recommended_deg"))
+    out["replay"] = figure_entry(
+        replay_figure(closed, title=f"{label}: recorded vs recommended controller"),
+        f"measured, replayed and recommended-controller angle of {len(closed)} closed-loop "
+        "trials") if has_replay else None
+    metrics = [t.get("metrics") if isinstance(t.get("metrics"), Mapping) else {} for t in closed]
+    out["fatigue"] = figure_entry(fatigue_figure(
+        [str(t.get("trial")) for t in closed], [m.get("delta_v_vpp") for m in metrics],
+        [m.get("delta_v_measured_vpp") for m in metrics],
+        title=f"{label}: voltage rise per trial"),
+        f"voltage rise ΔV of {len(closed)} closed-loop trials") if closed else None
+    return out

@@ -92,10 +92,12 @@ def test_volunteer_report_content(rendered):
 def test_volunteer_report_figures(rendered):
     page = rendered.pages["V01.html"]
     imgs = _parse(page).imgs
-    # right leg: overlay, correlation heatmap, model, replay, fatigue; left leg (two closed-loop
-    # trials, no replay): overlay, model, fatigue
-    assert len(imgs) == 8
+    # right leg: overlay, model, replay, fatigue; left leg (two closed-loop trials, no replay):
+    # overlay, model, fatigue. The within-leg matrix is a coloured table, not an image.
+    assert len(imgs) == 7
     assert page.count("Angle and voltage aligned at stimulation onset") == 2
+    right = page[page.index('id="session-0"'):page.index('id="session-1"')]
+    assert right.count('style="background-color: rgb(') == 9  # 3 x 3 pairs of t01-t03
 
 
 def test_source_layout_values_and_reasons(rendered):
@@ -167,12 +169,14 @@ def test_cohort_report_n_and_stats(rendered):
     assert "N = 2 volunteers" in text and "3 sessions, 13 trials (10 closed loop)" in text
     df = rendered.trials_df
     closed = df[df["kind"] == "closed_loop"]
+    # the report prints trends.csv as the tables stage computed it, row by row
     stat = spearman(closed["kc"], closed["ppm_s"])
     assert stat.n == 9
-    assert f"first passage PPM (s) vs Kc {stat.rho:.3f} {stat.p:.4f} 9" in text
+    assert re.search(rf"first passage PPM \(s\) Kc \(Vpp/\(deg·s\)\) spearman_pooled [^0-9-]* "
+                     rf"{stat.rho:.3f} — {stat.p:.4f} {stat.p:.4f} 2 9", text)
     settle = spearman(closed["tc"], closed["settling_s"])
     assert settle.n == 7  # two trials never settle
-    assert f"settling TA (s) vs Tc (s) {settle.rho:.3f} {settle.p:.4f} 7" in text
+    assert f"{settle.rho:.3f} — {settle.p:.4f} {settle.p:.4f} 2 7" in text
     # every figure and table says which trials it includes
     assert text.count("N = 10 trials from 2 volunteers") >= 4
     # the heatmap leaves out the failed trial, which has no trajectory, and says so

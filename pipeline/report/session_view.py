@@ -1,0 +1,574 @@
+"""Builders of the sections of one session on a volunteer page (see :mod:`pipeline.report.sections`).
+
+Each builder takes a :class:`SessionView` and returns the values its template block
+(``reports/section_<id>.html.j2``) reads, as plain mappings, tables (:func:`~pipeline.report.cells.table`)
+and pre-rendered figures. Builders only arrange what the analysis document, the cohort tables and
+the figures stage hold: they compute no statistic and render no figure.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import pandas as pd
+
+from pipeline.report import cells
+from pipeline.report.cells import NO_REASON, Notes, kind_cell, section, table, text
+from pipeline.report.figures import correlation_scale
+
+_OPEN_LOOP_REASON = "not defined for open-loop trials (DESIGN.md section 5)"
+#: The limb a session's joint moves, for labels ("within-leg correlation"); other joints: "limb".
+_LIMB = {"knee": "leg", "elbow": "arm"}
+#: Unit of the PI gain Kc of C(s) = Kc (Tc s + 1) / s: stimulation amplitude per integrated error.
+KC_UNIT = "Vpp/(deg·s)"
+
+
+@dataclass
+class SessionView:
+    """What the builders of one session's sections read.
+
+    Parameters
+    ----------
+    doc : dict
+        The session's analysis document.
+    index : int
+        Position of the session on its page (anchors: ``session-<index>``).
+    correlations : DataFrame
+        The rows of ``OUT/tables/correlations.csv`` with both trials in this session.
+    figures : dict
+        This session's figures from the ``figures`` stage
+        (:func:`pipeline.report.figures.session_figures`).
+    context : dict
+        Page context (``reference_trials``, see :mod:`pipeline.report.html`).
+    """
+
+    doc: Mapping
+    index: int
+    correlations: pd.DataFrame
+    figures: Mapping
+    context: Mapping = field(default_factory=dict)
+
+    @cached_property
+    def trials(self) -> list[Mapping]:
+        """Every trial entry of the document."""
+        return [t for t in self.doc.get("trials") or () if isinstance(t, Mapping)]
+
+    @cached_property
+    def closed(self) -> list[Mapping]:
+        """The closed-loop trials."""
+        return [t for t in self.trials if t.get("kind") == "closed_loop"]
+
+    @property
+    def limb(self) -> str:
+        """``leg`` for a knee, ``arm`` for an elbow, else ``limb``."""
+        return _LIMB.get(self.doc.get("joint"), "limb")
+
+    @property
+    def anchor(self) -> str:
+        """HTML id of the session's part of the page."""
+        return f"session-{self.index}"
+
+    @property
+    def label(self) -> str:
+        """``V01 / 2019-05-03_right (right knee)``."""
+        return session_label(self.doc)
+
+    @property
+    def inclusion(self) -> str:
+        """N and ids of every trial of the session."""
+        return inclusion([self.doc], [self.trials])
+
+    @property
+    def closed_inclusion(self) -> str:
+        """N and ids of the closed-loop trials."""
+        return inclusion([self.doc], [self.closed])
+
+
+def session_label(doc: Mapping) -> str:
+    """Return ``V01 / 2019-05-03_right (right knee)``: a session's heading and figure titles."""
+    return f"{doc.get('volunteer')} / {doc.get('session')} ({doc.get('side')} {doc.get('joint')})"
+
+
+def inclusion(docs: Sequence[Mapping], trials_by_doc: Sequence[Sequence[Mapping]]) -> str:
+    """Return ``N = 5 trials from 2 volunteers: V01/s1: t01, t02; V02/s1: t01, ...``."""
+    parts, n, volunteers = [], 0, set()
+    for doc, trials in zip(docs, trials_by_doc, strict=True):
+        ids = [str(t.get("trial")) for t in trials]
+        if ids:
+            parts.append(f"{doc.get('volunteer')}/{doc.get('session')}: {', '.join(ids)}")
+            n += len(ids)
+            volunteers.add(doc.get("volunteer"))
+    head = f"N = {n} trial{'s' if n != 1 else ''} from {len(volunteers)} volunteer" \
+           f"{'s' if len(volunteers) != 1 else ''}"
+    return head + (": " + "; ".join(parts) if parts else "")
+
+
+def missing_reason(doc: Mapping, key: str) -> str:
+    """Return why a whole section (``plant``, ``pi_design``, ``recommended``) is absent."""
+    reasons = section(doc, "reasons")
+    if reasons.get(key):
+        return str(reasons[key])
+    if key in doc and doc[key] is None:
+        return f"analysis.json has {key} = null (no reason recorded)"
+    return f"analysis.json has no {key} section"
+
+
+def metric_reason(trial: Mapping, part: str, key: str) -> str:
+    """Return why ``trial[part][key]`` is missing (its recorded reason, or what is known)."""
+    reasons = section(section(trial, part), "reasons")
+    if reasons.get(key):
+        return str(reasons[key])
+    if part == "metrics" and trial.get("kind") == "open_loop" and key != "emd_s":
+        return _OPEN_LOOP_REASON
+    if not section(trial, part):
+        return f"not available: analysis.json has no {part} for this trial" + (
+            f" ({trial['reasons'][part]})" if section(trial, "reasons").get(part) else "")
+    return NO_REASON
+
+
+def _cells(notes: Notes, part: Mapping, keys, reason) -> list[dict]:
+    """One cell per ``(key, digits)`` of ``part``; ``reason(key)`` explains a missing value."""
+    return [notes.cell(part.get(key), reason(key), digits) for key, digits in keys]
+
+
+def params_rows(params) -> list[tuple[str, str]]:
+    """Flatten a parameter mapping to ``(dotted key, JSON value)`` rows."""
+    out: list[tuple[str, str]] = []
+
+    def walk(prefix: str, value) -> None:
+        if isinstance(value, Mapping) and value:
+            for key in value:
+                walk(f"{prefix}.{key}" if prefix else str(key), value[key])
+        else:
+            out.append((prefix, json.dumps(value, default=str, ensure_ascii=False)))
+
+    if isinstance(params, Mapping):
+        walk("", params)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# trials
+
+#: Metric columns of the source-layout table: (key in ``metrics``, header with unit, digits).
+_SOURCE_METRICS = (
+    ("emd_s", "EMD (s)", 2), ("overshoot_deg", "overshoot (deg)", 1),
+    ("overshoot_pct", "overshoot (% of target)", 1), ("ppm_s", "first passage PPM (s)", 2),
+    ("settling_s", "settling TA (s)", 2), ("delta_v_vpp", "ΔV commanded (Vpp)", 1),
+    ("delta_v_measured_vpp", "ΔV measured (Vpp)", 1), ("rise_time_s", "rise 10-90 % (s)", 2),
+    ("steady_error_deg", "steady error (deg)", 2),
+)
+
+
+def build_trials(view: SessionView) -> dict:
+    """Trials in the source's per-leg (per-arm) layout (Tabelas 4, 6, 7, ...), with units."""
+    doc, notes, rows = view.doc, Notes(), []
+    for trial in view.trials:
+        m = section(trial, "metrics")
+        ctrl = section(trial, "controller")
+        pi = bool(ctrl) and ctrl.get("type") == "pi"
+        ctrl_reason = ("open loop: no controller" if not ctrl
+                       else f"{ctrl.get('type')} controller has no Kc/Tc")
+        side = doc.get("side")
+        rows.append([
+            text(trial.get("trial")),
+            text(f"{doc.get('volunteer')}/{side}/{trial.get('muscles')}"),
+            kind_cell(trial.get("kind")),
+            notes.cell(ctrl.get("kc") if pi else None, ctrl_reason, 2),
+            notes.cell(ctrl.get("tc") if pi else None, ctrl_reason, 2),
+            notes.cell(trial.get("target_deg"), "no target (open loop)"),
+            *[notes.cell(m.get(key), metric_reason(trial, "metrics", key), digits)
+              for key, _, digits in _SOURCE_METRICS],
+        ])
+    headers = ["Test", f"v/{view.limb}/muscles", "kind", f"Kc ({KC_UNIT})", "Tc (s)",
+               "target (deg)", *[h for _, h, _ in _SOURCE_METRICS]]
+    return {"table": table(headers, rows, notes), "failed": _failed_trials(doc)}
+
+
+def _failed_trials(doc: Mapping) -> list[str]:
+    failed = doc.get("failed_trials") if isinstance(doc.get("failed_trials"), Mapping) else {}
+    out = [f"{tid}: {why}" for tid, why in failed.items()]
+    out += [f"{t.get('trial')}: {t['error']}" for t in doc.get("trials") or ()
+            if isinstance(t, Mapping) and t.get("error") and t.get("trial") not in failed]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# data quality
+
+
+def build_data_quality(view: SessionView) -> dict:
+    """List every suspected goniometer slip (flagged, not corrected) and every trial warning."""
+    rows, warnings = [], []
+    cell = Notes().cell  # the detector always gives all three numbers: no footnotes needed
+    for trial in view.trials:
+        onset = trial.get("stim_on_s")
+        for slip in trial.get("slips") or ():
+            t_s = slip.get("t_s")
+            rel = None if cells.is_missing(t_s) or cells.is_missing(onset) else t_s - onset
+            step = slip.get("step_deg")
+            rows.append([text(trial.get("trial")), cell(t_s, 3), cell(rel, 3),
+                         {**cell(step), "text": cells.DASH if cells.is_missing(step)
+                          else f"{step:+.2f}"},
+                         cell(slip.get("score"), 1)])
+        warnings += [f"{trial.get('trial')}: {w}" for w in trial.get("warnings") or ()]
+    return {"slips": table(["Test", "time (s, trial clock)", "time from onset (s)",
+                            "step (deg)", "score"], rows) if rows else None,
+            "warnings": warnings}
+
+
+# ---------------------------------------------------------------------------------------------
+# figures made by the figures stage
+
+
+def build_overlay(view: SessionView) -> dict:
+    """Angle and voltage of every trial aligned at stimulation onset (figures stage)."""
+    return {"figure": view.figures.get("overlay"), "inclusion": view.inclusion}
+
+
+def build_fatigue(view: SessionView) -> dict:
+    """ΔV per closed-loop trial (figures stage), with why a bar can be negative."""
+    negative = [str(t.get("trial")) for t in view.closed
+                if any(isinstance(v, int | float) and v < 0
+                       for v in (section(t, "metrics").get("delta_v_vpp"),
+                                 section(t, "metrics").get("delta_v_measured_vpp")))]
+    return {"figure": view.figures.get("fatigue"), "negative": negative,
+            "inclusion": view.closed_inclusion}
+
+
+# ---------------------------------------------------------------------------------------------
+# within-session correlation
+
+
+def _reference_trial(view: SessionView) -> str | None:
+    key = f"{view.doc.get('volunteer')}/{view.doc.get('session')}"
+    wanted = view.context.get("reference_trials", {}).get(key)
+    ids = [t.get("trial") for t in view.closed]
+    if wanted in ids:
+        return wanted
+    return ids[0] if ids else None
+
+
+def pair_lookup(corr: pd.DataFrame) -> dict[tuple, tuple[float, int, str | None]]:
+    """Map both orders of every pair ``((volunteer, session, trial), (...))`` to ``(r, n, reason)``."""
+    out: dict[tuple, tuple[float, int, str | None]] = {}
+    has_reason = "reason" in corr.columns
+    for row in corr.itertuples(index=False):
+        a = (row.volunteer_a, row.session_a, row.trial_a)
+        b = (row.volunteer_b, row.session_b, row.trial_b)
+        reason = row.reason if has_reason and not pd.isna(row.reason) else None
+        out[(a, b)] = out[(b, a)] = (float(row.r), int(row.n), reason)
+    return out
+
+
+def heat_style(value: float, lo: float, hi: float) -> str:
+    """Return the inline style of a heat-table cell: a blue scale over ``[lo, hi]``, readable text."""
+    if cells.is_missing(value):
+        return ""
+    shade = 0.5 if hi <= lo else min(max((value - lo) / (hi - lo), 0.0), 1.0)
+    # light (#eef4fb) to dark (#08306b) blue; white text on the darker half
+    rgb = [round(a + (b - a) * shade) for a, b in zip((238, 244, 251), (8, 48, 107), strict=True)]
+    fg = "#ffffff" if shade > 0.55 else "#1b1b1b"
+    return f"background-color: rgb({rgb[0]}, {rgb[1]}, {rgb[2]}); color: {fg}"
+
+
+def build_correlation(view: SessionView) -> dict:
+    """Within-leg (-arm) correlation against a reference trial (source Tables 5, 8, 10, 17, 19).
+
+    The all-pairs matrix is a table coloured on a scale from the data (its off-diagonal range),
+    so that 0.89 and 1.00 look different and every value stays readable.
+    """
+    reference = _reference_trial(view)
+    vol, ses = view.doc.get("volunteer"), view.doc.get("session")
+    lookup = pair_lookup(view.correlations) if len(view.correlations) else {}
+    base = {"reference": reference, "inclusion": view.closed_inclusion, "limb": view.limb}
+    if reference is None or len(view.closed) < 2:
+        return {**base, "available": False, "reason": "needs at least two closed-loop trials, "
+                f"this session has {len(view.closed)}"}
+    if not lookup:
+        return {**base, "available": False,
+                "reason": "no trajectory correlations for this session in correlations.csv"}
+    notes = Notes()
+    rows = []
+    for trial in view.closed:
+        if trial.get("trial") == reference:
+            continue
+        r, n, why = lookup.get(((vol, ses, reference), (vol, ses, trial.get("trial"))),
+                               (math.nan, 0, "no trajectory"))
+        rows.append([text(f"{reference} & {trial.get('trial')}"),
+                     notes.cell(r, why or NO_REASON, 4), text(n)])
+    ids = [t.get("trial") for t in view.closed]
+    values = {(a, b): (1.0, 0, None) if a == b else lookup.get(
+        ((vol, ses, a), (vol, ses, b)), (math.nan, 0, "no trajectory")) for a in ids for b in ids}
+    lo, hi = correlation_scale(
+        [[values[(a, b)][0] for b in ids] for a in ids] if ids else [[]])
+    matrix_rows = []
+    for a in ids:
+        row = [text(a)]
+        for b in ids:
+            value, _, why = values[(a, b)]
+            row.append({**notes.cell(value, why or NO_REASON, 3),
+                        "style": heat_style(value, lo, hi)})
+        matrix_rows.append(row)
+    return {**base, "available": True, "reason": None,
+            "table": table(["pair", "correlation factor r", "n (samples)"], rows, notes),
+            "matrix": table(["", *ids], matrix_rows),
+            "scale": f"colour scale r = {lo:.3f} (light) to {hi:.3f} (dark), the range of the "
+                     "off-diagonal values; the diagonal is 1 by definition"}
+
+
+# ---------------------------------------------------------------------------------------------
+# plants and fits
+
+# Kp, Tp, delay and fit of a first-order model (a trial's fit or the session plant), with digits.
+FIT_CELLS = (("kp_deg_per_v", 3), ("tp_s", 2), ("delay_s", 2), ("fit_pct", 1))
+
+
+def _plant_table(doc: Mapping) -> dict | None:
+    plant = section(doc, "plant")
+    if not plant:
+        return None
+    notes = Notes()
+    reasons = section(plant, "reasons")
+    rows = [[text(plant.get("source_trial")),
+             *_cells(notes, plant, FIT_CELLS + (("kp_rule_deg_per_v", 3), ("tp_rule_s", 2),
+                                                ("rule_fit_pct", 1)),
+                     lambda key: reasons.get(key, NO_REASON))]]
+    headers = ["identified on", "Kp (deg/Vpp)", "Tp (s)", "delay (s)", "fit (%)",
+               "Kp rule (deg/Vpp)", "Tp rule (s)", "rule fit (%)"]
+    return table(headers, rows, notes)
+
+
+def _fits_tables(view: SessionView) -> tuple[dict, dict]:
+    """The fits of every trial, and the ARX one-step-ahead predictions (kept apart: not a fit)."""
+    notes, one_notes = Notes(), Notes()
+    rows, one_step = [], []
+    for trial in view.trials:
+        fo, arx = section(trial, "first_order"), section(trial, "arx")
+        val = section(arx, "validation")
+
+        def fr(key, t=trial):
+            return metric_reason(t, "first_order", key)
+
+        def ar(key, t=trial):
+            return metric_reason(t, "arx", key)
+
+        rows.append([
+            text(trial.get("trial")), kind_cell(trial.get("kind")),
+            *_cells(notes, fo, FIT_CELLS + (("kp_rule_deg_per_v", 3), ("tp_rule_s", 2)), fr),
+            notes.cell(arx.get("na") if arx else None, ar("na")),
+            notes.cell(arx.get("nb") if arx else None, ar("nb")),
+            notes.cell(arx.get("nk") if arx else None, ar("nk")),
+            notes.cell(arx.get("fit_pct"), ar("fit_pct"), 1),
+            text(val.get("trial")),
+            notes.cell(val.get("fit_pct"), "no validation trial" if arx else ar("fit_pct"), 1),
+            # e.g. a delay at its bound: the estimate is the bound, not the plant's
+            text("; ".join(fo.get("warnings") or ()) or "none"),
+        ])
+        one_step.append([text(trial.get("trial")),
+                         one_notes.cell(arx.get("fit_pred_pct"), ar("fit_pred_pct"), 1)])
+    headers = ["Test", "kind", "Kp (deg/Vpp)", "Tp (s)", "delay (s)", "fit (%)",
+               "Kp 10-90 % rule (deg/Vpp)", "Tp rule (s)", "ARX na", "ARX nb", "ARX nk (samples)",
+               "ARX fit, simulation (%)", "validated on", "validation fit (%)",
+               "first-order fit warnings"]
+    return (table(headers, rows, notes),
+            table(["Test", "ARX one-step-ahead prediction (% NRMSE)"], one_step, one_notes))
+
+
+def build_plants(view: SessionView) -> dict:
+    """Session plant, every trial's fits, the one-step predictions apart, measured vs model."""
+    fits, one_step = _fits_tables(view)
+    model = view.figures.get("model")
+    return {"plant_table": _plant_table(view.doc),
+            "plant_reason": missing_reason(view.doc, "plant"), "fits_table": fits,
+            "one_step_table": one_step, "figure": model,
+            "model_trial": view.figures.get("model_trial"), "session": view.doc.get("session")}
+
+
+# ---------------------------------------------------------------------------------------------
+# PI design and the recommended controller
+
+_PI_ORDER = ("pm_deg", "wc_tp", "wc", "wc_rad_s", "kc", "kc_formula", "tc", "tc_s", "kc_capped",
+             "pm_check_deg", "wc_check")
+_PI_HEADERS = {"pm_deg": "phase margin (deg)", "wc_tp": "ωc·Tp", "wc": "ωc (rad/s)",
+               "wc_rad_s": "ωc (rad/s)", "kc": f"Kc ({KC_UNIT})",
+               "kc_formula": f"Kc formula ({KC_UNIT})", "tc": "Tc (s)", "tc_s": "Tc (s)",
+               "kc_capped": "Kc capped", "pm_check_deg": "verified margin (deg)",
+               "wc_check": "verified ωc (rad/s)"}
+_PI_DIGITS = {"pm_deg": 0, "wc_tp": 2, "pm_check_deg": 1}
+
+
+def _is_recommended(row: Mapping, rec: Mapping) -> bool:
+    return bool(rec) and all(
+        isinstance(row.get(k), int | float) and isinstance(rec.get(k), int | float)
+        and math.isclose(row[k], rec[k], rel_tol=1e-9, abs_tol=1e-12) for k in ("pm_deg", "wc_tp"))
+
+
+def _span(rows: Sequence[Mapping], key: str, digits: int) -> str:
+    values = sorted({r[key] for r in rows if isinstance(r.get(key), int | float)})
+    if not values:
+        return cells.DASH
+    lo, hi = cells.fmt(values[0], digits), cells.fmt(values[-1], digits)
+    return lo if lo == hi else f"{lo}-{hi}"
+
+
+def build_pi_design(view: SessionView) -> dict:
+    """The PI grid with the rows at the Kc cap collapsed and the recommended row marked.
+
+    The rows whose Kc reached the cap all give the same gain: they are summarised in one row and
+    listed in full below the table. The recommended row stays in the table even when capped.
+    """
+    doc = view.doc
+    pi = section(doc, "pi_design")
+    grid = [r for r in pi.get("rows") or () if isinstance(r, Mapping)]
+    base = {"reason": missing_reason(doc, "pi_design"), "excluded": _excluded_rows(doc)}
+    if not grid:
+        return {**base, "table": None, "capped": None}
+    rec = section(doc, "recommended")
+    keys = [k for k in _PI_ORDER if any(k in r for r in grid)]
+    keys += [k for k in dict.fromkeys(k for r in grid for k in r) if k not in keys]
+    notes = Notes()
+
+    def row_cells(row: Mapping, mark: str) -> list[dict]:
+        out = [text(mark)]
+        for k in keys:
+            v = row.get(k)
+            out.append(text(v) if isinstance(v, str) else notes.cell(v, NO_REASON,
+                                                                     _PI_DIGITS.get(k, 3)))
+        return out
+
+    shown, classes, capped = [], [], []
+    for row in grid:
+        recommended = _is_recommended(row, rec)
+        if row.get("kc_capped") and not recommended:
+            capped.append(row)
+            continue
+        shown.append(row_cells(row, "recommended" if recommended else ""))
+        classes.append("recommended" if recommended else "")
+    headers = ["", *[_PI_HEADERS.get(k, k) for k in keys]]
+    summary = None
+    if capped:
+        summary = (f"{len(capped)} of {len(grid)} grid points have Kc at the cap, Kc = "
+                   f"{_span(capped, 'kc', 3)} {KC_UNIT} (phase margin {_span(capped, 'pm_deg', 0)} "
+                   f"deg, ωc·Tp {_span(capped, 'wc_tp', 2)}, Tc {_span(capped, 'tc', 3)} s)")
+        shown.append([{"text": summary + ": listed below the table", "note": None,
+                       "cls": "text collapsed", "colspan": len(headers)}])
+        classes.append("collapsed")
+    capped_notes = Notes()
+    capped_rows = [[text("")] + [text(r.get(k)) if isinstance(r.get(k), str) else
+                                 capped_notes.cell(r.get(k), NO_REASON, _PI_DIGITS.get(k, 3))
+                                 for k in keys] for r in capped]
+    return {**base, "table": table(headers, shown, notes, row_classes=classes),
+            "n_rows": len(grid), "n_capped": len(capped), "summary": summary,
+            "capped": table(headers, capped_rows, capped_notes) if capped else None,
+            "recommended_in_grid": any(c == "recommended" for c in classes)}
+
+
+def _excluded_rows(doc: Mapping) -> list[str]:
+    """PI grid points without a realisable controller, as sentences."""
+    out = []
+    for e in section(doc, "pi_design").get("excluded") or ():
+        if isinstance(e, Mapping):
+            out.append(f"phase margin {cells.fmt(e.get('pm_deg'), 0)} deg, ωc·Tp "
+                       f"{cells.fmt(e.get('wc_tp'))}: {e.get('reason', NO_REASON)}")
+    return out
+
+
+def build_recommended(view: SessionView) -> dict:
+    """The recommended controller and what its replay on the session plant predicts."""
+    rec = section(view.doc, "recommended")
+    if not rec:
+        return {"table": None, "reason": missing_reason(view.doc, "recommended")}
+    pred = section(rec, "predicted")
+    notes = Notes()
+    reasons = section(pred, "reasons")
+    why = str(rec.get("reason") or NO_REASON)
+    rows = [[
+        notes.cell(rec.get("kc"), why, 3), notes.cell(rec.get("tc"), why, 3),
+        notes.cell(rec.get("pm_deg"), why, 0), notes.cell(rec.get("wc_tp"), why, 2),
+        text(rec.get("criterion")),
+        *_cells(notes, pred, (("ppm_s", 2), ("overshoot_deg", 1), ("settling_s", 2)),
+                lambda key: reasons.get(key, why)),
+        text(len(rec.get("candidates") or ())),
+    ]]
+    headers = [f"Kc ({KC_UNIT})", "Tc (s)", "phase margin (deg)", "ωc·Tp", "criterion",
+               "predicted first passage (s)", "predicted overshoot (deg)",
+               "predicted settling (s)", "candidates replayed"]
+    return {"table": table(headers, rows, notes, row_classes=["recommended"]), "reason": None}
+
+
+# ---------------------------------------------------------------------------------------------
+# replay
+
+
+def build_replay(view: SessionView) -> dict:
+    """Recorded controller replayed on the session plant and on the trial's own first-order fit."""
+    notes = Notes()
+    rows = []
+    for trial in view.closed:
+        rep, own = section(trial, "replay"), section(trial, "replay_own")
+        saturated = rep.get("saturated_fraction")
+        rows.append([text(trial.get("trial")), text(rep.get("plant")),
+                     text(rep.get("plant_trial")),
+                     notes.cell(rep.get("r"), metric_reason(trial, "replay", "r"), 3),
+                     notes.cell(rep.get("rmse_deg"), metric_reason(trial, "replay", "rmse_deg")),
+                     notes.cell(own.get("r"), metric_reason(trial, "replay_own", "r"), 3),
+                     notes.cell(own.get("rmse_deg"),
+                                metric_reason(trial, "replay_own", "rmse_deg")),
+                     notes.cell(None if saturated is None else 100.0 * saturated,
+                                "not reported", 1),
+                     text(rep.get("message"))])
+    headers = ["Test", "plant", "plant identified on", "r, session plant",
+               "RMSE, session plant (deg)", "r, own fit", "RMSE, own fit (deg)",
+               "saturated on session plant (% of samples)", "replay message"]
+    return {"table": table(headers, rows, notes), "figure": view.figures.get("replay"),
+            "inclusion": view.closed_inclusion}
+
+
+# ---------------------------------------------------------------------------------------------
+# thresholds and conventions
+
+
+def _smoothing_table(view: SessionView) -> dict:
+    notes = Notes()
+    rows = []
+    for trial in view.trials:
+        sm = section(trial, "smoothing")
+        rows.append([text(trial.get("trial")), text(sm.get("model")),
+                     notes.cell(sm.get("q"), NO_REASON, 4), notes.cell(sm.get("r"), NO_REASON, 4),
+                     text(len(sm.get("gaps") or ())),
+                     notes.cell(trial.get("log_period_s"), NO_REASON, 3),
+                     notes.cell(trial.get("stim_on_s"), NO_REASON),
+                     notes.cell(trial.get("stim_off_s"), NO_REASON),
+                     text(trial.get("antagonist_ratio"))])
+    return table(["Test", "smoother model", "q (process noise)", "r (measurement noise, deg²)",
+                  "gaps", "log period (s)", "stim on (s)", "stim off (s)", "antagonist ratio"],
+                 rows, notes)
+
+
+def build_conventions(view: SessionView) -> dict:
+    """Conventions, every parameter of the analysis and the smoothing of each trial."""
+    out = [
+        "Time is measured from the stimulation onset of each trial (trajectory.t_s = 0).",
+        "Angles are relative to the pre-stimulus baseline, in degrees.",
+        "EMD: onset to start of movement; first passage (PPM): onset to the first crossing of "
+        "the target; settling (TA): onset until the angle stays in the settling band around the "
+        "target; ΔV: stimulation amplitude at the end of stimulation minus the amplitude when "
+        "the target was first reached (Vpp; negative when the controller lowered it).",
+        f"Kc, Tc: PI controller C(s) = Kc (Tc s + 1) / s as entered in the controller "
+        f"(Kc in {KC_UNIT}, Tc in s).",
+        "Measured-vs-model curves are simulated from the trial's commanded amplitude with the "
+        "stored parameters (zero-order hold, zero initial state).",
+        "ARX fit: simulation from the input alone (NRMSE, %); the one-step-ahead prediction, "
+        "which uses the measured previous angles and is near 100 % for any smooth record, is "
+        "listed apart and is not a measure of fit.",
+    ]
+    conventions = {str(section(t, "arx").get("delay_convention")) for t in view.trials
+                   if section(t, "arx").get("delay_convention")}
+    out += [f"ARX delay convention: {c}." for c in sorted(conventions)]
+    return {"conventions": out, "params": params_rows(view.doc.get("params")),
+            "smoothing_table": _smoothing_table(view)}
