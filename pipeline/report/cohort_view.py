@@ -17,7 +17,13 @@ import pandas as pd
 
 from pipeline.report import figures
 from pipeline.report.cells import NO_REASON, Notes, link, section, table, text
-from pipeline.report.session_view import FIT_CELLS, KC_UNIT, missing_reason, pair_lookup, params_rows
+from pipeline.report.session_view import (
+    FIT_CELLS,
+    KC_UNIT,
+    missing_reason,
+    pair_lookup,
+    params_rows,
+)
 
 #: Files of ``OUT/tables/`` linked from the index.
 TABLE_FILES = ("trials.csv", "trials.parquet", "correlations.csv", "trends.csv", "groups.csv")
@@ -186,30 +192,48 @@ def _trend_panels(view: CohortView) -> list[dict]:
 
 
 def build_trends(view: CohortView) -> dict:
-    """Metrics vs controller settings: every row of trends.csv and the scatter of the trials."""
+    """Show trends.csv: one row per metric and setting, a column pair per method, the scatter.
+
+    The scatter has one panel per metric and setting, titled with its :data:`PANEL_METHOD` row.
+    """
+    trends = view.trends
+    methods = list(dict.fromkeys(trends["method"])) if len(trends) else []
+    pairs = list(dict.fromkeys(zip(trends["metric"], trends["predictor"], strict=True))) \
+        if len(trends) else []
     notes = Notes()
     rows = []
-    for row in view.trends.itertuples(index=False):
-        reason = _reason(row.reason)
-        lo, hi = _float(row.ci_low), _float(row.ci_high)
-        ci = None if lo is None or hi is None else f"{lo:.3f} to {hi:.3f}"
-        rows.append([text(LABELS.get(row.metric, row.metric)),
-                     text(LABELS.get(row.predictor, row.predictor)), text(row.method),
-                     text(row.statistic), notes.cell(_float(row.estimate), reason, 3),
-                     notes.cell(ci, reason, cls="text"), notes.cell(_float(row.p), reason, 4),
-                     notes.cell(_float(row.p_holm), reason, 4),
-                     text(int(row.n_volunteers)), text(int(row.n_trials)), text(_reason(row.note))])
+    for metric, predictor in pairs:
+        sub = trends[(trends["metric"] == metric) & (trends["predictor"] == predictor)]
+        row = [text(LABELS.get(metric, metric)), text(LABELS.get(predictor, predictor))]
+        for method in methods:
+            hit = sub[sub["method"] == method]
+            r = hit.iloc[0] if len(hit) else None
+            reason = "not computed by this method" if r is None else _reason(r["reason"])
+            est = None if r is None else _float(r["estimate"])
+            cell = notes.cell(est, reason, 3)
+            lo, hi = (None, None) if r is None else (_float(r["ci_low"]), _float(r["ci_high"]))
+            if est is not None and lo is not None and hi is not None:
+                cell["text"] = f"{est:.3f} [{lo:.3f}, {hi:.3f}]"
+            row += [cell, notes.cell(None if r is None else _float(r["p_holm"]), reason, 4)]
+        first = sub.iloc[0]
+        row.append(text(f"{int(first['n_trials'])} / {int(first['n_volunteers'])}"))
+        rows.append(row)
+    headers = ["metric", "setting"]
+    for method in methods:
+        headers += [f"{method}: estimate [95 % CI]", f"{method}: p (Holm)"]
+    headers.append("trials / volunteers")
+    statistics = [f"{m}: {trends.loc[trends['method'] == m, 'statistic'].iloc[0]}"
+                  for m in methods]
     panels = _trend_panels(view)
     fig = figures.trends_figure(
         panels, title=f"Metrics vs controller settings, closed-loop trials, N = {len(view.closed)}")
     return {"figure": figures.figure_entry(fig, f"{len(panels)} metric-vs-setting scatter panels"),
-            "table": table(["metric", "predictor", "method", "statistic", "estimate", "95 % CI",
-                            "p", "p (Holm)", "volunteers", "trials", "note"], rows, notes),
+            "table": table(headers, rows, notes), "statistics": statistics,
             "inclusion": rows_inclusion(view.closed), "panel_method": PANEL_METHOD}
 
 
 def _groups_of_trials(closed: pd.DataFrame) -> pd.Series:
-    """The muscle group of every closed-loop row, as the tables stage groups them."""
+    """Return the muscle group of every closed-loop row, as the tables stage groups them."""
     from pipeline.analysis.cohort import muscle_group
 
     if not len(closed):
@@ -254,7 +278,7 @@ def build_groups(view: CohortView) -> dict:
 
 
 def build_plants(view: CohortView) -> dict:
-    """Identified plants of every session and their distributions."""
+    """Show the identified plant of every session and their distributions."""
     notes = Notes()
     rows, kp, tp, delay = [], [], [], []
     for doc in view.docs:
@@ -282,7 +306,7 @@ def build_plants(view: CohortView) -> dict:
 
 
 def build_params(view: CohortView) -> dict:
-    """The thresholds of every distinct parameter set, with the sessions that used it."""
+    """List the thresholds of every distinct parameter set, with the sessions that used it."""
     sets: dict[str, dict] = {}
     for doc in view.docs:
         rows = params_rows(doc.get("params"))
@@ -312,7 +336,7 @@ def _stages_text(entry: Mapping) -> str:
 
 
 def run_summary(run: Mapping) -> dict:
-    """The run's start, the end of its session stages and every session's status and stages."""
+    """Summarise the run: its start, the end of its session stages, each session's stages."""
     rows = []
     for s in [s for s in run.get("sessions") or () if isinstance(s, Mapping)]:
         rows.append([text(s.get("volunteer")), text(s.get("session")), text(s.get("status")),
@@ -356,7 +380,7 @@ def build_index_links(view: CohortView) -> dict:
 
 
 def build_index_sessions(view: CohortView) -> dict:
-    """Counts of ok, failed and skipped sessions, every failed session and the run summary."""
+    """Count ok, failed and skipped sessions; list the failed ones and the run summary."""
     failed = [[text(s.get("volunteer")), text(s.get("session")), text(s.get("path")),
                text(s.get("status")), text(s.get("error"))]
               for s in view.sessions if s.get("status") == "failed"]

@@ -46,6 +46,9 @@ def new_figure(width_in: float, height_in: float, *, nrows: int = 1, ncols: int 
 def fig_to_data_uri(fig: Figure, *, dpi: int = MAX_DPI, max_width_px: int = MAX_WIDTH_PX) -> str:
     """Render ``fig`` to an RGB PNG ``data:`` URI and close it.
 
+    The figure is drawn once on its Agg canvas on a white background and the RGB pixels are
+    encoded once (``savefig`` followed by dropping the alpha channel would encode twice).
+
     Parameters
     ----------
     fig : Figure
@@ -57,14 +60,19 @@ def fig_to_data_uri(fig: Figure, *, dpi: int = MAX_DPI, max_width_px: int = MAX_
     """
     width_in = float(fig.get_figwidth())
     dpi = max(20, min(int(dpi), int(max_width_px / width_in)))
-    buf = io.BytesIO()
     try:
         # tick labels are created at draw time: keep user text plain there too
         with matplotlib.rc_context({"text.parse_math": False}):
-            fig.savefig(buf, format="png", dpi=dpi, facecolor="white")
+            fig.set_dpi(dpi)
+            fig.patch.set_facecolor("white")
+            fig.patch.set_alpha(1.0)
+            canvas = fig.canvas if isinstance(fig.canvas, FigureCanvasAgg) else FigureCanvasAgg(fig)
+            canvas.draw()
+            # opaque white background: every pixel has alpha 255, so dropping it is exact
+            rgb = np.asarray(canvas.buffer_rgba())[..., :3]
+            image = Image.fromarray(np.ascontiguousarray(rgb), mode="RGB")
     finally:
         fig.clear()
-    image = Image.open(io.BytesIO(buf.getvalue())).convert("RGB")
     out = io.BytesIO()
     image.save(out, format="PNG")
     return "data:image/png;base64," + base64.b64encode(out.getvalue()).decode("ascii")
@@ -86,8 +94,28 @@ def axis_labels(fig: Figure) -> list[str]:
     return labels
 
 
+def drawn_extents(fig: Figure) -> dict[str, list[float]]:
+    """Return ``{line label: [first x, last x]}`` of the finite samples of every labelled line.
+
+    Printed with each figure (``data-series``): where a curve starts and stops is part of what
+    the figure claims (e.g. the measured voltage ends when stimulation stops).
+    """
+    out: dict[str, list[float]] = {}
+    for ax in fig.axes:
+        for line in ax.get_lines():
+            label = str(line.get_label())
+            if label.startswith("_"):
+                continue
+            x = np.asarray(line.get_xdata(), dtype=float)
+            y = np.asarray(line.get_ydata(), dtype=float)
+            keep = np.isfinite(x) & np.isfinite(y) if x.shape == y.shape else np.isfinite(x)
+            if keep.any():
+                out[label] = [round(float(x[keep].min()), 4), round(float(x[keep].max()), 4)]
+    return out
+
+
 def figure_entry(fig: Figure, alt: str) -> dict:
-    """Render ``fig`` for a page: ``{"img": data URI, "alt": alt, "axes": axis labels}``.
+    """Render ``fig`` for a page: ``{"img", "alt", "axes", "series"}``.
 
     Parameters
     ----------
@@ -95,9 +123,15 @@ def figure_entry(fig: Figure, alt: str) -> dict:
         The figure; closed once rendered.
     alt : str
         Text alternative of the image (what it shows, and N).
+
+    Returns
+    -------
+    dict
+        ``img`` the PNG data URI, ``alt``, ``axes`` (:func:`axis_labels`) and ``series``
+        (:func:`drawn_extents`).
     """
-    axes = axis_labels(fig)
-    return {"img": fig_to_data_uri(fig), "alt": alt, "axes": axes}
+    axes, series = axis_labels(fig), drawn_extents(fig)
+    return {"img": fig_to_data_uri(fig), "alt": alt, "axes": axes, "series": series}
 
 
 def _series(traj: Mapping, key: str) -> np.ndarray | None:

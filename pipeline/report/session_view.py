@@ -344,7 +344,7 @@ def _plant_table(doc: Mapping) -> dict | None:
 
 
 def _fits_tables(view: SessionView) -> tuple[dict, dict]:
-    """The fits of every trial, and the ARX one-step-ahead predictions (kept apart: not a fit)."""
+    """Tabulate every trial's fits, and the ARX one-step-ahead predictions apart (not a fit)."""
     notes, one_notes = Notes(), Notes()
     rows, one_step = [], []
     for trial in view.trials:
@@ -417,7 +417,7 @@ def _span(rows: Sequence[Mapping], key: str, digits: int) -> str:
 
 
 def build_pi_design(view: SessionView) -> dict:
-    """The PI grid with the rows at the Kc cap collapsed and the recommended row marked.
+    """Show the PI grid with the rows at the Kc cap collapsed and the recommended row marked.
 
     The rows whose Kc reached the cap all give the same gain: they are summarised in one row and
     listed in full below the table. The recommended row stays in the table even when capped.
@@ -479,7 +479,7 @@ def _excluded_rows(doc: Mapping) -> list[str]:
 
 
 def build_recommended(view: SessionView) -> dict:
-    """The recommended controller and what its replay on the session plant predicts."""
+    """Show the recommended controller and what its replay on the session plant predicts."""
     rec = section(view.doc, "recommended")
     if not rec:
         return {"table": None, "reason": missing_reason(view.doc, "recommended")}
@@ -506,7 +506,7 @@ def build_recommended(view: SessionView) -> dict:
 
 
 def build_replay(view: SessionView) -> dict:
-    """Recorded controller replayed on the session plant and on the trial's own first-order fit."""
+    """Show the recorded controller replayed on the session plant and on the trial's own fit."""
     notes = Notes()
     rows = []
     for trial in view.closed:

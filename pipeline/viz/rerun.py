@@ -64,7 +64,7 @@ _STYLE = {
 
 
 def session_blueprint() -> rrb.Blueprint:
-    """The default layout: angles, analysis, stimulation, raw capture and events stacked."""
+    """Return the default layout: angles, analysis, stimulation, raw capture and events stacked."""
     return rrb.Blueprint(
         rrb.Vertical(
             rrb.TimeSeriesView(origin="/joint", name="Joint angle, as logged (deg)"),

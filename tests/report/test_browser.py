@@ -1,4 +1,8 @@
-"""The reports in headless Chromium: no console error, every image decodes, names render as text.
+"""The reports in headless Chromium: no console error, every image decodes, names render as text,
+and the report fixes of issue 12 hold in the rendered DOM.
+
+Chromium is found on PATH or at /usr/bin/chromium; without it every test here skips with one line
+(the suite installs no system package).
 
 Console errors are collected over the DevTools protocol (Runtime.exceptionThrown,
 Runtime.consoleAPICalled of type error/assert, Log.entryAdded of level error, which includes
@@ -13,6 +17,7 @@ import asyncio
 import itertools
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -27,35 +32,21 @@ XSS = "<script>alert(1)</script>"
 CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                   "--disable-background-networking", "--disable-component-update", "--disable-sync",
                   "--disable-extensions", "--mute-audio")
-_install_attempted = False
+#: Where Debian and Ubuntu install Chromium; ``chromium`` on PATH is tried first.
+CHROMIUM_PATHS = ("/usr/bin/chromium", "/usr/bin/chromium-browser")
 
 
 def _find_chromium() -> str | None:
-    return shutil.which("chromium") or (
-        "/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None)
+    found = shutil.which("chromium") or shutil.which("chromium-browser")
+    return found or next((p for p in CHROMIUM_PATHS if Path(p).exists()), None)
 
 
 def _chromium() -> str:
-    """Path of Debian's chromium; tries one apt-get install when missing, else skips."""
-    global _install_attempted
+    """Path of an installed Chromium, else skip (the suite installs no system package)."""
     found = _find_chromium()
-    if found is None and not _install_attempted and shutil.which("apt-get"):
-        _install_attempted = True
-        for cmd in (["apt-get", "update", "-qq"], ["apt-get", "install", "-y", "-qq", "chromium"]):
-            try:
-                proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900,
-                                      env={**os.environ, "DEBIAN_FRONTEND": "noninteractive"})
-            except (OSError, subprocess.TimeoutExpired) as exc:
-                print(f"chromium install failed: {' '.join(cmd)}: {exc}")
-                break
-            if proc.returncode != 0:
-                print(f"chromium install failed: {' '.join(cmd)}: {proc.stderr.strip()[-300:]}")
-                break
-        found = _find_chromium()
     if found is None:
-        reason = "chromium is not installed and `apt-get install -y chromium` did not succeed"
-        print(reason)
-        pytest.skip(reason)
+        pytest.skip("chromium not found (PATH, /usr/bin/chromium): install it to run the "
+                    "browser tests")
     return found
 
 
@@ -260,7 +251,7 @@ def test_dump_dom(rendered, tmp_path):
         proc.wait()
     assert proc.returncode == 0, stderr[-500:]
     assert "fes-pipeline report: V01" in stdout
-    assert stdout.count("data:image/png;base64,") == 8
+    assert stdout.count("data:image/png;base64,") == 7
 
 
 def test_example_cohort_reports_in_the_browser(browser, example_rendered):
@@ -268,3 +259,210 @@ def test_example_cohort_reports_in_the_browser(browser, example_rendered):
         errors, state = browser.open(example_rendered.folder / name, _PAGE_STATE)
         assert errors == [], f"{name}: {errors}"
         assert state["images"] == state["decoded"], name
+
+
+# ---------------------------------------------------------------------------------------------
+# The report fixes of issue 12, read back from the DOM Chromium rendered.
+
+_DOM_FACTS = r"""(() => {
+  const words = (td) => {
+    const node = Array.from(td.childNodes).find(n => n.nodeType === 3);
+    const out = [];
+    if (!node) return out;
+    const re = /\S+/g; let m;
+    while ((m = re.exec(node.data))) {
+      const r = document.createRange();
+      r.setStart(node, m.index); r.setEnd(node, m.index + m[0].length);
+      out.push([m[0], r.getClientRects().length]);
+    }
+    return out;
+  };
+  const rows = (table) => Array.from(table.tBodies[0].rows).map(tr => ({
+    cls: tr.className, cells: Array.from(tr.cells).map(td => td.textContent.trim())}));
+  const heads = (table) => Array.from(table.tHead.rows[0].cells).map(th => th.textContent.trim());
+  const section = (el) => { const s = el.closest('section.report-section'); return s ? s.id : null; };
+  return {
+    width: window.innerWidth,
+    kinds: Array.from(document.querySelectorAll('td.kind')).map(words),
+    fits: Array.from(document.querySelectorAll('table.fits')).map(heads),
+    oneStep: Array.from(document.querySelectorAll('details.one-step')).map(d => ({
+      summary: d.querySelector('summary').textContent, heads: heads(d.querySelector('table'))})),
+    pi: Array.from(document.querySelectorAll('table.pi')).map(t => ({
+      section: section(t), heads: heads(t), rows: rows(t)})),
+    recommended: Array.from(document.querySelectorAll('table.recommended')).map(t => ({
+      section: section(t), heads: heads(t), rows: rows(t)})),
+    heat: Array.from(document.querySelectorAll('table.heat td[style]')).map(td => {
+      const cs = getComputedStyle(td);
+      return [td.firstChild.textContent, cs.backgroundColor, cs.color];
+    }),
+    images: Array.from(document.images).map(img => ({
+      section: section(img), alt: img.alt, axes: img.dataset.axes,
+      series: JSON.parse(img.dataset.series || '{}')})),
+    deltaV: Array.from(document.querySelectorAll('.delta-v-note')).map(p => ({
+      section: section(p), text: p.textContent})),
+    captions: Array.from(document.querySelectorAll('figcaption')).map(c => ({
+      section: section(c), text: c.textContent})),
+    runTimes: Array.from(document.querySelectorAll('.run-times')).map(p => p.textContent),
+    runTable: Array.from(document.querySelectorAll('table.run')).map(t => ({
+      heads: heads(t), rows: rows(t)})),
+  };
+})()"""
+
+#: Axis labels that name categories, not quantities: no unit.
+_CATEGORICAL = {"trial (in recording order)", "trial (volunteer/session/trial)", "muscle group",
+                "one dot per session"}
+_UNIT = re.compile(r"\((s|deg|Vpp|deg/Vpp|Vpp/\(deg·s\)|%|count|unitless|deg from baseline)\)$")
+
+
+def _facts(browser, page: Path) -> dict:
+    errors, facts = browser.open(page, _DOM_FACTS)
+    assert errors == [], f"{page.name}: {errors}"
+    return facts
+
+
+def _rgb(text: str) -> tuple[float, ...]:
+    return tuple(float(v) for v in re.findall(r"[\d.]+", text)[:3])
+
+
+def _contrast(fg: tuple[float, ...], bg: tuple[float, ...]) -> float:
+    """WCAG 2 contrast ratio of two sRGB colours."""
+    def lum(c):
+        lin = [v / 255 / 12.92 if v / 255 <= 0.04045 else ((v / 255 + 0.055) / 1.055) ** 2.4
+               for v in c]
+        return 0.2126 * lin[0] + 0.7152 * lin[1] + 0.0722 * lin[2]
+    hi, lo = sorted((lum(fg), lum(bg)), reverse=True)
+    return (hi + 0.05) / (lo + 0.05)
+
+
+@pytest.fixture(scope="module")
+def example_facts(browser, example_rendered):
+    from pipeline.report.html import volunteer_filename
+
+    return {name: _facts(browser, example_rendered.folder / name)
+            for name in ["cohort.html", *sorted({volunteer_filename(d["volunteer"])
+                                                 for d in example_rendered.docs})]}
+
+
+def test_closed_loop_never_breaks_inside_a_word(example_facts):
+    for name, facts in example_facts.items():
+        if name == "cohort.html":
+            continue
+        assert facts["width"] <= 1000  # a narrow window: the trials table is under pressure
+        kinds = [tuple(w) for cell in facts["kinds"] for w in cell]
+        assert ("closed", 1) in kinds and ("loop", 1) in kinds, name
+        assert all(lines == 1 for _, lines in kinds), f"{name}: a kind wraps inside a word: {kinds}"
+
+
+def test_one_step_prediction_is_not_shown_as_a_fit(example_facts, example_rendered):
+    facts = example_facts["V01.html"]
+    (fits,) = facts["fits"]
+    assert "ARX fit, simulation (%)" in fits
+    assert not [h for h in fits if "1-step" in h or "one-step" in h.lower() or "pred" in h]
+    (one,) = facts["oneStep"]
+    assert "not a fit" in one["summary"]
+    assert one["heads"] == ["Test", "ARX one-step-ahead prediction (% NRMSE)"]
+    # the example's one-step values are the 100.0 the issue saw: printed only there
+    doc = next(d for d in example_rendered.docs if d["volunteer"] == "V01")
+    assert all(t["arx"]["fit_pred_pct"] > 99.9 for t in doc["trials"])
+
+
+def test_pi_table_collapses_capped_rows_and_marks_the_recommended_one(example_facts,
+                                                                       example_rendered):
+    for doc in example_rendered.docs:
+        facts = example_facts[f"{doc['volunteer']}.html"]
+        (pi,) = facts["pi"]
+        grid = doc["pi_design"]["rows"]
+        rec = doc["recommended"]
+        capped = [r for r in grid if r["kc_capped"]]
+        rec_capped = any(r["kc_capped"] and r["pm_deg"] == rec["pm_deg"]
+                         and r["wc_tp"] == rec["wc_tp"] for r in grid)
+        assert len(grid) == 60 and len(capped) > 40  # the issue's 60 rows, most at the cap
+        assert len(pi["rows"]) == len(grid) - len(capped) + rec_capped + 1
+        marked = [r for r in pi["rows"] if r["cls"] == "recommended"]
+        assert len(marked) == 1
+        cells = dict(zip(pi["heads"], marked[0]["cells"], strict=True))
+        assert cells[""] == "recommended"
+        assert cells["Kc (Vpp/(deg·s))"] == f"{rec['kc']:.3f}"
+        assert cells["Tc (s)"] == f"{rec['tc']:.3f}"
+        assert cells["phase margin (deg)"] == f"{rec['pm_deg']:.0f}"
+        (collapsed,) = [r for r in pi["rows"] if r["cls"] == "collapsed"]
+        assert f"{len(capped) - rec_capped} of 60 grid points have Kc at the cap" in \
+            collapsed["cells"][0]
+
+
+def test_negative_delta_v_is_explained(example_facts, example_rendered):
+    for doc in example_rendered.docs:
+        facts = example_facts[f"{doc['volunteer']}.html"]
+        negative = [t["trial"] for t in doc["trials"]
+                    if (t["metrics"].get("delta_v_vpp") or 0) < 0]
+        (note,) = facts["deltaV"]
+        assert "negative bar means it lowered the amplitude" in note["text"]
+        if negative:
+            assert f"Negative here: {', '.join(negative)}." in note["text"]
+    assert any((t["metrics"].get("delta_v_vpp") or 0) < 0
+               for d in example_rendered.docs for t in d["trials"])  # V02's trials
+
+
+def test_measured_voltage_ends_when_stimulation_stops(example_facts, example_rendered):
+    for doc in example_rendered.docs:
+        facts = example_facts[f"{doc['volunteer']}.html"]
+        (overlay,) = [i for i in facts["images"] if i["section"].endswith("-overlay")]
+        for trial in doc["trials"]:
+            stop = trial["stim_off_s"] - trial["stim_on_s"]
+            first, last = overlay["series"][f"{trial['trial']} measured"]
+            assert last < stop, (trial["trial"], last, stop)
+            # the trajectory runs on past the stop: the old hold drew 80-112 Vpp there
+            assert trial["trajectory"]["t_s"][-1] > stop
+            assert overlay["series"][f"{trial['trial']} commanded"][1] > stop
+
+
+def test_every_axis_has_its_unit(example_facts, browser, rendered):
+    pages = dict(example_facts)
+    pages.update({name: _facts(browser, rendered.folder / name) for name in rendered.pages
+                  if name != "index.html"})
+    seen = set()
+    for name, facts in pages.items():
+        for img in facts["images"]:
+            labels = [a.strip() for a in img["axes"].split("|") if a.strip()]
+            assert labels, f"{name}: an image has no axis labels: {img['alt']}"
+            for label in labels:
+                seen.add(label)
+                assert label in _CATEGORICAL or _UNIT.search(label), f"{name}: {label!r}"
+    assert {"Kc (Vpp/(deg·s))", "ΔV (Vpp)", "correlation factor r (unitless)"} <= seen
+
+
+def test_heatmaps_scale_from_the_data_and_stay_readable(browser, rendered, example_facts,
+                                                        example_rendered):
+    facts = _facts(browser, rendered.folder / "V01.html")
+    cells = [(float(t), _rgb(bg), _rgb(fg)) for t, bg, fg in facts["heat"]]
+    assert len(cells) == 9 + 4  # right leg 3 x 3, left leg 2 x 2
+    for _, bg, fg in cells:
+        assert _contrast(fg, bg) >= 4.5  # WCAG AA for normal text
+    right = cells[:9]
+    off = [c for i, c in enumerate(right) if i % 4]  # off-diagonal cells
+    lo, hi = min(off), max(off)
+    assert hi[0] - lo[0] < 0.2 and lo[1] != hi[1]  # close values, distinct colours
+    cohort = example_facts["cohort.html"]
+    (caption,) = [c["text"] for c in cohort["captions"] if c["section"] == "correlation"]
+    r = example_rendered.corr_df["r"]
+    assert f"Colour scale r = {r.min():.3f} to {r.max():.3f}" in caption  # not a fixed -1..1
+    assert r.min() > 0.5  # the example's trials all correlate: -1..1 would paint them alike
+
+
+def test_small_groups_are_dots(browser, rendered):
+    facts = _facts(browser, rendered.folder / "cohort.html")
+    alts = {i["section"]: i["alt"] for i in facts["images"]}
+    assert "dots, one per session (N < 5: no histogram)" in alts["plants"]
+    assert "dots only for q+i (N < 5)" in alts["muscles"]
+
+
+def test_provenance_shows_stages_and_run_times(browser, rendered):
+    for name in ("cohort.html", "index.html"):
+        facts = _facts(browser, rendered.folder / name)
+        (times,) = facts["runTimes"]
+        assert "started 2026-12-13T12:00:00Z" in times and "2026-12-13T12:00:09Z" in times
+        assert "None" not in times
+        (run,) = facts["runTable"]
+        stages = run["heads"].index("stages")
+        ok = [r["cells"] for r in run["rows"] if r["cells"][2] == "ok"]
+        assert ok and all(r[stages] == "ingest 0.40 s, analyze 1.20 s" for r in ok)

@@ -7,11 +7,12 @@ import re
 from html.parser import HTMLParser
 
 import numpy as np
+import pandas as pd
 import pytest
 
+from pipeline.analysis.cohort import cohort_trends, spearman
 from pipeline.report import build_reports
 from pipeline.report.html import render_index, volunteer_filename
-from pipeline.analysis.cohort import spearman
 
 XSS = "<script>alert(1)</script>"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -169,14 +170,17 @@ def test_cohort_report_n_and_stats(rendered):
     assert "N = 2 volunteers" in text and "3 sessions, 13 trials (10 closed loop)" in text
     df = rendered.trials_df
     closed = df[df["kind"] == "closed_loop"]
-    # the report prints trends.csv as the tables stage computed it, row by row
+    # the report prints trends.csv as the tables stage computed it, every row
+    trends = cohort_trends(closed)
+    assert len(trends) == 48
+    for row in trends.itertuples():
+        if pd.notna(row.estimate):
+            assert f"{row.estimate:.3f} [{row.ci_low:.3f}, {row.ci_high:.3f}]" in text, row
     stat = spearman(closed["kc"], closed["ppm_s"])
-    assert stat.n == 9
-    assert re.search(rf"first passage PPM \(s\) Kc \(Vpp/\(deg·s\)\) spearman_pooled [^0-9-]* "
-                     rf"{stat.rho:.3f} — {stat.p:.4f} {stat.p:.4f} 2 9", text)
-    settle = spearman(closed["tc"], closed["settling_s"])
-    assert settle.n == 7  # two trials never settle
-    assert f"{settle.rho:.3f} — {settle.p:.4f} {settle.p:.4f} 2 7" in text
+    pooled = trends[(trends.metric == "ppm_s") & (trends.predictor == "kc")
+                    & (trends.method == "spearman_pooled")].iloc[0]
+    assert stat.n == 9 and pooled.estimate == pytest.approx(stat.rho)
+    assert re.search(r"first passage PPM \(s\) Kc \(Vpp/\(deg·s\)\) [^A-Za-z]* 9 / 2", text)
     # every figure and table says which trials it includes
     assert text.count("N = 10 trials from 2 volunteers") >= 4
     # the heatmap leaves out the failed trial, which has no trajectory, and says so
