@@ -15,6 +15,7 @@ from urllib.parse import quote
 import numpy as np
 import pandas as pd
 
+from pipeline.constants import MUSCLE_CODES
 from pipeline.report import figures
 from pipeline.report.cells import NO_REASON, Notes, link, section, table, text
 from pipeline.report.session_view import (
@@ -27,9 +28,6 @@ from pipeline.report.session_view import (
 
 #: Files of ``OUT/tables/`` linked from the index.
 TABLE_FILES = ("trials.csv", "trials.parquet", "correlations.csv", "trends.csv", "groups.csv")
-#: Spelled-out muscle group codes (DESIGN.md section 3) for headings; other codes print as is.
-_MUSCLE_NAMES = {"q": "quadriceps", "q+i": "quadriceps + hamstrings", "biceps": "biceps",
-                 "triceps": "triceps", "biceps+triceps": "biceps + triceps"}
 #: Axis labels (with units) of the trials.csv columns the cohort figures draw.
 LABELS = {"kc": f"Kc ({KC_UNIT})", "tc": "Tc (s)", "ppm_s": "first passage PPM (s)",
           "overshoot_deg": "overshoot (deg)", "overshoot_first_peak_deg": "overshoot, first peak (deg)",
@@ -264,7 +262,7 @@ def build_groups(view: CohortView) -> dict:
     headers = ["muscles"]
     for m in metrics:
         headers += [f"median [q25, q75] {LABELS.get(m, m)}", "trials / volunteers"]
-    spelled = [_MUSCLE_NAMES.get(g, g) for g in names]
+    spelled = [MUSCLE_CODES[g].label if g in MUSCLE_CODES else g for g in names]
     coded = " vs ".join(f"{n} ({g})" for n, g in zip(spelled, names, strict=True)) or "muscle groups"
     fig = figures.groups_figure([(m, LABELS.get(m, m)) for m in metrics], values,
                                 title=f"{coded[:1].upper()}{coded[1:]}, "

@@ -16,6 +16,7 @@ from functools import cached_property
 
 import pandas as pd
 
+from pipeline.columns import column
 from pipeline.report import cells
 from pipeline.report.cells import NO_REASON, Notes, kind_cell, section, table, text
 from pipeline.report.figures import correlation_scale
@@ -23,8 +24,8 @@ from pipeline.report.figures import correlation_scale
 _OPEN_LOOP_REASON = "not defined for open-loop trials (DESIGN.md section 5)"
 #: The limb a session's joint moves, for labels ("within-leg correlation"); other joints: "limb".
 _LIMB = {"knee": "leg", "elbow": "arm"}
-#: Unit of the PI gain Kc of C(s) = Kc (Tc s + 1) / s: stimulation amplitude per integrated error.
-KC_UNIT = "Vpp/(deg·s)"
+#: Unit of the PI gain Kc of C(s) = Kc (Tc s + 1) / s: amplitude per integrated degree of error.
+KC_UNIT = column("kc").unit
 
 
 @dataclass
@@ -51,6 +52,13 @@ class SessionView:
     correlations: pd.DataFrame
     figures: Mapping
     context: Mapping = field(default_factory=dict)
+
+    @cached_property
+    def typed(self):
+        """The document as a :class:`pipeline.document.SessionAnalysis`."""
+        from pipeline.document import SessionAnalysis
+
+        return SessionAnalysis.from_json(self.doc, check=False)
 
     @cached_property
     def trials(self) -> list[Mapping]:
@@ -154,38 +162,28 @@ def params_rows(params) -> list[tuple[str, str]]:
 # ---------------------------------------------------------------------------------------------
 # trials
 
-#: Metric columns of the source-layout table: (key in ``metrics``, header with unit, digits).
-_SOURCE_METRICS = (
-    ("emd_s", "EMD (s)", 2), ("overshoot_deg", "overshoot (deg)", 1),
-    ("overshoot_pct", "overshoot (% of target)", 1), ("ppm_s", "first passage PPM (s)", 2),
-    ("settling_s", "settling TA (s)", 2), ("delta_v_vpp", "ΔV commanded (Vpp)", 1),
-    ("delta_v_measured_vpp", "ΔV measured (Vpp)", 1), ("rise_time_s", "rise 10-90 % (s)", 2),
-    ("steady_error_deg", "steady error (deg)", 2),
-)
-
-
 def build_trials(view: SessionView) -> dict:
-    """Trials in the source's per-leg (per-arm) layout (Tabelas 4, 6, 7, ...), with units."""
-    doc, notes, rows = view.doc, Notes(), []
-    for trial in view.trials:
-        m = section(trial, "metrics")
-        ctrl = section(trial, "controller")
-        pi = bool(ctrl) and ctrl.get("type") == "pi"
-        ctrl_reason = ("open loop: no controller" if not ctrl
-                       else f"{ctrl.get('type')} controller has no Kc/Tc")
-        side = doc.get("side")
+    """Tabulate the trials in the source's per-leg (per-arm) layout (Tabelas 4, 6, 7, ...).
+
+    Headers, units, digits, values and the reasons of missing values come from
+    :data:`pipeline.columns.COLUMNS` (every column with ``shown`` set, in
+    :data:`~pipeline.columns.REPORT_ORDER`).
+    """
+    from pipeline.columns import report_columns
+
+    doc, typed, notes, rows = view.doc, view.typed, Notes(), []
+    cols = report_columns()
+    for trial, typed_trial in zip(view.trials, typed.trials, strict=True):
         rows.append([
             text(trial.get("trial")),
-            text(f"{doc.get('volunteer')}/{side}/{trial.get('muscles')}"),
+            text(f"{doc.get('volunteer')}/{doc.get('side')}/{trial.get('muscles')}"),
             kind_cell(trial.get("kind")),
-            notes.cell(ctrl.get("kc") if pi else None, ctrl_reason, 2),
-            notes.cell(ctrl.get("tc") if pi else None, ctrl_reason, 2),
-            notes.cell(trial.get("target_deg"), "no target (open loop)"),
-            *[notes.cell(m.get(key), metric_reason(trial, "metrics", key), digits)
-              for key, _, digits in _SOURCE_METRICS],
+            *(notes.cell(col.value(typed, typed_trial),
+                         (col.reason(typed, typed_trial) if col.reason else None)
+                         or metric_reason(trial, "metrics", col.key), col.shown)
+              for col in cols),
         ])
-    headers = ["Test", f"v/{view.limb}/muscles", "kind", f"Kc ({KC_UNIT})", "Tc (s)",
-               "target (deg)", *[h for _, h, _ in _SOURCE_METRICS]]
+    headers = ["Test", f"v/{view.limb}/muscles", "kind", *(col.header for col in cols)]
     return {"table": table(headers, rows, notes), "failed": _failed_trials(doc)}
 
 
