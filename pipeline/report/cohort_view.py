@@ -18,13 +18,8 @@ import pandas as pd
 from pipeline.constants import MUSCLE_CODES
 from pipeline.report import figures
 from pipeline.report.cells import NO_REASON, Notes, link, section, table, text
-from pipeline.report.session_view import (
-    FIT_CELLS,
-    KC_UNIT,
-    missing_reason,
-    pair_lookup,
-    params_rows,
-)
+from pipeline.report.session_view import FIT_CELLS, KC_UNIT, missing_reason, params_rows
+from pipeline.report.tables import pair_lookup
 
 #: Files of ``OUT/tables/`` linked from the index.
 TABLE_FILES = ("trials.csv", "trials.parquet", "correlations.csv", "trends.csv", "groups.csv")

@@ -593,3 +593,47 @@ def session_figures(doc: Mapping, *, label: str) -> dict[str, dict | None]:
         title=f"{label}: voltage rise per trial"),
         f"voltage rise ΔV of {len(closed)} closed-loop trials") if closed else None
     return out
+
+
+#: Schema id of the figures stage's per-session file ``OUT/figures/<volunteer>/<session>.json``.
+FIGURES_SCHEMA = "fes-figures/1"
+
+
+def session_figures_document(doc: Mapping) -> dict:
+    """Return the figures stage's output for one session: its figures and whose they are.
+
+    Parameters
+    ----------
+    doc : dict
+        The session's analysis document.
+
+    Returns
+    -------
+    dict
+        ``{"schema": FIGURES_SCHEMA, "volunteer", "session", "figures": session_figures(...)}``.
+    """
+    from pipeline.report.session_view import session_label
+
+    return {"schema": FIGURES_SCHEMA, "volunteer": doc.get("volunteer"),
+            "session": doc.get("session"),
+            "figures": session_figures(doc, label=session_label(doc))}
+
+
+def figures_from_document(figures_doc: Mapping, *, source: str) -> dict:
+    """Return the figures of a :func:`session_figures_document`, checking its schema.
+
+    Parameters
+    ----------
+    figures_doc : dict
+        The decoded ``OUT/figures/<volunteer>/<session>.json``.
+    source : str
+        Its path, for the error message.
+    """
+    if figures_doc.get("schema") != FIGURES_SCHEMA or not isinstance(figures_doc.get("figures"),
+                                                                      Mapping):
+        raise ValueError(f"{source}: expected a {FIGURES_SCHEMA} document with a 'figures' "
+                         f"mapping, got schema {figures_doc.get('schema')!r}")
+    missing = [k for k in SESSION_FIGURES if k not in figures_doc["figures"]]
+    if missing:
+        raise ValueError(f"{source}: figures {missing} missing (expected {list(SESSION_FIGURES)})")
+    return dict(figures_doc["figures"])

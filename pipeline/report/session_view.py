@@ -20,6 +20,7 @@ from pipeline.columns import column
 from pipeline.report import cells
 from pipeline.report.cells import NO_REASON, Notes, kind_cell, section, table, text
 from pipeline.report.figures import correlation_scale
+from pipeline.report.tables import pair_lookup
 
 _OPEN_LOOP_REASON = "not defined for open-loop trials (DESIGN.md section 5)"
 #: The limb a session's joint moves, for labels ("within-leg correlation"); other joints: "limb".
@@ -249,18 +250,6 @@ def _reference_trial(view: SessionView) -> str | None:
     if wanted in ids:
         return wanted
     return ids[0] if ids else None
-
-
-def pair_lookup(corr: pd.DataFrame) -> dict[tuple, tuple[float, int, str | None]]:
-    """Map both orders of every pair ``((volunteer, session, trial), (...))`` to ``(r, n, reason)``."""
-    out: dict[tuple, tuple[float, int, str | None]] = {}
-    has_reason = "reason" in corr.columns
-    for row in corr.itertuples(index=False):
-        a = (row.volunteer_a, row.session_a, row.trial_a)
-        b = (row.volunteer_b, row.session_b, row.trial_b)
-        reason = row.reason if has_reason and not pd.isna(row.reason) else None
-        out[(a, b)] = out[(b, a)] = (float(row.r), int(row.n), reason)
-    return out
 
 
 def heat_style(value: float, lo: float, hi: float) -> str:

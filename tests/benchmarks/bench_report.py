@@ -5,21 +5,33 @@
    checked to 1e-9).
 2. A 20,000-sample series written to an .rrd with one ``send_columns`` call (what
    ``write_session_recording`` does) vs per-sample ``set_time`` + ``log`` on a RecordingStream.
+3. The report stage assembling the pages of the report tests' cohort (3 sessions, 13 trials) from
+   the figures stage's output vs rendering the same pages with their session figures inline (what
+   the report stage did before the figures stage); the figures stage's time is printed beside.
+4. ``fig_to_data_uri`` (one Agg draw, one PNG encode) vs ``savefig`` then dropping the alpha
+   channel by decoding and re-encoding the PNG (the previous renderer), on the overlay figure.
 
 Prints, never asserts a time. Run with ``make bench`` or ``python tests/benchmarks/bench_report.py``.
 """
 
 from __future__ import annotations
 
+import base64
+import importlib.util
+import io
 import tempfile
 from pathlib import Path
 
+import matplotlib
 import numpy as np
 import rerun as rr
 from _util import wall_time
+from PIL import Image
 
-from pipeline.analysis import correlation
-from pipeline.report.tables import correlation_table
+from pipeline.analysis import cohort, correlation
+from pipeline.report import build_reports, figures
+from pipeline.report.session_view import session_label
+from pipeline.report.tables import correlation_table, trials_table
 
 N_TRIALS, N_SAMPLES, DT = 120, 20_000, 0.1
 
@@ -75,7 +87,58 @@ def run() -> dict:
             "rrd_ratio": loop_s / bulk_s}
 
 
+def _report_fixture_docs() -> list[dict]:
+    """The report tests' fabricated cohort (tests/report/conftest.py), loaded by path."""
+    path = Path(__file__).resolve().parent.parent / "report" / "conftest.py"
+    spec = importlib.util.spec_from_file_location("report_fixtures", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.make_docs()
+
+
+def _savefig_reencode(fig) -> str:
+    """The previous renderer: savefig to PNG, decode, drop alpha, encode again."""
+    buf = io.BytesIO()
+    with matplotlib.rc_context({"text.parse_math": False}):
+        fig.savefig(buf, format="png", dpi=figures.MAX_DPI, facecolor="white")
+    fig.clear()
+    image = Image.open(io.BytesIO(buf.getvalue())).convert("RGB")
+    out = io.BytesIO()
+    image.save(out, format="PNG")
+    return "data:image/png;base64," + base64.b64encode(out.getvalue()).decode("ascii")
+
+
+def run_assembly() -> dict:
+    """Pages from the figures stage's output vs pages rendering their session figures inline."""
+    docs = _report_fixture_docs()
+    trials, corr = trials_table(docs), correlation_table(docs)
+    closed = trials[trials["kind"] == "closed_loop"]
+    tables = {"trials_df": trials, "corr_df": corr, "trends_df": cohort.cohort_trends(closed),
+              "groups_df": cohort.group_medians(closed)}
+    stage_s, figs = wall_time(lambda: {
+        (d["volunteer"], d["session"]): figures.session_figures(d, label=session_label(d))
+        for d in docs})
+    assemble_s, pages = wall_time(lambda: build_reports(docs, figures=figs, **tables))
+    inline_s, inline = wall_time(lambda: build_reports(docs, **tables))
+    assert set(pages) == set(inline)
+    trial = docs[0]["trials"]
+    new_s, _ = wall_time(lambda: figures.fig_to_data_uri(figures.overlay_figure(trial, title="x")),
+                         repeats=3)
+    old_s, _ = wall_time(lambda: _savefig_reencode(figures.overlay_figure(trial, title="x")),
+                         repeats=3)
+    return {"sessions": len(docs), "figures_stage_s": stage_s, "assemble_s": assemble_s,
+            "inline_s": inline_s, "assembly_ratio": inline_s / assemble_s,
+            "uri_new_s": new_s, "uri_old_s": old_s, "uri_ratio": old_s / new_s}
+
+
 def test_bench_report():
+    a = run_assembly()
+    print(f"\nreport stage, {a['sessions']} sessions: assembled from the figures stage "
+          f"{a['assemble_s']:.1f} s vs session figures rendered inline {a['inline_s']:.1f} s: "
+          f"{a['assembly_ratio']:.1f}x (the figures stage itself: {a['figures_stage_s']:.1f} s, "
+          f"per session and parallel in a run); overlay PNG: one draw and encode "
+          f"{a['uri_new_s'] * 1e3:.0f} ms vs savefig + re-encode {a['uri_old_s'] * 1e3:.0f} ms: "
+          f"{a['uri_ratio']:.1f}x")
     r = run()
     print(f"\ncorrelation_table, {N_TRIALS} trials ({r['pairs']} pairs): vectorised "
           f"{r['corr_fast_s'] * 1e3:.0f} ms vs pair by pair {r['corr_slow_s'] * 1e3:.0f} ms: "
