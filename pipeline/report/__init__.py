@@ -44,9 +44,10 @@ def build_reports(docs: Sequence[Mapping], *, trials_df=None, corr_df=None, tren
 
     trials_df = tables.trials_table(docs) if trials_df is None else trials_df
     corr_df = tables.correlation_table(docs) if corr_df is None else corr_df
-    closed = trials_df[trials_df["kind"] == "closed_loop"] if len(trials_df) else trials_df
-    trends_df = cohort.cohort_trends(closed) if trends_df is None else trends_df
-    groups_df = cohort.group_medians(closed) if groups_df is None else groups_df
+    if trends_df is None or groups_df is None:
+        trends, groups = cohort.cohort_tables(trials_df)
+        trends_df = trends if trends_df is None else trends_df
+        groups_df = groups if groups_df is None else groups_df
     ctx = dict(context or {})
     hashes = {f"{s.get('volunteer')}/{s.get('session')}": s.get("input_hash")
               for s in (run_doc or {}).get("sessions") or () if isinstance(s, Mapping)}

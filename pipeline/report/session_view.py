@@ -380,19 +380,23 @@ def build_plants(view: SessionView) -> dict:
 # PI design and the recommended controller
 
 _PI_ORDER = ("pm_deg", "wc_tp", "wc", "wc_rad_s", "kc", "kc_formula", "tc", "tc_s", "kc_capped",
-             "pm_check_deg", "wc_check")
+             "pm_check_deg", "wc_check", "gm_db")
 _PI_HEADERS = {"pm_deg": "phase margin (deg)", "wc_tp": "ωc·Tp", "wc": "ωc (rad/s)",
                "wc_rad_s": "ωc (rad/s)", "kc": f"Kc ({KC_UNIT})",
                "kc_formula": f"Kc formula ({KC_UNIT})", "tc": "Tc (s)", "tc_s": "Tc (s)",
-               "kc_capped": "Kc capped", "pm_check_deg": "verified margin (deg)",
-               "wc_check": "verified ωc (rad/s)"}
-_PI_DIGITS = {"pm_deg": 0, "wc_tp": 2, "pm_check_deg": 1}
+               "kc_capped": "Kc capped", "pm_check_deg": "phase margin, delayed plant (deg)",
+               "wc_check": "ωc, delayed plant (rad/s)", "gm_db": "gain margin, delayed plant (dB)"}
+#: Headers of the requested coordinates when the table was designed without the delay.
+_PI_DELAY_FREE = {"pm_deg": "phase margin requested, delay-free (deg)",
+                  "wc": "ωc requested, delay-free (rad/s)"}
+_PI_DIGITS = {"pm_deg": 0, "wc_tp": 2, "pm_check_deg": 1, "gm_db": 1}
 
 
 def _is_recommended(row: Mapping, rec: Mapping) -> bool:
+    """Whether grid ``row`` is the recommended controller (same Kc and Tc)."""
     return bool(rec) and all(
         isinstance(row.get(k), int | float) and isinstance(rec.get(k), int | float)
-        and math.isclose(row[k], rec[k], rel_tol=1e-9, abs_tol=1e-12) for k in ("pm_deg", "wc_tp"))
+        and math.isclose(row[k], rec[k], rel_tol=1e-9, abs_tol=1e-12) for k in ("kc", "tc"))
 
 
 def _span(rows: Sequence[Mapping], key: str, digits: int) -> str:
@@ -436,7 +440,9 @@ def build_pi_design(view: SessionView) -> dict:
             continue
         shown.append(row_cells(row, "recommended" if recommended else ""))
         classes.append("recommended" if recommended else "")
-    headers = ["", *[_PI_HEADERS.get(k, k) for k in keys]]
+    names = {**_PI_HEADERS, **(_PI_DELAY_FREE if section(pi, "params").get("basis")
+                               == "delay_free" else {})}
+    headers = ["", *[names.get(k, k) for k in keys]]
     summary = None
     if capped:
         summary = (f"{len(capped)} of {len(grid)} grid points have Kc at the cap, Kc = "
@@ -476,13 +482,15 @@ def build_recommended(view: SessionView) -> dict:
     why = str(rec.get("reason") or NO_REASON)
     rows = [[
         notes.cell(rec.get("kc"), why, 3), notes.cell(rec.get("tc"), why, 3),
-        notes.cell(rec.get("pm_deg"), why, 0), notes.cell(rec.get("wc_tp"), why, 2),
+        notes.cell(rec.get("pm_deg"), why, 1), notes.cell(rec.get("gm_db"), why, 1),
+        notes.cell(rec.get("wc_rad_s"), why, 3), notes.cell(rec.get("wc_tp"), why, 2),
         text(rec.get("criterion")),
         *_cells(notes, pred, (("ppm_s", 2), ("overshoot_deg", 1), ("settling_s", 2)),
                 lambda key: reasons.get(key, why)),
         text(len(rec.get("candidates") or ())),
     ]]
-    headers = [f"Kc ({KC_UNIT})", "Tc (s)", "phase margin (deg)", "ωc·Tp", "criterion",
+    headers = [f"Kc ({KC_UNIT})", "Tc (s)", "phase margin, delayed plant (deg)",
+               "gain margin, delayed plant (dB)", "ωc, delayed plant (rad/s)", "ωc·Tp", "criterion",
                "predicted first passage (s)", "predicted overshoot (deg)",
                "predicted settling (s)", "candidates replayed"]
     return {"table": table(headers, rows, notes, row_classes=["recommended"]), "reason": None}

@@ -368,26 +368,61 @@ def test_one_step_prediction_is_not_shown_as_a_fit(example_facts, example_render
 
 def test_pi_table_collapses_capped_rows_and_marks_the_recommended_one(example_facts,
                                                                        example_rendered):
+    n_capped = 0
     for doc in example_rendered.docs:
         facts = example_facts[f"{doc['volunteer']}.html"]
         (pi,) = facts["pi"]
         grid = doc["pi_design"]["rows"]
         rec = doc["recommended"]
-        capped = [r for r in grid if r["kc_capped"]]
-        rec_capped = any(r["kc_capped"] and r["pm_deg"] == rec["pm_deg"]
-                         and r["wc_tp"] == rec["wc_tp"] for r in grid)
-        assert len(grid) == 60 and len(capped) > 40  # the issue's 60 rows, most at the cap
-        assert len(pi["rows"]) == len(grid) - len(capped) + rec_capped + 1
+        is_rec = [abs(r["kc"] - rec["kc"]) < 1e-9 and abs(r["tc"] - rec["tc"]) < 1e-9
+                  for r in grid]
+        assert sum(is_rec) == 1
+        capped = [r for r, hit in zip(grid, is_rec, strict=True) if r["kc_capped"] and not hit]
+        n_capped += len(capped)
+        assert len(pi["rows"]) == len(grid) - len(capped) + bool(capped)
         marked = [r for r in pi["rows"] if r["cls"] == "recommended"]
         assert len(marked) == 1
         cells = dict(zip(pi["heads"], marked[0]["cells"], strict=True))
         assert cells[""] == "recommended"
         assert cells["Kc (Vpp/(deg·s))"] == f"{rec['kc']:.3f}"
         assert cells["Tc (s)"] == f"{rec['tc']:.3f}"
-        assert cells["phase margin (deg)"] == f"{rec['pm_deg']:.0f}"
-        (collapsed,) = [r for r in pi["rows"] if r["cls"] == "collapsed"]
-        assert f"{len(capped) - rec_capped} of 60 grid points have Kc at the cap" in \
-            collapsed["cells"][0]
+        collapsed = [r for r in pi["rows"] if r["cls"] == "collapsed"]
+        if capped:
+            assert f"{len(capped)} of {len(grid)} grid points have Kc at the cap" in \
+                collapsed[0]["cells"][0]
+        else:
+            assert collapsed == []
+    assert n_capped >= 1
+
+
+def test_the_issues_60_row_grid_collapses_to_11_rows(browser, docs, tmp_path):
+    """The grid the issue saw: 60 rows, 51 at the Kc cap, the recommended one among them."""
+    from pipeline.report import build_reports, write_pages
+
+    doc = docs[0]
+    grid = [{"pm_deg": 45.0 + 5 * (i // 6), "wc_tp": 1.5 + 0.5 * (i % 6), "wc": 0.6 + 0.1 * i,
+             "kc": 1.0 + 0.3 * i if i < 9 else 4.0, "kc_formula": 1.0 + 0.3 * i,
+             "tc": 0.3 + 0.04 * i, "kc_capped": i >= 9} for i in range(60)]
+    doc["pi_design"] = {"rows": grid, "excluded": [], "params": {"kc_max": 4.0}}
+    doc["recommended"] = {"kc": 4.0, "tc": grid[40]["tc"], "pm_deg": 80.0, "wc_tp": 3.5,
+                          "criterion": "fastest", "predicted": {}}
+    pages = build_reports([doc], figures=_stub_figures([doc]))
+    write_pages(tmp_path, {"V01.html": pages["V01.html"]})
+    (pi,) = _facts(browser, tmp_path / "V01.html")["pi"]
+    assert [r["cls"] for r in pi["rows"]] == [""] * 9 + ["recommended", "collapsed"]
+    assert pi["rows"][-1]["cells"][0].startswith(
+        "50 of 60 grid points have Kc at the cap, Kc = 4.000 Vpp/(deg·s) (phase margin 50-90 deg")
+
+
+def _stub_figures(docs) -> dict:
+    """Figures as the figures stage writes them, without rendering any."""
+    from pipeline.report.figures import SESSION_FIGURES
+
+    png = ("data:image/png;base64,iVBORw0KGgoAAAANSUhEUgAAAAEAAAABCAIAAACQd1PeAAAADElEQVR4nGP4"
+           "//8/AAX+Av4N70a4AAAAAElFTkSuQmCC")
+    entry = {"img": png, "alt": "stub", "axes": ["time (s)"], "series": {}}
+    return {(d["volunteer"], d["session"]): {**{k: entry for k in SESSION_FIGURES},
+                                              "model_trial": "ol"} for d in docs}
 
 
 def test_negative_delta_v_is_explained(example_facts, example_rendered):
