@@ -298,7 +298,8 @@ def _cmd_analyze(args) -> int:
 
 
 def _cmd_report(args) -> int:
-    return _run_command(args, root=None, out=args.out, stages=("rerun", "tables", "report"),
+    return _run_command(args, root=None, out=args.out,
+                        stages=("rerun", "figures", "tables", "report"),
                         record_name="report.json")
 
 

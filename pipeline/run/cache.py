@@ -18,6 +18,7 @@ import contextlib
 import hashlib
 import json
 from dataclasses import dataclass
+from datetime import UTC, datetime
 from pathlib import Path
 
 from pipeline._io import atomic_write_text
@@ -227,6 +228,8 @@ class StageMemory:
             "outputs": {name: sha256_file(p) for name, p in sorted(out_files.items())},
             "output_paths": {name: str(p) for name, p in sorted(out_files.items())},
             "seconds": round(seconds, 3),
+            # when the outputs were made (the reports' provenance; not part of the key)
+            "finished": datetime.now(UTC).isoformat(timespec="seconds"),
             "warnings": list(warnings),
             "facts": facts,
         }

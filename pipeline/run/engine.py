@@ -28,6 +28,7 @@ from pipeline._io import (
     atomic_write_text,
     dump_json,
     is_temp_name,
+    read_json,
     remove_stale_temps,
     temp_path,
 )
@@ -383,21 +384,52 @@ def run_sessions(tasks: list[SessionTask], executor: Executor, *, force: bool,
 # The cohort.
 
 
-def _write_summary(ctx: CohortContext, results: list[SessionResult]) -> None:
-    """Write the part of run.json the reports show, free of timings so that it changes only with data.
+def _made_by(out: Path, result: SessionResult, names: Iterable[str]) -> dict[str, dict]:
+    """Return ``{stage: {"seconds", "finished"}}`` of the cache records that made the outputs."""
+    ctx = SessionContext(out, result.volunteer, result.session, Path(result.path))
+    made = {}
+    for name in names:
+        with contextlib.suppress(OSError, ValueError):  # no record: the stage did not run
+            record = read_json(ctx.record_path(name))
+            if isinstance(record.get("seconds"), int | float):
+                made[name] = {"seconds": record["seconds"], "finished": record.get("finished")}
+    return made
+
+
+def _write_summary(ctx: CohortContext, results: list[SessionResult],
+                   registry: Mapping[str, Stage]) -> None:
+    """Write the part of run.json the reports show: it changes only when the outputs do.
 
     ``skipped`` (nothing to redo) is reported as ``ok``: the outputs are the same either way.
+    The stage times are those of the runs that made each session's outputs (from the cache
+    records), so an unchanged re-run writes the same summary and the reports stay cached;
+    ``started`` and ``finished`` span those stage runs.
     """
-    sessions = [
-        {"volunteer": r.volunteer, "session": r.session, "path": r.path,
-         "status": "failed" if r.status == "failed" else "ok", "error": r.error,
-         "input_hash": r.input_hash}
-        for r in results
-    ]
-    text = dump_json({"version": __version__, "sessions": sessions})
+    names = [n for n, s in registry.items() if s.scope == "session"]
+    sessions, spans = [], []
+    for r in results:
+        made = _made_by(ctx.out, r, names) if r.status != "failed" else {}
+        sessions.append({
+            "volunteer": r.volunteer, "session": r.session, "path": r.path,
+            "status": "failed" if r.status == "failed" else "ok", "error": r.error,
+            "input_hash": r.input_hash,
+            "stages": {name: m["seconds"] for name, m in made.items()}})
+        spans += [(m["finished"], m["seconds"]) for m in made.values() if m["finished"]]
+    started = min((_minus(f, s) for f, s in spans), default=None)
+    finished = max((f for f, _ in spans), default=None)
+    text = dump_json({"version": __version__, "started": started, "finished": finished,
+                      "sessions": sessions})
     path = ctx.summary_path
     if not path.is_file() or path.read_text(encoding="utf-8") != text:
         atomic_write_text(path, text)
+
+
+def _minus(iso: str, seconds: float) -> str:
+    """Return the ISO time ``seconds`` before ``iso`` (a stage run's start from its end)."""
+    from datetime import datetime, timedelta
+
+    return (datetime.fromisoformat(iso) - timedelta(seconds=seconds)).isoformat(
+        timespec="seconds")
 
 
 def _usable(out: Path, results: list[SessionResult]) -> tuple[tuple[str, str], ...]:
@@ -415,7 +447,7 @@ def run_cohort(out: Path, results: list[SessionResult], names: tuple[str, ...],
     A failed cohort stage's outputs are removed (a report must not describe other data).
     """
     ctx = CohortContext(out, _usable(out, results), executor=executor)
-    _write_summary(ctx, results)
+    _write_summary(ctx, results, registry)
     cohort: dict[str, dict] = {}
     for name in names:
         if not ctx.sessions:
@@ -551,7 +583,8 @@ def _plan(setup: _Setup) -> tuple[list[dict], list[SessionResult]]:
     if not planned:
         raise UsageError(f"{out / 'mcap'}: no session MCAP found; run fes ingest first")
     needs_analysis = "analyze" not in setup.session_stages and (
-        set(setup.session_stages) | set(setup.cohort_stages)) & {"rerun", "tables", "report"}
+        set(setup.session_stages) | set(setup.cohort_stages)) & {"rerun", "figures", "tables",
+                                                                 "report"}
     if needs_analysis and not any((out / "analysis").glob("*/*.json")):
         raise UsageError(f"{out / 'analysis'}: no analysis found; run fes analyze {out} first")
     return planned, []

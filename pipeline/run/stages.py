@@ -2,10 +2,11 @@
 
 Each stage is declared the MNE-BIDS-Pipeline way (STYLE.md section 2.5) as a :class:`Stage`.
 Per session (in worker processes): ``ingest`` (session folder -> MCAP), ``analyze``
-(MCAP -> analysis.json), ``rerun`` (MCAP + analysis.json -> .rrd). Per cohort (in the run's
-process, after every session): ``tables`` (analysis.json files -> trials.csv, trials.parquet,
-correlations.csv) and ``report`` (analysis.json files -> HTML; the per-volunteer pages are
-rendered on the run's workers).
+(MCAP -> analysis.json), ``rerun`` (MCAP + analysis.json -> .rrd), ``figures`` (analysis.json ->
+the figures of the session's part of its volunteer page). Per cohort (in the run's process,
+after every session): ``tables`` (analysis.json files -> trials.csv/.parquet,
+correlations.csv/.parquet) and ``report`` (tables, documents and session figures -> HTML,
+assembled only).
 
 Adding a stage: write its ``inputs``, ``outputs`` and ``worker`` here and add one
 :class:`Stage` to :data:`STAGES`; the engine (:mod:`pipeline.run.engine`) caches it, isolates
@@ -130,7 +131,7 @@ class CohortContext:
 
     @property
     def summary_path(self) -> Path:
-        """Session statuses without timings (deterministic): an input of the report stage."""
+        """Session statuses and the stage times of their outputs: an input of the report."""
         return self.out / ".cache" / "cohort" / "sessions.json"
 
     def analysis_inputs(self) -> dict[str, Path]:
@@ -285,6 +286,31 @@ def rerun_worker(*, ctx, in_files, out_files, config):  # noqa: ARG001 - the wor
     write_session_recording(session, doc, out_files["rrd"])
 
 
+# figures -----------------------------------------------------------------------------------
+
+
+def figures_inputs(ctx: SessionContext) -> dict[str, Path]:
+    """Return the session's analysis.json."""
+    return {"analysis": ctx.output("analysis", ".json")}
+
+
+def figures_outputs(ctx: SessionContext) -> dict[str, Path]:
+    """Return the session's figures for its volunteer page (``OUT/figures/.../<session>.json``)."""
+    return {"figures": ctx.output("figures", ".json")}
+
+
+def figures_worker(*, ctx, in_files, out_files, config):  # noqa: ARG001 - the worker signature
+    """analysis.json -> the session's figures (:func:`pipeline.report.figures.session_figures`).
+
+    Per session, so that they are cached with the session and rendered on the run's workers;
+    the report stage only assembles them.
+    """
+    from pipeline.report.figures import session_figures_document
+
+    doc = read_json(in_files.pop("analysis"))
+    out_files["figures"].write_text(dump_json(session_figures_document(doc)), encoding="utf-8")
+
+
 # tables ------------------------------------------------------------------------------------
 
 
@@ -302,6 +328,9 @@ def tables_outputs(ctx: CohortContext) -> dict[str, Path]:
         "correlations_csv": tables / "correlations.csv",
         "trends_csv": tables / "trends.csv",
         "groups_csv": tables / "groups.csv",
+        # the report reads the parquet twins: exact values and text (the CSVs round and
+        # neutralise formula-like text for spreadsheets)
+        "correlations_parquet": tables / "correlations.parquet",
     }
 
 
@@ -328,16 +357,21 @@ def tables_worker(*, ctx, in_files, out_files, config):  # noqa: ARG001 - the wo
     trends, groups = cohort_statistics(trials)
     write_csv(trends, out_files["trends_csv"])
     write_csv(groups, out_files["groups_csv"])
+    correlations.to_parquet(out_files["correlations_parquet"], index=False)
 
 
 # report ------------------------------------------------------------------------------------
 
 
 def report_inputs(ctx: CohortContext) -> dict[str, Path]:
-    """Every usable analysis.json and the session summary (statuses and input hashes)."""
-    # The index lists failed sessions and the reports print input hashes: both come from the
-    # session summary, which the engine writes before the cohort stages.
-    return {**ctx.analysis_inputs(), "sessions": ctx.summary_path}
+    """Return the cohort tables, every analysis.json and figures file, the session summary."""
+    # The index lists failed sessions and the reports print input hashes and stage times: all
+    # come from the session summary, which the engine writes before the cohort stages.
+    tables = ctx.out / "tables"
+    figures = {f"figures:{v}/{s}": ctx.out / "figures" / v / f"{s}.json" for v, s in ctx.sessions}
+    return {**ctx.analysis_inputs(), **figures, "sessions": ctx.summary_path,
+            "trials": tables / "trials.parquet", "correlations": tables / "correlations.parquet",
+            "trends": tables / "trends.csv", "groups": tables / "groups.csv"}
 
 
 def report_outputs(ctx: CohortContext) -> dict[str, Path]:
@@ -350,44 +384,30 @@ def report_dir(ctx: CohortContext) -> Path:
     return ctx.out / "reports"
 
 
-def volunteer_page(task: tuple[str, list[dict], dict]) -> tuple[str, str]:
-    """``(file name, HTML)`` of one volunteer's report (a task for the run's workers)."""
-    from pipeline.report.html import render_volunteer_report, volunteer_filename
-    from pipeline.report.tables import correlation_table, trials_table
-
-    volunteer, docs, context = task
-    # The page reads only this volunteer's rows and within-session pairs, so its own tables are
-    # enough (and much smaller to ship to a worker than the cohort's).
-    page = render_volunteer_report(volunteer, docs, trials_df=trials_table(docs),
-                                   corr_df=correlation_table(docs), context=context)
-    return volunteer_filename(volunteer), page
-
-
 def report_worker(*, ctx, in_files, out_files, config):  # noqa: ARG001 - the worker signature
-    """analysis.json files -> index, cohort and volunteer pages (:mod:`pipeline.report.html`)."""
-    from pipeline.report.html import render_cohort_report, render_index
+    """Tables, documents and session figures -> index, cohort and volunteer pages.
 
-    # The volunteer pages are independent: they go to the run's workers while this process
-    # renders the cohort page.
+    Assembly only (:func:`pipeline.report.build_reports` given every piece): the session figures
+    come from the figures stage and the statistics from the tables.
+    """
+    import pandas as pd
+
+    from pipeline.report import build_reports
+    from pipeline.report.figures import figures_from_document
+
     summary = read_json(in_files.pop("sessions"))
+    trials = pd.read_parquet(in_files.pop("trials"))
+    correlations = pd.read_parquet(in_files.pop("correlations"))
+    trends = pd.read_csv(in_files.pop("trends"))
+    groups = pd.read_csv(in_files.pop("groups"))
+    figures = {}
+    for name in sorted(n for n in in_files if n.startswith("figures:")):
+        path = in_files.pop(name)
+        volunteer, session = name.removeprefix("figures:").split("/", 1)
+        figures[(volunteer, session)] = figures_from_document(read_json(path), source=str(path))
     docs = ctx.load_docs(in_files)
-    trials, correlations = cohort_tables(ctx, docs)
-    context = {"input_hashes": {f"{s['volunteer']}/{s['session']}": s["input_hash"]
-                                for s in summary["sessions"]}}
-    volunteers = list(dict.fromkeys(str(d.get("volunteer")) for d in docs))
-    tasks = [(v, [d for d in docs if d.get("volunteer") == v], context) for v in volunteers]
-    executor = ctx.executor if ctx.executor is not None else Executor("local", jobs=1)
-    pending = executor.map(volunteer_page, tasks)  # submitted now, collected below
-    pages = {
-        "index.html": render_index(volunteers, run_doc=summary, context=context),
-        "cohort.html": render_cohort_report(docs, trials_df=trials, corr_df=correlations,
-                                            run_doc=summary, context=context),
-    }
-    for _, outcome in pending:
-        if isinstance(outcome, BaseException):
-            raise outcome
-        name, text = outcome
-        pages[name] = text
+    pages = build_reports(docs, trials_df=trials, corr_df=correlations, trends_df=trends,
+                          groups_df=groups, figures=figures, run_doc=summary)
     for name, text in pages.items():
         out_files[name].write_text(text, encoding="utf-8")
 
@@ -401,6 +421,8 @@ STAGES: dict[str, Stage] = {
                      worker=analyze_worker, stage_config=analyze_config),
     "rerun": Stage("rerun", "session", inputs=rerun_inputs, outputs=rerun_outputs,
                    worker=rerun_worker, stage_config=no_config),
+    "figures": Stage("figures", "session", inputs=figures_inputs, outputs=figures_outputs,
+                     worker=figures_worker, stage_config=no_config),
     "tables": Stage("tables", "cohort", inputs=tables_inputs, outputs=tables_outputs,
                     worker=tables_worker, stage_config=no_config),
     "report": Stage("report", "cohort", inputs=report_inputs, outputs=report_outputs,

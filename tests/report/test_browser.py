@@ -495,9 +495,34 @@ def test_provenance_shows_stages_and_run_times(browser, rendered):
     for name in ("cohort.html", "index.html"):
         facts = _facts(browser, rendered.folder / name)
         (times,) = facts["runTimes"]
-        assert "started 2026-12-13T12:00:00Z" in times and "2026-12-13T12:00:09Z" in times
+        assert "ran from 2026-12-13T12:00:00Z to 2026-12-13T12:00:09Z" in times
         assert "None" not in times
         (run,) = facts["runTable"]
         stages = run["heads"].index("stages")
         ok = [r["cells"] for r in run["rows"] if r["cells"][2] == "ok"]
         assert ok and all(r[stages] == "ingest 0.40 s, analyze 1.20 s" for r in ok)
+
+
+def test_provenance_of_a_real_run_shows_stages_and_times(browser, example_analyzed, tmp_path):
+    """Through the real run: the figures, tables and report stages from OUT, then the DOM."""
+    from pipeline import run
+    from pipeline._io import dump_json
+
+    source, made = example_analyzed
+    out = tmp_path / "out"
+    shutil.copytree(source / "mcap", out / "mcap")
+    for _, doc in made:
+        path = out / "analysis" / doc["volunteer"] / f"{doc['session']}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(dump_json(doc), encoding="utf-8")
+    report = run.run(None, out, stages=("figures", "tables", "report"), jobs=1)
+    assert report.cohort["report"]["action"] == "ran"
+    for name in ("cohort.html", "index.html"):
+        facts = _facts(browser, out / "reports" / name)
+        (times,) = facts["runTimes"]
+        assert re.search(r"ran from 20\d\d-\d\d-\d\dT[\d:]+\+00:00 to 20\d\d-", times), times
+        assert "None" not in times and "not recorded" not in times
+        (table,) = facts["runTable"]
+        stages = table["heads"].index("stages")
+        assert all(re.fullmatch(r"figures \d+\.\d\d s", r["cells"][stages])
+                   for r in table["rows"]), table["rows"]

@@ -79,6 +79,11 @@ def fake_rerun(*, ctx, in_files, out_files, config):  # noqa: ARG001 - worker si
     out_files["rrd"].write_bytes(b"rrd")
 
 
+def fake_figures(*, ctx, in_files, out_files, config):  # noqa: ARG001 - worker signature
+    doc = read_json(in_files.pop("analysis"))
+    out_files["figures"].write_text(dump_json({"figures_of": doc["volunteer"]}))
+
+
 def fake_tables(*, ctx, in_files, out_files, config):  # noqa: ARG001 - worker signature
     docs = ctx.load_docs(in_files)
     lines = ["volunteer,session,bytes,gain"] + [
@@ -90,6 +95,8 @@ def fake_tables(*, ctx, in_files, out_files, config):  # noqa: ARG001 - worker s
 def fake_report(*, ctx, in_files, out_files, config):  # noqa: ARG001 - worker signature
     summary = read_json(in_files.pop("sessions"))
     failed = [s["volunteer"] for s in summary["sessions"] if s["status"] == "failed"]
+    for name in [n for n in in_files if not n.startswith("analysis:")]:
+        in_files.pop(name)  # the tables and the figures stage's files
     docs = ctx.load_docs(in_files)
     for name in ["index.html", "cohort.html"] + [f"{d['volunteer']}.html" for d in docs]:
         out_files[name].write_text(f"<html>{name} {len(docs)} failed: {failed}</html>")
@@ -104,6 +111,7 @@ FAKES = {
     "ingest": replace(runner.STAGES["ingest"], worker=fake_ingest),
     "analyze": replace(runner.STAGES["analyze"], worker=fake_analyze, stage_config=analyze_config),
     "rerun": replace(runner.STAGES["rerun"], worker=fake_rerun),
+    "figures": replace(runner.STAGES["figures"], worker=fake_figures),
     "tables": replace(runner.STAGES["tables"], worker=fake_tables),
     "report": replace(runner.STAGES["report"], worker=fake_report),
 }

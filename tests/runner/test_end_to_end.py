@@ -137,7 +137,7 @@ def test_reference_run_outputs_are_valid(reference, cohort):
     assert (out / "reports" / "cohort.html").is_file()
     record = json.loads((out / "run.json").read_text())
     assert {s["status"] for s in record["sessions"]} == {"ok"}
-    assert all(set(s["stages"]) == {"ingest", "analyze", "rerun"} for s in record["sessions"])
+    assert all(set(s["stages"]) == {"ingest", "analyze", "rerun", "figures"} for s in record["sessions"])
     assert_complete(out)
 
 

@@ -47,7 +47,7 @@ def test_first_run_writes_every_output_and_run_json(cohort):
     entry = record["sessions"][0]
     assert {"volunteer", "session", "path", "status", "error", "stages", "input_hash"} <= set(entry)
     assert entry["status"] == "ok" and entry["error"] is None
-    assert set(entry["stages"]) == {"ingest", "analyze", "rerun"}
+    assert set(entry["stages"]) == {"ingest", "analyze", "rerun", "figures"}
     assert entry["path"] == str(folders[0])
     assert len(entry["input_hash"]) == 64
     assert (out / "tables" / "trials.csv").read_text().count("\n") == 4
