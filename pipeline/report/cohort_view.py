@@ -323,9 +323,13 @@ def _stages_text(entry: Mapping) -> str:
             action = {"skipped": "skipped (cached)"}.get(e.get("action"), e.get("action"))
             parts.append(f"{e.get('stage')} {action}{took if e.get('action') == 'ran' else ''}")
         return ", ".join(parts)
+    from pipeline.run.stages import SESSION_STAGES  # run order (the summary sorts its keys)
+
     stages = entry.get("stages") if isinstance(entry.get("stages"), Mapping) else {}
-    return ", ".join(f"{k} {v:.2f} s" if isinstance(v, int | float) else f"{k} {v}"
-                     for k, v in stages.items())
+    order = [k for k in SESSION_STAGES if k in stages] + [k for k in stages
+                                                          if k not in SESSION_STAGES]
+    return ", ".join(f"{k} {stages[k]:.2f} s" if isinstance(stages[k], int | float)
+                     else f"{k} {stages[k]}" for k in order)
 
 
 def run_summary(run: Mapping) -> dict:
