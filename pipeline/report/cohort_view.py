@@ -15,19 +15,21 @@ from urllib.parse import quote
 import numpy as np
 import pandas as pd
 
+from pipeline.columns import column
 from pipeline.constants import MUSCLE_CODES
 from pipeline.report import figures
 from pipeline.report.cells import NO_REASON, Notes, link, section, table, text
-from pipeline.report.session_view import FIT_CELLS, KC_UNIT, missing_reason, params_rows
+from pipeline.report.session_view import FIT_CELLS, missing_reason, params_rows
 from pipeline.report.tables import pair_lookup
 
 #: Files of ``OUT/tables/`` linked from the index.
 TABLE_FILES = ("trials.csv", "trials.parquet", "correlations.csv", "trends.csv", "groups.csv")
-#: Axis labels (with units) of the trials.csv columns the cohort figures draw.
-LABELS = {"kc": f"Kc ({KC_UNIT})", "tc": "Tc (s)", "ppm_s": "first passage PPM (s)",
-          "overshoot_deg": "overshoot (deg)", "overshoot_first_peak_deg": "overshoot, first peak (deg)",
-          "settling_s": "settling TA (s)", "emd_s": "EMD (s)",
-          "delta_v_vpp": "ΔV commanded (Vpp)", "delta_v_measured_vpp": "ΔV measured (Vpp)"}
+def label(key: str) -> str:
+    """Return the header (label and unit) of a trials.csv column from COLUMNS, else the key."""
+    try:
+        return column(key).header
+    except KeyError:
+        return key
 
 
 @dataclass
@@ -177,8 +179,8 @@ def _trend_panels(view: CohortView) -> list[dict]:
         row = (chosen if len(chosen) else rows).iloc[0]
         panels.append({"x": _column(closed, predictor), "y": _column(closed, metric),
                        "groups": list(closed["volunteer"]) if len(closed) else [],
-                       "xlabel": LABELS.get(predictor, predictor),
-                       "ylabel": LABELS.get(metric, metric), "method": str(row["method"]),
+                       "xlabel": label(predictor),
+                       "ylabel": label(metric), "method": str(row["method"]),
                        "rho": _float(row["estimate"]), "p": _float(row["p_holm"]),
                        "n": int(row["n_trials"]), "reason": _reason(row["reason"])})
     return panels
@@ -197,7 +199,7 @@ def build_trends(view: CohortView) -> dict:
     rows = []
     for metric, predictor in pairs:
         sub = trends[(trends["metric"] == metric) & (trends["predictor"] == predictor)]
-        row = [text(LABELS.get(metric, metric)), text(LABELS.get(predictor, predictor))]
+        row = [text(label(metric)), text(label(predictor))]
         for method in methods:
             hit = sub[sub["method"] == method]
             r = hit.iloc[0] if len(hit) else None
@@ -256,10 +258,10 @@ def build_groups(view: CohortView) -> dict:
         rows.append(row)
     headers = ["muscles"]
     for m in metrics:
-        headers += [f"median [q25, q75] {LABELS.get(m, m)}", "trials / volunteers"]
+        headers += [f"median [q25, q75] {label(m)}", "trials / volunteers"]
     spelled = [MUSCLE_CODES[g].label if g in MUSCLE_CODES else g for g in names]
     coded = " vs ".join(f"{n} ({g})" for n, g in zip(spelled, names, strict=True)) or "muscle groups"
-    fig = figures.groups_figure([(m, LABELS.get(m, m)) for m in metrics], values,
+    fig = figures.groups_figure([(m, label(m)) for m in metrics], values,
                                 title=f"{coded[:1].upper()}{coded[1:]}, "
                                       f"N = {len(closed)} closed-loop trials")
     small = [g for g in names if int((labels == g).sum()) < figures.MIN_N_SUMMARY]

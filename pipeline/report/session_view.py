@@ -334,7 +334,8 @@ def _fits_tables(view: SessionView) -> tuple[dict, dict]:
     """Tabulate every trial's fits, and the ARX one-step-ahead predictions apart (not a fit)."""
     notes, one_notes = Notes(), Notes()
     rows, one_step = [], []
-    for trial in view.trials:
+    one = column("arx_fit_one_step_pct")
+    for trial, typed_trial in zip(view.trials, view.typed.trials, strict=True):
         fo, arx = section(trial, "first_order"), section(trial, "arx")
         val = section(arx, "validation")
 
@@ -357,13 +358,13 @@ def _fits_tables(view: SessionView) -> tuple[dict, dict]:
             text("; ".join(fo.get("warnings") or ()) or "none"),
         ])
         one_step.append([text(trial.get("trial")),
-                         one_notes.cell(arx.get("fit_pred_pct"), ar("fit_pred_pct"), 1)])
+                         one_notes.cell(one.value(view.typed, typed_trial),
+                                        one.reason(view.typed, typed_trial) or ar(one.key), 1)])
     headers = ["Test", "kind", "Kp (deg/Vpp)", "Tp (s)", "delay (s)", "fit (%)",
                "Kp 10-90 % rule (deg/Vpp)", "Tp rule (s)", "ARX na", "ARX nb", "ARX nk (samples)",
                "ARX fit, simulation (%)", "validated on", "validation fit (%)",
                "first-order fit warnings"]
-    return (table(headers, rows, notes),
-            table(["Test", "ARX one-step-ahead prediction (% NRMSE)"], one_step, one_notes))
+    return (table(headers, rows, notes), table(["Test", one.header], one_step, one_notes))
 
 
 def build_plants(view: SessionView) -> dict:

@@ -75,7 +75,7 @@ def _open_loop_trial(trial_id, seed):
         "first_order": {"kp_deg_per_v": kp, "tp_s": tp, "delay_s": delay, "fit_pct": 93.5,
                         "kp_rule_deg_per_v": 0.48, "tp_rule_s": 1.1, "reasons": {}},
         "arx": {"na": 1, "nb": 1, "nk": nd + 1, "a": [1.0, -a], "b": [kp * (1 - a)], "dt_s": DT,
-                "fit_pct": 91.0, "fit_pred_pct": 99.2,
+                "fit_pct": 91.0, "fit_pred_pct_one_step": 99.2,
                 "delay_convention": "nk = total input delay in samples (MATLAB)",
                 "validation": {"trial": "t01", "fit_pct": 80.0}, "warnings": []},
         "replay": None,
@@ -108,7 +108,7 @@ def _closed_trial(trial_id, *, kc, tc, muscles="q", target=30.0, emd=0.6, tau=0.
                         "kp_rule_deg_per_v": None, "tp_rule_s": 1.2,
                         "reasons": {"kp_rule_deg_per_v": "10 % level never reached"}},
         "arx": ({"na": 2, "nb": 1, "nk": 3, "a": [1.0, -1.4, 0.5], "b": [0.02], "dt_s": DT,
-                 "fit_pct": 88.0, "fit_pred_pct": 99.1,
+                 "fit_pct": 88.0, "fit_pred_pct_one_step": 99.1,
                  "delay_convention": "nk = total input delay in samples (MATLAB)",
                  "validation": {"trial": "ol", "fit_pct": 80.0}, "warnings": []} if arx else None),
         "replay": ({"plant": "first_order", "r": 0.97, "rmse_deg": 1.3, "reasons": {}} if replay

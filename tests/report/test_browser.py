@@ -286,7 +286,8 @@ _DOM_FACTS = r"""(() => {
     kinds: Array.from(document.querySelectorAll('td.kind')).map(words),
     fits: Array.from(document.querySelectorAll('table.fits')).map(heads),
     oneStep: Array.from(document.querySelectorAll('details.one-step')).map(d => ({
-      summary: d.querySelector('summary').textContent, heads: heads(d.querySelector('table'))})),
+      summary: d.querySelector('summary').textContent, heads: heads(d.querySelector('table')),
+      cells: rows(d.querySelector('table')).map(r => r.cells[1])})),
     pi: Array.from(document.querySelectorAll('table.pi')).map(t => ({
       section: section(t), heads: heads(t), rows: rows(t)})),
     recommended: Array.from(document.querySelectorAll('table.recommended')).map(t => ({
@@ -360,10 +361,11 @@ def test_one_step_prediction_is_not_shown_as_a_fit(example_facts, example_render
     assert not [h for h in fits if "1-step" in h or "one-step" in h.lower() or "pred" in h]
     (one,) = facts["oneStep"]
     assert "not a fit" in one["summary"]
-    assert one["heads"] == ["Test", "ARX one-step-ahead prediction (% NRMSE)"]
-    # the example's one-step values are the 100.0 the issue saw: printed only there
+    assert one["heads"] == ["Test", "ARX one-step prediction fit (%)"]
+    # the one-step values are printed there, and only there
     doc = next(d for d in example_rendered.docs if d["volunteer"] == "V01")
-    assert all(t["arx"]["fit_pred_pct"] > 99.9 for t in doc["trials"])
+    values = [f"{t['arx']['fit_pred_pct_one_step']:.1f}" for t in doc["trials"]]
+    assert values == [c for c in one["cells"]]
 
 
 def test_pi_table_collapses_capped_rows_and_marks_the_recommended_one(example_facts,
