@@ -13,7 +13,9 @@ import re
 from dataclasses import dataclass
 
 __all__ = [
+    "ANGLE_LIMIT_DEG",
     "DEFAULT_BURST_HZ",
+    "DEFAULT_COLUMNS",
     "DEFAULT_MAX_VPP",
     "DEFAULT_PULSE_US",
     "DEFAULT_STIMULATOR",
@@ -27,8 +29,10 @@ __all__ = [
     "TOPIC_COMMAND",
     "TOPIC_EVENTS",
     "TOPIC_SETPOINT",
+    "TRIAL_LIMIT_S",
     "TRIAL_RECORD_PREFIX",
     "TRIAL_STRING_KEYS",
+    "VOLTAGE_LIMIT_V",
     "MuscleCode",
     "agonist_channel",
     "envelope_muscle",
@@ -39,6 +43,27 @@ __all__ = [
     "topic_part",
     "trial_record",
 ]
+
+# ----------------------------------------------------------------------------- logs
+#: Log column names used when ``[log_format].columns`` omits a key (the simulator writes these).
+DEFAULT_COLUMNS = {
+    "time": "t_s",
+    "angle": "angle_deg",
+    "command": "command_vpp",
+    "setpoint": "setpoint_deg",
+    "antagonist": "antagonist_vpp",
+    "stim": "stim",
+}
+
+# ----------------------------------------------------------------------------- plausibility
+#: Largest joint angle or setpoint a log may hold, degrees: beyond a full turn a value is not an
+#: angle but a typing or export error (a 1e300 cell would overflow the identification).
+ANGLE_LIMIT_DEG = 360.0
+#: Largest voltage (command or oscilloscope sample) a file may hold, volts (the stimulator's own
+#: limit is 242 Vpp; a 10x probe shows at most a few hundred volts).
+VOLTAGE_LIMIT_V = 1e4
+#: Longest trial, and largest time a log or capture may hold, seconds (one day).
+TRIAL_LIMIT_S = 86400.0
 
 # ----------------------------------------------------------------------------- stimulator
 #: Stimulator output limit when ``[stimulator].max_vpp`` is not given, volts peak-to-peak (the
@@ -93,12 +118,12 @@ KNOWN_MUSCLES = frozenset(m for group in STIMULATED.values() for m in group)
 
 
 def normalise_muscle(name: str) -> str:
-    """A channel's muscle name as compared with :data:`KNOWN_MUSCLES` (blanks and case ignored)."""
+    """Return a channel's muscle name as compared with :data:`KNOWN_MUSCLES` (blanks, case ignored)."""
     return name.strip().lower()
 
 
 def agonist_channel(code: str, channels: dict[str, str]) -> tuple[str | None, str | None]:
-    """The scope channel that records a trial's agonist.
+    """Find the scope channel that records a trial's agonist.
 
     Parameters
     ----------
@@ -159,7 +184,7 @@ def trial_record(trial_id: str) -> str:
 
 
 def topic_part(name: str) -> str:
-    """A channel or muscle name usable as one topic level (``/`` and spaces replaced)."""
+    """Return a channel or muscle name usable as one topic level (``/`` and spaces replaced)."""
     return re.sub(r"[^A-Za-z0-9_.-]", "_", name)
 
 
@@ -174,12 +199,12 @@ def scope_topic(channel: str) -> str:
 
 
 def envelope_muscle(topic: str) -> str | None:
-    """The muscle of an envelope topic, or None when ``topic`` is not one."""
+    """Return the muscle of an envelope topic, or None when ``topic`` is not one."""
     m = _ENVELOPE.match(topic)
     return m["muscle"] if m else None
 
 
 def scope_channel_name(topic: str) -> str | None:
-    """The channel of a raw scope topic, or None when ``topic`` is not one."""
+    """Return the channel of a raw scope topic, or None when ``topic`` is not one."""
     m = _SCOPE.match(topic)
     return m["channel"] if m else None

@@ -8,6 +8,17 @@ from __future__ import annotations
 
 from pathlib import Path
 
+#: Longest message an error keeps, characters: a message quotes at most short excerpts of a file,
+#: so a longer one would be file content (binary garbage) dumped into ``run.json``.
+MAX_MESSAGE_CHARS = 600
+
+
+def _bounded(message: str) -> str:
+    """``message`` cut to :data:`MAX_MESSAGE_CHARS` (idempotent, so pickling keeps it)."""
+    if len(message) <= MAX_MESSAGE_CHARS + 40:
+        return message
+    return f"{message[:MAX_MESSAGE_CHARS]}... (message of {len(message)} characters cut)"
+
 
 class PipelineError(Exception):
     """Base class of the errors this package raises on bad input."""
@@ -29,7 +40,7 @@ class FormatError(PipelineError, ValueError):
     def __init__(self, path: str | Path, line: int | None, message: str):
         self.path = str(path)
         self.line = line
-        self.message = message
+        self.message = _bounded(str(message))
         super().__init__(str(self))
 
     def __str__(self) -> str:
@@ -56,7 +67,7 @@ class ManifestError(PipelineError, ValueError):
     def __init__(self, path: str | Path, key: str | None, message: str):
         self.path = str(path)
         self.key = key
-        self.message = message
+        self.message = _bounded(str(message))
         super().__init__(str(self))
 
     def __str__(self) -> str:

@@ -100,10 +100,12 @@ class Trial:
 
     @property
     def target_deg(self) -> float | None:
+        """Target joint angle, degrees (None for open loop)."""
         return self.params.get("target_deg")
 
     @property
     def muscles(self) -> str:
+        """The trial's ``muscles`` code (``q``, ``q+i``...)."""
         return self.params.get("muscles", "")
 
     @property
@@ -113,11 +115,13 @@ class Trial:
 
     @property
     def agonist(self) -> str | None:
-        """The muscle that drives the angle, as its scope channel names it (the envelope's
-        ``muscle``): the first muscle of the trial's ``muscles`` code (quadriceps of ``q+i``,
-        biceps of ``biceps+triceps``), when a channel records it; None otherwise
+        """Muscle that drives the angle, as the envelope's ``muscle`` column names it.
+
+        The first muscle of the trial's ``muscles`` code (quadriceps of ``q+i``, biceps of
+        ``biceps+triceps``), when a scope channel records it; None otherwise
         (:attr:`agonist_reason` says why). The one definition of the agonist (ingest aligns
-        the capture on this channel through :func:`pipeline.constants.agonist_channel`)."""
+        the capture on this channel through :func:`pipeline.constants.agonist_channel`).
+        """
         channels = self.params.get("channels") or {}
         channel, _ = agonist_channel(self.muscles, channels)
         return None if channel is None else topic_part(channels[channel])
@@ -164,14 +168,16 @@ class Session:
 
     @property
     def volunteer(self) -> str:
+        """The volunteer id."""
         return self.metadata["volunteer"]
 
     @property
     def name(self) -> str:
+        """The session name (its folder's name at ingest)."""
         return self.metadata.get("session", self.path.stem)
 
     def stimulator(self, key: str) -> float:
-        """A ``[stimulator]`` setting recorded at ingest (``max_vpp``, ``burst_hz``, ``pulse_us``).
+        """Return a ``[stimulator]`` setting recorded at ingest (``max_vpp``, ``burst_hz``...).
 
         Raises
         ------
@@ -252,7 +258,7 @@ def read_session(path: str | Path, *, trials: list[str] | None = None) -> Sessio
 class _JsonDecoderFactory(DecoderFactory):
     """``mcap`` decoder factory for ``json`` channels (mcap ships none)."""
 
-    def decoder_for(self, message_encoding, schema):
+    def decoder_for(self, message_encoding, schema):  # noqa: ARG002 - the mcap interface
         return json.loads if message_encoding == "json" else None
 
 

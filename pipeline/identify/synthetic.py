@@ -102,7 +102,7 @@ def simulate_sessions(plants: list[Plant], *, dt_s: float = 0.05, seed: int = 0,
         Relative gain change per minute of stimulation (fatigue, negative).
     noise_sd_deg, quant_deg : float
         Goniometer noise and ADC step, degrees (0 disables quantisation).
-    max_vpp : float, default 242.0
+    max_vpp : float, default :data:`pipeline.constants.DEFAULT_MAX_VPP` (242 Vpp)
         Stimulator saturation, Vpp.
 
     Returns

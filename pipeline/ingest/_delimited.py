@@ -13,6 +13,7 @@ file that parses.
 
 from __future__ import annotations
 
+import codecs
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +26,16 @@ from pipeline.errors import FormatError
 from pipeline.ingest.model import ScopeChannel
 
 BOM = b"\xef\xbb\xbf"
+#: Byte-order marks told apart by ``encoding = "auto"`` (UTF-32 before UTF-16: its LE mark starts
+#: with UTF-16's).
+_BOMS = ((codecs.BOM_UTF32_LE, "utf-32"), (codecs.BOM_UTF32_BE, "utf-32"),
+         (codecs.BOM_UTF16_LE, "utf-16"), (codecs.BOM_UTF16_BE, "utf-16"))
+#: Longest line a text table may have, bytes: a row of a log or capture is well under 1 kB, so a
+#: longer line is not a table (a binary file, or a file whose line ends were lost).
+MAX_LINE_BYTES = 1 << 20
+#: What ``encoding = "auto"`` falls back to when a file without byte-order mark is not UTF-8:
+#: the code page of Excel's "CSV" in Brazil and western Europe.
+FALLBACK_ENCODING = "cp1252"
 SEPARATORS = ("\t", ";", ",")  # sniffing preference: a tab or ';' file may hold ',' decimals
 DECIMALS = (".", ",")
 _SEP_NAMES = {"\t": "tab", ";": "';'", ",": "','"}
@@ -37,9 +48,109 @@ def sep_name(sep: str) -> str:
     return _SEP_NAMES.get(sep, repr(sep))
 
 
+def excerpt(text: str, limit: int = 60) -> str:
+    """``repr`` of at most ``limit`` characters of ``text`` (quoted file content in messages)."""
+    return repr(text) if len(text) <= limit else f"{text[:limit]!r}... ({len(text)} characters)"
+
+
+def _too_long(n_bytes: int) -> str:
+    return (f"line of {n_bytes} bytes or more; expected a text table with one row per line "
+            f"(at most {MAX_LINE_BYTES} bytes a line): a binary file, or line ends lost?")
+
+
+def decode_text(path: Path, raw: bytes, encoding: str = "auto") -> tuple[bytes, list[str]]:
+    """Return the text of a file as UTF-8 bytes (no byte-order mark) and notes on how it was read.
+
+    Parameters
+    ----------
+    path : Path
+        For messages.
+    raw : bytes
+        The file's bytes.
+    encoding : str
+        ``"auto"``: UTF-8 with or without byte-order mark, UTF-16 or UTF-32 by their byte-order
+        mark, else :data:`FALLBACK_ENCODING` (Windows-1252), which adds a note. Any other value
+        is a Python codec name (``"latin-1"``, ``"utf-16-le"``), used as given.
+
+    Returns
+    -------
+    data : bytes
+        UTF-8.
+    notes : list of str
+        ``file: message`` lines for an info event (the fallback encoding used).
+
+    Raises
+    ------
+    FormatError
+        The bytes are not text in ``encoding`` (naming the line of the first bad byte).
+    """
+    if encoding != "auto":
+        try:
+            codec = codecs.lookup(encoding).name
+        except LookupError:
+            raise ValueError(f"encoding must be 'auto' or a Python codec name, got {encoding!r}") from None
+        if codec == "utf-8" and raw.startswith(BOM):
+            raw = raw[len(BOM):]
+        if codec == "utf-8":
+            _check_utf8(path, raw, f"encoding {encoding!r} (from [log_format])")
+            return raw, []
+        return _transcode(path, raw, encoding, "from [log_format]"), []
+    if raw.startswith(BOM):
+        raw = raw[len(BOM):]
+        _check_utf8(path, raw, "UTF-8 (it starts with a UTF-8 byte-order mark)")
+        return raw, []
+    for mark, codec in _BOMS:
+        if raw.startswith(mark):
+            return _transcode(path, raw, codec, "by its byte-order mark"), []
+    try:
+        raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        data = _transcode(path, raw, FALLBACK_ENCODING, "the file is not UTF-8")
+        line = raw.count(b"\n", 0, exc.start) + 1
+        return data, [f"{path}:{line}: not UTF-8 (byte 0x{raw[exc.start]:02x}); read as "
+                      f"{FALLBACK_ENCODING} (Windows-1252). Set [log_format].encoding to say so"]
+    return raw, []
+
+
+def _check_utf8(path: Path, raw: bytes, what: str) -> None:
+    try:
+        raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise FormatError(path, raw.count(b"\n", 0, exc.start) + 1,
+                          f"byte 0x{raw[exc.start]:02x} is not UTF-8; expected {what}") from None
+
+
+def _transcode(path: Path, raw: bytes, codec: str, why: str) -> bytes:
+    """``raw`` decoded with ``codec`` and encoded as UTF-8 (a leading byte-order mark dropped)."""
+    try:
+        text = raw.decode(codec)
+    except UnicodeDecodeError as exc:
+        line = raw[:exc.start].decode(codec, errors="replace").count("\n") + 1
+        raise FormatError(path, line, f"not {codec} text ({why}): bytes "
+                                      f"{raw[exc.start:exc.start + 4].hex(' ')} cannot be decoded; "
+                                      "set [log_format].encoding to the file's encoding") from None
+    return text.removeprefix("\ufeff").encode("utf-8")
+
+
+def _line_ends(path: Path, data: bytes) -> bytes:
+    """Return ``data`` with LF or CRLF line ends.
+
+    CR-only ends (classic Mac) become LF; a bare CR among LF line ends is an error (readers would
+    disagree about where its line ends).
+    """
+    n_cr = data.count(b"\r")
+    if not n_cr or n_cr == data.count(b"\r\n"):
+        return data
+    if b"\n" not in data:
+        return data.replace(b"\r", b"\n")
+    bare = re.search(rb"\r(?!\n)", data).start()
+    raise FormatError(path, data.count(b"\n", 0, bare) + 1,
+                      "a carriage return (\\r) inside the line; expected LF or CRLF line ends")
+
+
 @dataclass(frozen=True)
 class Dialect:
-    """Separator and decimal mark of a file, and where each came from.
+    r"""Separator and decimal mark of a file, and where each came from.
 
     Attributes
     ----------
@@ -75,29 +186,49 @@ class TextFile:
 
     path: Path
     data: bytes
+    notes: tuple[str, ...] = ()
     _spans: dict = field(default_factory=dict, repr=False)
 
     HEAD_BYTES = 1 << 18
 
     @classmethod
-    def open(cls, path) -> TextFile:
-        """Read ``path``; an empty file is an error."""
+    def open(cls, path, encoding: str = "auto") -> TextFile:
+        """Read ``path`` as text in ``encoding`` (see :func:`decode_text`).
+
+        Raises
+        ------
+        FormatError
+            The file cannot be read, is empty, is not text in that encoding, holds binary data
+            (a NUL byte), mixes a bare carriage return into LF line ends, or has a line longer
+            than :data:`MAX_LINE_BYTES`.
+        """
         path = Path(path)
         try:
-            data = path.read_bytes()
+            raw = path.read_bytes()
         except FileNotFoundError:
             raise FormatError(path, None, "file not found") from None
         except OSError as exc:
             raise FormatError(path, None, f"cannot read: {exc.strerror}") from None
-        if data.startswith(BOM):
-            data = data[len(BOM):]
+        data, notes = decode_text(path, raw, encoding)
+        data = _line_ends(path, data)
+        nul = data.find(b"\0")
+        if nul >= 0:
+            hint = ("; UTF-16 without a byte-order mark? set [log_format].encoding"
+                    if data.count(b"\0") * 4 > len(data) else "")
+            raise FormatError(path, data.count(b"\n", 0, nul) + 1,
+                              f"binary data (a NUL byte); expected a text file{hint}")
+        first_end = data.find(b"\n", 0, MAX_LINE_BYTES + 1)
+        if first_end < 0 and len(data) > MAX_LINE_BYTES:
+            raise FormatError(path, 1, _too_long(MAX_LINE_BYTES + 1))
         if _NON_BLANK.search(data) is None:  # stops at the first non-blank byte
             raise FormatError(path, 1, "empty file; expected a header row and data rows")
-        return cls(path, data)
+        return cls(path, data, notes=tuple(notes))
 
     def _index(self, full: bool = True) -> tuple[np.ndarray, np.ndarray]:
-        """(starts, ends) of each line, ends excluding CR/LF; the head index holds only lines
-        that end inside the first ``HEAD_BYTES`` bytes."""
+        """Return (starts, ends) of each line, ends excluding CR/LF.
+
+        The head index holds only lines that end inside the first ``HEAD_BYTES`` bytes.
+        """
         key = "full" if full or len(self.data) <= self.HEAD_BYTES else "head"
         if key not in self._spans:
             data = self.data
@@ -110,6 +241,9 @@ class TextFile:
             if starts[-1] == buf.size:  # ends with a newline: no empty line after it
                 starts, ends = starts[:-1], ends[:-1]
             has_cr = (ends > starts) & (buf[np.maximum(ends - 1, 0)] == 13)
+            if starts.size and int(np.max(ends - starts)) > MAX_LINE_BYTES:
+                longest = int(np.argmax(ends - starts))
+                raise FormatError(self.path, longest + 1, _too_long(int(ends[longest] - starts[longest])))
             self._spans[key] = (starts, ends - has_cr)
         return self._spans[key]
 
@@ -149,8 +283,16 @@ class TextFile:
         comment = ~blank & (first_byte == ord("#"))
         return blank.astype(np.int8) + 2 * comment.astype(np.int8)
 
+    def header_lines(self, limit: int = 1) -> list[int]:
+        """Return the first ``limit`` content lines' indices (at least one, else a FormatError)."""
+        content = self.content_lines(0, limit)
+        if not content:
+            raise FormatError(self.path, self.n_lines, "only comments and blank lines; expected a "
+                                                       "header row and data rows")
+        return content
+
     def content_lines(self, first: int = 0, limit: int | None = None) -> list[int]:
-        """Indices of non-blank, non-comment lines from ``first`` (at most ``limit``)."""
+        """Return indices of non-blank, non-comment lines from ``first`` (at most ``limit``)."""
         idx = np.flatnonzero(self.kinds(first, full=False) == 0) + first
         if limit is None or idx.size < limit:
             idx = np.flatnonzero(self.kinds(first) == 0) + first
@@ -175,7 +317,7 @@ _NUMBER = {d: re.compile(rf"^[+-]?(?:\d+(?:{re.escape(d)}\d*)?|{re.escape(d)}\d+
 
 
 def is_number(text: str, decimal: str) -> bool:
-    """True when ``text`` (stripped) is a decimal number written with ``decimal``."""
+    """Tell whether ``text`` (stripped) is a decimal number written with ``decimal``."""
     return bool(_NUMBER[decimal].match(text))
 
 
@@ -212,14 +354,14 @@ def sniff_dialect(src: TextFile, header: int, *, sep: str | None = None,
     if sep is None:
         if sniffed_sep is None:
             raise FormatError(src.path, line_no, "cannot tell the separator: expected ',', ';' or "
-                                                 f"tab between at least two columns, got {lines[0]!r}")
+                                                 f"tab between at least two columns, got {excerpt(lines[0])}")
         sep, sep_origin = sniffed_sep, "sniffed"
     else:
         sep_origin = origin
         if not splits(sep):
             hint = f"; the file looks {sep_name(sniffed_sep)}-separated" if sniffed_sep else ""
             raise FormatError(src.path, line_no, f"separator {sep_name(sep)} (from {origin}) does not "
-                                                 f"split this line into columns{hint}: {lines[0]!r}")
+                                                 f"split this line into columns{hint}: {excerpt(lines[0])}")
     cells = [c for ln in lines[1:] for c in split_fields(ln, sep)]
     uses = {d for d in DECIMALS if d != sep and any(d in c and is_number(c, d) for c in cells)}
     if decimal is None:
@@ -299,7 +441,7 @@ class Block:
 
 def read_block(src: TextFile, first: int, names: list[str], dialect: Dialect, *,
                numeric: list[str], text: tuple[str, ...] = (), with_lines: bool = False,
-               expect: str = "") -> Block:
+               expect: str = "", limits: dict[str, tuple[float, str]] | None = None) -> Block:
     """Convert every data row from line index ``first`` to the end of the file.
 
     Blank lines, ``#`` comment lines and lines of nothing but separators are skipped (they are
@@ -322,6 +464,9 @@ def read_block(src: TextFile, first: int, names: list[str], dialect: Dialect, *,
         Also return the 1-based line of each row.
     expect : str
         How the rows should look, for error messages (``"t_s;angle_deg;command_vpp"``).
+    limits : dict of str to (float, str), optional
+        Per numeric name, the largest magnitude a value may have and its unit, for messages
+        (``{"t_s": (86400.0, "s")}``): a larger value is an error at its line.
 
     Raises
     ------
@@ -375,12 +520,37 @@ def read_block(src: TextFile, first: int, names: list[str], dialect: Dialect, *,
         if bad.size:
             line = block.row_line(int(bad[0]))
             cell = split_fields(src.line(line - 1), dialect.sep)[names.index(n)]
-            raise FormatError(src.path, line, f"column {n!r}: {cell!r} is not a finite number")
+            raise FormatError(src.path, line, f"column {excerpt(n)}: {excerpt(cell)} is not a finite number")
+    for n, (limit, unit) in (limits or {}).items():
+        check_limit(src, block.row_line, n, columns[n], limit, unit)
     return block
 
 
+def check_limit(src: TextFile, row_line, name: str, values: np.ndarray, limit: float,
+                unit: str) -> None:
+    """Raise a FormatError at the first row whose ``|value|`` exceeds ``limit``.
+
+    Parameters
+    ----------
+    src : TextFile
+    row_line : callable(int) -> int
+        1-based file line of a row.
+    name : str
+        The column, for the message.
+    values : ndarray
+    limit : float
+        Largest magnitude allowed, in ``unit``.
+    unit : str
+    """
+    bad = np.flatnonzero(~(np.abs(values) <= limit))
+    if bad.size:
+        row = int(bad[0])
+        raise FormatError(src.path, row_line(row), f"column {excerpt(name)}: {float(values[row])!r} "
+                          f"{unit} is outside +-{limit:g} {unit}; expected a plausible value")
+
+
 def _without_skipped(src: TextFile, first: int, kinds: np.ndarray) -> bytes:
-    """The block from line ``first`` without its blank, comment and separator-only lines."""
+    """Return the block from line ``first`` without its blank, comment and separator-only lines."""
     starts, _ = src._index()
     skipped = np.flatnonzero(kinds != 0) + first
     line_end = np.concatenate((starts[1:], [len(src.data)]))  # next line start: drops the newline
@@ -397,7 +567,7 @@ def _diagnose(src: TextFile, first: int, names: list[str], dialect: Dialect, num
     """Find the first line the fast path rejected and raise a FormatError naming it."""
     n_fields = len(names)
     index = {n: names.index(n) for n in numeric}
-    shape = f" like {expect!r}" if expect else ""
+    shape = f" like {excerpt(expect, 80)}" if expect else ""
     for i in np.flatnonzero(kinds == 0) + first:
         i = int(i)
         text = src.line(i)
@@ -414,9 +584,10 @@ def _diagnose(src: TextFile, first: int, names: list[str], dialect: Dialect, num
                 if other and is_number(cell, other):
                     hint = (f" with decimal mark {dialect.decimal!r} ({dialect.origin}); the cell "
                             f"uses {other!r}")
-                shown = "empty cell" if cell == "" else f"{cell!r}"
-                raise FormatError(src.path, i + 1, f"column {name!r}: {shown} is not a number{hint}; "
-                                                   f"expected a number in every {name!r} cell")
+                shown = "empty cell" if cell == "" else excerpt(cell)
+                raise FormatError(src.path, i + 1, f"column {excerpt(name)}: {shown} is not a number"
+                                                   f"{hint}; expected a number in every "
+                                                   f"{excerpt(name)} cell")
 
 
 def scope_channel(name: str, unit: str, samples: np.ndarray, peak_detect: bool) -> ScopeChannel:

@@ -227,8 +227,10 @@ def _match(t, cmd, period_log_s, envelope: Envelope, deltas, *, chunk: int = 64)
 
 
 def _match_chunk(t, cmd, period_log_s, envelope: Envelope, deltas):
-    """:func:`_match` for a few candidates at once: burst ``k`` shifted by ``deltas[c]`` falls
-    in log interval ``searchsorted(t, b_k + delta_c) - 1``; a flat index ``c * n + i`` bins them.
+    """Run :func:`_match` for a few candidates at once.
+
+    Burst ``k`` shifted by ``deltas[c]`` falls in log interval ``searchsorted(t, b_k + delta_c)
+    - 1``; a flat index ``c * n + i`` bins them.
     """
     n, nc = t.size, deltas.size
     last_s = t[-1] + (period_log_s if period_log_s > 0 else 0.0)

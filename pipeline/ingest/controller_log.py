@@ -4,25 +4,37 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipeline.constants import ANGLE_LIMIT_DEG, DEFAULT_COLUMNS, TRIAL_LIMIT_S, VOLTAGE_LIMIT_V
 from pipeline.errors import FormatError
-from pipeline.ingest._delimited import TextFile, read_block, sep_name, sniff_dialect, split_fields
+from pipeline.ingest._delimited import (
+    TextFile,
+    check_limit,
+    excerpt,
+    read_block,
+    sep_name,
+    sniff_dialect,
+    split_fields,
+)
 from pipeline.ingest.model import ControllerLog
-from pipeline.session import DEFAULT_COLUMNS
 
 __all__ = ["read_controller_log"]
 
 _REQUIRED = ("time", "angle", "command")
 _OPTIONAL = ("setpoint", "antagonist", "stim")
+#: Largest magnitude and unit per role (pipeline.constants); stim is checked to be 0 or 1.
+_LIMITS = {"time": (TRIAL_LIMIT_S, "s"), "angle": (ANGLE_LIMIT_DEG, "deg"),
+           "setpoint": (ANGLE_LIMIT_DEG, "deg"), "command": (VOLTAGE_LIMIT_V, "Vpp"),
+           "antagonist": (VOLTAGE_LIMIT_V, "Vpp")}
 
 
 def read_controller_log(path, log_format: dict | None = None,
                         goniometer: dict | None = None) -> ControllerLog:
-    """Read a controller log; every data row is kept, in file order.
+    r"""Read a controller log; every data row is kept, in file order.
 
     The first line that is neither blank nor a ``#`` comment is the header; it must name the
     ``time``, ``angle`` and ``command`` columns (optionally ``setpoint``, ``antagonist``,
     ``stim``) under the names of ``log_format["columns"]`` (defaults
-    :data:`pipeline.session.DEFAULT_COLUMNS`). Other columns are ignored, and so are trailing
+    :data:`pipeline.constants.DEFAULT_COLUMNS`). Other columns are ignored, and so are trailing
     empty columns. Time must increase strictly from row to row.
 
     Parameters
@@ -56,11 +68,8 @@ def read_controller_log(path, log_format: dict | None = None,
         raise ValueError("angle_unit 'counts' needs goniometer={'deg_per_count', 'zero_count'}")
     columns = {**DEFAULT_COLUMNS, **(log_format.get("columns") or {})}
 
-    src = TextFile.open(path)
-    content = src.content_lines(0, 1)
-    if not content:
-        raise FormatError(src.path, src.n_lines, "only comments; expected a header row and data rows")
-    header = content[0]
+    src = TextFile.open(path, log_format.get("encoding") or "auto")
+    header = src.header_lines(1)[0]
     dialect = sniff_dialect(src, header, sep=log_format.get("sep"), decimal=log_format.get("decimal"))
     names = _field_names(src, header, dialect.sep)
     found = {role: columns[role] for role in _REQUIRED + _OPTIONAL if columns[role] in names}
@@ -69,11 +78,13 @@ def read_controller_log(path, log_format: dict | None = None,
         raise FormatError(
             src.path, header + 1,
             "missing column " + ", ".join(f"{columns[r]!r} ({r}, [log_format].columns.{r})" for r in missing)
-            + f"; header has {', '.join(repr(n) for n in names if not n.startswith('_empty'))}"
+            + f"; header has {_names(names)}"
             + f" (separator {sep_name(dialect.sep)}, {dialect.origin})")
     expect = dialect.sep.join(n for n in names if not n.startswith("_empty"))
-    block = read_block(src, header + 1, names, dialect, numeric=list(found.values()),
-                       with_lines=True, expect=expect)
+    limits = {found[role]: _LIMITS[role] for role in found
+              if role in _LIMITS and (role != "angle" or unit == "deg")}
+    block = read_block(src, header + 1, names, dialect, numeric=list(dict.fromkeys(found.values())),
+                       with_lines=True, expect=expect, limits=limits)
     if block.n_rows == 0:
         raise FormatError(src.path, header + 2, "no data rows after the header")
     col = {role: block.columns[name] for role, name in found.items()}
@@ -99,12 +110,21 @@ def read_controller_log(path, log_format: dict | None = None,
     if unit == "counts":
         angle_raw = angle_deg
         angle_deg = (angle_raw - float(goniometer["zero_count"])) * float(goniometer["deg_per_count"])
+        check_limit(src, lambda row: int(line[row]), f"{columns['angle']} (converted with "
+                    "[goniometer])", angle_deg, *_LIMITS["angle"])
     return ControllerLog(
-        path=src.path, t_s=t_s, angle_deg=angle_deg, angle_raw=angle_raw,
+        path=src.path, notes=src.notes, t_s=t_s, angle_deg=angle_deg, angle_raw=angle_raw,
         command_vpp=col["command"], antagonist_vpp=col.get("antagonist"),
         setpoint_deg=col.get("setpoint"), stim=stim, line=line,
         sep=dialect.sep, decimal=dialect.decimal,
     )
+
+
+def _names(names: list[str], most: int = 12) -> str:
+    """Return the header's names for a message (placeholders left out, at most ``most``)."""
+    shown = [n for n in names if not n.startswith("_empty")]
+    text = ", ".join(excerpt(n, 40) for n in shown[:most])
+    return text + (f", ... ({len(shown)} columns)" if len(shown) > most else "")
 
 
 def _field_names(src: TextFile, header: int, sep: str) -> list[str]:
@@ -116,7 +136,7 @@ def _field_names(src: TextFile, header: int, sep: str) -> list[str]:
     fields = split_fields(src.line(header), sep)
     if any(f and all(c in "0123456789+-.,eE " for c in f) for f in fields[:1]):
         raise FormatError(src.path, header + 1, f"expected a header row naming the columns, got "
-                                                f"numbers: {src.line(header)!r}")
+                                                f"numbers: {excerpt(src.line(header))}")
     data = src.content_lines(header + 1, 1)
     if data:
         row = split_fields(src.line(data[0]), sep)
@@ -128,7 +148,7 @@ def _field_names(src: TextFile, header: int, sep: str) -> list[str]:
         if f == "":
             f = f"_empty{i}"
         elif f in seen:
-            raise FormatError(src.path, header + 1, f"column {f!r} appears twice in the header")
+            raise FormatError(src.path, header + 1, f"column {excerpt(f)} appears twice in the header")
         seen.add(f)
         names.append(f)
     return names

@@ -118,6 +118,7 @@ class Envelope:
 
     @property
     def n_bursts(self) -> int:
+        """Number of bursts found."""
         return int(self.t_s.shape[0])
 
 

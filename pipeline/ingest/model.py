@@ -36,6 +36,9 @@ class ControllerLog:
         The dialect that was used (sniffed or from ``[log_format]``).
     warnings : tuple of str
         Parser warnings (``file:line: message``), also written to the MCAP ``/events`` topic.
+    notes : tuple of str
+        How the file was read, when worth saying (the encoding ``"auto"`` fell back to), as
+        ``file:line: message``; info events in ``/events``.
     """
 
     path: Path
@@ -50,6 +53,7 @@ class ControllerLog:
     sep: str
     decimal: str
     warnings: tuple[str, ...] = ()
+    notes: tuple[str, ...] = ()
 
     def __post_init__(self):
         n = self.t_s.shape[0]
@@ -61,6 +65,7 @@ class ControllerLog:
 
     @property
     def n_rows(self) -> int:
+        """Number of data rows."""
         return int(self.t_s.shape[0])
 
 
@@ -113,6 +118,8 @@ class ScopeCapture:
         Header key/value pairs as in the file (empty for Rohde & Schwarz).
     warnings : tuple of str
         Parser warnings (``file:line: message``).
+    notes : tuple of str
+        How the file was read, when worth saying (as :attr:`ControllerLog.notes`).
     """
 
     path: Path
@@ -124,7 +131,44 @@ class ScopeCapture:
     channels: dict[str, ScopeChannel]
     header: dict[str, str] = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
+    notes: tuple[str, ...] = ()
 
     def time_s(self) -> np.ndarray:
         """Timestamps, seconds from the trigger, shape (n_times,)."""
         return self.t0_s + self.dt_s * np.arange(self.n_times)
+
+
+@dataclass(frozen=True)
+class ScopeSample:
+    """A small file in one oscilloscope format and dialect, and what its reader must return.
+
+    Each registered scope format renders samples of its own layouts
+    (:class:`pipeline.ingest.scope.ScopeFormat`); the conformance test writes them in every
+    dialect, encoding and line end, parses them and compares.
+
+    Attributes
+    ----------
+    lines : tuple of str
+        The file's lines, without line ends.
+    samples : dict of str to tuple of float
+        Per channel, the values exactly as written (file order).
+    unit : str
+        Vertical unit of every channel.
+    t0_s, dt_s : float
+        Time of the first timestamp and the interval the reader must find, seconds.
+    first_data_line : int
+        1-based line of the first data row.
+    numeric_field : int
+        0-based index of a field that must be a number in every data row.
+    sep : str
+        The separator the lines use.
+    """
+
+    lines: tuple[str, ...]
+    samples: dict[str, tuple[float, ...]]
+    unit: str
+    t0_s: float
+    dt_s: float
+    first_data_line: int
+    numeric_field: int
+    sep: str

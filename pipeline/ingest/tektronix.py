@@ -22,9 +22,11 @@ import warnings
 
 import numpy as np
 
+from pipeline.constants import TRIAL_LIMIT_S, VOLTAGE_LIMIT_V
 from pipeline.errors import FormatError, PipelineWarning
 from pipeline.ingest._delimited import (
     TextFile,
+    excerpt,
     header_fields,
     is_number,
     padded_names,
@@ -32,12 +34,16 @@ from pipeline.ingest._delimited import (
     scope_channel,
     split_fields,
 )
-from pipeline.ingest.model import ScopeCapture
+from pipeline.ingest.model import ScopeCapture, ScopeSample
 
-__all__ = ["read_tektronix_csv"]
+__all__ = ["read_tektronix_csv", "tektronix_legacy_sample", "tektronix_new_sample"]
 
 _LEGACY_HEADER_ROWS = 18
 _LEGACY_REQUIRED = ("Record Length", "Sample Interval", "Trigger Point", "Source")
+#: Largest magnitude of a numeric header value (a record length, a trigger index).
+_HEADER_LIMIT = 1e12
+_VALUE_LIMIT = (VOLTAGE_LIMIT_V, "V")
+_TIME_LIMIT = (TRIAL_LIMIT_S, "s")
 
 
 def read_tektronix_csv(path) -> ScopeCapture:
@@ -61,7 +67,7 @@ def read_tektronix_csv(path) -> ScopeCapture:
         truncated row, non-numeric cell, record length not matching the rows.
     """
     src = TextFile.open(path)
-    content = src.content_lines(0, 2)
+    content = src.header_lines(2)
     first = [_first_cell(src.line(i)) for i in content]
     if first[0] == "Record Length":
         return _read_legacy(src, content[0], "tektronix_legacy")
@@ -72,7 +78,7 @@ def read_tektronix_csv(path) -> ScopeCapture:
     raise FormatError(src.path, content[0] + 1,
                       "not a Tektronix CSV: expected the first cell to be 'Record Length' (TDS/TBS "
                       f"legacy), ',,,x,y' then 'Record Length' (re-saved) or 'Model' (new style), got "
-                      f"{src.line(content[0])[:60]!r}")
+                      f"{excerpt(src.line(content[0]))}")
 
 
 def _first_cell(line: str) -> str:
@@ -83,8 +89,25 @@ def _first_cell(line: str) -> str:
 def _number(src: TextFile, header: dict, lines: dict, key: str, decimal: str) -> float:
     text = header[key]
     if not is_number(text, decimal):
-        raise FormatError(src.path, lines[key], f"header {key!r}: expected a number, got {text!r}")
-    return float(text.replace(decimal, "."))
+        raise FormatError(src.path, lines[key], f"header {key!r}: expected a number, got {excerpt(text)}")
+    value = float(text.replace(decimal, "."))
+    if not abs(value) <= _HEADER_LIMIT:
+        raise FormatError(src.path, lines[key], f"header {key!r}: {excerpt(text)} is outside "
+                                                f"+-{_HEADER_LIMIT:g}; expected a plausible value")
+    return value
+
+
+def _check_time_base(src: TextFile, line: int, key: str, t0_s: float, dt_s: float,
+                     n_times: int) -> None:
+    """Require the capture to lie within +-TRIAL_LIMIT_S of its trigger.
+
+    A header typo would put its samples centuries away and overflow the MCAP clock.
+    """
+    span = (t0_s, t0_s + dt_s * max(n_times - 1, 0))
+    if not (dt_s > 0 and all(abs(t) <= TRIAL_LIMIT_S for t in span)):
+        raise FormatError(src.path, line, f"header {key!r} puts the capture at {span[0]:g} to "
+                                          f"{span[1]:g} s from the trigger; expected a sample "
+                                          f"interval > 0 and times within +-{TRIAL_LIMIT_S:g} s")
 
 
 def _pair_dt(t_file: np.ndarray, interval_s: float) -> float:
@@ -107,13 +130,14 @@ def _read_legacy(src: TextFile, start: int, fmt: str) -> ScopeCapture:
                                                f"Tektronix), got {len(row)}")
     names = padded_names(["key", "value", "_blank", "time_s", "value_v"], n_fields)
     block = read_block(src, start, names, dialect, numeric=["time_s", "value_v"],
-                       text=("key", "value"), expect="key,value,,time,value")
+                       text=("key", "value"), expect="key,value,,time,value",
+                       limits={"time_s": _TIME_LIMIT, "value_v": _VALUE_LIMIT})
     keys, values = block.columns["key"], block.columns["value"]
     header, lines = {}, {}
     for i in np.flatnonzero(keys != ""):
         if i >= _LEGACY_HEADER_ROWS:
             raise FormatError(src.path, block.row_line(int(i)), f"unexpected header key "
-                              f"{keys[i]!r}: the legacy header holds {_LEGACY_HEADER_ROWS} rows")
+                              f"{excerpt(keys[i])}: the legacy header holds {_LEGACY_HEADER_ROWS} rows")
         header[str(keys[i])] = str(values[i])
         lines[str(keys[i])] = block.row_line(int(i))
     missing = [k for k in _LEGACY_REQUIRED if k not in header]
@@ -125,6 +149,8 @@ def _read_legacy(src: TextFile, start: int, fmt: str) -> ScopeCapture:
     trigger = _number(src, header, lines, "Trigger Point", dialect.decimal)
     if not interval_s > 0:
         raise FormatError(src.path, lines["Sample Interval"], f"Sample Interval must be > 0 s, got {interval_s}")
+    _check_time_base(src, lines["Sample Interval"], "Sample Interval", -trigger * interval_s,
+                     interval_s, block.n_rows)
     _check_record_length(src, block, n_record)
     t_file = block.columns["time_s"]
     samples = block.columns["value_v"]
@@ -168,10 +194,11 @@ def _read_new(src: TextFile) -> ScopeCapture:
     channels_named = named[1:]
     if not channels_named or any(not c for c in channels_named):
         raise FormatError(src.path, table_line + 1, "expected 'TIME' then one name per channel "
-                                                    f"(CH1, CH2...), got {src.line(table_line)!r}")
+                                                    f"(CH1, CH2...), got {excerpt(src.line(table_line))}")
     names = padded_names(["TIME"] + channels_named, n_fields)
     block = read_block(src, table_line + 1, names, dialect, numeric=["TIME"] + channels_named,
-                       expect=",".join(["TIME"] + channels_named))
+                       expect=",".join(["TIME"] + channels_named),
+                       limits={"TIME": _TIME_LIMIT} | dict.fromkeys(channels_named, _VALUE_LIMIT))
     if block.n_rows < 2:
         raise FormatError(src.path, table_line + 2, "expected at least two data rows")
     t_file = block.columns["TIME"]
@@ -190,6 +217,8 @@ def _read_new(src: TextFile) -> ScopeCapture:
         dt_s = interval_s or (t_file[-1] - t_file[0]) / (block.n_rows - 1)
     if not dt_s > 0:
         raise FormatError(src.path, table_line + 2, f"time does not increase (sample interval {float(dt_s)!r} s)")
+    _check_time_base(src, lines.get("Sample Interval", table_line + 2), "Sample Interval",
+                     float(t_file[0]), float(dt_s), block.n_rows)
     unit = header.get("Vertical Units", "V")
     channels = {c: scope_channel(c, unit, block.columns[c], peak) for c in channels_named}
     n_times = next(iter(channels.values())).vmin.size
@@ -216,4 +245,50 @@ def _capture(src, fmt, t0_s, dt_s, n_times, peak, channels, header, warns) -> Sc
         warnings.warn(w, PipelineWarning, stacklevel=3)
     return ScopeCapture(path=src.path, format=fmt, t0_s=float(t0_s), dt_s=float(dt_s),
                         n_times=int(n_times), peak_detect=peak, channels=channels,
-                        header=dict(header), warnings=tuple(warns))
+                        header=dict(header), warnings=tuple(warns), notes=src.notes)
+
+
+# ----------------------------------------------------------------------------- samples
+def _sample_values(n: int, seed: int) -> list[float]:
+    """Electrode-like values on the instrument's 0.04 V grid, deterministic."""
+    return [round(((i * 7 + seed) % 13 - 6) * 0.04, 2) for i in range(n)]
+
+
+def tektronix_legacy_sample(sep: str = ",", decimal: str = ".") -> ScopeSample:
+    """Render a 40-sample TDS/TBS legacy export laid out as the real TDS1012B file (18-row header)."""
+    n, interval, trigger = 40, 2e-6, 10
+    values = _sample_values(n, 0)
+    header = [("Record Length", f"{n:.6e}"), ("Sample Interval", f"{interval:.6e}"),
+              ("Trigger Point", f"{trigger:.12e}"), ("", ""), ("", ""), ("", ""),
+              ("Source", "CH1"), ("Vertical Units", "V"), ("Vertical Scale", "1.000000e+00"),
+              ("Vertical Offset", "0.000000e+00"), ("Horizontal Units", "s"),
+              ("Horizontal Scale", "2.500000e-05"), ("Pt Fmt", "Y"), ("Yzero", "0.000000e+00"),
+              ("Probe Atten", "1.000000e+01"), ("Model Number", "TBS1052B"),
+              ("Serial Number", "C010101"), ("Firmware Version", "FV:v4.00")]
+    lines = []
+    for i, v in enumerate(values):
+        key, val = header[i] if i < len(header) else ("", "")
+        cells = [key, val.replace(".", decimal), "", f"{(i - trigger) * interval:16.12f}",
+                 f"{v:9.5f}", ""]
+        lines.append(sep.join(c.replace(".", decimal) if j >= 3 else c
+                              for j, c in enumerate(cells)))
+    return ScopeSample(tuple(lines), {"CH1": tuple(float(f"{v:9.5f}") for v in values)}, "V",
+                       -trigger * interval, interval, 1, 4, sep)
+
+
+def tektronix_new_sample(sep: str = ",", decimal: str = ".") -> ScopeSample:
+    """Render a 30-row two-channel MSO/DPO new-style export (``Model`` block, ``TIME,CH1,CH2``)."""
+    n, interval = 30, 4e-8
+    head = ["Model,MSO3012", "Firmware Version,2.40", "", "Waveform Type,ANALOG,",
+            "Point Format,Y,", f"Sample Interval,{interval:g},", f"Record Length,{n},",
+            "Vertical Units,V,", "Label,,"]
+    head = [h.replace(",", sep).replace(".", decimal) if h.startswith(("Sample", "Record"))
+            else h.replace(",", sep) for h in head]
+    ch1, ch2 = _sample_values(n, 1), _sample_values(n, 5)
+    times = [(i - n // 2) * interval for i in range(n)]
+    lines = head + [sep.join(["TIME", "CH1", "CH2"])] + [
+        sep.join(f"{x:.8e}".replace(".", decimal) for x in (t, a, b))
+        for t, a, b in zip(times, ch1, ch2, strict=True)]
+    return ScopeSample(tuple(lines), {"CH1": tuple(float(f"{v:.8e}") for v in ch1),
+                                      "CH2": tuple(float(f"{v:.8e}") for v in ch2)},
+                       "V", float(f"{times[0]:.8e}"), interval, len(head) + 2, 1, sep)

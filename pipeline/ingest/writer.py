@@ -116,6 +116,7 @@ class TrialData:
 
     @property
     def id(self) -> str:
+        """The trial id."""
         return self.manifest.id
 
     @property
@@ -127,6 +128,7 @@ class TrialData:
 
     @property
     def end_ns(self) -> int:
+        """Wall clock of the last log row, ns since the Unix epoch."""
         return self.start_ns + _ns(self.log.t_s[-1])
 
 
@@ -170,10 +172,14 @@ def trial_events(trial: TrialData, folder: Path) -> list[Event]:
                             log_file, line))
     for text in log.warnings:
         events.append(_located(text, "parser", float(t[0]), folder, log))
+    for text in log.notes:
+        events.append(_located(text, "parser", float(t[0]), folder, log, LEVELS["info"]))
     if trial.capture is not None:
         scope = _rel(trial.capture.path, folder)
         for text in trial.capture.warnings:
             events.append(_located(text, "parser", float(t[0]), folder, None))
+        for text in trial.capture.notes:
+            events.append(_located(text, "parser", float(t[0]), folder, None, LEVELS["info"]))
         code = trial.manifest.muscles
         for channel, env in trial.envelopes.items():
             muscle = trial.manifest.scope.channels[channel]
@@ -379,8 +385,11 @@ def _session_metadata(manifest: SessionManifest, trials: list[TrialData]) -> dic
 
 
 def _trial_metadata(trial: TrialData, folder: Path, window: tuple[int, int]) -> dict[str, str]:
-    """``window``: log_time of the trial's first and last message (the capture may extend past
-    ``start_ns``/``end_ns``), so a reader can fetch one trial by time range."""
+    """Build the ``trial:<id>`` metadata record.
+
+    ``window``: log_time of the trial's first and last message (the capture may extend past
+    ``start_ns``/``end_ns``), so a reader can fetch one trial by time range.
+    """
     m = trial.manifest
     al = trial.alignment
     values = {
@@ -421,8 +430,11 @@ def _as_strings(values: dict, string_keys: frozenset) -> dict[str, str]:
 
 
 def _raw_inputs(manifest: SessionManifest, trials: list[TrialData]) -> list[tuple[Path, int]]:
-    """Every raw input with its attachment time: a trial's files at the trial's start, the
-    session's own files at the first trial's start (0 for a session without trials)."""
+    """List every raw input with its attachment time.
+
+    A trial's files at the trial's start, the session's own files at the first trial's start (0
+    for a session without trials).
+    """
     session_ns = min((t.start_ns for t in trials), default=0)
     paths = [(Path(manifest.path), session_ns)]
     volunteer = Path(manifest.folder).parent / "volunteer.toml"
@@ -464,19 +476,21 @@ def _rel(path, folder: Path) -> str:
         return path.name
 
 
-def _located(text: str, name: str, t_s: float, folder: Path, log: ControllerLog | None) -> Event:
-    """An event from a ``file:line: message`` warning, at its log row's time when it has one.
+def _located(text: str, name: str, t_s: float, folder: Path, log: ControllerLog | None,
+             level: int = LEVELS["warning"]) -> Event:
+    """Make an event from a ``file:line: message`` warning, at its log row's time if it has one.
 
     The message names the file relative to the session folder: readers put the absolute path
-    in their warnings, which would make the MCAP depend on where the folder lies."""
+    in their warnings, which would make the MCAP depend on where the folder lies.
+    """
     m = _LOCATED.match(text)
     if m is None:
-        return Event(t_s, LEVELS["warning"], name, text)
+        return Event(t_s, level, name, text)
     line = int(m["line"])
     if log is not None:
         row = np.searchsorted(log.line, line)
         if row < log.n_rows and log.line[row] == line:
             t_s = float(log.t_s[row])
     file = _rel(m["file"], folder)
-    return Event(t_s, LEVELS["warning"], name, f"{file}:{line}: {m['message']}", file, line)
+    return Event(t_s, level, name, f"{file}:{line}: {m['message']}", file, line)
 

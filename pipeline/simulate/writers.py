@@ -14,13 +14,12 @@ from pathlib import Path
 import numpy as np
 
 from pipeline._io import atomic_write_text, to_jsonable
+from pipeline.constants import DEFAULT_COLUMNS
 
 __all__ = ["DEFAULT_COLUMNS", "write_controller_log", "write_tektronix_csv",
            "write_rohde_schwarz_csv", "write_session_toml", "write_volunteer_toml", "write_json",
            "toml_text"]
 
-DEFAULT_COLUMNS = {"time": "t_s", "angle": "angle_deg", "command": "command_vpp",
-                   "setpoint": "setpoint_deg", "antagonist": "antagonist_vpp", "stim": "stim"}
 
 
 def _fmt(values, spec: str, decimal: str) -> np.ndarray:

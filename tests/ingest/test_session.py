@@ -8,9 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from pipeline._resources import load_schema
 from pipeline.errors import ManifestError
-from pipeline.session import DEFAULT_COLUMNS, discover_sessions, read_manifest
+from pipeline.session import DEFAULT_COLUMNS, discover_sessions, read_manifest, session_schema
 
 MANIFEST = """\
 schema = "fes-session/1"
@@ -107,16 +106,17 @@ def test_defaults_filled(tmp_path):
     m = read_manifest(make_session(tmp_path / "s", text))
     assert m.goniometer is None
     assert m.stimulator == {"max_vpp": 242.0, "burst_hz": 50.0, "pulse_us": 300.0}
-    assert m.log_format == {"sep": None, "decimal": None, "angle_unit": "deg", "columns": DEFAULT_COLUMNS}
+    assert m.log_format == {"sep": None, "decimal": None, "angle_unit": "deg", "encoding": "auto",
+                            "columns": DEFAULT_COLUMNS}
 
 
 def test_schema_defaults_match_the_code():
-    schema = load_schema("session.schema")
+    schema = session_schema()
     props = schema["properties"]
     assert {k: v["default"] for k, v in props["log_format"]["properties"]["columns"]["properties"].items()} \
         == DEFAULT_COLUMNS
     assert {k: v["default"] for k, v in props["stimulator"]["properties"].items()} == \
-        {"max_vpp": 242.0, "burst_hz": 50, "pulse_us": 300}
+        {"max_vpp": 242.0, "burst_hz": 50.0, "pulse_us": 300.0}
 
 
 def test_rst_controller_and_offset_start(tmp_path):
@@ -289,3 +289,133 @@ def test_scope_must_record_the_agonist(tmp_path):
     err = problem(tmp_path, text)
     assert err.key == "trials[1].scope.channels"
     assert "agonist 'quadriceps' of muscles 'q+i'" in err.message and "C1 = 'vastus'" in err.message
+
+
+# ----------------------------------------------------------------------------- issue 13
+# Every minimal input of issue 13 that reached a Python exception (or "ok") is one ManifestError
+# naming the file and the key. Bounds live in the schema (every number finite and at most 1e15,
+# field ranges), dates in the format checkers, names and paths in pipeline.session.
+BIG = "1" + "0" * 400
+
+
+@pytest.mark.parametrize(("old", "new", "key", "needle"), [
+    ("zero_count = 512", f"zero_count = {BIG}", "goniometer.zero_count", "an integer of 401 digits"),
+    ("burst_hz = 50", f"burst_hz = {BIG}", "stimulator.burst_hz", "at most 1e+15 in magnitude"),
+    ("target_deg = 30.0", f"target_deg = {BIG}", "trials[1].target_deg", "at most 1e+15"),
+    ("kc = 2.11", f"kc = {BIG}", "trials[1].controller.kc", "at most 1e+15"),
+    ("burst_hz = 50", "burst_hz = nan", "stimulator.burst_hz", "got nan"),
+    ("burst_hz = 50", "burst_hz = 1e300", "stimulator.burst_hz", "got 1e+300"),
+    ("kc = 2.11", "kc = nan", "trials[1].controller.kc", "got nan"),
+    ("tc = 3.20", "tc = inf", "trials[1].controller.tc", "got inf"),
+    ("max_vpp = 242.0", "max_vpp = inf", "stimulator.max_vpp", "got inf"),
+    ("deg_per_count = 0.2637", "deg_per_count = inf", "goniometer.deg_per_count", "got inf"),
+    ("burst_hz = 50", "burst_hz = 1e6", "stimulator.burst_hz", "must be <= 10000"),
+    ("target_deg = 30.0", "target_deg = 1000.0", "trials[1].target_deg", "must be <= 360"),
+], ids=["zero_count-400-digits", "burst_hz-400-digits", "target_deg-400-digits", "kc-400-digits",
+        "burst_hz-nan", "burst_hz-1e300", "kc-nan", "tc-inf", "max_vpp-inf", "deg_per_count-inf",
+        "burst_hz-1MHz", "target_deg-1000"])
+def test_numbers_are_finite_and_bounded(tmp_path, old, new, key, needle):
+    err = problem(tmp_path, edit(old, new))
+    assert err.key == key and needle in err.message, str(err)
+    assert len(str(err)) < 400
+
+
+@pytest.mark.parametrize(("old", "new", "key"), [
+    ("date = 2019-05-03", "date = 1019-05-03", "date"),
+    ("date = 2019-05-03", "date = 2300-05-03", "date"),
+    ("start = 2019-05-03T09:32:00", "start = 9999-12-31T23:59:59", "trials[1].start"),
+    ("start = 2019-05-03T09:32:00", "start = 1970-01-01T00:00:00+14:00", "trials[1].start"),
+    ("start = 2019-05-03T09:32:00", "start = 9999-12-31T23:59:59-05:00", "trials[1].start"),
+], ids=["year-1019", "year-2300", "start-9999", "start-before-1980-in-utc", "start-overflows-utc"])
+def test_dates_out_of_range(tmp_path, old, new, key):
+    err = problem(tmp_path, edit(old, new))
+    assert err.key == key and "from 1980-01-01 to 2199-12-31" in err.message, str(err)
+
+
+@pytest.mark.parametrize(("old", "new", "key"), [
+    ('log = "t01_log.csv"', "log = 2019-05-03T09:00:00", "trials[1].log"),
+    ('muscles = "q"', "muscles = 2019-05-03", "trials[0].muscles"),
+    ('volunteer = "V01"', "volunteer = 09:00:00", "volunteer"),
+    ('id = "ol"', "id = 2019-05-03", "trials[0].id"),
+    ('condition = "tetraplegic"', "condition = 2019-05-03T09:00:00Z", "condition"),
+    ('file = "scope/ol_CH1.CSV"', "file = 1969-12-31T23:59:59", "trials[0].scope.file"),
+], ids=["log", "muscles", "volunteer", "id", "condition", "scope-file"])
+def test_unquoted_toml_dates_in_string_fields(tmp_path, old, new, key):
+    err = problem(tmp_path, edit(old, new))
+    assert err.key == key and "unquoted; quote it" in err.message, str(err)
+
+
+@pytest.mark.parametrize(("value", "needle"), [
+    ('"\\u0000"', "not allowed"),
+    ('"' + "a" * 300 + '.csv"', "longer than 255 bytes"),
+    ('"' + "/".join(["a" * 200] * 6) + '"', "too long"),
+], ids=["nul", "300-characters", "1200-characters"])
+def test_unusable_log_paths(tmp_path, value, needle):
+    err = problem(tmp_path, edit('log = "ol_log.csv"', f"log = {value}"))
+    assert err.key == "trials[0].log" and needle in err.message, str(err)
+    assert len(str(err)) < 400
+
+
+@pytest.mark.parametrize(("value", "needle"), [
+    ('"' + "V" * 300 + '"', "too long"),
+    ('"V\\u0000"', "cannot name an output folder"),
+    ('"../V01"', "cannot name an output folder"),
+    ('"V01/x"', "cannot name an output folder"),
+    ('".hidden"', "cannot name an output folder"),
+    ('"' + "é" * 40 + '"', "80 bytes long; at most 64"),
+], ids=["300-characters", "nul", "dotdot", "slash", "leading-dot", "80-bytes"])
+def test_volunteer_id_is_a_usable_folder_name(tmp_path, value, needle):
+    err = problem(tmp_path, edit('volunteer = "V01"', f"volunteer = {value}"))
+    assert err.key == "volunteer" and needle in err.message, str(err)
+
+
+def test_session_folder_name_and_trial_id_are_usable_names(tmp_path):
+    folder = make_session(tmp_path / "V01" / ("s" * 70))
+    with pytest.raises(ManifestError, match="session folder name: 's+.* is 70 bytes long"):
+        read_manifest(folder)
+    err = problem(tmp_path, edit('id = "ol"', 'id = "ol\\n"'))
+    assert err.key == "trials[0].id" and "cannot name" in err.message
+
+
+def test_unicode_names_are_allowed(tmp_path):
+    text = edit('volunteer = "V01"', 'volunteer = "João Silva"')
+    m = read_manifest(make_session(tmp_path / "João" / "sessão 1", text))
+    assert m.volunteer == "João Silva" and m.name == "sessão 1"
+
+
+def test_two_trials_cannot_share_a_log(tmp_path):
+    err = problem(tmp_path, edit('log = "t01_log.csv"', 'log = "./ol_log.csv"'))
+    assert err.key == "trials[1].log"
+    assert err.message == "'./ol_log.csv' is also the log of trials[0]; every trial needs its own log"
+
+
+def test_missing_key_does_not_repeat_the_root_description(tmp_path):
+    """Finding 11: six missing keys gave the root schema's description six times."""
+    err = problem(tmp_path, 'schema = "fes-session/1"\n')
+    assert err.message.count("missing required key") == 5
+    assert "DESIGN.md" not in err.message and len(str(err)) < 400, str(err)
+
+
+def test_unknown_encoding_and_duplicate_columns(tmp_path):
+    err = problem(tmp_path, edit('angle_unit = "deg"', 'angle_unit = "deg"\nencoding = "klingon"'))
+    assert err.key == "log_format.encoding" and "unknown encoding 'klingon'" in err.message
+    m = read_manifest(make_session(tmp_path / "ok", edit('angle_unit = "deg"',
+                                                          'angle_unit = "deg"\nencoding = "cp1252"')))
+    assert m.log_format["encoding"] == "cp1252"
+    err = problem(tmp_path, edit('command = "u_V"', 'command = "angle_deg"'))
+    assert err.key == "log_format.columns" and "'angle_deg' names two columns" in err.message
+
+
+@pytest.mark.parametrize("text", [
+    "a = 1" + "0" * 5000,              # beyond Python's int-from-text limit
+    "a = " + "[" * 5000 + "]" * 5000,  # nested deeper than the parser's recursion
+], ids=["5000-digits", "deep-nesting"])
+def test_toml_the_parser_refuses_is_a_manifest_error(tmp_path, text):
+    err = problem(tmp_path, text)
+    assert err.key is None and "invalid TOML" in err.message
+
+
+def test_utf16_manifest_is_read(tmp_path):
+    folder = make_session(tmp_path / "V01" / "s1")
+    (folder / "session.toml").write_text(MANIFEST, encoding="utf-16")
+    assert read_manifest(folder).volunteer == "V01"
