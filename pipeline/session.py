@@ -12,6 +12,8 @@ from __future__ import annotations
 import codecs
 import copy
 import datetime as _dt
+import functools
+import json
 import os
 import re
 import tomllib
@@ -252,7 +254,7 @@ def read_manifest(folder_or_toml: str | os.PathLike) -> SessionManifest:
     path = path.absolute()
     doc = _load_toml(path)
     folder = path.parent.resolve()
-    _raise_if(path, _one_per_key(_schema_problems(doc, session_schema())
+    _raise_if(path, _one_per_key(_schema_problems(doc, _session_schema(tuple(scope_format_names())))
                                  + _semantic_problems(doc, folder)))
 
     vol_path = folder.parent / VOLUNTEER_NAME
@@ -382,15 +384,21 @@ _TYPE_NAMES = {"string": "a string", "number": "a number",
 
 
 def session_schema() -> dict:
-    """Return the manifest's JSON Schema with what registries define filled in.
+    """Return the manifest's JSON Schema with what registries define filled in (a copy).
 
     ``scope.format`` is one of :data:`pipeline.ingest.scope.SCOPE_FORMATS`, ``muscles`` one of
     :data:`pipeline.constants.MUSCLE_CODES`, and the ``[stimulator]`` and
     ``[log_format].columns`` defaults are those of :mod:`pipeline.constants`.
     """
+    return copy.deepcopy(_session_schema(tuple(scope_format_names())))
+
+
+@functools.lru_cache(maxsize=4)
+def _session_schema(formats: tuple[str, ...]) -> dict:
+    # Cached per registry content: the registry may grow at run time (a test's fake format).
     schema = copy.deepcopy(load_schema("session.schema"))
     trial = schema["$defs"]["trial"]["properties"]
-    trial["scope"]["properties"]["format"]["enum"] = scope_format_names()
+    trial["scope"]["properties"]["format"]["enum"] = list(formats)
     trial["muscles"]["enum"] = list(MUSCLE_CODES)
     for section, defaults in (("stimulator", DEFAULT_STIMULATOR), ("log_format", _DEFAULT_LOG_FORMAT)):
         for key, value in defaults.items():
@@ -423,13 +431,19 @@ def _show(value) -> str:
     return text if len(text) <= 60 else f"{text[:60]}... ({len(text)} characters)"
 
 
+@functools.lru_cache(maxsize=8)
+def _validator(schema_json: str) -> jsonschema.protocols.Validator:
+    """A validator per schema (keyed by its JSON text: building one costs more than a check)."""
+    return _Validator(json.loads(schema_json), format_checker=_FORMATS)
+
+
 def _schema_problems(doc: dict, schema: dict) -> list[tuple[str | None, str]]:
     """Validate ``doc`` against a schema; return (dotted key, message) pairs, sorted by key."""
-    validator = _Validator(schema, format_checker=_FORMATS)
+    validator = _validator(json.dumps(schema, sort_keys=True))
     problems = []
     for err in validator.iter_errors(_for_validator(doc)):
         rank = 0 if err.validator in ("type", "format") else 1
-        problems.extend((rank, key, message) for key, message in _describe(err, schema))
+        problems.extend((rank, key, message) for key, message in _describe(err, validator.schema))
     # Sorted by key, a wrong type before what follows from it (a date is not an allowed value).
     return [(key, message) for _, key, message in
             sorted(set(problems), key=lambda p: (p[1] or "", p[0], p[2]))]

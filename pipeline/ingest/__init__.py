@@ -176,7 +176,6 @@ def _prepare(manifest: SessionManifest) -> list:
                     manifest.path, f"trials[{index}].scope.channels.{missing[0]}",
                     f"channel {missing[0]!r} is not in {capture.path.name} "
                     f"(it has {', '.join(capture.channels)})")
-            _check_finite_capture(capture)
             t_s = capture.time_s()
             for name in tm.scope.channels:
                 ch = capture.channels[name]
@@ -194,14 +193,6 @@ def _check_finite(trial_log) -> None:
         if bad.size:
             raise FormatError(trial_log.path, int(trial_log.line[bad[0]]),
                               f"{name} is not a finite number; expected a number")
-
-
-def _check_finite_capture(capture) -> None:
-    for name, channel in capture.channels.items():
-        bad = np.flatnonzero(~np.isfinite(channel.samples))
-        if bad.size:
-            raise FormatError(capture.path, None, f"channel {name}: value {int(bad[0]) + 1} is "
-                              f"{channel.samples[bad[0]]!r}; expected a finite number")
 
 
 def _to_ns(moment: _dt.datetime) -> int:

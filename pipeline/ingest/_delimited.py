@@ -40,6 +40,10 @@ SEPARATORS = ("\t", ";", ",")  # sniffing preference: a tab or ';' file may hold
 DECIMALS = (".", ",")
 _SEP_NAMES = {"\t": "tab", ";": "';'", ",": "','"}
 _SNIFF_LINES = 50
+#: Smallest block (bytes) that pyarrow parses with its thread pool: below it, handing work to
+#: threads costs more than the parse (a 5 kB log: 2 ms single-threaded, up to 30 ms threaded on
+#: a busy machine).
+_THREADS_FROM = 1 << 20
 _NON_BLANK = re.compile(rb"\S")
 
 
@@ -479,7 +483,8 @@ def read_block(src: TextFile, first: int, names: list[str], dialect: Dialect, *,
         return Block(src, first, dialect.sep, columns, 0, with_lines)
     types = {n: pa.float64() for n in numeric} | {n: pa.string() for n in text}
     options = dict(
-        read_options=pacsv.ReadOptions(column_names=names, block_size=1 << 22),
+        read_options=pacsv.ReadOptions(column_names=names, block_size=1 << 22,
+                                       use_threads=len(src.data) - offset > _THREADS_FROM),
         parse_options=pacsv.ParseOptions(delimiter=dialect.sep, newlines_in_values=False,
                                          ignore_empty_lines=True),
         convert_options=pacsv.ConvertOptions(
@@ -509,9 +514,10 @@ def read_block(src: TextFile, first: int, names: list[str], dialect: Dialect, *,
                     table = None
         if table is None:
             _diagnose(src, first, names, dialect, numeric, kinds, expect)
-            raise FormatError(src.path, None, "unreadable table") from None
+            raise FormatError(src.path, first + 1, "unreadable table from this line on") from None
     except pa.ArrowException as exc:
-        raise FormatError(src.path, None, f"unreadable table ({exc})") from None
+        raise FormatError(src.path, first + 1, f"unreadable table from this line on "
+                                               f"({excerpt(str(exc), 120)})") from None
     columns = {n: table.column(n).to_numpy() for n in numeric}
     columns |= {n: np.asarray(table.column(n).to_pylist(), dtype=object) for n in text}
     block = Block(src, first, dialect.sep, columns, table.num_rows, with_lines)
@@ -565,6 +571,17 @@ def _without_skipped(src: TextFile, first: int, kinds: np.ndarray) -> bytes:
 def _diagnose(src: TextFile, first: int, names: list[str], dialect: Dialect, numeric: list[str],
               kinds: np.ndarray, expect: str) -> None:
     """Find the first line the fast path rejected and raise a FormatError naming it."""
+    _diagnose_fields(src, first, names, dialect, numeric, kinds, expect)
+    # Every row splits and converts here, so the fast path tripped on CSV quoting, which it
+    # reads and this pass does not (a quoted separator, an unclosed quote).
+    for i in np.flatnonzero(kinds == 0) + first:
+        if '"' in src.line(int(i)):
+            raise FormatError(src.path, int(i) + 1, "a double quote the table cannot be read "
+                                                    "with; expected numbers and separators")
+
+
+def _diagnose_fields(src: TextFile, first: int, names: list[str], dialect: Dialect,
+                     numeric: list[str], kinds: np.ndarray, expect: str) -> None:
     n_fields = len(names)
     index = {n: names.index(n) for n in numeric}
     shape = f" like {excerpt(expect, 80)}" if expect else ""

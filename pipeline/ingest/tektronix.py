@@ -188,8 +188,8 @@ def _read_new(src: TextFile) -> ScopeCapture:
             header[fields[0]] = fields[1] if len(fields) > 1 else ""
             lines[fields[0]] = i + 1
     if table_line is None:
-        raise FormatError(src.path, None, "Tektronix new-style CSV without a 'TIME,CH1,...' row "
-                                          "after its header block")
+        raise FormatError(src.path, 1, "Tektronix new-style CSV (first cell 'Model') without a "
+                                       "'TIME,CH1,...' row in its first 200 lines")
     dialect, named, n_fields = header_fields(src, table_line)
     channels_named = named[1:]
     if not channels_named or any(not c for c in channels_named):

@@ -215,7 +215,7 @@ def test_unknown_layout(tmp_path):
 
 def test_new_style_without_time_row(tmp_path):
     lines, _, _ = new_style_lines(5)
-    _fails(tmp_path, [ln for ln in lines if not ln.startswith("TIME")], None, "'TIME,CH1,...'")
+    _fails(tmp_path, [ln for ln in lines if not ln.startswith("TIME")], 1, "'TIME,CH1,...'")
 
 
 def test_new_style_truncated(tmp_path):

@@ -1,0 +1,115 @@
+"""Standing fuzz test of the readers and the manifest (issue 13): mutated files give a result or
+the project's own error naming the file and a line or key, never another exception.
+
+Fixed seed (``derandomize=True``) and case counts; see ``conftest.py`` for the mutations and the
+oracle, ``test_fuzz_sessions.py`` for ``fes validate`` / ``fes run`` on mutated session folders.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from hypothesis import given
+from hypothesis import strategies as st
+
+from pipeline.ingest.controller_log import read_controller_log
+from pipeline.ingest.scope import SCOPE_FORMATS
+from pipeline.session import SessionManifest, read_manifest
+
+from .conftest import MANIFEST, fuzz_settings, mutate, mutations, outcome, write_tiny_session
+
+LOG_FORMATS = (
+    None,
+    {"sep": ",", "decimal": "."},
+    {"sep": ";", "decimal": ",", "encoding": "cp1252"},
+    {"angle_unit": "counts"},
+    {"columns": {"time": "tempo_s", "angle": "goniometro_adc", "command": "quadriceps_V"}},
+)
+GONIOMETER = {"deg_per_count": 0.26, "zero_count": 512.0}
+LOG = ("# controller log\n"
+       "t_s,angle_deg,command_vpp,setpoint_deg,antagonist_vpp,stim\n"
+       + "".join(f"{0.05 * i:.2f},{5 + i * 0.5:.3f},{40.0 if 4 <= i < 14 else 0.0:.1f},20.0,0.0,"
+                 f"{int(4 <= i < 14)}\n" for i in range(20)))
+SEEDS = [LOG.encode(),
+         LOG.replace(",", ";").replace(".", ",").encode("cp1252"),
+         LOG.replace("t_s,angle_deg,command_vpp", "tempo_s,goniometro_adc,quadriceps_V").encode(),
+         LOG.replace("\n", "\r\n").encode("utf-16")]
+SCOPE_SEEDS = [(fmt, "\n".join(render(sep, dec).lines).encode())
+               for fmt in SCOPE_FORMATS.values() for render in fmt.samples
+               for sep, dec in ((",", "."), (";", ","))]
+
+
+@fuzz_settings(1600)
+@given(seed=st.sampled_from(SEEDS), log_format=st.sampled_from(LOG_FORMATS), ops=mutations)
+def test_fuzz_controller_log(tmp_path_factory, seed, log_format, ops):
+    path = tmp_path_factory.getbasetemp() / "fuzz_log.csv"
+    path.write_bytes(mutate(seed, ops))
+    gonio = GONIOMETER if log_format and log_format.get("angle_unit") == "counts" else None
+    log = outcome(lambda: read_controller_log(path, log_format, gonio), path)
+    if log is not None:
+        assert log.n_rows >= 1 and np.all(np.diff(log.t_s) > 0)
+        for values in (log.t_s, log.angle_deg, log.command_vpp):
+            assert np.all(np.isfinite(values))
+
+
+@fuzz_settings(1800)
+@given(seed=st.sampled_from(SCOPE_SEEDS), ops=mutations)
+def test_fuzz_scope_readers(tmp_path_factory, seed, ops):
+    fmt, data = seed
+    path = tmp_path_factory.getbasetemp() / "fuzz_scope.csv"
+    path.write_bytes(mutate(data, ops))
+    cap = outcome(lambda: fmt.read(path), path)
+    if cap is not None:
+        assert cap.dt_s > 0 and np.isfinite(cap.t0_s) and cap.n_times >= 1
+        for ch in cap.channels.values():
+            assert np.all(np.isfinite(ch.samples)) and np.all(ch.vmin <= ch.vmax)
+
+
+#: TOML values to put where a manifest value was: number extremes, dates out of range or where
+#: strings belong, unusable names and paths, wrong types.
+TOML_VALUES = ("nan", "inf", "-inf", "1e300", "1" + "0" * 400, "-0", "0", "true", "2019-05-03",
+               "1019-05-03", "9999-12-31T23:59:59", "09:00:00", "1969-12-31T23:59:59Z",
+               "2300-01-01T00:00:00-05:00", '""', '"\\u0000"', '"' + "a" * 300 + '"', '"../x"',
+               '"/etc/passwd"', '"ol_log.csv"', '"t01_log.csv"', "[]", '[1, "a"]', "{}",
+               '{ type = "lqr" }', '"V01/x"', '"' + "é" * 40 + '"', '"<script>"', '"q+i"',
+               '"rohde_schwarz"', "'C:\\x'", '"auto"', '"utf-16"', '"klingon"', '"counts"',
+               '"hamstrings"', "-1", "1e-320", "[[1]]")
+value_text = st.one_of(st.sampled_from(TOML_VALUES),
+                       st.text(max_size=12).map(json.dumps),
+                       st.floats(allow_nan=False).map(repr), st.integers().map(str))
+MANIFEST_LINES = MANIFEST.encode().split(b"\n")
+
+
+@st.composite
+def manifests(draw) -> bytes:
+    """The tiny session's manifest with values replaced, lines dropped or added, bytes mutated."""
+    lines = list(MANIFEST_LINES)
+    for _ in range(draw(st.integers(1, 3))):
+        i = draw(st.integers(0, len(lines) - 1))
+        line = lines[i]
+        action = draw(st.sampled_from(["value", "value", "value", "drop", "add", "bytes"]))
+        if action == "value" and b" = " in line:
+            key = line.split(b" = ")[0]
+            lines[i] = key + b" = " + draw(value_text).encode("utf-8", "surrogatepass")
+        elif action == "drop":
+            del lines[i]
+        elif action == "add":
+            key = draw(st.sampled_from([b"encoding", b"angle_unit", b"colour", b"start", b"scope",
+                                        b"zero_count", b"channels"]))
+            lines.insert(i, key + b" = " + draw(value_text).encode("utf-8", "surrogatepass"))
+        else:
+            lines[i] = mutate(line, draw(mutations))
+    return b"\n".join(lines)
+
+
+@fuzz_settings(900)
+@given(text=manifests())
+def test_fuzz_manifest(tmp_path_factory, text):
+    folder = tmp_path_factory.getbasetemp() / "fuzz_manifest" / "F01" / "2020-03-02_left"
+    if not (folder / "ol_log.csv").is_file():
+        write_tiny_session(folder)
+    toml = folder / "session.toml"
+    toml.write_bytes(text)
+    manifest = outcome(lambda: read_manifest(folder), toml)
+    assert manifest is None or isinstance(manifest, SessionManifest)
