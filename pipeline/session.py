@@ -309,7 +309,7 @@ class _TomlTime(str):
 
 
 def _for_validator(value):
-    """The TOML document as the validator sees it: dates/times become :class:`_TomlTime`."""
+    """Return the TOML document as the validator sees it (dates/times as :class:`_TomlTime`)."""
     if isinstance(value, dict):
         return {k: _for_validator(v) for k, v in value.items()}
     if isinstance(value, list):
@@ -433,7 +433,7 @@ def _show(value) -> str:
 
 @functools.lru_cache(maxsize=8)
 def _validator(schema_json: str) -> jsonschema.protocols.Validator:
-    """A validator per schema (keyed by its JSON text: building one costs more than a check)."""
+    """Build a validator per schema (keyed by its JSON text: building costs more than a check)."""
     return _Validator(json.loads(schema_json), format_checker=_FORMATS)
 
 

@@ -9,6 +9,7 @@ exception fails the test, and so does a message without a place or with raw byte
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import warnings
@@ -19,7 +20,13 @@ import pytest
 from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 
-from pipeline.errors import MAX_MESSAGE_CHARS, FormatError, ManifestError, PipelineError, PipelineWarning
+from pipeline.errors import (
+    MAX_MESSAGE_CHARS,
+    FormatError,
+    ManifestError,
+    PipelineError,
+    PipelineWarning,
+)
 
 SCALE = float(os.environ.get("FES_FUZZ_SCALE", "1"))
 
@@ -170,3 +177,39 @@ def write_tiny_session(folder: Path) -> Path:
 def tiny_session(tmp_path_factory) -> Path:
     """The tiny session's folder (``.../F01/2020-03-02_left``), written once."""
     return write_tiny_session(tmp_path_factory.mktemp("fuzz") / "F01" / "2020-03-02_left")
+
+
+#: TOML values to put where a manifest value was: number extremes, dates out of range or where
+#: strings belong, unusable names and paths, wrong types.
+TOML_VALUES = ("nan", "inf", "-inf", "1e300", "1" + "0" * 400, "-0", "0", "true", "2019-05-03",
+               "1019-05-03", "9999-12-31T23:59:59", "09:00:00", "1969-12-31T23:59:59Z",
+               "2300-01-01T00:00:00-05:00", '""', '"\\u0000"', '"' + "a" * 300 + '"', '"../x"',
+               '"/etc/passwd"', '"ol_log.csv"', '"t01_log.csv"', "[]", '[1, "a"]', "{}",
+               '{ type = "lqr" }', '"V01/x"', '"' + "é" * 40 + '"', '"<script>"', '"q+i"',
+               '"rohde_schwarz"', "'C:\\x'", '"auto"', '"utf-16"', '"klingon"', '"counts"',
+               '"hamstrings"', "-1", "1e-320", "[[1]]")
+value_text = st.one_of(st.sampled_from(TOML_VALUES),
+                       st.text(max_size=12).map(json.dumps),
+                       st.floats(allow_nan=False).map(repr), st.integers().map(str))
+
+
+@st.composite
+def manifests(draw) -> bytes:
+    """The tiny session's manifest with values replaced, lines dropped or added, bytes mutated."""
+    lines = MANIFEST.encode().split(b"\n")
+    for _ in range(draw(st.integers(1, 3))):
+        i = draw(st.integers(0, len(lines) - 1))
+        line = lines[i]
+        action = draw(st.sampled_from(["value", "value", "value", "drop", "add", "bytes"]))
+        if action == "value" and b" = " in line:
+            key = line.split(b" = ")[0]
+            lines[i] = key + b" = " + draw(value_text).encode("utf-8", "surrogatepass")
+        elif action == "drop":
+            del lines[i]
+        elif action == "add":
+            key = draw(st.sampled_from([b"encoding", b"angle_unit", b"colour", b"start", b"scope",
+                                        b"zero_count", b"channels"]))
+            lines.insert(i, key + b" = " + draw(value_text).encode("utf-8", "surrogatepass"))
+        else:
+            lines[i] = mutate(line, draw(mutations))
+    return b"\n".join(lines)

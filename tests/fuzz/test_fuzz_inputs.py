@@ -7,8 +7,6 @@ oracle, ``test_fuzz_sessions.py`` for ``fes validate`` / ``fes run`` on mutated 
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
@@ -17,7 +15,7 @@ from pipeline.ingest.controller_log import read_controller_log
 from pipeline.ingest.scope import SCOPE_FORMATS
 from pipeline.session import SessionManifest, read_manifest
 
-from .conftest import MANIFEST, fuzz_settings, mutate, mutations, outcome, write_tiny_session
+from .conftest import fuzz_settings, manifests, mutate, mutations, outcome, write_tiny_session
 
 LOG_FORMATS = (
     None,
@@ -64,43 +62,6 @@ def test_fuzz_scope_readers(tmp_path_factory, seed, ops):
         assert cap.dt_s > 0 and np.isfinite(cap.t0_s) and cap.n_times >= 1
         for ch in cap.channels.values():
             assert np.all(np.isfinite(ch.samples)) and np.all(ch.vmin <= ch.vmax)
-
-
-#: TOML values to put where a manifest value was: number extremes, dates out of range or where
-#: strings belong, unusable names and paths, wrong types.
-TOML_VALUES = ("nan", "inf", "-inf", "1e300", "1" + "0" * 400, "-0", "0", "true", "2019-05-03",
-               "1019-05-03", "9999-12-31T23:59:59", "09:00:00", "1969-12-31T23:59:59Z",
-               "2300-01-01T00:00:00-05:00", '""', '"\\u0000"', '"' + "a" * 300 + '"', '"../x"',
-               '"/etc/passwd"', '"ol_log.csv"', '"t01_log.csv"', "[]", '[1, "a"]', "{}",
-               '{ type = "lqr" }', '"V01/x"', '"' + "é" * 40 + '"', '"<script>"', '"q+i"',
-               '"rohde_schwarz"', "'C:\\x'", '"auto"', '"utf-16"', '"klingon"', '"counts"',
-               '"hamstrings"', "-1", "1e-320", "[[1]]")
-value_text = st.one_of(st.sampled_from(TOML_VALUES),
-                       st.text(max_size=12).map(json.dumps),
-                       st.floats(allow_nan=False).map(repr), st.integers().map(str))
-MANIFEST_LINES = MANIFEST.encode().split(b"\n")
-
-
-@st.composite
-def manifests(draw) -> bytes:
-    """The tiny session's manifest with values replaced, lines dropped or added, bytes mutated."""
-    lines = list(MANIFEST_LINES)
-    for _ in range(draw(st.integers(1, 3))):
-        i = draw(st.integers(0, len(lines) - 1))
-        line = lines[i]
-        action = draw(st.sampled_from(["value", "value", "value", "drop", "add", "bytes"]))
-        if action == "value" and b" = " in line:
-            key = line.split(b" = ")[0]
-            lines[i] = key + b" = " + draw(value_text).encode("utf-8", "surrogatepass")
-        elif action == "drop":
-            del lines[i]
-        elif action == "add":
-            key = draw(st.sampled_from([b"encoding", b"angle_unit", b"colour", b"start", b"scope",
-                                        b"zero_count", b"channels"]))
-            lines.insert(i, key + b" = " + draw(value_text).encode("utf-8", "surrogatepass"))
-        else:
-            lines[i] = mutate(line, draw(mutations))
-    return b"\n".join(lines)
 
 
 @fuzz_settings(900)
