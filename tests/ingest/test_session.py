@@ -419,3 +419,14 @@ def test_utf16_manifest_is_read(tmp_path):
     folder = make_session(tmp_path / "V01" / "s1")
     (folder / "session.toml").write_text(MANIFEST, encoding="utf-16")
     assert read_manifest(folder).volunteer == "V01"
+
+
+@pytest.mark.parametrize("value", ['"' + "V" * 300 + '"', '"V\\u0000"'], ids=["300-bytes", "nul"])
+def test_fes_validate_reports_an_unusable_volunteer_id(tmp_path, value):
+    """Finding 1: such an id crashed the cache of `fes run` while `fes validate` said ok."""
+    from pipeline.run import validate
+
+    folder = make_session(tmp_path / "V01" / "s1", edit('volunteer = "V01"', f"volunteer = {value}"))
+    (result,) = validate(folder, jobs=1)
+    assert result.status == "failed"
+    assert result.error.startswith(f"{folder / 'session.toml'}: volunteer: "), result.error
