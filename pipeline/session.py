@@ -503,10 +503,12 @@ def _name_problem(value: str) -> str | None:
     ``_``, ``-``, ``.`` and inner spaces, at most :data:`MAX_NAME_BYTES` bytes in UTF-8.
     """
     if not NAME_PATTERN.fullmatch(value):
-        return (f"{_show(value)} cannot name an output folder or file: expected letters, digits, "
+        return (f"{_show(value)} cannot be used as a folder name: expected letters, digits, "
                 "'_', '-', '.' or inner spaces, starting and ending with a letter or digit")
-    if len(value.encode("utf-8")) > MAX_NAME_BYTES:
-        return f"{_show(value)} is {len(value.encode())} bytes long; at most {MAX_NAME_BYTES}"
+    size = len(value.encode("utf-8", "surrogatepass"))
+    if size > MAX_NAME_BYTES:
+        return (f"{_show(value)} cannot be used as a folder name: it is {size} bytes long "
+                f"(at most {MAX_NAME_BYTES})")
     return None
 
 

@@ -38,7 +38,7 @@ SCOPE_SEEDS = [(fmt, "\n".join(render(sep, dec).lines).encode())
                for sep, dec in ((",", "."), (";", ","))]
 
 
-@fuzz_settings(1600)
+@fuzz_settings(1800)
 @given(seed=st.sampled_from(SEEDS), log_format=st.sampled_from(LOG_FORMATS), ops=mutations)
 def test_fuzz_controller_log(tmp_path_factory, seed, log_format, ops):
     path = tmp_path_factory.getbasetemp() / "fuzz_log.csv"
@@ -51,7 +51,7 @@ def test_fuzz_controller_log(tmp_path_factory, seed, log_format, ops):
             assert np.all(np.isfinite(values))
 
 
-@fuzz_settings(1800)
+@fuzz_settings(2000)
 @given(seed=st.sampled_from(SCOPE_SEEDS), ops=mutations)
 def test_fuzz_scope_readers(tmp_path_factory, seed, ops):
     fmt, data = seed
@@ -64,7 +64,7 @@ def test_fuzz_scope_readers(tmp_path_factory, seed, ops):
             assert np.all(np.isfinite(ch.samples)) and np.all(ch.vmin <= ch.vmax)
 
 
-@fuzz_settings(900)
+@fuzz_settings(1000)
 @given(text=manifests())
 def test_fuzz_manifest(tmp_path_factory, text):
     folder = tmp_path_factory.getbasetemp() / "fuzz_manifest" / "F01" / "2020-03-02_left"

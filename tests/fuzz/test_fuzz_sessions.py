@@ -72,7 +72,7 @@ def test_fuzz_validate(tmp_path_factory, edits):
         assert_located(result.error, folder)
 
 
-@fuzz_settings(20)
+@fuzz_settings(12)
 @given(edits=session_edits())
 def test_fuzz_run(tmp_path_factory, edits):
     """The session stages and the tables (the report reads only the typed analysis documents

@@ -357,12 +357,12 @@ def test_unusable_log_paths(tmp_path, value, needle):
 
 
 @pytest.mark.parametrize(("value", "needle"), [
-    ('"' + "V" * 300 + '"', "too long"),
-    ('"V\\u0000"', "cannot name an output folder"),
-    ('"../V01"', "cannot name an output folder"),
-    ('"V01/x"', "cannot name an output folder"),
-    ('".hidden"', "cannot name an output folder"),
-    ('"' + "é" * 40 + '"', "80 bytes long; at most 64"),
+    ('"' + "V" * 300 + '"', "it is 300 bytes long (at most 64)"),
+    ('"V\\u0000"', "cannot be used as a folder name"),
+    ('"../V01"', "cannot be used as a folder name"),
+    ('"V01/x"', "cannot be used as a folder name"),
+    ('".hidden"', "cannot be used as a folder name"),
+    ('"' + "é" * 40 + '"', "it is 80 bytes long (at most 64)"),
 ], ids=["300-characters", "nul", "dotdot", "slash", "leading-dot", "80-bytes"])
 def test_volunteer_id_is_a_usable_folder_name(tmp_path, value, needle):
     err = problem(tmp_path, edit('volunteer = "V01"', f"volunteer = {value}"))
@@ -374,7 +374,7 @@ def test_session_folder_name_and_trial_id_are_usable_names(tmp_path):
     with pytest.raises(ManifestError, match="session folder name: 's+.* is 70 bytes long"):
         read_manifest(folder)
     err = problem(tmp_path, edit('id = "ol"', 'id = "ol\\n"'))
-    assert err.key == "trials[0].id" and "cannot name" in err.message
+    assert err.key == "trials[0].id" and "cannot be used as a folder name" in err.message
 
 
 def test_unicode_names_are_allowed(tmp_path):
