@@ -34,7 +34,7 @@ from pipeline.constants import DEFAULT_BURST_HZ, DEFAULT_MAX_VPP, DEFAULT_PULSE_
 from pipeline.errors import FormatError
 from pipeline.ingest._delimited import TextFile, sniff_dialect, split_fields
 from pipeline.ingest.controller_log import read_controller_log
-from pipeline.ingest.scope import SCOPE_READERS
+from pipeline.ingest.scope import SCOPE_FORMATS
 from pipeline.session import MANIFEST_NAME, VOLUNTEER_NAME
 
 __all__ = ["Draft", "draft_manifest"]
@@ -154,9 +154,9 @@ def _sniff_log(path: Path) -> _Log | None:
 
 def _sniff_scope(path: Path) -> tuple[str, list[str]] | None:
     """``(format, channel names)`` of the first registered reader that parses the file."""
-    for name, reader in SCOPE_READERS.items():
+    for name, fmt in SCOPE_FORMATS.items():
         try:
-            capture = reader(path)
+            capture = fmt.read(path)
         except (FormatError, OSError, UnicodeError, ValueError):
             continue
         return name, list(capture.channels)

@@ -21,10 +21,13 @@ __all__ = ["read_controller_log"]
 
 _REQUIRED = ("time", "angle", "command")
 _OPTIONAL = ("setpoint", "antagonist", "stim")
+#: Largest ADC count a log in counts may hold (a 30-bit converter); with the schema's bound on
+#: deg_per_count the angle then stays far from float overflow.
+_COUNT_LIMIT = 1e9
 #: Largest magnitude and unit per role (pipeline.constants); stim is checked to be 0 or 1.
 _LIMITS = {"time": (TRIAL_LIMIT_S, "s"), "angle": (ANGLE_LIMIT_DEG, "deg"),
            "setpoint": (ANGLE_LIMIT_DEG, "deg"), "command": (VOLTAGE_LIMIT_V, "Vpp"),
-           "antagonist": (VOLTAGE_LIMIT_V, "Vpp")}
+           "antagonist": (VOLTAGE_LIMIT_V, "Vpp"), "counts": (_COUNT_LIMIT, "counts")}
 
 
 def read_controller_log(path, log_format: dict | None = None,
@@ -81,8 +84,8 @@ def read_controller_log(path, log_format: dict | None = None,
             + f"; header has {_names(names)}"
             + f" (separator {sep_name(dialect.sep)}, {dialect.origin})")
     expect = dialect.sep.join(n for n in names if not n.startswith("_empty"))
-    limits = {found[role]: _LIMITS[role] for role in found
-              if role in _LIMITS and (role != "angle" or unit == "deg")}
+    limits = {found[role]: _LIMITS["counts" if role == "angle" and unit == "counts" else role]
+              for role in found if role in _LIMITS}
     block = read_block(src, header + 1, names, dialect, numeric=list(dict.fromkeys(found.values())),
                        with_lines=True, expect=expect, limits=limits)
     if block.n_rows == 0:
@@ -110,8 +113,6 @@ def read_controller_log(path, log_format: dict | None = None,
     if unit == "counts":
         angle_raw = angle_deg
         angle_deg = (angle_raw - float(goniometer["zero_count"])) * float(goniometer["deg_per_count"])
-        check_limit(src, lambda row: int(line[row]), f"{columns['angle']} (converted with "
-                    "[goniometer])", angle_deg, *_LIMITS["angle"])
     return ControllerLog(
         path=src.path, notes=src.notes, t_s=t_s, angle_deg=angle_deg, angle_raw=angle_raw,
         command_vpp=col["command"], antagonist_vpp=col.get("antagonist"),

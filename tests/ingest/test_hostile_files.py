@@ -81,10 +81,10 @@ def test_one_absurd_cell_is_named_at_its_line(tmp_path):
 
 
 def test_absurd_angle_from_counts_is_named_at_its_line(tmp_path):
-    path = _write(tmp_path, LOG.replace("0.1,1.5,", "0.1,9000000,"))
+    path = _write(tmp_path, LOG.replace("0.1,1.5,", "0.1,1e12,"))
     _fails(lambda p: read_controller_log(p, {"angle_unit": "counts"},
                                          {"deg_per_count": 0.26, "zero_count": 512}),
-           path, 3, "converted with [goniometer]", "outside +-360 deg")
+           path, 3, "'angle_deg'", "outside +-1e+09 counts")
 
 
 def test_absurd_scope_sample(tmp_path):
