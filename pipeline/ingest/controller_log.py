@@ -8,7 +8,6 @@ from pipeline.constants import ANGLE_LIMIT_DEG, DEFAULT_COLUMNS, TRIAL_LIMIT_S, 
 from pipeline.errors import FormatError
 from pipeline.ingest._delimited import (
     TextFile,
-    check_limit,
     excerpt,
     read_block,
     sep_name,
