@@ -2,7 +2,7 @@
 
 Two recordings are generated for it (an open-loop pulse and a closed-loop PI trial on a known
 first-order-plus-delay plant, 0.20 deg/Vpp, 2.0 s, 0.40 s, in the pt-BR dialect the README's
-manifest declares), then ``fes validate`` and ``fes run`` run exactly as written, in a subprocess,
+manifest declares, saved as Excel does on a Brazilian Windows: Windows-1252, accented headers), then ``fes validate`` and ``fes run`` run exactly as written, in a subprocess,
 and the identified plant is compared with the one that made the data.
 """
 
@@ -41,10 +41,10 @@ def _plant(u: np.ndarray) -> np.ndarray:
 
 
 def _write_log(path: Path, t, angle, command, setpoint, stim) -> None:
-    rows = ["tempo_s;angulo_graus;tensao_V;alvo_graus;estimulo"]
+    rows = ["tempo_s;ângulo_graus;tensão_V;alvo_graus;estimulo"]
     rows += [f"{a:.3f};{b:.4f};{c:.2f};{d:.2f};{int(e)}".replace(".", ",")
              for a, b, c, d, e in zip(t, angle, command, setpoint, stim, strict=True)]
-    path.write_text("\n".join(rows) + "\n", encoding="utf-8")
+    path.write_bytes(("\r\n".join(rows) + "\r\n").encode("cp1252"))
 
 
 def _open_loop(folder: Path, rng) -> None:
