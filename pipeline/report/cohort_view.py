@@ -15,6 +15,7 @@ from urllib.parse import quote
 import numpy as np
 import pandas as pd
 
+from pipeline.analysis.correlation import CORRELATION_RULE
 from pipeline.columns import column
 from pipeline.constants import MUSCLE_CODES
 from pipeline.report import figures
@@ -145,7 +146,7 @@ def build_heatmap(view: CohortView) -> dict:
     numbers = ("values written in the cells" if len(keys) <= figures.MAX_ANNOTATED
                else f"more than {figures.MAX_ANNOTATED} trials: values in correlations.csv")
     return {"figure": figures.figure_entry(fig, f"correlation heatmap of {len(keys)} trials"),
-            "inclusion": inclusion,
+            "inclusion": inclusion, "rule": CORRELATION_RULE,
             "scale": f"Colour scale r = {lo:.3f} to {hi:.3f}, the range of the off-diagonal "
                      f"values ({numbers})." if len(keys) else ""}
 

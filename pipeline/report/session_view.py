@@ -16,11 +16,12 @@ from functools import cached_property
 
 import pandas as pd
 
+from pipeline.analysis.correlation import CORRELATION_RULE
 from pipeline.columns import column
 from pipeline.report import cells
 from pipeline.report.cells import NO_REASON, Notes, kind_cell, section, table, text
 from pipeline.report.figures import correlation_scale
-from pipeline.report.tables import pair_lookup
+from pipeline.report.tables import pair_details, pair_lookup
 
 _OPEN_LOOP_REASON = "not defined for open-loop trials (DESIGN.md section 5)"
 #: The limb a session's joint moves, for labels ("within-leg correlation"); other joints: "limb".
@@ -272,7 +273,8 @@ def build_correlation(view: SessionView) -> dict:
     reference = _reference_trial(view)
     vol, ses = view.doc.get("volunteer"), view.doc.get("session")
     lookup = pair_lookup(view.correlations) if len(view.correlations) else {}
-    base = {"reference": reference, "inclusion": view.closed_inclusion, "limb": view.limb}
+    base = {"reference": reference, "inclusion": view.closed_inclusion, "limb": view.limb,
+            "rule": CORRELATION_RULE}
     if reference is None or len(view.closed) < 2:
         return {**base, "available": False, "reason": "needs at least two closed-loop trials, "
                 f"this session has {len(view.closed)}"}
@@ -280,14 +282,19 @@ def build_correlation(view: SessionView) -> dict:
         return {**base, "available": False,
                 "reason": "no trajectory correlations for this session in correlations.csv"}
     notes = Notes()
+    details = pair_details(view.correlations) if len(view.correlations) else {}
     rows = []
     for trial in view.closed:
         if trial.get("trial") == reference:
             continue
-        r, n, why = lookup.get(((vol, ses, reference), (vol, ses, trial.get("trial"))),
-                               (math.nan, 0, "no trajectory"))
+        pair = ((vol, ses, reference), (vol, ses, trial.get("trial")))
+        r, n, why = lookup.get(pair, (math.nan, 0, "no trajectory"))
+        more = details.get(pair, {})
         rows.append([text(f"{reference} & {trial.get('trial')}"),
-                     notes.cell(r, why or NO_REASON, 4), text(n)])
+                     notes.cell(r, why or NO_REASON, 4), text(n),
+                     notes.cell(more.get("window_s"), why or NO_REASON, 1),
+                     notes.cell(more.get("n_eff"), why or NO_REASON, 1),
+                     notes.cell(more.get("r_shape"), why or "a target is missing", 3)])
     ids = [t.get("trial") for t in view.closed]
     values = {(a, b): (1.0, 0, None) if a == b else lookup.get(
         ((vol, ses, a), (vol, ses, b)), (math.nan, 0, "no trajectory")) for a in ids for b in ids}
@@ -302,7 +309,8 @@ def build_correlation(view: SessionView) -> dict:
                         "style": heat_style(value, lo, hi)})
         matrix_rows.append(row)
     return {**base, "available": True, "reason": None,
-            "table": table(["pair", "correlation factor r", "n (samples)"], rows, notes),
+            "table": table(["pair", "correlation factor r", "n (grid points)",
+                            "common window (s)", "effective N", "r shape"], rows, notes),
             "matrix": table(["", *ids], matrix_rows),
             "scale": f"colour scale r = {lo:.3f} (light) to {hi:.3f} (dark), the range of the "
                      "off-diagonal values; the diagonal is 1 by definition"}

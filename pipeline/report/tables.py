@@ -198,6 +198,17 @@ def _pair(trial_correlation, entry_a, entry_b, dt_s) -> dict:
     return values
 
 
+def pair_details(corr_df: pd.DataFrame) -> dict[tuple, dict]:
+    """Map both orders of every pair to its ``window_s``, ``n_eff`` and ``r_shape`` (NaN if absent)."""
+    out: dict[tuple, dict] = {}
+    for row in corr_df.to_dict("records"):
+        a = (row["volunteer_a"], row["session_a"], row["trial_a"])
+        b = (row["volunteer_b"], row["session_b"], row["trial_b"])
+        out[(a, b)] = out[(b, a)] = {k: row.get(k, math.nan)
+                                     for k in ("window_s", "n_eff", "r_shape")}
+    return out
+
+
 def pair_lookup(corr_df: pd.DataFrame) -> dict[tuple, tuple[float, int, str | None]]:
     """Map both orders of every pair ``((volunteer, session, trial), (...))`` to ``(r, n, reason)``."""
     out: dict[tuple, tuple[float, int, str | None]] = {}
