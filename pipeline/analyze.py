@@ -35,6 +35,7 @@ from pipeline.analysis.smoothing import smooth_angle
 from pipeline.design.pi import design_pi
 from pipeline.design.readback import ControllerMismatchWarning, fit_controller
 from pipeline.design.recommend import recommend_pi
+from pipeline.design.robust import plant_draws, recommend_pi_robust
 from pipeline.document import (
     SCHEMA,  # noqa: F401  (re-exported: the analysis document's schema id)
     Alignment,
@@ -354,7 +355,8 @@ def _controller_fit(p: _Prepared, params: dict, max_vpp: float):
                           manifest=manifest, **params["readback"])
 
 
-def _design(plant: dict | None, prepared: list[_Prepared], params: dict, max_vpp: float):
+def _design(plant: dict | None, prepared: list[_Prepared], params: dict, max_vpp: float,
+            fits: dict):
     """``(pi_design, recommended, recommendation)`` on the session plant (Nones without one)."""
     if plant is None or not plant["kp_deg_per_v"] or not plant["tp_s"]:
         return None, None, None
@@ -373,8 +375,32 @@ def _design(plant: dict | None, prepared: list[_Prepared], params: dict, max_vpp
                        overshoot_max_deg=params["replay"]["overshoot_max_deg"],
                        anti_windup=params["replay"]["anti_windup"],
                        pi_form=params["replay"]["pi_form"])
-    recommended = {**rec.to_dict(), "dt_s": dt, "target_deg": target, "duration_s": duration}
+    recommended = {**rec.to_dict(), "dt_s": dt, "target_deg": target, "duration_s": duration,
+                   "robust": _robust(plant, fits, closed, design, params, dt=dt, target=target,
+                                     duration=duration, max_vpp=max_vpp)}
     return Values.of(design), Values(recommended), rec
+
+
+def _robust(plant: dict, fits: dict, closed: list[_Prepared], design, params: dict, *, dt: float,
+            target: float, duration: float, max_vpp: float) -> dict:
+    """Return the robust recommendation (pipeline/design/robust.py), or why there is none."""
+    rp = params["replay"]
+    source = fits.get(plant["source_trial"])
+    est = None if source is None else source.plant
+    if est is None or est.cov is None:
+        return {"kc": None, "tc": None, "reason": "the session plant has no covariance to draw "
+                "from", "candidates": [], "recorded": {}}
+    draws = plant_draws(est, np.random.default_rng(rp["robust_seed"]), rp["robust_draws"],
+                        trial_fits=[(fits[p.trial.id].kp, fits[p.trial.id].delay)
+                                    for p in closed if fits.get(p.trial.id) is not None])
+    recorded = {p.trial.id: (p.trial.controller["kc"], p.trial.controller["tc"]) for p in closed
+                if (p.trial.controller or {}).get("type") == "pi"}
+    return recommend_pi_robust(draws, design, dt_s=dt, target_deg=target, duration_s=duration,
+                               max_vpp=max_vpp, overshoot_max_deg=rp["overshoot_max_deg"],
+                               quantile=rp["robust_quantile"],
+                               settling_band=params["metrics"]["settling_band"],
+                               recorded=recorded, anti_windup=rp["anti_windup"],
+                               pi_form=rp["pi_form"]).to_dict()
 
 
 def analyze(session: Session, *, params: dict | None = None) -> SessionAnalysis:
@@ -412,7 +438,7 @@ def analyze(session: Session, *, params: dict | None = None) -> SessionAnalysis:
 
     plant = _session_plant(prepared, fits)
     ident = _identify(prepared, metrics, fits, params)
-    design_doc, recommended, rec = _design(plant, prepared, params, max_vpp)
+    design_doc, recommended, rec = _design(plant, prepared, params, max_vpp, fits)
     trials = []
     for p in prepared:
         tid = p.trial.id

@@ -196,6 +196,13 @@ class ReplayParams:
     """Discrete PI law: ip (the source's I-P law), error (PI on the error) or isa."""
     overshoot_max_deg: float = param(2.0, ge=0)
     """Largest predicted overshoot of a recommended PI, degrees."""
+    robust_draws: int = param(200, ge=20)
+    """Plant draws (session plant's covariance and the per-trial spread) every candidate is
+    replayed on for the robust recommendation."""
+    robust_quantile: float = param(0.9, gt=0, lt=1)
+    """Share of the draws whose overshoot must stay within overshoot_max_deg."""
+    robust_seed: int = param(0, ge=0)
+    """Seed of the draws (the analysis is reproducible)."""
 
 
 @dataclass(frozen=True)

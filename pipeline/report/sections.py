@@ -63,6 +63,7 @@ SESSION_SECTIONS: list[Section] = [
     Section("plants", "Identified plants", sv.build_plants, "plants"),
     Section("pi-design", "PI design", sv.build_pi_design, "pi_design"),
     Section("recommended", "Recommended controller", sv.build_recommended, "recommended"),
+    Section("robust", "Predicted bands under plant uncertainty", sv.build_robust, "robust"),
     Section("replay", "Replay: recorded vs recommended controller", sv.build_replay, "replay"),
     Section("fatigue", "Fatigue: voltage rise per trial", sv.build_fatigue, "fatigue"),
     Section("conventions", "Thresholds and conventions", sv.build_conventions, "conventions"),

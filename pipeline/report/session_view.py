@@ -505,6 +505,36 @@ def build_recommended(view: SessionView) -> dict:
     return {"table": table(headers, rows, notes, row_classes=["recommended"]), "reason": None}
 
 
+def build_robust(view: SessionView) -> dict:
+    """Show the predicted 5-95 % bands of first passage and overshoot over the plant draws.
+
+    For the robust recommendation and every recorded setting (:mod:`pipeline.design.robust`).
+    """
+    robust = section(section(view.doc, "recommended"), "robust")
+    if not robust.get("candidates") and not robust.get("recorded"):
+        return {"table": None, "reason": robust.get("reason") or missing_reason(view.doc,
+                                                                                "recommended")}
+    notes = Notes()
+    why = str(robust.get("reason") or NO_REASON)
+    never = "never reached in the draws"
+    entries = [("recommended (robust)", robust.get("chosen"))]
+    entries += [(f"recorded, {tid}", c) for tid, c in (robust.get("recorded") or {}).items()]
+    rows = []
+    for label, c in entries:
+        c = c if isinstance(c, Mapping) else {}
+        p, o = section(c, "passage_s"), section(c, "overshoot_deg")
+        rows.append([text(label), notes.cell(c.get("kc"), why, 3), notes.cell(c.get("tc"), why, 3),
+                     notes.cell(p.get("p5"), never, 2), notes.cell(p.get("p50"), never, 2),
+                     notes.cell(p.get("p95"), never, 2), notes.cell(o.get("p5"), why, 2),
+                     notes.cell(o.get("p95"), why, 2), notes.cell(c.get("reached"), why, 2)])
+    headers = ["setting", f"Kc ({KC_UNIT})", "Tc (s)", "first passage 5 % (s)", "median (s)",
+               "95 % (s)", "overshoot 5 % (deg)", "overshoot 95 % (deg)",
+               "share of draws reaching"]
+    classes = ["recommended"] + [""] * (len(rows) - 1)
+    return {"table": table(headers, rows, notes, row_classes=classes),
+            "reason": None, "n_draws": robust.get("n_draws"), "criterion": robust.get("criterion")}
+
+
 # ---------------------------------------------------------------------------------------------
 # replay
 
