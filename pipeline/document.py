@@ -57,8 +57,8 @@ from pipeline.errors import FormatError
 
 SCHEMA = "fes-analysis/1"
 
-__all__ = ["SCHEMA", "Alignment", "ReplayComparison", "SessionAnalysis", "Smoothing", "TrialAnalysis", "Trajectory",
-           "Values", "Window", "validate"]
+__all__ = ["SCHEMA", "Alignment", "ReplayComparison", "SessionAnalysis", "Smoothing",
+           "Trajectory", "TrialAnalysis", "Values", "Window", "as_documents", "validate"]
 
 
 @cache

@@ -113,8 +113,10 @@ def test_columns_are_unique_with_units_and_digits():
     assert all(c.digits is None for c in COLUMNS if c.kind != "float")
     assert all(c.key in keys and column(c.key).shown is not None for c in map(column, REPORT_ORDER))
     assert [c.key for c in report_columns()] == list(REPORT_ORDER)
-    assert column("overshoot_pct").header == "overshoot, maximum (% of target)"
-    assert column("kc").header == "Kc (Vpp/(deg·s))"
+    # Labels are the owners' to change; the header is always label (unit), or the label alone.
+    pct = column("overshoot_pct")
+    assert pct.unit == "% of target" and pct.header == f"{pct.label} (% of target)"
+    assert type(pct)("x", "Kc", None, 2, "x").header == "Kc"
     with pytest.raises(KeyError, match="no column 'emd'"):
         column("emd")
     with pytest.raises(ValueError, match="digits are for float columns"):
