@@ -49,7 +49,6 @@ from pipeline.document import (
 )
 from pipeline.identify.convert import first_order_to_tf
 from pipeline.identify.first_order import fit_first_order
-from pipeline.identify.plant import HammersteinPlant, Plant
 from pipeline.identify.pooled import Experiment
 from pipeline.identify.session_plant import identify_session
 from pipeline.params import default_params, resolve_params  # noqa: F401  (re-exported)
@@ -202,10 +201,9 @@ def _arx_values(ident, skipped: dict, tid: str) -> Values:
     return Values(ident.arx_dict(tid))
 
 
-def _plant_tf(plant: dict | Plant | None, dt: float):
-    if isinstance(plant, Plant):
-        # Replay steps a nonlinear plant; linear ones run as difference equations.
-        return plant.stepper(dt) if isinstance(plant, HammersteinPlant) else plant.to_tf(dt)
+def _plant_tf(plant: dict | tuple | None, dt: float):
+    if isinstance(plant, tuple):  # (system, name) from SessionIdentification.replay_plant
+        return plant[0]
     if plant is None or plant.get("kp_deg_per_v") is None:
         return None
     return first_order_to_tf(plant["kp_deg_per_v"], plant["tp_s"], plant["delay_s"], dt)
@@ -225,7 +223,7 @@ def _replay_loop(p: _Prepared, tf, controller: dict, params: dict, max_vpp: floa
     return rel, res
 
 
-def _replay_recorded(p: _Prepared, theta: np.ndarray, plant: dict | Plant | None, params: dict,
+def _replay_recorded(p: _Prepared, theta: np.ndarray, plant: dict | tuple | None, params: dict,
                      max_vpp: float) -> tuple[ReplayComparison, tuple | None]:
     """Replay the trial's recorded controller on ``plant`` and compare it with the trial."""
     if p.trial.kind != "closed_loop":
@@ -243,7 +241,7 @@ def _replay_recorded(p: _Prepared, theta: np.ndarray, plant: dict | Plant | None
         reasons["r"] = res.message if not res.success else "replay or record is constant"
     if rmse is None:
         reasons["rmse_deg"] = res.message
-    name, source = ((plant.kind, "session (pooled)") if isinstance(plant, Plant)
+    name, source = ((plant[1], "session (pooled)") if isinstance(plant, tuple)
                     else (plant["model"], plant["source_trial"]))
     comparison = ReplayComparison(
         r=r, rmse_deg=rmse, reasons=reasons, plant=name,
@@ -296,7 +294,9 @@ def _trial(p: _Prepared, params: dict, *, metrics, fit, theta, ident, plant, rec
     """Build the typed analysis of one prepared trial from the stages' result objects."""
     tid = p.trial.id
     ident, skipped = ident
-    session_plant = None if ident is None else ident.session.plant
+    session_plant = None if ident is None or tid in skipped else ident.replay_plant(tid, p.dt)
+    if session_plant is not None and session_plant[0] is None:
+        session_plant = None
     replay_doc, recorded_replay = _replay_recorded(p, theta, session_plant, params, max_vpp)
     # The same replay on the trial's own fit separates "the session plant does not predict
     # this trial" (fatigue, a slipped goniometer) from "no first-order loop explains it".

@@ -248,28 +248,42 @@ class _ContinuousPlant(Plant):
         n = max(b.size, a.size)
         return control.tf(np.pad(b, (0, n - b.size)), np.pad(a, (0, n - a.size)), dt_s)
 
-    def stepper(self, dt_s: float) -> _Stepper:
-        """One-period stepping object for :func:`pipeline.replay.replay`."""
+    def stepper(self, dt_s: float, **drift) -> _Stepper:
+        """One-period stepping object for :func:`pipeline.replay.replay` (drift: see _Stepper)."""
         b, a = self.filter(dt_s)
-        return _Stepper(b, a)
+        return _Stepper(b, a, dt_s=dt_s, **drift)
 
 
 class _Stepper:
-    """``reset()`` / ``step(u_vpp) -> angle at the end of the period`` over an lfilter state."""
+    """``reset()`` / ``step(u_vpp) -> angle at the end of the period`` over an lfilter state.
 
-    def __init__(self, b, a, nonlinearity=None):
+    With ``gain_trend_per_min`` the input reaching the dynamics is scaled by ``1 + trend * tau``,
+    ``tau`` the stimulation clock in minutes: ``clock_min`` at reset, advanced by one period at
+    every step whose input exceeds ``u_on_vpp`` (the drift model of
+    :func:`pipeline.identify.pooled.fit_pooled`).
+    """
+
+    def __init__(self, b, a, nonlinearity=None, *, dt_s: float = 0.0,
+                 gain_trend_per_min: float = 0.0, clock_min: float = 0.0, u_on_vpp: float = 0.0):
         # b[0] == 0, so b[1:] gives y[k+1] from u[k]: the angle at the end of the period.
         self.b, self.a = np.asarray(b[1:], float), np.asarray(a, float)
         self.nonlinearity = nonlinearity
+        self.dt_min = dt_s / 60.0
+        self.trend, self.clock0, self.u_on = gain_trend_per_min, clock_min, u_on_vpp
         self.reset()
 
     def reset(self) -> None:
-        """Back to rest."""
+        """Back to rest (and the stimulation clock to its start)."""
         self.zi = np.zeros(max(self.a.size, self.b.size) - 1)
+        self.clock = self.clock0
 
     def step(self, u_vpp: float, antagonist_vpp: float = 0.0) -> float:  # noqa: ARG002
         """Apply ``u_vpp`` for one period; the angle at its end, degrees (antagonist ignored)."""
         u = float(u_vpp) if self.nonlinearity is None else float(self.nonlinearity(u_vpp))
+        if self.trend:
+            if u_vpp > self.u_on:
+                self.clock += self.dt_min
+            u *= 1.0 + self.trend * self.clock
         y, self.zi = signal.lfilter(self.b, self.a, [u], zi=self.zi)
         return float(y[0])
 
@@ -465,9 +479,9 @@ class ArxPlant(Plant):
         n = max(b.size, a.size)
         return control.tf(np.pad(b, (0, n - b.size)), np.pad(a, (0, n - a.size)), dt_s)
 
-    def stepper(self, dt_s: float) -> _Stepper:
-        """One-period stepping object for :func:`pipeline.replay.replay`."""
-        return _Stepper(*self.filter(dt_s))
+    def stepper(self, dt_s: float, **drift) -> _Stepper:
+        """One-period stepping object for :func:`pipeline.replay.replay` (drift: see _Stepper)."""
+        return _Stepper(*self.filter(dt_s), dt_s=dt_s, **drift)
 
     def to_dict(self) -> dict:
         """Plain-JSON form: polynomials, ``nk``, ``delay_s``, coefficient SEs."""
@@ -561,10 +575,11 @@ class HammersteinPlant(Plant):
         """Small-signal response above the threshold (and below saturation): the linear part's."""
         return self.linear.frequency_response(w_rad_s)
 
-    def stepper(self, dt_s: float) -> _Stepper:
+    def stepper(self, dt_s: float, **drift) -> _Stepper:
         """One-period stepping object (nonlinearity included) for :func:`pipeline.replay.replay`."""
         b, a = self.linear.filter(dt_s)
-        return _Stepper(b, a, nonlinearity=lambda u: self.effective_input(u)[()])
+        return _Stepper(b, a, nonlinearity=lambda u: self.effective_input(u)[()], dt_s=dt_s,
+                        **drift)
 
     def to_dict(self) -> dict:
         """Plain-JSON form: the linear part's fields, threshold and its SE, saturation."""

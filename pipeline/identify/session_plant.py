@@ -211,8 +211,14 @@ class DriftResult:
     gain_trend_se_pct_per_min : float or None
     gain_trend_ci95_pct_per_min : tuple of float or None
         ``trend -/+ 1.96 SE``.
+    plant : Plant or None
+        The drift fit's plant: the session's class refitted jointly with the trend, its gain
+        that at the session's first stimulation (clock 0).
+    gain_trend_per_min : float or None
+        The trend as a fraction per minute (``gain_trend_pct_per_min / 100``).
     per_trial : tuple of dict
-        ``trial``, ``stim_mid_min`` (session stimulation time at the trial's middle),
+        ``trial``, ``stim_start_min`` and ``stim_mid_min`` (session stimulation time before the
+        trial and at its middle),
         ``kp_deg_per_v``, ``kp_se_deg_per_v``, ``delay_s``, ``delay_se_s``: the trial's own gain
         and delay, the other parameters held at the session plant's.
     reasons : dict
@@ -226,6 +232,14 @@ class DriftResult:
     per_trial: tuple
     reasons: dict = field(default_factory=dict)
     params: dict = field(default_factory=dict)
+    plant: Plant | None = None
+    gain_trend_per_min: float | None = None
+
+    @property
+    def significant(self) -> bool:
+        """True when the 95 % interval of the trend excludes zero."""
+        ci = self.gain_trend_ci95_pct_per_min
+        return ci is not None and (ci[0] > 0.0 or ci[1] < 0.0)
 
     def to_dict(self) -> dict:
         """Plain-JSON form (the ``drift`` object of ``analysis.json``)."""
@@ -233,6 +247,8 @@ class DriftResult:
         return {"model": self.model, "gain_trend_pct_per_min": self.gain_trend_pct_per_min,
                 "gain_trend_se_pct_per_min": self.gain_trend_se_pct_per_min,
                 "gain_trend_ci95_pct_per_min": None if ci is None else list(ci),
+                "significant": self.significant,
+                "plant": None if self.plant is None else self.plant.to_dict(),
                 "per_trial": [dict(r) for r in self.per_trial], "reasons": dict(self.reasons)}
 
 
@@ -308,9 +324,11 @@ def fit_drift(experiments, plant: Plant, *, u_on_vpp: float = 0.0,
     for e in exps:
         k, k_se, d, d_se = _trial_gain_delay(cont, e, min(hi, e.dt_s * (e.y_deg.size - 3)))
         mid = (e.stim_before_s + 0.5 * e.stim_s) / 60.0
-        rows.append({"trial": e.label, "stim_mid_min": mid, "kp_deg_per_v": k,
+        rows.append({"trial": e.label, "stim_start_min": e.stim_before_s / 60.0,
+                     "stim_mid_min": mid, "kp_deg_per_v": k,
                      "kp_se_deg_per_v": k_se, "delay_s": d, "delay_se_s": d_se})
-    return DriftResult(model, pct, se, ci, tuple(rows), reasons=reasons,
+    return DriftResult(model, pct, se, ci, tuple(rows), reasons=reasons, plant=trend.plant,
+                       gain_trend_per_min=trend.gain_trend_per_min,
                        params={"clock": "session stimulation time, minutes (u > u_on_vpp)",
                                "u_on_vpp": u_on_vpp, "ci": "trend -/+ 1.96 SE",
                                "per_trial": "gain and delay refitted per trial, the other "
@@ -354,6 +372,28 @@ class SessionIdentification:
         why = sel or "no ARX for this trial"
         return {"nk": None, "arx_delay_s": None, "val_fit_pct": None,
                 "reasons": {"nk": why, "arx_delay_s": why, "val_fit_pct": why}}
+
+    def replay_plant(self, label: str, dt_s: float):
+        """Return ``(system, name)`` the recorded controller of trial ``label`` is replayed on.
+
+        The session plant, or, when the session's gain trend is significant (its 95 % interval
+        excludes zero) and was fitted with the session's class, the drift fit's plant with the
+        trend running on the stimulation clock from the trial's start: the session model at the
+        trial's place in the session. ``system`` is a python-control transfer function or a
+        stepping object (:func:`pipeline.replay.replay` takes both); None without a plant.
+        """
+        plant = self.session.plant
+        if plant is None:
+            return None, None
+        d, row = self.drift, self.drift_row(label)
+        if (d is not None and d.significant and d.plant is not None and row is not None
+                and d.plant.kind == plant.kind):
+            return (d.plant.stepper(dt_s, gain_trend_per_min=d.gain_trend_per_min,
+                                    clock_min=row["stim_start_min"]),
+                    f"{plant.kind} with its gain trend")
+        if isinstance(plant, HammersteinPlant):
+            return plant.stepper(dt_s), plant.kind
+        return plant.to_tf(dt_s), plant.kind
 
     def drift_row(self, label: str) -> dict | None:
         """Return the trial's own gain and delay (the drift table's row), or None."""

@@ -161,3 +161,23 @@ def test_drift_trend_and_per_trial_gains_fall_with_fatigue():
     steady = fit_drift(_sessions([FirstOrderPlant(0.3, 1.2, 0.4)])[0], plant)
     lo, hi = steady.gain_trend_ci95_pct_per_min
     assert lo < 0.0 < hi or abs(steady.gain_trend_pct_per_min) < 1.0
+
+
+def test_replay_plant_runs_the_gain_trend_from_the_trial_start():
+    from pipeline.identify.session_plant import identify_session
+
+    s = _sessions([FirstOrderPlant(0.3, 1.2, 0.4)], drift_per_min=-0.3)[0]
+    ident = identify_session(s, classes=("first_order",))
+    assert ident.drift.significant
+    system, name = ident.replay_plant("cl2", 0.05)
+    assert name == "first_order with its gain trend"
+    e = s[2]
+    expected = simulate_experiments(ident.drift.plant, [e],
+                                    drift_per_min=ident.drift.gain_trend_per_min)[0]
+    system.reset()
+    stepped = [0.0] + [system.step(u) for u in e.u_vpp[:-1]]
+    np.testing.assert_allclose(stepped, expected, atol=1e-9)
+    steady = identify_session(_sessions([FirstOrderPlant(0.3, 1.2, 0.4)])[0],
+                              classes=("first_order",))
+    if not steady.drift.significant:
+        assert steady.replay_plant("cl2", 0.05)[1] == "first_order"
