@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import signal
 
-from .arx import DELAY_CONVENTION
+from .arx import _ONE_BLAS_THREAD, DELAY_CONVENTION
 from .plant import ArxPlant
 from .pooled import Experiment, as_experiments
 from .validation import fit_percent
@@ -124,9 +124,8 @@ def arx_design(exps: list[Experiment], na: int, nb: int, nk: int):
         rows = np.arange(n0, e.y_deg.size)
         if rows.size == 0:
             continue
-        cols = [-e.y_deg[rows - i] for i in range(1, na + 1)]
-        cols += [e.u_vpp[rows - nk - j] for j in range(nb)]
-        phis.append(np.column_stack(cols))
+        lags_y, lags_u = np.arange(1, na + 1), nk + np.arange(nb)
+        phis.append(np.hstack([-e.y_deg[rows[:, None] - lags_y], e.u_vpp[rows[:, None] - lags_u]]))
         ys.append(e.y_deg[rows])
     if not phis:
         raise ValueError(f"every trial is shorter than n0 = {n0} samples")
@@ -134,6 +133,19 @@ def arx_design(exps: list[Experiment], na: int, nb: int, nk: int):
 
 
 def _ls(phi, y):
+    """Least squares through the column-scaled normal equations (d <= 8 columns, N rows).
+
+    Far cheaper than an SVD of the N x d regressor; falls back to ``lstsq`` when the scaled
+    Gram matrix is ill-conditioned (its condition number is the regressor's squared).
+    """
+    norms = np.linalg.norm(phi, axis=0)
+    if np.all(norms > 0):
+        ps = phi / norms
+        gram = ps.T @ ps
+        if np.linalg.cond(gram) < 1e12:
+            theta = np.linalg.solve(gram, ps.T @ y) / norms
+            resid = y - phi @ theta
+            return theta, float(resid @ resid)
     theta, *_ = np.linalg.lstsq(phi, y, rcond=None)
     resid = y - phi @ theta
     return theta, float(resid @ resid)
@@ -202,11 +214,13 @@ def _candidate(est, val, na, nb, nk):
         row["reason"] = "simulation on the validation trials is not finite"
     sigma2 = rss / (n - d) if n > d else math.nan
     cov = None
-    if math.isfinite(sigma2) and np.linalg.cond(phi) < 1e10:
-        cov = sigma2 * np.linalg.inv(phi.T @ phi)
+    gram = phi.T @ phi
+    if math.isfinite(sigma2) and np.linalg.cond(gram) < 1e20:
+        cov = sigma2 * np.linalg.inv(gram)
     return row, (a, b, cov)
 
 
+@_ONE_BLAS_THREAD
 def select_arx_delay_first(estimation, validation=None, *, dt_s: float | None = None,
                            na=range(1, 5), nb=range(1, 5), nk=None, max_delay_s: float = 2.0,
                            delay_na: int = 2, delay_nb: int = 1, delay_loss: str = "simulation",

@@ -33,6 +33,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy import optimize, signal
 
+from .arx import _ONE_BLAS_THREAD
 from .plant import FirstOrderPlant, HammersteinPlant, Plant, SecondOrderPlant
 from .validation import fit_percent
 
@@ -379,6 +380,7 @@ def _warnings(theta, names, lo, hi, res, fit, p):
     return out
 
 
+@_ONE_BLAS_THREAD
 def fit_pooled(experiments, model: str = "first_order", *, linear: str = "first_order",
                drift: bool = False, delay_bounds_s=(0.0, 2.0), tp_bounds_s=(1e-3, 60.0),
                wn_bounds_rad_s=(0.01, 100.0), zeta_bounds=(0.05, 10.0),

@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 
-__all__ = ["identification_tables"]
+__all__ = ["build_identification", "identification_tables"]
 
 _DASH = "—"
 _CLASS_NAMES = {"first_order": "first order + delay", "second_order": "second order + delay",
@@ -173,3 +173,13 @@ def identification_tables(doc: Mapping) -> dict:
     return {"available": True, "reason": None, "classes": _class_table(sp),
             "plant": _plant_table(sp), "drift": None if drift is None else _drift_table(drift),
             "arx": _arx_table(doc)}
+
+
+def build_identification(view) -> dict:
+    """Return the identification section's values for a report page's session view.
+
+    The builder of the ``identification`` entry of
+    :data:`pipeline.report.sections.SESSION_SECTIONS`: :func:`identification_tables` of the
+    view's analysis document.
+    """
+    return identification_tables(view.doc)

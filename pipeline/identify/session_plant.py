@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import optimize
 
+from .arx import _ONE_BLAS_THREAD
 from .delay_arx import ArxDelaySelection, select_arx_delay_first
 from .plant import ArxPlant, HammersteinPlant, Plant
 from .pooled import (
@@ -401,6 +402,7 @@ class SessionIdentification:
         return rows.get(label)
 
 
+@_ONE_BLAS_THREAD
 def identify_session(experiments, *, classes=CLASSES, margin_pct: float = 1.0,
                      fit_kw: dict | None = None, arx_kw: dict | None = None,
                      first_order_delays: dict | None = None) -> SessionIdentification:

@@ -10,6 +10,10 @@ SIPPY scan takes minutes, so we time that same per-candidate work on SUBSET cand
 the grid and extrapolate linearly to 160 (each candidate's cost is the same per-row loop),
 and check that the coefficients agree to 1e-8. Target: ratio >= 100.
 
+The analysis selects ARX models delay first (``select_arx_delay_first``: ARX(2, 1) over nk = 1..10,
+then the 16 (na, nb) at the chosen nk, each simulated on a validation record). It is timed too,
+against SIPPY's per-candidate cost on those same 26 candidates (the linear extrapolation above).
+
 Run with ``make bench`` or ``python tests/benchmarks/bench_arx_scan.py``. Prints, never asserts a
 time.
 """
@@ -23,6 +27,8 @@ from _util import wall_time
 from scipy import signal
 
 from pipeline.identify import fit_arx, select_arx
+from pipeline.identify.delay_arx import select_arx_delay_first
+from pipeline.identify.pooled import Experiment
 
 N_SAMPLES = 100_000
 GRID = {"na": range(1, 5), "nb": range(1, 5), "nk": range(1, 11)}
@@ -61,7 +67,18 @@ def run(n: int = N_SAMPLES) -> dict:
         fit = fit_arx(u, y, na, nb, nk)
         worst = max(worst, float(np.max(np.abs(fit.a - den[: na + 1]))),
                     float(np.max(np.abs(fit.b - num[nk - 1: nk - 1 + nb]))))
+    half = n // 2
+    est, val = Experiment(u[:half], y[:half], 0.01), Experiment(u[half:], y[half:], 0.01)
+    t_delay_first, sel_df = wall_time(
+        lambda: select_arx_delay_first(est, val, nk=GRID["nk"], na=GRID["na"], nb=GRID["nb"]),
+        REPEATS)
+    n_df = len(sel_df.delay_scan) + len(sel_df.candidates)
+    # SIPPY on the same candidates, at its per-candidate cost on the full record scaled to half.
+    t_sippy_df = t_subset / len(SUBSET) * n_df * 0.5
     return {"n_samples": n, "n_models": n_models, "ours_s": t_ours, "sippy_subset_s": t_subset,
+            "delay_first_s": t_delay_first, "delay_first_models": n_df,
+            "delay_first_ratio": t_sippy_df / t_delay_first,
+            "delay_first_best": (sel_df.plant.a.size - 1, sel_df.plant.b.size, sel_df.nk),
             "sippy_subset_models": len(SUBSET), "sippy_extrapolated_s": t_sippy,
             "ratio": t_sippy / t_ours, "max_coef_diff": worst,
             "best": (sel.best.na, sel.best.nb, sel.best.nk)}
@@ -75,6 +92,11 @@ def test_bench_arx_scan():
           f"{r['sippy_extrapolated_s']:.0f} s extrapolated linearly to {r['n_models']}; "
           f"ratio {r['ratio']:.0f}x (target >= 100x); max |coef diff| on the subset "
           f"{r['max_coef_diff']:.1e}; best (na, nb, nk) = {r['best']}")
+    print(f"delay-first selection ({r['delay_first_models']} candidates on half the record, each "
+          f"simulated on the other half): {r['delay_first_s']:.3f} s; SIPPY on the same "
+          f"candidates ~{r['delay_first_ratio'] * r['delay_first_s']:.0f} s; ratio "
+          f"{r['delay_first_ratio']:.0f}x (target >= 100x); chosen (na, nb, nk) = "
+          f"{r['delay_first_best']}")
 
 
 if __name__ == "__main__":
