@@ -38,7 +38,6 @@ from pipeline.run.cache import StageMemory, sha256_file, sha256_json
 from pipeline.run.executors import Executor, default_jobs
 from pipeline.run.plan import (
     SessionTask,
-    check_names,
     orphans,
     output_kinds,
     plan_from_out,
@@ -718,9 +717,7 @@ def _validate_one(folder: Path) -> ValidateResult:
     sink: list[str] = []
     with _capture(sink):
         try:
-            manifest = read_manifest(folder)
-            check_names(manifest)  # what fes run would refuse, validate reports
-            check_session(manifest)
+            check_session(read_manifest(folder))
             status, error = "ok", None
         except Exception as exc:
             status, error = "failed", describe_error(exc)[0]

@@ -18,10 +18,6 @@ from pipeline.errors import ManifestError
 from pipeline.run.cache import sha256_file, sha256_json
 from pipeline.run.record import SessionResult, StageLogEntry, describe_error
 
-# A name becomes a folder and, with a suffix and a temporary-name prefix, a file name: keep it
-# well inside the 255-byte limit of common file systems.
-MAX_NAME_BYTES = 200
-
 
 @dataclass(frozen=True)
 class SessionTask:
@@ -61,37 +57,6 @@ class SessionTask:
     dry: bool = False
 
 
-def name_problem(value) -> str | None:
-    """Why ``value`` cannot be an output folder or file name, or None."""
-    if not isinstance(value, str) or not value or value in (".", ".."):
-        return "is empty or not a name"
-    if any(c in value for c in "/\\") or any(ord(c) < 32 or ord(c) == 127 for c in value):
-        return "contains a path separator or a control character"
-    if is_temp_name(value) or value.startswith("."):
-        return "starts with '.' (reserved for temporary and hidden files)"
-    try:
-        size = len(value.encode("utf-8"))
-    except UnicodeEncodeError:
-        return "is not valid Unicode text"
-    if size > MAX_NAME_BYTES:
-        return f"is {size} bytes long (at most {MAX_NAME_BYTES})"
-    return None
-
-
-def check_names(manifest) -> None:
-    """Raise ``ManifestError`` when the volunteer or session name cannot be an output name."""
-    _check_name(manifest.volunteer, manifest.path, "volunteer")
-    _check_name(manifest.name, manifest.path, "session folder")
-
-
-def _check_name(value, manifest_path: Path, key: str) -> None:
-    problem = name_problem(value)
-    if problem is not None:
-        shown = repr(value) if len(repr(value)) <= 60 else repr(value)[:57] + "..."
-        raise ManifestError(manifest_path, key, f"{shown} cannot be used as a folder name: "
-                                                f"it {problem}")
-
-
 def _failed_manifest(folder: Path, exc: Exception) -> SessionResult:
     error, frames = describe_error(exc)
     toml = folder / "session.toml"
@@ -119,8 +84,8 @@ def plan_from_root(root: Path) -> tuple[list[dict], list[SessionResult]]:
     for folder in discover_sessions(root):
         folder = Path(folder)
         try:
+            # read_manifest checks that the volunteer id and folder name can name outputs
             manifest = read_manifest(folder)
-            check_names(manifest)
             name = manifest.name
             key = (manifest.volunteer, name)
             if key in seen:
@@ -139,10 +104,13 @@ def plan_from_root(root: Path) -> tuple[list[dict], list[SessionResult]]:
 
 def plan_from_out(out: Path) -> list[dict]:
     """Sessions already ingested: ``OUT/mcap/<volunteer>/<session>.mcap``."""
+    from pipeline.session import _name_problem  # the manifest's one naming rule
+
     return [
         {"volunteer": p.parent.name, "session": p.stem, "path": p, "manifest": None}
         for p in sorted((out / "mcap").glob("*/*.mcap"))
-        if not is_temp_name(p.name) and name_problem(p.stem) is None
+        if not is_temp_name(p.name) and _name_problem(p.parent.name) is None
+        and _name_problem(p.stem) is None
     ]
 
 
