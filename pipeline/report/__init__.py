@@ -39,12 +39,13 @@ def build_reports(docs: Sequence[Mapping], *, trials_df=None, corr_df=None, tren
     context : dict, optional
         See :mod:`pipeline.report.html`.
     """
-    from pipeline.analysis import cohort
     from pipeline.report import html, tables
 
     trials_df = tables.trials_table(docs) if trials_df is None else trials_df
     corr_df = tables.correlation_table(docs) if corr_df is None else corr_df
     if trends_df is None or groups_df is None:
+        from pipeline.analysis import cohort  # statsmodels: imported only when needed
+
         trends, groups = cohort.cohort_tables(trials_df)
         trends_df = trends if trends_df is None else trends_df
         groups_df = groups if groups_df is None else groups_df

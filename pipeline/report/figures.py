@@ -444,7 +444,14 @@ def trends_figure(panels: Sequence[Mapping], *, title: str) -> Figure:
     """
     ncols = 2 if len(panels) <= 4 else 3
     nrows = max(1, math.ceil(len(panels) / ncols))
-    fig, axes = new_figure(10, 3.2 * nrows + 0.8, nrows=nrows, ncols=ncols, squeeze=False)
+    height = 3.0 * nrows + 0.8
+    # Fixed margins instead of the constrained layout: with a dozen panels that layout costs
+    # more than drawing them, and equal small panels need no solver.
+    fig = Figure(figsize=(10, height))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(nrows, ncols, squeeze=False)
+    fig.subplots_adjust(left=0.07, right=0.98, bottom=0.7 / height, top=1 - 0.75 / height,
+                        wspace=0.32, hspace=0.75)
     for ax in axes.ravel()[len(panels):]:
         ax.set_visible(False)
     for ax, panel in zip(axes.ravel(), panels, strict=False):

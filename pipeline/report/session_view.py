@@ -68,6 +68,11 @@ class SessionView:
         return [t for t in self.doc.get("trials") or () if isinstance(t, Mapping)]
 
     @cached_property
+    def typed_closed(self) -> list:
+        """The closed-loop trials of :attr:`typed`."""
+        return [t for t in self.typed.trials if t.kind == "closed_loop"]
+
+    @cached_property
     def closed(self) -> list[Mapping]:
         """The closed-loop trials."""
         return [t for t in self.trials if t.get("kind") == "closed_loop"]
@@ -140,6 +145,32 @@ def metric_reason(trial: Mapping, part: str, key: str) -> str:
     return NO_REASON
 
 
+def typed_reason(trial, part: str, key: str) -> str:
+    """Return why ``key`` of a typed trial's ``part`` is missing (as :func:`metric_reason`).
+
+    Parameters
+    ----------
+    trial : pipeline.document.TrialAnalysis
+        The trial.
+    part : str
+        Its section (``metrics``, ``first_order``, ``arx``, ``replay``, ``replay_own``).
+    key : str
+        The member.
+    """
+    values = getattr(trial, part)
+    why = values.reason(key) if values is not None else None
+    if why:
+        return str(why)
+    if part == "metrics" and trial.kind == "open_loop" and key != "emd_s":
+        return _OPEN_LOOP_REASON
+    if values is None:
+        reasons = trial.extra.get("reasons")
+        extra = reasons.get(part) if isinstance(reasons, Mapping) else None
+        return (f"not available: analysis.json has no {part} for this trial"
+                + (f" ({extra})" if extra else ""))
+    return NO_REASON
+
+
 def _cells(notes: Notes, part: Mapping, keys, reason) -> list[dict]:
     """One cell per ``(key, digits)`` of ``part``; ``reason(key)`` explains a missing value."""
     return [notes.cell(part.get(key), reason(key), digits) for key, digits in keys]
@@ -205,17 +236,17 @@ def build_data_quality(view: SessionView) -> dict:
     """List every suspected goniometer slip (flagged, not corrected) and every trial warning."""
     rows, warnings = [], []
     cell = Notes().cell  # the detector always gives all three numbers: no footnotes needed
-    for trial in view.trials:
-        onset = trial.get("stim_on_s")
-        for slip in trial.get("slips") or ():
+    for trial in view.typed.trials:
+        onset = trial.stim_on_s
+        for slip in trial.slips or ():
             t_s = slip.get("t_s")
             rel = None if cells.is_missing(t_s) or cells.is_missing(onset) else t_s - onset
             step = slip.get("step_deg")
-            rows.append([text(trial.get("trial")), cell(t_s, 3), cell(rel, 3),
+            rows.append([text(trial.trial), cell(t_s, 3), cell(rel, 3),
                          {**cell(step), "text": cells.DASH if cells.is_missing(step)
                           else f"{step:+.2f}"},
                          cell(slip.get("score"), 1)])
-        warnings += [f"{trial.get('trial')}: {w}" for w in trial.get("warnings") or ()]
+        warnings += [f"{trial.trial}: {w}" for w in trial.warnings]
     return {"slips": table(["Test", "time (s, trial clock)", "time from onset (s)",
                             "step (deg)", "score"], rows) if rows else None,
             "warnings": warnings}
@@ -232,10 +263,10 @@ def build_overlay(view: SessionView) -> dict:
 
 def build_fatigue(view: SessionView) -> dict:
     """ΔV per closed-loop trial (figures stage), with why a bar can be negative."""
-    negative = [str(t.get("trial")) for t in view.closed
+    negative = [t.trial for t in view.typed_closed
                 if any(isinstance(v, int | float) and v < 0
-                       for v in (section(t, "metrics").get("delta_v_vpp"),
-                                 section(t, "metrics").get("delta_v_measured_vpp")))]
+                       for v in (t.metrics.get("delta_v_vpp"),
+                                 t.metrics.get("delta_v_measured_vpp")))]
     return {"figure": view.figures.get("fatigue"), "negative": negative,
             "inclusion": view.closed_inclusion}
 
@@ -323,16 +354,15 @@ def build_correlation(view: SessionView) -> dict:
 FIT_CELLS = (("kp_deg_per_v", 3), ("tp_s", 2), ("delay_s", 2), ("fit_pct", 1))
 
 
-def _plant_table(doc: Mapping) -> dict | None:
-    plant = section(doc, "plant")
-    if not plant:
+def _plant_table(view: SessionView) -> dict | None:
+    plant = view.typed.plant
+    if plant is None or not plant.keys():
         return None
     notes = Notes()
-    reasons = section(plant, "reasons")
     rows = [[text(plant.get("source_trial")),
              *_cells(notes, plant, FIT_CELLS + (("kp_rule_deg_per_v", 3), ("tp_rule_s", 2),
                                                 ("rule_fit_pct", 1)),
-                     lambda key: reasons.get(key, NO_REASON))]]
+                     lambda key: plant.reason(key) or NO_REASON)]]
     headers = ["identified on", "Kp (deg/Vpp)", "Tp (s)", "delay (s)", "fit (%)",
                "Kp rule (deg/Vpp)", "Tp rule (s)", "rule fit (%)"]
     return table(headers, rows, notes)
@@ -343,29 +373,34 @@ def _fits_tables(view: SessionView) -> tuple[dict, dict]:
     notes, one_notes = Notes(), Notes()
     rows, one_step = [], []
     one = column("arx_fit_one_step_pct")
-    for trial, typed_trial in zip(view.trials, view.typed.trials, strict=True):
-        fo, arx = section(trial, "first_order"), section(trial, "arx")
-        val = section(arx, "validation")
+    for typed_trial in view.typed.trials:
+        fo = typed_trial.first_order if typed_trial.first_order is not None else {}
+        arx = typed_trial.arx
+        val = (arx.get("validation") if arx is not None else None) or {}
 
-        def fr(key, t=trial):
-            return metric_reason(t, "first_order", key)
+        def fr(key, t=typed_trial):
+            return typed_reason(t, "first_order", key)
 
-        def ar(key, t=trial):
-            return metric_reason(t, "arx", key)
+        def ar(key, t=typed_trial):
+            return typed_reason(t, "arx", key)
+
+        def arx_member(key, a=arx):
+            return None if a is None else a.get(key)
 
         rows.append([
-            text(trial.get("trial")), kind_cell(trial.get("kind")),
+            text(typed_trial.trial), kind_cell(typed_trial.kind),
             *_cells(notes, fo, FIT_CELLS + (("kp_rule_deg_per_v", 3), ("tp_rule_s", 2)), fr),
-            notes.cell(arx.get("na") if arx else None, ar("na")),
-            notes.cell(arx.get("nb") if arx else None, ar("nb")),
-            notes.cell(arx.get("nk") if arx else None, ar("nk")),
-            notes.cell(arx.get("fit_pct"), ar("fit_pct"), 1),
+            notes.cell(arx_member("na"), ar("na")),
+            notes.cell(arx_member("nb"), ar("nb")),
+            notes.cell(arx_member("nk"), ar("nk")),
+            notes.cell(arx_member("fit_pct"), ar("fit_pct"), 1),
             text(val.get("trial")),
-            notes.cell(val.get("fit_pct"), "no validation trial" if arx else ar("fit_pct"), 1),
+            notes.cell(val.get("fit_pct"), "no validation trial" if arx is not None
+                       else ar("fit_pct"), 1),
             # e.g. a delay at its bound: the estimate is the bound, not the plant's
             text("; ".join(fo.get("warnings") or ()) or "none"),
         ])
-        one_step.append([text(trial.get("trial")),
+        one_step.append([text(typed_trial.trial),
                          one_notes.cell(one.value(view.typed, typed_trial),
                                         one.reason(view.typed, typed_trial) or ar(one.key), 1)])
     headers = ["Test", "kind", "Kp (deg/Vpp)", "Tp (s)", "delay (s)", "fit (%)",
@@ -379,7 +414,7 @@ def build_plants(view: SessionView) -> dict:
     """Session plant, every trial's fits, the one-step predictions apart, measured vs model."""
     fits, one_step = _fits_tables(view)
     model = view.figures.get("model")
-    return {"plant_table": _plant_table(view.doc),
+    return {"plant_table": _plant_table(view),
             "plant_reason": missing_reason(view.doc, "plant"), "fits_table": fits,
             "one_step_table": one_step, "figure": model,
             "model_trial": view.figures.get("model_trial"), "session": view.doc.get("session")}
@@ -543,19 +578,24 @@ def build_replay(view: SessionView) -> dict:
     """Show the recorded controller replayed on the session plant and on the trial's own fit."""
     notes = Notes()
     rows = []
-    for trial in view.closed:
-        rep, own = section(trial, "replay"), section(trial, "replay_own")
-        saturated = rep.get("saturated_fraction")
-        rows.append([text(trial.get("trial")), text(rep.get("plant")),
-                     text(rep.get("plant_trial")),
-                     notes.cell(rep.get("r"), metric_reason(trial, "replay", "r"), 3),
-                     notes.cell(rep.get("rmse_deg"), metric_reason(trial, "replay", "rmse_deg")),
-                     notes.cell(own.get("r"), metric_reason(trial, "replay_own", "r"), 3),
-                     notes.cell(own.get("rmse_deg"),
-                                metric_reason(trial, "replay_own", "rmse_deg")),
+    for trial in view.typed_closed:
+        rep, own = trial.replay, trial.replay_own
+
+        def member(replay, name):
+            return None if replay is None else getattr(replay, name)
+
+        saturated = member(rep, "saturated_fraction")
+        rows.append([text(trial.trial), text(member(rep, "plant")),
+                     text(member(rep, "plant_trial")),
+                     notes.cell(member(rep, "r"), typed_reason(trial, "replay", "r"), 3),
+                     notes.cell(member(rep, "rmse_deg"),
+                                typed_reason(trial, "replay", "rmse_deg")),
+                     notes.cell(member(own, "r"), typed_reason(trial, "replay_own", "r"), 3),
+                     notes.cell(member(own, "rmse_deg"),
+                                typed_reason(trial, "replay_own", "rmse_deg")),
                      notes.cell(None if saturated is None else 100.0 * saturated,
                                 "not reported", 1),
-                     text(rep.get("message"))])
+                     text(member(rep, "message"))])
     headers = ["Test", "plant", "plant identified on", "r, session plant",
                "RMSE, session plant (deg)", "r, own fit", "RMSE, own fit (deg)",
                "saturated on session plant (% of samples)", "replay message"]
@@ -570,15 +610,16 @@ def build_replay(view: SessionView) -> dict:
 def _smoothing_table(view: SessionView) -> dict:
     notes = Notes()
     rows = []
-    for trial in view.trials:
-        sm = section(trial, "smoothing")
-        rows.append([text(trial.get("trial")), text(sm.get("model")),
-                     notes.cell(sm.get("q"), NO_REASON, 4), notes.cell(sm.get("r"), NO_REASON, 4),
-                     text(len(sm.get("gaps") or ())),
-                     notes.cell(trial.get("log_period_s"), NO_REASON, 3),
-                     notes.cell(trial.get("stim_on_s"), NO_REASON),
-                     notes.cell(trial.get("stim_off_s"), NO_REASON),
-                     text(trial.get("antagonist_ratio"))])
+    for trial in view.typed.trials:
+        sm = trial.smoothing
+        rows.append([text(trial.trial), text(None if sm is None else sm.model),
+                     notes.cell(None if sm is None else sm.q, NO_REASON, 4),
+                     notes.cell(None if sm is None else sm.r, NO_REASON, 4),
+                     text(0 if sm is None else len(sm.gaps)),
+                     notes.cell(trial.log_period_s, NO_REASON, 3),
+                     notes.cell(trial.stim_on_s, NO_REASON),
+                     notes.cell(trial.stim_off_s, NO_REASON),
+                     text(trial.antagonist_ratio)])
     return table(["Test", "smoother model", "q (process noise)", "r (measurement noise, deg²)",
                   "gaps", "log period (s)", "stim on (s)", "stim off (s)", "antagonist ratio"],
                  rows, notes)
@@ -601,8 +642,8 @@ def build_conventions(view: SessionView) -> dict:
         "which uses the measured previous angles and is near 100 % for any smooth record, is "
         "listed apart and is not a measure of fit.",
     ]
-    conventions = {str(section(t, "arx").get("delay_convention")) for t in view.trials
-                   if section(t, "arx").get("delay_convention")}
+    conventions = {str(t.arx.get("delay_convention")) for t in view.typed.trials
+                   if t.arx is not None and t.arx.get("delay_convention")}
     out += [f"ARX delay convention: {c}." for c in sorted(conventions)]
-    return {"conventions": out, "params": params_rows(view.doc.get("params")),
+    return {"conventions": out, "params": params_rows(view.typed.params),
             "smoothing_table": _smoothing_table(view)}
