@@ -265,6 +265,8 @@ def correlation_scale(values: np.ndarray) -> tuple[float, float]:
 
 #: Largest matrix whose values are written in the cells of the cohort heatmap.
 MAX_ANNOTATED = 20
+#: Most trial labels on each axis of the heatmap (every k-th trial is labelled beyond it).
+MAX_TICK_LABELS = 60
 
 
 @_plain_text
@@ -286,8 +288,11 @@ def heatmap_figure(labels: Sequence[str], matrix: np.ndarray, *, title: str) -> 
     cmap = matplotlib.colormaps["viridis"]
     im = ax.imshow(np.ma.masked_invalid(np.clip(values, lo, hi)), vmin=lo, vmax=hi, cmap=cmap)
     fontsize = 8 if n <= 12 else 6
-    ax.set_xticks(range(n), labels=list(labels), rotation=90, fontsize=fontsize)
-    ax.set_yticks(range(n), labels=list(labels), fontsize=fontsize)
+    # at most MAX_TICK_LABELS labels per axis: more would overlap (and cost seconds to lay out)
+    step = max(1, math.ceil(n / MAX_TICK_LABELS))
+    ticks = list(range(0, n, step))
+    ax.set_xticks(ticks, labels=[labels[i] for i in ticks], rotation=90, fontsize=fontsize)
+    ax.set_yticks(ticks, labels=[labels[i] for i in ticks], fontsize=fontsize)
     ax.set_xlabel("trial (volunteer/session/trial)")
     ax.set_ylabel("trial (volunteer/session/trial)")
     if n <= MAX_ANNOTATED:
