@@ -65,7 +65,8 @@ def _pm(value, se, digits: int) -> dict:
 
 
 def _table(headers, rows, notes: _Notes, caption: str) -> dict:
-    return {"headers": list(headers), "rows": rows, "notes": notes.items, "caption": caption}
+    return {"headers": list(headers), "rows": rows, "notes": notes.items, "caption": caption,
+            "row_classes": [""] * len(rows)}
 
 
 def _class_table(sp: Mapping) -> dict:

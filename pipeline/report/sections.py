@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
+from pipeline.identify.report import build_identification
 from pipeline.report import cohort_view as cv
 from pipeline.report import session_view as sv
 
@@ -61,6 +62,8 @@ SESSION_SECTIONS: list[Section] = [
             "overlay"),
     Section("correlation", "Within-{limb} correlation", sv.build_correlation, "correlation"),
     Section("plants", "Identified plants", sv.build_plants, "plants"),
+    Section("identification", "Session plant, drift and delay-true ARX", build_identification,
+            "identification"),
     Section("pi-design", "PI design", sv.build_pi_design, "pi_design"),
     Section("recommended", "Recommended controller", sv.build_recommended, "recommended"),
     Section("robust", "Predicted bands under plant uncertainty", sv.build_robust, "robust"),
