@@ -211,6 +211,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=_DEFAULT_SEED,
                    help=f"seed of every random draw (default {_DEFAULT_SEED}: with it, "
                         "--cohort example reproduces datasets/example byte for byte)")
+    p.add_argument("--law", choices=("ip", "pi", "isa"), default=None,
+                   help="souza2019 only: the control law the stimulator runs (default: the law "
+                        "the twin's calibration selected; docs/simulation.md)")
 
     p = sub.add_parser("design", help="controller design")
     design = p.add_subparsers(dest="design", required=True, metavar="METHOD")
@@ -374,7 +377,10 @@ def _cmd_simulate(args) -> int:
         raise _Usage(f"--out {args.out}: is a file; --out is the folder to write the cohort into")
     from pipeline.simulate import simulate_cohort
 
-    simulate_cohort(args.cohort, args.out, seed=args.seed)
+    if args.law is not None and args.cohort != "souza2019":
+        raise _Usage("--law applies to --cohort souza2019 only")
+    kwargs = {} if args.law is None else {"law": args.law}
+    simulate_cohort(args.cohort, args.out, seed=args.seed, **kwargs)
     if not args.quiet:
         print(f"cohort {args.cohort} (seed {args.seed}) written to {args.out}", file=sys.stderr)
     return EXIT_OK

@@ -51,6 +51,7 @@ class ArmParams:
                 raise ValueError(f"ArmParams.{name} must be > 0, got {getattr(self, name)}")
 
     def to_dict(self) -> dict:
+        """Return the fields as a plain dict (JSON-ready)."""
         return asdict(self)
 
 

@@ -38,19 +38,22 @@ from pipeline.simulate.instruments import (
 from pipeline.simulate.leg import (
     KneeBatch,
     ShankParams,
+    equilibrium_angle_deg,
     equilibrium_vpp,
     fatigue_after_rest,
     fatigue_factor,
     linearise,
+    physical_truth,
     rest_angle_rad,
 )
-from pipeline.simulate.stimulator import burst_times_s
+from pipeline.simulate.stimulator import CONTROL_LAWS, burst_times_s
 from pipeline.simulate.truth import (
     emd_threshold,
     fit_first_order_truth,
     open_loop_emd,
     trial_metrics,
 )
+from pipeline.simulate.twin import TWIN_RAMP_S, leg_key, twin_default_law, twin_leg, twin_legs
 
 __all__ = ["simulate_cohort", "write_sessions", "COHORTS", "TrialDef", "SessionDef", "souza2019_protocol",
            "example_protocol", "elbow_protocol"]
@@ -83,14 +86,15 @@ _CONDITIONS = {1: "tetraplegic", 2: "tetraplegic", 3: "paraplegic", 4: "tetraple
 # Hamstring fraction per q+i test (Tabela 32; test 21 is q+i with no ISQ given: 7 % assumed).
 _ISQ = {6: 0.064, 14: 0.085, 15: 0.085, 21: 0.07, 23: 0.09, 38: 0.075, 40: 0.035}
 # Stimulated durations of the prolonged tests (Tabelas 25-26, sec. 6.5); others about 30 s.
-_DURATION_S = {4: 40.0, 15: 93.0, 23: 66.0, 27: 98.0}
+_DURATION_S = {4: 40.0, 15: 93.0, 23: 66.0, 27: 98.0, 46: 50.0}
+# Test 46 settled at 45.4 s (Tabela 24), so it was stimulated for longer than the usual 30 s.
 # Dates the source does not give (V3, V7 right): assigned, and flagged in truth.json.
 _ASSIGNED_DATES = {(3, "right"): "2019-05-16", (3, "left"): "2019-05-17",
                    (7, "right"): "2019-05-29"}
 
-# Nominal leg per volunteer, found by a random search of the leg parameters that brings each
-# volunteer's simulated metrics near its rows of souza2019_tests.csv (see datasets/README.md);
-# every volunteer then draws its own leg around these values.
+# Nominal legs of the example cohort (the first random-search calibration of the souza2019
+# volunteers, before the per-leg twin of pipeline.simulate.calibrate); each example volunteer
+# draws its own leg around these values.
 _NOMINAL = {
     1: dict(m_max_nm=23.48, v_th_vpp=25.828, v_sat_vpp=223.003, tau_act_s=2.466, b_nms=2.281, emd_s=0.091),
     2: dict(m_max_nm=11.948, v_th_vpp=34.992, v_sat_vpp=242.135, tau_act_s=4.858, b_nms=4.009, emd_s=0.109),
@@ -104,6 +108,8 @@ _NOMINAL = {
     10: dict(m_max_nm=23.637, v_th_vpp=44.264, v_sat_vpp=215.634, tau_act_s=0.756, b_nms=4.446, emd_s=0.185),
     11: dict(m_max_nm=18.854, v_th_vpp=50.367, v_sat_vpp=234.866, tau_act_s=1.078, b_nms=3.939, emd_s=0.17),
 }
+
+_LAW_TEXT = {"ip": "PI I-P", "pi": "PI error-based,", "isa": "PI ISA form,"}
 
 # Custom log layout used by one session of each cohort (a lab with its own column names).
 CUSTOM_COLUMNS = {"time": "tempo_s", "angle": "goniometro_adc", "command": "quadriceps_V",
@@ -131,7 +137,10 @@ class SessionDef:
     """One session folder: who, when, which joint and side, how its logs are written, its trials.
 
     ``nominal`` holds the leg's nominal values (knee) or ``barbosa=(current_ma, subject)``
-    (elbow, a key of :data:`pipeline.simulate.elbow.BARBOSA_PLANTS`).
+    (elbow, a key of :data:`pipeline.simulate.elbow.BARBOSA_PLANTS`). ``law`` is the control law
+    the stimulator runs (:data:`pipeline.simulate.stimulator.CONTROL_LAWS`); ``ramp_s`` the
+    pulse generator's start ramp (None: drawn per session). ``twin`` marks a calibrated leg
+    (``nominal`` holds its fitted parameters, used as they are: :func:`twin_leg`).
     """
 
     volunteer: str
@@ -152,10 +161,15 @@ class SessionDef:
     scope_times: int = 20000
     nominal: dict = field(default_factory=dict)
     joint: str = "knee"
+    law: str = "ip"
+    ramp_s: float | None = None
+    twin: bool = False
 
     def __post_init__(self):
         if self.joint not in MUSCLES:
             raise ValueError(f"SessionDef.joint must be one of {sorted(MUSCLES)}, got {self.joint!r}")
+        if self.law not in CONTROL_LAWS:
+            raise ValueError(f"SessionDef.law must be one of {CONTROL_LAWS}, got {self.law!r}")
 
 
 def _souza_rows() -> list[dict]:
@@ -164,8 +178,21 @@ def _souza_rows() -> list[dict]:
     return list(csv.DictReader(text.splitlines()))
 
 
-def souza2019_protocol() -> list[SessionDef]:
-    """The 46 trials of Souza (2019), grouped into sessions by volunteer, leg and date."""
+def souza2019_protocol(law: str | None = None, legs: dict | None = None) -> list[SessionDef]:
+    """Build the 46 trials of Souza (2019), grouped into sessions by volunteer, leg and date.
+
+    Parameters
+    ----------
+    law : str, optional
+        Control law the stimulator runs (:data:`pipeline.simulate.stimulator.CONTROL_LAWS`);
+        default the calibrated one (:func:`pipeline.simulate.twin.twin_default_law`).
+    legs : dict, optional
+        Leg key -> fitted parameters (:func:`pipeline.simulate.twin.twin_leg`); default the
+        legs calibrated under ``law`` (package data).
+    """
+    law = twin_default_law() if law is None else law
+    if legs is None:
+        legs = twin_legs(law)
     groups: dict[tuple, list[dict]] = {}
     for row in _souza_rows():
         v, side = int(row["volunteer"]), row["leg"]
@@ -191,7 +218,8 @@ def souza2019_protocol() -> list[SessionDef]:
             sep="," if dotted else ";", decimal="." if dotted else ",",
             angle_unit="counts" if custom else "deg", columns=CUSTOM_COLUMNS if custom else None,
             declare_dialect=custom, comments=v in (1, 7),
-            date_assigned=not rows[0]["date"], nominal=_NOMINAL[v]))
+            date_assigned=not rows[0]["date"], nominal=legs[leg_key(v, side)], law=law,
+            ramp_s=TWIN_RAMP_S, twin=True))
     return sessions
 
 
@@ -219,11 +247,13 @@ def example_protocol() -> list[SessionDef]:
 
 
 def elbow_protocol() -> list[SessionDef]:
-    """Two healthy volunteers, one right-arm session each (Barbosa 2014 plants of subject 1 at
-    36 mA and subject 2 at 50 mA): a 30 s open-loop biceps step, then 45 s PI trials with the
+    """Build the elbow cohort: two healthy volunteers, one right-arm session each.
+
+    The Barbosa 2014 plants of subject 1 at 36 mA and subject 2 at 50 mA: a 30 s open-loop biceps step, then 45 s PI trials with the
     biceps alone and with the triceps as antagonist (40 % of the biceps voltage), target 45 deg.
     The PI settings (Kc Vpp/(deg s), Tc s) were chosen by a scan of the simulated arms: Tc near
-    the plants' dominant time constant, the slowest Kc that settles within the trial."""
+    the plants' dominant time constant, the slowest Kc that settles within the trial.
+    """
     def session(no, date, key, period, trials):
         return SessionDef(
             volunteer=f"E{no:02d}", volunteer_no=100 + no, name=f"{date}_right",
@@ -245,7 +275,7 @@ def elbow_protocol() -> list[SessionDef]:
 
 
 def _draw_arm(nominal: dict, rng: np.random.Generator) -> ArmParams:
-    """An arm: the session's Barbosa plant as printed, electrode and physiology drawn around it."""
+    """Draw an arm: the session's Barbosa plant as printed, electrode and physiology drawn around it."""
     plant = ElbowParams.from_barbosa(
         *nominal["barbosa"], delay_s=0.0, i_th_ma=float(rng.uniform(8.0, 12.0)),
         load_kohm=float(rng.uniform(0.9, 1.1)), triceps_gain=float(rng.uniform(0.6, 1.0)))
@@ -256,7 +286,7 @@ def _draw_arm(nominal: dict, rng: np.random.Generator) -> ArmParams:
 
 
 def _draw_leg(nominal: dict, rng: np.random.Generator) -> ShankParams:
-    """A leg around the volunteer's nominal values: anthropometry, passive and muscle properties."""
+    """Draw a leg around the volunteer's nominal values: anthropometry, passive and muscle properties."""
     def jitter(v, sd):
         return float(v * math.exp(rng.normal(0.0, sd)))
 
@@ -281,6 +311,7 @@ class _Planned:
 
     session: int
     trial: TrialDef
+    law: str
     rng: np.random.Generator
     leg: ShankParams | ArmParams
     gon: Goniometer
@@ -305,7 +336,10 @@ def _plan(sessions: list[SessionDef], seed: int):
     for si, s in enumerate(sessions):
         side_key = 0 if s.side == "right" else 1
         leg_rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(s.volunteer_no, side_key)))
-        leg = (_draw_arm if s.joint == "elbow" else _draw_leg)(s.nominal, leg_rng)
+        if s.twin:
+            leg = twin_leg(s.nominal)
+        else:
+            leg = (_draw_arm if s.joint == "elbow" else _draw_leg)(s.nominal, leg_rng)
         srng = np.random.default_rng(np.random.SeedSequence(
             seed, spawn_key=(s.volunteer_no, side_key, s.date.toordinal())))
         gon = Goniometer(zero_count=int(srng.integers(470, 560)),
@@ -315,6 +349,8 @@ def _plan(sessions: list[SessionDef], seed: int):
                  "skin_q": float(srng.uniform(0.8, 0.97)), "skin_h": float(srng.uniform(0.8, 0.97)),
                  "scope_noise_v": float(srng.uniform(0.03, 0.12)),
                  "tek_serial": f"C0{int(srng.integers(10000, 99999))}"}
+        if s.ramp_s is not None:
+            draws["ramp_s"] = float(s.ramp_s)  # drawn all the same: the stream stays as it was
         session_draws.append((leg, gon, draws))
         v_ol = (arm_equilibrium_vpp if s.joint == "elbow" else equilibrium_vpp)(
             OL_TARGET_DEG[s.joint], leg)
@@ -335,7 +371,7 @@ def _plan(sessions: list[SessionDef], seed: int):
             force = force_fluctuation(n_slots, SLOT_S, sd=leg.force_cv, tau_s=leg.force_tau_s,
                                       rng=trng)
             planned.append(_Planned(
-                session=si, trial=trial, rng=trng, leg=leg, gon=gon, ts_s=ts, n_rows=n_rows,
+                session=si, trial=trial, law=s.law, rng=trng, leg=leg, gon=gon, ts_s=ts, n_rows=n_rows,
                 k_on=k_on, n_stim=n_stim, v_ol=v_ol, ramp_s=draws["ramp_s"],
                 latency_s=float(trng.uniform(0.005, 0.03)), f0=fatigue, f_end=f_end,
                 start=clock, noise=noise, slip=slip, slips=slips, force=force))
@@ -370,7 +406,8 @@ def _batch(planned: list[_Planned]) -> BatchSpec:
         delay_s=col(lambda p: p.latency_s + p.leg.emd_s), f0=col(lambda p: p.f0),
         fatigue_min=col(lambda p: p.leg.fatigue_min), fatigue_tau_s=col(lambda p: p.leg.fatigue_tau_s),
         noise_deg=rows("noise"), slip_deg=rows("slip"), mount_deg=col(lambda p: p.gon.mount_deg),
-        deg_per_count=col(lambda p: p.gon.deg_per_count), force_noise=force)
+        deg_per_count=col(lambda p: p.gon.deg_per_count), force_noise=force,
+        law=col(lambda p: CONTROL_LAWS.index(p.law), np.int64))
 
 
 def _bursts(p: _Planned, u_rows: np.ndarray):
@@ -398,7 +435,7 @@ def _scope_capture(p: _Planned, tb, amp, draws, *, n_times: int, div_s: float, p
     noise = draws["scope_noise_v"]
     c1 = peak_detect(t0, dt_s, n_times, tb - t_trig, vq, noise_sd_v=noise, rng=rng)
     c2 = peak_detect(t0, dt_s, n_times, tb - t_trig, vh, noise_sd_v=noise * 0.5, rng=rng)
-    return t_trig, t0, dt_s, c1, c2
+    return t_trig, t0, dt_s, c1, c2, vq
 
 
 def _write_session(root: Path, s: SessionDef, trials: list[_Planned], result, cols: np.ndarray,
@@ -453,9 +490,12 @@ def _write_session(root: Path, s: SessionDef, trials: list[_Planned], result, co
             entry.update(target_deg=tr.target_deg, antagonist_ratio=tr.ratio,
                          controller={"type": "pi", "kc": tr.kc, "tc": tr.tc})
             scope_name = f"{tr.id}_scope.csv"
-            div_s = 10.0 if tr.stim_s > 45 else (4.0 if s.scope_times <= 10000 else 5.0)
-            t_trig, t0, dt_s, c1, c2 = _scope_capture(p, tb, amp, draws, n_times=s.scope_times,
-                                                       div_s=div_s, pre_div=1.0, trigger_v=1.0)
+            # the capture (10 divisions, one before the trigger) covers the whole stimulation
+            div_s = (20.0 if tr.stim_s > 85 else 10.0 if tr.stim_s > 45
+                     else 4.0 if s.scope_times <= 10000 else 5.0)
+            t_trig, t0, dt_s, c1, c2, vq = _scope_capture(
+                p, tb, amp, draws, n_times=s.scope_times, div_s=div_s, pre_div=1.0,
+                trigger_v=1.0)
             t_scope = t0 + dt_s * np.arange(s.scope_times)
             writers.write_rohde_schwarz_csv(
                 folder / scope_name, t_s=t_scope, channels={"C1": c1, "C2": c2},
@@ -463,13 +503,17 @@ def _write_session(root: Path, s: SessionDef, trials: list[_Planned], result, co
             entry["scope"] = {"file": scope_name, "format": "rohde_schwarz",
                               "channels": {"C1": agonist, "C2": antagonist}}
             truth["metrics"] = trial_metrics(t, result.angle_true_deg[:n, c], out,
-                                             tr.target_deg, t_on, t_off, recorded_deg=angle_meas)
+                                             tr.target_deg, t_on, t_off, recorded_deg=angle_meas,
+                                             envelope_t_s=tb, envelope_vpp=vq)
             truth["plant_at_target"] = plant_at(tr.target_deg, p.f0, tr.ratio)
+            if not elbow:
+                truth["physical"] = physical_truth(leg, tr.target_deg, latency_s=p.latency_s,
+                                                   fatigue=p.f0, ham_ratio=tr.ratio)
         else:
             scope_name = f"{tr.id}_CH1.CSV"
             n_pairs = 1250
-            t_trig, t0, dt_s, c1, _ = _scope_capture(p, tb, amp, draws, n_times=n_pairs,
-                                                      div_s=1.0, pre_div=1.0, trigger_v=1.0)
+            t_trig, t0, dt_s, c1, _, _ = _scope_capture(p, tb, amp, draws, n_times=n_pairs,
+                                                         div_s=1.0, pre_div=1.0, trigger_v=1.0)
             step = 50.0 / 25  # 8-bit scope: 25 levels per division at 50 V/div
             interleaved = np.empty(2 * n_pairs)
             interleaved[0::2] = quantise(np.clip(c1[0], -250, 250), step)
@@ -487,6 +531,13 @@ def _write_session(root: Path, s: SessionDef, trials: list[_Planned], result, co
             truth["first_order"] = fit_first_order_truth(t, out, rel)
             truth[f"plant_at_{OL_TARGET_DEG[s.joint]:.0f}deg"] = plant_at(OL_TARGET_DEG[s.joint],
                                                                        p.f0)
+            if not elbow:
+                # the operating point of the open-loop test: the angle its amplitude holds
+                theta_op = equilibrium_angle_deg(p.v_ol, leg, fatigue=p.f0)
+                if math.isnan(theta_op):  # held beyond the horizontal: no small-signal point
+                    theta_op = OL_TARGET_DEG[s.joint]
+                truth["physical"] = physical_truth(leg, theta_op, latency_s=p.latency_s,
+                                                   fatigue=p.f0)
         entry["log"] = log_name
         entry["start"] = p.start
         truth["scope"] = {"file": scope_name, "t0_trial_s": t_trig, "alignment_offset_s": t_trig,
@@ -522,7 +573,8 @@ def _write_session(root: Path, s: SessionDef, trials: list[_Planned], result, co
             "plant_fresh_at_30deg": plant_at(30.0)}),
         "goniometer": {**gon.to_dict(), "quantisation_step_deg": gon.deg_per_count},
         "stimulator": {"max_vpp": MAX_VPP, "burst_hz": BURST_HZ, "pulse_us": PULSE_US,
-                       "ramp_s": draws["ramp_s"], "controller": "PI I-P Tustin, no anti-windup"},
+                       "ramp_s": draws["ramp_s"], "law": s.law,
+                       "controller": f"{_LAW_TEXT[s.law]} Tustin, no anti-windup"},
         "noise": {"angle_noise_sd_deg": gon.noise_sd_deg,
                   "quantisation_step_deg": gon.deg_per_count,
                   "voltage_noise_sd_v": draws["scope_noise_v"]},
@@ -532,7 +584,7 @@ def _write_session(root: Path, s: SessionDef, trials: list[_Planned], result, co
     return folder
 
 
-def simulate_cohort(cohort: str, out_dir, *, seed: int = 0) -> list[Path]:
+def simulate_cohort(cohort: str, out_dir, *, seed: int = 0, law: str | None = None) -> list[Path]:
     """Write a simulated cohort of session folders under ``out_dir``.
 
     Parameters
@@ -546,6 +598,11 @@ def simulate_cohort(cohort: str, out_dir, *, seed: int = 0) -> list[Path]:
         Root folder; ``<volunteer>/<session>/`` folders are created in it.
     seed : int
         Seed of every random draw (identical seeds give byte-identical files).
+    law : {"ip", "pi", "isa"}, optional
+        Control law of the stimulator (:data:`pipeline.simulate.stimulator.CONTROL_LAWS`), for
+        ``souza2019`` only: its legs are the ones calibrated under that law. Default: the law
+        the calibration selected (:func:`pipeline.simulate.twin.twin_default_law`); the other
+        cohorts run the printed I-P law.
 
     Returns
     -------
@@ -554,15 +611,23 @@ def simulate_cohort(cohort: str, out_dir, *, seed: int = 0) -> list[Path]:
     """
     if cohort not in COHORTS:
         raise ValueError(f"cohort must be one of {COHORTS}, got {cohort!r}")
-    sessions = {"souza2019": souza2019_protocol, "example": example_protocol,
-                "elbow": elbow_protocol}[cohort]()
+    if law is not None and cohort != "souza2019":
+        raise ValueError(f"law applies to the souza2019 cohort only, got cohort {cohort!r}")
+    if law is not None and law not in CONTROL_LAWS:
+        raise ValueError(f"law must be one of {CONTROL_LAWS}, got {law!r}")
+    if cohort == "souza2019":
+        sessions = souza2019_protocol(law=law)
+    else:
+        sessions = {"example": example_protocol, "elbow": elbow_protocol}[cohort]()
     return write_sessions(sessions, out_dir, seed=seed, cohort=cohort)
 
 
 def write_sessions(sessions: list[SessionDef], out_dir, *, seed: int, cohort: str) -> list[Path]:
-    """Simulate and write the given sessions (any protocol) under ``out_dir``; see
-    :func:`simulate_cohort`. A session's files depend only on its own definition and the seed;
-    the sessions must share one joint (one batch integrates one plant model)."""
+    """Simulate and write the given sessions (any protocol) under ``out_dir``.
+
+    See :func:`simulate_cohort`. A session's files depend only on its own definition and the seed;
+    the sessions must share one joint (one batch integrates one plant model).
+    """
     joints = {s.joint for s in sessions}
     if len(joints) != 1:
         raise ValueError(f"write_sessions: the sessions mix joints {sorted(joints)}; "

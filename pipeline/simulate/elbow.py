@@ -56,22 +56,27 @@ class ElbowParams:
 
     @classmethod
     def from_barbosa(cls, current_ma: int, subject: int, **kw) -> ElbowParams:
+        """Build the arm of one Barbosa 2014 plant (``BARBOSA_PLANTS`` key), extra fields in ``kw``."""
         b, a2, a1, a0 = BARBOSA_PLANTS[(current_ma, subject)]
         return cls(b=b, a2=a2, a1=a1, a0=a0, **kw)
 
     @property
     def dc_gain_deg_per_ma(self) -> float:
+        """Static gain b / a0, deg per mA."""
         return self.b / self.a0
 
     @property
     def wn_rad_s(self) -> float:
+        """Natural frequency sqrt(a0 / a2), rad/s."""
         return math.sqrt(self.a0 / self.a2)
 
     @property
     def zeta(self) -> float:
+        """Damping ratio a1 / (2 sqrt(a2 a0))."""
         return self.a1 / (2 * math.sqrt(self.a2 * self.a0))
 
     def to_dict(self) -> dict:
+        """Return the fields as a plain dict (JSON-ready)."""
         return asdict(self)
 
 
@@ -91,6 +96,7 @@ class ElbowBatch:
         self.v = np.zeros(len(arms))
 
     def angle_deg(self) -> np.ndarray:
+        """Angle above rest per arm, degrees."""
         return self.y.copy()
 
     def drive(self, agonist_vpp, antagonist_vpp, fatigue):
@@ -100,6 +106,7 @@ class ElbowBatch:
         return i_b, i_t
 
     def step(self, drive_b, drive_t, dt_s: float) -> None:
+        """Advance every arm by ``dt_s`` seconds (semi-implicit Euler) under the two drives."""
         acc = (self.b * (drive_b - drive_t) - self.a1 * self.v - self.a0 * self.y) / self.a2
         self.v = self.v + dt_s * acc
         self.y = self.y + dt_s * self.v

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.simulate.stimulator import pi_increment
+from pipeline.simulate.stimulator import CONTROL_LAWS, law_gains, law_increment, pi_increment
 
 DT_S = 1e-3
 DRIVE_EVERY = 10  # steps between drive evaluations (the pulse generator's ramp resolution)
@@ -49,6 +49,9 @@ class BatchSpec:
     deg_per_count : ADC step, degrees.
     force_noise : (n_slots_max, n) relative fluctuation of the agonist force per 10 ms slot
         (physiological force variability: the torque is ``drive * (1 + force_noise)``).
+    law : (n,) int, optional
+        Index into :data:`pipeline.simulate.stimulator.CONTROL_LAWS` per trial; default every
+        trial the printed I-P law (index 0).
     """
 
     ts_s: np.ndarray
@@ -72,14 +75,18 @@ class BatchSpec:
     mount_deg: np.ndarray
     deg_per_count: np.ndarray
     force_noise: np.ndarray
+    law: np.ndarray | None = None
 
     @property
     def n(self) -> int:
+        """Number of trials in the batch."""
         return int(self.ts_s.shape[0])
 
     def __post_init__(self):
         n = self.ts_s.shape[0]
         for name, value in self.__dict__.items():
+            if value is None:
+                continue
             if name == "force_noise":
                 if value.ndim != 2 or value.shape[1] != n:
                     raise ValueError(f"BatchSpec.force_noise has shape {value.shape}, expected "
@@ -90,6 +97,8 @@ class BatchSpec:
                                      f"({int(self.n_rows.max())}, {n})")
             elif value.shape != (n,):
                 raise ValueError(f"BatchSpec.{name} has shape {value.shape}, expected ({n},)")
+        if self.law is not None and not np.all((self.law >= 0) & (self.law < len(CONTROL_LAWS))):
+            raise ValueError(f"BatchSpec.law must index CONTROL_LAWS {CONTROL_LAWS}")
         sub = self.ts_s / DT_S
         if not np.allclose(sub, np.round(sub)):
             raise ValueError("every ts_s must be a multiple of 1 ms")
@@ -140,6 +149,8 @@ def run_batch(plant, spec: BatchSpec) -> BatchResult:
     r = np.where(spec.closed, spec.target_deg, 0.0)
     d1 = np.zeros(n)
     d2 = np.zeros(n)
+    ki, kp, b_sp = _gains(spec)
+    general = spec.law is not None and bool(np.any(spec.law != 0))
 
     for j in range(n_steps):
         if j % sub_gcd == 0:
@@ -159,6 +170,12 @@ def run_batch(plant, spec: BatchSpec) -> BatchResult:
                 up = np.where(first, 0.0, u_held[m])
                 u_cl = up + pi_increment(r[m], r[m], y, yp, kc=spec.kc[m], tc=spec.tc[m],
                                          ts_s=spec.ts_s[m])
+                if general:
+                    # The setpoint steps from 0 to r at the first row (the b = 1 laws' kick).
+                    rp = np.where(first, 0.0, r[m])
+                    u_gen = up + law_increment(r[m], rp, y, yp, ki=ki[m], kp=kp[m], b=b_sp[m],
+                                               ts_s=spec.ts_s[m])
+                    u_cl = np.where(spec.law[m] == 0, u_cl, u_gen)
                 u = np.where(on, np.where(spec.closed[m], u_cl, spec.v_ol_vpp[m]), 0.0)
                 y_prev[m] = y
                 u_held[m] = u
@@ -185,3 +202,15 @@ def run_batch(plant, spec: BatchSpec) -> BatchResult:
             d2 = np.where(slot >= delay_slots, buf2[read, idx], 0.0)
         plant.step(d1, d2, DT_S)
     return BatchResult(angle_true_deg=angle_rows, counts=count_rows, u=u_rows, out_vpp=out_rows)
+
+
+def _gains(spec: BatchSpec):
+    """Per-trial (ki, kp, b) of each trial's law (I-P where ``spec.law`` is None)."""
+    law = np.zeros(spec.n, np.int64) if spec.law is None else spec.law
+    ki, kp, b = np.zeros(spec.n), np.zeros(spec.n), np.zeros(spec.n)
+    tc = np.where(spec.tc > 0, spec.tc, 1.0)  # open-loop rows carry tc = 0; their gains are unused
+    for code, name in enumerate(CONTROL_LAWS):
+        sel = law == code
+        g = law_gains(spec.kc[sel], tc[sel], name)
+        ki[sel], kp[sel], b[sel] = g
+    return ki, kp, b

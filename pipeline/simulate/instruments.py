@@ -40,6 +40,7 @@ class Goniometer:
     slip_p: float = 0.1
 
     def to_dict(self) -> dict:
+        """Return the fields as a plain dict (JSON-ready)."""
         return asdict(self)
 
 

@@ -32,8 +32,8 @@ import numpy as np
 G_MS2 = 9.8  # the value that reproduces the note's Ma0 = 4.6068 N m
 
 __all__ = ["ShankParams", "LinearPlant", "recruitment", "recruitment_slope", "static_torque_nm",
-           "rest_angle_rad", "equilibrium_vpp", "linearise", "fatigue_factor",
-           "fatigue_after_rest"]
+           "rest_angle_rad", "equilibrium_vpp", "equilibrium_angle_deg", "linearise",
+           "physical_truth", "fatigue_factor", "fatigue_after_rest"]
 
 
 @dataclass(frozen=True)
@@ -101,14 +101,16 @@ class ShankParams:
 
     @property
     def mgl_nm(self) -> float:
+        """Gravity torque coefficient m g l, N m."""
         return self.m_kg * G_MS2 * self.l_m
 
     @property
     def lam_eff_nm(self) -> float:
-        """lambda e^{-E pi/2}: the elastic coefficient once the knee angle is written in theta_v."""
+        """Elastic coefficient lambda e^{-E pi/2}: the elastic coefficient once the knee angle is written in theta_v."""
         return self.lam_nm * math.exp(-self.e_per_rad * math.pi / 2)
 
     def to_dict(self) -> dict:
+        """Return the fields as a plain dict (JSON-ready)."""
         return asdict(self)
 
 
@@ -122,7 +124,7 @@ def recruitment(v_vpp, v_th_vpp, v_sat_vpp):
 
 
 def recruitment_slope(v_vpp, v_th_vpp, v_sat_vpp):
-    """d recruitment / dV, per Vpp."""
+    """Slope of :func:`recruitment`, d rec / dV, per Vpp."""
     span = v_sat_vpp - v_th_vpp
     x = np.clip((np.asarray(v_vpp, float) - v_th_vpp) / span, 0.0, 1.0)
     return 6.0 * x * (1.0 - x) / span
@@ -169,6 +171,27 @@ def equilibrium_vpp(theta_rel_deg: float, p: ShankParams, *, fatigue: float = 1.
     return float(brentq(resid, p.v_th_vpp, p.v_sat_vpp))
 
 
+def equilibrium_angle_deg(v_vpp: float, p: ShankParams, *, fatigue: float = 1.0,
+                          ham_ratio: float = 0.0) -> float:
+    """Steady knee angle above rest, degrees, that a constant agonist amplitude ``v_vpp`` holds.
+
+    Returns ``nan`` when that torque would hold the shank above the horizontal.
+    """
+    from scipy.optimize import brentq
+
+    active = (p.m_max_nm * fatigue * float(recruitment(v_vpp, p.v_th_vpp, p.v_sat_vpp))
+              - p.c_ham_nm_per_vpp * ham_ratio * v_vpp)
+    rest = rest_angle_rad(p)
+    lo, hi = rest - 0.5, math.pi / 2  # from below rest up to the shank horizontal
+
+    def resid(th):
+        return float(static_torque_nm(th, p)) - active
+
+    if resid(hi) < 0:
+        return float("nan")  # the muscle holds more than the horizontal shank needs
+    return math.degrees(brentq(resid, lo, hi) - rest)
+
+
 @dataclass(frozen=True)
 class LinearPlant:
     """Small-signal model of the leg around an operating angle (angle per agonist Vpp).
@@ -189,6 +212,7 @@ class LinearPlant:
     zeta: float
 
     def to_dict(self) -> dict:
+        """Return the fields as a plain dict (JSON-ready)."""
         return asdict(self)
 
 
@@ -211,6 +235,26 @@ def linearise(p: ShankParams, theta_rel_deg: float, *, fatigue: float = 1.0,
         kp_deg_per_v=math.degrees(dm_dv / k),
         kp_secant_deg_per_v=theta_rel_deg / v_eq,
         tp_s=p.tau_act_s, delay_s=p.emd_s, wn_rad_s=wn, zeta=b / (2 * math.sqrt(k * p.j_kgm2)))
+
+
+def physical_truth(p: ShankParams, theta_rel_deg: float, *, latency_s: float,
+                   fatigue: float = 1.0, ham_ratio: float = 0.0) -> dict:
+    """Physical delay, gain and time constant of the leg at an operating angle (truth.json).
+
+    ``delay_s`` is the whole transport delay from a logged command to torque onset (stimulator
+    latency + physiological EMD); ``kp_deg_per_v`` the tangent small-signal gain at the operating
+    point, ``kp_secant_deg_per_v`` angle over amplitude from rest; ``tp_s`` the activation time
+    constant (the linear plant's dominant pole) and ``tp_equivalent_s = tp_s + 2 zeta / wn`` the
+    first-order time constant with the same mean residence time as the linear plant (activation in
+    series with the shank's second order), the value a first-order-plus-delay fit aims at.
+    """
+    lin = linearise(p, theta_rel_deg, fatigue=fatigue, ham_ratio=ham_ratio)
+    return {"operating_point_deg": float(theta_rel_deg), "fatigue": float(fatigue),
+            "v_eq_vpp": lin.v_eq_vpp, "delay_s": float(latency_s + p.emd_s),
+            "emd_s": p.emd_s, "latency_s": float(latency_s), "activation_tau_s": p.tau_act_s,
+            "kp_deg_per_v": lin.kp_deg_per_v, "kp_secant_deg_per_v": lin.kp_secant_deg_per_v,
+            "tp_s": lin.tp_s, "tp_equivalent_s": lin.tp_s + 2.0 * lin.zeta / lin.wn_rad_s,
+            "wn_rad_s": lin.wn_rad_s, "zeta": lin.zeta}
 
 
 def fatigue_factor(t_stim_s, f0: float, p: ShankParams):

@@ -13,13 +13,13 @@ import numpy as np
 __all__ = ["trial_metrics", "open_loop_emd", "emd_threshold", "fit_first_order_truth",
            "METRIC_NAMES"]
 
-METRIC_NAMES = ("emd_s", "ppm_s", "overshoot_deg", "settling_s", "delta_v_vpp", "rise_time_s",
-                "steady_error_deg")
+METRIC_NAMES = ("emd_s", "ppm_s", "overshoot_deg", "settling_s", "delta_v_vpp",
+                "delta_v_measured_vpp", "rise_time_s", "steady_error_deg")
 
 
 def emd_threshold(t_s, recorded_deg, stim_on_s, *, baseline_s: float = 0.5,
                   emd_min_deg: float = 0.5, emd_sigma_mult: float = 3.0) -> float:
-    """The movement-onset threshold DOMAIN.md gives a recording, degrees.
+    """Return the movement-onset threshold DOMAIN.md gives a recording, degrees.
 
     ``max(emd_min_deg, emd_sigma_mult * sigma)`` with sigma the population standard deviation of
     the RECORDED angle over ``[t_on - baseline_s, t_on)`` (the first 3 finite samples when that is
@@ -38,24 +38,29 @@ def emd_threshold(t_s, recorded_deg, stim_on_s, *, baseline_s: float = 0.5,
 
 
 def trial_metrics(t_s, angle_deg, command_vpp, target_deg, stim_on_s, stim_off_s, *,
-                  recorded_deg=None) -> dict:
+                  recorded_deg=None, envelope_t_s=None, envelope_vpp=None) -> dict:
     """Metrics of one trial, as a dict of the ``METRIC_NAMES`` (None where undefined).
 
     EMD uses the onset threshold of ``recorded_deg`` (the angle as logged) when given, see
-    :func:`emd_threshold`; else 0.5 deg."""
+    :func:`emd_threshold`; else 0.5 deg. ``delta_v_measured_vpp`` reads the electrode envelope
+    (burst times on the trial clock and their electrode Vpp) when given.
+    """
     from pipeline.analysis.metrics import response_metrics
 
     angle = np.asarray(angle_deg, float)
     h = 0.5 if recorded_deg is None else emd_threshold(t_s, recorded_deg, stim_on_s)
     m = response_metrics(t_s, angle, command_vpp, target_deg, stim_on_s, stim_off_s,
-                         smoothed_deg=angle, angle_signal="raw", emd_min_deg=h)
+                         smoothed_deg=angle, angle_signal="raw", emd_min_deg=h,
+                         envelope_t_s=envelope_t_s, envelope_vpp=envelope_vpp)
     return {name: getattr(m, name) for name in METRIC_NAMES}
 
 
 def open_loop_emd(t_s, angle_deg, command_vpp, stim_on_s, stim_off_s, *,
                   recorded_deg=None) -> float | None:
-    """Electromechanical delay of an open-loop test (the one response metric defined there),
-    with the threshold of ``recorded_deg`` when given (:func:`emd_threshold`)."""
+    """Electromechanical delay of an open-loop test (the one response metric defined there).
+
+    With the threshold of ``recorded_deg`` when given (:func:`emd_threshold`).
+    """
     from pipeline.analysis.metrics import response_metrics
 
     angle = np.asarray(angle_deg, float)

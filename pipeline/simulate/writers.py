@@ -206,7 +206,7 @@ def write_session_toml(path, manifest: dict, *, comments: tuple[str, ...] = ()) 
 
 
 def write_volunteer_toml(path, info: dict) -> Path:
-    """Optional ``volunteer.toml`` (id, condition, notes)."""
+    """Write the optional ``volunteer.toml`` (id, condition, notes)."""
     return atomic_write_text(path, toml_text(info))
 
 

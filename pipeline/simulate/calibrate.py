@@ -1,0 +1,639 @@
+"""Calibrate the souza2019 twin: each source leg fitted to that leg's trials, under each control law.
+
+``python -m pipeline.simulate.calibrate`` (documented in ``docs/simulation.md``, with its run time)
+fits, per source leg (volunteer x side) and per control law of
+:data:`pipeline.simulate.stimulator.CONTROL_LAWS`, the seven :data:`pipeline.simulate.twin.TWIN_PARAMS`
+so that the leg's simulated trials, run with the source's Kc, Tc, target, muscles and durations,
+reproduce the source's EMD, first passage, overshoot, settling and measured voltage rise, and the
+within-leg correlation factors of ``souza2019_correlations.csv``. It writes
+``pipeline/simulate/data/souza2019_twin.json`` (the parameters, the loss per law and per leg,
+the law with the smallest total loss as the cohort default).
+
+Inside the optimiser the trials run on a cheap surrogate (:func:`surrogate_run`): the same leg
+equations and stimulator, noise-free, integrated at 12.5 ms instead of 1 ms (damping taken
+implicitly, so that heavily damped legs stay accurate at that step), metrics computed
+directly on the arrays (:func:`surrogate_metrics`, the definitions of
+:func:`pipeline.analysis.metrics.response_metrics`). The result is checked through the full path
+(:func:`full_path_loss`: the cohort written by the real simulator, metrics from its truth.json,
+electrode envelope included). The optimiser is a cross-entropy search in log-parameter space, one
+population per leg, all legs' populations integrated side by side in one batch.
+
+The loss per trial is a soft-L1 (``2 (sqrt(1 + z^2) - 1)``) of each metric's scaled residual
+(:data:`SCALES`), a fixed penalty when the source reached the target and the twin does not, the
+same soft-L1 on each correlation factor, and a weak log-normal prior around the start values.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+import time
+from collections import defaultdict
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.simulate.leg import rest_angle_rad
+from pipeline.simulate.stimulator import CONTROL_LAWS, law_gains
+from pipeline.simulate.twin import TWIN_FIXED, TWIN_PARAMS, TWIN_RAMP_S, leg_key, twin_leg
+
+__all__ = ["SourceTrial", "source_trials", "source_pairs", "surrogate_run", "surrogate_metrics",
+           "trial_loss", "pair_loss", "calibrate", "full_path_loss", "SCALES", "BOUNDS", "main"]
+
+SUR_DT_S = 0.0125
+MAX_VPP = 242.0
+PRE_ROWS_S = 1.0
+POST_STIM_S = 2.0
+OL_STIM_S = 5.0
+REST_S = 20 * 60.0
+#: Mean of the simulator's draws the surrogate cannot know: electrode skin scale, latency.
+SKIN_MEAN = 0.885
+LATENCY_MEAN_S = 0.0175
+#: Movement-onset threshold (the recordings' max(0.5, 3 sigma) is 0.5-0.8 deg) and hold.
+EMD_H_DEG = 0.6
+EMD_HOLD_S = 0.2
+SETTLING_BAND = 0.05
+#: Residual scales of the loss: EMD s, log first passage, overshoot deg, log settling,
+#: voltage rise (V, plus a relative part), correlation factor.
+SCALES = {"emd_s": 0.25, "ppm_log": 0.15, "overshoot_deg": 1.5, "settling_log": 0.25,
+          "dv_abs_v": 2.0, "dv_rel": 0.1, "r": 0.03}
+#: Penalty (in loss units) for a trial the source completed that never reaches its target, and
+#: for a voltage that does not rise where the source's rose (both are acceptance criteria).
+MISS_PENALTY = 40.0
+FALL_PENALTY = 10.0
+#: Bounds of the fitted parameters (TWIN_PARAMS order).
+BOUNDS = {"m_max_nm": (4.0, 80.0), "v_span_vpp": (15.0, 300.0), "tau_act_s": (0.2, 8.0),
+          "emd_s": (0.02, 0.35), "v_th_vpp": (5.0, 160.0), "b_nms": (0.5, 12.0),
+          "fatigue_tau_s": (15.0, 3000.0)}
+#: Start values (also the centre of the weak prior, log-sd PRIOR_SD).
+START = {"m_max_nm": 20.0, "v_span_vpp": 120.0, "tau_act_s": 2.0, "emd_s": 0.12, "v_th_vpp": 40.0, "b_nms": 3.5,
+         "fatigue_tau_s": 150.0}
+PRIOR_SD = 1.5
+METRICS = ("emd_s", "ppm_s", "overshoot_deg", "settling_s", "delta_v_vpp")
+_SOURCE_COLUMNS = {"emd_s": "emd_s", "ppm_s": "ppm_s", "overshoot_deg": "overshoot_deg",
+                   "settling_s": "settling_s", "delta_v_vpp": "delta_v_V"}
+
+
+@dataclass(frozen=True)
+class SourceTrial:
+    """One closed-loop trial of the source, as the twin's protocol runs it.
+
+    Attributes
+    ----------
+    test : int
+        Source test number.
+    leg : str
+        Leg key (:func:`pipeline.simulate.twin.leg_key`).
+    session : int
+        Index of its session in the protocol.
+    kc, tc, target_deg, ratio, stim_s, ts_s : float
+        Controller settings, target (deg), hamstring ratio, stimulated duration (s), log period.
+    f_index : int
+        Position in its session (0 = the open-loop test), for the fatigue bookkeeping.
+    source : dict
+        The source's metrics (:data:`METRICS`, NaN where not recorded).
+    """
+
+    test: int
+    leg: str
+    session: int
+    kc: float
+    tc: float
+    target_deg: float
+    ratio: float
+    stim_s: float
+    ts_s: float
+    f_index: int
+    source: dict
+
+
+def _read_csv(name: str) -> list[dict]:
+    text = resources.files("pipeline.simulate").joinpath(f"data/{name}").read_text(encoding="utf-8")
+    return list(csv.DictReader(line for line in text.splitlines() if not line.startswith("#")))
+
+
+def _num(v) -> float:
+    return math.nan if v in (None, "") else float(v)
+
+
+def source_trials(sessions=None) -> list[SourceTrial]:
+    """List the source's closed-loop trials in protocol order (default protocol: souza2019)."""
+    from pipeline.simulate.cohorts import souza2019_protocol
+
+    rows = {int(r["test"]): r for r in _read_csv("souza2019_tests.csv")}
+    if sessions is None:  # the protocol only: any legs will do
+        sessions = souza2019_protocol(law="ip", legs=defaultdict(lambda: dict(START)))
+    out = []
+    for si, s in enumerate(sessions):
+        for fi, tr in enumerate(s.trials):
+            if tr.kind != "closed_loop":
+                continue
+            row = rows[tr.source_test]
+            out.append(SourceTrial(
+                test=tr.source_test, leg=leg_key(s.volunteer_no, s.side), session=si, kc=tr.kc,
+                tc=tr.tc, target_deg=tr.target_deg, ratio=tr.ratio, stim_s=tr.stim_s,
+                ts_s=s.log_period_s, f_index=fi,
+                source={m: _num(row[c]) for m, c in _SOURCE_COLUMNS.items()}))
+    return out
+
+
+def source_pairs() -> list[tuple[int, int, float]]:
+    """List the source's within-leg correlation factors: (test_a, test_b, r)."""
+    return [(int(r["test_a"]), int(r["test_b"]), float(r["correlation"]))
+            for r in _read_csv("souza2019_correlations.csv")]
+
+
+def surrogate_run(cols: dict, law: str) -> tuple[np.ndarray, np.ndarray]:
+    """Noise-free closed-loop trials, one per column, on their log rows from onset.
+
+    Parameters
+    ----------
+    cols : dict of ndarray, each of shape (n,)
+        Leg parameters (:data:`TWIN_PARAMS`), ``kc, tc, target_deg, ratio, ts_s, n_stim, f0``;
+        every column of one call must share ``ts_s``.
+    law : str
+        Control law (:data:`pipeline.simulate.stimulator.CONTROL_LAWS`).
+
+    Returns
+    -------
+    angle_deg, out_vpp : ndarray of shape (n_rows, n)
+        Angle above rest at each row (row 0 = onset) and the stimulator output, Vpp; rows run to
+        the longest ``n_stim`` plus the 2 s after stimulation.
+    """
+    ts = float(cols["ts_s"][0])
+    n_sub = int(round(ts / SUR_DT_S))
+    dt = ts / n_sub
+    n = cols["kc"].shape[0]
+    n_stim = cols["n_stim"].astype(np.int64)
+    n_rows = int(n_stim.max() + round(POST_STIM_S / ts))
+    ki, kp, b = law_gains(cols["kc"], cols["tc"], law)
+    r = cols["target_deg"]
+    leg = twin_leg(START)
+    rest = rest_angle_rad(leg)
+    mgl, lam, e = leg.mgl_nm, leg.lam_eff_nm, leg.e_per_rad
+    varpi_v = leg.varpi_rad - math.pi / 2
+    inv_j = 1.0 / leg.j_kgm2
+    m_max, v_th = cols["m_max_nm"], cols["v_th_vpp"]
+    span = cols["v_span_vpp"]
+    alpha = np.exp(-dt / cols["tau_act_s"])
+    c_ham = TWIN_FIXED["c_ham_nm_per_vpp"] * cols["ratio"]
+    b_damp, b_cc = cols["b_nms"], TWIN_FIXED["b_cc_s_per_rad"]
+    fmin = TWIN_FIXED["fatigue_min"]
+    f0, ftau = cols["f0"], cols["fatigue_tau_s"]
+    delay = np.round((cols["emd_s"] + LATENCY_MEAN_S) / dt).astype(np.int64)
+    n_buf = int(delay.max()) + 2
+    buf_q, buf_h = np.zeros((n_buf, n)), np.zeros((n_buf, n))
+    idx = np.arange(n)
+    theta, omega = np.full(n, rest), np.zeros(n)
+    m_q, m_h = np.zeros(n), np.zeros(n)
+    angle = np.zeros((n_rows, n))
+    out = np.zeros((n_rows, n))
+    u = np.zeros(n)
+    y_prev = np.zeros(n)
+    slot = 0
+    for k in range(n_rows):
+        y = np.degrees(theta - rest)
+        angle[k] = y
+        on = k < n_stim
+        if k == 0:
+            u = ki * ts / 2 * r + kp * b * r  # the setpoint steps from 0 at onset
+        else:
+            u = u + ki * ts / 2 * (2 * r - y - y_prev) - kp * (y - y_prev)
+        if law == "ip" and k == 0:
+            u = ki * ts * r  # the printed law's first row (engine: r_prev = r)
+        u = np.where(on, u, 0.0)
+        y_prev = y
+        held = np.clip(u, 0.0, MAX_VPP)
+        out[k] = held * min(k * ts / TWIN_RAMP_S, 1.0) * on
+        for j in range(n_sub):
+            t = k * ts + j * dt
+            amp = held * min(t / TWIN_RAMP_S, 1.0) * on
+            x = np.clip((amp - v_th) / span, 0.0, 1.0)
+            fat = fmin + (f0 - fmin) * np.exp(-t / ftau)
+            buf_q[slot % n_buf] = m_max * fat * x * x * (3.0 - 2.0 * x)
+            buf_h[slot % n_buf] = c_ham * amp
+            read = (slot - delay) % n_buf
+            ok = slot >= delay
+            dq = np.where(ok, buf_q[read, idx], 0.0)
+            dh = np.where(ok, buf_h[read, idx], 0.0)
+            m_q = dq + (m_q - dq) * alpha
+            m_h = dh + (m_h - dh) * alpha
+            acc = (m_q - m_h - mgl * np.sin(theta) - lam * np.exp(-e * theta) * (theta - varpi_v)
+                   ) * inv_j
+            omega = (omega + dt * acc) / (1.0 + dt * (b_damp + b_cc * m_h) * inv_j)
+            theta = theta + dt * omega
+            slot += 1
+    return angle, out
+
+
+def _first_up(t, y, level, valid):
+    """Interpolated first time y >= level within the valid rows (NaN if never), per column."""
+    hit = (y >= (level[None, :] if np.ndim(level) else level)) & valid
+    any_hit = hit.any(axis=0)
+    i = np.argmax(hit, axis=0)
+    cols = np.arange(y.shape[1])
+    i0 = np.maximum(i - 1, 0)
+    y1, y0 = y[i, cols], y[i0, cols]
+    lv = np.broadcast_to(np.asarray(level, float).ravel() if np.ndim(level) else level, y1.shape)
+    frac = np.where((i > 0) & (y1 > y0), (lv - y0) / np.where(y1 > y0, y1 - y0, 1.0), 1.0)
+    tt = t[i0] + np.clip(frac, 0.0, 1.0) * (t[i] - t[i0])
+    return np.where(any_hit, np.where(i == 0, t[0], tt), np.nan)
+
+
+def surrogate_metrics(angle: np.ndarray, out: np.ndarray, cols: dict) -> dict:
+    """Compute the five source metrics of :func:`surrogate_run`'s columns (NaN where undefined).
+
+    Definitions of :func:`pipeline.analysis.metrics.response_metrics` on the row grid: EMD at
+    EMD_H_DEG held EMD_HOLD_S, first passage, overshoot after it, last entry into the 5 % band
+    (NaN when outside at the end of stimulation), and the measured rise of the electrode voltage
+    (SKIN_MEAN times the output) from the row held at the first passage to the last stimulated row.
+    """
+    ts = float(cols["ts_s"][0])
+    n_rows, n = angle.shape
+    t = np.arange(n_rows) * ts
+    n_stim = cols["n_stim"].astype(np.int64)
+    valid = np.arange(n_rows)[:, None] < n_stim[None, :]
+    target = cols["target_deg"]
+    ci = np.arange(n)
+    ppm = _first_up(t, angle, target, valid)
+    # EMD: first row above threshold whose next `hold` rows stay above; interpolated crossing.
+    above = (angle > EMD_H_DEG) & valid
+    hold = int(math.ceil(EMD_HOLD_S / ts - 1e-9))
+    held = above.copy()
+    for s in range(1, hold + 1):
+        nxt = np.zeros_like(above)
+        nxt[:-s] = above[s:]
+        held &= nxt | ~valid  # the end of stimulation ends the hold test
+    i = np.argmax(held, axis=0)
+    found = held.any(axis=0)
+    i0 = np.maximum(i - 1, 0)
+    y1, y0 = angle[i, ci], angle[i0, ci]
+    frac = np.clip((EMD_H_DEG - y0) / np.where(y1 > y0, y1 - y0, 1.0), 0.0, 1.0)
+    emd = np.where(found, np.where(i == 0, 0.0, t[i0] + frac * ts), np.nan)
+    # overshoot after the first passage, within stimulation
+    after = valid & (t[:, None] >= np.nan_to_num(ppm, nan=np.inf)[None, :])
+    over = np.where(after, angle - target[None, :], -np.inf).max(axis=0)
+    over = np.where(np.isfinite(ppm), np.maximum(over, 0.0), np.nan)
+    # settling: last entry into the band, if inside at the last stimulated row
+    half = SETTLING_BAND * target
+    err = angle - target[None, :]
+    inside = (np.abs(err) <= half[None, :]) & valid
+    last = n_stim - 1
+    inside_end = inside[last, ci]
+    outside = ~inside & valid
+    lo = np.where(outside.any(axis=0), n_rows - 1 - np.argmax(outside[::-1], axis=0), -1)
+    entry = lo + 1
+    e1 = err[np.minimum(entry, n_rows - 1), ci]
+    e0 = err[np.maximum(lo, 0), ci]
+    edge = np.where(e0 > half, half, -half)
+    frac = np.clip((edge - e0) / np.where(e1 != e0, e1 - e0, 1.0), 0.0, 1.0)
+    settle = np.where(lo < 0, 0.0, t[np.maximum(lo, 0)] + frac * ts)
+    settle = np.where(inside_end, settle, np.nan)
+    # measured voltage rise
+    k_ppm = np.clip(np.floor(np.nan_to_num(ppm, nan=0.0) / ts + 1e-9).astype(np.int64), 0, n_rows - 1)
+    dv = SKIN_MEAN * (out[last, ci] - out[k_ppm, ci])
+    dv = np.where(np.isfinite(ppm), dv, np.nan)
+    return {"emd_s": emd, "ppm_s": ppm, "overshoot_deg": over, "settling_s": settle,
+            "delta_v_vpp": dv}
+
+
+def _rho(z):
+    return 2.0 * (np.sqrt(1.0 + z * z) - 1.0)
+
+
+def trial_loss(sim: dict, src: dict) -> np.ndarray:
+    """Robust loss per trial: soft-L1 of each scaled metric residual, plus the miss penalty.
+
+    Parameters
+    ----------
+    sim, src : dict of ndarray
+        Simulated and source metrics (:data:`METRICS`), broadcastable arrays; NaN = undefined.
+    """
+    total = 0.0
+    parts = {
+        "emd_s": (sim["emd_s"] - src["emd_s"]) / SCALES["emd_s"],
+        "ppm_s": (np.log(np.maximum(sim["ppm_s"], 0.05)) - np.log(np.maximum(src["ppm_s"], 0.05)))
+        / SCALES["ppm_log"],
+        "overshoot_deg": (sim["overshoot_deg"] - src["overshoot_deg"]) / SCALES["overshoot_deg"],
+        "settling_s": (np.log(np.maximum(sim["settling_s"], 0.3))
+                       - np.log(np.maximum(src["settling_s"], 0.3))) / SCALES["settling_log"],
+        "delta_v_vpp": (sim["delta_v_vpp"] - src["delta_v_vpp"])
+        / (SCALES["dv_abs_v"] + SCALES["dv_rel"] * np.abs(src["delta_v_vpp"])),
+    }
+    for name, z in parts.items():
+        known = np.isfinite(src[name])
+        # A metric the source has but the twin cannot measure costs as much as a 3-scale miss.
+        total = total + np.where(known, np.where(np.isfinite(z), _rho(z), _rho(3.0)), 0.0)
+    missed = np.isfinite(src["ppm_s"]) & ~np.isfinite(sim["ppm_s"])
+    falls = (src["delta_v_vpp"] > 0) & np.isfinite(sim["delta_v_vpp"]) & ~(sim["delta_v_vpp"] > 0)
+    return total + np.where(missed, MISS_PENALTY, 0.0) + np.where(falls, FALL_PENALTY, 0.0)
+
+
+def pair_loss(r_sim, r_src) -> np.ndarray:
+    """Soft-L1 of the correlation factor residual (undefined r costs as a 3-scale miss)."""
+    z = (np.asarray(r_sim, float) - r_src) / SCALES["r"]
+    return np.where(np.isfinite(z), _rho(z), _rho(3.0))
+
+
+def _pearson_cols(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    a = a - a.mean(axis=0)
+    b = b - b.mean(axis=0)
+    den = np.sqrt((a * a).sum(axis=0) * (b * b).sum(axis=0))
+    return np.where(den > 0, (a * b).sum(axis=0) / np.where(den > 0, den, 1.0), np.nan)
+
+
+def _prior(z: np.ndarray) -> np.ndarray:
+    """Weak log-normal prior, z = log(params / START), shape (..., n_params)."""
+    return 0.5 * ((z / PRIOR_SD) ** 2).sum(axis=-1)
+
+
+class _Problem:
+    """All legs' trials, the columns of a population batch and the loss per (leg, candidate)."""
+
+    def __init__(self, trials: list[SourceTrial], pairs, law: str):
+        self.trials = trials
+        self.law = law
+        self.legs = sorted({t.leg for t in trials})
+        self.by_test = {t.test: t for t in trials}
+        self.pairs = [(a, b, r) for a, b, r in pairs if a in self.by_test and b in self.by_test]
+        self.lo = np.log([BOUNDS[k][0] for k in TWIN_PARAMS])
+        self.hi = np.log([BOUNDS[k][1] for k in TWIN_PARAMS])
+        self.start = np.log([START[k] for k in TWIN_PARAMS])
+
+    def evaluate(self, logp: np.ndarray) -> tuple[np.ndarray, dict]:
+        """Loss per leg and candidate, logp of shape (n_legs, pop, n_params)."""
+        pop = logp.shape[1]
+        params = np.exp(logp)
+        leg_i = {k: i for i, k in enumerate(self.legs)}
+        li = np.array([leg_i[t.leg] for t in self.trials])
+        p = params[li]  # (n_trials, pop, n_params)
+        f0 = self._f0(p[..., TWIN_PARAMS.index("fatigue_tau_s")])
+        series, metrics = self._simulate(p, f0)
+        loss = np.zeros((len(self.legs), pop))
+        src = {m: np.array([t.source[m] for t in self.trials])[:, None] for m in METRICS}
+        per_trial = trial_loss(metrics, src)
+        np.add.at(loss, li, per_trial)
+        per_pair = []
+        for a, b, r in self.pairs:
+            ya, yb = series[a], series[b]
+            m = min(ya.shape[0], yb.shape[0])
+            pl = pair_loss(_pearson_cols(ya[:m], yb[:m]), r)
+            loss[leg_i[self.by_test[a].leg]] += pl
+            per_pair.append(pl)
+        loss += _prior(logp - self.start)
+        return loss, {"metrics": metrics, "series": series, "trial_loss": per_trial,
+                      "pair_loss": per_pair}
+
+    def _f0(self, ftau: np.ndarray) -> np.ndarray:
+        """Fatigue at the start of each trial, shape (n_trials, pop)."""
+        out = np.empty_like(ftau)
+        fmin, rec = TWIN_FIXED["fatigue_min"], TWIN_FIXED["recovery_tau_s"]
+        prev: dict[int, tuple[int, np.ndarray, float]] = {}
+        for i, tr in enumerate(self.trials):
+            f_idx, f, last_s = prev.get(tr.session, (0, np.ones(ftau.shape[1]), OL_STIM_S))
+            while f_idx < tr.f_index:
+                f_end = fmin + (f - fmin) * np.exp(-last_s / ftau[i])
+                f = 1.0 - (1.0 - f_end) * math.exp(-REST_S / rec)
+                f_idx += 1
+            out[i] = f
+            prev[tr.session] = (f_idx, f, tr.stim_s)
+        return out
+
+    def _simulate(self, p: np.ndarray, f0: np.ndarray):
+        """Run every (trial, candidate) column, grouped by log period and duration class."""
+        n_tr, pop, _ = p.shape
+        groups: dict[tuple, list[int]] = {}
+        for i, tr in enumerate(self.trials):
+            groups.setdefault((tr.ts_s, tr.stim_s > 35.0), []).append(i)
+        metrics = {m: np.full((n_tr, pop), np.nan) for m in METRICS}
+        series = {}
+        for (ts, _long), rows in groups.items():
+            sel = np.array(rows)
+            cols = {k: p[sel, :, j].ravel() for j, k in enumerate(TWIN_PARAMS)}
+            for name in ("kc", "tc", "target_deg", "ratio"):
+                cols[name] = np.repeat([getattr(self.trials[i], name) for i in rows], pop)
+            cols["ts_s"] = np.full(sel.size * pop, ts)
+            cols["n_stim"] = np.repeat([round(self.trials[i].stim_s / ts) for i in rows], pop)
+            cols["f0"] = f0[sel].ravel()
+            angle, out = surrogate_run(cols, self.law)
+            m = surrogate_metrics(angle, out, cols)
+            for name in METRICS:
+                metrics[name][sel] = m[name].reshape(sel.size, pop)
+            n_post = round(POST_STIM_S / ts)
+            for gi, i in enumerate(rows):
+                n_keep = round(self.trials[i].stim_s / ts) + n_post
+                # 0.1 s grid for every trial: the coarser period of the cohort's sessions
+                stride = max(1, round(0.1 / ts))
+                series[self.trials[i].test] = angle[:n_keep:stride, gi * pop:(gi + 1) * pop]
+        return series, metrics
+
+
+def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
+              elite: float = 0.25, warm: dict | None = None, sd0: float = 0.6, log=None) -> dict:
+    """Cross-entropy search of every leg's parameters under ``law``.
+
+    Parameters
+    ----------
+    law : str
+        Control law (:data:`pipeline.simulate.stimulator.CONTROL_LAWS`).
+    generations, pop : int
+        Iterations and candidates per leg per iteration.
+    seed : int
+        Seed of the search's random draws.
+    elite : float
+        Fraction of each population that sets the next mean and spread.
+    warm : dict, optional
+        Leg key -> parameters to start from (a previous fit); default :data:`START`.
+    sd0 : float
+        Initial spread of the search, log units.
+    log : callable, optional
+        Called with one progress line per generation.
+
+    Returns
+    -------
+    dict
+        ``{"legs": {key: {"params", "loss"}}, "total_loss", "surrogate": {...}}``.
+    """
+    rng = np.random.default_rng(seed)
+    prob = _Problem(source_trials(), source_pairs(), law)
+    n_legs, n_par = len(prob.legs), len(TWIN_PARAMS)
+    mean = np.tile(prob.start, (n_legs, 1))
+    for i, k in enumerate(prob.legs):
+        if warm and k in warm:
+            mean[i] = np.log([warm[k].get(p, START[p]) for p in TWIN_PARAMS])
+    mean = np.clip(mean, prob.lo, prob.hi)
+    sd = np.full((n_legs, n_par), float(sd0))
+    best = mean.copy()
+    best_loss = np.full(n_legs, np.inf)
+    n_elite = max(2, int(round(elite * pop)))
+    for g in range(generations):
+        z = mean[:, None, :] + sd[:, None, :] * rng.standard_normal((n_legs, pop, n_par))
+        z[:, 0] = best  # elitism: the best so far is always re-evaluated
+        z = np.clip(z, prob.lo, prob.hi)
+        loss, _ = prob.evaluate(z)
+        order = np.argsort(loss, axis=1)
+        top = np.take_along_axis(z, order[:, :n_elite, None], axis=1)
+        mean = 0.3 * mean + 0.7 * top.mean(axis=1)
+        sd = np.maximum(0.3 * sd + 0.7 * top.std(axis=1), 0.02)
+        gbest = loss[np.arange(n_legs), order[:, 0]]
+        better = gbest < best_loss
+        best[better] = z[np.arange(n_legs), order[:, 0]][better]
+        best_loss = np.minimum(best_loss, gbest)
+        if log is not None:
+            log(f"{law} generation {g + 1}/{generations}: total loss {best_loss.sum():.1f}")
+    final, detail = prob.evaluate(best[:, None, :])
+    params = np.exp(best)
+    legs = {k: {"params": {p: float(round(params[i, j], 4)) for j, p in enumerate(TWIN_PARAMS)},
+                "loss_surrogate": float(final[i, 0])} for i, k in enumerate(prob.legs)}
+    return {"legs": legs, "total_loss_surrogate": float(final.sum()),
+            "surrogate_metrics": {str(t.test): {m: _json(detail["metrics"][m][i, 0])
+                                                for m in METRICS}
+                                  for i, t in enumerate(prob.trials)}}
+
+
+def _json(v: float):
+    return None if not math.isfinite(float(v)) else round(float(v), 4)
+
+
+def recorded_series(folder: Path) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Source test -> (onset-relative times, recorded angle above baseline) of a session folder.
+
+    The angle as the log holds it (noise, quantisation and slips included), read with the
+    project's own reader; baseline = median over the 0.5 s before onset, as
+    :func:`pipeline.analysis.metrics.response_metrics` takes it.
+    """
+    from pipeline.ingest.controller_log import read_controller_log
+    from pipeline.session import read_manifest
+
+    manifest = read_manifest(folder)
+    truth = {t["id"]: t for t in json.loads((folder / "truth.json").read_text())["trials"]}
+    out = {}
+    for trial in manifest.trials:
+        if trial.kind != "closed_loop":
+            continue
+        log = read_controller_log(trial.log, manifest.log_format, manifest.goniometer)
+        t_on = truth[trial.id]["stim_on_s"]
+        pre = (log.t_s >= t_on - 0.5) & (log.t_s < t_on)
+        keep = log.t_s >= t_on - 1e-9
+        out[truth[trial.id]["source_test"]] = (log.t_s[keep] - t_on,
+                                               log.angle_deg[keep] - np.median(log.angle_deg[pre]))
+    return out
+
+
+def full_path_loss(law: str, legs: dict, *, seed: int = 0) -> dict:
+    """Score ``legs`` under ``law`` through the real simulator (the loss per leg).
+
+    Metrics from truth.json (the noise-free angle; the voltage rise measured on the electrode
+    envelope), correlation factors from the recorded logs (:func:`recorded_series`).
+    Returns ``{"legs": {key: loss}, "total": float, "metrics": {test: {...}}, "r": {...}}``.
+    """
+    import tempfile
+
+    from pipeline.analysis.correlation import trial_correlation
+    from pipeline.simulate.cohorts import souza2019_protocol, write_sessions
+
+    sessions = souza2019_protocol(law=law, legs=legs)
+    sim, series = {}, {}
+    with tempfile.TemporaryDirectory() as root:
+        for f in write_sessions(sessions, root, seed=seed, cohort="souza2019"):
+            for t in json.loads((f / "truth.json").read_text())["trials"]:
+                if t["kind"] == "closed_loop":
+                    sim[t["source_test"]] = t["metrics"]
+            series.update(recorded_series(f))
+    trials = source_trials()
+    out = dict.fromkeys(sorted({t.leg for t in trials}), 0.0)
+    metrics, rs = {}, {}
+    for t in trials:
+        m = {k: _num(sim[t.test]["delta_v_measured_vpp" if k == "delta_v_vpp" else k])
+             for k in METRICS}
+        metrics[t.test] = m
+        out[t.leg] += float(trial_loss({k: np.array(v) for k, v in m.items()},
+                                       {k: np.array(v) for k, v in t.source.items()}))
+    by_test = {t.test: t for t in trials}
+    for a, b, r in source_pairs():
+        c = trial_correlation(*series[a], *series[b])
+        rs[f"{a}-{b}"] = c.r
+        out[by_test[a].leg] += float(pair_loss(math.nan if c.r is None else c.r, r))
+    return {"legs": out, "total": float(sum(out.values())), "metrics": metrics, "r": rs}
+
+
+def main(argv=None) -> int:
+    """Command line: calibrate under every law, check through the full path, write the data."""
+    ap = argparse.ArgumentParser(prog="python -m pipeline.simulate.calibrate",
+                                 description=__doc__.splitlines()[0])
+    ap.add_argument("--laws", nargs="+", default=list(CONTROL_LAWS), choices=CONTROL_LAWS)
+    ap.add_argument("--generations", type=int, default=30)
+    ap.add_argument("--pop", type=int, default=24)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--warm", type=Path, default=None,
+                    help="start every law from the legs of this twin JSON (a previous run)")
+    ap.add_argument("--sd0", type=float, default=0.6, help="initial search spread, log units")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="output JSON (default: the package's data/souza2019_twin.json)")
+    ap.add_argument("--merge", type=Path, nargs="+", default=None, metavar="JSON",
+                    help="only merge per-law outputs of earlier runs (one law each) into --out")
+    args = ap.parse_args(argv)
+    out_path = args.out or Path(__file__).with_name("data") / "souza2019_twin.json"
+    if args.merge:
+        docs = [json.loads(f.read_text()) for f in args.merge]
+        doc = {**docs[0], "laws": {k: v for d in docs for k, v in d["laws"].items()},
+               "provenance": [d["provenance"] for d in docs],
+               "run_time_s": sum(d["run_time_s"] for d in docs)}
+        doc["selected_law"] = min(doc["laws"], key=lambda k: doc["laws"][k]["total_loss_full_path"])
+        _write(out_path, doc)
+        print(f"selected law {doc['selected_law']}; wrote {out_path}", file=sys.stderr)
+        return 0
+    t_start = time.perf_counter()
+    laws = {}
+    warm_doc = json.loads(args.warm.read_text()) if args.warm else None
+    for law in args.laws:
+        t0 = time.perf_counter()
+        warm = None
+        if warm_doc and law in warm_doc["laws"]:
+            warm = {k: v["params"] for k, v in warm_doc["laws"][law]["legs"].items()}
+        fit = calibrate(law, generations=args.generations, pop=args.pop, seed=args.seed,
+                        warm=warm, sd0=args.sd0,
+                        log=lambda s: print(s, file=sys.stderr, flush=True))
+        legs = {k: v["params"] for k, v in fit["legs"].items()}
+        full = full_path_loss(law, legs, seed=0)
+        fit["full_path_r"] = {k: _json(v if v is not None else math.nan)
+                              for k, v in full["r"].items()}
+        for k, v in fit["legs"].items():
+            v["loss_full_path"] = round(full["legs"][k], 3)
+        fit["total_loss_full_path"] = round(full["total"], 3)
+        fit["full_path_metrics"] = {str(k): {m: _json(x) for m, x in v.items()}
+                                    for k, v in full["metrics"].items()}
+        fit["run_time_s"] = round(time.perf_counter() - t0, 1)
+        laws[law] = fit
+        print(f"{law}: loss surrogate {fit['total_loss_surrogate']:.1f}, full path (seed 0) "
+              f"{full['total']:.1f}, {fit['run_time_s']} s", file=sys.stderr, flush=True)
+    selected = min(laws, key=lambda k: laws[k]["total_loss_full_path"])
+    doc = {
+        "provenance": "python -m pipeline.simulate.calibrate " + " ".join(argv or sys.argv[1:]),
+        "fitted": list(TWIN_PARAMS), "fixed": TWIN_FIXED, "ramp_s": TWIN_RAMP_S,
+        "loss": {"scales": SCALES, "miss_penalty": MISS_PENALTY, "fall_penalty": FALL_PENALTY,
+                 "prior_log_sd": PRIOR_SD,
+                 "start": START, "bounds": BOUNDS},
+        "search": {"generations": args.generations, "pop": args.pop, "seed": args.seed},
+        "selected_law": selected, "run_time_s": round(time.perf_counter() - t_start, 1),
+        "laws": laws,
+    }
+    _write(out_path, doc)
+    print(f"selected law {selected}; wrote {out_path}", file=sys.stderr)
+    return 0
+
+
+def _write(path: Path, doc: dict) -> None:
+    """Write ``doc`` as JSON under a temporary name, then rename it into place."""
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
+    tmp.replace(path)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,71 @@
+"""The souza2019 twin: each source leg (volunteer x side) with its calibrated parameters.
+
+The seven parameters of :data:`TWIN_PARAMS` are fitted per leg by
+:mod:`pipeline.simulate.calibrate` (``python -m pipeline.simulate.calibrate``) to that leg's rows
+of ``souza2019_tests.csv`` and ship as package data (``data/souza2019_twin.json``), one set per
+control law. Everything else about a twin leg is fixed (:data:`TWIN_FIXED`): the Ferrarin-Pedotti
+anthropometry and elasticity, the recruitment span, the fatigue floor and recovery, the
+hamstrings, the force variability. A seed changes the instruments (goniometer noise, slips,
+electrode skin scale, scope noise), the stimulator latency and the force fluctuation, not the leg:
+the twin is calibrated trial by trial, so its legs are not redrawn.
+"""
+
+from __future__ import annotations
+
+import json
+from functools import lru_cache
+from importlib import resources
+
+from pipeline.simulate.leg import ShankParams
+
+__all__ = ["TWIN_PARAMS", "TWIN_FIXED", "TWIN_RAMP_S", "twin_leg", "twin_legs", "twin_default_law",
+           "leg_key", "TWIN_DATA"]
+
+#: The fitted parameters: the gain (torque at full recruitment and the recruitment span, i.e.
+#: saturation minus threshold: together they set N m per V), activation time constant,
+#: physiological delay, recruitment threshold, damping, fatigue time constant.
+TWIN_PARAMS = ("m_max_nm", "v_span_vpp", "tau_act_s", "emd_s", "v_th_vpp", "b_nms",
+               "fatigue_tau_s")
+#: Parameters held fixed on every twin leg (ShankParams names).
+TWIN_FIXED = {"fatigue_min": 0.35, "recovery_tau_s": 650.0,
+              "c_ham_nm_per_vpp": 0.08, "b_cc_s_per_rad": 0.6, "force_cv": 0.02,
+              "force_tau_s": 1.0}
+#: Start ramp of the pulse generator, s: one stimulator and one firmware, so one ramp for every
+#: session of the twin (the source gives no duration; the example cohort draws 0.6-1.5 s).
+TWIN_RAMP_S = 1.0
+#: Package data file holding the fitted legs.
+TWIN_DATA = "data/souza2019_twin.json"
+
+
+def leg_key(volunteer_no: int, side: str) -> str:
+    """Key of a source leg in the twin data, e.g. ``"V01_right"``."""
+    return f"V{volunteer_no:02d}_{side}"
+
+
+def twin_leg(params: dict) -> ShankParams:
+    """Build a twin leg from its fitted :data:`TWIN_PARAMS` (the rest from :data:`TWIN_FIXED`)."""
+    missing = [k for k in TWIN_PARAMS if k not in params]
+    if missing:
+        raise ValueError(f"twin leg parameters miss {missing}")
+    own = {k: float(params[k]) for k in TWIN_PARAMS if k != "v_span_vpp"}
+    return ShankParams(**own, **TWIN_FIXED,
+                       v_sat_vpp=float(params["v_th_vpp"]) + float(params["v_span_vpp"]))
+
+
+@lru_cache(maxsize=1)
+def _data() -> dict:
+    text = resources.files("pipeline.simulate").joinpath(TWIN_DATA).read_text(encoding="utf-8")
+    return json.loads(text)
+
+
+def twin_default_law() -> str:
+    """Return the control law the calibration found to explain the source best (the cohort default)."""
+    return str(_data()["selected_law"])
+
+
+def twin_legs(law: str) -> dict[str, dict]:
+    """Fitted parameters per leg key under ``law`` (``{"V01_right": {...}, ...}``)."""
+    laws = _data()["laws"]
+    if law not in laws:
+        raise ValueError(f"no calibrated twin legs for law {law!r}; calibrated: {sorted(laws)}")
+    return {k: v["params"] for k, v in laws[law]["legs"].items()}

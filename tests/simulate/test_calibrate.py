@@ -1,0 +1,111 @@
+"""The twin's calibration: control-law algebra, the surrogate against the full simulator, the loss."""
+
+from __future__ import annotations
+
+import json
+
+import control as ct
+import numpy as np
+import pytest
+
+from pipeline.simulate import calibrate as cal
+from pipeline.simulate.cohorts import souza2019_protocol, write_sessions
+from pipeline.simulate.stimulator import CONTROL_LAWS, law_gains, law_increment, pi_increment
+from pipeline.simulate.twin import TWIN_PARAMS, twin_default_law, twin_leg, twin_legs
+
+
+def _run(law, kc, tc, r, y, ts):
+    """Cumulative law on sequences, the setpoint stepping from 0 at the first row."""
+    ki, kp, b = law_gains(kc, tc, law)
+    rp = np.r_[0.0, r[:-1]]
+    yp = np.r_[0.0, y[:-1]]
+    return np.cumsum(law_increment(r, rp, y, yp, ki=ki, kp=kp, b=b, ts_s=ts))
+
+
+def test_ip_reading_is_the_printed_increment():
+    rng = np.random.default_rng(0)
+    r, rp, y, yp = rng.normal(size=(4, 50))
+    ki, kp, b = law_gains(2.1, 3.2, "ip")
+    np.testing.assert_allclose(law_increment(r, rp, y, yp, ki=ki, kp=kp, b=b, ts_s=0.05),
+                               pi_increment(r, rp, y, yp, kc=2.1, tc=3.2, ts_s=0.05), atol=1e-12)
+
+
+@pytest.mark.parametrize(("law", "num"), [("pi", lambda kc, tc: [kc * tc, kc]),
+                                          ("isa", lambda kc, tc: [kc, kc / tc])])
+def test_error_based_laws_are_the_tustin_controllers(law, num):
+    # b = 1: the law is C(z) on the error, C the Tustin discretisation of (num)/s
+    kc, tc, ts = 1.8, 2.7, 0.05
+    rng = np.random.default_rng(1)
+    y = np.cumsum(rng.normal(0, 0.5, 200))
+    r = np.full(200, 30.0)
+    cz = ct.sample_system(ct.tf(num(kc, tc), [1, 0]), ts, method="tustin")
+    u_ref = ct.forced_response(cz, U=r - y).outputs
+    np.testing.assert_allclose(_run(law, kc, tc, r, y, ts), u_ref, rtol=1e-9, atol=1e-9)
+
+
+def test_kick_and_ramp_with_the_leg_still():
+    # y = 0: I-P ramps at Kc r per second from 0; error-based PI kicks Kc Tc r; ISA kicks Kc r and
+    # ramps at Kc r / Tc
+    kc, tc, ts, r = 2.0, 4.0, 0.1, np.full(11, 30.0)
+    y = np.zeros(11)
+    t1 = 1.0  # row 10
+    assert _run("pi", kc, tc, r, y, ts)[0] == pytest.approx(kc * tc * 30 + kc * ts / 2 * 30)
+    assert _run("isa", kc, tc, r, y, ts)[10] == pytest.approx(kc * 30 + kc / tc * 30 * (t1 + ts / 2))
+    assert _run("ip", kc, tc, r, y, ts)[10] == pytest.approx(kc * 30 * (t1 + ts / 2))
+
+
+def test_twin_data_has_every_leg_under_every_law():
+    keys = {f"V{s.volunteer_no:02d}_{s.side}" for s in souza2019_protocol()}
+    assert len(keys) == 15
+    for law in CONTROL_LAWS:
+        legs = twin_legs(law)
+        assert set(legs) == keys
+        for params in legs.values():
+            for name in TWIN_PARAMS:
+                lo, hi = cal.BOUNDS[name]
+                assert lo <= params[name] <= hi, (law, name)
+            twin_leg(params)  # a valid ShankParams
+    assert twin_default_law() in CONTROL_LAWS
+
+
+def test_loss_is_zero_at_the_source_and_robust():
+    src = {"emd_s": np.array(1.0), "ppm_s": np.array(3.0), "overshoot_deg": np.array(2.0),
+           "settling_s": np.array(6.0), "delta_v_vpp": np.array(10.0)}
+    assert float(cal.trial_loss(src, src)) == 0.0
+    near = dict(src, emd_s=np.array(1.0 + cal.SCALES["emd_s"]))
+    far = dict(src, emd_s=np.array(1.0 + 100 * cal.SCALES["emd_s"]))
+    # soft-L1: quadratic near zero, linear far away (one wild trial cannot dominate)
+    assert float(cal.trial_loss(near, src)) == pytest.approx(2 * (np.sqrt(2) - 1))
+    assert float(cal.trial_loss(far, src)) < 2 * 100
+    missed = dict(src, ppm_s=np.array(np.nan))
+    assert float(cal.trial_loss(missed, src)) >= cal.MISS_PENALTY
+
+
+def test_surrogate_follows_the_full_simulator(tmp_path):
+    # The optimiser's cheap surrogate (noise-free, 25 ms steps, mean skin scale and latency)
+    # against the real simulator's truth.json on one session of the twin.
+    law = twin_default_law()
+    sessions = [s for s in souza2019_protocol(law=law) if (s.volunteer, s.side) == ("V07", "right")]
+    folder = write_sessions(sessions, tmp_path, seed=0, cohort="souza2019")[0]
+    truth = {t["source_test"]: t["metrics"] for t in
+             json.loads((folder / "truth.json").read_text())["trials"] if t["kind"] == "closed_loop"}
+    trials = [t for t in cal.source_trials() if t.test in truth]
+    prob = cal._Problem(trials, [], law)
+    logp = np.log([[twin_legs(law)["V07_right"][p] for p in TWIN_PARAMS]])[:, None, :]
+    _, detail = prob.evaluate(logp)
+    crossing = 0
+    for i, t in enumerate(trials):
+        got = {m: detail["metrics"][m][i, 0] for m in cal.METRICS}
+        ref = truth[t.test]
+        assert got["emd_s"] == pytest.approx(ref["emd_s"], abs=0.15), t.test
+        if not np.isfinite(got["ppm_s"]):
+            # A noise-free approach that never quite crosses the target: the full simulator's
+            # force variability decides whether and when it does (docs/simulation.md).
+            continue
+        crossing += 1
+        assert got["ppm_s"] == pytest.approx(ref["ppm_s"], rel=0.1, abs=0.2), t.test
+        assert got["overshoot_deg"] == pytest.approx(ref["overshoot_deg"], abs=1.0), t.test
+        # The rise is a difference of two instants of a voltage that answers the force
+        # fluctuation, which the surrogate leaves out: it agrees to within about 10 V.
+        assert got["delta_v_vpp"] == pytest.approx(ref["delta_v_measured_vpp"], abs=10.0), t.test
+    assert crossing >= 2
