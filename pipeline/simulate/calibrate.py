@@ -543,7 +543,8 @@ def full_path_loss(law: str, legs: dict, *, seed: int = 0) -> dict:
         for f in write_sessions(sessions, root, seed=seed, cohort="souza2019"):
             for t in json.loads((f / "truth.json").read_text())["trials"]:
                 if t["kind"] == "closed_loop":
-                    sim[t["source_test"]] = t["metrics"]
+                    sim[t["source_test"]] = {**t["metrics"],
+                                             "delta_v_measured_vpp": t["measured"]["delta_v_vpp"]}
             series.update(recorded_series(f))
     trials = source_trials()
     out = dict.fromkeys(sorted({t.leg for t in trials}), 0.0)

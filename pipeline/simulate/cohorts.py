@@ -502,9 +502,14 @@ def _write_session(root: Path, s: SessionDef, trials: list[_Planned], result, co
                 max_first=p.rng.random(s.scope_times) < 0.5)
             entry["scope"] = {"file": scope_name, "format": "rohde_schwarz",
                               "channels": {"C1": agonist, "C2": antagonist}}
-            truth["metrics"] = trial_metrics(t, result.angle_true_deg[:n, c], out,
-                                             tr.target_deg, t_on, t_off, recorded_deg=angle_meas,
-                                             envelope_t_s=tb, envelope_vpp=vq)
+            metrics = trial_metrics(t, result.angle_true_deg[:n, c], out, tr.target_deg, t_on,
+                                    t_off, recorded_deg=angle_meas, envelope_t_s=tb,
+                                    envelope_vpp=vq)
+            # the rise of the true electrode envelope (what the scope measures), kept apart from
+            # the log-based metrics that the accuracy comparisons iterate over
+            truth["measured"] = {"delta_v_vpp": metrics.pop("delta_v_measured_vpp"),
+                                 "source": "electrode envelope (burst amplitudes x skin scale)"}
+            truth["metrics"] = metrics
             truth["plant_at_target"] = plant_at(tr.target_deg, p.f0, tr.ratio)
             if not elbow:
                 truth["physical"] = physical_truth(leg, tr.target_deg, latency_s=p.latency_s,

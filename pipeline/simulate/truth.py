@@ -13,8 +13,8 @@ import numpy as np
 __all__ = ["trial_metrics", "open_loop_emd", "emd_threshold", "fit_first_order_truth",
            "METRIC_NAMES"]
 
-METRIC_NAMES = ("emd_s", "ppm_s", "overshoot_deg", "settling_s", "delta_v_vpp",
-                "delta_v_measured_vpp", "rise_time_s", "steady_error_deg")
+METRIC_NAMES = ("emd_s", "ppm_s", "overshoot_deg", "settling_s", "delta_v_vpp", "rise_time_s",
+                "steady_error_deg")
 
 
 def emd_threshold(t_s, recorded_deg, stim_on_s, *, baseline_s: float = 0.5,
@@ -52,7 +52,10 @@ def trial_metrics(t_s, angle_deg, command_vpp, target_deg, stim_on_s, stim_off_s
     m = response_metrics(t_s, angle, command_vpp, target_deg, stim_on_s, stim_off_s,
                          smoothed_deg=angle, angle_signal="raw", emd_min_deg=h,
                          envelope_t_s=envelope_t_s, envelope_vpp=envelope_vpp)
-    return {name: getattr(m, name) for name in METRIC_NAMES}
+    out = {name: getattr(m, name) for name in METRIC_NAMES}
+    if envelope_t_s is not None:
+        out["delta_v_measured_vpp"] = m.delta_v_measured_vpp
+    return out
 
 
 def open_loop_emd(t_s, angle_deg, command_vpp, stim_on_s, stim_off_s, *,

@@ -31,7 +31,7 @@ def write_controller_log(path, *, t_s, angle, command_vpp, setpoint_deg=None, an
                          stim=None, columns: dict | None = None, sep: str = ";",
                          decimal: str = ",", angle_unit: str = "deg",
                          comments: tuple[str, ...] = ()) -> Path:
-    """Controller log: header row, then one row per control period.
+    """Write a controller log: header row, then one row per control period.
 
     Parameters
     ----------

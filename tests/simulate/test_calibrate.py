@@ -87,8 +87,9 @@ def test_surrogate_follows_the_full_simulator(tmp_path):
     law = twin_default_law()
     sessions = [s for s in souza2019_protocol(law=law) if (s.volunteer, s.side) == ("V07", "right")]
     folder = write_sessions(sessions, tmp_path, seed=0, cohort="souza2019")[0]
-    truth = {t["source_test"]: t["metrics"] for t in
-             json.loads((folder / "truth.json").read_text())["trials"] if t["kind"] == "closed_loop"}
+    truth = {t["source_test"]: {**t["metrics"], "delta_v_measured_vpp": t["measured"]["delta_v_vpp"]}
+             for t in json.loads((folder / "truth.json").read_text())["trials"]
+             if t["kind"] == "closed_loop"}
     trials = [t for t in cal.source_trials() if t.test in truth]
     prob = cal._Problem(trials, [], law)
     logp = np.log([[twin_legs(law)["V07_right"][p] for p in TWIN_PARAMS]])[:, None, :]

@@ -177,6 +177,7 @@ def _cohort(root):
     for f in root.glob("*/*/truth.json"):
         for t in json.loads(f.read_text())["trials"]:
             if t["kind"] == "closed_loop":
+                t["metrics"]["delta_v_measured_vpp"] = t["measured"]["delta_v_vpp"]
                 sim[t["source_test"]] = t
     assert sorted(sim) == sorted(src)
     return src, sim
