@@ -43,10 +43,16 @@ def _docs(n_trials: int) -> list[dict]:
     for i in range(n_trials):
         tau = rng.uniform(0.5, 1.5)
         y = 30 * (1 - np.exp(-np.clip(t - rng.uniform(0.3, 2.0), 0, None) / tau))
-        trials.append({"trial": f"t{i:03d}", "kind": "closed_loop",
-                       "trajectory": {"t_s": t.tolist(),
-                                      "smoothed_deg": (y + rng.normal(0, 0.2, t.size)).tolist()}})
-    return [{"volunteer": "V01", "session": "s", "trials": trials}]
+        smoothed = (y + rng.normal(0, 0.2, t.size)).tolist()
+        trials.append({"trial": f"t{i:03d}", "kind": "closed_loop", "muscles": "q",
+                       "log_period_s": DT, "stim_on_s": 1.0, "stim_off_s": 31.0,
+                       "target_deg": 30.0,
+                       "trajectory": {"t_s": t.tolist(), "angle_deg": smoothed,
+                                      "smoothed_deg": smoothed,
+                                      "command_vpp": [0.0] * t.size}})
+    # the members the typed document requires (pipeline.document.SessionAnalysis)
+    return [{"volunteer": "V01", "session": "s", "joint": "knee", "side": "right",
+             "trials": trials}]
 
 
 def run() -> dict:
