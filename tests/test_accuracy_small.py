@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pipeline._io import dump_json
 from pipeline.analyze import analyze_session
 from pipeline.ingest import ingest_session
-from pipeline._io import dump_json
 from pipeline.session import read_manifest
 from pipeline.simulate.cohorts import souza2019_protocol, write_sessions
 from pipeline.store import read_session
