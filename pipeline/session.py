@@ -286,7 +286,8 @@ def _load_toml(path: Path) -> dict:
     try:
         return tomllib.loads(text.removeprefix("\ufeff"))
     except tomllib.TOMLDecodeError as exc:
-        raise ManifestError(path, None, f"invalid TOML: {exc}") from None
+        where = "" if " line " in str(exc) else f" (line {text.count(chr(10)) + 1}, the last)"
+        raise ManifestError(path, None, f"invalid TOML: {exc}{where}") from None
     except (ValueError, RecursionError) as exc:  # a 5000-digit integer, arrays nested too deep
         raise ManifestError(path, None, f"invalid TOML: {str(exc)[:120]}") from None
 

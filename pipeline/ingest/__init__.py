@@ -173,9 +173,9 @@ def _prepare(manifest: SessionManifest) -> list:
             missing = [ch for ch in tm.scope.channels if ch not in capture.channels]
             if missing:
                 raise ManifestError(
-                    manifest.path, f"trials[{index}].scope.channels.{missing[0]}",
-                    f"channel {missing[0]!r} is not in {capture.path.name} "
-                    f"(it has {', '.join(capture.channels)})")
+                    manifest.path, f"trials[{index}].scope.channels.{_key_part(missing[0])}",
+                    f"channel {missing[0]!r} is not in {capture.path.name!r} "
+                    f"(it has {', '.join(map(repr, capture.channels))})")
             t_s = capture.time_s()
             for name in tm.scope.channels:
                 ch = capture.channels[name]
@@ -185,6 +185,11 @@ def _prepare(manifest: SessionManifest) -> list:
         trials.append(trial)
         cursor_ns = trial.end_ns + round(TRIAL_GAP_S * 1e9)
     return trials
+
+
+def _key_part(name: str) -> str:
+    """A manifest key as shown in a message (file content: quoted unless plain)."""
+    return name if name.isprintable() and len(name) <= 40 else repr(name[:40])
 
 
 def _check_finite(trial_log) -> None:

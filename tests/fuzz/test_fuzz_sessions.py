@@ -98,3 +98,16 @@ def test_pristine_tiny_session_passes(tiny_session):
     assert MANIFEST in (tiny_session / "session.toml").read_text(encoding="utf-8")
     (result,) = validate(tiny_session, jobs=1)
     assert result.status == "ok", result.error
+
+
+# ----------------------------------------------------------------------------- found by the fuzz
+def test_a_control_character_in_a_capture_channel_is_quoted(tmp_path):
+    """A capture header 'C1\\x1a in V' names a channel the manifest's 'C1' is not: the message
+    quotes both (it printed the control character raw)."""
+    folder = write_tiny_session(tmp_path / "F01" / "s")
+    scope = folder / "ol_scope.csv"
+    scope.write_bytes(scope.read_bytes().replace(b"C1 in V", b"C1\x1a in V", 1))
+    (result,) = validate(folder, jobs=1)
+    assert result.status == "failed"
+    assert_located(result.error, folder)
+    assert "(it has 'C1\\x1a')" in result.error

@@ -430,3 +430,10 @@ def test_fes_validate_reports_an_unusable_volunteer_id(tmp_path, value):
     (result,) = validate(folder, jobs=1)
     assert result.status == "failed"
     assert result.error.startswith(f"{folder / 'session.toml'}: volunteer: "), result.error
+
+
+def test_toml_error_at_the_end_names_a_line(tmp_path):
+    """Found by the fuzz test: tomllib says 'at end of document' without a line."""
+    err = problem(tmp_path, MANIFEST + "-")
+    assert err.key is None and "at end of document" in err.message
+    assert f"(line {MANIFEST.count(chr(10)) + 1}, the last)" in err.message

@@ -267,7 +267,7 @@ def test_channel_missing_from_the_capture_names_the_manifest_key(session_dir, tm
     with pytest.raises(ManifestError) as err:
         check_session(read_manifest(folder))
     assert err.value.key == "trials[1].scope.channels.C3"
-    assert "C1, C2" in err.value.message
+    assert "(it has 'C1', 'C2')" in err.value.message
     assert manifest.trials[1].scope.channels == {"C1": "quadriceps", "C2": "hamstrings"}
 
 
