@@ -188,7 +188,7 @@ def _prepare(manifest: SessionManifest) -> list:
 
 
 def _key_part(name: str) -> str:
-    """A manifest key as shown in a message (file content: quoted unless plain)."""
+    """Return a manifest key as shown in a message (file content: quoted unless plain)."""
     return name if name.isprintable() and len(name) <= 40 else repr(name[:40])
 
 
