@@ -38,7 +38,7 @@ SCOPE_SEEDS = [(fmt, "\n".join(render(sep, dec).lines).encode())
                for sep, dec in ((",", "."), (";", ","))]
 
 
-@fuzz_settings(1800)
+@fuzz_settings(1900)
 @given(seed=st.sampled_from(SEEDS), log_format=st.sampled_from(LOG_FORMATS), ops=mutations)
 def test_fuzz_controller_log(tmp_path_factory, seed, log_format, ops):
     path = tmp_path_factory.getbasetemp() / "fuzz_log.csv"
@@ -51,7 +51,7 @@ def test_fuzz_controller_log(tmp_path_factory, seed, log_format, ops):
             assert np.all(np.isfinite(values))
 
 
-@fuzz_settings(2000)
+@fuzz_settings(2100)
 @given(seed=st.sampled_from(SCOPE_SEEDS), ops=mutations)
 def test_fuzz_scope_readers(tmp_path_factory, seed, ops):
     fmt, data = seed

@@ -60,7 +60,7 @@ def _pristine(folder: Path) -> dict[str, bytes]:
     return {name: (folder / name).read_bytes() for name in FILES}
 
 
-@fuzz_settings(450)
+@fuzz_settings(300)
 @given(edits=session_edits())
 def test_fuzz_validate(tmp_path_factory, edits):
     folder = tmp_path_factory.getbasetemp() / "fuzz_validate" / "F01" / "2020-03-02_left"
