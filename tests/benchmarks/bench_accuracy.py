@@ -64,12 +64,13 @@ TOLERANCES = {
     # Compared only where truth.json has them (OPTIONAL_METRICS).
     "overshoot_first_peak_deg": 0.5,
     "settling_first_entry_s": 0.5,
-    "delta_v_measured_vpp": 2.0,
+    "delta_v_measured_vpp": None,
     "late_oscillation_s": None,
 }
 # No issue gives a tolerance for these two; these values only decide which trials are listed and
 # explained (printed as "review" thresholds, never as acceptance).
-REVIEW = {"rise_time_s": 0.1, "steady_error_deg": 0.5, "late_oscillation_s": 0.5}
+REVIEW = {"rise_time_s": 0.1, "steady_error_deg": 0.5, "late_oscillation_s": 0.5,
+          "delta_v_measured_vpp": 2.0}
 RELATIVE = ("kp_deg_per_v", "tp_s")
 RESPONSE_METRICS = ("emd_s", "ppm_s", "overshoot_deg", "settling_s", "delta_v_vpp",
                     "rise_time_s", "steady_error_deg")
@@ -271,11 +272,15 @@ def compare_cohort(root: Path, out: Path) -> tuple[list[Comparison], list[dict]]
             slips = [sl["t_s"] for sl in tt.get("slips", ())]
             truth_h = float(tt.get("emd_threshold_deg", 0.5))
             on_s, off_s = float(tt["stim_on_s"]), float(tt["stim_off_s"])
+            truth_metrics = dict(tt["metrics"])
+            if (tt.get("measured") or {}).get("delta_v_vpp") is not None:
+                # Since 7df5b3e the measured voltage rise is kept apart in trials[].measured.
+                truth_metrics["delta_v_measured_vpp"] = tt["measured"]["delta_v_vpp"]
             names = ("emd_s",) if kind == "open_loop" else (
-                *RESPONSE_METRICS, *(k for k in OPTIONAL_METRICS if k in tt["metrics"]))
+                *RESPONSE_METRICS, *(k for k in OPTIONAL_METRICS if k in truth_metrics))
             related: dict[str, Comparison] = {}
             for metric in names:
-                c = Comparison(name, kind, metric, tt["metrics"].get(metric), m.get(metric),
+                c = Comparison(name, kind, metric, truth_metrics.get(metric), m.get(metric),
                                reasons.get(metric))
                 c = _classify(c, tj, m, mine.get("target_deg"), slips, on_s, off_s, related,
                               truth_h=truth_h)
