@@ -151,19 +151,145 @@ def _ls(phi, y):
     return theta, float(resid @ resid)
 
 
-def _simulate_fit(a, b, nk, exps) -> float:
-    """Return the simulation fit from rest over all the trials' samples (NaN if it diverges)."""
-    bfull = np.concatenate([np.zeros(nk), b])
+class _SharedRegression:
+    """Every candidate's normal equations from one lagged matrix per trial, built once.
+
+    Each trial's rows ``t >= n0_max`` (``n0_max`` of the largest lags over every candidate)
+    are put once into ``X = [-y(t-1) .. -y(t-ly) | u(t-u_lo) .. u(t-u_hi) | y(t)]`` and its
+    augmented Gram matrix ``X' X``. A candidate ``(na, nb, nk)`` regresses on a column subset
+    of ``X`` over those rows plus its own first rows ``n0 .. n0_max - 1`` (at most a few, built
+    directly), so its Gram matrix is a sub-block of ``X' X`` plus those rows' products: the same
+    rows and the same normal equations as :func:`arx_design` / :func:`_ls`, without rebuilding an
+    N x d regressor per candidate (``tests/benchmarks/bench_arx_scan.py``).
+    """
+
+    def __init__(self, exps, ly: int, u_lo: int, u_hi: int):
+        self.ly, self.u_lo, self.n0 = ly, u_lo, max(ly, u_hi)
+        self.width = ly + u_hi - u_lo + 2
+        self.tails = {}
+        for e in exps:
+            n = e.y_deg.size
+            if id(e) in self.tails or n <= self.n0:
+                continue
+            # Column-major: each lag is one contiguous column, and a candidate's lags of y
+            # (and of u) are a contiguous column block, read without a copy.
+            x = np.empty((n - self.n0, self.width), order="F")
+            for i in range(ly):
+                x[:, i] = -e.y_deg[self.n0 - 1 - i: n - 1 - i]
+            for j, lag in enumerate(range(u_lo, u_hi + 1)):
+                x[:, ly + j] = e.u_vpp[self.n0 - lag: n - lag]
+            x[:, -1] = e.y_deg[self.n0:]
+            self.tails[id(e)] = (x, x.T @ x, e.y_deg[self.n0:])
+
+    def _columns(self, na, nb, nk):
+        u0 = self.ly + nk - self.u_lo
+        return [*range(na), *range(u0, u0 + nb), self.width - 1]
+
+    def _parts(self, exps, na, nb, nk):
+        """Per trial ``(head, tail)``: its first rows ``[phi | y]`` and the shared tail.
+
+        ``head`` is built directly (rows ``n0 .. n0_max - 1``, or all rows of a trial too short
+        for the shared matrix); ``tail`` is None or ``(X, X'X)``.
+        """
+        n0 = max(na, nk + nb - 1)
+        parts = []
+        for e in exps:
+            stop = min(e.y_deg.size, self.n0) if id(e) in self.tails else e.y_deg.size
+            rows = np.arange(n0, stop)
+            head = np.hstack([-e.y_deg[rows[:, None] - np.arange(1, na + 1)],
+                              e.u_vpp[rows[:, None] - nk - np.arange(nb)],
+                              e.y_deg[rows, None]])
+            parts.append((head, self.tails.get(id(e))))
+        return parts
+
+    def fit(self, exps, na, nb, nk, *, with_rss: bool = True):
+        """Least squares of ``(na, nb, nk)`` on ``exps``, as :func:`_ls` on :func:`arx_design`.
+
+        Returns ``(theta, gram, n, rss, fit_pred)``: ``gram = Phi' Phi``, ``n`` rows; ``rss``
+        and the one-step fit percent (:func:`fit_percent` of ``Phi theta`` against the stacked
+        target) are None unless ``with_rss``.
+        Raises ValueError like :func:`arx_design` when no trial has a row.
+        """
+        cols = self._columns(na, nb, nk)
+        d = na + nb
+        parts = self._parts(exps, na, nb, nk)
+        g = np.zeros((d + 1, d + 1))
+        n = 0
+        for head, tail in parts:
+            g += head.T @ head
+            n += head.shape[0]
+            if tail is not None:
+                g += tail[1][np.ix_(cols, cols)]
+                n += tail[0].shape[0]
+        if n == 0:
+            raise ValueError(f"every trial is shorter than n0 = {max(na, nk + nb - 1)} samples")
+        gram, gy = g[:d, :d], g[:d, d]
+        theta = None
+        norms = np.sqrt(np.diag(gram))
+        if np.all(norms > 0):
+            scaled = gram / np.outer(norms, norms)
+            if np.linalg.cond(scaled) < 1e12:
+                theta = np.linalg.solve(scaled, gy / norms) / norms
+        if theta is None:  # ill-conditioned: the SVD path of _ls on the explicit regressor
+            phi, y = arx_design(exps, na, nb, nk)
+            theta, rss = _ls(phi, y)
+            return theta, gram, n, rss, fit_percent(y, phi @ theta)
+        if not with_rss:
+            return theta, gram, n, None, None
+        w_head = np.r_[-theta, 1.0]
+        u0 = cols[na] if nb else 0
+        # The stacked target and residual, part by part (no N-row copy per candidate).
+        ys = [head[:, -1] for head, _ in parts] + [t[2] for _, t in parts if t is not None]
+        resids = [head @ w_head for head, _ in parts] + [
+            t[2] - t[0][:, :na] @ theta[:na] - t[0][:, u0:u0 + nb] @ theta[na:]
+            for _, t in parts if t is not None]
+        rss = sum(float(r @ r) for r in resids)
+        return theta, gram, n, rss, _fit_from_rss(rss, _centered_ss(ys))
+
+
+def _centered_ss(ys) -> float:
+    """Sum of squares about the mean of the stacked parts ``ys`` (the fit's denominator)."""
+    mean = sum(float(y.sum()) for y in ys) / sum(y.size for y in ys)
+    return sum(float((y - mean) @ (y - mean)) for y in ys)
+
+
+def _fit_from_rss(rss: float, denom: float) -> float:
+    """:func:`fit_percent` from the error sum of squares and :func:`_centered_ss`."""
+    if denom == 0.0:
+        return float("nan")
     with np.errstate(over="ignore", invalid="ignore"):
-        sims = [signal.lfilter(bfull, a, e.u_vpp) for e in exps]
-    return fit_percent(np.concatenate([e.y_deg for e in exps]), np.concatenate(sims))
+        fit = 100.0 * (1.0 - math.sqrt(rss / denom)) if math.isfinite(rss) else math.nan
+    return fit if math.isfinite(fit) else float("nan")
+
+
+def _simulate(a, b, nk, u):
+    """``B(q) / A(q) u(t - nk)`` from rest: the undelayed filter, shifted by ``nk`` samples.
+
+    The same output as ``lfilter([0] * nk + b, a, u)`` without filtering the ``nk`` zero
+    coefficients at every sample.
+    """
+    y = np.zeros(u.size)
+    if nk < u.size:
+        y[nk:] = signal.lfilter(b, a, u[:u.size - nk])
+    return y
+
+
+def _simulate_fit(a, b, nk, exps, denom) -> float:
+    """Return the simulation fit from rest over all the trials' samples (NaN if it diverges).
+
+    ``denom`` is the trials' :func:`_centered_ss` (computed once per selection).
+    """
+    with np.errstate(over="ignore", invalid="ignore"):
+        errs = [e.y_deg - _simulate(a, b, nk, e.u_vpp) for e in exps]
+        rss = sum(float(r @ r) for r in errs)
+    return _fit_from_rss(rss, denom)
 
 
 def _finite(v):
     return v if v is not None and math.isfinite(v) else None
 
 
-def _delay_scan(exps, nks, na, nb, loss):
+def _delay_scan(shared, exps, nks, na, nb, loss):
     """Return ``(nk, loss)`` per candidate delay.
 
     The loss is the low-order ARX's residual variance (``"one_step"``, MATLAB's ``delayest``) or
@@ -172,49 +298,45 @@ def _delay_scan(exps, nks, na, nb, loss):
     scan = []
     for k in nks:
         try:
-            phi, y = arx_design(exps, na, nb, k)
+            theta, _, n, rss, _ = shared.fit(exps, na, nb, k, with_rss=loss == "one_step")
         except ValueError:
             continue
-        if phi.shape[0] <= phi.shape[1]:
+        if n <= na + nb:
             continue
-        theta, rss = _ls(phi, y)
         if loss == "simulation":
             a = np.concatenate([[1.0], theta[:na]])
             if na and np.max(np.abs(np.roots(a))) >= 1.0:
                 continue
-            bfull = np.concatenate([np.zeros(k), theta[na:]])
             with np.errstate(over="ignore", invalid="ignore"):
-                r = np.concatenate([signal.lfilter(bfull, a, e.u_vpp) - e.y_deg for e in exps])
-            rss = float(r @ r)
+                rss = sum(float(r @ r) for r in
+                          (_simulate(a, theta[na:], k, e.u_vpp) - e.y_deg for e in exps))
             if not math.isfinite(rss):
                 continue
-        scan.append((int(k), rss / (phi.shape[0] - phi.shape[1])))
+        scan.append((int(k), rss / (n - na - nb)))
     return scan
 
 
-def _candidate(est, val, na, nb, nk):
-    phi, y = arx_design(est, na, nb, nk)
-    n, d = phi.shape
-    theta, rss = _ls(phi, y)
+def _candidate(shared, est, val, na, nb, nk, denoms):
+    theta, gram, n, rss, fit_pred = shared.fit(est, na, nb, nk)
+    d = na + nb
     a = np.concatenate([[1.0], theta[:na]])
     b = theta[na:]
     stable = bool(np.max(np.abs(np.roots(a))) < 1.0) if na else True
     v = max(rss / n, np.finfo(float).tiny)
     row = {"na": na, "nb": nb, "nk": nk, "aic": n * math.log(v) + 2 * d,
            "fpe": v * (1 + d / n) / (1 - d / n) if n > d else None,
-           "fit_pred_pct": _finite(fit_percent(y, phi @ theta)), "stable": stable,
+           "fit_pred_pct": _finite(fit_pred), "stable": stable,
            "fit_pct": None, "val_fit_pct": None, "reason": None}
     if not stable:
         row["reason"] = (f"unstable A(q): largest root modulus {np.max(np.abs(np.roots(a))):.4f}"
                          " >= 1 (its simulation diverges or drifts)")
         return row, None
-    row["fit_pct"] = _finite(_simulate_fit(a, b, nk, est))
-    row["val_fit_pct"] = _finite(_simulate_fit(a, b, nk, val))
+    row["fit_pct"] = _finite(_simulate_fit(a, b, nk, est, denoms[0]))
+    row["val_fit_pct"] = _finite(_simulate_fit(a, b, nk, val, denoms[1]))
     if row["val_fit_pct"] is None:
         row["reason"] = "simulation on the validation trials is not finite"
     sigma2 = rss / (n - d) if n > d else math.nan
     cov = None
-    gram = phi.T @ phi
     if math.isfinite(sigma2) and np.linalg.cond(gram) < 1e20:
         cov = sigma2 * np.linalg.inv(gram)
     return row, (a, b, cov)
@@ -291,11 +413,16 @@ def select_arx_delay_first(estimation, validation=None, *, dt_s: float | None = 
         "no other trial to validate on: orders chosen on the estimation trials' simulation fit"]
     scan_data = (est + [e for e in val if all(e is not x for x in est)] if delay_data == "all"
                  else est)
-    scan = _delay_scan(scan_data, nks, delay_na, delay_nb, delay_loss)
+    na_set, nb_set = sorted(set(na)), sorted(set(nb))
+    shared = _SharedRegression(
+        scan_data + [e for e in est if all(e is not x for x in scan_data)],
+        ly=max([delay_na, *na_set]), u_lo=min(nks, default=1),
+        u_hi=max(nks, default=1) + max([delay_nb, *nb_set]) - 1)
+    scan = _delay_scan(shared, scan_data, nks, delay_na, delay_nb, delay_loss)
     if not scan and delay_loss == "simulation":
         warnings.append("every delay-scan ARX is unstable (an integrating or drifting record): "
                         "delay chosen by the one-step loss")
-        scan = _delay_scan(scan_data, nks, delay_na, delay_nb, "one_step")
+        scan = _delay_scan(shared, scan_data, nks, delay_na, delay_nb, "one_step")
     if not scan:
         raise ValueError("no candidate delay fits in the trials (records too short)")
     k_best = min(scan, key=lambda r: r[1])[0]
@@ -307,10 +434,11 @@ def select_arx_delay_first(estimation, validation=None, *, dt_s: float | None = 
                             f"delay {first_order_delay_s:.3f} s (nk = {nk_fo}) by more than one "
                             "sample")
     rows, models = [], {}
-    for ia in sorted(set(na)):
-        for ib in sorted(set(nb)):
+    denoms = (_centered_ss([e.y_deg for e in est]), _centered_ss([e.y_deg for e in val]))
+    for ia in na_set:
+        for ib in nb_set:
             try:
-                row, model = _candidate(est, val, ia, ib, k_best)
+                row, model = _candidate(shared, est, val, ia, ib, k_best, denoms)
             except ValueError as exc:
                 rows.append({"na": ia, "nb": ib, "nk": k_best, "stable": None,
                              "reason": str(exc)})
