@@ -94,10 +94,28 @@ def _is_parent_of(path: str, repo: Path) -> bool:
     return folder != str(repo) and str(repo).startswith(folder.rstrip(os.sep) + os.sep)
 
 
-def is_outside(path: str, roots: tuple[str, ...]) -> bool:
-    """True when ``path`` (made absolute against the working folder) is under none of ``roots``."""
+def _under(path: str, root: str) -> bool:
+    return path == root or path.startswith(root.rstrip(os.sep) + os.sep)
+
+
+def is_outside(path: str, roots: tuple[str, ...], repo: Path = REPO) -> bool:
+    """True when ``path`` (made absolute against the working folder) may not be read.
+
+    A neighbour of the repository (anything beside it in its parent folder, such as
+    ``../shared``) is outside even when that parent lies in an allowed root (a clone under
+    ``/tmp``); when the parent is the temporary folder itself, only ``../shared`` is known to
+    be a neighbour. Otherwise a path is outside when it is under none of ``roots``.
+    """
     full = os.path.abspath(path)
-    return not any(full == r or full.startswith(r.rstrip(os.sep) + os.sep) for r in roots)
+    if _under(full, str(repo)):
+        return False
+    parent = str(repo.parent)
+    if _under(full, parent):
+        if parent not in (tempfile.gettempdir(), "/tmp", "/var/tmp"):
+            return True
+        if _under(full, os.path.join(parent, "shared")):
+            return True
+    return not any(_under(full, r) for r in roots)
 
 
 class OutsideReads:
