@@ -110,6 +110,9 @@ _NOMINAL = {
 }
 
 _LAW_TEXT = {"ip": "PI I-P", "pi": "PI error-based,", "isa": "PI ISA form,"}
+#: The manifest's PI ``form`` (:data:`pipeline.controllers.PI_FORMS`) of each simulator law;
+#: None for the printed I-P law, which a manifest states by omitting ``form`` (its default).
+MANIFEST_PI_FORM = {"ip": None, "pi": "error", "isa": "isa"}
 
 # Custom log layout used by one session of each cohort (a lab with its own column names).
 CUSTOM_COLUMNS = {"time": "tempo_s", "angle": "goniometro_adc", "command": "quadriceps_V",
@@ -489,6 +492,8 @@ def _write_session(root: Path, s: SessionDef, trials: list[_Planned], result, co
         if tr.kind == "closed_loop":
             entry.update(target_deg=tr.target_deg, antagonist_ratio=tr.ratio,
                          controller={"type": "pi", "kc": tr.kc, "tc": tr.tc})
+            if MANIFEST_PI_FORM[s.law] is not None:
+                entry["controller"]["form"] = MANIFEST_PI_FORM[s.law]
             scope_name = f"{tr.id}_scope.csv"
             # the capture (10 divisions, one before the trigger) covers the whole stimulation
             div_s = (20.0 if tr.stim_s > 85 else 10.0 if tr.stim_s > 45

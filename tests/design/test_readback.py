@@ -122,3 +122,47 @@ def test_a_swapped_manifest_is_a_warning_in_the_analysis(tmp_path):
                for w in caught)
     row = doc.to_json()["trials"][2]
     assert row["controller_fit"]["form"] == "ip" and row["warnings"]
+
+
+def test_a_manifest_form_reaches_the_replay_and_the_readback(tmp_path, monkeypatch):
+    """The example's V02 session (simulated under I-P) with ``form = "isa"`` on t02: the MCAP
+    keeps the form, t02 is replayed under the ISA law (t01 under ``[replay] pi_form``, I-P), and
+    the readback says the log reads as I-P while the manifest says ISA."""
+    import shutil
+    from pathlib import Path
+
+    import pipeline.analyze as analyze_mod
+    from pipeline.controllers import controller_from_spec
+    from pipeline.design.readback import ControllerMismatchWarning
+    from pipeline.ingest import ingest_session
+    from pipeline.session import read_manifest
+    from pipeline.store import read_session
+
+    src = Path(__file__).resolve().parents[2] / "datasets" / "example" / "V02"
+    folder = tmp_path / "V02"
+    shutil.copytree(src, folder)
+    toml = folder / "2019-05-23_right" / "session.toml"
+    toml.write_text(toml.read_text().replace("kc = 3.21, tc = 1.79",
+                                             'kc = 3.21, tc = 1.79, form = "isa"'))
+    mcap = tmp_path / "s.mcap"
+    ingest_session(read_manifest(toml.parent), mcap)
+    session = read_session(mcap)
+    stored = {tid: session.trials[tid].controller for tid in ("t01", "t02")}
+    assert stored["t02"].get("form") == "isa" and "form" not in stored["t01"]
+
+    laws = []
+
+    def spy(plant, controller, *args, pi_form="ip", **kwargs):
+        laws.append(controller_from_spec(controller, pi_form=pi_form).describe())
+        return real(plant, controller, *args, pi_form=pi_form, **kwargs)
+
+    real = analyze_mod.replay
+    monkeypatch.setattr(analyze_mod, "replay", spy)
+    with pytest.warns(ControllerMismatchWarning, match="t02: the log's controller reads as"):
+        doc = analyze_mod.analyze(session)
+    assert "PI Kc (1 + 1/(Tc s)) (ISA), Kc = 3.21, Tc = 1.79 s" in laws
+    assert "PI Kc (Tc s + 1)/s (I-P, setpoint through the integrator), Kc = 1.78, Tc = 2.74 s" in laws
+    trials = {t.trial: t for t in doc.trials}
+    assert trials["t02"].controller.get("form") == "isa"
+    assert any("reads as the ip form, the manifest says isa" in w for w in trials["t02"].warnings)
+    assert not any("manifest says" in w for w in trials["t01"].warnings)

@@ -255,6 +255,18 @@ def test_closed_loop_needs_target_and_controller(tmp_path, drop):
     assert "closed_loop trials need target_deg and controller" in err.message
 
 
+def test_pi_form_is_optional_and_kept(tmp_path):
+    folder = make_session(tmp_path / "V01" / "s1", edit("tc = 3.20 }", 'tc = 3.20, form = "isa" }'))
+    t01 = read_manifest(folder).trials[1]
+    assert t01.controller == {"type": "pi", "kc": 2.11, "tc": 3.2, "form": "isa"}
+
+
+def test_bad_pi_form_names_its_key(tmp_path):
+    err = problem(tmp_path, edit("tc = 3.20 }", 'tc = 3.20, form = "pid" }'))
+    assert err.key == "trials[1].controller.form"
+    assert err.message == "'pid' is not allowed; allowed values: 'ip', 'error', 'isa'"
+
+
 def test_pi_needs_tc(tmp_path):
     err = problem(tmp_path, edit("kc = 2.11, tc = 3.20", "kc = 2.11"))
     assert err.key == "trials[1].controller.tc" and "needs kc and tc" in err.message

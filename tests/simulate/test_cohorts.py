@@ -361,6 +361,18 @@ def test_law_is_selectable_and_recorded(tmp_path):
                  "-q"]) != 0
 
 
+@pytest.mark.parametrize("law,form", [("ip", None), ("pi", "error"), ("isa", "isa")])
+def test_manifest_states_the_law_the_stimulator_ran(tmp_path, law, form):
+    # The printed I-P law is the manifest's default, so it is left unsaid (the example stays as is).
+    from pipeline.simulate.cohorts import souza2019_protocol
+
+    (folder,) = write_sessions(souza2019_protocol(law=law)[:1], tmp_path, seed=0,
+                               cohort="souza2019")
+    assert json.loads((folder / "truth.json").read_text())["stimulator"]["law"] == law
+    closed = [t for t in read_manifest(folder).trials if t.kind == "closed_loop"]
+    assert closed and all(t.controller.get("form") == form for t in closed)
+
+
 def test_souza2019_trends(souza_root):
     src, sim = _cohort(souza_root)
     tests = sorted(sim)
