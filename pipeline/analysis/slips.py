@@ -60,6 +60,7 @@ class Slip:
             raise ValueError("Slip.score must have the sign of step_deg")
 
     def to_dict(self) -> dict:
+        """Return the JSON-ready slip (``t_s``, ``step_deg``, ``score``)."""
         return {"t_s": self.time_s, "step_deg": self.step_deg, "score": self.score}
 
 

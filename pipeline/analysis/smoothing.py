@@ -333,7 +333,7 @@ def _backward_fast(xf, segments, dt, dim):
 
 
 def _run_reference(dt, z, measured, dim, q, r, x0, P0, smooth):
-    """filterpy batch_filter (+ rts_smoother); returns smoothed states (dim, n) or None, loglik."""
+    """Run filterpy batch_filter (+ rts_smoother); return smoothed states (dim, n) or None, loglik."""
     from filterpy.kalman import KalmanFilter
 
     kf = KalmanFilter(dim_x=dim, dim_z=1)
@@ -400,6 +400,41 @@ def _missing_runs(t: np.ndarray, measured: np.ndarray) -> tuple[tuple[float, flo
     return tuple((float(t[a]), float(t[b])) for a, b in zip(starts, stops, strict=True))
 
 
+def _checked_inputs(t_s, angle_deg, *, model, method, initial_sd, q, r_deg2):
+    """Validate :func:`smooth_angle`'s arguments; return (dim, t, z, dt, measured)."""
+    if model not in MODELS:
+        raise ValueError(f"model must be one of {sorted(MODELS)}, got {model!r}")
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    dim = MODELS[model]
+    t = np.asarray(t_s, dtype=float)
+    z = np.asarray(angle_deg, dtype=float)
+    if t.ndim != 1 or z.shape != t.shape:
+        raise ValueError(
+            f"t_s and angle_deg must be 1-D of equal length, got shapes {t.shape} and {z.shape}"
+        )
+    if not np.all(np.isfinite(t)):
+        raise ValueError("t_s contains non-finite times")
+    dt = np.diff(t, prepend=t[:1])
+    if t.size > 1 and np.any(dt[1:] <= 0):
+        k = int(np.flatnonzero(dt[1:] <= 0)[0]) + 1
+        raise ValueError(f"t_s must be strictly increasing; sample {k} at {t[k]} s is not")
+    measured = np.isfinite(z)
+    if np.count_nonzero(measured) < dim + 2:
+        raise ValueError(
+            f"need at least {dim + 2} finite angle samples for model {model!r}, "
+            f"got {np.count_nonzero(measured)}"
+        )
+    if len(initial_sd) < dim or min(initial_sd[:dim]) <= 0:
+        raise ValueError(f"initial_sd needs {dim} positive values, got {initial_sd!r}")
+    if q is not None and not q > 0:
+        raise ValueError(f"q must be > 0, got {q}")
+    if r_deg2 is not None and not r_deg2 > 0:
+        raise ValueError(f"r_deg2 must be > 0, got {r_deg2}")
+
+    return dim, t, z, dt, measured
+
+
 def smooth_angle(
     t_s,
     angle_deg,
@@ -460,35 +495,8 @@ def smooth_angle(
     -------
     SmoothedAngle
     """
-    if model not in MODELS:
-        raise ValueError(f"model must be one of {sorted(MODELS)}, got {model!r}")
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    dim = MODELS[model]
-    t = np.asarray(t_s, dtype=float)
-    z = np.asarray(angle_deg, dtype=float)
-    if t.ndim != 1 or z.shape != t.shape:
-        raise ValueError(
-            f"t_s and angle_deg must be 1-D of equal length, got shapes {t.shape} and {z.shape}"
-        )
-    if not np.all(np.isfinite(t)):
-        raise ValueError("t_s contains non-finite times")
-    dt = np.diff(t, prepend=t[:1])
-    if t.size > 1 and np.any(dt[1:] <= 0):
-        k = int(np.flatnonzero(dt[1:] <= 0)[0]) + 1
-        raise ValueError(f"t_s must be strictly increasing; sample {k} at {t[k]} s is not")
-    measured = np.isfinite(z)
-    if np.count_nonzero(measured) < dim + 2:
-        raise ValueError(
-            f"need at least {dim + 2} finite angle samples for model {model!r}, "
-            f"got {np.count_nonzero(measured)}"
-        )
-    if len(initial_sd) < dim or min(initial_sd[:dim]) <= 0:
-        raise ValueError(f"initial_sd needs {dim} positive values, got {initial_sd!r}")
-    if q is not None and not q > 0:
-        raise ValueError(f"q must be > 0, got {q}")
-    if r_deg2 is not None and not r_deg2 > 0:
-        raise ValueError(f"r_deg2 must be > 0, got {r_deg2}")
+    dim, t, z, dt, measured = _checked_inputs(t_s, angle_deg, model=model, method=method,
+                                              initial_sd=initial_sd, q=q, r_deg2=r_deg2)
 
     if r_deg2 is None:
         r, r_source = estimate_measurement_noise(

@@ -163,6 +163,52 @@ def _threshold_shift(tj: _Trajectory, h_ours: float, h_truth: float) -> float | 
     return None if a is None or b is None else b - a
 
 
+def _emd_cause(c: Comparison, tj: _Trajectory, m: dict, truth_h: float) -> Comparison | None:
+    """The EMD causes of :func:`_classify` (threshold shift, noise-limited), or None."""
+    from dataclasses import replace
+
+    h = float(m.get("emd_threshold_deg") or 0.5)
+    shift = _threshold_shift(tj, h, truth_h)
+    if shift:
+        left = abs(c.ours - shift - c.truth)
+        if left <= TOLERANCES["emd_s"]:
+            return replace(c, cause="emd threshold", detail=(
+                f"h {h:.2f} deg vs the truth's {truth_h:.2f}: angle takes {shift:.3f} s "
+                f"between them; error at the truth's threshold {left:.3f} s"))
+    lo = tj.first_up(min(h, truth_h) - tj.level_deg)
+    hi = tj.first_up(max(h, truth_h) + tj.level_deg)
+    tol = TOLERANCES["emd_s"]
+    if lo is not None and hi is not None and lo - tol <= c.truth <= hi + tol:
+        return replace(c, cause="noise-limited", detail=(
+            f"truth within the times our angle takes to cross both thresholds -+ the level "
+            f"uncertainty {tj.level_deg:.3f} deg ({lo:.3f}-{hi:.3f} s)"))
+    return None
+
+
+def _edge_cause(c: Comparison, tj: _Trajectory, target: float) -> Comparison | None:
+    """The noise-limited cause of a crossing-time metric (the angle near the edge), or None."""
+    from dataclasses import replace
+
+    band = 0.05 * target
+    if c.metric == "ppm_s":
+        a, b, edge = c.truth, c.ours, (lambda th: th - target)
+    elif c.metric == "settling_s":
+        a, b, edge = c.truth, c.ours, (lambda th: np.abs(th - target) - band)
+    else:
+        t10 = tj.first_up(0.1 * target) or 0.0
+        a, b, edge = t10 + c.truth, t10 + c.ours, (lambda th: th - 0.9 * target)
+    dist = tj.near_edge(a, b, edge)
+    if c.metric == "rise_time_s":
+        # The difference may sit at the 10 % end as well (truth's t10 is not recorded).
+        dist = min(dist, tj.near_edge(t10 - c.error, t10 + c.error,
+                                      lambda th: th - 0.1 * target))
+    if dist <= tj.level_deg:
+        return replace(c, cause="noise-limited", detail=(
+            f"angle within {dist:.3f} deg of the edge (level uncertainty "
+            f"{tj.level_deg:.3f} deg) between the two times"))
+    return None
+
+
 def _classify(c: Comparison, tj: _Trajectory, m: dict, target: float | None, slips: list,
               on_s: float, off_s: float, related: dict, truth_h: float = 0.5) -> Comparison:
     """Attach the cause of an out-of-tolerance or one-sided comparison (None when fine).
@@ -189,39 +235,13 @@ def _classify(c: Comparison, tj: _Trajectory, m: dict, target: float | None, sli
         if min(rel) <= reads_to:
             return replace(c, cause="slip", detail=f"slip at {min(rel):.2f} s after onset")
     if c.metric == "emd_s" and c.ours is not None and c.truth is not None:
-        h = float(m.get("emd_threshold_deg") or 0.5)
-        shift = _threshold_shift(tj, h, truth_h)
-        if shift:
-            left = abs(c.ours - shift - c.truth)
-            if left <= TOLERANCES["emd_s"]:
-                return replace(c, cause="emd threshold", detail=(
-                    f"h {h:.2f} deg vs the truth's {truth_h:.2f}: angle takes {shift:.3f} s "
-                    f"between them; error at the truth's threshold {left:.3f} s"))
-        lo = tj.first_up(min(h, truth_h) - tj.level_deg)
-        hi = tj.first_up(max(h, truth_h) + tj.level_deg)
-        tol = TOLERANCES["emd_s"]
-        if lo is not None and hi is not None and lo - tol <= c.truth <= hi + tol:
-            return replace(c, cause="noise-limited", detail=(
-                f"truth within the times our angle takes to cross both thresholds -+ the level "
-                f"uncertainty {tj.level_deg:.3f} deg ({lo:.3f}-{hi:.3f} s)"))
+        found = _emd_cause(c, tj, m, truth_h)
+        if found is not None:
+            return found
     if target is not None and c.metric in ("ppm_s", "rise_time_s", "settling_s") and not one_sided:
-        band = 0.05 * target
-        if c.metric == "ppm_s":
-            a, b, edge = c.truth, c.ours, (lambda th: th - target)
-        elif c.metric == "settling_s":
-            a, b, edge = c.truth, c.ours, (lambda th: np.abs(th - target) - band)
-        else:
-            t10 = tj.first_up(0.1 * target) or 0.0
-            a, b, edge = t10 + c.truth, t10 + c.ours, (lambda th: th - 0.9 * target)
-        dist = tj.near_edge(a, b, edge)
-        if c.metric == "rise_time_s":
-            # The difference may sit at the 10 % end as well (truth's t10 is not recorded).
-            dist = min(dist, tj.near_edge(t10 - c.error, t10 + c.error,
-                                          lambda th: th - 0.1 * target))
-        if dist <= tj.level_deg:
-            return replace(c, cause="noise-limited", detail=(
-                f"angle within {dist:.3f} deg of the edge (level uncertainty "
-                f"{tj.level_deg:.3f} deg) between the two times"))
+        found = _edge_cause(c, tj, target)
+        if found is not None:
+            return found
     if one_sided and target is not None:
         window = tj.theta[(tj.t >= 0) & (tj.t < off_s - on_s)]
         if c.metric in ("ppm_s", "overshoot_deg", "overshoot_first_peak_deg", "delta_v_vpp",
