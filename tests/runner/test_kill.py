@@ -2,7 +2,9 @@
 
 The outputs must then be byte-identical to those of a run never killed (the Rerun recordings
 compared through their decoded contents: row ids and the recording's start time are fresh in
-every recording), and no temporary file may remain anywhere under OUT.
+every recording; the report pages with their provenance's clock times and stage durations
+masked, since the pages say when and how long the stages that made them ran, as run.json does),
+and no temporary file may remain anywhere under OUT.
 
 One session of the example cohort with its open-loop and first closed-loop trial keeps a cold
 run short. Kill points are drawn (fixed seed) over the reference run's own duration, so the
@@ -65,6 +67,15 @@ def _decoded_rrd(path: Path) -> list[str]:
     return sorted(chunks)
 
 
+_CLOCK = re.compile(rb"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d(?:\.\d+)?(?:[+-]\d\d:\d\d|Z)?")
+_DURATION = re.compile(rb"\b(ingest|analyze|rerun|figures|tables|report) \d+(?:\.\d+)? s\b")
+
+
+def _page(data: bytes) -> bytes:
+    """A report page with the provenance's clock times and stage durations masked."""
+    return _DURATION.sub(rb"\1 <s> s", _CLOCK.sub(b"<time>", data))
+
+
 def _outputs(out: Path) -> dict[str, object]:
     """Every output under OUT (not run.json's timings, not the lock or the cache records)."""
     found = {}
@@ -72,7 +83,12 @@ def _outputs(out: Path) -> dict[str, object]:
         rel = path.relative_to(out).as_posix()
         if not path.is_file() or rel in ("run.json", ".lock") or rel.startswith(".cache/"):
             continue
-        found[rel] = _decoded_rrd(path) if path.suffix == ".rrd" else path.read_bytes()
+        if path.suffix == ".rrd":
+            found[rel] = _decoded_rrd(path)
+        elif path.suffix == ".html":
+            found[rel] = _page(path.read_bytes())
+        else:
+            found[rel] = path.read_bytes()
     return found
 
 
