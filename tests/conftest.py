@@ -65,7 +65,7 @@ def example_analyzed(example_dir, tmp_path_factory):
 
 # ---------------------------------------------------------------------------------------------
 # The suite is self-contained (issue 12): a user's clone has nothing beside it, so a test that
-# reads ``../shared`` or any other neighbour passes here and fails there. An audit hook (PEP 578)
+# reads a sibling folder of notes or any other neighbour passes here and fails there. An audit hook (PEP 578)
 # sees every ``open``/``os.listdir``/``os.scandir`` of the test process; a path is allowed in the
 # repository, a temporary folder, the Python installation (prefixes and ``sys.path``), the
 # operating system's folders and the user's cache/config folders (matplotlib, npm, fontconfig).
@@ -94,6 +94,10 @@ def _is_parent_of(path: str, repo: Path) -> bool:
     return folder != str(repo) and str(repo).startswith(folder.rstrip(os.sep) + os.sep)
 
 
+#: The folder of source notes that sits beside the development checkout (never beside a user's).
+SOURCE_NOTES_FOLDER = "shared"
+
+
 def _under(path: str, root: str) -> bool:
     return path == root or path.startswith(root.rstrip(os.sep) + os.sep)
 
@@ -101,9 +105,9 @@ def _under(path: str, root: str) -> bool:
 def is_outside(path: str, roots: tuple[str, ...], repo: Path = REPO) -> bool:
     """True when ``path`` (made absolute against the working folder) may not be read.
 
-    A neighbour of the repository (anything beside it in its parent folder, such as
-    ``../shared``) is outside even when that parent lies in an allowed root (a clone under
-    ``/tmp``); when the parent is the temporary folder itself, only ``../shared`` is known to
+    A neighbour of the repository (anything beside it in its parent folder, such as the
+    notes folder) is outside even when that parent lies in an allowed root (a clone under
+    ``/tmp``); when the parent is the temporary folder itself, only the notes folder is known to
     be a neighbour. Otherwise a path is outside when it is under none of ``roots``.
     """
     full = os.path.abspath(path)
@@ -113,7 +117,7 @@ def is_outside(path: str, roots: tuple[str, ...], repo: Path = REPO) -> bool:
     if _under(full, parent):
         if parent not in (tempfile.gettempdir(), "/tmp", "/var/tmp"):
             return True
-        if _under(full, os.path.join(parent, "shared")):
+        if _under(full, os.path.join(parent, SOURCE_NOTES_FOLDER)):
             return True
     return not any(_under(full, r) for r in roots)
 

@@ -8,7 +8,7 @@ import os
 def test_neighbour_of_the_repository_is_flagged(outside_reads, repo_dir):
     roots = outside_reads.roots
     assert str(repo_dir.parent) not in roots  # the work folder holding the clone is not allowed
-    shared = repo_dir.parent / "shared" / "reference" / "souza2019_tests.csv"
+    shared = repo_dir.parent.joinpath("shared", "reference", "souza2019_tests.csv")
     before = set(outside_reads.paths)
     outside_reads("open", (str(shared), "r", 0))
     assert str(shared) in outside_reads.paths
