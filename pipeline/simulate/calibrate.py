@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.constants import DEFAULT_MAX_VPP
 from pipeline.simulate.leg import rest_angle_rad
 from pipeline.simulate.stimulator import CONTROL_LAWS, law_gains
 from pipeline.simulate.twin import TWIN_FIXED, TWIN_PARAMS, TWIN_RAMP_S, leg_key, twin_leg
@@ -46,7 +47,7 @@ __all__ = ["SourceTrial", "source_trials", "source_pairs", "surrogate_run", "sur
            "trial_loss", "pair_loss", "calibrate", "full_path_loss", "SCALES", "BOUNDS", "main"]
 
 SUR_DT_S = 0.0125
-MAX_VPP = 242.0
+MAX_VPP = DEFAULT_MAX_VPP  # the source's stimulator clips where the default does
 PRE_ROWS_S = 1.0
 POST_STIM_S = 2.0
 OL_STIM_S = 5.0
