@@ -203,8 +203,25 @@ class SessionManifest:
         raise KeyError(f"no trial {trial_id!r} in {self.path}; trials: {[t.id for t in self.trials]}")
 
 
-def discover_sessions(root: str | os.PathLike) -> list[Path]:
-    """Find every session folder (a folder holding ``session.toml``) under ``root``.
+@dataclass(frozen=True)
+class SessionScan:
+    """What :func:`scan_sessions` found under a cohort folder.
+
+    Attributes
+    ----------
+    folders : tuple of Path
+        Absolute session folders (holding ``session.toml``), sorted.
+    unreadable : tuple of (Path, str)
+        Folders that could not be listed, with the operating system's reason. A session may hide
+        in any of them, so the runner reports each as a failed entry instead of skipping it.
+    """
+
+    folders: tuple
+    unreadable: tuple
+
+
+def scan_sessions(root: str | os.PathLike) -> SessionScan:
+    """Find every session folder under ``root``, and every folder that could not be listed.
 
     ``root`` itself counts when it holds a manifest. Loose files, folders without a manifest and
     hidden folders (``.git``, ``.venv``) are ignored; symlinked folders are not followed.
@@ -216,18 +233,41 @@ def discover_sessions(root: str | os.PathLike) -> list[Path]:
 
     Returns
     -------
-    list of Path
-        Absolute session folders, sorted.
+    SessionScan
     """
     root = Path(root)
     if not root.is_dir():
         raise ManifestError(root, None, "session root is not a folder")
     found = []
-    for dirpath, dirnames, filenames in os.walk(root):
+    unreadable = []
+
+    def _unreadable(err: OSError):
+        # os.walk skips a folder it cannot list unless told: a session there would vanish
+        unreadable.append((Path(err.filename).resolve(), err.strerror or str(err)))
+
+    for dirpath, dirnames, filenames in os.walk(root, onerror=_unreadable):
         dirnames[:] = [d for d in dirnames if not d.startswith(".")]
         if MANIFEST_NAME in filenames and (Path(dirpath) / MANIFEST_NAME).is_file():
             found.append(Path(dirpath).resolve())
-    return sorted(found)
+    return SessionScan(tuple(sorted(found)), tuple(sorted(unreadable)))
+
+
+def discover_sessions(root: str | os.PathLike) -> list[Path]:
+    """Find every session folder (a folder holding ``session.toml``) under ``root``.
+
+    The folders of :func:`scan_sessions` (which also lists the folders it could not read).
+
+    Parameters
+    ----------
+    root : path-like
+        The cohort folder.
+
+    Returns
+    -------
+    list of Path
+        Absolute session folders, sorted.
+    """
+    return list(scan_sessions(root).folders)
 
 
 def read_manifest(folder_or_toml: str | os.PathLike) -> SessionManifest:

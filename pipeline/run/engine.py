@@ -38,6 +38,7 @@ from pipeline.run.cache import StageMemory, sha256_file, sha256_json
 from pipeline.run.executors import Executor, default_jobs
 from pipeline.run.plan import (
     SessionTask,
+    UnreadableFolderError,
     orphans,
     output_kinds,
     plan_from_out,
@@ -737,7 +738,7 @@ def validate(root: str | Path, *, jobs: int | None = None, progress: bool = Fals
     """
     from tqdm import tqdm
 
-    from pipeline.session import discover_sessions
+    from pipeline.session import scan_sessions
 
     root = Path(root).resolve()
     if root.is_file() and root.name == "session.toml":
@@ -745,8 +746,13 @@ def validate(root: str | Path, *, jobs: int | None = None, progress: bool = Fals
     if not root.is_dir():
         raise UsageError(f"{root}: no such folder" if not root.exists() else
                          f"{root}: not a folder or a session.toml")
-    folders = [Path(f) for f in discover_sessions(root)]
+    scan = scan_sessions(root)
+    unreadable = [ValidateResult(str(folder), "failed", str(UnreadableFolderError(folder, why)))
+                  for folder, why in scan.unreadable]
+    folders = list(scan.folders)
     if not folders:
+        if unreadable:
+            return unreadable
         raise UsageError(f"{root}: no session folder (holding a session.toml) found")
     jobs = min(default_jobs() if jobs is None else jobs, len(folders))
     results: list[ValidateResult | None] = [None] * len(folders)
@@ -759,4 +765,4 @@ def validate(root: str | Path, *, jobs: int | None = None, progress: bool = Fals
                                          f"{type(outcome).__name__}: {outcome}")
             results[i] = outcome
             bar.update()
-    return results
+    return unreadable + results

@@ -57,6 +57,14 @@ class SessionTask:
     dry: bool = False
 
 
+class UnreadableFolderError(OSError):
+    """A folder under ROOT that could not be listed: a session in it would be lost silently."""
+
+    def __init__(self, folder: Path, reason: str):
+        super().__init__(f"{folder}: cannot list this folder ({reason}); a session in it would "
+                         "be skipped: fix its permissions (chmod u+rx) and run again")
+
+
 def _failed_manifest(folder: Path, exc: Exception) -> SessionResult:
     error, frames = describe_error(exc)
     toml = folder / "session.toml"
@@ -76,12 +84,15 @@ def plan_from_root(root: Path) -> tuple[list[dict], list[SessionResult]]:
 
     Nothing a manifest holds raises: any error becomes that session's failed result.
     """
-    from pipeline.session import discover_sessions, read_manifest
+    from pipeline.session import read_manifest, scan_sessions
 
     planned: list[dict] = []
     failed: list[SessionResult] = []
     seen: dict[tuple[str, str], Path] = {}
-    for folder in discover_sessions(root):
+    scan = scan_sessions(root)
+    for folder, reason in scan.unreadable:
+        failed.append(_failed_manifest(folder, UnreadableFolderError(folder, reason)))
+    for folder in scan.folders:
         folder = Path(folder)
         try:
             # read_manifest checks that the volunteer id and folder name can name outputs
