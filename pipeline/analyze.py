@@ -52,7 +52,7 @@ from pipeline.identify.first_order import fit_first_order
 from pipeline.identify.pooled import Experiment
 from pipeline.identify.session_plant import identify_session
 from pipeline.params import default_params, resolve_params  # noqa: F401  (re-exported)
-from pipeline.replay import replay
+from pipeline.replay import controller_on_record, replay, start_ramp_s
 from pipeline.store import Session, Trial
 
 
@@ -213,30 +213,102 @@ def _closed_loop_reference(p: _Prepared, grid: np.ndarray) -> np.ndarray:
     return np.where(grid >= 0.0, float(p.trial.target_deg), 0.0)
 
 
-def _replay_loop(p: _Prepared, tf, controller: dict, params: dict, max_vpp: float):
-    """Replay ``controller`` on ``tf`` for this trial's target, onset to t_off: (rel_t, result)."""
-    rel = np.arange(0.0, p.stim_off - p.stim_on - 0.5 * p.dt, p.dt)
+def _replay_grid(p: _Prepared) -> np.ndarray:
+    return np.arange(0.0, p.stim_off - p.stim_on - 0.5 * p.dt, p.dt)
+
+
+#: The setpoint a controller remembers from before its first row, per ``[replay]
+#: setpoint_before_onset`` choice (None: the target, held from before the onset).
+_SETPOINT_BEFORE = {"zero": 0.0, "target": None}
+
+
+def _replay_loop(p: _Prepared, tf, controller: dict, params: dict, max_vpp: float,
+                 check: dict):
+    """Replay ``controller`` on ``tf`` for this trial's target, onset to t_off: (rel_t, result).
+
+    ``check`` is :func:`_record_check`'s: the start ramp and the setpoint memory the log shows.
+    """
+    rel = _replay_grid(p)
     rp = params["replay"]
     res = replay(tf, controller, _closed_loop_reference(p, rel), dt_s=p.dt, max_vpp=max_vpp,
-                 anti_windup=rp["anti_windup"], pi_form=rp["pi_form"],
+                 anti_windup=rp["anti_windup"], pi_form=rp["pi_form"], ramp_s=check["ramp_s"],
+                 reference_before_deg=check["setpoint_before_deg"],
                  antagonist_ratio=float(p.trial.params.get("antagonist_ratio") or 0.0))
     return rel, res
 
 
+def _law_on_record(p, params, max_vpp, angle, ref, rel, cmd, before):
+    """(command RMS Vpp, ramp_s, reasons) of the recorded controller on the recorded angle."""
+    rp = params["replay"]
+    law = controller_on_record(p.trial.controller, angle, ref, dt_s=p.dt, max_vpp=max_vpp,
+                               anti_windup=rp["anti_windup"], pi_form=rp["pi_form"],
+                               reference_before_deg=before)
+    reasons, ramp = {}, None
+    if rp["start_ramp"] == "log":
+        ramp = start_ramp_s(cmd, law.command_vpp, p.dt)
+        if ramp is None:
+            reasons["ramp_s"] = "no start ramp in the log (the command is the law's from the start)"
+    else:
+        reasons["ramp_s"] = "[replay] start_ramp = none"
+    gain = 1.0 if ramp is None else np.clip(rel / ramp, 0.0, 1.0)
+    return float(np.sqrt(np.mean((cmd - law.command_vpp * gain) ** 2))), ramp, reasons
+
+
+def _record_check(p: _Prepared, params: dict, max_vpp: float) -> tuple[dict, dict]:
+    """Feed the recorded controller the recorded angle: return ``(found, reasons)``.
+
+    ``found`` holds ``ramp_s``, ``setpoint_before_deg`` and ``command_rms_vpp``. The law the
+    replays run, with their memory at the onset, on the log's own angle (relative to the first
+    stimulation row, as the source's controller reads it): the start ramp is read from the
+    logged command over this output, and the RMS difference of the two (ramp applied) says
+    whether the replays run the controller that ran (the log's rounding, ~0.003 Vpp, when so).
+    With ``setpoint_before_onset = "log"`` both memories (zeroed, or the target held) are tried
+    and the one reproducing the logged command better is kept: it decides the set-point kick of
+    the error-based and ISA laws on the first row.
+    """
+    choice = params["replay"]["setpoint_before_onset"]
+    fallback = _SETPOINT_BEFORE.get(choice, 0.0)
+    out = {"ramp_s": None, "setpoint_before_deg": fallback, "command_rms_vpp": None}
+    if p.trial.kind != "closed_loop" or not p.trial.controller:
+        return out, {}
+    rel = _replay_grid(p)
+    k0 = int(np.searchsorted(p.t, p.stim_on - 1e-6 * p.dt))
+    rows = slice(k0, k0 + rel.size)
+    angle, cmd = p.angle[rows], p.u[rows]
+    if angle.size != rel.size or not (np.all(np.isfinite(angle)) and np.all(np.isfinite(cmd))):
+        why = "the log's rows do not cover the stimulation window with finite values"
+        return out, {"ramp_s": why, "command_rms_vpp": why}
+    ref = _closed_loop_reference(p, rel)
+    tried = {}
+    for name, before in _SETPOINT_BEFORE.items():
+        if choice in ("log", name):
+            try:
+                tried[name] = (*_law_on_record(p, params, max_vpp, angle, ref, rel, cmd, before),
+                               before)
+            except ValueError as exc:  # e.g. a state-feedback law: the record has no state
+                why = f"the controller cannot run on the recorded angle: {exc}"
+                return out, {"ramp_s": why, "command_rms_vpp": why}
+    rms, ramp, reasons, before = min(tried.values(), key=lambda v: v[0])
+    out.update(ramp_s=ramp, setpoint_before_deg=before, command_rms_vpp=rms)
+    return out, reasons
+
+
 def _replay_recorded(p: _Prepared, theta: np.ndarray, plant: dict | tuple | None, params: dict,
-                     max_vpp: float) -> tuple[ReplayComparison, tuple | None]:
+                     max_vpp: float, check: tuple[dict, dict]
+                     ) -> tuple[ReplayComparison, tuple | None]:
     """Replay the trial's recorded controller on ``plant`` and compare it with the trial."""
     if p.trial.kind != "closed_loop":
         return ReplayComparison.not_run("open-loop trial"), None
     tf = _plant_tf(plant, p.dt)
     if tf is None:
         return ReplayComparison.not_run("no identified plant for this session"), None
-    rel, res = _replay_loop(p, tf, p.trial.controller, params, max_vpp)
+    found, why = check
+    rel, res = _replay_loop(p, tf, p.trial.controller, params, max_vpp, found)
     recorded = np.interp(rel + p.stim_on, p.t, theta)
     r = _pearson(res.angle_deg, recorded) if res.success else None
     rmse = (float(np.sqrt(np.nanmean((res.angle_deg - recorded) ** 2)))
             if res.success else None)
-    reasons = {}
+    reasons = dict(why)
     if r is None:
         reasons["r"] = res.message if not res.success else "replay or record is constant"
     if rmse is None:
@@ -246,7 +318,9 @@ def _replay_recorded(p: _Prepared, theta: np.ndarray, plant: dict | tuple | None
     comparison = ReplayComparison(
         r=r, rmse_deg=rmse, reasons=reasons, plant=name,
         plant_trial=source, saturated_fraction=float(np.mean(res.saturated)),
-        success=bool(res.success), message=res.message)
+        success=bool(res.success), message=res.message, form=res.params["pi_form"],
+        ramp_s=found["ramp_s"], setpoint_before_deg=res.params["reference_before_deg"],
+        command_rms_vpp=found["command_rms_vpp"])
     return comparison, (rel, res)
 
 
@@ -297,22 +371,25 @@ def _trial(p: _Prepared, params: dict, *, metrics, fit, theta, ident, plant, rec
     session_plant = None if ident is None or tid in skipped else ident.replay_plant(tid, p.dt)
     if session_plant is not None and session_plant[0] is None:
         session_plant = None
-    replay_doc, recorded_replay = _replay_recorded(p, theta, session_plant, params, max_vpp)
+    check = _record_check(p, params, max_vpp)
+    replay_doc, recorded_replay = _replay_recorded(p, theta, session_plant, params, max_vpp,
+                                                   check)
     # The same replay on the trial's own fit separates "the session plant does not predict
     # this trial" (fatigue, a slipped goniometer) from "no first-order loop explains it".
-    own_doc, own_replay = _replay_recorded(p, theta, _plant_doc(tid, fit), params, max_vpp)
+    own_doc, own_replay = _replay_recorded(p, theta, _plant_doc(tid, fit), params, max_vpp,
+                                           check)
     recommended_replay = None
     if rec is not None and rec.kc is not None and p.trial.kind == "closed_loop":
         recommended_replay = _replay_loop(p, _plant_tf(plant, p.dt),
                                           {"type": "pi", "kc": rec.kc, "tc": rec.tc},
-                                          params, max_vpp)
+                                          params, max_vpp, check[0])
     slips = detect_slips(p.t, p.angle, smoothed=p.smoothed, **params["slips"])
     # Flagged, not corrected: every metric read after a slip is off by its step.
     warnings = tuple(
         f"suspected goniometer slip at {s.time_s:.3f} s: step {s.step_deg:+.2f} deg "
         f"(score {s.score:+.1f}); metrics read after it are off by the step"
         for s in slips if p.stim_on <= s.time_s <= p.stim_off)
-    controller_fit = _controller_fit(p, params, max_vpp)
+    controller_fit = _controller_fit(p, params, max_vpp, check[0]["setpoint_before_deg"])
     if controller_fit is not None and controller_fit.warnings:
         warnings += controller_fit.warnings
         for text in controller_fit.warnings:  # run.json collects the stage's warnings
@@ -339,8 +416,13 @@ def _trial(p: _Prepared, params: dict, *, metrics, fit, theta, ident, plant, rec
         slips=tuple(s.to_dict() for s in slips), warnings=warnings)
 
 
-def _controller_fit(p: _Prepared, params: dict, max_vpp: float):
-    """Read the PI controller back from a closed-loop trial's log (None for other trials)."""
+def _controller_fit(p: _Prepared, params: dict, max_vpp: float,
+                    setpoint_before_deg: float | None):
+    """Read the PI controller back from a closed-loop trial's log (None for other trials).
+
+    ``setpoint_before_deg`` is the controller's memory of the setpoint at the onset the replays
+    use (:func:`_record_check`; None: the setpoint logged before the onset).
+    """
     controller = p.trial.controller
     if p.trial.kind != "closed_loop" or not controller or controller.get("type") != "pi":
         return None
@@ -352,7 +434,8 @@ def _controller_fit(p: _Prepared, params: dict, max_vpp: float):
     # the replays' form is what the analysis assumes the stimulator ran: check it too
     manifest = {"form": params["replay"]["pi_form"], **controller}
     return fit_controller(p.t, p.u, p.angle, setpoint, stim=p.stim > 0, max_vpp=max_vpp,
-                          manifest=manifest, **params["readback"])
+                          manifest=manifest, reference_before_deg=setpoint_before_deg,
+                          **params["readback"])
 
 
 def _design(plant: dict | None, prepared: list[_Prepared], params: dict, max_vpp: float,

@@ -218,6 +218,18 @@ class ReplayComparison:
         Whether the replay ran to the end.
     message : str or None
         The replay's own message.
+    form : str or None
+        The PI form the replay ran (the manifest's, else ``[replay] pi_form``; None for other
+        laws).
+    ramp_s : float or None
+        The stimulator's start ramp replayed, s (read from the log; None: none, reason in
+        ``reasons``).
+    setpoint_before_deg : float or None
+        The setpoint the replayed controller remembered from before its first row, degrees
+        (0: switched on with the stimulation; the target: set before the onset).
+    command_rms_vpp : float or None
+        RMS difference between the logged command and the recorded controller fed the recorded
+        angle (ramp applied), Vpp: about the log's rounding when the replay runs the law that ran.
     """
 
     r: float | None
@@ -228,6 +240,10 @@ class ReplayComparison:
     saturated_fraction: float | None = None
     success: bool | None = None
     message: str | None = None
+    form: str | None = None
+    ramp_s: float | None = None
+    setpoint_before_deg: float | None = None
+    command_rms_vpp: float | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "reasons", MappingProxyType(dict(self.reasons)))
@@ -253,7 +269,9 @@ class ReplayComparison:
         out = {"plant": self.plant, "r": self.r, "rmse_deg": self.rmse_deg,
                "reasons": dict(self.reasons)}
         ran = {"plant_trial": self.plant_trial, "saturated_fraction": self.saturated_fraction,
-               "success": self.success, "message": self.message}
+               "success": self.success, "message": self.message, "form": self.form,
+               "ramp_s": self.ramp_s, "setpoint_before_deg": self.setpoint_before_deg,
+               "command_rms_vpp": self.command_rms_vpp}
         out.update({k: v for k, v in ran.items() if v is not None})
         return out
 

@@ -193,7 +193,17 @@ class ReplayParams:
     anti_windup: bool = param(False)
     """Clamp the integrator when the stimulator saturates (the source's law has none)."""
     pi_form: str = param("ip", choices=("ip", "error", "isa"))
-    """Discrete PI law: ip (the source's I-P law), error (PI on the error) or isa."""
+    """Discrete PI law of a controller whose manifest does not state its form: ip (the source's
+    I-P law), error (PI on the error) or isa (the manifest's ``form`` wins)."""
+    setpoint_before_onset: str = param("log", choices=("log", "zero", "target"))
+    """Setpoint the replayed controller remembers from before its first row: zero (switched on
+    with the stimulation, its memory zeroed: the error-based and ISA laws kick by Kp r on the
+    first row, as the simulator's stimulator runs them), target (set before the onset: no kick;
+    the simulator's I-P law) or log (whichever of the two reproduces the logged command better,
+    the recorded controller fed the recorded angle)."""
+    start_ramp: str = param("log", choices=("log", "none"))
+    """Stimulator start ramp in the replays: log (its duration read from each closed-loop log:
+    the logged command over the recorded controller's output on the recorded angle) or none."""
     overshoot_max_deg: float = param(2.0, ge=0)
     """Largest predicted overshoot of a recommended PI, degrees."""
     robust_draws: int = param(200, ge=20)

@@ -29,7 +29,7 @@ from pipeline.constants import DEFAULT_MAX_VPP
 from pipeline.controllers import Controller, controller_from_spec, pi_polynomials
 
 __all__ = ["ReplayResult", "BatchReplayResult", "PlantBatch", "replay", "replay_batch",
-           "pi_polynomials"]
+           "pi_polynomials", "controller_on_record", "start_ramp_s"]
 
 
 @dataclass(frozen=True)
@@ -508,11 +508,101 @@ def replay(plant, controller, reference_deg, *, dt_s: float, max_vpp: float = DE
     success = bool(alive)
     message = "ok" if success else f"the angle diverged (non-finite) at t = {float(diverged):.6g} s"
     cmd = cmd * law.output_scale
-    params = {**_params(loop, law), "pi_form": pi_form,
-              "reference_before_deg": reference_before_deg,
+    # the form the law ran (the spec's own "form" wins over the pi_form default)
+    params = {**_params(loop, law), "pi_form": getattr(law, "form", None),
+              "pi_form_default": pi_form, "reference_before_given": reference_before_deg,
               "plant": "leg object" if stepper.kind == "leg" else type(plant).__name__}
     return ReplayResult(t_s=t_s, reference_deg=loop.ref.copy(), angle_deg=angle,
                         command_vpp=cmd, controller_output_vpp=out * law.output_scale,
                         antagonist_vpp=loop.antagonist_ratio * cmd, saturated=sat,
                         success=success, message=message, params=params,
                         command_unit=law.unit)
+
+
+class _RecordedAngle:
+    """A "leg" that ignores its input and returns a recorded angle, one sample per period."""
+
+    def __init__(self, angle_deg: np.ndarray):
+        self.angle, self.k = angle_deg, 0
+
+    def reset(self) -> None:
+        self.k = 0
+
+    def step(self, u_vpp, antagonist_vpp=0.0) -> float:  # noqa: ARG002 (open loop)
+        self.k += 1
+        return float(self.angle[self.k])
+
+
+def controller_on_record(controller, angle_deg, reference_deg, *, dt_s: float,
+                         max_vpp: float = DEFAULT_MAX_VPP, anti_windup: bool = False,
+                         pi_form: str = "ip",
+                         reference_before_deg: float | None = None) -> ReplayResult:
+    """Feed a recorded angle to ``controller`` open loop: what the law commands, row by row.
+
+    The loop of :func:`replay` with the plant replaced by the record, so the law, its memory
+    at the start (past angle the first angle, past output 0, past setpoint
+    ``reference_before_deg``) and the clip are the replay's own. On a log written by the
+    controller it names, the output reproduces the logged command to the log's rounding (after
+    the start ramp, :func:`start_ramp_s`): the check that a replay runs the law that ran.
+
+    Parameters
+    ----------
+    controller : dict or Controller
+        As for :func:`replay`.
+    angle_deg : array_like of shape (n_samples,)
+        The angle the controller read at each row from its first one, degrees; taken relative
+        to the first row (the source's controller sees the angle relative to the start).
+    reference_deg, dt_s, max_vpp, anti_windup, pi_form, reference_before_deg
+        As for :func:`replay`.
+
+    Returns
+    -------
+    ReplayResult
+        ``controller_output_vpp`` the law's unclipped output, ``command_vpp`` clipped (no ramp),
+        ``angle_deg`` the record relative to its first row.
+    """
+    y = np.asarray(angle_deg, float)
+    ref = np.asarray(reference_deg, float)
+    if y.ndim != 1 or y.shape != ref.shape or not np.all(np.isfinite(y)):
+        raise ValueError(f"angle_deg must be a finite 1-D array shaped like reference_deg "
+                         f"{ref.shape}, got {y.shape}")
+    return replay(_RecordedAngle(y - y[0]), controller, ref, dt_s=dt_s, max_vpp=max_vpp,
+                  anti_windup=anti_windup, pi_form=pi_form,
+                  reference_before_deg=reference_before_deg)
+
+
+def start_ramp_s(command_vpp, law_vpp, dt_s: float, *, min_vpp: float = 5.0,
+                 window_s: float = 5.0, rtol: float = 0.01) -> float | None:
+    """Duration of the stimulator's start ramp read from a log, s (None: no ramp seen).
+
+    The pulse generator's DAC gain rises as ``min(1, t/ramp_s)`` from the first stimulation
+    row (``pipeline.simulate.stimulator.output_vpp``), so on a row of the ramp the logged
+    command over the law's clipped output is ``t/ramp_s``. Each row within ``window_s`` of the
+    start whose law output exceeds ``min_vpp`` (the log's rounding is then below 0.1 %) and
+    whose ratio is below ``1 - rtol`` gives ``t/ratio``; the estimate is their median.
+
+    Parameters
+    ----------
+    command_vpp : array_like of shape (n,)
+        The logged command from the first stimulation row, Vpp.
+    law_vpp : array_like of shape (n,)
+        The law's clipped output on the same rows (:func:`controller_on_record`'s
+        ``command_vpp``), Vpp.
+    dt_s : float
+        Row period, s (row k is at ``k dt_s`` from the start).
+    min_vpp, window_s, rtol : float
+        As above.
+
+    Returns
+    -------
+    float or None
+    """
+    cmd = np.asarray(command_vpp, float)
+    law = np.asarray(law_vpp, float)
+    t = dt_s * np.arange(cmd.size)
+    ok = (t > 0) & (t <= window_s) & (law > min_vpp) & np.isfinite(cmd)
+    ratio = np.where(ok, cmd / np.where(ok, law, 1.0), np.nan)
+    ramp = ok & (ratio > 0) & (ratio < 1.0 - rtol)
+    if not ramp.any():
+        return None
+    return float(np.median(t[ramp] / ratio[ramp]))

@@ -6,8 +6,9 @@ incremental PI law is (DOMAIN.md section 5)::
     u[k] - u[k-1] = Ki (Ts/2) (e[k] + e[k-1]) + Kp (b (r[k] - r[k-1]) - (y[k] - y[k-1])),  e = r - y
 
 linear in ``(Ki, Kp, Kp b)``. The controller starts at rest at the stimulation onset (its output
-0, its past angle the onset angle, its past setpoint the setpoint logged just before the onset),
-so the law summed from the onset reads, at every row k::
+0, its past angle the onset angle, its past setpoint ``r_before``: 0 when it is switched on with
+the stimulation, its memory zeroed, as the simulator's stimulator; or the setpoint logged just
+before the onset), so the law summed from the onset reads, at every row k::
 
     u[k] = Ki I[k] - Kp y[k] + (Kp b) (r[k] - r_before),   I[k] = (Ts/2) sum_{j<=k} (e[j] + e[j-1])
 
@@ -22,9 +23,10 @@ readings of the source's ``(Kc, Tc)`` are
 * ``"isa"``   (b = 1, ``Kc (1 + 1/(Tc s))``): ``Ki = Kc / Tc``, ``Kp = Kc``
 
 ``b`` separates the first from the other two only where the setpoint steps after the controller
-started (a setpoint set before stimulation, as the source's GUI does, makes the I-P and
-error-based laws the same controller, and the fit says so); the error-based and ISA readings are
-one law read two ways, told apart by which one the manifest's numbers match.
+started: with a zeroed memory the first row is such a step (the b = 1 laws kick by ``Kp r``);
+with the logged setpoint remembered and held, the I-P and error-based laws are the same
+controller, and the fit says so. The error-based and ISA readings are one law read two ways,
+told apart by which one the manifest's numbers match.
 """
 
 from __future__ import annotations
@@ -112,11 +114,12 @@ def _failed(why: str, n_rows: int, params: dict) -> ControllerFit:
                          reasons={k: why for k in keys}, params=params)
 
 
-def _regressors(angle, setpoint, stim, h):
+def _regressors(angle, setpoint, stim, h, r_before=None):
     """Onset index, the summed-law regressors (n, 3) and the relative angle, from the onset on."""
     on = np.flatnonzero(stim)
     k0 = int(on[0])
-    r_before = float(setpoint[k0 - 1]) if k0 > 0 else float(setpoint[k0])
+    if r_before is None:
+        r_before = float(setpoint[k0 - 1]) if k0 > 0 else float(setpoint[k0])
     y = angle[k0:] - angle[k0]
     r = setpoint[k0:]
     e = r - y
@@ -136,7 +139,8 @@ def fit_controller(t_s, command_vpp, angle_deg, setpoint_deg, *, stim=None,
                    confidence: float = _DEFAULTS.confidence,
                    manifest_rel_tol: float = _DEFAULTS.manifest_rel_tol,
                    min_rows: int = _DEFAULTS.min_rows,
-                   min_r2: float = _DEFAULTS.min_r2) -> ControllerFit:
+                   min_r2: float = _DEFAULTS.min_r2,
+                   reference_before_deg: float | None = None) -> ControllerFit:
     """Read the PI controller back from one closed-loop log (module docstring for the law).
 
     Parameters
@@ -170,6 +174,11 @@ def fit_controller(t_s, command_vpp, angle_deg, setpoint_deg, *, stim=None,
     min_r2 : float, default 0.99
         Least share of the command's variance the law must explain: a log whose command is the
         controller's own output is explained to rounding, anything less is not this law.
+    reference_before_deg : float, optional
+        The setpoint the controller remembers from before the onset: 0.0 for a controller
+        switched on with the stimulation, its memory zeroed (``[replay] setpoint_before_onset =
+        "zero"``, the simulator's stimulator); None (default) the setpoint logged just before
+        the onset.
 
     Returns
     -------
@@ -192,7 +201,8 @@ def fit_controller(t_s, command_vpp, angle_deg, setpoint_deg, *, stim=None,
     if not on.any():
         return _failed("no row with stimulation on", 0, params)
     dt = float(np.median(np.diff(t)))
-    k0, phi = _regressors(y, r, on, dt / 2.0)
+    k0, phi = _regressors(y, r, on, dt / 2.0, reference_before_deg)
+    params["reference_before_deg"] = reference_before_deg
     u_on, t_on = u[k0:], t[k0:] - t[k0]
     use = on[k0:] & (u_on > 0) & (u_on < max_vpp) & (t_on >= skip_s - 1e-9) & np.all(
         np.isfinite(phi), axis=1) & np.isfinite(u_on)
