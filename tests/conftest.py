@@ -151,9 +151,24 @@ def outside_reads() -> OutsideReads:
     return OUTSIDE_READS
 
 
+# Under pytest-xdist (``make test`` runs ``-n 2``) every worker is its own process with its own
+# hook: a worker hands its paths to the controller (``workeroutput``), which fails the run.
+_WORKER_READS: set[str] = set()
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node, error):  # noqa: ARG001  (pytest-xdist's hook signature)
+    _WORKER_READS.update(getattr(node, "workeroutput", {}).get("outside_reads", ()))
+
+
 def pytest_sessionfinish(session, exitstatus):  # noqa: ARG001  (pytest's hook signature)
-    if OUTSIDE_READS.paths:
-        listed = "\n  ".join(sorted(OUTSIDE_READS.paths)[:20])
-        print(f"\nthe suite read {len(OUTSIDE_READS.paths)} path(s) outside the repository "
+    workeroutput = getattr(session.config, "workeroutput", None)
+    if workeroutput is not None:  # an xdist worker: the controller reports
+        workeroutput["outside_reads"] = sorted(OUTSIDE_READS.paths)
+        return
+    paths = OUTSIDE_READS.paths | _WORKER_READS
+    if paths:
+        listed = "\n  ".join(sorted(paths)[:20])
+        print(f"\nthe suite read {len(paths)} path(s) outside the repository "
               f"(copy what a test needs into tests/data with its provenance):\n  {listed}")
         session.exitstatus = 1
