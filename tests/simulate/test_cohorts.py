@@ -35,6 +35,17 @@ def souza_root(tmp_path_factory) -> Path:
     return root
 
 
+@pytest.fixture(scope="module")
+def souza_ip_root(tmp_path_factory) -> Path:
+    """V01's and V02's sessions of the souza2019 cohort under the printed I-P law, seed 0."""
+    from pipeline.simulate.cohorts import souza2019_protocol
+
+    root = tmp_path_factory.mktemp("souza-ip")
+    write_sessions([s for s in souza2019_protocol(law="ip") if s.volunteer in ("V01", "V02")],
+                   root, seed=0, cohort="souza2019")
+    return root
+
+
 def _files(root: Path) -> list[Path]:
     return sorted(p.relative_to(root) for p in root.rglob("*") if p.is_file())
 
@@ -325,14 +336,13 @@ def _ratio(folder, trial_id):
     return next(t.antagonist_ratio for t in m.trials if t.id == trial_id)
 
 
-def test_ip_law_bounds_first_passage_by_tc(tmp_path):
+def test_ip_law_bounds_first_passage_by_tc(souza_ip_root):
     # Under the printed I-P law, at the first passage u = Kc (integral of e) - Kc Tc r >= 0 and
     # e <= r, hence ppm > Tc: the source's tests 2, 8, 11 and 18 (ppm < Tc) cannot be I-P trials.
-    from pipeline.simulate.cohorts import souza2019_protocol
-
-    wanted = [s for s in souza2019_protocol(law="ip") if s.volunteer in ("V01", "V02")]
     tcs = {}
-    for f in write_sessions(wanted, tmp_path, seed=0, cohort="souza2019"):
+    folders = discover_sessions(souza_ip_root)
+    assert len(folders) == 3
+    for f in folders:
         truth = json.loads((f / "truth.json").read_text())
         assert truth["stimulator"]["law"] == "ip"
         for t in truth["trials"]:
@@ -362,12 +372,19 @@ def test_law_is_selectable_and_recorded(tmp_path):
 
 
 @pytest.mark.parametrize("law,form", [("ip", None), ("pi", "error"), ("isa", "isa")])
-def test_manifest_states_the_law_the_stimulator_ran(tmp_path, law, form):
+def test_manifest_states_the_law_the_stimulator_ran(tmp_path, law, form, request):
     # The printed I-P law is the manifest's default, so it is left unsaid (the example stays as is).
     from pipeline.simulate.cohorts import souza2019_protocol
+    from pipeline.simulate.twin import twin_default_law
 
-    (folder,) = write_sessions(souza2019_protocol(law=law)[:1], tmp_path, seed=0,
-                               cohort="souza2019")
+    # The protocol's first session (seed 0) is already in the module's cohorts of the I-P and of
+    # the default law (a session depends only on its definition and the seed); others are written.
+    first = souza2019_protocol(law=law)[:1]
+    shared = {"ip": "souza_ip_root", twin_default_law(): "souza_root"}.get(law)
+    if shared is None:
+        (folder,) = write_sessions(first, tmp_path, seed=0, cohort="souza2019")
+    else:
+        folder = request.getfixturevalue(shared) / first[0].volunteer / first[0].name
     assert json.loads((folder / "truth.json").read_text())["stimulator"]["law"] == law
     closed = [t for t in read_manifest(folder).trials if t.kind == "closed_loop"]
     assert closed and all(t.controller.get("form") == form for t in closed)
