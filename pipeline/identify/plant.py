@@ -31,7 +31,7 @@ from typing import ClassVar
 
 import control
 import numpy as np
-from scipy import signal
+from scipy import linalg, signal
 
 __all__ = ["ArxPlant", "FirstOrderPlant", "HammersteinPlant", "Plant", "SecondOrderPlant",
            "zoh_delay_filter"]
@@ -73,16 +73,17 @@ def zoh_delay_filter(a_mat, b_vec, c_vec, delay_s: float, dt_s: float):
     steps = delay_s / dt_s
     m = int(math.floor(steps + 1e-9))
     f = min(max(steps - m, 0.0), 1.0)
-    if n > 2:
-        raise ValueError(f"zoh_delay_filter handles plants of order 1 or 2, got {n}")
+    if n > 3:
+        raise ValueError(f"zoh_delay_filter handles plants of order 1 to 3, got {n}")
     ad = _expm_small(a_mat, dt_s)
     e_late = _expm_small(a_mat, (1.0 - f) * dt_s)
     # int_0^tau e^{As} ds B = A^-1 (e^{A tau} - I) B (A is invertible: every pole is stable).
     g0 = np.linalg.solve(a_mat, (e_late - np.eye(n)) @ b_vec)
     g1 = e_late @ np.linalg.solve(a_mat, (_expm_small(a_mat, f * dt_s) - np.eye(n)) @ b_vec)
     den = (np.array([1.0, -ad[0, 0]]) if n == 1 else
-           np.array([1.0, -(ad[0, 0] + ad[1, 1]), ad[0, 0] * ad[1, 1] - ad[0, 1] * ad[1, 0]]))
-    # C adj(zI - Ad) G via the characteristic polynomial (Faddeev-LeVerrier, n is 1 or 2 here).
+           np.array([1.0, -(ad[0, 0] + ad[1, 1]), ad[0, 0] * ad[1, 1] - ad[0, 1] * ad[1, 0]])
+           if n == 2 else np.real(np.poly(ad)))
+    # C adj(zI - Ad) G via the characteristic polynomial (Faddeev-LeVerrier).
     num0, num1 = np.zeros(n + 1), np.zeros(n + 1)
     mk = np.eye(n)
     for k in range(1, n + 1):
@@ -104,6 +105,8 @@ def _expm_small(a_mat: np.ndarray, t: float) -> np.ndarray:
     """
     if a_mat.shape[0] == 1:
         return np.exp(a_mat * t)
+    if a_mat.shape[0] > 2:
+        return linalg.expm(a_mat * t)
     s = 0.5 * (a_mat[0, 0] + a_mat[1, 1])
     det = a_mat[0, 0] * a_mat[1, 1] - a_mat[0, 1] * a_mat[1, 0]
     d = np.sqrt(complex(s * s - det))
@@ -377,6 +380,64 @@ class SecondOrderPlant(_ContinuousPlant):
 
 
 @dataclass(frozen=True)
+class ThirdOrderPlant(_ContinuousPlant):
+    """``kp e^{-delay s} / ((tp s + 1)(s^2/wn^2 + 2 zeta s/wn + 1))``: activation, then the limb.
+
+    The structure of the Ferrarin & Pedotti knee (three states: the muscle's activation torque
+    with its time constant, then the shank's angle and rate; ``pipeline.design.lqr``) and of the
+    simulator's leg linearised at an operating point (``pipeline.simulate.leg.linearise``): a
+    slow first-order activation in series with a lightly damped pendulum, whose resonance a first-
+    or second-order model cannot hold together with the slow rise.
+
+    Attributes
+    ----------
+    kp_deg_per_v : float
+        Static gain, deg/Vpp.
+    tp_s : float
+        Activation time constant, s (> 0).
+    wn_rad_s : float
+        Natural frequency of the limb, rad/s (> 0).
+    zeta : float
+        Damping ratio of the limb (> 0).
+    delay_s : float
+        Dead time, s (>= 0).
+    cov : ndarray of shape (5, 5) or None
+        Covariance of (kp_deg_per_v, tp_s, wn_rad_s, zeta, delay_s).
+    """
+
+    kp_deg_per_v: float
+    tp_s: float
+    wn_rad_s: float
+    zeta: float
+    delay_s: float
+    cov: np.ndarray | None = field(default=None, compare=False)
+
+    kind: ClassVar[str] = "third_order"
+    names: ClassVar[tuple[str, ...]] = ("kp_deg_per_v", "tp_s", "wn_rad_s", "zeta", "delay_s")
+
+    def __post_init__(self):
+        _check_cov(self)
+        if not (math.isfinite(self.kp_deg_per_v) and self.tp_s > 0 and self.wn_rad_s > 0
+                and self.zeta > 0 and self.delay_s >= 0):
+            raise ValueError(f"third-order plant needs finite kp, tp > 0, wn > 0, zeta > 0 and "
+                             f"delay >= 0, got {self.values}")
+
+    def _valid(self, theta):
+        return bool(theta[1] > 0 and theta[2] > 0 and theta[3] > 0 and theta[4] >= 0)
+
+    def _abc(self):
+        # states: activation, angle / kp, its rate / kp
+        tp, wn, z = self.tp_s, self.wn_rad_s, self.zeta
+        return ([[-1.0 / tp, 0.0, 0.0], [0.0, 0.0, 1.0], [wn * wn, -wn * wn, -2.0 * z * wn]],
+                [1.0 / tp, 0.0, 0.0], [0.0, self.kp_deg_per_v, 0.0])
+
+    def _rational(self, s):
+        wn = self.wn_rad_s
+        return self.kp_deg_per_v / ((self.tp_s * s + 1.0)
+                                    * (s * s / (wn * wn) + 2.0 * self.zeta * s / wn + 1.0))
+
+
+@dataclass(frozen=True)
 class ArxPlant(Plant):
     """``A(q) y = B(q) q^-nk u``: the deterministic part of an ARX model at its sample period.
 
@@ -521,7 +582,7 @@ class HammersteinPlant(Plant):
     kind: ClassVar[str] = "hammerstein"
 
     def __post_init__(self):
-        if not isinstance(self.linear, FirstOrderPlant | SecondOrderPlant):
+        if not isinstance(self.linear, FirstOrderPlant | SecondOrderPlant | ThirdOrderPlant):
             raise ValueError("Hammerstein linear part must be a FirstOrderPlant or "
                              f"SecondOrderPlant, got {type(self.linear).__name__}")
         if not self.threshold_vpp >= 0:

@@ -12,8 +12,10 @@ Model classes (``model``):
 
 * ``"first_order"``: ``kp e^{-delay s}/(tp s + 1)``;
 * ``"second_order"``: ``kp e^{-delay s}/(s^2/wn^2 + 2 zeta s/wn + 1)`` (Barbosa 2014);
+* ``"third_order"``: ``kp e^{-delay s}/((tp s + 1)(s^2/wn^2 + 2 zeta s/wn + 1))``, a first-order
+  activation before a (lightly damped) limb (Ferrarin & Pedotti's knee);
 * ``"hammerstein"``: a dead zone below ``threshold_vpp`` (optional fixed saturation) before a
-  first- or second-order linear part (``linear=``).
+  first-, second- or third-order linear part (``linear=``).
 
 ``drift=True`` adds a relative gain trend per minute of stimulation, ``gain_trend_per_min``: the
 input reaching the dynamics is scaled by ``1 + gain_trend_per_min * tau(t)`` with ``tau`` the
@@ -34,14 +36,17 @@ import numpy as np
 from scipy import optimize, signal
 
 from .arx import _ONE_BLAS_THREAD
-from .plant import FirstOrderPlant, HammersteinPlant, Plant, SecondOrderPlant
+from .plant import FirstOrderPlant, HammersteinPlant, Plant, SecondOrderPlant, ThirdOrderPlant
 from .validation import fit_percent
 
 __all__ = ["Experiment", "PlantFit", "as_experiments", "covariance", "fit_hammerstein", "fit_pooled",
            "jacobian",
            "fit_second_order", "simulate_experiments"]
 
-MODELS = ("first_order", "second_order", "hammerstein")
+MODELS = ("first_order", "second_order", "third_order", "hammerstein")
+#: The linear classes, by name (a Hammerstein model's ``linear=`` is one of them).
+LINEAR = {"first_order": FirstOrderPlant, "second_order": SecondOrderPlant,
+          "third_order": ThirdOrderPlant}
 
 
 @dataclass(frozen=True)
@@ -213,14 +218,13 @@ def simulate_experiments(plant: Plant, experiments, *, drift_per_min: float = 0.
 # ---- model parameterisation ---------------------------------------------------------------------
 
 def _linear_names(linear: str) -> tuple[str, ...]:
-    return FirstOrderPlant.names if linear == "first_order" else SecondOrderPlant.names
+    return LINEAR[linear].names
 
 
 def _build(model: str, linear: str, theta, saturation_vpp):
     """Plant from a parameter vector (no covariance); drift parameters are not part of it."""
     nl = len(_linear_names(linear))
-    lin_cls = FirstOrderPlant if linear == "first_order" else SecondOrderPlant
-    lin = lin_cls(*(float(v) for v in theta[:nl]))
+    lin = LINEAR[linear](*(float(v) for v in theta[:nl]))
     if model == "hammerstein":
         return HammersteinPlant(lin, float(theta[nl]), saturation_vpp=saturation_vpp)
     return lin
@@ -233,6 +237,9 @@ def _bounds(model, linear, exps, p):
     if linear == "first_order":
         lo += [p["tp_bounds_s"][0], lo_d]
         hi += [p["tp_bounds_s"][1], hi_d]
+    elif linear == "third_order":
+        lo += [p["tp_bounds_s"][0], p["wn_bounds_rad_s"][0], p["zeta_bounds"][0], lo_d]
+        hi += [p["tp_bounds_s"][1], p["wn_bounds_rad_s"][1], p["zeta_bounds"][1], hi_d]
     else:
         lo += [p["wn_bounds_rad_s"][0], p["zeta_bounds"][0], lo_d]
         hi += [p["wn_bounds_rad_s"][1], p["zeta_bounds"][1], hi_d]
@@ -305,6 +312,27 @@ def _grid_second_order(fo_theta, exps, lo, hi):
     return _unit_gain_fit(cands, exps, delays)
 
 
+def _grid_third_order(fo_theta, exps, lo, hi):
+    """Third-order start around a first-order one: activation near its Tp, a limb resonance.
+
+    The first-order fit's time constant is the slow activation's (the limb's resonance adds
+    little to it), so the candidates keep Tp (and half and twice it) and scan the limb's
+    (wn, zeta) over resonances from 1 to 8 rad/s, lightly to well damped.
+    """
+    tp, d = fo_theta[1], fo_theta[2]
+    cands = []
+    for c in (0.5, 1.0, 2.0):
+        t = float(np.clip(c * tp, lo[1], hi[1]))
+        for wn in (1.0, 2.0, 4.0, 8.0):
+            for zeta in (0.1, 0.3, 0.7):
+                w = float(np.clip(wn, lo[2], hi[2]))
+                z = float(np.clip(zeta, lo[3], hi[3]))
+                cands.append((ThirdOrderPlant(1.0, t, w, z, 0.0), np.array([1.0, t, w, z, 0.0])))
+    delays = np.unique(np.clip(d + np.arange(-0.4, 0.1001, min(e.dt_s for e in exps)),
+                               lo[4], hi[4]))
+    return _unit_gain_fit(cands, exps, delays)
+
+
 def _residuals(theta, model, linear, exps, y_all, p):
     nl = len(_linear_names(linear)) + (model == "hammerstein")
     try:
@@ -321,9 +349,13 @@ def _start(model, linear, exps, lo, hi, p, start):
     if start is not None:
         x0 = np.asarray(start, dtype=float)
     else:
-        x0 = _grid_first_order(exps, lo, hi, p)
+        # the first-order grid on the first order's own bounds (Tp, delay), whatever the model
+        fo_lo, fo_hi = _bounds("first_order", "first_order", exps, dict(p, drift=False))
+        x0 = _grid_first_order(exps, fo_lo, fo_hi, p)
         if linear == "second_order":
             x0 = _grid_second_order(x0, exps, lo, hi)
+        elif linear == "third_order":
+            x0 = _grid_third_order(x0, exps, lo, hi)
         if model == "hammerstein":
             x0 = _threshold_start(x0, linear, exps, hi, p)
     if p["drift"] and x0.size < lo.size:
@@ -350,8 +382,8 @@ def _threshold_start(lin_theta, linear, exps, hi, p):
 def _fit_params(model, linear, drift, **kw) -> dict:
     if model not in MODELS:
         raise ValueError(f"model must be one of {MODELS}, got {model!r}")
-    if linear not in ("first_order", "second_order"):
-        raise ValueError(f"linear must be 'first_order' or 'second_order', got {linear!r}")
+    if linear not in LINEAR:
+        raise ValueError(f"linear must be one of {tuple(LINEAR)}, got {linear!r}")
     lo_d, hi_d = (float(v) for v in kw["delay_bounds_s"])
     if not 0.0 <= lo_d <= hi_d:
         raise ValueError(f"delay_bounds_s must satisfy 0 <= low <= high, got "
@@ -394,8 +426,8 @@ def fit_pooled(experiments, model: str = "first_order", *, linear: str = "first_
     ----------
     experiments : Experiment or list of Experiment or list of (u, y, dt_s)
         The trials, each simulated from rest at its own baseline.
-    model : {"first_order", "second_order", "hammerstein"}, default "first_order"
-    linear : {"first_order", "second_order"}, default "first_order"
+    model : {"first_order", "second_order", "third_order", "hammerstein"}, default "first_order"
+    linear : {"first_order", "second_order", "third_order"}, default "first_order"
         The Hammerstein model's linear part (ignored otherwise).
     drift : bool, default False
         Also fit ``gain_trend_per_min`` (module docstring).

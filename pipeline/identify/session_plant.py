@@ -1,14 +1,14 @@
 """The session plant: a model class chosen by held-back trials, and the gain drift through the session.
 
-**Class choice** (DOMAIN.md section 3). Every candidate class (first order, second order, ARX,
-Hammerstein) is scored by leave-one-trial-out cross-validation: fitted on the session's other
+**Class choice** (DOMAIN.md section 3). Every candidate class (first order, second order, third
+order, ARX, Hammerstein) is scored by leave-one-trial-out cross-validation: fitted on the session's other
 trials together (:func:`pipeline.identify.pooled.fit_pooled`, each trial from its own initial
 conditions), then *simulated* from rest on the held-back trial; its score is the mean simulation
 fit percent over the held-back trials. The simplest class within ``margin_pct`` fit points of the
-best wins, in the order first order < second order < ARX < Hammerstein: so the Hammerstein
-model is chosen only when it beats every linear model on held-back trials by more than the
-margin. The Hammerstein candidate's linear part is whichever of first or second order scored
-better. The chosen class is then refitted on every trial: that is the session plant design and
+best wins, in the order first order < second order < third order < ARX < Hammerstein: so the
+Hammerstein model is chosen only when it beats every linear model on held-back trials by more
+than the margin. The Hammerstein candidate's linear part is whichever of first, second or third
+order scored best. The chosen class is then refitted on every trial: that is the session plant design and
 replay use. A session with one trial has nothing to hold back: first order, with the reason.
 
 Inside a fold the ARX orders are chosen on the training trials' simulation fit (the held-back
@@ -45,7 +45,9 @@ __all__ = ["CLASSES", "DriftResult", "SessionIdentification", "SessionPlant", "f
            "identify_session", "select_session_plant"]
 
 #: Candidate classes, simplest first (the order ties are broken in).
-CLASSES = ("first_order", "second_order", "arx", "hammerstein")
+CLASSES = ("first_order", "second_order", "third_order", "arx", "hammerstein")
+#: The continuous linear classes, simplest first (a Hammerstein candidate's linear part).
+_LINEAR = ("first_order", "second_order", "third_order")
 Z95 = 1.959963984540054
 
 
@@ -177,14 +179,14 @@ def select_session_plant(experiments, *, classes=CLASSES, margin_pct: float = 1.
         return SessionPlant("first_order", plant, fit, (), reasons={"model": why},
                             params=params)
     rows = {}
-    for c in ("first_order", "second_order", "arx"):
+    for c in (*_LINEAR, "arx"):
         if c in classes:
             rows[c] = _cv_row(c, exps, fit_kw, arx_kw, c)
-    linear = "first_order"
-    so, fo = rows.get("second_order"), rows.get("first_order")
-    if so and so["cv_fit_pct"] is not None and (fo is None or fo["cv_fit_pct"] is None
-                                                or so["cv_fit_pct"] > fo["cv_fit_pct"]):
-        linear = "second_order"
+    linear, best_linear = "first_order", -math.inf
+    for c in _LINEAR:  # the best-scoring continuous class; ties go to the simpler
+        score = (rows.get(c) or {}).get("cv_fit_pct")
+        if score is not None and score > best_linear:
+            linear, best_linear = c, score
     if "hammerstein" in classes:
         rows["hammerstein"] = _cv_row("hammerstein", exps, fit_kw, arx_kw, linear)
     table = tuple(rows[c] for c in classes)

@@ -6,7 +6,12 @@ import numpy as np
 import pytest
 
 from pipeline.identify.delay_arx import select_arx_delay_first
-from pipeline.identify.plant import FirstOrderPlant, HammersteinPlant, SecondOrderPlant
+from pipeline.identify.plant import (
+    FirstOrderPlant,
+    HammersteinPlant,
+    SecondOrderPlant,
+    ThirdOrderPlant,
+)
 from pipeline.identify.pooled import (
     Experiment,
     fit_hammerstein,
@@ -130,14 +135,15 @@ def test_smoothed_angle_shortens_the_arx_delay():
 @pytest.mark.parametrize(("plant", "expected"), [
     (FirstOrderPlant(0.3, 1.2, 0.4), "first_order"),
     (SecondOrderPlant(0.3, 2.0, 0.35, 0.3), "second_order"),
+    (ThirdOrderPlant(0.3, 2.5, 4.0, 0.2, 0.1), "third_order"),
     (HammersteinPlant(FirstOrderPlant(0.4, 1.2, 0.3), 30.0), "hammerstein"),
-], ids=["first", "second", "hammerstein"])
+], ids=["first", "second", "third", "hammerstein"])
 def test_session_class_chosen_by_held_back_trials(plant, expected):
     s = _sessions([plant])[0]
     sp = select_session_plant(s)
     assert sp.model == expected
     rows = {r["model"]: r for r in sp.table}
-    assert set(rows) == {"first_order", "second_order", "arx", "hammerstein"}
+    assert set(rows) == {"first_order", "second_order", "third_order", "arx", "hammerstein"}
     assert all(set(r["by_trial"]) == {"ol", "cl1", "cl2"} for r in rows.values())
     d = sp.to_dict()
     assert d["plant"]["model"] == expected and d["table"]
