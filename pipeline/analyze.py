@@ -188,7 +188,8 @@ def _identify(prepared: list[_Prepared], metrics: dict, fits: dict, params: dict
             fit_kw={"delay_bounds_s": tuple(ip["delay_bounds_s"])},
             arx_kw={"na": ip["arx_na"], "nb": ip["arx_nb"], "nk": ip["arx_nk"],
                     "parsimony_pct": ip["arx_parsimony_pct"]},
-            first_order_delays={tid: f.delay for tid, f in fits.items()})
+            first_order_delays={tid: f.delay for tid, f in fits.items()},
+            drift_clock=ip["drift_clock"])
     except ValueError as exc:
         return None, dict(skipped, session=str(exc))
     return ident, skipped
@@ -476,7 +477,9 @@ def _robust(plant: dict, fits: dict, closed: list[_Prepared], design, params: di
     draws = plant_draws(est, np.random.default_rng(rp["robust_seed"]), rp["robust_draws"],
                         trial_fits=[(fits[p.trial.id].kp, fits[p.trial.id].delay)
                                     for p in closed if fits.get(p.trial.id) is not None])
-    recorded = {p.trial.id: (p.trial.controller["kc"], p.trial.controller["tc"]) for p in closed
+    # each recorded setting in the form the manifest states it ran (else [replay] pi_form)
+    recorded = {p.trial.id: (p.trial.controller["kc"], p.trial.controller["tc"],
+                             p.trial.controller.get("form") or rp["pi_form"]) for p in closed
                 if (p.trial.controller or {}).get("type") == "pi"}
     return recommend_pi_robust(draws, design, dt_s=dt, target_deg=target, duration_s=duration,
                                max_vpp=max_vpp, overshoot_max_deg=rp["overshoot_max_deg"],

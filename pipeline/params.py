@@ -150,6 +150,10 @@ class IdentifyParams:
     """Model classes the session plant is chosen from (leave-one-trial-out simulation fit)."""
     class_margin_pct: float = param(1.0, ge=0)
     """The simplest class within this many fit points of the best becomes the session plant."""
+    drift_clock: str = param("trial", choices=("trial", "session"))
+    """Clock of the session's gain trend: trial (each trial's own stimulation time: fatigue
+    during a trial, recovered in the rests between trials) or session (the session's
+    accumulated stimulation time, recovery not modelled)."""
 
 
 @dataclass(frozen=True)

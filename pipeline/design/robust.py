@@ -203,9 +203,11 @@ def recommend_pi_robust(draws, design, *, dt_s: float, target_deg: float, durati
     settling_band : float, default 0.05
         The passage level is ``(1 - settling_band) * target``.
     recorded : dict, optional
-        ``{label: (kc, tc)}``: the session's recorded settings, for their bands.
+        ``{label: (kc, tc)}`` or ``{label: (kc, tc, form)}``: the session's recorded settings,
+        for their bands, each replayed in its own PI form (the manifest's; default ``pi_form``).
     **replay_kwargs
-        ``anti_windup``, ``pi_form`` for :func:`pipeline.replay.replay_batch`.
+        ``anti_windup``, ``pi_form`` (the table's law, and the recorded settings' without a form)
+        for :func:`pipeline.replay.replay_batch`.
 
     Returns
     -------
@@ -224,11 +226,15 @@ def recommend_pi_robust(draws, design, *, dt_s: float, target_deg: float, durati
                       [(r.pm_deg, r.wc_tp) for r in rows], ref, dict(kw), *args[1:]) \
         if rows else []
     rec = {}
-    if recorded:
-        labels = list(recorded)
+    by_form = {}
+    for label, setting in (recorded or {}).items():
+        form = setting[2] if len(setting) > 2 and setting[2] else kw.get("pi_form")
+        by_form.setdefault(form, []).append(label)
+    for form, labels in by_form.items():  # one batch per form: a batch runs one law
         got = _evaluate(batch, [recorded[k][0] for k in labels], [recorded[k][1] for k in labels],
-                        [(None, None)] * len(labels), ref, dict(kw), *args[1:])
-        rec = dict(zip(labels, got, strict=True))
+                        [(None, None)] * len(labels), ref, dict(kw, pi_form=form), *args[1:])
+        rec.update(zip(labels, got, strict=True))
+    rec = {k: rec[k] for k in (recorded or {})}
     criterion = (f"fastest median first passage of {100 * (1 - settling_band):g} % of the target "
                  f"among settings whose overshoot at the {100 * quantile:g}th percentile of "
                  f"{len(draws)} plant draws is <= {overshoot_max_deg:g} deg and that reach it in "

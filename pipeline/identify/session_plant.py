@@ -14,22 +14,27 @@ replay use. A session with one trial has nothing to hold back: first order, with
 Inside a fold the ARX orders are chosen on the training trials' simulation fit (the held-back
 trial is never seen), the delay by the scan of :mod:`pipeline.identify.delay_arx`.
 
-**Drift.** The session's class (first order when ARX was chosen: its delay is continuous) is refitted
-with a gain trend per minute of stimulation (``drift=True``), whose SE gives a 95 % interval
-(``1.96 SE``, asymptotic normal). Each trial's own gain and delay, the other parameters held at the
-session plant's, show the same drift trial by trial.
+**Drift.** The session's class is refitted with a gain trend per minute of stimulation
+(``drift=True``; an ARX keeps its coefficients and only the trend is fitted), whose SE gives a 95 %
+interval (``1.96 SE``, asymptotic normal). The clock (``clock=``) is each trial's own stimulation
+time (``"trial"``, the default: the muscle fatigues during a trial and recovers in the rest
+between trials, as the simulator's leg does with a recovery time constant of ~10 min against
+~20 min rests) or the session's accumulated stimulation time (``"session"``: a net decline
+through the session, recovery not modelled). Each trial's own gain and delay (a continuous
+plant: first order refitted when ARX was chosen), the other parameters held at the session
+plant's, show the drift through the session trial by trial.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy import optimize
 
 from .arx import _ONE_BLAS_THREAD
-from .delay_arx import ArxDelaySelection, select_arx_delay_first
+from .delay_arx import ArxDelaySelection, _ls, arx_design, select_arx_delay_first
 from .plant import ArxPlant, HammersteinPlant, Plant
 from .pooled import (
     PlantFit,
@@ -255,6 +260,57 @@ class DriftResult:
                 "per_trial": [dict(r) for r in self.per_trial], "reasons": dict(self.reasons)}
 
 
+#: The drift clocks of :func:`fit_drift`.
+DRIFT_CLOCKS = ("trial", "session")
+
+
+def _arx_refit(plant: ArxPlant, exps, g: float):
+    """Refit the session's ARX orders on the input scaled by the trend: (simulation RSS, ARX)."""
+    na, nb, nk = plant.a.size - 1, plant.b.size, int(plant.nk)
+    scaled = [replace(e, u_vpp=e.u_vpp * (1.0 + g * e.stim_clock_min())) for e in exps]
+    phi, y = arx_design(scaled, na, nb, nk)
+    theta, _ = _ls(phi, y)
+    cand = ArxPlant(np.concatenate([[1.0], theta[:na]]), theta[na:], nk, plant.dt_s)
+    if not cand.stable:
+        return math.inf, cand
+    sims = simulate_experiments(cand, exps, drift_per_min=g)
+    return sum(float(np.sum((s - e.y_deg) ** 2)) for s, e in zip(sims, exps, strict=True)), cand
+
+
+def _arx_trend(plant: ArxPlant, exps, bound: float = 2.0) -> PlantFit:
+    """Fit an ARX session plant's gain trend: its orders refitted at each trend (a profile).
+
+    For a fixed trend the ARX is linear in its coefficients (least squares on the scaled
+    input); the trend minimising the simulation error is found on a 0.05/min grid, then refined
+    (bounded Brent). Its SE is conditional on the coefficients (the Jacobian of the simulation
+    error in the trend alone), so the interval is narrower than a joint one would be.
+    """
+    grid = np.arange(-bound, bound + 1e-9, 0.05)
+    losses = [_arx_refit(plant, exps, float(g))[0] for g in grid]
+    g0 = float(grid[int(np.argmin(losses))])
+    opt = optimize.minimize_scalar(lambda g: _arx_refit(plant, exps, g)[0], method="bounded",
+                                   bounds=(max(-bound, g0 - 0.05), min(bound, g0 + 0.05)))
+    g = float(opt.x)
+    rss, cand = _arx_refit(plant, exps, g)
+    y_all = np.concatenate([e.y_deg for e in exps])
+
+    def resid(x):
+        sims = simulate_experiments(cand, exps, drift_per_min=float(x[0]))
+        return np.concatenate(sims) - y_all
+
+    dof = y_all.size - 1 - cand.theta.size
+    cov = covariance(jacobian(resid, np.array([g]), np.array([bound])),
+                     rss / dof if dof > 0 else math.nan)
+    se = None if cov is None else float(math.sqrt(max(cov[0, 0], 0.0)))
+    fit = fit_percent(y_all, resid(np.array([g])) + y_all)
+    return PlantFit(plant=cand, model="arx", fit_pct=fit if math.isfinite(fit) else None,
+                    fit_pct_by_experiment=(), sigma_deg=math.sqrt(rss / max(dof, 1)),
+                    n_samples=y_all.size, n_experiments=len(exps), gain_trend_per_min=g,
+                    gain_trend_se_per_min=se, success=bool(math.isfinite(rss)),
+                    message="profile over the trend, the ARX refitted at each",
+                    reasons={} if cov is not None else {"cov": "trend not identifiable"})
+
+
 def _continuous(plant: Plant, exps, fit_kw) -> Plant:
     """Return the plant itself, or a first-order refit of an ARX (no continuous delay)."""
     if isinstance(plant, ArxPlant):
@@ -285,7 +341,7 @@ def _trial_gain_delay(plant: Plant, e, hi_delay_s):
 
 
 def fit_drift(experiments, plant: Plant, *, u_on_vpp: float = 0.0,
-              fit_kw: dict | None = None) -> DriftResult:
+              fit_kw: dict | None = None, clock: str = "trial") -> DriftResult:
     """Gain trend per minute of stimulation, and each trial's own gain and delay.
 
     Parameters
@@ -298,20 +354,29 @@ def fit_drift(experiments, plant: Plant, *, u_on_vpp: float = 0.0,
         Stimulation counts as on where ``u > u_on_vpp``.
     fit_kw : dict, optional
         Keywords of :func:`pipeline.identify.pooled.fit_pooled`.
+    clock : {"trial", "session"}, default "trial"
+        The trend's clock (module docstring).
 
     Returns
     -------
     DriftResult
     """
+    if clock not in DRIFT_CLOCKS:
+        raise ValueError(f"clock must be one of {DRIFT_CLOCKS}, got {clock!r}")
     exps = as_experiments(experiments)
+    # the trend's clock: each trial from zero, or the session's stimulation so far
+    timed = exps if clock == "session" else [replace(e, stim_before_s=0.0) for e in exps]
     fit_kw = dict(fit_kw or {})
     cont = _continuous(plant, exps, fit_kw)
-    model = cont.kind
     kw = dict(fit_kw, u_on_vpp=u_on_vpp)
-    if isinstance(cont, HammersteinPlant):
-        kw.update(linear=cont.linear.kind, saturation_vpp=cont.saturation_vpp)
-    reasons, trend = {}, fit_pooled(exps, model, drift=True, start=np.append(cont.theta, 0.0),
-                                    **kw)
+    if isinstance(plant, HammersteinPlant):
+        kw.update(linear=plant.linear.kind, saturation_vpp=plant.saturation_vpp)
+    reasons = {}
+    if isinstance(plant, ArxPlant):
+        model, trend = "arx", _arx_trend(plant, timed)
+    else:
+        model = plant.kind
+        trend = fit_pooled(timed, model, drift=True, start=np.append(plant.theta, 0.0), **kw)
     pct = se = ci = None
     if trend.gain_trend_per_min is None:
         reasons["gain_trend_pct_per_min"] = "drift fit failed"
@@ -332,7 +397,10 @@ def fit_drift(experiments, plant: Plant, *, u_on_vpp: float = 0.0,
                      "kp_se_deg_per_v": k_se, "delay_s": d, "delay_se_s": d_se})
     return DriftResult(model, pct, se, ci, tuple(rows), reasons=reasons, plant=trend.plant,
                        gain_trend_per_min=trend.gain_trend_per_min,
-                       params={"clock": "session stimulation time, minutes (u > u_on_vpp)",
+                       params={"clock": ("each trial's own stimulation time, minutes (u > "
+                                         "u_on_vpp)" if clock == "trial" else "session "
+                                         "stimulation time, minutes (u > u_on_vpp)"),
+                               "clock_name": clock,
                                "u_on_vpp": u_on_vpp, "ci": "trend -/+ 1.96 SE",
                                "per_trial": "gain and delay refitted per trial, the other "
                                             "parameters held at the session plant's"})
@@ -381,8 +449,9 @@ class SessionIdentification:
 
         The session plant, or, when the session's gain trend is significant (its 95 % interval
         excludes zero) and was fitted with the session's class, the drift fit's plant with the
-        trend running on the stimulation clock from the trial's start: the session model at the
-        trial's place in the session. ``system`` is a python-control transfer function or a
+        trend running on the stimulation clock from the trial's start (zero on the trial clock;
+        the session's stimulation before the trial on the session clock): the session model at
+        the trial's place in the session. ``system`` is a python-control transfer function or a
         stepping object (:func:`pipeline.replay.replay` takes both); None without a plant.
         """
         plant = self.session.plant
@@ -391,8 +460,9 @@ class SessionIdentification:
         d, row = self.drift, self.drift_row(label)
         if (d is not None and d.significant and d.plant is not None and row is not None
                 and d.plant.kind == plant.kind):
+            start = row["stim_start_min"] if d.params.get("clock_name") == "session" else 0.0
             return (d.plant.stepper(dt_s, gain_trend_per_min=d.gain_trend_per_min,
-                                    clock_min=row["stim_start_min"]),
+                                    clock_min=start),
                     f"{plant.kind} with its gain trend")
         if isinstance(plant, HammersteinPlant):
             return plant.stepper(dt_s), plant.kind
@@ -407,7 +477,8 @@ class SessionIdentification:
 @_ONE_BLAS_THREAD
 def identify_session(experiments, *, classes=CLASSES, margin_pct: float = 1.0,
                      fit_kw: dict | None = None, arx_kw: dict | None = None,
-                     first_order_delays: dict | None = None) -> SessionIdentification:
+                     first_order_delays: dict | None = None,
+                     drift_clock: str = "trial") -> SessionIdentification:
     """Session plant, drift and per-trial delay-true ARX of one session's trials.
 
     Parameters
@@ -421,6 +492,8 @@ def identify_session(experiments, *, classes=CLASSES, margin_pct: float = 1.0,
         Keywords of :func:`pipeline.identify.delay_arx.select_arx_delay_first`.
     first_order_delays : dict, optional
         Trial label -> that trial's first-order delay, s (the ARX delay's cross-check).
+    drift_clock : {"trial", "session"}, default "trial"
+        The gain trend's clock (:func:`fit_drift`).
 
     Returns
     -------
@@ -435,7 +508,7 @@ def identify_session(experiments, *, classes=CLASSES, margin_pct: float = 1.0,
     if session.plant is None:
         reasons["drift"] = "no session plant"
     else:
-        drift = fit_drift(exps, session.plant, fit_kw=fit_kw)
+        drift = fit_drift(exps, session.plant, fit_kw=fit_kw, clock=drift_clock)
     arx = {}
     delays = first_order_delays or {}
     for i, e in enumerate(exps):

@@ -69,3 +69,20 @@ def test_passage_and_overshoot_match_the_metrics_definition():
     passage, over = passage_and_overshoot(t, y, 30.0, 0.05)
     assert passage[0] == pytest.approx(1.0 + 0.5 * (28.5 - 28.0) / 3.0)  # interpolated
     assert over[0] == pytest.approx(1.0) and np.isnan(passage[1]) and over[1] == 0.0
+
+
+def test_recorded_settings_replay_in_their_own_form():
+    """A recorded ISA setting gets the bands of the ISA law, an unstated one the default's."""
+    est = FirstOrderPlant(0.3, 2.0, 0.3, cov=np.diag([1e-4, 1e-2, 1e-4]))
+    design = design_pi(0.3, 2.0, delay_s=0.3, **GRID)
+    draws = plant_draws(est, np.random.default_rng(0), 20)
+    kw = {"dt_s": DT, "target_deg": TARGET, "duration_s": DURATION, "overshoot_max_deg": BOUND}
+    mixed = recommend_pi_robust(draws, design, **kw, recorded={"isa": (2.0, 1.5, "isa"),
+                                                               "plain": (2.0, 1.5)})
+    as_isa = recommend_pi_robust(draws, design, **kw, pi_form="isa",
+                                 recorded={"isa": (2.0, 1.5)})
+    as_ip = recommend_pi_robust(draws, design, **kw, recorded={"plain": (2.0, 1.5)})
+    assert list(mixed.recorded) == ["isa", "plain"]
+    assert mixed.recorded["isa"].to_dict() == as_isa.recorded["isa"].to_dict()
+    assert mixed.recorded["plain"].to_dict() == as_ip.recorded["plain"].to_dict()
+    assert mixed.recorded["isa"].to_dict() != mixed.recorded["plain"].to_dict()

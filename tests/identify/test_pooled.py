@@ -158,13 +158,13 @@ def test_single_trial_session_is_first_order_with_a_reason():
 def test_drift_trend_and_per_trial_gains_fall_with_fatigue():
     s = _sessions([FirstOrderPlant(0.3, 1.2, 0.4)], drift_per_min=-0.3)[0]
     plant = fit_pooled(s).plant
-    dr = fit_drift(s, plant)
+    dr = fit_drift(s, plant, clock="session")  # the synthetic sessions fatigue on its clock
     lo, hi = dr.gain_trend_ci95_pct_per_min
     assert lo < -30.0 < hi and dr.gain_trend_pct_per_min == pytest.approx(-30.0, abs=1.5)
     gains = [r["kp_deg_per_v"] for r in dr.per_trial]
     assert gains[0] > gains[1] > gains[2]
     assert all(r["kp_se_deg_per_v"] > 0 and r["delay_se_s"] > 0 for r in dr.per_trial)
-    steady = fit_drift(_sessions([FirstOrderPlant(0.3, 1.2, 0.4)])[0], plant)
+    steady = fit_drift(_sessions([FirstOrderPlant(0.3, 1.2, 0.4)])[0], plant, clock="session")
     lo, hi = steady.gain_trend_ci95_pct_per_min
     assert lo < 0.0 < hi or abs(steady.gain_trend_pct_per_min) < 1.0
 
@@ -173,7 +173,7 @@ def test_replay_plant_runs_the_gain_trend_from_the_trial_start():
     from pipeline.identify.session_plant import identify_session
 
     s = _sessions([FirstOrderPlant(0.3, 1.2, 0.4)], drift_per_min=-0.3)[0]
-    ident = identify_session(s, classes=("first_order",))
+    ident = identify_session(s, classes=("first_order",), drift_clock="session")
     assert ident.drift.significant
     system, name = ident.replay_plant("cl2", 0.05)
     assert name == "first_order with its gain trend"
@@ -184,6 +184,29 @@ def test_replay_plant_runs_the_gain_trend_from_the_trial_start():
     stepped = [0.0] + [system.step(u) for u in e.u_vpp[:-1]]
     np.testing.assert_allclose(stepped, expected, atol=1e-9)
     steady = identify_session(_sessions([FirstOrderPlant(0.3, 1.2, 0.4)])[0],
-                              classes=("first_order",))
+                              classes=("first_order",), drift_clock="session")
     if not steady.drift.significant:
         assert steady.replay_plant("cl2", 0.05)[1] == "first_order"
+
+
+def test_drift_on_the_trial_clock_is_fatigue_within_each_trial():
+    """Each trial fatigues from a fresh muscle (rests recover it): the trial clock's known answer."""
+    plant = FirstOrderPlant(0.3, 1.2, 0.4)
+    rng = np.random.default_rng(5)
+    exps, before = [], 0.0
+    for i, v in enumerate((90.0, 120.0, 100.0)):
+        t = np.arange(0.0, 40.0, 0.05)
+        u = np.where(t >= 1.0, v, 0.0) + np.where((t >= 10.0) & (t < 20.0), 20.0, 0.0)
+        fresh = Experiment(u, np.zeros_like(u), 0.05)
+        y = simulate_experiments(plant, [fresh], drift_per_min=-0.5)[0]
+        exps.append(Experiment(u, y + rng.normal(0, 0.15, u.size), 0.05, label=f"t{i}",
+                               stim_before_s=before))
+        before += exps[-1].stim_s
+    trial = fit_drift(exps, plant, clock="trial")
+    assert trial.gain_trend_pct_per_min == pytest.approx(-50.0, abs=1.0)
+    lo, hi = trial.gain_trend_ci95_pct_per_min
+    assert lo < hi < 0.0 and trial.significant and trial.params["clock_name"] == "trial"
+    session = fit_drift(exps, plant, clock="session")  # the wrong clock misses most of it
+    assert abs(session.gain_trend_pct_per_min) < 40.0
+    with pytest.raises(ValueError, match="clock"):
+        fit_drift(exps, plant, clock="wall")
