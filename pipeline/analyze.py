@@ -32,10 +32,10 @@ from pipeline.analysis import metrics as _metrics_module
 from pipeline.analysis.metrics import response_metrics, stimulation_window
 from pipeline.analysis.slips import detect_slips
 from pipeline.analysis.smoothing import smooth_angle
-from pipeline.design.pi import design_pi
+from pipeline.design.pi import design_pi_for
 from pipeline.design.readback import ControllerMismatchWarning, fit_controller
 from pipeline.design.recommend import recommend_pi
-from pipeline.design.robust import plant_draws, recommend_pi_robust
+from pipeline.design.robust import plant_spread, recommend_pi_robust
 from pipeline.document import (
     SCHEMA,  # noqa: F401  (re-exported: the analysis document's schema id)
     Alignment,
@@ -49,6 +49,7 @@ from pipeline.document import (
 )
 from pipeline.identify.convert import first_order_to_tf
 from pipeline.identify.first_order import fit_first_order
+from pipeline.identify.plant import ArxPlant, FirstOrderPlant, HammersteinPlant
 from pipeline.identify.pooled import Experiment
 from pipeline.identify.session_plant import identify_session
 from pipeline.params import default_params, resolve_params  # noqa: F401  (re-exported)
@@ -381,7 +382,8 @@ def _trial(p: _Prepared, params: dict, *, metrics, fit, theta, ident, plant, rec
                                            check)
     recommended_replay = None
     if rec is not None and rec.kc is not None and p.trial.kind == "closed_loop":
-        recommended_replay = _replay_loop(p, _plant_tf(plant, p.dt),
+        system = plant.system(p.dt)
+        recommended_replay = None if system is None else _replay_loop(p, system,
                                           {"type": "pi", "kc": rec.kc, "tc": rec.tc},
                                           params, max_vpp, check[0])
     slips = detect_slips(p.t, p.angle, smoothed=p.smoothed, **params["slips"])
@@ -439,49 +441,131 @@ def _controller_fit(p: _Prepared, params: dict, max_vpp: float,
                           **params["readback"])
 
 
+class _DesignPlant:
+    """The plant the session's PI designs stand on, and the system their replays run on.
+
+    The session plant (:mod:`pipeline.identify.session_plant`) where there is one: a linear
+    class (first, second, third order, ARX) is designed on as it is; a Hammerstein model on its
+    linear part at the operating point (the gain per Vpp above the threshold, the slope the loop
+    sees; the threshold is the voltage offset the integrator supplies), and replayed on the whole
+    model, threshold included. Without a session plant, the open-loop test's first-order fit.
+    """
+
+    def __init__(self, plant_doc: dict | None, ident):
+        session = None if ident is None else ident.session.plant
+        self.plant = session
+        if session is None:
+            self.table = None
+            ok = plant_doc is not None and plant_doc["kp_deg_per_v"] and plant_doc["tp_s"]
+            if ok:
+                self.table = FirstOrderPlant(plant_doc["kp_deg_per_v"], plant_doc["tp_s"],
+                                             plant_doc["delay_s"])
+            self.source = f"the open-loop test's first-order fit (trial {(plant_doc or {}).get('source_trial')}): no session plant"
+            self.model = "first_order"
+        else:
+            self.table = session.linear if isinstance(session, HammersteinPlant) else session
+            self.model = session.kind
+            self.source = ("the session plant's linear part (the slope above its threshold of "
+                           f"{session.threshold_vpp:.3g} Vpp), replayed on the whole Hammerstein "
+                           "model" if isinstance(session, HammersteinPlant)
+                           else "the session plant")
+
+    def system(self, dt_s: float):
+        """Return the replays' system at ``dt_s`` (the whole session plant), or None."""
+        if self.plant is None:
+            return None if self.table is None else self.table.to_tf(dt_s)
+        if isinstance(self.plant, HammersteinPlant):
+            return self.plant.stepper(dt_s)
+        if isinstance(self.plant, ArxPlant) and not math.isclose(self.plant.dt_s, dt_s,
+                                                                 rel_tol=1e-6):
+            return None
+        return self.plant.to_tf(dt_s)
+
+    def time_constant(self) -> float | None:
+        """Return the grid's Tp: None for design_pi_for's rule; an ARX's slowest pole's."""
+        if isinstance(self.table, ArxPlant):
+            roots = np.abs(np.roots(self.table.a)) if self.table.a.size > 1 else np.zeros(1)
+            slow = float(np.max(roots))
+            return -self.table.dt_s / math.log(slow) if 0.0 < slow < 1.0 else None
+        return None
+
+    def describe(self) -> dict:
+        """``{"model", "source", "table_model"}`` for the document."""
+        return {"model": self.model, "source": self.source,
+                "table_model": None if self.table is None else self.table.kind}
+
+
 def _design(plant: dict | None, prepared: list[_Prepared], params: dict, max_vpp: float,
-            fits: dict):
-    """``(pi_design, recommended, recommendation)`` on the session plant (Nones without one)."""
-    if plant is None or not plant["kp_deg_per_v"] or not plant["tp_s"]:
-        return None, None, None
+            fits: dict, ident=None):
+    """``(pi_design, recommended, recommendation, design plant)`` (Nones without a plant)."""
+    dplant = _DesignPlant(plant, ident)
+    if dplant.table is None:
+        return None, None, None, dplant
     dp = params["design"]
-    design = design_pi(plant["kp_deg_per_v"], plant["tp_s"], pm_deg=dp["pm_deg"],
-                       wc_tp=dp["wc_tp"], kc_max=dp["kc_max"], delay_s=plant["delay_s"],
-                       basis="delayed" if dp["design_with_delay"] else "delay_free")
+    try:
+        design = design_pi_for(dplant.table, pm_deg=dp["pm_deg"], wc_tp=dp["wc_tp"],
+                               kc_max=dp["kc_max"], time_constant=dplant.time_constant(),
+                               basis="delayed" if dp["design_with_delay"] else "delay_free")
+    except ValueError as exc:  # e.g. an ARX without a time scale, a plant with a negative gain
+        return Values({"rows": [], "reasons": {"rows": f"no design on {dplant.source}: {exc}"},
+                       "design_plant": dplant.describe()}), None, None, dplant
+    design_doc = Values({**Values.of(design).to_json(), "design_plant": dplant.describe()})
     closed = [p for p in prepared if p.trial.kind == "closed_loop" and p.trial.target_deg]
     if not closed:
-        return Values.of(design), None, None
+        return design_doc, None, None, dplant
     dt = float(np.median([p.dt for p in closed]))
     target = float(np.median([p.trial.target_deg for p in closed]))
     duration = float(np.median([p.stim_off - p.stim_on for p in closed]))
-    rec = recommend_pi(_plant_tf(plant, dt), dt_s=dt, target_deg=target,
+    system = dplant.system(dt)
+    if system is None:
+        return design_doc, None, None, dplant
+    rec = recommend_pi(system, dt_s=dt, target_deg=target,
                        duration_s=duration, design=design, max_vpp=max_vpp,
                        overshoot_max_deg=params["replay"]["overshoot_max_deg"],
                        anti_windup=params["replay"]["anti_windup"],
                        pi_form=params["replay"]["pi_form"])
     recommended = {**rec.to_dict(), "dt_s": dt, "target_deg": target, "duration_s": duration,
-                   "robust": _robust(plant, fits, closed, design, params, dt=dt, target=target,
+                   "design_plant": dplant.describe(),
+                   "robust": _robust(dplant, fits, closed, design, params, dt=dt, target=target,
                                      duration=duration, max_vpp=max_vpp)}
-    return Values.of(design), Values(recommended), rec
+    return design_doc, Values(recommended), rec, dplant
 
 
-def _robust(plant: dict, fits: dict, closed: list[_Prepared], design, params: dict, *, dt: float,
-            target: float, duration: float, max_vpp: float) -> dict:
-    """Return the robust recommendation (pipeline/design/robust.py), or why there is none."""
+def _robust(dplant: _DesignPlant, fits: dict, closed: list[_Prepared], design, params: dict, *,
+            dt: float, target: float, duration: float, max_vpp: float) -> dict:
+    """Return the robust recommendation (pipeline/design/robust.py), or why there is none.
+
+    The draws come from the design plant's covariance (a Hammerstein's: its linear part of
+    each draw, the threshold left out: the robust bands are those of the linear part at the
+    operating point), moved by the spread of the trials' own first-order fits (not for an ARX,
+    which has no gain or delay parameter to move).
+    """
     rp = params["replay"]
-    source = fits.get(plant["source_trial"])
-    est = None if source is None else source.plant
+    est = dplant.plant if dplant.plant is not None else None
+    if est is None:
+        source = next((f for f in fits.values() if f is not None), None)
+        est = None if source is None else source.plant
     if est is None or est.cov is None:
-        return {"kc": None, "tc": None, "reason": "the session plant has no covariance to draw "
+        return {"kc": None, "tc": None, "reason": "the design plant has no covariance to draw "
                 "from", "candidates": [], "recorded": {}}
-    draws = plant_draws(est, np.random.default_rng(rp["robust_seed"]), rp["robust_draws"],
-                        trial_fits=[(fits[p.trial.id].kp, fits[p.trial.id].delay)
-                                    for p in closed if fits.get(p.trial.id) is not None])
+    rng = np.random.default_rng(rp["robust_seed"])
+    if isinstance(est, ArxPlant) and not math.isclose(est.dt_s, dt, rel_tol=1e-6):
+        return {"kc": None, "tc": None, "reason": "the ARX session plant holds at another period",
+                "candidates": [], "recorded": {}}
+    try:
+        base = est.sample(rng, rp["robust_draws"])
+    except ValueError as exc:
+        return {"kc": None, "tc": None, "reason": str(exc), "candidates": [], "recorded": {}}
+    base = [d.linear if isinstance(d, HammersteinPlant) else d for d in base]
+    if not isinstance(est, ArxPlant):
+        trial = [(fits[p.trial.id].kp, fits[p.trial.id].delay) for p in closed
+                 if fits.get(p.trial.id) is not None]
+        base = plant_spread(base, rng, trial)
     # each recorded setting in the form the manifest states it ran (else [replay] pi_form)
     recorded = {p.trial.id: (p.trial.controller["kc"], p.trial.controller["tc"],
                              p.trial.controller.get("form") or rp["pi_form"]) for p in closed
                 if (p.trial.controller or {}).get("type") == "pi"}
-    return recommend_pi_robust(draws, design, dt_s=dt, target_deg=target, duration_s=duration,
+    return recommend_pi_robust(base, design, dt_s=dt, target_deg=target, duration_s=duration,
                                max_vpp=max_vpp, overshoot_max_deg=rp["overshoot_max_deg"],
                                quantile=rp["robust_quantile"],
                                settling_band=params["metrics"]["settling_band"],
@@ -524,12 +608,13 @@ def analyze(session: Session, *, params: dict | None = None) -> SessionAnalysis:
 
     plant = _session_plant(prepared, fits)
     ident = _identify(prepared, metrics, fits, params)
-    design_doc, recommended, rec = _design(plant, prepared, params, max_vpp, fits)
+    design_doc, recommended, rec, dplant = _design(plant, prepared, params, max_vpp, fits,
+                                                   ident[0])
     trials = []
     for p in prepared:
         tid = p.trial.id
         trials.append(_trial(p, params, metrics=metrics[tid], fit=fits[tid], theta=thetas[tid],
-                             ident=ident, plant=plant, rec=rec, max_vpp=max_vpp))
+                             ident=ident, plant=dplant, rec=rec, max_vpp=max_vpp))
     trials.extend(_failed_trial(session.trials[tid], why) for tid, why in failures.items())
     return SessionAnalysis(
         volunteer=session.volunteer, session=session.name, date=meta.get("date"),

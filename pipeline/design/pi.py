@@ -239,7 +239,8 @@ def loop_margins(plant, kc: float, tc: float, *, w_hint: float,
     """Phase margin, gain crossover and gain margin of ``Kc (Tc s + 1)/s * G(s)``.
 
     Read on the frequency response (``plant.frequency_response``, the delay exact): every gain
-    crossover in ``[w_hint 10^-3, w_hint 10^2.5]`` is bracketed on a log grid and refined with
+    crossover in ``[w_hint 10^-3, w_hint 10^2.5]`` (at most the Nyquist frequency ``pi/dt_s`` of
+    a discrete plant, an ARX) is bracketed on a log grid and refined with
     Brent's method on ``log |L|``, the phase margin is the smallest over them; the gain margin is
     the smallest ``-20 log10 |L|`` over the phase crossovers (``Im L = 0`` with ``L < 0``).
 
@@ -261,8 +262,11 @@ def loop_margins(plant, kc: float, tc: float, *, w_hint: float,
     LoopMargins
     """
     loop = _Loop(plant, plant.delay_s if delay_s is None else delay_s)
-    w = np.geomspace(w_hint * 10 ** -_SPAN_DECADES[0], w_hint * 10 ** _SPAN_DECADES[1],
-                     _GRID_POINTS)
+    w_hi = w_hint * 10 ** _SPAN_DECADES[1]
+    dt_s = getattr(plant, "dt_s", None)
+    if dt_s:  # a discrete model (ARX): its response repeats beyond the Nyquist frequency
+        w_hi = min(w_hi, 0.999 * math.pi / dt_s)
+    w = np.geomspace(min(w_hint * 10 ** -_SPAN_DECADES[0], 0.1 * w_hi), w_hi, _GRID_POINTS)
     lw = loop.loop(w, kc, tc)
     # continuous phase along the grid, anchored at the integrator's -90 deg at low frequency
     phase = np.unwrap(np.angle(lw))

@@ -8,6 +8,7 @@ whose overshoot stays within the bound.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -15,7 +16,7 @@ from pipeline.analysis.metrics import response_metrics
 from pipeline.constants import DEFAULT_MAX_VPP
 from pipeline.controllers import PiController
 from pipeline.design.pi import design_pi
-from pipeline.replay import replay_batch
+from pipeline.replay import _is_lti, replay, replay_batch
 
 __all__ = ["PiCandidate", "PiRecommendation", "recommend_pi", "METRIC_NAMES"]
 
@@ -115,6 +116,19 @@ class PiRecommendation:
                 "reason": self.reason, "candidates": [c.to_dict() for c in self.candidates]}
 
 
+def _replay_rows(plant, rows, pi_form, ref, dt_s, max_vpp, replay_kwargs):
+    """Every row replayed one at a time on a stepping plant, as a batch result of shape (R, 1)."""
+    outs = [replay(plant, PiController(r.kc, r.tc, pi_form), ref, dt_s=dt_s, max_vpp=max_vpp,
+                   **replay_kwargs) for r in rows]
+    def stack(name):
+        return np.stack([getattr(o, name) for o in outs])[:, None, :]
+    return SimpleNamespace(
+        t_s=outs[0].t_s, angle_deg=stack("angle_deg"), command=stack("command_vpp"),
+        saturated=stack("saturated"), success=np.array([[o.success] for o in outs]),
+        diverged_s=np.array([[np.nan if o.success else float(o.t_s[np.argmax(
+            ~np.isfinite(o.angle_deg))])] for o in outs]))
+
+
 def recommend_pi(plant, *, dt_s: float, target_deg: float, duration_s: float,
                  kp: float | None = None, tp: float | None = None, design=None,
                  max_vpp: float = DEFAULT_MAX_VPP, overshoot_max_deg: float = 2.0,
@@ -132,7 +146,10 @@ def recommend_pi(plant, *, dt_s: float, target_deg: float, duration_s: float,
 
     Parameters
     ----------
-    plant : control.TransferFunction or control.StateSpace
+    plant : control.TransferFunction or control.StateSpace, or a stepping plant
+        Discrete LTI plants replay every row in one batch; an object with ``reset()`` and
+        ``step(u_vpp)`` (e.g. a Hammerstein plant's ``stepper(dt_s)``, its threshold included)
+        replays them one at a time.
         Discrete plant, as for :func:`pipeline.replay.replay`.
     dt_s : float
         Log period, s.
@@ -184,11 +201,13 @@ def recommend_pi(plant, *, dt_s: float, target_deg: float, duration_s: float,
     replay_kwargs = dict(replay_kwargs)
     pi_form = replay_kwargs.pop("pi_form", "ip")
     rows = design.rows
-    res = replay_batch([plant], PiController(np.array([r.kc for r in rows])[:, None],
-                                             np.array([r.tc for r in rows])[:, None],
-                                             pi_form),
-                       np.full(n, y0 + float(target_deg)), dt_s=dt_s, max_vpp=max_vpp,
-                       **replay_kwargs) if rows else None
+    law = PiController(np.array([r.kc for r in rows])[:, None],
+                       np.array([r.tc for r in rows])[:, None], pi_form) if rows else None
+    ref = np.full(n, y0 + float(target_deg))
+    res = None if not rows else (
+        replay_batch([plant], law, ref, dt_s=dt_s, max_vpp=max_vpp, **replay_kwargs)
+        if _is_lti(plant) else _replay_rows(plant, rows, pi_form, ref, dt_s, max_vpp,
+                                            replay_kwargs))
     candidates = []
     for i, row in enumerate(rows):
         reasons = {}

@@ -26,8 +26,8 @@ from pipeline.constants import DEFAULT_MAX_VPP
 from pipeline.controllers import PiController
 from pipeline.replay import PlantBatch, replay_batch
 
-__all__ = ["RobustCandidate", "RobustRecommendation", "plant_draws", "passage_and_overshoot",
-           "recommend_pi_robust"]
+__all__ = ["RobustCandidate", "RobustRecommendation", "plant_draws", "plant_spread",
+           "passage_and_overshoot", "recommend_pi_robust"]
 
 BAND_QUANTILES = (0.05, 0.95)
 
@@ -50,14 +50,32 @@ def plant_draws(plant, rng: np.random.Generator, n: int, *, trial_fits=()) -> li
     -------
     list of Plant
     """
-    draws = plant.sample(rng, n)
+    return plant_spread(plant.sample(rng, n), rng, trial_fits)
+
+
+def plant_spread(draws, rng: np.random.Generator, trial_fits=()) -> list:
+    """Move each draw by one trial's relative gain and delay offset, picked at random.
+
+    Parameters
+    ----------
+    draws : list of Plant
+        Plants with ``kp_deg_per_v`` and ``delay_s`` (first, second or third order).
+    rng : numpy.random.Generator
+    trial_fits : sequence of (kp_deg_per_v, delay_s)
+        Per-trial gain and delay; with fewer than two valid ones the draws are returned as
+        they are.
+
+    Returns
+    -------
+    list of Plant
+    """
     fits = [(float(k), float(d)) for k, d in trial_fits
             if k is not None and d is not None and np.isfinite(k) and k > 0 and np.isfinite(d)]
     if len(fits) < 2:
-        return draws
+        return list(draws)
     kp = np.array([k for k, _ in fits])
     delay = np.array([d for _, d in fits])
-    pick = rng.integers(0, len(fits), n)
+    pick = rng.integers(0, len(fits), len(draws))
     out = []
     for p, i in zip(draws, pick, strict=True):
         out.append(replace(p, kp_deg_per_v=p.kp_deg_per_v * kp[i] / kp.mean(),
