@@ -151,6 +151,23 @@ def outside_reads() -> OutsideReads:
     return OUTSIDE_READS
 
 
+#: The test files that take longest (tens of seconds each on 2 cores: cohort simulations, pipeline
+#: runs, kill tests), longest first. They run first, so that under pytest-xdist (``make test``,
+#: with ``--no-loadscope-reorder``, which keeps this order) the last files a worker is given are
+#: short ones and neither worker waits long for the other at the end. Order only: a file not
+#: listed runs in its collection place after these.
+SLOW_FIRST = ("runner/test_end_to_end.py", "runner/test_kill.py", "report/test_browser.py",
+              "simulate/test_cohorts.py", "test_analyze.py", "test_cli.py", "report/test_html.py",
+              "test_accuracy_small.py", "fuzz/test_fuzz_inputs.py", "test_elbow.py",
+              "identify/test_accuracy_seeds.py", "fuzz/test_fuzz_sessions.py", "test_quickstart.py")
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_collection_modifyitems(items):
+    rank = {REPO / "tests" / name: i for i, name in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(Path(item.path), len(SLOW_FIRST)))  # stable: in-file order
+
+
 # Under pytest-xdist (``make test`` runs ``-n 2``) every worker is its own process with its own
 # hook: a worker hands its paths to the controller (``workeroutput``), which fails the run.
 _WORKER_READS: set[str] = set()
