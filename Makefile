@@ -25,12 +25,12 @@ run: $(STAMP)
 	@echo "Reports: $(OUT)/reports/index.html   Rerun recordings: $(OUT)/rerun/"
 
 # Installs nothing outside .venv: the report browser test finds Chromium where it is installed
-# and otherwise skips with one line. TEST_WORKERS pytest-xdist processes (0: one process), each
-# test file on one worker (its module fixtures are built once), the slowest files first
-# (tests/conftest.py, SLOW_FIRST); TEST_WORKERS=0 for a serial run.
+# and otherwise skips with one line. TEST_WORKERS pytest-xdist processes, each test file on one
+# worker (its module fixtures are built once; the two kill tests' files on the same one), the
+# slowest files first (tests/conftest.py: SLOW_FIRST, SAME_WORKER); TEST_WORKERS=0 for a serial run.
 TEST_WORKERS ?= 2
 test: $(STAMP_TEST)
-	MPLBACKEND=Agg $(PY) -m pytest -q -W error::pipeline.errors.PipelineWarning -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder tests
+	MPLBACKEND=Agg $(PY) -m pytest -q -W error::pipeline.errors.PipelineWarning -n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder tests
 
 bench: $(STAMP_TEST)
 	MPLBACKEND=Agg $(PY) -m pytest -q -s tests/benchmarks -p no:cacheprovider -o testpaths=tests/benchmarks -o norecursedirs= -o python_files='bench_*.py' -o timeout=1800

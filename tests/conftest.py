@@ -162,10 +162,26 @@ SLOW_FIRST = ("runner/test_end_to_end.py", "runner/test_kill.py", "report/test_b
               "identify/test_accuracy_seeds.py", "fuzz/test_fuzz_sessions.py", "test_quickstart.py")
 
 
+#: Files whose tests share one pytest-xdist worker, one after the other: the two kill tests draw
+#: their kill points over a reference run's duration, which a neighbour's process pools or Dask
+#: cluster would stretch while that reference runs.
+SAME_WORKER = {"runner/test_end_to_end.py": "kill-tests", "runner/test_kill.py": "kill-tests"}
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "xdist_group(name): tests that pytest-xdist runs on one "
+                                       "worker (make test: every file is one group)")
+
+
 @pytest.hookimpl(trylast=True)
 def pytest_collection_modifyitems(items):
     rank = {REPO / "tests" / name: i for i, name in enumerate(SLOW_FIRST)}
     items.sort(key=lambda item: rank.get(Path(item.path), len(SLOW_FIRST)))  # stable: in-file order
+    # --dist loadgroup: a file is one unit of work (its module fixtures are built once), or
+    # shares one with the files of SAME_WORKER
+    for item in items:
+        name = Path(item.path).relative_to(REPO / "tests").as_posix()
+        item.add_marker(pytest.mark.xdist_group(SAME_WORKER.get(name, name)))
 
 
 # Under pytest-xdist (``make test`` runs ``-n 2``) every worker is its own process with its own
