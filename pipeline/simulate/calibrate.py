@@ -2,25 +2,30 @@
 
 ``python -m pipeline.simulate.calibrate`` (documented in ``docs/simulation.md``, with its run time)
 fits, per source leg (volunteer x side) and per control law of
-:data:`pipeline.simulate.stimulator.CONTROL_LAWS`, the seven :data:`pipeline.simulate.twin.TWIN_PARAMS`
+:data:`pipeline.simulate.stimulator.CONTROL_LAWS`, the eight :data:`pipeline.simulate.twin.TWIN_PARAMS`
 so that the leg's simulated trials, run with the source's Kc, Tc, target, muscles and durations,
-reproduce the source's EMD, first passage, overshoot, settling and measured voltage rise, and the
+reproduce the source's EMD, first passage, first-peak overshoot (its UM), final-entry settling
+(its TA) and measured voltage rise, and the
 within-leg correlation factors of ``souza2019_correlations.csv``. It writes
 ``pipeline/simulate/data/souza2019_twin.json`` (the parameters, the loss per law and per leg,
 the law with the smallest total loss as the cohort default).
 
 Inside the optimiser the trials run on a cheap surrogate (:func:`surrogate_run`): the same leg
-equations and stimulator, noise-free, integrated at 12.5 ms instead of 1 ms (damping taken
-implicitly, so that heavily damped legs stay accurate at that step), metrics computed
+equations and stimulator, without instrument noise and with one fixed realisation of the force
+fluctuation per trial (:func:`surrogate_force_noise`), integrated at 12.5 ms instead of 1 ms
+(damping taken implicitly, so that heavily damped legs stay accurate at that step), metrics computed
 directly on the arrays (:func:`surrogate_metrics`, the definitions of
 :func:`pipeline.analysis.metrics.response_metrics`). The result is checked through the full path
 (:func:`full_path_loss`: the cohort written by the real simulator, metrics from its truth.json,
 electrode envelope included). The optimiser is a cross-entropy search in log-parameter space, one
-population per leg, all legs' populations integrated side by side in one batch.
+population per leg, all legs' populations integrated side by side in one batch, optionally
+started from the best of a log-uniform draw across the bounds (``--explore``).
 
 The loss per trial is a soft-L1 (``2 (sqrt(1 + z^2) - 1)``) of each metric's scaled residual
 (:data:`SCALES`), a fixed penalty when the source reached the target and the twin does not, the
 same soft-L1 on each correlation factor, and a weak log-normal prior around the start values.
+The search ranks candidates by that loss plus a search aid (:func:`reach_shaping`) that is not
+part of the reported loss.
 """
 
 from __future__ import annotations
@@ -47,6 +52,11 @@ __all__ = ["SourceTrial", "source_trials", "source_pairs", "surrogate_run", "sur
            "trial_loss", "pair_loss", "calibrate", "full_path_loss", "SCALES", "BOUNDS", "main"]
 
 SUR_DT_S = 0.0125
+#: Seed of the surrogate's fixed force-fluctuation realisations (:func:`surrogate_force_noise`).
+FORCE_NOISE_SEED = 17
+#: The twin goniometer's count (10 bits over 270 deg) and the middle of its noise range, deg.
+GONIO_STEP_DEG = 270.0 / 1024
+GONIO_NOISE_SD_DEG = 0.165
 MAX_VPP = DEFAULT_MAX_VPP  # the source's stimulator clips where the default does
 PRE_ROWS_S = 1.0
 POST_STIM_S = 2.0
@@ -67,16 +77,39 @@ SCALES = {"emd_s": 0.25, "ppm_log": 0.15, "overshoot_deg": 1.5, "settling_log": 
 #: for a voltage that does not rise where the source's rose (both are acceptance criteria).
 MISS_PENALTY = 40.0
 FALL_PENALTY = 10.0
+#: Penalty for a trial that reaches its target but never settles where the source's settled (TA
+#: given): without it an oscillating leg pays only the capped settling residual (about 4), and
+#: the search trades settling away (sustained oscillations of +-8 deg on V02 in a trial run).
+UNSETTLED_PENALTY = 10.0
+#: Search aid on the surrogate only (:func:`reach_shaping`, not part of the scored loss): loss
+#: units per degree by which a trial's peak stays below target + REACH_MARGIN_DEG, and per volt
+#: by which its voltage rise stays below RISE_MARGIN_VPP where the source's rose. The fixed
+#: penalties above are flat (every miss costs the same), so without a slope the search has no
+#: direction out of a tangential approach; the margins keep the surrogate's crossings and rises
+#: clear of the full simulator's force fluctuation and skin-scale draws.
+REACH_SLOPE_PER_DEG = 10.0
+REACH_MARGIN_DEG = 0.3
+RISE_SLOPE_PER_V = 2.0
+RISE_MARGIN_VPP = 1.0
+#: ... and per degree by which the angle strays beyond the settling band over the last
+#: SETTLE_TAIL_S of stimulation where the source settled (at most UNSETTLED_PENALTY).
+SETTLE_SLOPE_PER_DEG = 2.0
+SETTLE_TAIL_S = 5.0
+#: Drop below the running maximum that ends the first peak, as a fraction of the target (the
+#: analysis' ``first_peak_drop`` default, :func:`pipeline.analysis.metrics.response_metrics`).
+FIRST_PEAK_DROP = 0.05
 #: Bounds of the fitted parameters (TWIN_PARAMS order).
 BOUNDS = {"m_max_nm": (4.0, 80.0), "v_span_vpp": (15.0, 300.0), "tau_act_s": (0.2, 8.0),
           "emd_s": (0.02, 0.35), "v_th_vpp": (5.0, 160.0), "b_nms": (0.5, 12.0),
-          "fatigue_tau_s": (15.0, 3000.0)}
+          "fatigue_tau_s": (15.0, 3000.0), "fatigue_min": (0.1, 0.95)}
 #: Start values (also the centre of the weak prior, log-sd PRIOR_SD).
 START = {"m_max_nm": 20.0, "v_span_vpp": 120.0, "tau_act_s": 2.0, "emd_s": 0.12, "v_th_vpp": 40.0, "b_nms": 3.5,
-         "fatigue_tau_s": 150.0}
+         "fatigue_tau_s": 150.0, "fatigue_min": 0.35}
 PRIOR_SD = 1.5
-METRICS = ("emd_s", "ppm_s", "overshoot_deg", "settling_s", "delta_v_vpp")
-_SOURCE_COLUMNS = {"emd_s": "emd_s", "ppm_s": "ppm_s", "overshoot_deg": "overshoot_deg",
+#: The source's metrics, in the pipeline's names (the source's UM is the first-peak overshoot,
+#: its TA the final entry into the band: docs/simulation.md, "Which overshoot and settling").
+METRICS = ("emd_s", "ppm_s", "overshoot_first_peak_deg", "settling_s", "delta_v_vpp")
+_SOURCE_COLUMNS = {"emd_s": "emd_s", "ppm_s": "ppm_s", "overshoot_first_peak_deg": "overshoot_deg",
                    "settling_s": "settling_s", "delta_v_vpp": "delta_v_V"}
 
 
@@ -149,16 +182,54 @@ def source_pairs() -> list[tuple[int, int, float]]:
             for r in _read_csv("souza2019_correlations.csv")]
 
 
-def surrogate_run(cols: dict, law: str) -> tuple[np.ndarray, np.ndarray]:
-    """Noise-free closed-loop trials, one per column, on their log rows from onset.
+def surrogate_force_noise(n_steps: int, dt_s: float, test: int) -> np.ndarray:
+    """One fixed realisation of the twin's force fluctuation for a source test, shape (n_steps,).
+
+    The full simulator's Ornstein-Uhlenbeck fluctuation (:data:`TWIN_FIXED` ``force_cv``,
+    ``force_tau_s``) at the surrogate's step, drawn from a seed of the test number: every
+    candidate of a test meets the same realisation (common random numbers), so candidates are
+    compared on the same disturbance, and a leg whose settling or voltage rise only holds
+    without it is seen as the full path sees it.
+    """
+    from pipeline.simulate.instruments import force_fluctuation
+
+    rng = np.random.default_rng([FORCE_NOISE_SEED, int(test)])
+    return force_fluctuation(n_steps, dt_s, sd=TWIN_FIXED["force_cv"],
+                             tau_s=TWIN_FIXED["force_tau_s"], rng=rng)
+
+
+def surrogate_gonio_noise(n_rows: int, test: int) -> np.ndarray:
+    """One fixed realisation of what the controller's goniometer adds, degrees, shape (n_rows,).
+
+    The mount offset within a count (uniform over one count) plus white noise of
+    GONIO_NOISE_SD_DEG (the middle of the cohort's 0.08-0.25 deg), from a seed of the test
+    number; :func:`surrogate_run` quantises the sum to GONIO_STEP_DEG as the full simulator's
+    controller reads it.
+    """
+    rng = np.random.default_rng([FORCE_NOISE_SEED, int(test), 1])
+    return rng.uniform(0.0, GONIO_STEP_DEG) + rng.normal(0.0, GONIO_NOISE_SD_DEG, n_rows)
+
+
+def surrogate_run(cols: dict, law: str, force_noise: np.ndarray | None = None,
+                  gonio_noise: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Closed-loop trials, one per column, on their log rows from onset (no instrument noise).
 
     Parameters
     ----------
     cols : dict of ndarray, each of shape (n,)
         Leg parameters (:data:`TWIN_PARAMS`), ``kc, tc, target_deg, ratio, ts_s, n_stim, f0``;
-        every column of one call must share ``ts_s``.
+        every column of one call must share ``ts_s``; with ``force_noise``, ``noise_id`` (int).
     law : str
         Control law (:data:`pipeline.simulate.stimulator.CONTROL_LAWS`).
+    force_noise : ndarray of shape (n_steps, n_ids), optional
+        Relative force fluctuation per surrogate step (:func:`surrogate_force_noise`), column
+        ``noise_id`` of it for each trial column; the agonist torque is ``drive * (1 + noise)``
+        as in the full simulator. None: noise-free.
+    gonio_noise : ndarray of shape (n_rows, n_ids), optional
+        What the goniometer adds to the angle the controller reads, degrees
+        (:func:`surrogate_gonio_noise`), column ``noise_id``; the reading is quantised to
+        GONIO_STEP_DEG and taken relative to the onset row, as the full simulator's controller
+        reads it. None: the controller reads the true angle.
 
     Returns
     -------
@@ -169,6 +240,7 @@ def surrogate_run(cols: dict, law: str) -> tuple[np.ndarray, np.ndarray]:
     ts = float(cols["ts_s"][0])
     n_sub = int(round(ts / SUR_DT_S))
     dt = ts / n_sub
+    noise_id = cols["noise_id"].astype(np.int64) if "noise_id" in cols else None
     n = cols["kc"].shape[0]
     n_stim = cols["n_stim"].astype(np.int64)
     n_rows = int(n_stim.max() + round(POST_STIM_S / ts))
@@ -184,8 +256,7 @@ def surrogate_run(cols: dict, law: str) -> tuple[np.ndarray, np.ndarray]:
     alpha = np.exp(-dt / cols["tau_act_s"])
     c_ham = TWIN_FIXED["c_ham_nm_per_vpp"] * cols["ratio"]
     b_damp, b_cc = cols["b_nms"], TWIN_FIXED["b_cc_s_per_rad"]
-    fmin = TWIN_FIXED["fatigue_min"]
-    f0, ftau = cols["f0"], cols["fatigue_tau_s"]
+    fmin, f0, ftau = cols["fatigue_min"], cols["f0"], cols["fatigue_tau_s"]
     delay = np.round((cols["emd_s"] + LATENCY_MEAN_S) / dt).astype(np.int64)
     n_buf = int(delay.max()) + 2
     buf_q, buf_h = np.zeros((n_buf, n)), np.zeros((n_buf, n))
@@ -200,6 +271,10 @@ def surrogate_run(cols: dict, law: str) -> tuple[np.ndarray, np.ndarray]:
     for k in range(n_rows):
         y = np.degrees(theta - rest)
         angle[k] = y
+        if gonio_noise is not None:
+            g = gonio_noise[min(k, gonio_noise.shape[0] - 1), noise_id]
+            g0 = np.round(gonio_noise[0, noise_id] / GONIO_STEP_DEG)
+            y = (np.round((y + g) / GONIO_STEP_DEG) - g0) * GONIO_STEP_DEG
         on = k < n_stim
         if k == 0:
             u = ki * ts / 2 * r + kp * b * r  # the setpoint steps from 0 at onset
@@ -216,7 +291,10 @@ def surrogate_run(cols: dict, law: str) -> tuple[np.ndarray, np.ndarray]:
             amp = held * min(t / TWIN_RAMP_S, 1.0) * on
             x = np.clip((amp - v_th) / span, 0.0, 1.0)
             fat = fmin + (f0 - fmin) * np.exp(-t / ftau)
-            buf_q[slot % n_buf] = m_max * fat * x * x * (3.0 - 2.0 * x)
+            drive = m_max * fat * x * x * (3.0 - 2.0 * x)
+            if force_noise is not None and slot < force_noise.shape[0]:
+                drive = drive * (1.0 + force_noise[slot, noise_id])
+            buf_q[slot % n_buf] = drive
             buf_h[slot % n_buf] = c_ham * amp
             read = (slot - delay) % n_buf
             ok = slot >= delay
@@ -250,9 +328,12 @@ def surrogate_metrics(angle: np.ndarray, out: np.ndarray, cols: dict) -> dict:
     """Compute the five source metrics of :func:`surrogate_run`'s columns (NaN where undefined).
 
     Definitions of :func:`pipeline.analysis.metrics.response_metrics` on the row grid: EMD at
-    EMD_H_DEG held EMD_HOLD_S, first passage, overshoot after it, last entry into the 5 % band
+    EMD_H_DEG held EMD_HOLD_S, first passage, first-peak overshoot after it (FIRST_PEAK_DROP),
+    last entry into the 5 % band
     (NaN when outside at the end of stimulation), and the measured rise of the electrode voltage
-    (SKIN_MEAN times the output) from the row held at the first passage to the last stimulated row.
+    (SKIN_MEAN times the output) from the row held at the first passage to the last stimulated row;
+    also ``peak_deg``, the largest angle within stimulation, and ``stray_deg``, how far the angle
+    strays beyond the settling band over the last SETTLE_TAIL_S of it (:func:`reach_shaping`).
     """
     ts = float(cols["ts_s"][0])
     n_rows, n = angle.shape
@@ -276,10 +357,16 @@ def surrogate_metrics(angle: np.ndarray, out: np.ndarray, cols: dict) -> dict:
     y1, y0 = angle[i, ci], angle[i0, ci]
     frac = np.clip((EMD_H_DEG - y0) / np.where(y1 > y0, y1 - y0, 1.0), 0.0, 1.0)
     emd = np.where(found, np.where(i == 0, 0.0, t[i0] + frac * ts), np.nan)
-    # overshoot after the first passage, within stimulation
+    # first-peak overshoot after the first passage, within stimulation: the running maximum up
+    # to the first row FIRST_PEAK_DROP * target below it (else the maximum of all rows)
     after = valid & (t[:, None] >= np.nan_to_num(ppm, nan=np.inf)[None, :])
-    over = np.where(after, angle - target[None, :], -np.inf).max(axis=0)
-    over = np.where(np.isfinite(ppm), np.maximum(over, 0.0), np.nan)
+    running = np.maximum.accumulate(np.where(after, angle, -np.inf), axis=0)
+    fallen = after & (angle <= running - FIRST_PEAK_DROP * target[None, :])
+    end = np.where(fallen.any(axis=0), np.argmax(fallen, axis=0), n_stim - 1)
+    over = np.where(np.isfinite(ppm), np.maximum(running[end, ci] - target, 0.0), np.nan)
+    peak = np.where(valid, angle, -np.inf).max(axis=0)
+    tail = valid & (np.arange(n_rows)[:, None] >= (n_stim - round(SETTLE_TAIL_S / ts))[None, :])
+    stray = np.where(tail, np.abs(angle - target[None, :]), 0.0).max(axis=0) - SETTLING_BAND * target
     # settling: last entry into the band, if inside at the last stimulated row
     half = SETTLING_BAND * target
     err = angle - target[None, :]
@@ -299,8 +386,8 @@ def surrogate_metrics(angle: np.ndarray, out: np.ndarray, cols: dict) -> dict:
     k_ppm = np.clip(np.floor(np.nan_to_num(ppm, nan=0.0) / ts + 1e-9).astype(np.int64), 0, n_rows - 1)
     dv = SKIN_MEAN * (out[last, ci] - out[k_ppm, ci])
     dv = np.where(np.isfinite(ppm), dv, np.nan)
-    return {"emd_s": emd, "ppm_s": ppm, "overshoot_deg": over, "settling_s": settle,
-            "delta_v_vpp": dv}
+    return {"emd_s": emd, "ppm_s": ppm, "overshoot_first_peak_deg": over, "settling_s": settle,
+            "delta_v_vpp": dv, "peak_deg": peak, "stray_deg": stray}
 
 
 def _rho(z):
@@ -320,7 +407,8 @@ def trial_loss(sim: dict, src: dict) -> np.ndarray:
         "emd_s": (sim["emd_s"] - src["emd_s"]) / SCALES["emd_s"],
         "ppm_s": (np.log(np.maximum(sim["ppm_s"], 0.05)) - np.log(np.maximum(src["ppm_s"], 0.05)))
         / SCALES["ppm_log"],
-        "overshoot_deg": (sim["overshoot_deg"] - src["overshoot_deg"]) / SCALES["overshoot_deg"],
+        "overshoot_first_peak_deg": (sim["overshoot_first_peak_deg"]
+                                     - src["overshoot_first_peak_deg"]) / SCALES["overshoot_deg"],
         "settling_s": (np.log(np.maximum(sim["settling_s"], 0.3))
                        - np.log(np.maximum(src["settling_s"], 0.3))) / SCALES["settling_log"],
         "delta_v_vpp": (sim["delta_v_vpp"] - src["delta_v_vpp"])
@@ -332,7 +420,32 @@ def trial_loss(sim: dict, src: dict) -> np.ndarray:
         total = total + np.where(known, np.where(np.isfinite(z), _rho(z), _rho(3.0)), 0.0)
     missed = np.isfinite(src["ppm_s"]) & ~np.isfinite(sim["ppm_s"])
     falls = (src["delta_v_vpp"] > 0) & np.isfinite(sim["delta_v_vpp"]) & ~(sim["delta_v_vpp"] > 0)
-    return total + np.where(missed, MISS_PENALTY, 0.0) + np.where(falls, FALL_PENALTY, 0.0)
+    unsettled = (np.isfinite(src["settling_s"]) & np.isfinite(sim["ppm_s"])
+                 & ~np.isfinite(sim["settling_s"]))
+    return (total + np.where(missed, MISS_PENALTY, 0.0) + np.where(falls, FALL_PENALTY, 0.0)
+            + np.where(unsettled, UNSETTLED_PENALTY, 0.0))
+
+
+def reach_shaping(sim: dict, src: dict, target_deg) -> np.ndarray:
+    """Search aid on the surrogate: a slope towards reaching the target and a voltage rise.
+
+    ``REACH_SLOPE_PER_DEG`` per degree by which ``sim["peak_deg"]`` stays below
+    ``target_deg + REACH_MARGIN_DEG`` where the source reached its target, and
+    ``RISE_SLOPE_PER_V`` per volt by which the rise stays below ``RISE_MARGIN_VPP`` (at most
+    ``FALL_PENALTY``) where the source's voltage rose, and ``SETTLE_SLOPE_PER_DEG`` per degree of
+    ``sim["stray_deg"]`` (at most ``UNSETTLED_PENALTY``) where the source settled. Zero for a trial
+    that clears the margins and settles;
+    not part of :func:`trial_loss`, so the surrogate's and the full path's losses stay one measure.
+    """
+    short = np.maximum(np.asarray(target_deg, float) + REACH_MARGIN_DEG - sim["peak_deg"], 0.0)
+    reach = np.where(np.isfinite(src["ppm_s"]), REACH_SLOPE_PER_DEG * short, 0.0)
+    low = np.clip(RISE_MARGIN_VPP - np.nan_to_num(sim["delta_v_vpp"], nan=RISE_MARGIN_VPP), 0.0,
+                  FALL_PENALTY / RISE_SLOPE_PER_V)
+    rise = np.where(src["delta_v_vpp"] > 0, RISE_SLOPE_PER_V * low, 0.0)
+    stray = np.clip(SETTLE_SLOPE_PER_DEG * np.nan_to_num(sim["stray_deg"], nan=0.0), 0.0,
+                    UNSETTLED_PENALTY)
+    settle = np.where(np.isfinite(src["settling_s"]), stray, 0.0)
+    return reach + rise + settle
 
 
 def pair_loss(r_sim, r_src) -> np.ndarray:
@@ -373,12 +486,16 @@ class _Problem:
         leg_i = {k: i for i, k in enumerate(self.legs)}
         li = np.array([leg_i[t.leg] for t in self.trials])
         p = params[li]  # (n_trials, pop, n_params)
-        f0 = self._f0(p[..., TWIN_PARAMS.index("fatigue_tau_s")])
+        f0 = self._f0(p[..., TWIN_PARAMS.index("fatigue_tau_s")],
+                      p[..., TWIN_PARAMS.index("fatigue_min")])
         series, metrics = self._simulate(p, f0)
         loss = np.zeros((len(self.legs), pop))
         src = {m: np.array([t.source[m] for t in self.trials])[:, None] for m in METRICS}
         per_trial = trial_loss(metrics, src)
         np.add.at(loss, li, per_trial)
+        target = np.array([t.target_deg for t in self.trials])[:, None]
+        shaping = np.zeros_like(loss)
+        np.add.at(shaping, li, reach_shaping(metrics, src, target))
         per_pair = []
         for a, b, r in self.pairs:
             ya, yb = series[a], series[b]
@@ -388,17 +505,17 @@ class _Problem:
             per_pair.append(pl)
         loss += _prior(logp - self.start)
         return loss, {"metrics": metrics, "series": series, "trial_loss": per_trial,
-                      "pair_loss": per_pair}
+                      "pair_loss": per_pair, "shaping": shaping}
 
-    def _f0(self, ftau: np.ndarray) -> np.ndarray:
+    def _f0(self, ftau: np.ndarray, fmin: np.ndarray) -> np.ndarray:
         """Fatigue at the start of each trial, shape (n_trials, pop)."""
         out = np.empty_like(ftau)
-        fmin, rec = TWIN_FIXED["fatigue_min"], TWIN_FIXED["recovery_tau_s"]
+        rec = TWIN_FIXED["recovery_tau_s"]
         prev: dict[int, tuple[int, np.ndarray, float]] = {}
         for i, tr in enumerate(self.trials):
             f_idx, f, last_s = prev.get(tr.session, (0, np.ones(ftau.shape[1]), OL_STIM_S))
             while f_idx < tr.f_index:
-                f_end = fmin + (f - fmin) * np.exp(-last_s / ftau[i])
+                f_end = fmin[i] + (f - fmin[i]) * np.exp(-last_s / ftau[i])
                 f = 1.0 - (1.0 - f_end) * math.exp(-REST_S / rec)
                 f_idx += 1
             out[i] = f
@@ -411,7 +528,7 @@ class _Problem:
         groups: dict[tuple, list[int]] = {}
         for i, tr in enumerate(self.trials):
             groups.setdefault((tr.ts_s, tr.stim_s > 35.0), []).append(i)
-        metrics = {m: np.full((n_tr, pop), np.nan) for m in METRICS}
+        metrics = {m: np.full((n_tr, pop), np.nan) for m in (*METRICS, "peak_deg", "stray_deg")}
         series = {}
         for (ts, _long), rows in groups.items():
             sel = np.array(rows)
@@ -421,9 +538,16 @@ class _Problem:
             cols["ts_s"] = np.full(sel.size * pop, ts)
             cols["n_stim"] = np.repeat([round(self.trials[i].stim_s / ts) for i in rows], pop)
             cols["f0"] = f0[sel].ravel()
-            angle, out = surrogate_run(cols, self.law)
+            cols["noise_id"] = np.repeat(np.arange(sel.size), pop)
+            n_sub = int(round(ts / SUR_DT_S))
+            n_steps = (int(cols["n_stim"].max()) + round(POST_STIM_S / ts)) * n_sub
+            noise = np.stack([surrogate_force_noise(n_steps, ts / n_sub, self.trials[i].test)
+                              for i in rows], axis=1)
+            gonio = np.stack([surrogate_gonio_noise(n_steps // n_sub, self.trials[i].test)
+                              for i in rows], axis=1)
+            angle, out = surrogate_run(cols, self.law, noise, gonio)
             m = surrogate_metrics(angle, out, cols)
-            for name in METRICS:
+            for name in metrics:
                 metrics[name][sel] = m[name].reshape(sel.size, pop)
             n_post = round(POST_STIM_S / ts)
             for gi, i in enumerate(rows):
@@ -434,8 +558,27 @@ class _Problem:
         return series, metrics
 
 
+def _explore(prob: _Problem, n: int, rng, chunk: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """Best of ``n`` candidates per leg drawn log-uniformly within the bounds (loss plus aid)."""
+    n_legs, n_par = len(prob.legs), len(TWIN_PARAMS)
+    best = np.zeros((n_legs, n_par))
+    best_loss = np.full(n_legs, np.inf)
+    for start in range(0, n, chunk):
+        m = min(chunk, n - start)
+        z = prob.lo + (prob.hi - prob.lo) * rng.random((n_legs, m, n_par))
+        loss, detail = prob.evaluate(z)
+        loss = loss + detail["shaping"]
+        j = np.argmin(loss, axis=1)
+        got = loss[np.arange(n_legs), j]
+        better = got < best_loss
+        best[better] = z[np.arange(n_legs), j][better]
+        best_loss[better] = got[better]
+    return best, best_loss
+
+
 def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
-              elite: float = 0.25, warm: dict | None = None, sd0: float = 0.6, log=None) -> dict:
+              elite: float = 0.25, warm: dict | None = None, sd0: float = 0.6,
+              explore: int = 0, log=None) -> dict:
     """Cross-entropy search of every leg's parameters under ``law``.
 
     Parameters
@@ -452,6 +595,11 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
         Leg key -> parameters to start from (a previous fit); default :data:`START`.
     sd0 : float
         Initial spread of the search, log units.
+    explore : int
+        Candidates per leg drawn log-uniformly within :data:`BOUNDS` before the search; a leg
+        starts from the best of them where it beats its warm start. The local search alone
+        stays in the basin it starts in (on the ISA law, legs whose high-Tc trials approach the
+        target tangentially and never cross it); a global draw finds the basins where they do.
     log : callable, optional
         Called with one progress line per generation.
 
@@ -468,6 +616,15 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
         if warm and k in warm:
             mean[i] = np.log([warm[k].get(p, START[p]) for p in TWIN_PARAMS])
     mean = np.clip(mean, prob.lo, prob.hi)
+    if explore > 0:
+        start_loss, start_detail = prob.evaluate(mean[:, None, :])
+        start_loss = start_loss[:, 0] + start_detail["shaping"][:, 0]
+        found, found_loss = _explore(prob, explore, rng)
+        better = found_loss < start_loss
+        mean[better] = found[better]
+        if log is not None:
+            log(f"{law} explore {explore} per leg: {int(better.sum())} of {n_legs} legs restart "
+                f"({start_loss.sum():.1f} -> {np.minimum(start_loss, found_loss).sum():.1f})")
     sd = np.full((n_legs, n_par), float(sd0))
     best = mean.copy()
     best_loss = np.full(n_legs, np.inf)
@@ -476,7 +633,8 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
         z = mean[:, None, :] + sd[:, None, :] * rng.standard_normal((n_legs, pop, n_par))
         z[:, 0] = best  # elitism: the best so far is always re-evaluated
         z = np.clip(z, prob.lo, prob.hi)
-        loss, _ = prob.evaluate(z)
+        loss, detail = prob.evaluate(z)
+        loss = loss + detail["shaping"]  # the search ranks by loss plus its aid
         order = np.argsort(loss, axis=1)
         top = np.take_along_axis(z, order[:, :n_elite, None], axis=1)
         mean = 0.3 * mean + 0.7 * top.mean(axis=1)
@@ -486,12 +644,31 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
         best[better] = z[np.arange(n_legs), order[:, 0]][better]
         best_loss = np.minimum(best_loss, gbest)
         if log is not None:
-            log(f"{law} generation {g + 1}/{generations}: total loss {best_loss.sum():.1f}")
-    final, detail = prob.evaluate(best[:, None, :])
+            log(f"{law} generation {g + 1}/{generations}: total loss + aid {best_loss.sum():.1f}")
     params = np.exp(best)
-    legs = {k: {"params": {p: float(round(params[i, j], 4)) for j, p in enumerate(TWIN_PARAMS)},
-                "loss_surrogate": float(final[i, 0])} for i, k in enumerate(prob.legs)}
-    return {"legs": legs, "total_loss_surrogate": float(final.sum()),
+    return score_legs(law, {k: {p: float(round(params[i, j], 4)) for j, p in enumerate(TWIN_PARAMS)}
+                            for i, k in enumerate(prob.legs)}, prob)
+
+
+def score_legs(law: str, legs: dict, prob: _Problem | None = None) -> dict:
+    """Loss of given legs on the surrogate, in :func:`calibrate`'s result layout.
+
+    Parameters
+    ----------
+    law : str
+        Control law.
+    legs : dict
+        Leg key -> parameters (:data:`TWIN_PARAMS`), every source leg.
+    prob : optional
+        The problem to evaluate on (default: every source trial and pair).
+    """
+    prob = prob or _Problem(source_trials(), source_pairs(), law)
+    logp = np.log([[legs[k][p] for p in TWIN_PARAMS] for k in prob.legs])
+    final, detail = prob.evaluate(logp[:, None, :])
+    out = {k: {"params": dict(legs[k]), "loss_surrogate": float(final[i, 0])}
+           for i, k in enumerate(prob.legs)}
+    return {"legs": out, "total_loss_surrogate": float(final.sum()),
+            "total_search_aid_surrogate": float(detail["shaping"].sum()),
             "surrogate_metrics": {str(t.test): {m: _json(detail["metrics"][m][i, 0])
                                                 for m in METRICS}
                                   for i, t in enumerate(prob.trials)}}
@@ -564,6 +741,56 @@ def full_path_loss(law: str, legs: dict, *, seed: int = 0) -> dict:
     return {"legs": out, "total": float(sum(out.values())), "metrics": metrics, "r": rs}
 
 
+def select_legs(law: str, candidates: dict, *, seeds=(2, 3)) -> dict:
+    """Per leg, the candidate fit with the smallest full-path loss, averaged over ``seeds``.
+
+    The legs are independent (a leg's loss holds only its own trials and pairs), so the best
+    leg of several calibration runs can be chosen leg by leg. It is chosen through the full
+    path, on seeds other than those the acceptance is measured on (0 and 1), so that the choice
+    does not fit the seeds it is judged by.
+
+    Parameters
+    ----------
+    law : str
+        Control law.
+    candidates : dict
+        Name -> twin JSON document (the output of earlier runs) holding ``law``.
+    seeds : sequence of int
+        Seeds of the full-path runs that score the candidates.
+
+    Returns
+    -------
+    dict
+        :func:`score_legs`' layout, plus ``selection`` (the seeds, the candidate each leg comes
+        from and every candidate's mean loss per leg).
+    """
+    by_name = {n: {k: v["params"] for k, v in d["laws"][law]["legs"].items()}
+               for n, d in candidates.items()}
+    scores = {n: [full_path_loss(law, legs, seed=s)["legs"] for s in seeds]
+              for n, legs in by_name.items()}
+    mean = {n: {k: float(np.mean([sc[k] for sc in per])) for k in per[0]}
+            for n, per in scores.items()}
+    keys = sorted(next(iter(mean.values())))
+    pick = {k: min(mean, key=lambda n, k=k: mean[n][k]) for k in keys}
+    fit = score_legs(law, {k: by_name[pick[k]][k] for k in keys})
+    fit["selection"] = {"seeds": list(seeds), "picked": pick,
+                        "candidates": {n: d.get("provenance") for n, d in candidates.items()},
+                        "mean_full_path_loss": {k: {n: round(mean[n][k], 3) for n in mean}
+                                                for k in keys}}
+    return fit
+
+
+def _add_full_path(law: str, fit: dict) -> None:
+    """Score ``fit``'s legs through the full path (seed 0) into ``fit``."""
+    full = full_path_loss(law, {k: v["params"] for k, v in fit["legs"].items()}, seed=0)
+    fit["full_path_r"] = {k: _json(v if v is not None else math.nan) for k, v in full["r"].items()}
+    for k, v in fit["legs"].items():
+        v["loss_full_path"] = round(full["legs"][k], 3)
+    fit["total_loss_full_path"] = round(full["total"], 3)
+    fit["full_path_metrics"] = {str(k): {m: _json(x) for m, x in v.items()}
+                                for k, v in full["metrics"].items()}
+
+
 def main(argv=None) -> int:
     """Command line: calibrate under every law, check through the full path, write the data."""
     ap = argparse.ArgumentParser(prog="python -m pipeline.simulate.calibrate",
@@ -575,8 +802,15 @@ def main(argv=None) -> int:
     ap.add_argument("--warm", type=Path, default=None,
                     help="start every law from the legs of this twin JSON (a previous run)")
     ap.add_argument("--sd0", type=float, default=0.6, help="initial search spread, log units")
+    ap.add_argument("--explore", type=int, default=0,
+                    help="candidates per leg drawn across the bounds before the search")
     ap.add_argument("--out", type=Path, default=None,
                     help="output JSON (default: the package's data/souza2019_twin.json)")
+    ap.add_argument("--select", type=Path, nargs="+", default=None, metavar="JSON",
+                    help="instead of a search: per leg, the best of these earlier runs through "
+                         "the full path (select_legs)")
+    ap.add_argument("--select-seeds", type=int, nargs="+", default=[2, 3],
+                    help="seeds of the full-path runs that choose among --select")
     ap.add_argument("--merge", type=Path, nargs="+", default=None, metavar="JSON",
                     help="only merge per-law outputs of earlier runs (one law each) into --out")
     args = ap.parse_args(argv)
@@ -592,6 +826,14 @@ def main(argv=None) -> int:
         return 0
     t_start = time.perf_counter()
     laws = {}
+    if args.select:
+        for law in args.laws:
+            t0 = time.perf_counter()
+            laws[law] = select_legs(law, {str(f): json.loads(f.read_text()) for f in args.select},
+                                    seeds=args.select_seeds)
+            _add_full_path(law, laws[law])
+            laws[law]["run_time_s"] = round(time.perf_counter() - t0, 1)
+        args.laws = []
     warm_doc = json.loads(args.warm.read_text()) if args.warm else None
     for law in args.laws:
         t0 = time.perf_counter()
@@ -599,29 +841,32 @@ def main(argv=None) -> int:
         if warm_doc and law in warm_doc["laws"]:
             warm = {k: v["params"] for k, v in warm_doc["laws"][law]["legs"].items()}
         fit = calibrate(law, generations=args.generations, pop=args.pop, seed=args.seed,
-                        warm=warm, sd0=args.sd0,
+                        warm=warm, sd0=args.sd0, explore=args.explore,
                         log=lambda s: print(s, file=sys.stderr, flush=True))
-        legs = {k: v["params"] for k, v in fit["legs"].items()}
-        full = full_path_loss(law, legs, seed=0)
-        fit["full_path_r"] = {k: _json(v if v is not None else math.nan)
-                              for k, v in full["r"].items()}
-        for k, v in fit["legs"].items():
-            v["loss_full_path"] = round(full["legs"][k], 3)
-        fit["total_loss_full_path"] = round(full["total"], 3)
-        fit["full_path_metrics"] = {str(k): {m: _json(x) for m, x in v.items()}
-                                    for k, v in full["metrics"].items()}
+        _add_full_path(law, fit)
         fit["run_time_s"] = round(time.perf_counter() - t0, 1)
         laws[law] = fit
         print(f"{law}: loss surrogate {fit['total_loss_surrogate']:.1f}, full path (seed 0) "
-              f"{full['total']:.1f}, {fit['run_time_s']} s", file=sys.stderr, flush=True)
+              f"{fit['total_loss_full_path']:.1f}, {fit['run_time_s']} s", file=sys.stderr,
+              flush=True)
     selected = min(laws, key=lambda k: laws[k]["total_loss_full_path"])
     doc = {
         "provenance": "python -m pipeline.simulate.calibrate " + " ".join(argv or sys.argv[1:]),
         "fitted": list(TWIN_PARAMS), "fixed": TWIN_FIXED, "ramp_s": TWIN_RAMP_S,
         "loss": {"scales": SCALES, "miss_penalty": MISS_PENALTY, "fall_penalty": FALL_PENALTY,
+                 "unsettled_penalty": UNSETTLED_PENALTY,
+                 "search_aid": {"reach_per_deg": REACH_SLOPE_PER_DEG,
+                                "reach_margin_deg": REACH_MARGIN_DEG,
+                                "rise_per_v": RISE_SLOPE_PER_V, "rise_margin_vpp": RISE_MARGIN_VPP,
+                                "settle_per_deg": SETTLE_SLOPE_PER_DEG,
+                                "settle_tail_s": SETTLE_TAIL_S},
+                 "first_peak_drop": FIRST_PEAK_DROP,
+                 "force_noise_seed": FORCE_NOISE_SEED,
                  "prior_log_sd": PRIOR_SD,
                  "start": START, "bounds": BOUNDS},
-        "search": {"generations": args.generations, "pop": args.pop, "seed": args.seed},
+        "search": {"generations": args.generations, "pop": args.pop, "seed": args.seed,
+                   "explore": args.explore, "sd0": args.sd0,
+                   "select": [str(f) for f in args.select or []]},
         "selected_law": selected, "run_time_s": round(time.perf_counter() - t_start, 1),
         "laws": laws,
     }

@@ -1,11 +1,10 @@
 """The souza2019 twin: each source leg (volunteer x side) with its calibrated parameters.
 
-The seven parameters of :data:`TWIN_PARAMS` are fitted per leg by
+The eight parameters of :data:`TWIN_PARAMS` are fitted per leg by
 :mod:`pipeline.simulate.calibrate` (``python -m pipeline.simulate.calibrate``) to that leg's rows
 of ``souza2019_tests.csv`` and ship as package data (``data/souza2019_twin.json``), one set per
 control law. Everything else about a twin leg is fixed (:data:`TWIN_FIXED`): the Ferrarin-Pedotti
-anthropometry and elasticity, the recruitment span, the fatigue floor and recovery, the
-hamstrings, the force variability. A seed changes the instruments (goniometer noise, slips,
+anthropometry and elasticity, the fatigue recovery, the hamstrings, the force variability. A seed changes the instruments (goniometer noise, slips,
 electrode skin scale, scope noise), the stimulator latency and the force fluctuation, not the leg:
 the twin is calibrated trial by trial, so its legs are not redrawn.
 """
@@ -23,11 +22,13 @@ __all__ = ["TWIN_PARAMS", "TWIN_FIXED", "TWIN_RAMP_S", "twin_leg", "twin_legs", 
 
 #: The fitted parameters: the gain (torque at full recruitment and the recruitment span, i.e.
 #: saturation minus threshold: together they set N m per V), activation time constant,
-#: physiological delay, recruitment threshold, damping, fatigue time constant.
+#: physiological delay, recruitment threshold, damping, fatigue time constant and fatigue floor
+#: (the fraction of the force left after long stimulation: it bounds how far the voltage must
+#: climb to hold the angle).
 TWIN_PARAMS = ("m_max_nm", "v_span_vpp", "tau_act_s", "emd_s", "v_th_vpp", "b_nms",
-               "fatigue_tau_s")
+               "fatigue_tau_s", "fatigue_min")
 #: Parameters held fixed on every twin leg (ShankParams names).
-TWIN_FIXED = {"fatigue_min": 0.35, "recovery_tau_s": 650.0,
+TWIN_FIXED = {"recovery_tau_s": 650.0,
               "c_ham_nm_per_vpp": 0.08, "b_cc_s_per_rad": 0.6, "force_cv": 0.02,
               "force_tau_s": 1.0}
 #: Start ramp of the pulse generator, s: one stimulator and one firmware, so one ramp for every

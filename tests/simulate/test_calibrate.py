@@ -69,7 +69,7 @@ def test_twin_data_has_every_leg_under_every_law():
 
 
 def test_loss_is_zero_at_the_source_and_robust():
-    src = {"emd_s": np.array(1.0), "ppm_s": np.array(3.0), "overshoot_deg": np.array(2.0),
+    src = {"emd_s": np.array(1.0), "ppm_s": np.array(3.0), "overshoot_first_peak_deg": np.array(2.0),
            "settling_s": np.array(6.0), "delta_v_vpp": np.array(10.0)}
     assert float(cal.trial_loss(src, src)) == 0.0
     near = dict(src, emd_s=np.array(1.0 + cal.SCALES["emd_s"]))
@@ -79,11 +79,56 @@ def test_loss_is_zero_at_the_source_and_robust():
     assert float(cal.trial_loss(far, src)) < 2 * 100
     missed = dict(src, ppm_s=np.array(np.nan))
     assert float(cal.trial_loss(missed, src)) >= cal.MISS_PENALTY
+    # reaching but never settling where the source settled costs the settling penalty on top
+    unsettled = dict(src, settling_s=np.array(np.nan))
+    assert float(cal.trial_loss(unsettled, src)) == pytest.approx(
+        cal.UNSETTLED_PENALTY + 2 * (np.sqrt(10) - 1))
+
+
+def test_search_aid_slopes_towards_the_target_a_rise_and_settling():
+    src = {"ppm_s": np.array([3.0, 3.0, np.nan]), "delta_v_vpp": np.array([10.0, -2.0, 10.0]),
+           "settling_s": np.array([6.0, np.nan, 6.0])}
+    target = np.array([30.0, 30.0, 30.0])
+    clear = {"peak_deg": target + 2.0, "delta_v_vpp": np.array([5.0, -5.0, 5.0]),
+             "stray_deg": np.array([-1.0, 3.0, -0.5])}
+    # clears every margin (or the source has no rise / never reached / never settled): no aid
+    np.testing.assert_array_equal(cal.reach_shaping(clear, src, target), 0.0)
+    short = {"peak_deg": np.array([28.0, 28.0, 28.0]), "delta_v_vpp": np.array([-1.0, 5.0, 5.0]),
+             "stray_deg": np.array([2.0, 2.0, 1.0])}
+    got = cal.reach_shaping(short, src, target)
+    reach = cal.REACH_SLOPE_PER_DEG * (2.0 + cal.REACH_MARGIN_DEG)
+    rise = cal.RISE_SLOPE_PER_V * (cal.RISE_MARGIN_VPP + 1.0)
+    settle = cal.SETTLE_SLOPE_PER_DEG
+    np.testing.assert_allclose(got, [reach + rise + 2 * settle, reach, settle])
+    # the rise and settling parts are capped at the penalties they stand in for
+    deep = dict(short, delta_v_vpp=np.array([-100.0, 5.0, 5.0]),
+                stray_deg=np.array([100.0, 0.0, 0.0]))
+    assert cal.reach_shaping(deep, src, target)[0] == pytest.approx(
+        reach + cal.FALL_PENALTY + cal.UNSETTLED_PENALTY)
+
+
+def test_surrogate_first_peak_is_the_analysis_first_peak():
+    # one column rises past the target, falls 3 deg (more than 5 % of 30), then rises higher:
+    # the first peak, not the maximum
+    from pipeline.analysis.metrics import response_metrics
+
+    ts = 0.05
+    t = np.arange(-20, 400) * ts  # 1 s at rest before onset: the analysis' baseline
+    y = np.interp(t, [0, 2, 4, 7, 12, 20], [0, 34, 31, 36, 30, 30])
+    on = t >= 0
+    cols = {"ts_s": np.array([ts]), "n_stim": np.array([on.sum()]), "target_deg": np.array([30.0])}
+    m = cal.surrogate_metrics(y[on, None], np.zeros((on.sum(), 1)), cols)
+    ref = response_metrics(t, y, on.astype(float), 30.0, 0.0, t[-1] + ts, smoothed_deg=y,
+                           angle_signal="raw")
+    assert ref.overshoot_first_peak_deg == pytest.approx(4.0)
+    assert ref.overshoot_deg == pytest.approx(6.0)
+    assert m["overshoot_first_peak_deg"][0] == pytest.approx(ref.overshoot_first_peak_deg)
+    assert m["peak_deg"][0] == pytest.approx(36.0)
 
 
 def test_surrogate_follows_the_full_simulator(tmp_path):
-    # The optimiser's cheap surrogate (noise-free, 25 ms steps, mean skin scale and latency)
-    # against the real simulator's truth.json on one session of the twin.
+    # The optimiser's cheap surrogate (12.5 ms steps, mean skin scale and latency, fixed force
+    # and goniometer realisations) against the real simulator's truth.json on one session.
     law = twin_default_law()
     sessions = [s for s in souza2019_protocol(law=law) if (s.volunteer, s.side) == ("V07", "right")]
     folder = write_sessions(sessions, tmp_path, seed=0, cohort="souza2019")[0]
@@ -94,19 +139,20 @@ def test_surrogate_follows_the_full_simulator(tmp_path):
     prob = cal._Problem(trials, [], law)
     logp = np.log([[twin_legs(law)["V07_right"][p] for p in TWIN_PARAMS]])[:, None, :]
     _, detail = prob.evaluate(logp)
-    crossing = 0
+    diffs = []
     for i, t in enumerate(trials):
         got = {m: detail["metrics"][m][i, 0] for m in cal.METRICS}
         ref = truth[t.test]
         assert got["emd_s"] == pytest.approx(ref["emd_s"], abs=0.15), t.test
-        if not np.isfinite(got["ppm_s"]):
-            # A noise-free approach that never quite crosses the target: the full simulator's
-            # force variability decides whether and when it does (docs/simulation.md).
+        if not np.isfinite(got["ppm_s"]) or ref["ppm_s"] is None:
             continue
-        crossing += 1
-        assert got["ppm_s"] == pytest.approx(ref["ppm_s"], rel=0.1, abs=0.2), t.test
-        assert got["overshoot_deg"] == pytest.approx(ref["overshoot_deg"], abs=1.0), t.test
-        # The rise is a difference of two instants of a voltage that answers the force
-        # fluctuation, which the surrogate leaves out: it agrees to within about 10 V.
-        assert got["delta_v_vpp"] == pytest.approx(ref["delta_v_measured_vpp"], abs=10.0), t.test
-    assert crossing >= 2
+        diffs.append((abs(got["ppm_s"] / ref["ppm_s"] - 1),
+                      abs(got["overshoot_first_peak_deg"] - ref["overshoot_first_peak_deg"]),
+                      abs(got["delta_v_vpp"] - ref["delta_v_measured_vpp"])))
+    assert len(diffs) >= 2
+    # The surrogate meets one fixed realisation of the force fluctuation and of the goniometer,
+    # the simulator its seed's: on these lightly damped legs single trials differ (first passage
+    # by up to 45 %, the first peak by 2 deg, the voltage rise by 30 V: docs/simulation.md), the
+    # session's median follows.
+    ppm, peak, rise = np.median(diffs, axis=0)
+    assert ppm <= 0.1 and peak <= 1.0 and rise <= 10.0, diffs
