@@ -83,7 +83,7 @@ def _non_decreasing(value) -> str | None:
 
 
 def _classes(value) -> str | None:
-    known = ("first_order", "second_order", "third_order", "arx", "hammerstein")
+    known = ("first_order", "second_order", "third_order", "arx", "hammerstein", "recruitment")
     ok = value and all(v in known for v in value)
     return None if ok else f"a non-empty list of {', '.join(known)}"
 
@@ -146,7 +146,7 @@ class IdentifyParams:
     arx_parsimony_pct: float = param(1.0, ge=0)
     """ARX orders: the smallest model within this many points of the best validation fit."""
     session_classes: list[str] = param(["first_order", "second_order", "third_order", "arx",
-                                        "hammerstein"], check=_classes)
+                                        "hammerstein", "recruitment"], check=_classes)
     """Model classes the session plant is chosen from (leave-one-trial-out simulation fit)."""
     class_margin_pct: float = param(1.0, ge=0)
     """The simplest class within this many fit points of the best becomes the session plant."""

@@ -650,6 +650,59 @@ class HammersteinPlant(Plant):
         return out
 
 
+@dataclass(frozen=True)
+class RecruitmentPlant(HammersteinPlant):
+    """A smooth recruitment curve from ``threshold_vpp`` to ``saturation_vpp`` before the dynamics.
+
+    ``y = G[ (sat - th) s((u - th)/(sat - th)) ]`` with the cubic smoothstep ``s(x) = x^2 (3 - 2x)``
+    on ``[0, 1]`` (0 below the threshold, full recruitment above the saturation): the sigmoid
+    recruitment curve of a stimulated muscle (DOMAIN.md section 3; the simulator's
+    ``pipeline.simulate.leg.recruitment``). Unlike the dead zone its slope grows from 0 at the
+    threshold to 1.5 at the curve's middle, so the loop gain depends on the operating point.
+    ``linear.kp_deg_per_v`` is the gain per Vpp of the curve's output (a slope of 1 Vpp/Vpp
+    at its middle would be 2/3 of its peak slope). Both ends are fitted (``saturation_vpp``
+    with an SE).
+    """
+
+    saturation_vpp: float = 200.0
+    kind: ClassVar[str] = "recruitment"
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not self.saturation_vpp > self.threshold_vpp:
+            raise ValueError(f"saturation_vpp must exceed threshold_vpp, got "
+                             f"{self.saturation_vpp} <= {self.threshold_vpp}")
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The linear part's names, then ``threshold_vpp``, ``saturation_vpp``."""
+        return (*self.linear.names, "threshold_vpp", "saturation_vpp")
+
+    @property
+    def theta(self) -> np.ndarray:
+        """The linear part's parameters, then the threshold and the saturation."""
+        return np.append(self.linear.theta, [self.threshold_vpp, self.saturation_vpp])
+
+    def _with_theta(self, theta):
+        return replace(self, linear=self.linear._with_theta(theta[:-2]),
+                       threshold_vpp=float(theta[-2]), saturation_vpp=float(theta[-1]))
+
+    def _valid(self, theta):
+        return bool(self.linear._valid(theta[:-2]) and 0 <= theta[-2] < theta[-1])
+
+    def effective_input(self, u_vpp) -> np.ndarray:
+        """Apply the recruitment curve ``(sat - th) s((u - th)/(sat - th))``, Vpp."""
+        span = self.saturation_vpp - self.threshold_vpp
+        x = np.clip((np.asarray(u_vpp, dtype=float) - self.threshold_vpp) / span, 0.0, 1.0)
+        return span * x * x * (3.0 - 2.0 * x)
+
+    def to_dict(self) -> dict:
+        """Plain-JSON form: the linear part's fields, both ends of the curve with SEs."""
+        out = Plant.to_dict(self)
+        out["linear_model"] = self.linear.kind
+        return out
+
+
 def _check_cov(plant: Plant) -> None:
     cov = plant.cov
     if cov is None:

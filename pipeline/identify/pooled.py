@@ -15,7 +15,9 @@ Model classes (``model``):
 * ``"third_order"``: ``kp e^{-delay s}/((tp s + 1)(s^2/wn^2 + 2 zeta s/wn + 1))``, a first-order
   activation before a (lightly damped) limb (Ferrarin & Pedotti's knee);
 * ``"hammerstein"``: a dead zone below ``threshold_vpp`` (optional fixed saturation) before a
-  first-, second- or third-order linear part (``linear=``).
+  first-, second- or third-order linear part (``linear=``);
+* ``"recruitment"``: a smooth recruitment curve from ``threshold_vpp`` to a fitted
+  ``saturation_vpp`` (cubic smoothstep) before the linear part.
 
 ``drift=True`` adds a relative gain trend per minute of stimulation, ``gain_trend_per_min``: the
 input reaching the dynamics is scaled by ``1 + gain_trend_per_min * tau(t)`` with ``tau`` the
@@ -36,14 +38,23 @@ import numpy as np
 from scipy import optimize, signal
 
 from .arx import _ONE_BLAS_THREAD
-from .plant import FirstOrderPlant, HammersteinPlant, Plant, SecondOrderPlant, ThirdOrderPlant
+from .plant import (
+    FirstOrderPlant,
+    HammersteinPlant,
+    Plant,
+    RecruitmentPlant,
+    SecondOrderPlant,
+    ThirdOrderPlant,
+)
 from .validation import fit_percent
 
 __all__ = ["Experiment", "PlantFit", "as_experiments", "covariance", "fit_hammerstein", "fit_pooled",
            "jacobian",
            "fit_second_order", "simulate_experiments"]
 
-MODELS = ("first_order", "second_order", "third_order", "hammerstein")
+MODELS = ("first_order", "second_order", "third_order", "hammerstein", "recruitment")
+#: The models with a static input nonlinearity before a linear part (``linear=``).
+NONLINEAR = ("hammerstein", "recruitment")
 #: The linear classes, by name (a Hammerstein model's ``linear=`` is one of them).
 LINEAR = {"first_order": FirstOrderPlant, "second_order": SecondOrderPlant,
           "third_order": ThirdOrderPlant}
@@ -227,6 +238,8 @@ def _build(model: str, linear: str, theta, saturation_vpp):
     lin = LINEAR[linear](*(float(v) for v in theta[:nl]))
     if model == "hammerstein":
         return HammersteinPlant(lin, float(theta[nl]), saturation_vpp=saturation_vpp)
+    if model == "recruitment":
+        return RecruitmentPlant(lin, float(theta[nl]), saturation_vpp=float(theta[nl + 1]))
     return lin
 
 
@@ -243,10 +256,13 @@ def _bounds(model, linear, exps, p):
     else:
         lo += [p["wn_bounds_rad_s"][0], p["zeta_bounds"][0], lo_d]
         hi += [p["wn_bounds_rad_s"][1], p["zeta_bounds"][1], hi_d]
-    if model == "hammerstein":
+    if model in NONLINEAR:
         u_max = max(float(np.max(e.u_vpp)) for e in exps)
         lo.append(0.0)
         hi.append(max(min(p["threshold_max_vpp"], 0.9 * u_max), 1e-6))
+    if model == "recruitment":  # full recruitment anywhere above the largest input's tenth
+        lo.append(0.1 * u_max)
+        hi.append(p["saturation_max_vpp"])
     if p["drift"]:
         lo.append(-p["drift_max_per_min"])
         hi.append(p["drift_max_per_min"])
@@ -334,7 +350,7 @@ def _grid_third_order(fo_theta, exps, lo, hi):
 
 
 def _residuals(theta, model, linear, exps, y_all, p):
-    nl = len(_linear_names(linear)) + (model == "hammerstein")
+    nl = len(_linear_names(linear)) + (model in NONLINEAR) + (model == "recruitment")
     try:
         plant = _build(model, linear, theta, p["saturation_vpp"])
     except ValueError:
@@ -356,8 +372,10 @@ def _start(model, linear, exps, lo, hi, p, start):
             x0 = _grid_second_order(x0, exps, lo, hi)
         elif linear == "third_order":
             x0 = _grid_third_order(x0, exps, lo, hi)
-        if model == "hammerstein":
+        if model in NONLINEAR:
             x0 = _threshold_start(x0, linear, exps, hi, p)
+        if model == "recruitment":
+            x0 = _saturation_start(x0, linear, exps, lo, hi)
     if p["drift"] and x0.size < lo.size:
         x0 = np.append(x0, 0.0)
     return np.clip(x0, lo, hi)
@@ -379,6 +397,28 @@ def _threshold_start(lin_theta, linear, exps, hi, p):
     return best[1] if best[1] is not None else np.append(lin_theta, 0.0)
 
 
+def _saturation_start(theta, linear, exps, lo, hi):
+    """Start the recruitment curve: the dead zone's threshold, a saturation from a grid.
+
+    Each candidate saturation (1.5, 2, 3 and 5 times the largest input, within bounds) keeps the
+    linear dynamics and the threshold, with the gain solved in closed form.
+    """
+    nl = len(_linear_names(linear))
+    lin = _build(linear, linear, np.concatenate([[1.0], theta[1:nl]]), None)
+    th = float(theta[nl])
+    u_max = max(float(np.max(e.u_vpp)) for e in exps)
+    yy = sum(float(e.y_deg @ e.y_deg) for e in exps)
+    best = (math.inf, None)
+    for c in (1.5, 2.0, 3.0, 5.0):
+        sat = float(np.clip(c * u_max, max(lo[-1], th + 1.0), hi[-1]))
+        sims = simulate_experiments(RecruitmentPlant(lin, th, saturation_vpp=sat), exps)
+        gg = sum(float(g @ g) for g in sims)
+        gy = sum(float(g @ e.y_deg) for g, e in zip(sims, exps, strict=True))
+        if gg > 0 and yy - gy * gy / gg < best[0]:
+            best = (yy - gy * gy / gg, np.concatenate([[gy / gg], theta[1:nl], [th, sat]]))
+    return best[1] if best[1] is not None else np.append(theta, max(2.0 * u_max, th + 1.0))
+
+
 def _fit_params(model, linear, drift, **kw) -> dict:
     if model not in MODELS:
         raise ValueError(f"model must be one of {MODELS}, got {model!r}")
@@ -389,7 +429,7 @@ def _fit_params(model, linear, drift, **kw) -> dict:
         raise ValueError(f"delay_bounds_s must satisfy 0 <= low <= high, got "
                          f"{kw['delay_bounds_s']}")
     kw["delay_bounds_s"] = (lo_d, hi_d)
-    return dict(kw, model=model, linear=linear if model == "hammerstein" else model,
+    return dict(kw, model=model, linear=linear if model in NONLINEAR else model,
                 drift=bool(drift), initial_state="each trial at rest at its own baseline",
                 input_hold="zero-order hold, exact discretisation (modified z-transform)",
                 fit_pct="simulation, NRMSE over all trials' samples together")
@@ -417,7 +457,8 @@ def fit_pooled(experiments, model: str = "first_order", *, linear: str = "first_
                drift: bool = False, delay_bounds_s=(0.0, 2.0), tp_bounds_s=(1e-3, 60.0),
                wn_bounds_rad_s=(0.01, 100.0), zeta_bounds=(0.05, 10.0),
                threshold_max_vpp: float = 120.0, threshold_grid_vpp: float = 2.5,
-               saturation_vpp: float | None = None, drift_max_per_min: float = 2.0,
+               saturation_vpp: float | None = None, saturation_max_vpp: float = 2000.0,
+               drift_max_per_min: float = 2.0,
                u_on_vpp: float = 0.0, grid_delays: int = 40, grid_tps: int = 30,
                bound_tol: float = 1e-3, poor_fit_pct: float = 50.0, start=None) -> PlantFit:
     """Fit one plant to one or several experiments by simulation-error least squares.
@@ -426,7 +467,7 @@ def fit_pooled(experiments, model: str = "first_order", *, linear: str = "first_
     ----------
     experiments : Experiment or list of Experiment or list of (u, y, dt_s)
         The trials, each simulated from rest at its own baseline.
-    model : {"first_order", "second_order", "third_order", "hammerstein"}, default "first_order"
+    model : {"first_order", "second_order", "third_order", "hammerstein", "recruitment"}, default "first_order"
     linear : {"first_order", "second_order", "third_order"}, default "first_order"
         The Hammerstein model's linear part (ignored otherwise).
     drift : bool, default False
@@ -445,6 +486,9 @@ def fit_pooled(experiments, model: str = "first_order", *, linear: str = "first_
         Step of the threshold starting grid, Vpp.
     saturation_vpp : float or None, default None
         Fixed saturation of the Hammerstein input, Vpp.
+    saturation_max_vpp : float, default 2000.0
+        Upper bound of the recruitment curve's fitted saturation, Vpp (its lower bound is a
+        tenth of the largest input).
     drift_max_per_min : float, default 2.0
         Bound on ``|gain_trend_per_min|``.
     u_on_vpp : float, default 0.0
@@ -467,6 +511,7 @@ def fit_pooled(experiments, model: str = "first_order", *, linear: str = "first_
                     tp_bounds_s=tuple(tp_bounds_s), wn_bounds_rad_s=tuple(wn_bounds_rad_s),
                     zeta_bounds=tuple(zeta_bounds), threshold_max_vpp=threshold_max_vpp,
                     threshold_grid_vpp=threshold_grid_vpp, saturation_vpp=saturation_vpp,
+                    saturation_max_vpp=saturation_max_vpp,
                     drift_max_per_min=drift_max_per_min, u_on_vpp=u_on_vpp,
                     grid_delays=grid_delays, grid_tps=grid_tps, bound_tol=bound_tol,
                     poor_fit_pct=poor_fit_pct)
@@ -479,7 +524,8 @@ def fit_pooled(experiments, model: str = "first_order", *, linear: str = "first_
         return PlantFit(None, model, None, tuple((k, None) for k in labels), math.nan, n,
                         len(exps), message=why, reasons={"plant": why, "fit_pct": why}, params=p)
     lo, hi = _bounds(model, linear, exps, p)
-    names = list(_linear_names(linear)) + (["threshold_vpp"] if model == "hammerstein" else [])
+    names = list(_linear_names(linear)) + (["threshold_vpp"] if model in NONLINEAR else [])
+    names += ["saturation_vpp"] if model == "recruitment" else []
     names += ["gain_trend_per_min"] if p["drift"] else []
     x0 = _start(model, linear, exps, lo, hi, p, start)
     res = optimize.least_squares(_residuals, x0, bounds=(lo, hi), method="trf", x_scale="jac",

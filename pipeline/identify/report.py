@@ -23,7 +23,8 @@ __all__ = ["build_identification", "identification_tables"]
 _DASH = "—"
 _CLASS_NAMES = {"first_order": "first order + delay", "second_order": "second order + delay",
                 "third_order": "activation + second order + delay",
-                "arx": "ARX", "hammerstein": "Hammerstein (threshold + linear)"}
+                "arx": "ARX", "hammerstein": "Hammerstein (threshold + linear)",
+                "recruitment": "recruitment curve (threshold to saturation) + linear"}
 # (parameter, label, digits) of the plant table; a parameter a class lacks is skipped.
 _PARAMS = (("kp_deg_per_v", "gain K (deg/Vpp)", 4), ("tp_s", "time constant T (s)", 3),
            ("wn_rad_s", "natural frequency ωn (rad/s)", 3), ("zeta", "damping ζ", 3),

@@ -50,7 +50,7 @@ __all__ = ["CLASSES", "DriftResult", "SessionIdentification", "SessionPlant", "f
            "identify_session", "select_session_plant"]
 
 #: Candidate classes, simplest first (the order ties are broken in).
-CLASSES = ("first_order", "second_order", "third_order", "arx", "hammerstein")
+CLASSES = ("first_order", "second_order", "third_order", "arx", "hammerstein", "recruitment")
 #: The continuous linear classes, simplest first (a Hammerstein candidate's linear part).
 _LINEAR = ("first_order", "second_order", "third_order")
 Z95 = 1.959963984540054
@@ -114,7 +114,7 @@ def _fit_class(model, train, fit_kw, arx_kw, linear):
         if sel.plant is None:
             raise ValueError(sel.reasons.get("plant", "no ARX model"))
         return sel.plant, sel
-    kw = dict(fit_kw, linear=linear) if model == "hammerstein" else fit_kw
+    kw = dict(fit_kw, linear=linear) if model in ("hammerstein", "recruitment") else fit_kw
     fit = fit_pooled(train, model, **kw)
     if fit.plant is None:
         raise ValueError(fit.reasons.get("plant", "no plant"))
@@ -192,8 +192,9 @@ def select_session_plant(experiments, *, classes=CLASSES, margin_pct: float = 1.
         score = (rows.get(c) or {}).get("cv_fit_pct")
         if score is not None and score > best_linear:
             linear, best_linear = c, score
-    if "hammerstein" in classes:
-        rows["hammerstein"] = _cv_row("hammerstein", exps, fit_kw, arx_kw, linear)
+    for c in ("hammerstein", "recruitment"):
+        if c in classes:
+            rows[c] = _cv_row(c, exps, fit_kw, arx_kw, linear)
     table = tuple(rows[c] for c in classes)
     scored = [r for r in table if r["cv_fit_pct"] is not None]
     if not scored:
@@ -202,7 +203,8 @@ def select_session_plant(experiments, *, classes=CLASSES, margin_pct: float = 1.
     chosen = next(r["model"] for r in scored if r["cv_fit_pct"] >= best - margin_pct)
     plant, fit = _fit_class(chosen, exps, fit_kw, arx_kw, linear)
     return SessionPlant(chosen, plant, fit, table,
-                        hammerstein_linear=linear if "hammerstein" in classes else None,
+                        hammerstein_linear=(linear if {"hammerstein", "recruitment"} & set(classes)
+                                            else None),
                         warnings=tuple(getattr(fit, "warnings", ())), params=params)
 
 
@@ -370,7 +372,9 @@ def fit_drift(experiments, plant: Plant, *, u_on_vpp: float = 0.0,
     cont = _continuous(plant, exps, fit_kw)
     kw = dict(fit_kw, u_on_vpp=u_on_vpp)
     if isinstance(plant, HammersteinPlant):
-        kw.update(linear=plant.linear.kind, saturation_vpp=plant.saturation_vpp)
+        kw.update(linear=plant.linear.kind)
+        if plant.kind == "hammerstein":  # the recruitment curve's saturation is fitted
+            kw.update(saturation_vpp=plant.saturation_vpp)
     reasons = {}
     if isinstance(plant, ArxPlant):
         model, trend = "arx", _arx_trend(plant, timed)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -143,7 +145,8 @@ def test_session_class_chosen_by_held_back_trials(plant, expected):
     sp = select_session_plant(s)
     assert sp.model == expected
     rows = {r["model"]: r for r in sp.table}
-    assert set(rows) == {"first_order", "second_order", "third_order", "arx", "hammerstein"}
+    assert set(rows) == {"first_order", "second_order", "third_order", "arx", "hammerstein",
+                         "recruitment"}
     assert all(set(r["by_trial"]) == {"ol", "cl1", "cl2"} for r in rows.values())
     d = sp.to_dict()
     assert d["plant"]["model"] == expected and d["table"]
@@ -210,3 +213,23 @@ def test_drift_on_the_trial_clock_is_fatigue_within_each_trial():
     assert abs(session.gain_trend_pct_per_min) < 40.0
     with pytest.raises(ValueError, match="clock"):
         fit_drift(exps, plant, clock="wall")
+
+
+def test_recruitment_curve_recovered_noise_free():
+    """The smooth recruitment curve (threshold to saturation) is recovered from pulse trials."""
+    from pipeline.identify.plant import RecruitmentPlant
+
+    truth = RecruitmentPlant(FirstOrderPlant(0.5, 1.1, 0.28), 25.0, saturation_vpp=180.0)
+    out = []
+    for i, (v, dt) in enumerate(((60.0, 0.05), (110.0, 0.05), (150.0, 0.1))):
+        t = np.arange(0.0, 10.0, dt)
+        u = np.where((t >= 1.0) & (t < 6.0), v, 0.0) + np.where((t >= 3.0) & (t < 4.0), 30.0, 0)
+        out.append(Experiment(u, truth.simulate(u, dt), dt, label=f"t{i}"))
+    fit = fit_pooled(out, "recruitment")
+    assert fit.plant.kind == "recruitment" and fit.fit_pct > 99.9
+    np.testing.assert_allclose(fit.plant.theta, truth.theta, rtol=1e-3)
+    assert fit.plant.se["saturation_vpp"] is not None
+    # its slope is zero at the threshold and largest mid-curve (a dead zone's is one throughout)
+    u = np.array([25.0, 25.5, 102.0, 103.0])
+    e = truth.effective_input(u)
+    assert e[1] - e[0] < 0.01 and math.isclose((e[3] - e[2]), 1.5, rel_tol=1e-3)
