@@ -3,12 +3,18 @@
 from __future__ import annotations
 
 import os
+import tempfile
+
+from tests.conftest import SOURCE_NOTES_FOLDER
 
 
 def test_neighbour_of_the_repository_is_flagged(outside_reads, repo_dir):
     roots = outside_reads.roots
-    assert str(repo_dir.parent) not in roots  # the work folder holding the clone is not allowed
-    shared = repo_dir.parent.joinpath("shared", "reference", "souza2019_tests.csv")
+    if str(repo_dir.parent) not in (tempfile.gettempdir(), "/tmp", "/var/tmp"):
+        # the work folder holding the clone is not allowed (a clone directly under /tmp has the
+        # temporary folder as its parent, which the suite must be able to use)
+        assert str(repo_dir.parent) not in roots
+    shared = repo_dir.parent.joinpath(SOURCE_NOTES_FOLDER, "reference", "souza2019_tests.csv")
     before = set(outside_reads.paths)
     outside_reads("open", (str(shared), "r", 0))
     assert str(shared) in outside_reads.paths
@@ -28,7 +34,8 @@ def test_repository_temp_and_installation_are_allowed(outside_reads, repo_dir, t
 
 
 def test_a_real_open_goes_through_the_hook(outside_reads, repo_dir):
-    target = repo_dir.parent / "no-such-neighbour.txt"
+    # the notes folder is a neighbour wherever the clone lies, even directly under /tmp
+    target = repo_dir.parent / SOURCE_NOTES_FOLDER / "no-such-neighbour.txt"
     before = set(outside_reads.paths)
     try:
         open(target).close()
