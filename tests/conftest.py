@@ -32,6 +32,27 @@ def example_dir() -> Path:
     return REPO / "datasets" / "example"
 
 
+@pytest.fixture()
+def small_example(example_dir, tmp_path) -> Path:
+    """A cohort of one example session with its open-loop and first closed-loop trial.
+
+    For tests of what a run does with a session (kills, parameters) rather than of the numbers of
+    every trial: a cold run of it costs a fraction of the whole example's.
+    """
+    import re
+    import shutil
+
+    root = tmp_path / "small-root"
+    source = example_dir / "V01" / "2019-05-03_right"
+    target = root / "V01" / source.name
+    shutil.copytree(source, target)
+    shutil.copy(example_dir / "V01" / "volunteer.toml", root / "V01" / "volunteer.toml")
+    toml = target / "session.toml"
+    blocks = re.split(r"(?m)^(?=\[\[trials\]\])", toml.read_text(encoding="utf-8"))
+    toml.write_text("".join(blocks[:3]), encoding="utf-8")  # header, open loop, first closed
+    return root
+
+
 @pytest.fixture(scope="session")
 def example_analyzed(example_dir, tmp_path_factory):
     """The example cohort through the real ingest and analyze stages, once per test run.

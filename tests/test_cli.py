@@ -133,12 +133,12 @@ def test_simulate_writes_the_example_cohort_layout(tmp_path, example_dir):
 
 
 def test_params_file_reaches_the_analysis_and_a_bad_key_is_a_usage_error(
-        tmp_path, example_dir, capsys):
+        tmp_path, small_example, capsys):
     good = tmp_path / "params.toml"
     good.write_text("[identify]\ndelay_bounds_s = [0.0, 6.0]\n[metrics]\nsettling_band = 0.02\n")
     out = tmp_path / "out"
     assert cli.main(["analyze", str(out), "--params", str(good), "-q"]) == 2  # no MCAP yet
-    assert cli.main(["ingest", str(example_dir), "--out", str(out), "-q"]) == 0
+    assert cli.main(["ingest", str(small_example), "--out", str(out), "-q"]) == 0
     assert cli.main(["analyze", str(out), "--params", str(good), "-q"]) == 0
     docs = sorted((out / "analysis").rglob("*.json"))
     assert docs

@@ -33,17 +33,6 @@ from pipeline._io import is_temp_name
 KILLS = 20
 
 
-def _small_session(example_dir: Path, root: Path) -> Path:
-    source = example_dir / "V01" / "2019-05-03_right"
-    target = root / "V01" / source.name
-    shutil.copytree(source, target)
-    shutil.copy(example_dir / "V01" / "volunteer.toml", root / "V01" / "volunteer.toml")
-    toml = target / "session.toml"
-    blocks = re.split(r"(?m)^(?=\[\[trials\]\])", toml.read_text(encoding="utf-8"))
-    toml.write_text("".join(blocks[:3]), encoding="utf-8")  # header, open loop, first closed
-    return root
-
-
 def _canonical(value):
     if isinstance(value, float) and math.isnan(value):
         return "NaN"
@@ -100,8 +89,8 @@ def _cmd(root: Path, out: Path) -> list[str]:
 # About 7 cold runs' worth of wall time: ~60 s on a quiet 2-core machine, minutes under load.
 @pytest.mark.timeout(1800)
 def test_twenty_kills_then_a_clean_run_give_the_outputs_of_a_run_never_killed(
-        tmp_path, example_dir):
-    root = _small_session(example_dir, tmp_path / "root")
+        tmp_path, small_example):
+    root = small_example
     env = {**os.environ, "MPLBACKEND": "Agg"}
     t0 = time.perf_counter()
     ref = subprocess.run(_cmd(root, tmp_path / "ref"), env=env, capture_output=True, text=True,
