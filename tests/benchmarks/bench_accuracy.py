@@ -243,7 +243,7 @@ def _classify(c: Comparison, tj: _Trajectory, m: dict, target: float | None, sli
         if found is not None:
             return found
     if one_sided and target is not None:
-        window = tj.theta[(tj.t >= 0) & (tj.t < off_s - on_s)]
+        window = tj.theta[(tj.t >= 0) & (tj.t <= off_s - on_s)]  # the last sample at offset too
         if c.metric in ("ppm_s", "overshoot_deg", "overshoot_first_peak_deg", "delta_v_vpp",
                         "delta_v_measured_vpp") and window.size \
                 and abs(float(window.max()) - target) <= tj.level_deg:
