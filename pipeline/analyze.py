@@ -49,7 +49,7 @@ from pipeline.document import (
 )
 from pipeline.identify.convert import first_order_to_tf
 from pipeline.identify.first_order import fit_first_order
-from pipeline.identify.plant import ArxPlant, FirstOrderPlant, HammersteinPlant
+from pipeline.identify.plant import ArxPlant, FirstOrderPlant, HammersteinPlant, root_radius
 from pipeline.identify.pooled import Experiment
 from pipeline.identify.session_plant import identify_session
 from pipeline.params import default_params, resolve_params  # noqa: F401  (re-exported)
@@ -484,8 +484,7 @@ class _DesignPlant:
     def time_constant(self) -> float | None:
         """Return the grid's Tp: None for design_pi_for's rule; an ARX's slowest pole's."""
         if isinstance(self.table, ArxPlant):
-            roots = np.abs(np.roots(self.table.a)) if self.table.a.size > 1 else np.zeros(1)
-            slow = float(np.max(roots))
+            slow = root_radius(self.table.a)
             return -self.table.dt_s / math.log(slow) if 0.0 < slow < 1.0 else None
         return None
 
@@ -541,7 +540,7 @@ def _robust(dplant: _DesignPlant, fits: dict, closed: list[_Prepared], design, p
     which has no gain or delay parameter to move).
     """
     rp = params["replay"]
-    est = dplant.plant if dplant.plant is not None else None
+    est = dplant.plant
     if est is None:
         source = next((f for f in fits.values() if f is not None), None)
         est = None if source is None else source.plant

@@ -27,6 +27,7 @@ import numpy as np
 from scipy import linalg, signal
 from threadpoolctl import threadpool_limits
 
+from .plant import root_radius
 from .validation import (
     CorrelationTest,
     fit_percent,
@@ -361,7 +362,7 @@ def _make_fit(u, y, na, nb, nk, n0, rc, *, dt_s, params) -> ArxFit:
     if cond > params["cond_max"]:
         warnings.append(f"ill-conditioned regressor: condition number {cond:.3g} > cond_max="
                         f"{params['cond_max']:.3g}")
-    if na and np.max(np.abs(np.roots(a))) >= 1.0:
+    if root_radius(a) >= 1.0:
         warnings.append("identified A(q) has roots on or outside the unit circle (unstable model)")
     rows = np.arange(n0, y.size)
     phi = _columns(u, y, rows, na, nk + np.arange(nb))[:, :d]

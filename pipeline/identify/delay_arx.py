@@ -34,7 +34,7 @@ import numpy as np
 from scipy import signal
 
 from .arx import _ONE_BLAS_THREAD, DELAY_CONVENTION
-from .plant import ArxPlant
+from .plant import ArxPlant, root_radius
 from .pooled import Experiment, as_experiments
 from .validation import fit_percent
 
@@ -305,7 +305,7 @@ def _delay_scan(shared, exps, nks, na, nb, loss):
             continue
         if loss == "simulation":
             a = np.concatenate([[1.0], theta[:na]])
-            if na and np.max(np.abs(np.roots(a))) >= 1.0:
+            if root_radius(a) >= 1.0:
                 continue
             with np.errstate(over="ignore", invalid="ignore"):
                 rss = sum(float(r @ r) for r in
@@ -321,14 +321,15 @@ def _candidate(shared, est, val, na, nb, nk, denoms):
     d = na + nb
     a = np.concatenate([[1.0], theta[:na]])
     b = theta[na:]
-    stable = bool(np.max(np.abs(np.roots(a))) < 1.0) if na else True
+    radius = root_radius(a)
+    stable = radius < 1.0
     v = max(rss / n, np.finfo(float).tiny)
     row = {"na": na, "nb": nb, "nk": nk, "aic": n * math.log(v) + 2 * d,
            "fpe": v * (1 + d / n) / (1 - d / n) if n > d else None,
            "fit_pred_pct": _finite(fit_pred), "stable": stable,
            "fit_pct": None, "val_fit_pct": None, "reason": None}
     if not stable:
-        row["reason"] = (f"unstable A(q): largest root modulus {np.max(np.abs(np.roots(a))):.4f}"
+        row["reason"] = (f"unstable A(q): largest root modulus {radius:.4f}"
                          " >= 1 (its simulation diverges or drifts)")
         return row, None
     row["fit_pct"] = _finite(_simulate_fit(a, b, nk, est, denoms[0]))

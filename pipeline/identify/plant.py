@@ -117,6 +117,15 @@ def _expm_small(a_mat: np.ndarray, t: float) -> np.ndarray:
     return out.real
 
 
+def root_radius(a) -> float:
+    """Largest root modulus of the polynomial ``a`` (``A(q)`` in powers of ``q^-1``), 0 for a constant.
+
+    The one stability test of the discrete models: ``A(q)`` is stable when this is < 1.
+    """
+    a = np.asarray(a, float)
+    return float(np.max(np.abs(np.roots(a)))) if a.size > 1 else 0.0
+
+
 @dataclass(frozen=True)
 class Plant:
     """Common part of every identified plant (not instantiated itself).
@@ -496,7 +505,7 @@ class ArxPlant(Plant):
     @property
     def stable(self) -> bool:
         """All poles strictly inside the unit circle."""
-        return self.a.size == 1 or bool(np.max(np.abs(np.roots(self.a))) < 1.0)
+        return root_radius(self.a) < 1.0
 
     @property
     def dc_gain(self) -> float:
@@ -510,8 +519,7 @@ class ArxPlant(Plant):
 
     def _valid(self, theta):
         na = self.a.size - 1
-        return na == 0 or bool(np.max(np.abs(np.roots(np.concatenate([[1.0], theta[:na]]))))
-                               < 1.0)
+        return root_radius(np.concatenate([[1.0], theta[:na]])) < 1.0
 
     def _check_dt(self, dt_s):
         if not math.isclose(dt_s, self.dt_s, rel_tol=1e-6):
