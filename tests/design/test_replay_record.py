@@ -11,30 +11,16 @@ import numpy as np
 import pytest
 
 from pipeline.replay import controller_on_record, replay, start_ramp_s
-from pipeline.simulate.engine import BatchSpec, run_batch
-from pipeline.simulate.leg import KneeBatch, ShankParams
+from pipeline.simulate.leg import ShankParams
 from pipeline.simulate.stimulator import CONTROL_LAWS
 
-from .test_replay_simulator import DELAY_S, K_ON, N_STIM, RAMP_S, TS, EngineLeg
+from .test_replay_simulator import K_ON, N_STIM, RAMP_S, TS, EngineLeg, engine_run
 
 FORMS = {"pi": "error", "isa": "isa"}  # the simulator's law name -> the controller's form
 
 
 def engine_trial(params, kc, tc, law, ramp_s=RAMP_S):
-    n_rows = K_ON + N_STIM
-
-    def one(v, dtype=float):
-        return np.array([v], dtype=dtype)
-
-    spec = BatchSpec(
-        ts_s=one(TS), n_rows=one(n_rows, int), k_on=one(K_ON, int), n_stim_rows=one(N_STIM, int),
-        closed=one(True, bool), kc=one(kc), tc=one(tc), target_deg=one(30.0), v_ol_vpp=one(0.0),
-        ratio=one(0.0), ramp_s=one(ramp_s), max_vpp=one(242.0), delay_s=one(DELAY_S),
-        f0=one(1.0), fatigue_min=one(params.fatigue_min), fatigue_tau_s=one(params.fatigue_tau_s),
-        noise_deg=np.zeros((n_rows, 1)), slip_deg=np.zeros((n_rows, 1)), mount_deg=one(0.0),
-        deg_per_count=one(1e-7), force_noise=np.zeros((0, 1)),
-        law=one(CONTROL_LAWS.index(law), int))
-    out = run_batch(KneeBatch([params]), spec)
+    out = engine_run(params, kc, tc, ramp_s=ramp_s, law=CONTROL_LAWS.index(law))
     angle = out.counts[K_ON:, 0] * 1e-7   # what the controller read
     return angle, out.out_vpp[K_ON:, 0], out.angle_true_deg[K_ON:, 0]
 

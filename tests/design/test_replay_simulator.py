@@ -44,7 +44,9 @@ class EngineLeg:
         return float(self.knee.angle_deg()[0]) - self.start_deg
 
 
-def noise_free_trial(params, kc, tc, ratio):
+def engine_run(params, kc, tc, *, ratio=0.0, ramp_s=RAMP_S, law=None):
+    """One noise-free closed-loop trial of ``run_batch`` (target 30 deg); ``law`` a CONTROL_LAWS
+    index (None: the engine's default, the printed I-P law)."""
     n_rows = K_ON + N_STIM
 
     def one(v, dtype=float):
@@ -53,11 +55,16 @@ def noise_free_trial(params, kc, tc, ratio):
     spec = BatchSpec(
         ts_s=one(TS), n_rows=one(n_rows, int), k_on=one(K_ON, int), n_stim_rows=one(N_STIM, int),
         closed=one(True, bool), kc=one(kc), tc=one(tc), target_deg=one(30.0), v_ol_vpp=one(0.0),
-        ratio=one(ratio), ramp_s=one(RAMP_S), max_vpp=one(242.0), delay_s=one(DELAY_S),
+        ratio=one(ratio), ramp_s=one(ramp_s), max_vpp=one(242.0), delay_s=one(DELAY_S),
         f0=one(1.0), fatigue_min=one(params.fatigue_min), fatigue_tau_s=one(params.fatigue_tau_s),
         noise_deg=np.zeros((n_rows, 1)), slip_deg=np.zeros((n_rows, 1)), mount_deg=one(0.0),
-        deg_per_count=one(1e-7), force_noise=np.zeros((0, 1)))
-    out = run_batch(KneeBatch([params]), spec)
+        deg_per_count=one(1e-7), force_noise=np.zeros((0, 1)),
+        law=None if law is None else one(law, int))
+    return run_batch(KneeBatch([params]), spec)
+
+
+def noise_free_trial(params, kc, tc, ratio):
+    out = engine_run(params, kc, tc, ratio=ratio)
     angle = out.angle_true_deg[K_ON:, 0]
     return angle - angle[0], out.u[K_ON:, 0]
 
