@@ -44,6 +44,8 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.constants import DEFAULT_MAX_VPP
+from pipeline.params import MetricsParams
+from pipeline.simulate.instruments import Goniometer
 from pipeline.simulate.leg import rest_angle_rad
 from pipeline.simulate.stimulator import CONTROL_LAWS, law_gains
 from pipeline.simulate.twin import TWIN_FIXED, TWIN_PARAMS, TWIN_RAMP_S, leg_key, twin_leg
@@ -54,8 +56,9 @@ __all__ = ["SourceTrial", "source_trials", "source_pairs", "surrogate_run", "sur
 SUR_DT_S = 0.0125
 #: Seed of the surrogate's fixed force-fluctuation realisations (:func:`surrogate_force_noise`).
 FORCE_NOISE_SEED = 17
-#: The twin goniometer's count (10 bits over 270 deg) and the middle of its noise range, deg.
-GONIO_STEP_DEG = 270.0 / 1024
+#: The twin goniometer's count (the simulator's 10 bits over 270 deg) and the middle of its
+#: noise range, deg.
+GONIO_STEP_DEG = Goniometer.deg_per_count
 GONIO_NOISE_SD_DEG = 0.165
 MAX_VPP = DEFAULT_MAX_VPP  # the source's stimulator clips where the default does
 PRE_ROWS_S = 1.0
@@ -67,8 +70,8 @@ SKIN_MEAN = 0.885
 LATENCY_MEAN_S = 0.0175
 #: Movement-onset threshold (the recordings' max(0.5, 3 sigma) is 0.5-0.8 deg) and hold.
 EMD_H_DEG = 0.6
-EMD_HOLD_S = 0.2
-SETTLING_BAND = 0.05
+EMD_HOLD_S = MetricsParams.emd_hold_s  # the analysis default
+SETTLING_BAND = MetricsParams.settling_band
 #: Residual scales of the loss: EMD s, log first passage, overshoot deg, log settling,
 #: voltage rise (V, plus a relative part), correlation factor.
 SCALES = {"emd_s": 0.25, "ppm_log": 0.15, "overshoot_deg": 1.5, "settling_log": 0.25,
@@ -97,7 +100,7 @@ SETTLE_SLOPE_PER_DEG = 2.0
 SETTLE_TAIL_S = 5.0
 #: Drop below the running maximum that ends the first peak, as a fraction of the target (the
 #: analysis' ``first_peak_drop`` default, :func:`pipeline.analysis.metrics.response_metrics`).
-FIRST_PEAK_DROP = 0.05
+FIRST_PEAK_DROP = MetricsParams.first_peak_drop
 #: Bounds of the fitted parameters (TWIN_PARAMS order).
 BOUNDS = {"m_max_nm": (4.0, 80.0), "v_span_vpp": (15.0, 300.0), "tau_act_s": (0.2, 8.0),
           "emd_s": (0.02, 0.35), "v_th_vpp": (5.0, 160.0), "b_nms": (0.5, 12.0),
