@@ -445,15 +445,20 @@ class _DesignPlant:
     """The plant the session's PI designs stand on, and the system their replays run on.
 
     The session plant (:mod:`pipeline.identify.session_plant`) where there is one: a linear
-    class (first, second, third order, ARX) is designed on as it is; a Hammerstein model on its
-    linear part at the operating point (the gain per Vpp above the threshold, the slope the loop
-    sees; the threshold is the voltage offset the integrator supplies), and replayed on the whole
-    model, threshold included. Without a session plant, the open-loop test's first-order fit.
+    class (first, second, third order, ARX) is designed on as it is; a nonlinear one (dead-zone
+    Hammerstein, recruitment curve) on its linearisation at the operating point
+    (:meth:`~pipeline.identify.plant.HammersteinPlant.linearise_at` the session's median
+    closed-loop target: the linear part with its gain times the static curve's slope at the
+    steady input, the loop gain the replays see; the steady input itself is the offset the
+    integrator supplies), and replayed on the whole model. Without a session plant, the
+    open-loop test's first-order fit. ``table`` is None when there is nothing to design on;
+    ``why_no_table`` then says why (None: no plant at all).
     """
 
-    def __init__(self, plant_doc: dict | None, ident):
+    def __init__(self, plant_doc: dict | None, ident, target_deg: float | None):
         session = None if ident is None else ident.session.plant
-        self.plant = session
+        self.plant, self.operating_point_deg, self.linearisation = session, None, None
+        self.why_no_table = None
         if session is None:
             self.table = None
             ok = plant_doc is not None and plant_doc["kp_deg_per_v"] and plant_doc["tp_s"]
@@ -462,13 +467,25 @@ class _DesignPlant:
                                              plant_doc["delay_s"])
             self.source = f"the open-loop test's first-order fit (trial {(plant_doc or {}).get('source_trial')}): no session plant"
             self.model = "first_order"
-        else:
-            self.table = session.linear if isinstance(session, HammersteinPlant) else session
-            self.model = session.kind
-            self.source = ("the session plant's linear part (the slope above its threshold of "
-                           f"{session.threshold_vpp:.3g} Vpp), replayed on the whole Hammerstein "
-                           "model" if isinstance(session, HammersteinPlant)
-                           else "the session plant")
+            return
+        self.model = session.kind
+        if not isinstance(session, HammersteinPlant):
+            self.table, self.source = session, "the session plant"
+            return
+        self.table, self.operating_point_deg = None, target_deg
+        self.source = (f"the {session.kind} session plant linearised at {target_deg:.4g} deg "
+                       "(the session's median closed-loop target), replayed on the whole model"
+                       if target_deg is not None else f"the {session.kind} session plant")
+        if target_deg is None:
+            self.why_no_table = ("no closed-loop trial with a target: no operating point to "
+                                 f"linearise the {session.kind} plant at")
+            return
+        try:
+            self.linearisation = session.linearise_at(target_deg)
+        except ValueError as exc:
+            self.why_no_table = str(exc)
+            return
+        self.table = self.linearisation.plant
 
     def system(self, dt_s: float):
         """Return the replays' system at ``dt_s`` (the whole session plant), or None."""
@@ -489,15 +506,37 @@ class _DesignPlant:
         return None
 
     def describe(self) -> dict:
-        """``{"model", "source", "table_model"}`` for the document."""
-        return {"model": self.model, "source": self.source,
-                "table_model": None if self.table is None else self.table.kind}
+        """Return the document's ``design_plant``: the plant and the operating point it is taken at.
+
+        ``{"model", "source", "table_model", "operating_point_deg", "v_eq_vpp", "slope",
+        "reasons"}``: the last three are the linearisation's (steady input in Vpp, curve slope
+        in Vpp/Vpp), None with the reason for a linear plant or when there is none.
+        """
+        lin = self.linearisation
+        out = {"model": self.model, "source": self.source,
+               "table_model": None if self.table is None else self.table.kind,
+               "operating_point_deg": self.operating_point_deg,
+               "v_eq_vpp": None if lin is None else float(lin.v_eq_vpp),
+               "slope": None if lin is None else float(lin.slope)}
+        why = (self.why_no_table if isinstance(self.plant, HammersteinPlant)
+               else "a linear design plant: the same at every operating point")
+        out["reasons"] = {k: why for k in ("operating_point_deg", "v_eq_vpp", "slope")
+                          if out[k] is None}
+        if self.why_no_table is not None:
+            out["reasons"]["table_model"] = self.why_no_table
+        return out
 
 
 def _design(plant: dict | None, prepared: list[_Prepared], params: dict, max_vpp: float,
             fits: dict, ident=None):
     """``(pi_design, recommended, recommendation, design plant)`` (Nones without a plant)."""
-    dplant = _DesignPlant(plant, ident)
+    closed = [p for p in prepared if p.trial.kind == "closed_loop" and p.trial.target_deg]
+    target = float(np.median([p.trial.target_deg for p in closed])) if closed else None
+    dplant = _DesignPlant(plant, ident, target)
+    if dplant.why_no_table is not None:
+        return Values({"rows": [], "reasons": {"rows": f"no design on {dplant.source}: "
+                                                        f"{dplant.why_no_table}"},
+                       "design_plant": dplant.describe()}), None, None, dplant
     if dplant.table is None:
         return None, None, None, dplant
     dp = params["design"]
@@ -509,11 +548,9 @@ def _design(plant: dict | None, prepared: list[_Prepared], params: dict, max_vpp
         return Values({"rows": [], "reasons": {"rows": f"no design on {dplant.source}: {exc}"},
                        "design_plant": dplant.describe()}), None, None, dplant
     design_doc = Values({**Values.of(design).to_json(), "design_plant": dplant.describe()})
-    closed = [p for p in prepared if p.trial.kind == "closed_loop" and p.trial.target_deg]
     if not closed:
         return design_doc, None, None, dplant
     dt = float(np.median([p.dt for p in closed]))
-    target = float(np.median([p.trial.target_deg for p in closed]))
     duration = float(np.median([p.stim_off - p.stim_on for p in closed]))
     system = dplant.system(dt)
     if system is None:
@@ -534,10 +571,10 @@ def _robust(dplant: _DesignPlant, fits: dict, closed: list[_Prepared], design, p
             dt: float, target: float, duration: float, max_vpp: float) -> dict:
     """Return the robust recommendation (pipeline/design/robust.py), or why there is none.
 
-    The draws come from the design plant's covariance (a Hammerstein's: its linear part of
-    each draw, the threshold left out: the robust bands are those of the linear part at the
-    operating point), moved by the spread of the trials' own first-order fits (not for an ARX,
-    which has no gain or delay parameter to move).
+    The draws come from the design plant's covariance (a Hammerstein's or recruitment plant's:
+    each draw linearised at the target, as the nominal design is; ``draws_unreachable`` counts
+    the draws that cannot hold it below their saturation, left out), moved by the spread of the
+    trials' own first-order fits (not for an ARX, which has no gain or delay parameter to move).
     """
     rp = params["replay"]
     est = dplant.plant
@@ -555,7 +592,18 @@ def _robust(dplant: _DesignPlant, fits: dict, closed: list[_Prepared], design, p
         base = est.sample(rng, rp["robust_draws"])
     except ValueError as exc:
         return {"kc": None, "tc": None, "reason": str(exc), "candidates": [], "recorded": {}}
-    base = [d.linear if isinstance(d, HammersteinPlant) else d for d in base]
+    if isinstance(est, HammersteinPlant):
+        # each draw linearised at the target, as the nominal design is; a draw that cannot
+        # hold the target below its saturation has no operating point: counted, left out
+        lins = [_linearised(d, target) for d in base]
+        base = [lin.plant for lin in lins if lin is not None]
+        unreachable = len(lins) - len(base)
+        if not base:
+            return {"kc": None, "tc": None, "reason": f"none of the {len(lins)} plant draws "
+                    f"holds {target:g} deg below its saturation", "candidates": [],
+                    "recorded": {}, "draws_unreachable": unreachable}
+    else:
+        unreachable = None
     if not isinstance(est, ArxPlant):
         trial = [(fits[p.trial.id].kp, fits[p.trial.id].delay) for p in closed
                  if fits.get(p.trial.id) is not None]
@@ -564,12 +612,21 @@ def _robust(dplant: _DesignPlant, fits: dict, closed: list[_Prepared], design, p
     recorded = {p.trial.id: (p.trial.controller["kc"], p.trial.controller["tc"],
                              p.trial.controller.get("form") or rp["pi_form"]) for p in closed
                 if (p.trial.controller or {}).get("type") == "pi"}
-    return recommend_pi_robust(base, design, dt_s=dt, target_deg=target, duration_s=duration,
-                               max_vpp=max_vpp, overshoot_max_deg=rp["overshoot_max_deg"],
-                               quantile=rp["robust_quantile"],
-                               settling_band=params["metrics"]["settling_band"],
-                               recorded=recorded, anti_windup=rp["anti_windup"],
-                               pi_form=rp["pi_form"]).to_dict()
+    robust = recommend_pi_robust(base, design, dt_s=dt, target_deg=target, duration_s=duration,
+                                 max_vpp=max_vpp, overshoot_max_deg=rp["overshoot_max_deg"],
+                                 quantile=rp["robust_quantile"],
+                                 settling_band=params["metrics"]["settling_band"],
+                                 recorded=recorded, anti_windup=rp["anti_windup"],
+                                 pi_form=rp["pi_form"]).to_dict()
+    return robust if unreachable is None else {**robust, "draws_unreachable": unreachable}
+
+
+def _linearised(plant: HammersteinPlant, target_deg: float):
+    """``plant.linearise_at(target_deg)``, None when the draw cannot hold the target."""
+    try:
+        return plant.linearise_at(target_deg)
+    except ValueError:
+        return None
 
 
 def analyze(session: Session, *, params: dict | None = None) -> SessionAnalysis:

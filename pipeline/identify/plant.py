@@ -20,21 +20,22 @@ Classes: :class:`FirstOrderPlant` ``K e^{-theta s}/(T s + 1)``, :class:`SecondOr
 ``K e^{-theta s}/(s^2/wn^2 + 2 zeta s/wn + 1)``, :class:`ArxPlant` (MATLAB ``nk`` = total input
 delay in samples; ``delay_s = (nk - 1) dt``, the dead time beyond the hold's one sample) and
 :class:`HammersteinPlant` (a dead zone below ``threshold_vpp``, an optional fixed saturation, then
-one of the continuous linear plants).
+one of the continuous linear plants; :meth:`HammersteinPlant.linearise_at` gives the linear
+plant the loop sees at an operating point, a :class:`Linearisation`).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import control
 import numpy as np
 from scipy import linalg, signal
 
-__all__ = ["ArxPlant", "FirstOrderPlant", "HammersteinPlant", "Plant", "SecondOrderPlant",
-           "zoh_delay_filter"]
+__all__ = ["ArxPlant", "FirstOrderPlant", "HammersteinPlant", "Linearisation", "Plant",
+           "RecruitmentPlant", "SecondOrderPlant", "zoh_delay_filter"]
 
 
 def zoh_delay_filter(a_mat, b_vec, c_vec, delay_s: float, dt_s: float):
@@ -561,6 +562,26 @@ class ArxPlant(Plant):
                 "se": [se[n] for n in self.names], "stable": self.stable}
 
 
+class Linearisation(NamedTuple):
+    """A nonlinear plant linearised at the input that holds an angle.
+
+    The result of :meth:`HammersteinPlant.linearise_at`.
+
+    Attributes
+    ----------
+    plant : FirstOrderPlant, SecondOrderPlant or ThirdOrderPlant
+        The linear part with its gain times ``slope``: the small-signal plant at ``v_eq_vpp``.
+    v_eq_vpp : float
+        The steady input that holds the angle, Vpp.
+    slope : float
+        The static curve's slope there, Vpp of curve output per Vpp of input.
+    """
+
+    plant: _ContinuousPlant
+    v_eq_vpp: float
+    slope: float
+
+
 @dataclass(frozen=True)
 class HammersteinPlant(Plant):
     """A dead zone below ``threshold_vpp`` (and an optional saturation) before linear dynamics.
@@ -636,6 +657,65 @@ class HammersteinPlant(Plant):
             u = np.minimum(u, self.saturation_vpp)
         return np.maximum(u - self.threshold_vpp, 0.0)
 
+    @property
+    def curve_max_vpp(self) -> float:
+        """The largest output of the static curve, Vpp (``saturation - threshold``, or inf)."""
+        sat = self.saturation_vpp
+        return math.inf if sat is None else sat - self.threshold_vpp
+
+    def curve_inverse(self, level_vpp: float) -> float:
+        """Return the input whose curve output is ``level_vpp`` (0 < level < curve_max_vpp), Vpp."""
+        return self.threshold_vpp + level_vpp
+
+    def curve_slope(self, u_vpp: float) -> float:
+        """``d effective_input / du`` at ``u_vpp``: 1 between threshold and saturation, else 0."""
+        sat = math.inf if self.saturation_vpp is None else self.saturation_vpp
+        return 1.0 if self.threshold_vpp < u_vpp < sat else 0.0
+
+    def linearise_at(self, target_deg: float) -> Linearisation:
+        """Return the linear plant the loop sees while it holds ``target_deg`` in steady state.
+
+        The steady input ``v_eq`` solves ``dc_gain * curve(v_eq) = target_deg`` (the static map of
+        the whole model); the small-signal plant there is the linear part with its gain times the
+        curve's slope ``d curve / du`` at ``v_eq``. For the dead zone that slope is 1 at every
+        point above the threshold (the linear part itself); for the recruitment curve it is
+        ``6 x (1 - x)``, ``x = (v_eq - threshold) / (saturation - threshold)``.
+
+        Parameters
+        ----------
+        target_deg : float
+            The angle held, degrees above rest (> 0).
+
+        Returns
+        -------
+        Linearisation
+            ``(plant, v_eq_vpp, slope)``: the linear part with gain ``kp * slope`` (deg/Vpp of
+            the stimulator's input; its ``cov`` None: the joint covariance is this plant's),
+            the steady input (Vpp) and the slope (Vpp of curve output per Vpp of input).
+
+        Raises
+        ------
+        ValueError
+            When no input below the curve's saturation holds ``target_deg`` (the steady angle
+            tops out at ``dc_gain * curve_max_vpp``), or the linear part's gain is not positive.
+        """
+        if not (math.isfinite(target_deg) and target_deg > 0):
+            raise ValueError(f"target_deg must be > 0 degrees, got {target_deg!r}")
+        gain = self.linear.dc_gain
+        if not gain > 0:
+            raise ValueError(f"the linear part's gain {gain:.4g} deg/Vpp is not positive: no "
+                             "input holds a positive angle")
+        level = target_deg / gain
+        top = self.curve_max_vpp
+        if not level < top:
+            raise ValueError(f"the target {target_deg:.4g} deg is not reachable below the "
+                             f"static curve's saturation ({self.saturation_vpp:.4g} Vpp): "
+                             f"the steady angle tops out at {gain * top:.4g} deg")
+        v_eq = self.curve_inverse(level)
+        slope = self.curve_slope(v_eq)
+        return Linearisation(replace(self.linear, kp_deg_per_v=self.linear.kp_deg_per_v * slope,
+                                     cov=None), v_eq, slope)
+
     def simulate(self, u_vpp, dt_s: float) -> np.ndarray:
         """Response from rest, degrees (the linear part's exact ZOH after the nonlinearity)."""
         return self.linear.simulate(self.effective_input(u_vpp), dt_s)
@@ -668,8 +748,9 @@ class RecruitmentPlant(HammersteinPlant):
     ``pipeline.simulate.leg.recruitment``). Unlike the dead zone its slope grows from 0 at the
     threshold to 1.5 at the curve's middle, so the loop gain depends on the operating point.
     ``linear.kp_deg_per_v`` is the gain per Vpp of the curve's output (a slope of 1 Vpp/Vpp
-    at its middle would be 2/3 of its peak slope). Both ends are fitted (``saturation_vpp``
-    with an SE).
+    at its middle would be 2/3 of its peak slope); the loop gain at an operating point is
+    ``kp`` times the curve's slope there (:meth:`linearise_at`). Both ends are fitted
+    (``saturation_vpp`` with an SE).
     """
 
     saturation_vpp: float = 200.0
@@ -697,6 +778,21 @@ class RecruitmentPlant(HammersteinPlant):
 
     def _valid(self, theta):
         return bool(self.linear._valid(theta[:-2]) and 0 <= theta[-2] < theta[-1])
+
+    def curve_inverse(self, level_vpp: float) -> float:
+        """Return the input whose curve output is ``level_vpp`` (``0 < level < sat - th``), Vpp.
+
+        The smoothstep's inverse in closed form: ``s(x) = p`` at ``x = 1/2 - sin(asin(1 - 2p)/3)``
+        (the root of the cubic ``2x^3 - 3x^2 + p`` inside ``[0, 1]``).
+        """
+        span = self.saturation_vpp - self.threshold_vpp
+        p = level_vpp / span
+        return self.threshold_vpp + span * (0.5 - math.sin(math.asin(1.0 - 2.0 * p) / 3.0))
+
+    def curve_slope(self, u_vpp: float) -> float:
+        """``d effective_input / du`` at ``u_vpp``: ``6 x (1 - x)`` on the curve, 0 outside."""
+        x = (u_vpp - self.threshold_vpp) / (self.saturation_vpp - self.threshold_vpp)
+        return 6.0 * x * (1.0 - x) if 0.0 < x < 1.0 else 0.0
 
     def effective_input(self, u_vpp) -> np.ndarray:
         """Apply the recruitment curve ``(sat - th) s((u - th)/(sat - th))``, Vpp."""
