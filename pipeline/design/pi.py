@@ -154,6 +154,17 @@ class PiDesign:
         """``"delayed"`` (designed on the plant with its delay) or ``"delay_free"``."""
         return self.params.get("basis", "delayed")
 
+    @property
+    def empty_reason(self) -> str | None:
+        """Why the table has no row (every grid point excluded), None when it has rows."""
+        if self.rows:
+            return None
+        if not self.excluded:
+            return "the tuning table has no row: its grid is empty"
+        first = self.excluded[0]  # the grid's first point (the defaults: its least demanding)
+        return (f"the tuning table has no row: all {len(self.excluded)} grid points are "
+                f"excluded (MF={first['pm_deg']:g}, wc*Tp={first['wc_tp']:g}: {first['reason']})")
+
     def to_dict(self) -> dict:
         """JSON-ready ``{"rows": [{"pm_deg", "wc", "kc", "tc", ...}], "excluded", "params"}``."""
         return {"rows": [row.to_dict() for row in self.rows],

@@ -240,10 +240,12 @@ def recommend_pi(plant, *, dt_s: float, target_deg: float, duration_s: float,
               "replay": {**replay_kwargs, "pi_form": pi_form}, "design": dict(design.params)}
     pool = [c for c in candidates if c.eligible]
     if not pool:
+        # an empty table is a design outcome, not a replay one: say which
+        why = design.empty_reason or (f"no row reaches {target_deg:g} deg with overshoot <= "
+                                      f"{overshoot_max_deg:g} deg within {duration_s:g} s")
         return PiRecommendation(kc=None, tc=None, pm_deg=None, wc_tp=None, criterion=criterion,
                                 predicted={}, candidates=tuple(candidates), params=params,
-                                reason=f"no row reaches {target_deg:g} deg with overshoot <= "
-                                       f"{overshoot_max_deg:g} deg within {duration_s:g} s")
+                                reason=why)
     best = min(pool, key=lambda c: (c.band_entry_s, c.overshoot_deg or 0.0, c.kc))
     predicted = {k: getattr(best, k) for k in names}
     return PiRecommendation(kc=best.kc, tc=best.tc, pm_deg=best.pm_check_deg, wc_tp=best.wc_tp,

@@ -262,10 +262,10 @@ def recommend_pi_robust(draws, design, *, dt_s: float, target_deg: float, durati
               "duration_s": duration_s, "target_deg": target_deg, "dt_s": dt_s}
     pool = [c for c in cands if c.eligible]
     if not pool:
+        why = design.empty_reason or ("no setting meets the overshoot bound at the "
+                                      f"{100 * quantile:g}th percentile of the draws")
         return RobustRecommendation(None, None, None, tuple(cands), rec, criterion, len(draws),
-                                    reason="no setting meets the overshoot bound at the "
-                                           f"{100 * quantile:g}th percentile of the draws",
-                                    params=params)
+                                    reason=why, params=params)
     best = min(pool, key=lambda c: (c.passage_s[1], c.overshoot_q_deg, c.kc))
     return RobustRecommendation(best.kc, best.tc, best, tuple(cands), rec, criterion,
                                 len(draws), params=params)

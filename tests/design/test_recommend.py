@@ -92,3 +92,21 @@ def test_public_api_and_default_table(plant):
     assert all(c.kc <= 4.0 for c in rec.candidates)
     with pytest.raises(ValueError, match="design= or both kp= and tp="):
         recommend_pi(plant, kp=KP, dt_s=DT, target_deg=30.0, duration_s=20.0)
+
+
+def test_an_empty_table_is_named_as_the_reason_not_the_replays():
+    # delay 0.48 s against Tp 0.34 s: every grid point needs more than 90 deg of phase lead
+    from pipeline.design.pi import design_pi_for
+    from pipeline.design.robust import recommend_pi_robust
+    from pipeline.identify.plant import FirstOrderPlant
+
+    lin = FirstOrderPlant(0.46, 0.336, 0.478)
+    empty = design_pi_for(lin)
+    assert not empty.rows and len(empty.excluded) == 60
+    kw = {"dt_s": DT, "target_deg": 30.0, "duration_s": 10.0, "design": empty}
+    rec = recommend_pi(lin.to_tf(DT), **kw)
+    assert rec.kc is None and rec.reason == empty.empty_reason
+    assert "no row: all 60 grid points are excluded (MF=45, wc*Tp=1.5: the zero" in rec.reason
+    robust = recommend_pi_robust([lin], **kw)
+    assert robust.kc is None and robust.reason == empty.empty_reason
+    assert design_pi_for(FirstOrderPlant(0.46, 2.0, 0.478)).empty_reason is None
