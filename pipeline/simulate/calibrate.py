@@ -22,7 +22,9 @@ population per leg, all legs' populations integrated side by side in one batch, 
 started from the best of a log-uniform draw across the bounds (``--explore``).
 
 The loss per trial is a soft-L1 (``2 (sqrt(1 + z^2) - 1)``) of each metric's scaled residual
-(:data:`SCALES`), a fixed penalty when the source reached the target and the twin does not, the
+(:data:`SCALES`), a fixed penalty when the source reached the target and the twin does not, a
+penalty when the loop linearised at the target cannot settle where the source settled
+(:func:`loop_decay_per_s`, :func:`loop_penalty`), the
 same soft-L1 on each correlation factor, and a weak log-normal prior around the start values.
 The search ranks candidates by that loss plus a search aid (:func:`reach_shaping`) that is not
 part of the reported loss.
@@ -51,7 +53,8 @@ from pipeline.simulate.stimulator import CONTROL_LAWS, law_gains
 from pipeline.simulate.twin import TWIN_FIXED, TWIN_PARAMS, TWIN_RAMP_S, leg_key, twin_leg
 
 __all__ = ["SourceTrial", "source_trials", "source_pairs", "surrogate_run", "surrogate_metrics",
-           "trial_loss", "pair_loss", "calibrate", "full_path_loss", "SCALES", "BOUNDS", "main"]
+           "trial_loss", "pair_loss", "loop_decay_per_s", "loop_penalty", "calibrate",
+           "full_path_loss", "SCALES", "BOUNDS", "main"]
 
 SUR_DT_S = 0.0125
 #: Seed of the surrogate's fixed force-fluctuation realisations (:func:`surrogate_force_noise`).
@@ -84,6 +87,15 @@ FALL_PENALTY = 10.0
 #: given): without it an oscillating leg pays only the capped settling residual (about 4), and
 #: the search trades settling away (sustained oscillations of +-8 deg on V02 in a trial run).
 UNSETTLED_PENALTY = 10.0
+#: Where the source settled, the twin's loop linearised at the target (:func:`loop_decay_per_s`)
+#: must let its slowest oscillating mode decay by LOOP_E_FOLDS e-folds within the source's
+#: settling time; short of that it pays up to LOOP_PENALTY, in proportion (all of it when the loop
+#: is unstable there). Without it the search settles for legs whose loops are unstable at the
+#: operating point and hold the target only inside a limit cycle bounded by the recruitment
+#: curve's saturation: 21 of the 46 trials of the fourth calibration round (ISA), wobbling
+#: 2-8 deg for the whole trial where the source settled in 1-15 s.
+LOOP_E_FOLDS = 2.0
+LOOP_PENALTY = 40.0
 #: Search aid on the surrogate only (:func:`reach_shaping`, not part of the scored loss): loss
 #: units per degree by which a trial's peak stays below target + REACH_MARGIN_DEG, and per volt
 #: by which its voltage rise stays below RISE_MARGIN_VPP where the source's rose. The fixed
@@ -91,7 +103,7 @@ UNSETTLED_PENALTY = 10.0
 #: direction out of a tangential approach; the margins keep the surrogate's crossings and rises
 #: clear of the full simulator's force fluctuation and skin-scale draws.
 REACH_SLOPE_PER_DEG = 10.0
-REACH_MARGIN_DEG = 0.3
+REACH_MARGIN_DEG = 1.0
 RISE_SLOPE_PER_V = 2.0
 RISE_MARGIN_VPP = 1.0
 #: ... and per degree by which the angle strays beyond the settling band over the last
@@ -313,6 +325,86 @@ def surrogate_run(cols: dict, law: str, force_noise: np.ndarray | None = None,
     return angle, out
 
 
+def loop_decay_per_s(cols: dict, law: str) -> np.ndarray:
+    """Decay rate of the slowest oscillating or unstable mode of each trial's loop at its target, 1/s.
+
+    The leg is linearised at ``target_deg`` above rest with the trial's start fatigue ``f0``
+    (the equilibrium voltage solved on the recruitment curve, its slope, the shank's stiffness
+    and damping there, as :func:`pipeline.simulate.leg.linearise` does for one leg); the loop is
+    that plant, the physiological delay plus the mean stimulator latency plus half a log period
+    (the controller's hold) as a (2, 2) Pade approximant, and the law's PI
+    (:func:`pipeline.simulate.stimulator.law_gains`). Returned is ``-max Re(p)`` over the
+    closed-loop poles that oscillate or lie in the right half plane: negative for a loop that is
+    unstable at its operating point (its trial can only hold the target inside a limit cycle
+    that the recruitment curve's saturation bounds), small for one that rings; real stable poles
+    are left out (the slow pole beside the PI zero carries little of the response). NaN where the
+    leg cannot hold the target below saturation.
+
+    Parameters
+    ----------
+    cols : dict of ndarray, each of shape (n,)
+        :func:`surrogate_run`'s columns (leg parameters, ``kc, tc, target_deg, ratio, ts_s, f0``).
+    law : str
+        Control law.
+    """
+    from pipeline.simulate.leg import static_torque_nm
+
+    leg = twin_leg(START)  # the surrogate's fixed anthropometry and elasticity
+    rest = rest_angle_rad(leg)
+    th = rest + np.radians(cols["target_deg"])
+    need = static_torque_nm(th, leg)
+    ex = np.exp(-leg.e_per_rad * th)
+    stiff = (leg.mgl_nm * np.cos(th)
+             + leg.lam_eff_nm * ex * (1.0 - leg.e_per_rad * (th + math.pi / 2 - leg.varpi_rad)))
+    m = cols["m_max_nm"] * cols["f0"]
+    v_th, span = cols["v_th_vpp"], cols["v_span_vpp"]
+    c_ham = TWIN_FIXED["c_ham_nm_per_vpp"] * cols["ratio"]
+
+    def resid(v):
+        x = np.clip((v - v_th) / span, 0.0, 1.0)
+        return m * x * x * (3.0 - 2.0 * x) - c_ham * v - need
+
+    lo, hi = v_th.copy(), v_th + span
+    reachable = resid(hi) >= 0
+    for _ in range(50):  # bisection: the active torque rises monotonically on [v_th, v_sat]
+        mid = 0.5 * (lo + hi)
+        up = resid(mid) < 0
+        lo, hi = np.where(up, mid, lo), np.where(up, hi, mid)
+    v_eq = 0.5 * (lo + hi)
+    x = np.clip((v_eq - v_th) / span, 0.0, 1.0)
+    gain = np.degrees(m * 6.0 * x * (1.0 - x) / span - c_ham)  # deg.N m/rad per Vpp / (N m/rad)
+    damp = cols["b_nms"] + TWIN_FIXED["b_cc_s_per_rad"] * c_ham * v_eq
+    tau = cols["tau_act_s"]
+    d = cols["emd_s"] + LATENCY_MEAN_S + 0.5 * cols["ts_s"]
+    ki, kp, _b = law_gains(cols["kc"], cols["tc"], law)
+    n = d.shape[0]
+    # polynomials in s, highest power first, one row per column
+    pade_num = np.stack([d * d / 12.0, -d / 2.0, np.ones(n)], axis=1)
+    pade_den = np.stack([d * d / 12.0, d / 2.0, np.ones(n)], axis=1)
+    act = np.stack([tau, np.ones(n)], axis=1)
+    shank = np.stack([np.full(n, leg.j_kgm2), damp, stiff], axis=1)
+    integ = np.stack([np.ones(n), np.zeros(n)], axis=1)
+    ctrl = np.stack([kp * np.ones(n), ki * np.ones(n)], axis=1)
+
+    def mul(a, b):
+        out = np.zeros((n, a.shape[1] + b.shape[1] - 1))
+        for i in range(a.shape[1]):
+            out[:, i:i + b.shape[1]] += a[:, i:i + 1] * b
+        return out
+
+    open_den = mul(mul(mul(integ, act), shank), pade_den)  # degree 6
+    loop_num = mul(ctrl, pade_num) * gain[:, None]  # degree 3
+    char = open_den.copy()
+    char[:, -loop_num.shape[1]:] += loop_num
+    comp = np.zeros((n, 6, 6))
+    comp[:, 0, :] = -char[:, 1:] / char[:, :1]
+    comp[:, np.arange(1, 6), np.arange(5)] = 1.0
+    poles = np.linalg.eigvals(comp)
+    counted = (np.abs(poles.imag) > 1e-9) | (poles.real > 0)
+    worst = np.where(counted, poles.real, -np.inf).max(axis=1)
+    return np.where(reachable, -worst, np.nan)
+
+
 def _first_up(t, y, level, valid):
     """Interpolated first time y >= level within the valid rows (NaN if never), per column."""
     hit = (y >= (level[None, :] if np.ndim(level) else level)) & valid
@@ -426,7 +518,25 @@ def trial_loss(sim: dict, src: dict) -> np.ndarray:
     unsettled = (np.isfinite(src["settling_s"]) & np.isfinite(sim["ppm_s"])
                  & ~np.isfinite(sim["settling_s"]))
     return (total + np.where(missed, MISS_PENALTY, 0.0) + np.where(falls, FALL_PENALTY, 0.0)
-            + np.where(unsettled, UNSETTLED_PENALTY, 0.0))
+            + np.where(unsettled, UNSETTLED_PENALTY, 0.0)
+            + loop_penalty(sim["loop_decay_per_s"], src["settling_s"]))
+
+
+def loop_penalty(decay_per_s, source_settling_s) -> np.ndarray:
+    """Penalty for a loop that cannot settle where the source did (:data:`LOOP_E_FOLDS`).
+
+    ``LOOP_PENALTY * clip(1 - decay * TA / LOOP_E_FOLDS, 0, 1)`` where the source gives a settling
+    time TA; all of ``LOOP_PENALTY`` there when the leg cannot hold the target at all (decay NaN:
+    such a leg crosses the target only on its way up or on the force fluctuation's peaks, and a
+    search without this term found legs just too weak to hold it, whose loops have no gain at
+    the saturated operating point); zero where the source did not settle.
+    """
+    decay = np.asarray(decay_per_s, float)
+    ta = np.asarray(source_settling_s, float)
+    held = np.isfinite(decay)
+    folds = np.where(held, decay, 0.0) * np.where(np.isfinite(ta), ta, 0.0)
+    short = np.where(held, np.clip(1.0 - folds / LOOP_E_FOLDS, 0.0, 1.0), 1.0)
+    return np.where(np.isfinite(ta), LOOP_PENALTY * short, 0.0)
 
 
 def reach_shaping(sim: dict, src: dict, target_deg) -> np.ndarray:
@@ -531,7 +641,8 @@ class _Problem:
         groups: dict[tuple, list[int]] = {}
         for i, tr in enumerate(self.trials):
             groups.setdefault((tr.ts_s, tr.stim_s > 35.0), []).append(i)
-        metrics = {m: np.full((n_tr, pop), np.nan) for m in (*METRICS, "peak_deg", "stray_deg")}
+        metrics = {m: np.full((n_tr, pop), np.nan)
+                   for m in (*METRICS, "peak_deg", "stray_deg", "loop_decay_per_s")}
         series = {}
         for (ts, _long), rows in groups.items():
             sel = np.array(rows)
@@ -550,6 +661,7 @@ class _Problem:
                               for i in rows], axis=1)
             angle, out = surrogate_run(cols, self.law, noise, gonio)
             m = surrogate_metrics(angle, out, cols)
+            m["loop_decay_per_s"] = loop_decay_per_s(cols, self.law)
             for name in metrics:
                 metrics[name][sel] = m[name].reshape(sel.size, pop)
             n_post = round(POST_STIM_S / ts)
@@ -706,6 +818,15 @@ def recorded_series(folder: Path) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     return out
 
 
+def _trial_cols(trials: list[SourceTrial], legs: dict, f0) -> dict:
+    """:func:`loop_decay_per_s`' columns of ``trials`` on ``legs`` (key -> params), one per trial."""
+    cols = {k: np.array([float(legs[t.leg][k]) for t in trials]) for k in TWIN_PARAMS}
+    for name in ("kc", "tc", "target_deg", "ratio", "ts_s"):
+        cols[name] = np.array([float(getattr(t, name)) for t in trials])
+    cols["f0"] = np.asarray(f0, float)
+    return cols
+
+
 def full_path_loss(law: str, legs: dict, *, seed: int = 0) -> dict:
     """Score ``legs`` under ``law`` through the real simulator (the loss per leg).
 
@@ -725,14 +846,18 @@ def full_path_loss(law: str, legs: dict, *, seed: int = 0) -> dict:
             for t in json.loads((f / "truth.json").read_text())["trials"]:
                 if t["kind"] == "closed_loop":
                     sim[t["source_test"]] = {**t["metrics"],
-                                             "delta_v_measured_vpp": t["measured"]["delta_v_vpp"]}
+                                             "delta_v_measured_vpp": t["measured"]["delta_v_vpp"],
+                                             "fatigue_start": t["fatigue_start"]}
             series.update(recorded_series(f))
     trials = source_trials()
     out = dict.fromkeys(sorted({t.leg for t in trials}), 0.0)
     metrics, rs = {}, {}
-    for t in trials:
+    decay = loop_decay_per_s(_trial_cols(trials, legs, [sim[t.test]["fatigue_start"]
+                                                          for t in trials]), law)
+    for i, t in enumerate(trials):
         m = {k: _num(sim[t.test]["delta_v_measured_vpp" if k == "delta_v_vpp" else k])
              for k in METRICS}
+        m["loop_decay_per_s"] = float(decay[i])
         metrics[t.test] = m
         out[t.leg] += float(trial_loss({k: np.array(v) for k, v in m.items()},
                                        {k: np.array(v) for k, v in t.source.items()}))
@@ -858,6 +983,8 @@ def main(argv=None) -> int:
         "fitted": list(TWIN_PARAMS), "fixed": TWIN_FIXED, "ramp_s": TWIN_RAMP_S,
         "loss": {"scales": SCALES, "miss_penalty": MISS_PENALTY, "fall_penalty": FALL_PENALTY,
                  "unsettled_penalty": UNSETTLED_PENALTY,
+                 "loop": {"e_folds": LOOP_E_FOLDS, "penalty": LOOP_PENALTY,
+                          "latency_s": LATENCY_MEAN_S, "pade_order": 2},
                  "search_aid": {"reach_per_deg": REACH_SLOPE_PER_DEG,
                                 "reach_margin_deg": REACH_MARGIN_DEG,
                                 "rise_per_v": RISE_SLOPE_PER_V, "rise_margin_vpp": RISE_MARGIN_VPP,

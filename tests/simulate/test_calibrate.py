@@ -70,7 +70,8 @@ def test_twin_data_has_every_leg_under_every_law():
 
 def test_loss_is_zero_at_the_source_and_robust():
     src = {"emd_s": np.array(1.0), "ppm_s": np.array(3.0), "overshoot_first_peak_deg": np.array(2.0),
-           "settling_s": np.array(6.0), "delta_v_vpp": np.array(10.0)}
+           "settling_s": np.array(6.0), "delta_v_vpp": np.array(10.0),
+           "loop_decay_per_s": np.array(1.0)}  # 6 e-folds within the source's settling time
     assert float(cal.trial_loss(src, src)) == 0.0
     near = dict(src, emd_s=np.array(1.0 + cal.SCALES["emd_s"]))
     far = dict(src, emd_s=np.array(1.0 + 100 * cal.SCALES["emd_s"]))
@@ -83,6 +84,53 @@ def test_loss_is_zero_at_the_source_and_robust():
     unsettled = dict(src, settling_s=np.array(np.nan))
     assert float(cal.trial_loss(unsettled, src)) == pytest.approx(
         cal.UNSETTLED_PENALTY + 2 * (np.sqrt(10) - 1))
+
+
+def test_loop_penalty_charges_a_loop_that_cannot_settle_where_the_source_did():
+    ta = np.array([6.0, 6.0, 6.0, 6.0, np.nan, 6.0])
+    # decays by LOOP_E_FOLDS within TA (none), by half of it, not at all, unstable, source
+    # never settled, the leg cannot hold the target (NaN: it cannot settle there either)
+    decay = np.array([cal.LOOP_E_FOLDS / 6.0, cal.LOOP_E_FOLDS / 12.0, 0.0, -0.5, -0.5, np.nan])
+    np.testing.assert_allclose(cal.loop_penalty(decay, ta),
+                               [0.0, cal.LOOP_PENALTY / 2, cal.LOOP_PENALTY, cal.LOOP_PENALTY,
+                                0.0, cal.LOOP_PENALTY])
+    assert float(cal.loop_penalty(np.nan, np.nan)) == 0.0
+
+
+@pytest.mark.parametrize("law", CONTROL_LAWS)
+def test_loop_decay_matches_python_control_on_the_linearised_leg(law):
+    """The batched closed-loop poles against python-control on :func:`linearise`'s plant."""
+    import control as ct
+
+    from pipeline.simulate.leg import linearise
+    from pipeline.simulate.stimulator import law_gains
+
+    s = ct.tf("s")
+    # every fourth source trial on its fitted leg, and again on that leg with a recruitment
+    # three times as steep (a loop gain three times as high): stable, ringing and unstable loops
+    trials = cal.source_trials()[::4]
+    fitted = twin_legs(law)
+    steep = {k: {**v, "v_span_vpp": v["v_span_vpp"] / 3} for k, v in fitted.items()}
+    f0 = np.linspace(1.0, 0.8, len(trials))
+    got = np.concatenate([cal.loop_decay_per_s(cal._trial_cols(trials, legs, f0), law)
+                          for legs in (fitted, steep)])
+    signs = set()
+    for i, (tr, legs) in enumerate([(t, lg) for lg in (fitted, steep) for t in trials]):
+        leg = twin_leg(legs[tr.leg])
+        lin = linearise(leg, tr.target_deg, fatigue=f0[i % len(trials)], ham_ratio=tr.ratio)
+        if not np.isfinite(lin.v_eq_vpp):  # the leg cannot hold the target
+            assert np.isnan(got[i]), (law, tr.test)
+            continue
+        num, den = ct.pade(lin.delay_s + cal.LATENCY_MEAN_S + tr.ts_s / 2, 2)
+        wn, z = lin.wn_rad_s, lin.zeta
+        plant = lin.kp_deg_per_v * ct.tf(num, den) / ((lin.tp_s * s + 1)
+                                                      * (s**2 / wn**2 + 2 * z * s / wn + 1))
+        ki, kp, _b = law_gains(tr.kc, tr.tc, law)
+        poles = ct.feedback((kp + ki / s) * plant, 1).poles()
+        want = -poles[(np.abs(poles.imag) > 1e-9) | (poles.real > 0)].real.max()
+        assert got[i] == pytest.approx(want, rel=1e-6, abs=1e-9), (law, tr.test)
+        signs.add(bool(want > 0))
+    assert signs == {True, False}  # the rows hold both stable and unstable loops
 
 
 def test_search_aid_slopes_towards_the_target_a_rise_and_settling():
@@ -156,3 +204,4 @@ def test_surrogate_follows_the_full_simulator(tmp_path):
     # session's median follows.
     ppm, peak, rise = np.median(diffs, axis=0)
     assert ppm <= 0.1 and peak <= 1.0 and rise <= 10.0, diffs
+
