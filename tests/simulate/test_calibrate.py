@@ -205,3 +205,20 @@ def test_surrogate_follows_the_full_simulator(tmp_path):
     ppm, peak, rise = np.median(diffs, axis=0)
     assert ppm <= 0.1 and peak <= 1.0 and rise <= 10.0, diffs
 
+
+#: Trials of the shipped default twin whose loop, linearised at the target, cannot settle where
+#: the source settled (unstable, ringing short of LOOP_E_FOLDS, or unable to hold the target), and
+#: the ceiling on them (docs/simulation.md, "The fifth round"; the fourth round had 34, 21 of them
+#: unstable).
+LOOP_SHORT_CEILING = 8
+
+
+def test_default_twin_loops_can_settle_where_the_source_settled():
+    law = twin_default_law()
+    trials = cal.source_trials()
+    settled = [i for i, t in enumerate(trials) if np.isfinite(t.source["settling_s"])]
+    f0 = np.ones(len(trials))  # a fresh leg: fatigue only lowers the loop gain
+    decay = cal.loop_decay_per_s(cal._trial_cols(trials, twin_legs(law), f0), law)
+    short = [trials[i].test for i in settled
+             if not decay[i] * trials[i].source["settling_s"] >= cal.LOOP_E_FOLDS]
+    assert len(short) <= LOOP_SHORT_CEILING, short
