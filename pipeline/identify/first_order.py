@@ -29,8 +29,9 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import optimize, signal
+from scipy import signal
 
+from .lsq import least_squares
 from .plant import FirstOrderPlant
 from .validation import fit_percent
 
@@ -402,9 +403,8 @@ def fit_first_order(t_s, u_vpp, y_deg, *, delay_bounds_s=(0.0, 2.0), tp_bounds_s
         def resid(p):
             return simulate_first_order(u, p[0], p[1], p[2], dt) - y
 
-        res = optimize.least_squares(resid, x0, bounds=([-np.inf, lo_tp, lo_d],
-                                                         [np.inf, hi_tp, hi_d_eff]),
-                                     method="trf", x_scale="jac", diff_step=1e-6)
+        res = least_squares(resid, x0, bounds=([-np.inf, lo_tp, lo_d], [np.inf, hi_tp, hi_d_eff]),
+                            method="trf", x_scale="jac", rel_step=1e-6)
         kp, tp, delay = (float(v) for v in res.x)
         success, message = bool(res.success), str(res.message)
         v = fit_percent(y, y + res.fun)

@@ -35,7 +35,7 @@ import numpy as np
 from scipy import linalg, signal
 
 __all__ = ["ArxPlant", "FirstOrderPlant", "HammersteinPlant", "Linearisation", "Plant",
-           "RecruitmentPlant", "SecondOrderPlant", "zoh_delay_filter"]
+           "RecruitmentPlant", "SecondOrderPlant", "recruitment_curve", "zoh_delay_filter"]
 
 
 def zoh_delay_filter(a_mat, b_vec, c_vec, delay_s: float, dt_s: float):
@@ -796,9 +796,31 @@ class RecruitmentPlant(HammersteinPlant):
 
     def effective_input(self, u_vpp) -> np.ndarray:
         """Apply the recruitment curve ``(sat - th) s((u - th)/(sat - th))``, Vpp."""
-        span = self.saturation_vpp - self.threshold_vpp
-        x = np.clip((np.asarray(u_vpp, dtype=float) - self.threshold_vpp) / span, 0.0, 1.0)
-        return span * x * x * (3.0 - 2.0 * x)
+        return recruitment_curve(u_vpp, self.threshold_vpp, self.saturation_vpp)
+
+
+def recruitment_curve(u_vpp, threshold_vpp, saturation_vpp) -> np.ndarray:
+    """``(sat - th) s((u - th)/(sat - th))``, the cubic smoothstep ``s`` clipped to [0, 1], Vpp.
+
+    :class:`RecruitmentPlant`'s static curve; broadcasts (arrays of thresholds and saturations
+    evaluate many curves at once, as the fit's starting grid and the batch simulator do).
+
+    Parameters
+    ----------
+    u_vpp : array_like
+        Input amplitude, Vpp.
+    threshold_vpp, saturation_vpp : float or array_like
+        The curve's ends, Vpp (``saturation > threshold``).
+
+    Returns
+    -------
+    ndarray
+        The curve's output, Vpp (0 below the threshold, ``sat - th`` above the saturation).
+    """
+    th = np.asarray(threshold_vpp, dtype=float)
+    span = np.asarray(saturation_vpp, dtype=float) - th
+    x = np.clip((np.asarray(u_vpp, dtype=float) - th) / span, 0.0, 1.0)
+    return span * x * x * (3.0 - 2.0 * x)
 
     def to_dict(self) -> dict:
         """Plain-JSON form: the linear part's fields, both ends of the curve with SEs."""

@@ -25,7 +25,9 @@ stimulation time (minutes, ``u > u_on_vpp``) accumulated through the session up 
 (``Experiment.stim_before_s`` carries it from trial to trial). Fatigue acts on the muscle force,
 before the limb's dynamics, so the scaling is on the input side.
 
-Least squares (``scipy.optimize.least_squares``, trust region within bounds) starts from a grid;
+Least squares (``scipy.optimize.least_squares``, trust region within bounds, through
+:func:`pipeline.identify.lsq.least_squares`: a difference step that does not vanish at a
+parameter near 0) starts from a grid;
 the parameter covariance is ``sigma^2 (J^T J)^-1`` from the Jacobian at the optimum.
 """
 
@@ -35,9 +37,10 @@ import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy import optimize, signal
+from scipy import signal
 
 from .arx import _ONE_BLAS_THREAD
+from .lsq import least_squares
 from .plant import (
     FirstOrderPlant,
     HammersteinPlant,
@@ -45,6 +48,7 @@ from .plant import (
     RecruitmentPlant,
     SecondOrderPlant,
     ThirdOrderPlant,
+    recruitment_curve,
 )
 from .validation import fit_percent
 
@@ -365,20 +369,34 @@ def _start(model, linear, exps, lo, hi, p, start):
     if start is not None:
         x0 = np.asarray(start, dtype=float)
     else:
+        # The recruitment curve's dynamics start from the step trials alone when there are any:
+        # a static curve maps a one-level input to another one-level input, so a step's shape is
+        # the linear part's whatever the curve. A linear fit through a steep curve on every trial
+        # (the curve's slope changing along the closed-loop ones) came out with the delay at 0
+        # and Tp twice the truth, from where the fit kept a threshold at 0 Vpp.
+        lin_exps = exps
+        if model == "recruitment":
+            lin_exps = [e for e in exps if _one_level(e.u_vpp)] or exps
         # the first-order grid on the first order's own bounds (Tp, delay), whatever the model
-        fo_lo, fo_hi = _bounds("first_order", "first_order", exps, dict(p, drift=False))
-        x0 = _grid_first_order(exps, fo_lo, fo_hi, p)
+        fo_lo, fo_hi = _bounds("first_order", "first_order", lin_exps, dict(p, drift=False))
+        x0 = _grid_first_order(lin_exps, fo_lo, fo_hi, p)
         if linear == "second_order":
-            x0 = _grid_second_order(x0, exps, lo, hi)
+            x0 = _grid_second_order(x0, lin_exps, lo, hi)
         elif linear == "third_order":
-            x0 = _grid_third_order(x0, exps, lo, hi)
+            x0 = _grid_third_order(x0, lin_exps, lo, hi)
         if model in NONLINEAR:
             x0 = _threshold_start(x0, linear, exps, hi, p)
         if model == "recruitment":
-            x0 = _saturation_start(x0, linear, exps, lo, hi)
+            x0 = _curve_start(x0, linear, exps, lo, hi, p)
     if p["drift"] and x0.size < lo.size:
         x0 = np.append(x0, 0.0)
     return np.clip(x0, lo, hi)
+
+
+def _one_level(u_vpp: np.ndarray) -> bool:
+    """Return True for a step: the input takes one nonzero value (and is zero elsewhere)."""
+    on = u_vpp[u_vpp != 0.0]
+    return on.size > 0 and bool(np.all(on == on[0]))
 
 
 def _threshold_start(lin_theta, linear, exps, hi, p):
@@ -397,26 +415,45 @@ def _threshold_start(lin_theta, linear, exps, hi, p):
     return best[1] if best[1] is not None else np.append(lin_theta, 0.0)
 
 
-def _saturation_start(theta, linear, exps, lo, hi):
-    """Start the recruitment curve: the dead zone's threshold, a saturation from a grid.
+def _curve_start(theta, linear, exps, lo, hi, p):
+    """Start the recruitment curve from a (threshold, saturation) grid.
 
-    Each candidate saturation (1.5, 2, 3 and 5 times the largest input, within bounds) keeps the
-    linear dynamics and the threshold, with the gain solved in closed form.
+    The linear dynamics stay those of ``theta`` (the dead-zone start) and the gain is solved in
+    closed form for every candidate. Thresholds: the dead zone's and every ``threshold_grid_vpp``
+    from 0 to its bound (a smooth curve starts rising where a dead zone fitted to it does not, so
+    the dead zone's threshold alone is a poor start). Saturations for each threshold: a quarter,
+    half, three quarters and all of the way from it to the largest input (a steep curve, full
+    recruitment inside the trials' range), then 1.5, 2, 3 and 5 times the largest input (a
+    curve the trials climb only partly), within bounds. With only the latter four and the dead
+    zone's threshold, 3 of 100 steep synthetic curves (span 25-80 Vpp) ended with the threshold
+    at 0 Vpp and 5-7 fit points lost.
     """
     nl = len(_linear_names(linear))
     lin = _build(linear, linear, np.concatenate([[1.0], theta[1:nl]]), None)
-    th = float(theta[nl])
     u_max = max(float(np.max(e.u_vpp)) for e in exps)
-    yy = sum(float(e.y_deg @ e.y_deg) for e in exps)
-    best = (math.inf, None)
-    for c in (1.5, 2.0, 3.0, 5.0):
-        sat = float(np.clip(c * u_max, max(lo[-1], th + 1.0), hi[-1]))
-        sims = simulate_experiments(RecruitmentPlant(lin, th, saturation_vpp=sat), exps)
-        gg = sum(float(g @ g) for g in sims)
-        gy = sum(float(g @ e.y_deg) for g, e in zip(sims, exps, strict=True))
-        if gg > 0 and yy - gy * gy / gg < best[0]:
-            best = (yy - gy * gy / gg, np.concatenate([[gy / gg], theta[1:nl], [th, sat]]))
-    return best[1] if best[1] is not None else np.append(theta, max(2.0 * u_max, th + 1.0))
+    ths = np.unique(np.append(np.arange(0.0, hi[nl] + 1e-9, p["threshold_grid_vpp"]), theta[nl]))
+    th = np.repeat(ths, 8)
+    sat = np.concatenate([np.outer(u_max - ths, [0.25, 0.5, 0.75, 1.0]) + ths[:, None],
+                          np.broadcast_to(u_max * np.array([1.5, 2.0, 3.0, 5.0]), (ths.size, 4))],
+                         axis=1).ravel()
+    sat = np.clip(sat, np.maximum(lo[-1], th + 1.0), hi[-1])
+    # every candidate's curve output at once, one filter call per experiment (same dynamics)
+    gg = np.zeros(th.size)
+    gy = np.zeros(th.size)
+    filters = {}
+    for e in exps:
+        key = round(e.dt_s, 12)
+        if key not in filters:
+            filters[key] = lin.filter(e.dt_s)
+        g = signal.lfilter(*filters[key], recruitment_curve(e.u_vpp, th[:, None], sat[:, None]),
+                           axis=1)
+        gg += np.einsum("ij,ij->i", g, g)
+        gy += g @ e.y_deg
+    rss = np.where(gg > 0, -gy * gy / np.where(gg > 0, gg, 1.0), np.inf)
+    i = int(np.argmin(rss))
+    if not np.isfinite(rss[i]):
+        return np.append(theta, max(2.0 * u_max, theta[nl] + 1.0))
+    return np.concatenate([[gy[i] / gg[i]], theta[1:nl], [th[i], sat[i]]])
 
 
 def _fit_params(model, linear, drift, **kw) -> dict:
@@ -528,8 +565,8 @@ def fit_pooled(experiments, model: str = "first_order", *, linear: str = "first_
     names += ["saturation_vpp"] if model == "recruitment" else []
     names += ["gain_trend_per_min"] if p["drift"] else []
     x0 = _start(model, linear, exps, lo, hi, p, start)
-    res = optimize.least_squares(_residuals, x0, bounds=(lo, hi), method="trf", x_scale="jac",
-                                 diff_step=1e-6, args=(model, linear, exps, y_all, p))
+    res = least_squares(_residuals, x0, bounds=(lo, hi), method="trf", x_scale="jac",
+                        rel_step=1e-6, args=(model, linear, exps, y_all, p))
     theta = res.x
     dof = n - theta.size
     sigma2 = 2.0 * res.cost / dof if dof > 0 else math.nan

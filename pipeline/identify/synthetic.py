@@ -18,7 +18,7 @@ import numpy as np
 
 from pipeline.constants import DEFAULT_MAX_VPP
 
-from .plant import HammersteinPlant, Plant
+from .plant import HammersteinPlant, Plant, RecruitmentPlant, recruitment_curve
 from .pooled import Experiment
 
 __all__ = ["NOISE_SD_DEG", "QUANT_DEG", "simulate_sessions"]
@@ -38,10 +38,24 @@ def _filters(plants, dt_s):
 
 
 def _nonlinearity(plants):
-    th = np.array([p.threshold_vpp if isinstance(p, HammersteinPlant) else 0.0 for p in plants])
-    sat = np.array([p.saturation_vpp if isinstance(p, HammersteinPlant) and p.saturation_vpp
-                    else np.inf for p in plants])
-    return lambda u: np.maximum(np.minimum(u, sat) - th, 0.0)
+    """Every plant's static input curve, vectorised over the batch (each plant's own kind).
+
+    The dead zone ``max(min(u, sat) - th, 0)`` of a :class:`HammersteinPlant`,
+    :func:`recruitment_curve` for a :class:`RecruitmentPlant`, the identity for a linear plant:
+    the curves of their ``effective_input``.
+    """
+    ham = [isinstance(p, HammersteinPlant) for p in plants]
+    th = np.array([p.threshold_vpp if h else 0.0 for p, h in zip(plants, ham, strict=True)])
+    sat = np.array([p.saturation_vpp if h and p.saturation_vpp is not None else np.inf
+                    for p, h in zip(plants, ham, strict=True)])
+    smooth = np.array([isinstance(p, RecruitmentPlant) for p in plants])
+    sat_smooth = np.where(smooth, sat, th + 1.0)
+
+    def curve(u):
+        dead = np.maximum(np.minimum(u, sat) - th, 0.0)
+        return np.where(smooth, recruitment_curve(u, th, sat_smooth), dead)
+
+    return curve
 
 
 def _run(plants, b, a, law, n, pre, stim, clock0, rng, dt_s, drift, noise_sd, quant, max_vpp):
@@ -84,7 +98,8 @@ def simulate_sessions(plants: list[Plant], *, dt_s: float = 0.05, seed: int = 0,
     Parameters
     ----------
     plants : list of Plant
-        Continuous plants (first/second order, or Hammerstein on either), one per session.
+        Continuous plants (first, second or third order, or a dead-zone or recruitment-curve
+        Hammerstein plant on one of them), one per session.
     dt_s : float, default 0.05
         Log period, s.
     seed : int, default 0
