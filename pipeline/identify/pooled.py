@@ -387,7 +387,7 @@ def _start(model, linear, exps, lo, hi, p, start):
         if model in NONLINEAR:
             x0 = _threshold_start(x0, linear, exps, hi, p)
         if model == "recruitment":
-            x0 = _curve_start(x0, linear, exps, lo, hi, p)
+            x0 = _curve_start(x0, linear, exps, lo, hi)
     if p["drift"] and x0.size < lo.size:
         x0 = np.append(x0, 0.0)
     return np.clip(x0, lo, hi)
@@ -415,45 +415,37 @@ def _threshold_start(lin_theta, linear, exps, hi, p):
     return best[1] if best[1] is not None else np.append(lin_theta, 0.0)
 
 
-def _curve_start(theta, linear, exps, lo, hi, p):
-    """Start the recruitment curve from a (threshold, saturation) grid.
+def _curve_start(theta, linear, exps, lo, hi):
+    """Start the recruitment curve: the dead zone's threshold, a saturation from a grid.
 
-    The linear dynamics stay those of ``theta`` (the dead-zone start) and the gain is solved in
-    closed form for every candidate. Thresholds: the dead zone's and every ``threshold_grid_vpp``
-    from 0 to its bound (a smooth curve starts rising where a dead zone fitted to it does not, so
-    the dead zone's threshold alone is a poor start). Saturations for each threshold: a quarter,
-    half, three quarters and all of the way from it to the largest input (a steep curve, full
-    recruitment inside the trials' range), then 1.5, 2, 3 and 5 times the largest input (a
-    curve the trials climb only partly), within bounds. With only the latter four and the dead
-    zone's threshold, 3 of 100 steep synthetic curves (span 25-80 Vpp) ended with the threshold
-    at 0 Vpp and 5-7 fit points lost.
+    Each candidate saturation (1.5, 2, 3 and 5 times the largest input, within bounds) keeps the
+    linear dynamics and the threshold, with the gain solved in closed form; every candidate's
+    curve output is filtered in one call per experiment. Saturations inside the trials' input
+    range (with a threshold grid) were tried and are not used: the steep synthetic curves they
+    were for are recovered once the dynamics start from the step trials (100 of 100, spans 25-80
+    Vpp), and on the simulated elbow session E02 they found a curve saturating at 54.7 Vpp that
+    tops out at 43.3 deg where a trial held 47 deg (a saturation standing in for the fatigue).
     """
     nl = len(_linear_names(linear))
     lin = _build(linear, linear, np.concatenate([[1.0], theta[1:nl]]), None)
+    th = float(theta[nl])
     u_max = max(float(np.max(e.u_vpp)) for e in exps)
-    ths = np.unique(np.append(np.arange(0.0, hi[nl] + 1e-9, p["threshold_grid_vpp"]), theta[nl]))
-    th = np.repeat(ths, 8)
-    sat = np.concatenate([np.outer(u_max - ths, [0.25, 0.5, 0.75, 1.0]) + ths[:, None],
-                          np.broadcast_to(u_max * np.array([1.5, 2.0, 3.0, 5.0]), (ths.size, 4))],
-                         axis=1).ravel()
-    sat = np.clip(sat, np.maximum(lo[-1], th + 1.0), hi[-1])
-    # every candidate's curve output at once, one filter call per experiment (same dynamics)
-    gg = np.zeros(th.size)
-    gy = np.zeros(th.size)
+    sat = np.clip(u_max * np.array([1.5, 2.0, 3.0, 5.0]), max(lo[-1], th + 1.0), hi[-1])
+    gg = np.zeros(sat.size)
+    gy = np.zeros(sat.size)
     filters = {}
     for e in exps:
         key = round(e.dt_s, 12)
         if key not in filters:
             filters[key] = lin.filter(e.dt_s)
-        g = signal.lfilter(*filters[key], recruitment_curve(e.u_vpp, th[:, None], sat[:, None]),
-                           axis=1)
+        g = signal.lfilter(*filters[key], recruitment_curve(e.u_vpp, th, sat[:, None]), axis=1)
         gg += np.einsum("ij,ij->i", g, g)
         gy += g @ e.y_deg
     rss = np.where(gg > 0, -gy * gy / np.where(gg > 0, gg, 1.0), np.inf)
     i = int(np.argmin(rss))
     if not np.isfinite(rss[i]):
-        return np.append(theta, max(2.0 * u_max, theta[nl] + 1.0))
-    return np.concatenate([[gy[i] / gg[i]], theta[1:nl], [th[i], sat[i]]])
+        return np.append(theta, max(2.0 * u_max, th + 1.0))
+    return np.concatenate([[gy[i] / gg[i]], theta[1:nl], [th, sat[i]]])
 
 
 def _fit_params(model, linear, drift, **kw) -> dict:

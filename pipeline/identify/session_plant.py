@@ -48,7 +48,7 @@ from .pooled import (
 from .validation import fit_percent
 
 __all__ = ["CLASSES", "DriftResult", "SessionIdentification", "SessionPlant", "fit_drift",
-           "held_angle_deg", "identify_session", "select_session_plant"]
+           "identify_session", "select_session_plant"]
 
 #: Candidate classes, simplest first (the order ties are broken in).
 CLASSES = ("first_order", "second_order", "third_order", "arx", "hammerstein", "recruitment")
@@ -147,45 +147,8 @@ def _cv_row(model, exps, fit_kw, arx_kw, linear):
             "reason": None}
 
 
-def held_angle_deg(e, hold_s: float) -> float:
-    """Return the highest angle a trial held for ``hold_s`` (the maximum of its running minimum).
-
-    Parameters
-    ----------
-    e : Experiment
-    hold_s : float
-        Hold length, s.
-
-    Returns
-    -------
-    float
-        Degrees relative to the baseline (the record's minimum when shorter than ``hold_s``).
-    """
-    n = max(1, round(hold_s / e.dt_s))
-    y = e.y_deg
-    if y.size < n:
-        return float(np.min(y))
-    windows = np.lib.stride_tricks.sliding_window_view(y, n)
-    return float(np.max(windows.min(axis=1)))
-
-
-def _static_top_below_held(plant, exps, hold_s) -> str | None:
-    """Say why a plant whose static map tops out below an angle a trial held is implausible."""
-    if not isinstance(plant, HammersteinPlant) or not math.isfinite(plant.curve_max_vpp):
-        return None
-    top = plant.linear.dc_gain * plant.curve_max_vpp
-    held = {e.label: held_angle_deg(e, hold_s) for e in exps}
-    label = max(held, key=held.get)
-    if held[label] <= top:
-        return None
-    return (f"its static curve tops out at {top:.3g} deg (saturation "
-            f"{plant.saturation_vpp:.4g} Vpp), below the {held[label]:.3g} deg trial {label} "
-            f"held for {hold_s:g} s")
-
-
 def select_session_plant(experiments, *, classes=CLASSES, margin_pct: float = 1.0,
-                         fit_kw: dict | None = None, arx_kw: dict | None = None,
-                         hold_s: float = 2.0) -> SessionPlant:
+                         fit_kw: dict | None = None, arx_kw: dict | None = None) -> SessionPlant:
     """Choose the session's model class by held-back trials and fit it on every trial.
 
     Parameters
@@ -200,14 +163,6 @@ def select_session_plant(experiments, *, classes=CLASSES, margin_pct: float = 1.
         Keywords of :func:`pipeline.identify.pooled.fit_pooled` (bounds, saturation).
     arx_kw : dict, optional
         Keywords of :func:`pipeline.identify.delay_arx.select_arx_delay_first`.
-    hold_s : float, default 2.0
-        A class whose static curve tops out (a fitted recruitment saturation) below the highest
-        angle a trial held for this long (:func:`held_angle_deg`) is not chosen, whatever its
-        held-back fit: its row's ``reason`` says so and the next class wins. Such a curve
-        contradicts the trials' steady state: on the simulated elbow session E02 (a dead zone
-        without saturation, fatiguing to 66 % of its gain) a recruitment curve saturating at
-        54.7 Vpp (43.3 deg at most, where trial t01 held 47 deg) scored 7.6 points above the
-        second order, its saturation standing in for the fatigue.
 
     Returns
     -------
@@ -220,7 +175,6 @@ def select_session_plant(experiments, *, classes=CLASSES, margin_pct: float = 1.
     classes = [c for c in CLASSES if c in asked]
     fit_kw, arx_kw = dict(fit_kw or {}), dict(arx_kw or {})
     params = {"classes": classes, "margin_pct": margin_pct, "fit": fit_kw, "arx": arx_kw,
-              "hold_s": hold_s,
               "score": "mean held-back simulation fit percent (leave one trial out)"}
     if len({round(e.dt_s, 12) for e in exps}) > 1 and "arx" in classes:
         classes.remove("arx")
@@ -246,17 +200,9 @@ def select_session_plant(experiments, *, classes=CLASSES, margin_pct: float = 1.
     scored = [r for r in table if r["cv_fit_pct"] is not None]
     if not scored:
         raise ValueError("no model class could be fitted and validated on this session")
-    while True:
-        best = max(r["cv_fit_pct"] for r in scored)
-        chosen = next(r["model"] for r in scored if r["cv_fit_pct"] >= best - margin_pct)
-        plant, fit = _fit_class(chosen, exps, fit_kw, arx_kw, linear)
-        why = _static_top_below_held(plant, exps, hold_s)
-        if why is None or len(scored) == 1:
-            break
-        # a curve that cannot hold what the trials held is out, whatever its fit
-        row = next(r for r in table if r["model"] == chosen)
-        row.update(cv_fit_pct=None, reason=why)
-        scored = [r for r in scored if r is not row]
+    best = max(r["cv_fit_pct"] for r in scored)
+    chosen = next(r["model"] for r in scored if r["cv_fit_pct"] >= best - margin_pct)
+    plant, fit = _fit_class(chosen, exps, fit_kw, arx_kw, linear)
     return SessionPlant(chosen, plant, fit, table,
                         hammerstein_linear=(linear if {"hammerstein", "recruitment"} & set(classes)
                                             else None),

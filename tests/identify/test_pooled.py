@@ -234,20 +234,3 @@ def test_recruitment_curve_recovered_noise_free():
     e = truth.effective_input(u)
     assert e[1] - e[0] < 0.01 and math.isclose((e[3] - e[2]), 1.5, rel_tol=1e-3)
 
-
-def test_held_angle_and_a_curve_that_cannot_hold_it():
-    """The highest angle held for hold_s; a recruitment plant topping out below it is refused."""
-    from pipeline.identify.plant import RecruitmentPlant
-    from pipeline.identify.session_plant import _static_top_below_held, held_angle_deg
-
-    t = np.arange(0.0, 10.0, 0.05)
-    y = np.where((t >= 2.0) & (t < 6.0), 40.0, 0.0) + np.where((t >= 7.0) & (t < 7.5), 60.0, 0.0)
-    e = Experiment(np.where(y > 0, 80.0, 0.0), y, 0.05, label="t01")
-    assert held_angle_deg(e, 2.0) == 40.0  # the 0.5 s spike to 60 deg is not held
-    assert held_angle_deg(e, 0.5) == 60.0
-    low = RecruitmentPlant(FirstOrderPlant(0.5, 1.0, 0.1), 20.0, saturation_vpp=90.0)  # 35 deg
-    why = _static_top_below_held(low, [e], 2.0)
-    assert why is not None and "35 deg" in why and "40 deg trial t01" in why
-    high = RecruitmentPlant(FirstOrderPlant(0.5, 1.0, 0.1), 20.0, saturation_vpp=120.0)  # 50 deg
-    assert _static_top_below_held(high, [e], 2.0) is None
-    assert _static_top_below_held(FirstOrderPlant(0.5, 1.0, 0.1), [e], 2.0) is None
