@@ -424,7 +424,8 @@ def _curve_start(theta, linear, exps, lo, hi):
     range (with a threshold grid) were tried and are not used: the steep synthetic curves they
     were for are recovered once the dynamics start from the step trials (100 of 100, spans 25-80
     Vpp), and on the simulated elbow session E02 they found a curve saturating at 54.7 Vpp that
-    tops out at 43.3 deg where a trial held 47 deg (a saturation standing in for the fatigue).
+    tops out at 43.3 deg where a trial held 47 deg (the saturation probably standing in for the
+    fatigue).
     """
     nl = len(_linear_names(linear))
     lin = _build(linear, linear, np.concatenate([[1.0], theta[1:nl]]), None)
