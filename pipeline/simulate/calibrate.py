@@ -347,32 +347,37 @@ def loop_decay_per_s(cols: dict, law: str) -> np.ndarray:
     law : str
         Control law.
     """
-    from pipeline.simulate.leg import static_torque_nm
+    from pipeline.simulate.leg import (
+        recruitment,
+        recruitment_slope,
+        static_stiffness,
+        static_torque_nm,
+    )
 
     leg = twin_leg(START)  # the surrogate's fixed anthropometry and elasticity
-    rest = rest_angle_rad(leg)
-    th = rest + np.radians(cols["target_deg"])
+    th = rest_angle_rad(leg) + np.radians(cols["target_deg"])
     need = static_torque_nm(th, leg)
-    ex = np.exp(-leg.e_per_rad * th)
-    stiff = (leg.mgl_nm * np.cos(th)
-             + leg.lam_eff_nm * ex * (1.0 - leg.e_per_rad * (th + math.pi / 2 - leg.varpi_rad)))
+    stiff = static_stiffness(th, leg)
     m = cols["m_max_nm"] * cols["f0"]
-    v_th, span = cols["v_th_vpp"], cols["v_span_vpp"]
+    v_th = cols["v_th_vpp"]
+    v_sat = v_th + cols["v_span_vpp"]
     c_ham = TWIN_FIXED["c_ham_nm_per_vpp"] * cols["ratio"]
 
     def resid(v):
-        x = np.clip((v - v_th) / span, 0.0, 1.0)
-        return m * x * x * (3.0 - 2.0 * x) - c_ham * v - need
+        return m * recruitment(v, v_th, v_sat) - c_ham * v - need
 
-    lo, hi = v_th.copy(), v_th + span
+    # equilibrium_vpp for every column at once: bisection, the active torque rising
+    # monotonically on [v_th, v_sat]
+    lo, hi = v_th.copy(), v_sat.copy()
     reachable = resid(hi) >= 0
-    for _ in range(50):  # bisection: the active torque rises monotonically on [v_th, v_sat]
+    for _ in range(50):
         mid = 0.5 * (lo + hi)
         up = resid(mid) < 0
         lo, hi = np.where(up, mid, lo), np.where(up, hi, mid)
     v_eq = 0.5 * (lo + hi)
-    x = np.clip((v_eq - v_th) / span, 0.0, 1.0)
-    gain = np.degrees(m * 6.0 * x * (1.0 - x) / span - c_ham)  # deg.N m/rad per Vpp / (N m/rad)
+    # torque per Vpp at the operating point, N m/Vpp; in degrees, so that over the shank's
+    # J s^2 + b s + k (N m/rad) the plant is in deg/Vpp
+    gain = np.degrees(m * recruitment_slope(v_eq, v_th, v_sat) - c_ham)
     damp = cols["b_nms"] + TWIN_FIXED["b_cc_s_per_rad"] * c_ham * v_eq
     tau = cols["tau_act_s"]
     d = cols["emd_s"] + LATENCY_MEAN_S + 0.5 * cols["ts_s"]

@@ -137,10 +137,14 @@ def static_torque_nm(theta_v_rad, p: ShankParams):
             + p.lam_eff_nm * np.exp(-p.e_per_rad * th) * (th + math.pi / 2 - p.varpi_rad))
 
 
-def _static_stiffness(theta_v_rad: float, p: ShankParams) -> float:
-    th = theta_v_rad
-    ex = math.exp(-p.e_per_rad * th)
-    return (p.mgl_nm * math.cos(th)
+def static_stiffness(theta_v_rad, p: ShankParams):
+    """Return the shank's stiffness about a held angle, N m/rad (d static_torque_nm / d theta).
+
+    Broadcasts over arrays of angles.
+    """
+    th = np.asarray(theta_v_rad, float)
+    ex = np.exp(-p.e_per_rad * th)
+    return (p.mgl_nm * np.cos(th)
             + p.lam_eff_nm * ex * (1.0 - p.e_per_rad * (th + math.pi / 2 - p.varpi_rad)))
 
 
@@ -221,7 +225,7 @@ def linearise(p: ShankParams, theta_rel_deg: float, *, fatigue: float = 1.0,
     """Jacobian linearisation of the leg at ``theta_rel_deg`` above rest (not the note's secant)."""
     v_eq = equilibrium_vpp(theta_rel_deg, p, fatigue=fatigue, ham_ratio=ham_ratio)
     th = rest_angle_rad(p) + math.radians(theta_rel_deg)
-    k = _static_stiffness(th, p)
+    k = float(static_stiffness(th, p))
     if math.isnan(v_eq):
         dm_dv = float("nan")
     else:
