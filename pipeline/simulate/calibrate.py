@@ -28,6 +28,10 @@ penalty when the loop linearised at the target cannot settle where the source se
 same soft-L1 on each correlation factor, and a weak log-normal prior around the start values.
 The search ranks candidates by that loss plus a search aid (:func:`reach_shaping`) that is not
 part of the reported loss.
+
+``--profile JSON`` adds to a twin JSON, per law, leg and parameter, the interval over which the
+leg's loss stays within a tolerance of its fitted value's (:func:`parameter_profiles`): how
+closely the source's table determines each fitted parameter.
 """
 
 from __future__ import annotations
@@ -54,7 +58,7 @@ from pipeline.simulate.twin import TWIN_FIXED, TWIN_PARAMS, TWIN_RAMP_S, leg_key
 
 __all__ = ["SourceTrial", "source_trials", "source_pairs", "surrogate_run", "surrogate_metrics",
            "trial_loss", "pair_loss", "loop_decay_per_s", "loop_penalty", "calibrate",
-           "full_path_loss", "SCALES", "BOUNDS", "main"]
+           "full_path_loss", "parameter_profiles", "profile_interval", "SCALES", "BOUNDS", "main"]
 
 SUR_DT_S = 0.0125
 #: Seed of the surrogate's fixed force-fluctuation realisations (:func:`surrogate_force_noise`).
@@ -794,6 +798,151 @@ def score_legs(law: str, legs: dict, prob: _Problem | None = None) -> dict:
                                   for i, t in enumerate(prob.trials)}}
 
 
+#: Conditional profiles of the fitted parameters (:func:`parameter_profiles`): grid points per
+#: parameter and the grid's half-width in log units (a factor e^2 = 7.4 each way, clipped at
+#: :data:`BOUNDS`), and the smallest loss rise that bounds an interval.
+PROFILE_POINTS = 41
+PROFILE_HALF_LOG = 2.0
+PROFILE_MIN_RISE = 1.0
+
+
+def profile_interval(offsets, loss, tolerance: float) -> tuple[float, float, bool, bool]:
+    """Interval of a 1-D loss profile around its centre within ``tolerance`` of the centre's loss.
+
+    Parameters
+    ----------
+    offsets : ndarray of shape (n,)
+        Increasing offsets of the profile's points (log units), one of them 0 (the centre).
+    loss : ndarray of shape (n,)
+        Loss at each offset (NaN counts as outside).
+    tolerance : float
+        Rise above the centre's loss that ends the interval.
+
+    Returns
+    -------
+    lo, hi : float
+        Offsets where the profile first rises ``tolerance`` above the centre, walking out from it
+        (linear interpolation between the last point inside and the first outside); the first
+        or last offset where it never does.
+    lo_open, hi_open : bool
+        True where the profile stays within ``tolerance`` up to that end of the grid: the
+        interval is only known to reach at least that far.
+    """
+    d = np.asarray(offsets, float)
+    y = np.asarray(loss, float)
+    c = int(np.argmin(np.abs(d)))
+    level = y[c] + tolerance
+    inside = np.isfinite(y) & (y <= level)
+
+    def walk(step: int) -> tuple[float, bool]:
+        i = c
+        while 0 <= i + step < d.size and inside[i + step]:
+            i += step
+        j = i + step
+        if not 0 <= j < d.size:
+            return float(d[i]), True
+        if not np.isfinite(y[j]):
+            return float(d[i]), False
+        frac = (level - y[i]) / (y[j] - y[i])  # y[j] > level >= y[i]
+        return float(d[i] + frac * (d[j] - d[i])), False
+
+    lo, lo_open = walk(-1)
+    hi, hi_open = walk(+1)
+    return lo, hi, lo_open, hi_open
+
+
+def parameter_profiles(law: str, legs: dict, *, points: int = PROFILE_POINTS,
+                       half_log: float = PROFILE_HALF_LOG, prob: _Problem | None = None) -> dict:
+    """How closely the source's table determines each fitted parameter of each leg.
+
+    For every leg and every :data:`TWIN_PARAMS` entry, the leg's surrogate loss without the prior
+    (the data's part: its trials' metrics and penalties and its correlation factors) is evaluated
+    along that parameter, the others held at their fitted values, on ``points`` log-spaced values
+    within ``half_log`` of the fitted one (clipped at :data:`BOUNDS`). The interval is where the
+    loss stays within a tolerance of the fitted point's (:func:`profile_interval`). The
+    tolerance is the leg's mean loss per observation (its source metrics and correlation
+    factors), at least :data:`PROFILE_MIN_RISE`: the loss is close to a sum of squared scaled
+    residuals, so a rise of 1 would be a one-scale interval if the legs fitted to within their
+    scales; they do not, and the misfit inflates the tolerance as a reduced chi-square inflates
+    a standard error. These are conditional intervals (every other parameter fixed): narrower
+    than what a joint search would leave open, wider where the loss is flat.
+
+    Parameters
+    ----------
+    law : str
+        Control law.
+    legs : dict
+        Leg key -> fitted parameters (:data:`TWIN_PARAMS`), every leg of ``prob``.
+    points : int
+        Profile points per parameter (odd, so the fitted value is one of them).
+    half_log : float
+        Half-width of the profile grid, natural-log units.
+    prob : optional
+        The problem to evaluate on (default: every source trial and pair).
+
+    Returns
+    -------
+    dict
+        Leg key -> ``{"loss_data", "n_obs", "tolerance", "params": {name: {"value", "lo", "hi",
+        "lo_open", "hi_open", "lo_at_bound", "hi_at_bound", "min_loss", "min_at"}}}``
+        (``min_loss`` and ``min_at``: the lowest loss on the profile and where; below
+        ``loss_data`` when the fitted point is not the profile's minimum).
+    """
+    if points < 3 or points % 2 == 0:
+        raise ValueError(f"points must be an odd number >= 3, got {points}")
+    if not half_log > 0:
+        raise ValueError(f"half_log must be > 0, got {half_log}")
+    prob = prob or _Problem(source_trials(), source_pairs(), law)
+    n_par = len(TWIN_PARAMS)
+    centre = np.log([[legs[k][p] for p in TWIN_PARAMS] for k in prob.legs])
+    offsets = np.linspace(-half_log, half_log, points)
+    z = np.repeat(centre[:, None, :], n_par * points, axis=1)  # (legs, params x points, params)
+    for j in range(n_par):
+        z[:, j * points:(j + 1) * points, j] += offsets[None, :]
+    z = np.clip(z, prob.lo, prob.hi)
+    loss, _ = prob.evaluate(z)
+    loss = loss - _prior(z - prob.start)
+    n_obs = {k: 0 for k in prob.legs}
+    for t in prob.trials:
+        n_obs[t.leg] += sum(1 for m in METRICS if np.isfinite(t.source[m]))
+    for a, _b, _r in prob.pairs:
+        n_obs[prob.by_test[a].leg] += 1
+    out = {}
+    for i, k in enumerate(prob.legs):
+        per = {}
+        l0 = None
+        for j, name in enumerate(TWIN_PARAMS):
+            zj = z[i, j * points:(j + 1) * points, j]
+            dj = zj - centre[i, j]  # offsets after clipping at the bounds
+            keep = np.r_[True, np.diff(dj) > 1e-12]  # clipped points repeat the bound
+            dj, yj = dj[keep], loss[i, j * points:(j + 1) * points][keep]
+            if l0 is None:
+                l0 = float(yj[np.argmin(np.abs(dj))])
+                tol = max(PROFILE_MIN_RISE, l0 / max(n_obs[k], 1))
+            lo, hi, lo_open, hi_open = profile_interval(dj, yj, tol)
+            m = int(np.nanargmin(yj))
+            per[name] = {
+                "value": float(legs[k][name]),
+                "lo": float(np.exp(centre[i, j] + lo)), "hi": float(np.exp(centre[i, j] + hi)),
+                "lo_open": lo_open, "hi_open": hi_open,
+                "lo_at_bound": bool(lo_open and centre[i, j] + dj[0] <= prob.lo[j] + 1e-9),
+                "hi_at_bound": bool(hi_open and centre[i, j] + dj[-1] >= prob.hi[j] - 1e-9),
+                "min_loss": float(yj[m]), "min_at": float(np.exp(centre[i, j] + dj[m]))}
+        out[k] = {"loss_data": l0, "n_obs": n_obs[k], "tolerance": tol, "params": per}
+    return out
+
+
+def _rounded(v):
+    """``v`` with every float rounded to 5 significant digits (nested dicts and lists)."""
+    if isinstance(v, dict):
+        return {k: _rounded(x) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_rounded(x) for x in v]
+    if isinstance(v, float):
+        return float(f"{v:.5g}")
+    return v
+
+
 def _json(v: float):
     return None if not math.isfinite(float(v)) else round(float(v), 4)
 
@@ -946,8 +1095,25 @@ def main(argv=None) -> int:
                     help="seeds of the full-path runs that choose among --select")
     ap.add_argument("--merge", type=Path, nargs="+", default=None, metavar="JSON",
                     help="only merge per-law outputs of earlier runs (one law each) into --out")
+    ap.add_argument("--profile", type=Path, default=None, metavar="JSON",
+                    help="only add every law's parameter profiles (parameter_profiles) to this "
+                         "twin JSON, written to --out (default: in place)")
     args = ap.parse_args(argv)
     out_path = args.out or Path(__file__).with_name("data") / "souza2019_twin.json"
+    if args.profile:
+        doc = json.loads(args.profile.read_text())
+        t0 = time.perf_counter()
+        for law, fit in doc["laws"].items():
+            legs = {k: v["params"] for k, v in fit["legs"].items()}
+            for k, prof in parameter_profiles(law, legs).items():
+                fit["legs"][k]["profile"] = _rounded(prof)
+            print(f"{law}: profiles of {len(legs)} legs", file=sys.stderr, flush=True)
+        doc["profile"] = {"points": PROFILE_POINTS, "half_log": PROFILE_HALF_LOG,
+                          "min_rise": PROFILE_MIN_RISE,
+                          "run_time_s": round(time.perf_counter() - t0, 1)}
+        _write(args.out or args.profile, doc)
+        print(f"wrote {args.out or args.profile}", file=sys.stderr)
+        return 0
     if args.merge:
         docs = [json.loads(f.read_text()) for f in args.merge]
         doc = {**docs[0], "laws": {k: v for d in docs for k, v in d["laws"].items()},

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import control as ct
 import numpy as np
@@ -222,3 +223,63 @@ def test_default_twin_loops_can_settle_where_the_source_settled():
     short = [trials[i].test for i in settled
              if not decay[i] * trials[i].source["settling_s"] >= cal.LOOP_E_FOLDS]
     assert len(short) <= LOOP_SHORT_CEILING, short
+
+
+def test_profile_interval_of_a_quadratic_is_its_tolerance_width():
+    d = np.linspace(-2.0, 2.0, 401)
+    lo, hi, lo_open, hi_open = cal.profile_interval(d, 3.0 + (d / 0.5) ** 2, 1.0)
+    assert (lo, hi) == pytest.approx((-0.5, 0.5), abs=1e-4)
+    assert not lo_open and not hi_open
+    # asymmetric and offset: (d - 0.2)^2 / 0.3^2 from a centre at 0 (loss 0.444) up by 2
+    y = ((d - 0.2) / 0.3) ** 2
+    lo, hi, _, _ = cal.profile_interval(d, y, 2.0)
+    level = y[200] + 2.0
+    assert (lo, hi) == pytest.approx((0.2 - 0.3 * np.sqrt(level), 0.2 + 0.3 * np.sqrt(level)), abs=1e-4)
+    # flat: open at both ends; a NaN (an unmeasurable trial) closes the interval before it
+    lo, hi, lo_open, hi_open = cal.profile_interval(d, np.zeros_like(d), 1.0)
+    assert (lo, hi, lo_open, hi_open) == (-2.0, 2.0, True, True)
+    y = np.where(d > 0.305, np.nan, 0.0)
+    lo, hi, lo_open, hi_open = cal.profile_interval(d, y, 1.0)
+    assert hi == pytest.approx(0.3) and not hi_open and lo_open
+
+
+def test_shipped_profiles_hold_every_fitted_value_and_are_reproducible():
+    doc = json.loads((Path(cal.__file__).with_name("data") / "souza2019_twin.json").read_text())
+    assert doc["profile"]["points"] == cal.PROFILE_POINTS
+    law = twin_default_law()
+    for name, fit in doc["laws"].items():
+        for key, leg in fit["legs"].items():
+            prof = leg["profile"]
+            assert set(prof["params"]) == set(TWIN_PARAMS)
+            for p, q in prof["params"].items():
+                assert q["value"] == pytest.approx(leg["params"][p], rel=1e-4)
+                assert q["lo"] <= q["value"] * (1 + 1e-4) and q["value"] <= q["hi"] * (1 + 1e-4)
+                if name == law:  # the default law's legs are conditional minima of the data loss
+                    assert q["min_loss"] >= prof["loss_data"] - prof["tolerance"], (key, p)
+    # recomputed on one leg's trials alone (its loss holds only its own trials and pairs)
+    key = "V09_right"
+    trials = [t for t in cal.source_trials() if t.leg == key]
+    prob = cal._Problem(trials, cal.source_pairs(), law)
+    got = cal.parameter_profiles(law, {key: twin_legs(law)[key]}, prob=prob)[key]
+    want = doc["laws"][law]["legs"][key]["profile"]
+    assert got["loss_data"] == pytest.approx(want["loss_data"], rel=1e-4)
+    for p in TWIN_PARAMS:
+        for f in ("lo", "hi", "min_loss"):
+            assert got["params"][p][f] == pytest.approx(want["params"][p][f], rel=1e-3), (p, f)
+        assert got["params"][p]["hi_open"] == want["params"][p]["hi_open"]
+
+
+def test_profile_tolerance_is_the_mean_loss_per_observation():
+    law = twin_default_law()
+    key = "V01_right"  # 4 trials, 20 source metrics + 3 correlation factors
+    trials = [t for t in cal.source_trials() if t.leg == key]
+    prob = cal._Problem(trials, cal.source_pairs(), law)
+    got = cal.parameter_profiles(law, {key: twin_legs(law)[key]}, prob=prob, points=5)[key]
+    n = sum(np.isfinite(t.source[m]) for t in trials for m in cal.METRICS) + len(prob.pairs)
+    assert got["n_obs"] == n
+    assert got["tolerance"] == pytest.approx(max(1.0, got["loss_data"] / n))
+    fit = cal.score_legs(law, {key: twin_legs(law)[key]}, prob)["legs"][key]["loss_surrogate"]
+    z = np.log([twin_legs(law)[key][p] / cal.START[p] for p in TWIN_PARAMS])
+    assert got["loss_data"] == pytest.approx(fit - float(cal._prior(z)), rel=1e-6)
+    with pytest.raises(ValueError, match="odd"):
+        cal.parameter_profiles(law, {key: twin_legs(law)[key]}, prob=prob, points=4)
