@@ -52,13 +52,13 @@ import numpy as np
 from pipeline.constants import DEFAULT_MAX_VPP
 from pipeline.params import MetricsParams
 from pipeline.simulate.instruments import Goniometer
-from pipeline.simulate.leg import rest_angle_rad
+from pipeline.simulate.leg import rest_angle_rad, static_torque_nm
 from pipeline.simulate.stimulator import CONTROL_LAWS, law_gains
 from pipeline.simulate.twin import TWIN_FIXED, TWIN_PARAMS, TWIN_RAMP_S, leg_key, twin_leg
 
 __all__ = ["SourceTrial", "source_trials", "source_pairs", "surrogate_run", "surrogate_metrics",
            "trial_loss", "pair_loss", "loop_decay_per_s", "loop_penalty", "calibrate",
-           "full_path_loss", "parameter_profiles", "profile_interval", "SCALES", "BOUNDS", "main"]
+           "full_path_loss", "parameter_profiles", "hold_torque_nm", "m_max_floor_nm", "profile_interval", "SCALES", "BOUNDS", "main"]
 
 SUR_DT_S = 0.0125
 #: Seed of the surrogate's fixed force-fluctuation realisations (:func:`surrogate_force_noise`).
@@ -125,6 +125,14 @@ BOUNDS = {"m_max_nm": (4.0, 80.0), "v_span_vpp": (15.0, 300.0), "tau_act_s": (0.
 START = {"m_max_nm": 20.0, "v_span_vpp": 120.0, "tau_act_s": 2.0, "emd_s": 0.12, "v_th_vpp": 40.0, "b_nms": 3.5,
          "fatigue_tau_s": 150.0, "fatigue_min": 0.35}
 PRIOR_SD = 1.5
+#: Largest fraction of a leg's full quadriceps torque (``m_max_nm``) that may hold the leg's
+#: largest target on a fresh leg: a per-leg floor on ``m_max_nm`` (:func:`m_max_floor_nm`).
+#: Without it the search made four ISA legs (V03 right, V06 left, V08 right, V11 right, the
+#: source's healthy volunteer among them) hold 30 deg with 91-100 % of their full torque, on the
+#: flat top of the recruitment curve where the loop gain is small (docs/simulation.md): a
+#: quadriceps that FES can only just make hold 30 deg is not a volunteer's. 0.7 leaves every
+#: other fitted leg of the fifth round (shares 0.07-0.65) where it was.
+HOLD_SHARE_MAX = 0.7
 #: The source's metrics, in the pipeline's names (the source's UM is the first-peak overshoot,
 #: its TA the final entry into the band: docs/simulation.md, "Which overshoot and settling").
 METRICS = ("emd_s", "ppm_s", "overshoot_first_peak_deg", "settling_s", "delta_v_vpp")
@@ -163,6 +171,26 @@ class SourceTrial:
     ts_s: float
     f_index: int
     source: dict
+
+
+def hold_torque_nm(target_deg) -> np.ndarray:
+    """Torque that holds the twin's shank ``target_deg`` above its rest angle, N m.
+
+    The shank's anthropometry and elasticity are fixed (:data:`pipeline.simulate.twin.TWIN_FIXED`
+    and the Ferrarin-Pedotti values), so this is the same for every leg; broadcasts.
+    """
+    leg = twin_leg(START)
+    th = rest_angle_rad(leg) + np.radians(np.asarray(target_deg, float))
+    return static_torque_nm(th, leg)
+
+
+def m_max_floor_nm(trials: list[SourceTrial]) -> dict[str, float]:
+    """Leg key -> smallest ``m_max_nm`` the calibration allows (:data:`HOLD_SHARE_MAX`)."""
+    top: dict[str, float] = {}
+    for t in trials:
+        top[t.leg] = max(top.get(t.leg, 0.0), t.target_deg)
+    return {k: max(BOUNDS["m_max_nm"][0], float(hold_torque_nm(r)) / HOLD_SHARE_MAX)
+            for k, r in top.items()}
 
 
 def _read_csv(name: str) -> list[dict]:
@@ -597,8 +625,12 @@ class _Problem:
         self.legs = sorted({t.leg for t in trials})
         self.by_test = {t.test: t for t in trials}
         self.pairs = [(a, b, r) for a, b, r in pairs if a in self.by_test and b in self.by_test]
-        self.lo = np.log([BOUNDS[k][0] for k in TWIN_PARAMS])
-        self.hi = np.log([BOUNDS[k][1] for k in TWIN_PARAMS])
+        # per-leg bounds, shape (n_legs, n_params): BOUNDS, with m_max_nm's floor per leg
+        floor = m_max_floor_nm(trials)
+        lo = np.tile(np.log([BOUNDS[k][0] for k in TWIN_PARAMS]), (len(self.legs), 1))
+        lo[:, TWIN_PARAMS.index("m_max_nm")] = np.log([floor[k] for k in self.legs])
+        self.lo = lo
+        self.hi = np.tile(np.log([BOUNDS[k][1] for k in TWIN_PARAMS]), (len(self.legs), 1))
         self.start = np.log([START[k] for k in TWIN_PARAMS])
 
     def evaluate(self, logp: np.ndarray) -> tuple[np.ndarray, dict]:
@@ -689,7 +721,8 @@ def _explore(prob: _Problem, n: int, rng, chunk: int = 200) -> tuple[np.ndarray,
     best_loss = np.full(n_legs, np.inf)
     for start in range(0, n, chunk):
         m = min(chunk, n - start)
-        z = prob.lo + (prob.hi - prob.lo) * rng.random((n_legs, m, n_par))
+        lo, hi = prob.lo[:, None, :], prob.hi[:, None, :]
+        z = lo + (hi - lo) * rng.random((n_legs, m, n_par))
         loss, detail = prob.evaluate(z)
         loss = loss + detail["shaping"]
         j = np.argmin(loss, axis=1)
@@ -702,7 +735,7 @@ def _explore(prob: _Problem, n: int, rng, chunk: int = 200) -> tuple[np.ndarray,
 
 def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
               elite: float = 0.25, warm: dict | None = None, sd0: float = 0.6,
-              explore: int = 0, log=None) -> dict:
+              explore: int = 0, legs=None, log=None) -> dict:
     """Cross-entropy search of every leg's parameters under ``law``.
 
     Parameters
@@ -724,16 +757,27 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
         starts from the best of them where it beats its warm start. The local search alone
         stays in the basin it starts in (on the ISA law, legs whose high-Tc trials approach the
         target tangentially and never cross it); a global draw finds the basins where they do.
+    legs : sequence of str, optional
+        Search only these legs (keys of :func:`pipeline.simulate.twin.leg_key`); default all.
+        A leg's loss holds only its own trials and pairs, so the others are unaffected.
     log : callable, optional
         Called with one progress line per generation.
 
     Returns
     -------
     dict
-        ``{"legs": {key: {"params", "loss"}}, "total_loss", "surrogate": {...}}``.
+        ``{"legs": {key: {"params", "loss"}}, "total_loss", "surrogate": {...}}``, the searched
+        legs only.
     """
     rng = np.random.default_rng(seed)
-    prob = _Problem(source_trials(), source_pairs(), law)
+    trials = source_trials()
+    if legs is not None:
+        unknown = sorted(set(legs) - {t.leg for t in trials})
+        if unknown:
+            raise ValueError(f"unknown legs {unknown}; the source's are "
+                             f"{sorted({t.leg for t in trials})}")
+        trials = [t for t in trials if t.leg in set(legs)]
+    prob = _Problem(trials, source_pairs(), law)
     n_legs, n_par = len(prob.legs), len(TWIN_PARAMS)
     mean = np.tile(prob.start, (n_legs, 1))
     for i, k in enumerate(prob.legs):
@@ -756,7 +800,7 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
     for g in range(generations):
         z = mean[:, None, :] + sd[:, None, :] * rng.standard_normal((n_legs, pop, n_par))
         z[:, 0] = best  # elitism: the best so far is always re-evaluated
-        z = np.clip(z, prob.lo, prob.hi)
+        z = np.clip(z, prob.lo[:, None, :], prob.hi[:, None, :])
         loss, detail = prob.evaluate(z)
         loss = loss + detail["shaping"]  # the search ranks by loss plus its aid
         order = np.argsort(loss, axis=1)
@@ -899,7 +943,7 @@ def parameter_profiles(law: str, legs: dict, *, points: int = PROFILE_POINTS,
     z = np.repeat(centre[:, None, :], n_par * points, axis=1)  # (legs, params x points, params)
     for j in range(n_par):
         z[:, j * points:(j + 1) * points, j] += offsets[None, :]
-    z = np.clip(z, prob.lo, prob.hi)
+    z = np.clip(z, prob.lo[:, None, :], prob.hi[:, None, :])
     loss, _ = prob.evaluate(z)
     loss = loss - _prior(z - prob.start)
     n_obs = {k: 0 for k in prob.legs}
@@ -925,8 +969,8 @@ def parameter_profiles(law: str, legs: dict, *, points: int = PROFILE_POINTS,
                 "value": float(legs[k][name]),
                 "lo": float(np.exp(centre[i, j] + lo)), "hi": float(np.exp(centre[i, j] + hi)),
                 "lo_open": lo_open, "hi_open": hi_open,
-                "lo_at_bound": bool(lo_open and centre[i, j] + dj[0] <= prob.lo[j] + 1e-9),
-                "hi_at_bound": bool(hi_open and centre[i, j] + dj[-1] >= prob.hi[j] - 1e-9),
+                "lo_at_bound": bool(lo_open and centre[i, j] + dj[0] <= prob.lo[i, j] + 1e-9),
+                "hi_at_bound": bool(hi_open and centre[i, j] + dj[-1] >= prob.hi[i, j] - 1e-9),
                 "min_loss": float(yj[m]), "min_at": float(np.exp(centre[i, j] + dj[m]))}
         out[k] = {"loss_data": l0, "n_obs": n_obs[k], "tolerance": tol, "params": per}
     return out
@@ -1053,10 +1097,22 @@ def select_legs(law: str, candidates: dict, *, seeds=(2, 3)) -> dict:
     mean = {n: {k: float(np.mean([sc[k] for sc in per])) for k in per[0]}
             for n, per in scores.items()}
     keys = sorted(next(iter(mean.values())))
-    pick = {k: min(mean, key=lambda n, k=k: mean[n][k]) for k in keys}
+    floor = m_max_floor_nm(source_trials())
+    # a candidate leg below its m_max_nm floor (a run from before the floor) cannot be chosen;
+    # the calibration rounds parameters to 4 decimals, hence the tolerance
+    eligible = {k: [n for n in mean if by_name[n][k]["m_max_nm"] >= floor[k] * (1 - 1e-4)]
+                for k in keys}
+    for k, names in eligible.items():
+        if not names:
+            raise ValueError(f"select_legs: no candidate has {k} with m_max_nm >= "
+                             f"{floor[k]:.3f} N m (HOLD_SHARE_MAX {HOLD_SHARE_MAX}); "
+                             f"add a run calibrated with the floor")
+    pick = {k: min(eligible[k], key=lambda n, k=k: mean[n][k]) for k in keys}
     fit = score_legs(law, {k: by_name[pick[k]][k] for k in keys})
     fit["selection"] = {"seeds": list(seeds), "picked": pick,
                         "candidates": {n: d.get("provenance") for n, d in candidates.items()},
+                        "ineligible": {k: sorted(set(mean) - set(v)) for k, v in eligible.items()
+                                       if set(mean) - set(v)},
                         "mean_full_path_loss": {k: {n: round(mean[n][k], 3) for n in mean}
                                                 for k in keys}}
     return fit
@@ -1095,6 +1151,8 @@ def main(argv=None) -> int:
                     help="seeds of the full-path runs that choose among --select")
     ap.add_argument("--merge", type=Path, nargs="+", default=None, metavar="JSON",
                     help="only merge per-law outputs of earlier runs (one law each) into --out")
+    ap.add_argument("--legs", nargs="+", default=None, metavar="LEG",
+                    help="search only these legs (e.g. V03_right); the others are --warm's")
     ap.add_argument("--profile", type=Path, default=None, metavar="JSON",
                     help="only add every law's parameter profiles (parameter_profiles) to this "
                          "twin JSON, written to --out (default: in place)")
@@ -1134,14 +1192,18 @@ def main(argv=None) -> int:
             laws[law]["run_time_s"] = round(time.perf_counter() - t0, 1)
         args.laws = []
     warm_doc = json.loads(args.warm.read_text()) if args.warm else None
+    if args.legs and warm_doc is None:
+        ap.error("--legs needs --warm (the fit the other legs come from)")
     for law in args.laws:
         t0 = time.perf_counter()
         warm = None
         if warm_doc and law in warm_doc["laws"]:
             warm = {k: v["params"] for k, v in warm_doc["laws"][law]["legs"].items()}
         fit = calibrate(law, generations=args.generations, pop=args.pop, seed=args.seed,
-                        warm=warm, sd0=args.sd0, explore=args.explore,
+                        warm=warm, sd0=args.sd0, explore=args.explore, legs=args.legs,
                         log=lambda s: print(s, file=sys.stderr, flush=True))
+        if args.legs:  # the other legs as the warm start has them, re-scored
+            fit = score_legs(law, {**warm, **{k: v["params"] for k, v in fit["legs"].items()}})
         _add_full_path(law, fit)
         fit["run_time_s"] = round(time.perf_counter() - t0, 1)
         laws[law] = fit
@@ -1164,9 +1226,10 @@ def main(argv=None) -> int:
                  "first_peak_drop": FIRST_PEAK_DROP,
                  "force_noise_seed": FORCE_NOISE_SEED,
                  "prior_log_sd": PRIOR_SD,
+                 "hold_share_max": HOLD_SHARE_MAX,
                  "start": START, "bounds": BOUNDS},
         "search": {"generations": args.generations, "pop": args.pop, "seed": args.seed,
-                   "explore": args.explore, "sd0": args.sd0,
+                   "explore": args.explore, "sd0": args.sd0, "legs": args.legs,
                    "select": [str(f) for f in args.select or []]},
         "selected_law": selected, "run_time_s": round(time.perf_counter() - t_start, 1),
         "laws": laws,

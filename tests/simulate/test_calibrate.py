@@ -283,3 +283,48 @@ def test_profile_tolerance_is_the_mean_loss_per_observation():
     assert got["loss_data"] == pytest.approx(fit - float(cal._prior(z)), rel=1e-6)
     with pytest.raises(ValueError, match="odd"):
         cal.parameter_profiles(law, {key: twin_legs(law)[key]}, prob=prob, points=4)
+
+
+def test_m_max_floor_is_the_holding_torque_over_the_largest_share():
+    from pipeline.simulate.leg import rest_angle_rad, static_torque_nm
+
+    leg = twin_leg(cal.START)
+    need30 = float(static_torque_nm(rest_angle_rad(leg) + np.radians(30.0), leg))
+    assert float(cal.hold_torque_nm(30.0)) == pytest.approx(need30)
+    assert need30 == pytest.approx(6.058, abs=1e-3)  # the shank's gravity minus its elasticity
+    floor = cal.m_max_floor_nm(cal.source_trials())
+    assert floor["V02_right"] == pytest.approx(need30 / cal.HOLD_SHARE_MAX)
+    assert floor["V03_left"] == floor["V02_right"]  # its largest target is 30 deg (tests 20-21: 22)
+    assert floor["V09_right"] == pytest.approx(float(cal.hold_torque_nm(40.0)) / cal.HOLD_SHARE_MAX)
+
+
+def test_select_legs_never_picks_a_leg_below_its_floor(monkeypatch):
+    floor = cal.m_max_floor_nm(cal.source_trials())
+    legs = twin_legs("isa")
+    ok = {k: {**v, "m_max_nm": max(v["m_max_nm"], floor[k])} for k, v in legs.items()}
+    weak = {k: {**v, "m_max_nm": 0.9 * floor[k]} for k, v in legs.items()}
+
+    def doc(ls):
+        return {"laws": {"isa": {"legs": {k: {"params": v} for k, v in ls.items()}}}}
+
+    def full_path(_law, ls, seed=0):  # the weak legs score better everywhere
+        assert seed == 2
+        return {"legs": {k: (1.0 if v["m_max_nm"] < floor[k] else 2.0) for k, v in ls.items()}}
+
+    monkeypatch.setattr(cal, "full_path_loss", full_path)
+    monkeypatch.setattr(cal, "score_legs", lambda _law, ls: {"legs": ls})
+    fit = cal.select_legs("isa", {"weak": doc(weak), "ok": doc(ok)}, seeds=(2,))
+    assert set(fit["selection"]["picked"].values()) == {"ok"}
+    assert fit["selection"]["ineligible"]["V02_right"] == ["weak"]
+    with pytest.raises(ValueError, match="no candidate has V01_left with m_max_nm >= 8.654"):
+        cal.select_legs("isa", {"weak": doc(weak)}, seeds=(2,))
+
+
+def test_calibrate_searches_only_the_legs_asked_for_within_the_floor():
+    fit = cal.calibrate("isa", generations=1, pop=4, legs=["V09_right"],
+                        warm={"V09_right": {**twin_legs("isa")["V09_right"], "m_max_nm": 5.0}})
+    assert set(fit["legs"]) == {"V09_right"}
+    floor = cal.m_max_floor_nm(cal.source_trials())["V09_right"]
+    assert fit["legs"]["V09_right"]["params"]["m_max_nm"] >= floor * (1 - 1e-4)
+    with pytest.raises(ValueError, match="unknown legs"):
+        cal.calibrate("isa", generations=1, pop=4, legs=["V99_left"])
