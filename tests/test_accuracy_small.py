@@ -53,9 +53,10 @@ def comparison(tmp_path_factory):
     bench = _bench()
     tmp = tmp_path_factory.mktemp("accuracy")
     root, out = tmp / "cohort", tmp / "out"
-    # The printed I-P law, which the pipeline's replay assumes by default ([replay] pi_form);
-    # the souza2019 default is the twin's calibrated ISA law (docs/simulation.md).
-    wanted = [s for s in souza2019_protocol(law="ip") if (s.volunteer, s.name) in SESSIONS]
+    # The cohort's default law (the twin's calibrated ISA law, docs/simulation.md), which the
+    # manifests state and the analysis replays; the I-P legs, refitted whenever that law is
+    # searched again, are not what the benchmark measures.
+    wanted = [s for s in souza2019_protocol() if (s.volunteer, s.name) in SESSIONS]
     assert len(wanted) == len(SESSIONS), "souza2019 protocol no longer has these sessions"
     for folder in write_sessions(wanted, root, seed=SEED, cohort="souza2019"):
         manifest = read_manifest(folder)
@@ -92,9 +93,8 @@ def test_comparison_covers_the_sessions(comparison):
     assert sum(e["kind"] == "closed_loop" for e in extras) == 15
     assert sum(e["kind"] == "open_loop" for e in extras) == 3
     summary = bench.summarize(rows)
-    # settling: the I-P twin's legs keep oscillating in 9 of these 15 trials (its settling is
-    # undefined on both sides there; docs/simulation.md, "The souza2019 twin")
-    least = {"settling_s": 6}
+    # settling: V02's tests 8 and 11 miss their target on the twin (undefined on both sides)
+    least = {"settling_s": 12}
     for metric in ("emd_s", "ppm_s", "overshoot_deg", "settling_s", "delta_v_vpp"):
         assert summary[metric]["n_compared"] >= least.get(metric, 8), (metric, summary[metric])
     assert summary["kp_deg_per_v"]["n_compared"] >= 2
@@ -121,9 +121,6 @@ def test_open_loop_plants_and_replay(comparison):
         assert r.error <= bench.TOLERANCES[r.metric], r
     replay_r = np.array([e["replay_r"] for e in extras if e["kind"] == "closed_loop"], float)
     assert np.all(np.isfinite(replay_r))
-    # Regression floor, not issue 6's r > 0.95 per trial: fatiguing or oscillating trials stay
-    # below it with any first-order plant (docs/ACCURACY.md), the typical trial must not.
-    # On the calibrated twin (issue 17) V01's legs overshoot and keep oscillating as the source's
-    # did (its tests 1-6), which the session's first-order plant replays with r 0.46-0.67: the
-    # median of these 15 trials is 0.87 (0.977 on the pre-twin cohort).
-    assert np.median(replay_r) > 0.85, replay_r
+    # Regression floor, not issue 6's r > 0.95 per trial (13 of these 15 reach it on the
+    # sixth-round twin under its ISA law, median 0.990, min 0.933: docs/ACCURACY.md).
+    assert np.median(replay_r) > 0.95, replay_r

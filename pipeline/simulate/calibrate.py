@@ -1151,12 +1151,20 @@ def main(argv=None) -> int:
                     help="seeds of the full-path runs that choose among --select")
     ap.add_argument("--merge", type=Path, nargs="+", default=None, metavar="JSON",
                     help="only merge per-law outputs of earlier runs (one law each) into --out")
+    ap.add_argument("--default-law", choices=CONTROL_LAWS, default=None,
+                    help="with --merge: the cohort's default law, when it is not the law with "
+                         "the smallest loss (needs --default-reason, recorded in the JSON)")
+    ap.add_argument("--default-reason", default=None, metavar="TEXT",
+                    help="why --default-law overrides the loss's choice")
     ap.add_argument("--legs", nargs="+", default=None, metavar="LEG",
                     help="search only these legs (e.g. V03_right); the others are --warm's")
     ap.add_argument("--profile", type=Path, default=None, metavar="JSON",
                     help="only add every law's parameter profiles (parameter_profiles) to this "
                          "twin JSON, written to --out (default: in place)")
     args = ap.parse_args(argv)
+    if (args.default_law is None) != (args.default_reason is None) or (
+            args.default_law and not args.merge):
+        ap.error("--default-law and --default-reason go together, with --merge")
     out_path = args.out or Path(__file__).with_name("data") / "souza2019_twin.json"
     if args.profile:
         doc = json.loads(args.profile.read_text())
@@ -1177,9 +1185,15 @@ def main(argv=None) -> int:
         doc = {**docs[0], "laws": {k: v for d in docs for k, v in d["laws"].items()},
                "provenance": [d["provenance"] for d in docs],
                "run_time_s": sum(d["run_time_s"] for d in docs)}
-        doc["selected_law"] = min(doc["laws"], key=lambda k: doc["laws"][k]["total_loss_full_path"])
+        by_loss = min(doc["laws"], key=lambda k: doc["laws"][k]["total_loss_full_path"])
+        doc["law_by_loss"] = by_loss
+        doc["selected_law"] = args.default_law or by_loss
+        doc["selected_law_reason"] = args.default_reason or (
+            "the smallest full-path loss (seed 0): "
+            + ", ".join(f"{k} {doc['laws'][k]['total_loss_full_path']:.1f}" for k in doc["laws"]))
         _write(out_path, doc)
-        print(f"selected law {doc['selected_law']}; wrote {out_path}", file=sys.stderr)
+        print(f"selected law {doc['selected_law']} (by loss: {by_loss}); wrote {out_path}",
+              file=sys.stderr)
         return 0
     t_start = time.perf_counter()
     laws = {}

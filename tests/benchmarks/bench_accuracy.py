@@ -253,6 +253,12 @@ def _classify(c: Comparison, tj: _Trajectory, m: dict, target: float | None, sli
                 and abs(abs(float(window[-1]) - target) - 0.05 * target) <= tj.level_deg:
             return replace(c, cause="noise-limited", detail="end of stimulation within the level "
                            "uncertainty of the band edge")
+        # A first entry one side sees and the other does not: an approach that tops out at the
+        # band's lower edge (the twin's tangential approaches to targets it misses).
+        if c.metric == "settling_first_entry_s" and window.size \
+                and abs(float(window.max()) - 0.95 * target) <= tj.level_deg:
+            return replace(c, cause="noise-limited", detail="peak within the level uncertainty "
+                           "of the band's lower edge")
     if c.metric == "delta_v_vpp" and not one_sided:
         ppm = related.get("ppm_s")
         if ppm is not None and ppm.truth is not None and ppm.ours is not None:

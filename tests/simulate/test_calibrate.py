@@ -69,6 +69,13 @@ def test_twin_data_has_every_leg_under_every_law():
     assert twin_default_law() in CONTROL_LAWS
 
 
+def test_twin_legs_of_every_law_keep_their_torque_headroom():
+    floor = cal.m_max_floor_nm(cal.source_trials())
+    for law in CONTROL_LAWS:
+        for key, params in twin_legs(law).items():
+            assert params["m_max_nm"] >= floor[key] * (1 - 1e-4), (law, key, params["m_max_nm"])
+
+
 def test_loss_is_zero_at_the_source_and_robust():
     src = {"emd_s": np.array(1.0), "ppm_s": np.array(3.0), "overshoot_first_peak_deg": np.array(2.0),
            "settling_s": np.array(6.0), "delta_v_vpp": np.array(10.0),

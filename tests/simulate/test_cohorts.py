@@ -222,17 +222,16 @@ def twin(request, tmp_path_factory, souza_root):
 SPEARMAN_TARGET = {"emd_s": 0.7, "ppm_s": 0.7, "settling_s": 0.7, "overshoot_first_peak_deg": 0.5,
                    "delta_v_measured_vpp": 0.5}
 MEDIAN_TARGET = 0.2  # medians within 20 % of the source's
-# The floors sit under the fifth-round twin's figures (docs/simulation.md, "The fifth round").
-SPEARMAN_FLOOR = {"emd_s": 0.6, "ppm_s": 0.6, "settling_s": 0.4,
-                  "overshoot_first_peak_deg": 0.4, "delta_v_measured_vpp": 0.2}
-MEDIAN_FLOOR = {"emd_s": 0.4, "ppm_s": 0.2, "settling_s": 0.4, "overshoot_first_peak_deg": 0.65,
-                "delta_v_measured_vpp": 0.6}
+# The floors sit under the sixth-round twin's figures (docs/simulation.md, "The sixth round").
+SPEARMAN_FLOOR = {"emd_s": 0.65, "ppm_s": 0.5, "settling_s": 0.6,
+                  "overshoot_first_peak_deg": 0.4, "delta_v_measured_vpp": 0.35}
+MEDIAN_FLOOR = {"emd_s": 0.4, "ppm_s": 0.1, "settling_s": 0.1, "overshoot_first_peak_deg": 0.45,
+                "delta_v_measured_vpp": 0.7}
 #: (metric, criterion) pairs of the issue the twin does not meet, per seed.
-_UNMET_BOTH = {("emd_s", "spearman"), ("ppm_s", "spearman"), ("settling_s", "spearman"),
-               ("delta_v_measured_vpp", "spearman"), ("emd_s", "median"),
+_UNMET_BOTH = {("ppm_s", "spearman"), ("delta_v_measured_vpp", "spearman"), ("emd_s", "median"),
                ("overshoot_first_peak_deg", "median"), ("delta_v_measured_vpp", "median")}
-UNMET = {0: _UNMET_BOTH, 1: _UNMET_BOTH | {("overshoot_first_peak_deg", "spearman"),
-                                          ("settling_s", "median")}}
+UNMET = {0: _UNMET_BOTH | {("overshoot_first_peak_deg", "spearman")},
+         1: _UNMET_BOTH | {("settling_s", "spearman")}}
 
 
 def _rho_and_median(twin, name):
@@ -275,10 +274,10 @@ def _missed_and_falling(twin):
 
 #: Trials allowed to miss their target / to show no voltage rise, per seed (floors against
 #: regressions; the issue's target is none: test_twin_reaches_every_target..., below).
-MISSED_FLOOR = {0: 4, 1: 4}
-FALLING_FLOOR = {0: 10, 1: 12}
+MISSED_FLOOR = {0: 7, 1: 7}
+FALLING_FLOOR = {0: 14, 1: 14}
 #: The issue's targets the twin meets on a seed (the others are xfail(strict)).
-MET = {0: {"missed": False, "falling": False, "correlation": False},
+MET = {0: {"missed": False, "falling": False, "correlation": True},
        1: {"missed": False, "falling": False, "correlation": True}}
 CORRELATION_FLOOR = 0.08
 
