@@ -216,8 +216,8 @@ def test_surrogate_follows_the_full_simulator(tmp_path):
 
 #: Trials of the shipped default twin whose loop, linearised at the target, cannot settle where
 #: the source settled (unstable, ringing short of LOOP_E_FOLDS, or unable to hold the target), and
-#: the ceiling on them (docs/simulation.md, "The fifth round"; the fourth round had 34, 21 of them
-#: unstable).
+#: the ceiling on them (docs/simulation.md, "The fifth round": 5 then and in the sixth round; the
+#: fourth round had 34, 21 of them unstable).
 LOOP_SHORT_CEILING = 8
 
 
