@@ -87,6 +87,9 @@ OVERSHOOT_LOWER_BOUND_DEG = {28: 20.0}
 HORIZON_CAP_S = 60.0
 #: |Im z| above which a closed-loop pole counts as oscillating.
 OSCILLATION_IMAG_TOL = 1e-9
+# grid points simulated at once: bounds the (rows x points) arrays to ~85 MB each on the fine
+# grid (two batches), where all 17 248 at once peak above 1 GB
+_BATCH_COLUMNS = 8800
 
 
 def parameter_grid(grid: str = "coarse") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -439,9 +442,13 @@ def _trial_miss(trial: SourceTrial, law: str, axes) -> np.ndarray:
     ts = trial.ts_s
     dead = np.maximum(delay - ts / 2, 0.0)
     horizon = min(trial.stim_s - max(trial.source["emd_s"], 0.0), HORIZON_CAP_S)
-    y = step_response(gain, tau, dead, trial.kc, trial.tc, law, ts, trial.target_deg,
-                      round(horizon / ts))
-    over, settle = overshoot_settling(y, trial.target_deg, ts)
+    over, settle = np.empty(gain.size), np.empty(gain.size)
+    flat = [a.ravel() for a in (gain, tau, dead)]
+    for start in range(0, gain.size, _BATCH_COLUMNS):
+        part = slice(start, start + _BATCH_COLUMNS)
+        y = step_response(flat[0][part], flat[1][part], flat[2][part], trial.kc, trial.tc, law,
+                          ts, trial.target_deg, round(horizon / ts))
+        over[part], settle[part] = overshoot_settling(y, trial.target_deg, ts)
     ki, kp, _b = law_gains(trial.kc, trial.tc, law)
     decay = slowest_decay_per_s(closed_loop_poles(gain, tau, dead, ki, kp, ts), ts)
     miss = trial_violations(trial, over.reshape(gain.shape), settle.reshape(gain.shape), decay)

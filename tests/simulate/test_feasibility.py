@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
+from pipeline.simulate import feasibility
 from pipeline.simulate.calibrate import source_trials
 from pipeline.simulate.feasibility import (
     SETTLING_BAND,
@@ -195,6 +196,12 @@ def test_gain_gap_finds_the_closest_common_slice():
     assert gain_gap((6, 5), (b, a), axes).low_test == 5
     b[:, 0] = False
     assert gain_gap((5, 6), (a, b), axes) is None
+
+
+def test_batching_the_grid_changes_nothing(monkeypatch, coarse):
+    trials = [t for t in source_trials() if t.leg == "V07_left"]
+    monkeypatch.setattr(feasibility, "_BATCH_COLUMNS", 50)
+    assert leg_feasibility(trials, "isa", "coarse") == coarse["V07_left", "isa"]
 
 
 def test_parameters_are_validated():
