@@ -441,7 +441,8 @@ def _trial_miss(trial: SourceTrial, law: str, axes) -> np.ndarray:
     gain, tau, delay = np.meshgrid(*axes, indexing="ij")
     ts = trial.ts_s
     dead = np.maximum(delay - ts / 2, 0.0)
-    horizon = min(trial.stim_s - max(trial.source["emd_s"], 0.0), HORIZON_CAP_S)
+    aem = trial.source["emd_s"]  # the response runs over what the source's delay left
+    horizon = min(trial.stim_s - (aem if aem > 0 else 0.0), HORIZON_CAP_S)
     over, settle = np.empty(gain.size), np.empty(gain.size)
     flat = [a.ravel() for a in (gain, tau, dead)]
     for start in range(0, gain.size, _BATCH_COLUMNS):
@@ -452,6 +453,8 @@ def _trial_miss(trial: SourceTrial, law: str, axes) -> np.ndarray:
     ki, kp, _b = law_gains(trial.kc, trial.tc, law)
     decay = slowest_decay_per_s(closed_loop_poles(gain, tau, dead, ki, kp, ts), ts)
     miss = trial_violations(trial, over.reshape(gain.shape), settle.reshape(gain.shape), decay)
+    if not miss:  # a row with neither TA nor UM constrains nothing
+        return np.zeros(gain.shape)
     return np.max(np.stack(list(miss.values())), axis=0)
 
 
