@@ -52,6 +52,7 @@ from pipeline.identify.first_order import fit_first_order
 from pipeline.identify.plant import ArxPlant, FirstOrderPlant, HammersteinPlant, root_radius
 from pipeline.identify.pooled import Experiment
 from pipeline.identify.session_plant import identify_session
+from pipeline.ingest.envelope import held_envelope
 from pipeline.params import default_params, resolve_params  # noqa: F401  (re-exported)
 from pipeline.replay import controller_on_record, replay, start_ramp_s
 from pipeline.store import Session, Trial
@@ -70,6 +71,13 @@ def _envelope(trial: Trial) -> tuple[np.ndarray | None, np.ndarray | None]:
     if rows.empty:
         return None, None
     return rows["t_s"].to_numpy(float), rows["vpp"].to_numpy(float)
+
+
+def _capture_end_s(trial: Trial) -> float | None:
+    """End of the trial's scope capture on the trial clock (its channels share one time base)."""
+    ends = [tr.t0_s + tr.dt_s * (tr.samples.size // (2 if tr.peak_detect else 1))
+            for tr in trial.scope.values()]
+    return max(ends) if ends else None
 
 
 def _zoh(t_grid: np.ndarray, t: np.ndarray, v: np.ndarray, *, tol_s: float = 1e-6) -> np.ndarray:
@@ -118,6 +126,11 @@ def _pearson(a: np.ndarray, b: np.ndarray) -> float | None:
     return float(np.corrcoef(a[ok], b[ok])[0, 1])
 
 
+#: ``[metrics]`` parameters that the preparation of a trial reads, not response_metrics.
+_PREPARE_METRICS = ("onset_refine_early_periods", "onset_refine_late_bursts",
+                    "envelope_silence_periods")
+
+
 class _Prepared:
     """The arrays of one trial that every later step reads (on the log clock)."""
 
@@ -135,6 +148,14 @@ class _Prepared:
                                                          log_period_s=self.dt)
         self.onset_source = "log"
         mp = params["metrics"]
+        # The bursts as a step function, 0 Vpp where they stop (the metrics and the trajectory
+        # read it); the onset refinement below reads the bursts themselves.
+        self.held_t, self.held_v = self.env_t, self.env_v
+        if self.env_t is not None:
+            self.held_t, self.held_v = held_envelope(
+                self.env_t, self.env_v, burst_hz=session.stimulator("burst_hz"),
+                end_s=_capture_end_s(trial),
+                silence_periods=params["metrics"]["envelope_silence_periods"])
         if self.env_t is not None and self.env_t.size:
             burst_hz = session.stimulator("burst_hz")
             lo = self.stim_on - mp["onset_refine_early_periods"] * self.dt
@@ -153,11 +174,11 @@ class _Prepared:
 
 
 def _metrics(p: _Prepared, params: dict):
-    mp = {k: v for k, v in params["metrics"].items() if not k.startswith("onset_refine_")}
+    mp = {k: v for k, v in params["metrics"].items() if k not in _PREPARE_METRICS}
     mp["rise_limits"] = tuple(mp["rise_limits"])
     return response_metrics(
         p.t, p.angle, p.u, p.trial.target_deg, p.stim_on, p.stim_off,
-        smoothed_deg=p.smoothed.angle, envelope_t_s=p.env_t, envelope_vpp=p.env_v,
+        smoothed_deg=p.smoothed.angle, envelope_t_s=p.held_t, envelope_vpp=p.held_v,
         kind=p.trial.kind, **mp)
 
 
@@ -339,7 +360,7 @@ def _trajectory(p: _Prepared, baseline: float, replays: dict[str, tuple | None])
         "command_vpp": _series(_zoh(grid, p.t, p.u)),
     }
     if p.env_t is not None and p.env_t.size:
-        out["envelope_vpp"] = _series(_zoh(grid, p.env_t, p.env_v))
+        out["envelope_vpp"] = _series(_zoh(grid, p.held_t, p.held_v))
     for name, rep in replays.items():
         if rep is None:
             continue

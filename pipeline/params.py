@@ -115,6 +115,11 @@ class MetricsParams:
     """The capture's first burst may move the log's onset this many log periods earlier."""
     onset_refine_late_bursts: float = param(1.0, ge=0)
     """The capture's first burst may move it this many burst periods later (not more: missed bursts)."""
+    envelope_silence_periods: float = param(2.5, gt=1)
+    """A gap between the capture's bursts longer than this many burst periods is stimulation off:
+    the measured envelope is 0 Vpp from one period after the last burst
+    (:func:`pipeline.ingest.envelope.held_envelope`), not the last burst held. 2.5 lets one
+    undetected burst pass as the train going on."""
 
 
 @dataclass(frozen=True)

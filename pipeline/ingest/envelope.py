@@ -44,7 +44,7 @@ import numpy as np
 
 from pipeline.constants import DEFAULT_BURST_HZ
 
-__all__ = ["Envelope", "burst_envelope"]
+__all__ = ["Envelope", "burst_envelope", "held_envelope"]
 
 #: Scale of the median absolute deviation that estimates a Gaussian standard deviation.
 MAD_TO_SD = 1.482602218505602
@@ -211,6 +211,57 @@ def burst_envelope(t_s, vmin, vmax=None, *, burst_hz: float = DEFAULT_BURST_HZ, 
                         n_isolated=n_isolated, **measured)
     return Envelope(onset[keep], vpp[keep], end[keep], span, baseline, params,
                     n_isolated=n_isolated, **measured)
+
+
+def held_envelope(t_s, vpp, *, burst_hz: float = DEFAULT_BURST_HZ, end_s: float | None = None,
+                  silence_periods: float = 2.5) -> tuple[np.ndarray, np.ndarray]:
+    """Return the stimulation amplitude as a step function of time: 0 Vpp where the bursts stop.
+
+    A burst series says nothing between bursts; held from one burst to the next it is the
+    amplitude while the train runs, but held across a silence it keeps the last burst's
+    amplitude while the stimulator emits nothing (a controller output clipped to 0 before the
+    end of stimulation held a 15 V "envelope" to the end). Where the next burst comes more than
+    ``silence_periods`` burst periods after one, and after the last burst where the capture
+    continues that long, a 0 Vpp sample is placed one burst period after the burst.
+
+    Parameters
+    ----------
+    t_s, vpp : array_like of shape (n,)
+        Burst onset times (s, increasing) and amplitudes (Vpp), as :func:`burst_envelope` gives.
+    burst_hz : float
+        Burst rate, Hz.
+    end_s : float, optional
+        End of the capture on the same clock (s); None where unknown, and then the last burst
+        is held (nothing after it was observed).
+    silence_periods : float
+        A gap longer than this many burst periods is a silence (> 1). The default 2.5 lets one
+        undetected burst (a gap of two periods) pass as the train going on.
+
+    Returns
+    -------
+    t_s, vpp : ndarray
+        The bursts with the 0 Vpp samples inserted, in time order.
+    """
+    t = np.asarray(t_s, float)
+    v = np.asarray(vpp, float)
+    if t.shape != v.shape or t.ndim != 1:
+        raise ValueError(f"t_s and vpp must be 1-D of equal length, got {t.shape}, {v.shape}")
+    if not burst_hz > 0:
+        raise ValueError(f"burst_hz must be > 0, got {burst_hz}")
+    if not silence_periods > 1:
+        raise ValueError(f"silence_periods must be > 1, got {silence_periods}")
+    if t.size == 0:
+        return t.copy(), v.copy()
+    period = 1.0 / burst_hz
+    nxt = np.r_[t[1:], np.inf if end_s is None else max(float(end_s), t[-1])]
+    off = nxt - t > silence_periods * period
+    if end_s is None:
+        off[-1] = False
+    t_zero = t[off] + period
+    out_t = np.concatenate([t, t_zero])
+    out_v = np.concatenate([v, np.zeros(t_zero.size)])
+    order = np.argsort(out_t, kind="stable")
+    return out_t[order], out_v[order]
 
 
 def _resolution(values: np.ndarray) -> float:

@@ -192,7 +192,7 @@ def _edge_cause(c: Comparison, tj: _Trajectory, target: float) -> Comparison | N
     band = 0.05 * target
     if c.metric == "ppm_s":
         a, b, edge = c.truth, c.ours, (lambda th: th - target)
-    elif c.metric == "settling_s":
+    elif c.metric in ("settling_s", "settling_first_entry_s"):
         a, b, edge = c.truth, c.ours, (lambda th: np.abs(th - target) - band)
     else:
         t10 = tj.first_up(0.1 * target) or 0.0
@@ -238,7 +238,8 @@ def _classify(c: Comparison, tj: _Trajectory, m: dict, target: float | None, sli
         found = _emd_cause(c, tj, m, truth_h)
         if found is not None:
             return found
-    if target is not None and c.metric in ("ppm_s", "rise_time_s", "settling_s") and not one_sided:
+    if target is not None and not one_sided and c.metric in (
+            "ppm_s", "rise_time_s", "settling_s", "settling_first_entry_s"):
         found = _edge_cause(c, tj, target)
         if found is not None:
             return found

@@ -293,3 +293,51 @@ def test_example_cohort_has_no_burst_outside_stimulation(example_dir):
             # Open loop 5 s, closed loop 30 s at 50 Hz; only the start ramp (below the noise) is lost.
             assert trial.envelopes[agonist].n_bursts >= 0.95 * (off - on) / period_s
     assert n > 7_500
+
+
+def test_held_envelope_is_zero_where_the_bursts_stop():
+    from pipeline.ingest.envelope import held_envelope
+
+    period = 1.0 / 50.0
+    t = np.arange(10) * period  # a train of 10 bursts, then silence to the capture's end at 1 s
+    v = np.linspace(20.0, 29.0, 10)
+    ht, hv = held_envelope(t, v, burst_hz=50.0, end_s=1.0)
+    np.testing.assert_allclose(ht, np.r_[t, t[-1] + period])
+    np.testing.assert_allclose(hv, np.r_[v, 0.0])
+    # end unknown: nothing after the last burst was observed, so it stays held
+    ht, hv = held_envelope(t, v, burst_hz=50.0, end_s=None)
+    np.testing.assert_allclose(ht, t)
+    # a capture that ends within the silence threshold of the last burst: no stop seen
+    ht, _ = held_envelope(t, v, burst_hz=50.0, end_s=t[-1] + 2.0 * period)
+    np.testing.assert_allclose(ht, t)
+    # a gap inside the train: 0 from one period after the burst before it; one missed burst
+    # (a gap of two periods) is the train going on
+    t2 = np.r_[t, 1.0 + t]
+    ht, hv = held_envelope(t2, np.r_[v, v], burst_hz=50.0, end_s=None)
+    assert (ht[10], hv[10]) == (pytest.approx(t[-1] + period), 0.0)
+    assert ht.size == 21 and np.all(np.diff(ht) > 0)
+    t3 = np.delete(t, 5)
+    ht, _ = held_envelope(t3, np.delete(v, 5), burst_hz=50.0, end_s=None)
+    np.testing.assert_allclose(ht, t3)
+    with pytest.raises(ValueError, match="silence_periods"):
+        held_envelope(t, v, silence_periods=1.0)
+
+
+def test_measured_voltage_rise_reads_zero_after_the_stimulator_stops():
+    """A controller output clipped to 0 before the end of stimulation: the measured rise is
+    0 minus the amplitude at the first passage, not the last burst held."""
+    from pipeline.analysis.metrics import response_metrics
+    from pipeline.ingest.envelope import held_envelope
+
+    dt = 0.05
+    t = np.arange(0.0, 20.0, dt)
+    angle = np.clip(t - 1.0, 0.0, None) * 10.0  # crosses 30 deg at 4 s
+    u = np.where(t < 10.0, 50.0, 0.0)  # the command drops to 0 at 10 s; stimulation ends at 15 s
+    bursts = np.arange(0.0, 10.0, 0.02)
+    et, ev = held_envelope(bursts, np.full(bursts.size, 48.0), burst_hz=50.0, end_s=16.0)
+    m = response_metrics(t, angle, u, 30.0, 0.0, 15.0, envelope_t_s=et, envelope_vpp=ev)
+    assert m.delta_v_vpp == pytest.approx(-50.0)
+    assert m.delta_v_measured_vpp == pytest.approx(-48.0)
+    held = response_metrics(t, angle, u, 30.0, 0.0, 15.0, envelope_t_s=bursts,
+                            envelope_vpp=np.full(bursts.size, 48.0))
+    assert held.delta_v_measured_vpp == pytest.approx(0.0)  # what the held tail said
