@@ -721,7 +721,12 @@ class HammersteinPlant(Plant):
         return self.linear.simulate(self.effective_input(u_vpp), dt_s)
 
     def frequency_response(self, w_rad_s) -> np.ndarray:
-        """Small-signal response above the threshold (and below saturation): the linear part's."""
+        """Small-signal response between the threshold and the saturation: the linear part's.
+
+        The dead zone's slope is 1 there, so this is the loop's plant at any operating point on
+        the curve; :class:`RecruitmentPlant`, whose slope changes with the input, has none
+        without one (:meth:`linearise_at`).
+        """
         return self.linear.frequency_response(w_rad_s)
 
     def stepper(self, dt_s: float, **drift) -> _Stepper:
@@ -797,6 +802,21 @@ class RecruitmentPlant(HammersteinPlant):
     def effective_input(self, u_vpp) -> np.ndarray:
         """Apply the recruitment curve ``(sat - th) s((u - th)/(sat - th))``, Vpp."""
         return recruitment_curve(u_vpp, self.threshold_vpp, self.saturation_vpp)
+
+    def frequency_response(self, w_rad_s) -> np.ndarray:  # noqa: ARG002 (the Plant signature)
+        """Refuse: the small-signal response depends on the operating point (the curve's slope).
+
+        The linear part's response alone would be the loop's plant only where the slope is 1,
+        which is nowhere in particular; ``linearise_at(target_deg).plant.frequency_response(w)``
+        is the response while the loop holds ``target_deg``.
+
+        Raises
+        ------
+        ValueError
+            Always.
+        """
+        raise ValueError("a recruitment plant's small-signal response depends on the angle it "
+                         "holds: use plant.linearise_at(target_deg).plant.frequency_response(w)")
 
 
 def recruitment_curve(u_vpp, threshold_vpp, saturation_vpp) -> np.ndarray:

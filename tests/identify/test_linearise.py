@@ -93,3 +93,17 @@ def test_the_target_must_be_a_positive_angle(target):
 def test_a_negative_gain_holds_no_positive_angle():
     with pytest.raises(ValueError, match="not positive"):
         RecruitmentPlant(FirstOrderPlant(-0.5, 2.0, 0.3), 40.0, 160.0).linearise_at(10.0)
+
+
+def test_only_the_dead_zone_has_a_frequency_response_without_an_operating_point():
+    w = np.logspace(-2, 1, 7)
+    dead = HammersteinPlant(LIN, 40.0, saturation_vpp=160.0)
+    # slope 1 everywhere on the dead zone's line: its small-signal plant is the linear part
+    np.testing.assert_allclose(dead.frequency_response(w), LIN.frequency_response(w))
+    np.testing.assert_allclose(dead.linearise_at(30.0).plant.frequency_response(w),
+                               LIN.frequency_response(w))
+    with pytest.raises(ValueError, match="linearise_at"):
+        REC.frequency_response(w)
+    # the recruitment plant at mid-curve: the linear part's response times the slope 1.5
+    np.testing.assert_allclose(REC.linearise_at(30.0).plant.frequency_response(w),
+                               1.5 * LIN.frequency_response(w))
