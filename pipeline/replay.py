@@ -29,7 +29,7 @@ from pipeline.constants import DEFAULT_MAX_VPP
 from pipeline.controllers import Controller, controller_from_spec, pi_polynomials
 
 __all__ = ["ReplayResult", "BatchReplayResult", "PlantBatch", "replay", "replay_batch",
-           "pi_polynomials", "controller_on_record", "start_ramp_s"]
+           "pi_polynomials", "controller_on_record", "start_ramp_s", "is_lti"]
 
 
 @dataclass(frozen=True)
@@ -117,7 +117,12 @@ class BatchReplayResult:
     params: dict = field(default_factory=dict)
 
 
-def _is_lti(plant) -> bool:
+def is_lti(plant) -> bool:
+    """Return True for a python-control LTI plant, which :func:`replay_batch` takes.
+
+    A stepping plant of :mod:`pipeline.identify.plant`, whose nonlinearity or drift runs step by
+    step, is replayed by :func:`replay` row by row.
+    """
     import control as ct  # python-control only when an LTI plant is given
 
     return isinstance(plant, ct.LTI)
@@ -494,7 +499,7 @@ def replay(plant, controller, reference_deg, *, dt_s: float, max_vpp: float = DE
     if law.batch_shape not in ((), (1,)):
         raise ValueError(f"replay runs one controller; got a batch of shape {law.batch_shape} "
                          "(use replay_batch)")
-    if _is_lti(plant):
+    if is_lti(plant):
         stepper = PlantBatch([plant], loop.dt_s)
     elif _is_leg(plant):
         if loop.y0_deg != 0.0:

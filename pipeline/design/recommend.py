@@ -16,7 +16,7 @@ from pipeline.analysis.metrics import response_metrics
 from pipeline.constants import DEFAULT_MAX_VPP
 from pipeline.controllers import PiController
 from pipeline.design.pi import design_pi
-from pipeline.replay import _is_lti, replay, replay_batch
+from pipeline.replay import is_lti, replay, replay_batch
 
 __all__ = ["PiCandidate", "PiRecommendation", "recommend_pi", "METRIC_NAMES"]
 
@@ -206,7 +206,7 @@ def recommend_pi(plant, *, dt_s: float, target_deg: float, duration_s: float,
     ref = np.full(n, y0 + float(target_deg))
     res = None if not rows else (
         replay_batch([plant], law, ref, dt_s=dt_s, max_vpp=max_vpp, **replay_kwargs)
-        if _is_lti(plant) else _replay_rows(plant, rows, pi_form, ref, dt_s, max_vpp,
+        if is_lti(plant) else _replay_rows(plant, rows, pi_form, ref, dt_s, max_vpp,
                                             replay_kwargs))
     candidates = []
     for i, row in enumerate(rows):
