@@ -818,6 +818,12 @@ class RecruitmentPlant(HammersteinPlant):
         raise ValueError("a recruitment plant's small-signal response depends on the angle it "
                          "holds: use plant.linearise_at(target_deg).plant.frequency_response(w)")
 
+    def to_dict(self) -> dict:
+        """Plain-JSON form: the linear part's fields, both ends of the curve with SEs."""
+        out = Plant.to_dict(self)
+        out["linear_model"] = self.linear.kind
+        return out
+
 
 def recruitment_curve(u_vpp, threshold_vpp, saturation_vpp) -> np.ndarray:
     """``(sat - th) s((u - th)/(sat - th))``, the cubic smoothstep ``s`` clipped to [0, 1], Vpp.
@@ -841,12 +847,6 @@ def recruitment_curve(u_vpp, threshold_vpp, saturation_vpp) -> np.ndarray:
     span = np.asarray(saturation_vpp, dtype=float) - th
     x = np.clip((np.asarray(u_vpp, dtype=float) - th) / span, 0.0, 1.0)
     return span * x * x * (3.0 - 2.0 * x)
-
-    def to_dict(self) -> dict:
-        """Plain-JSON form: the linear part's fields, both ends of the curve with SEs."""
-        out = Plant.to_dict(self)
-        out["linear_model"] = self.linear.kind
-        return out
 
 
 def _check_cov(plant: Plant) -> None:
