@@ -36,6 +36,7 @@ surrogate's (:func:`pipeline.simulate.calibrate.surrogate_metrics`).
 from __future__ import annotations
 
 import argparse
+import functools
 import itertools
 import sys
 import time
@@ -44,6 +45,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.identify.plant import zoh_delay_filter
 from pipeline.simulate.calibrate import (
     FIRST_PEAK_DROP,
     LOOP_E_FOLDS,
@@ -115,6 +117,9 @@ def fopdt_zoh(tau_s, dead_time_s, ts_s):
 
         y[k+1] = phi y[k] + g0 u[k-d] + g1 u[k-d-1]
 
+    The coefficients are :func:`pipeline.identify.plant.zoh_delay_filter`'s (the identification's
+    modified z-transform), taken once per distinct (tau, D) of the grid.
+
     Parameters
     ----------
     tau_s, dead_time_s : float or ndarray
@@ -130,11 +135,22 @@ def fopdt_zoh(tau_s, dead_time_s, ts_s):
         Whole periods of the dead time.
     """
     tau, dead = np.broadcast_arrays(np.asarray(tau_s, float), np.asarray(dead_time_s, float))
-    d = np.floor(dead / ts_s + 1e-9).astype(np.int64)
-    delta = np.clip(dead - d * ts_s, 0.0, ts_s)
-    phi = np.exp(-ts_s / tau)
-    late = np.exp(-(ts_s - delta) / tau)  # decay over the part of the period after the switch
-    return phi, 1.0 - late, late * (1.0 - np.exp(-delta / tau)), d
+    # the distinct (tau, D) pairs: a 1-D unique of tau + i D sorts far faster than rows of two
+    pairs, inverse = np.unique((tau + 1j * dead).ravel(), return_inverse=True)
+    coef = np.empty((pairs.size, 3))
+    whole = np.empty(pairs.size, np.int64)
+    for i, pair in enumerate(pairs):
+        *coef[i], whole[i] = _zoh_first_order(float(pair.real), float(pair.imag), float(ts_s))
+    at = inverse.reshape(tau.shape)
+    return coef[at, 0], coef[at, 1], coef[at, 2], whole[at]
+
+
+@functools.lru_cache(maxsize=4096)
+def _zoh_first_order(tau_s: float, dead_time_s: float, ts_s: float) -> tuple:
+    """(phi, g0, g1, d) of one first-order leg; cached: every trial meets the same grid."""
+    # b holds 0 up to lag d, then g0 at lag d + 1 and g1 at lag d + 2
+    b, a = zoh_delay_filter([[-1.0 / tau_s]], [1.0 / tau_s], [1.0], dead_time_s, ts_s)
+    return -a[1], b[-2], b[-1], b.size - 3
 
 
 def closed_loop_poles(gain, tau_s, dead_time_s, ki, kp, ts_s) -> np.ndarray:
