@@ -58,7 +58,8 @@ from pipeline.simulate.twin import TWIN_FIXED, TWIN_PARAMS, TWIN_RAMP_S, leg_key
 
 __all__ = ["SourceTrial", "source_trials", "source_pairs", "surrogate_run", "surrogate_metrics",
            "trial_loss", "pair_loss", "loop_decay_per_s", "loop_penalty", "calibrate",
-           "full_path_loss", "parameter_profiles", "hold_torque_nm", "m_max_floor_nm", "profile_interval", "SCALES", "BOUNDS", "main"]
+           "full_path_loss", "parameter_profiles", "profile_interval", "hold_torque_nm",
+           "m_max_floor_nm", "SCALES", "BOUNDS", "main"]
 
 SUR_DT_S = 0.0125
 #: Seed of the surrogate's fixed force-fluctuation realisations (:func:`surrogate_force_noise`).
@@ -379,17 +380,11 @@ def loop_decay_per_s(cols: dict, law: str) -> np.ndarray:
     law : str
         Control law.
     """
-    from pipeline.simulate.leg import (
-        recruitment,
-        recruitment_slope,
-        static_stiffness,
-        static_torque_nm,
-    )
+    from pipeline.simulate.leg import recruitment, recruitment_slope, static_stiffness
 
     leg = twin_leg(START)  # the surrogate's fixed anthropometry and elasticity
-    th = rest_angle_rad(leg) + np.radians(cols["target_deg"])
-    need = static_torque_nm(th, leg)
-    stiff = static_stiffness(th, leg)
+    need = hold_torque_nm(cols["target_deg"])
+    stiff = static_stiffness(rest_angle_rad(leg) + np.radians(cols["target_deg"]), leg)
     m = cols["m_max_nm"] * cols["f0"]
     v_th = cols["v_th_vpp"]
     v_sat = v_th + cols["v_span_vpp"]
