@@ -148,16 +148,15 @@ class _Prepared:
                                                          log_period_s=self.dt)
         self.onset_source = "log"
         mp = params["metrics"]
-        # The bursts as a step function, 0 Vpp where they stop (the metrics and the trajectory
-        # read it); the onset refinement below reads the bursts themselves.
         self.held_t, self.held_v = self.env_t, self.env_v
         if self.env_t is not None:
-            self.held_t, self.held_v = held_envelope(
-                self.env_t, self.env_v, burst_hz=session.stimulator("burst_hz"),
-                end_s=_capture_end_s(trial),
-                silence_periods=params["metrics"]["envelope_silence_periods"])
-        if self.env_t is not None and self.env_t.size:
             burst_hz = session.stimulator("burst_hz")
+            # The bursts as a step function, 0 Vpp where they stop (the metrics and the
+            # trajectory read it); the onset refinement below reads the bursts themselves.
+            self.held_t, self.held_v = held_envelope(
+                self.env_t, self.env_v, burst_hz=burst_hz, end_s=_capture_end_s(trial),
+                silence_periods=mp["envelope_silence_periods"])
+        if self.env_t is not None and self.env_t.size:
             lo = self.stim_on - mp["onset_refine_early_periods"] * self.dt
             hi = self.stim_on + mp["onset_refine_late_bursts"] / burst_hz
             # Bursts before the window are noise (or another trial), not this onset.
