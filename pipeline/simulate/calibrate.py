@@ -49,6 +49,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline._io import to_jsonable
 from pipeline.constants import DEFAULT_MAX_VPP
 from pipeline.params import MetricsParams
 from pipeline.simulate.instruments import Goniometer
@@ -971,17 +972,6 @@ def parameter_profiles(law: str, legs: dict, *, points: int = PROFILE_POINTS,
     return out
 
 
-def _rounded(v):
-    """``v`` with every float rounded to 5 significant digits (nested dicts and lists)."""
-    if isinstance(v, dict):
-        return {k: _rounded(x) for k, x in v.items()}
-    if isinstance(v, list):
-        return [_rounded(x) for x in v]
-    if isinstance(v, float):
-        return float(f"{v:.5g}")
-    return v
-
-
 def _json(v: float):
     return None if not math.isfinite(float(v)) else round(float(v), 4)
 
@@ -1167,7 +1157,7 @@ def main(argv=None) -> int:
         for law, fit in doc["laws"].items():
             legs = {k: v["params"] for k, v in fit["legs"].items()}
             for k, prof in parameter_profiles(law, legs).items():
-                fit["legs"][k]["profile"] = _rounded(prof)
+                fit["legs"][k]["profile"] = to_jsonable(prof, significant_digits=5)
             print(f"{law}: profiles of {len(legs)} legs", file=sys.stderr, flush=True)
         doc["profile"] = {"points": PROFILE_POINTS, "half_log": PROFILE_HALF_LOG,
                           "min_rise": PROFILE_MIN_RISE,
