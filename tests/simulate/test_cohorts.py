@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import csv
 import filecmp
-import functools
 import json
 import math
 from importlib import resources
@@ -176,8 +175,12 @@ def test_souza2019_protocol_and_files(souza_root):
 
 
 # The source's UM is its first-peak overshoot, its TA the final entry (docs/simulation.md).
-SOURCE_COLUMNS = {"emd_s": "emd_s", "ppm_s": "ppm_s", "overshoot_first_peak_deg": "overshoot_deg",
-                  "settling_s": "settling_s", "delta_v_measured_vpp": "delta_v_V"}
+def _cohort(root):
+    """(source rows, twin metrics) of a souza2019 cohort, by source test."""
+    from pipeline.simulate.acceptance import twin_metrics
+
+    src = {int(r["test"]): r for r in _package_csv("souza2019_tests.csv")}
+    return src, twin_metrics(root)
 
 
 def _package_csv(name):
@@ -185,43 +188,26 @@ def _package_csv(name):
     return list(csv.DictReader(line for line in text.splitlines() if not line.startswith("#")))
 
 
-def _cohort(root):
-    src = {int(r["test"]): r for r in _package_csv("souza2019_tests.csv")}
-    sim = {}
-    for f in root.glob("*/*/truth.json"):
-        for t in json.loads(f.read_text())["trials"]:
-            if t["kind"] == "closed_loop":
-                t["metrics"]["delta_v_measured_vpp"] = t["measured"]["delta_v_vpp"]
-                sim[t["source_test"]] = t
-    assert sorted(sim) == sorted(src)
-    return src, sim
-
-
-def _pairs(src, sim, name, col):
-    tests = sorted(src)
-    s = np.array([math.nan if sim[i]["metrics"][name] is None else sim[i]["metrics"][name]
-                  for i in tests])
-    o = np.array([math.nan if src[i][col] == "" else float(src[i][col]) for i in tests])
-    return s, o
-
-
 @pytest.fixture(scope="module", params=[0, 1], ids=["seed0", "seed1"])
 def twin(request, tmp_path_factory, souza_root):
-    """The souza2019 cohort (its default, calibrated law) on seeds 0 and 1."""
+    """Issue 17's acceptance of the souza2019 cohort (its default, calibrated law), seeds 0 and 1."""
+    from pipeline.simulate.acceptance import twin_acceptance
+
     if request.param == 0:
-        return souza_root
-    root = tmp_path_factory.mktemp("souza-seed1")
-    simulate_cohort("souza2019", root, seed=request.param)
-    return root
+        root = souza_root
+    else:
+        root = tmp_path_factory.mktemp("souza-seed1")
+        simulate_cohort("souza2019", root, seed=request.param)
+    # few resamples: the intervals are not asserted here (tests/simulate/test_acceptance.py is)
+    return twin_acceptance(root, seed=request.param, resamples=20)
 
 
-# Issue 17's acceptance (targets) and what the calibrated twin reaches on seeds 0 and 1
-# (docs/simulation.md, "The souza2019 twin", gives the measured values and why the targets it
-# misses are missed). The targets the twin does not reach are xfail(strict): reaching one turns
-# the test red until the target is promoted; the floors guard what it reaches against regressions.
-SPEARMAN_TARGET = {"emd_s": 0.7, "ppm_s": 0.7, "settling_s": 0.7, "overshoot_first_peak_deg": 0.5,
-                   "delta_v_measured_vpp": 0.5}
-MEDIAN_TARGET = 0.2  # medians within 20 % of the source's
+# What the calibrated twin reaches of issue 17's acceptance (pipeline.simulate.acceptance holds the
+# targets) on seeds 0 and 1 (docs/simulation.md, "The souza2019 twin", gives the measured values
+# and why the targets it misses are missed). The targets the twin does not reach are
+# xfail(strict): reaching one turns the test red until the target is promoted; the floors guard
+# what it reaches against regressions.
+METRICS = ("emd_s", "ppm_s", "overshoot_first_peak_deg", "settling_s", "delta_v_measured_vpp")
 # The floors sit under the sixth-round twin's figures (docs/simulation.md, "The sixth round").
 SPEARMAN_FLOOR = {"emd_s": 0.65, "ppm_s": 0.5, "settling_s": 0.6,
                   "overshoot_first_peak_deg": 0.4, "delta_v_measured_vpp": 0.35}
@@ -234,42 +220,20 @@ UNMET = {0: _UNMET_BOTH | {("overshoot_first_peak_deg", "spearman")},
          1: _UNMET_BOTH | {("settling_s", "spearman")}}
 
 
-def _rho_and_median(twin, name):
-    src, sim = _cohort(twin)
-    s, o = _pairs(src, sim, name, SOURCE_COLUMNS[name])
-    both = np.isfinite(s) & np.isfinite(o)
-    rho = spearmanr(s[both], o[both])[0]
-    rel = abs(np.median(s[both]) / np.median(o[both]) - 1.0)
-    return rho, rel
-
-
-@pytest.mark.parametrize("name", list(SOURCE_COLUMNS))
+@pytest.mark.parametrize("name", METRICS)
 def test_twin_follows_the_source_trial_by_trial_floor(twin, name):
-    rho, rel = _rho_and_median(twin, name)
+    rho, rel = twin.criterion("spearman", name).value, twin.criterion("median", name).value
     assert rho >= SPEARMAN_FLOOR[name], (name, rho)
-    assert rel <= MEDIAN_FLOOR[name], (name, rel)
+    assert abs(rel) <= MEDIAN_FLOOR[name], (name, rel)
 
 
 @pytest.mark.parametrize("crit", ["spearman", "median"])
-@pytest.mark.parametrize("name", list(SOURCE_COLUMNS))
+@pytest.mark.parametrize("name", METRICS)
 def test_twin_follows_the_source_trial_by_trial_target(twin, name, crit, request):
     if (name, crit) in UNMET[_seed(request)]:
         request.applymarker(pytest.mark.xfail(strict=True, reason="not reached: docs/simulation.md"))
-    rho, rel = _rho_and_median(twin, name)
-    if crit == "spearman":
-        assert rho >= SPEARMAN_TARGET[name], (name, rho)
-    else:
-        assert rel <= MEDIAN_TARGET, (name, rel)
-
-
-def _missed_and_falling(twin):
-    src, sim = _cohort(twin)
-    ppm, ppm_src = _pairs(src, sim, "ppm_s", "ppm_s")
-    missed = [i for i, a, b in zip(sorted(src), ppm, ppm_src, strict=True)
-              if np.isfinite(b) and not np.isfinite(a)]
-    dv, dv_src = _pairs(src, sim, "delta_v_measured_vpp", "delta_v_V")
-    falling = [i for i, a, b in zip(sorted(src), dv, dv_src, strict=True) if b > 0 and not a > 0]
-    return missed, falling
+    c = twin.criterion(crit, name)
+    assert c.met, (name, crit, c.value, c.target)
 
 
 #: Trials allowed to miss their target / to show no voltage rise, per seed (floors against
@@ -292,49 +256,29 @@ def _expect(request, criterion):
 
 
 def test_twin_reaches_most_targets_and_its_voltage_mostly_rises(twin, request):
-    missed, falling = _missed_and_falling(twin)
-    assert len(missed) <= MISSED_FLOOR[_seed(request)], missed
-    assert len(falling) <= FALLING_FLOOR[_seed(request)], falling
+    missed, falling = twin.criterion("missed"), twin.criterion("falling")
+    assert missed.value <= MISSED_FLOOR[_seed(request)], missed.tests
+    assert falling.value <= FALLING_FLOOR[_seed(request)], falling.tests
 
 
 def test_twin_reaches_every_target_the_source_reached(twin, request):
     _expect(request, "missed")
-    missed, _ = _missed_and_falling(twin)
-    assert missed == []
+    assert twin.criterion("missed").tests == ()
 
 
 def test_twin_voltage_rises_wherever_the_source_rose(twin, request):
     _expect(request, "falling")
-    _, falling = _missed_and_falling(twin)
-    assert falling == []
-
-
-@functools.lru_cache(maxsize=2)
-def _correlation_diffs(twin):
-    from pipeline.analysis.correlation import trial_correlation
-    from pipeline.simulate.calibrate import recorded_series
-
-    series = {}
-    for f in discover_sessions(twin):
-        series.update(recorded_series(f))
-    diffs = []
-    for row in _package_csv("souza2019_correlations.csv"):
-        a, b = int(row["test_a"]), int(row["test_b"])
-        r = trial_correlation(*series[a], *series[b]).r
-        diffs.append(abs((math.nan if r is None else r) - float(row["correlation"])))
-    assert len(diffs) == 28 and np.isfinite(diffs).all()
-    return np.array(diffs)
+    assert twin.criterion("falling").tests == ()
 
 
 def test_twin_within_leg_correlation_factors_floor(twin):
-    diffs = _correlation_diffs(twin)
-    assert np.median(diffs) <= CORRELATION_FLOOR, np.round(diffs, 3)
+    c = twin.criterion("correlation")
+    assert c.n == 28 and c.value <= CORRELATION_FLOOR, c.value
 
 
 def test_twin_within_leg_correlation_factors_target(twin, request):
     _expect(request, "correlation")
-    diffs = _correlation_diffs(twin)
-    assert np.median(diffs) <= 0.05, np.round(diffs, 3)  # issue 17's target
+    assert twin.criterion("correlation").met, twin.criterion("correlation").value
 
 
 def test_physical_truth_is_the_leg_at_its_operating_point(souza_root):
@@ -433,7 +377,7 @@ def test_souza2019_trends(souza_root):
     kc = np.array([float(src[i]["Kc"]) for i in tests])
 
     def rho(x, key):
-        y = np.array([math.nan if (v := sim[i]["metrics"][key]) is None else v for i in tests])
+        y = np.array([math.nan if (v := sim[i][key]) is None else v for i in tests])
         ok = np.isfinite(y)
         return spearmanr(x[ok], y[ok])[0]
 
@@ -444,7 +388,7 @@ def test_souza2019_settling_grows_with_tc(souza_root):
     src, sim = _cohort(souza_root)
     tests = sorted(sim)
     tc = np.array([float(src[i]["Tc"]) for i in tests])
-    y = np.array([math.nan if (v := sim[i]["metrics"]["settling_s"]) is None else v for i in tests])
+    y = np.array([math.nan if (v := sim[i]["settling_s"]) is None else v for i in tests])
     ok = np.isfinite(y)
     assert spearmanr(tc[ok], y[ok])[0] > 0.2  # the source's trend (souza2019-methods.md 6.1)
 
@@ -464,3 +408,26 @@ def test_ingest_alignment_finds_the_simulated_clock_offsets(example_root):
         for trial in report.trials:
             expected = truth[trial.id]["scope"]["alignment_offset_s"]
             assert trial.alignment_offset_s == pytest.approx(expected, abs=0.05), trial.id
+
+
+def test_acceptance_command_measures_a_written_cohort(souza_root, tmp_path, capsys):
+    from pipeline.simulate.acceptance import main
+
+    out = tmp_path / "acceptance.json"
+    assert main(["--root", str(souza_root), "--json", str(out), "--emd-onset-deg", "0.5", "3"]) == 0
+    table = capsys.readouterr().out
+    assert "| spearman | emd_s |" in table and "| correlation | - |" in table
+    assert "| 3 deg |" in table
+    (res,) = json.loads(out.read_text())  # no generation criterion: nothing was generated
+    assert len(res["criteria"]) == 13 and res["n_met"] == sum(c["met"] for c in res["criteria"])
+    # a higher onset threshold is crossed later on every rising trial: the median EMD grows
+    low, high = res["emd_onset_sensitivity"]
+    assert (low["threshold_deg"], high["threshold_deg"]) == (0.5, 3.0)
+    assert low["n"] == high["n"] == 46 and low["median_source_s"] == 1.3
+    assert high["median_twin_s"] > low["median_twin_s"]
+    # at 0.5 deg the recordings' own threshold (max(0.5, 3 sigma): 0.5-1.1 deg) is nearly matched
+    emd = next(c for c in res["criteria"] if c["name"] == "median" and c["metric"] == "emd_s")
+    assert low["median_rel"] == pytest.approx(emd["value"], abs=0.08)
+    assert not list(tmp_path.glob("*.part"))
+    assert main(["--root", str(tmp_path)]) == 2
+    assert "not a souza2019 cohort" in capsys.readouterr().err

@@ -1,0 +1,456 @@
+"""How closely a simulated souza2019 cohort follows the source, trial by trial (issue 17).
+
+The souza2019 twin (:mod:`pipeline.simulate.twin`) is calibrated to the rows of
+``souza2019_tests.csv``; this module measures what it reaches on a cohort written by the simulator
+(:func:`pipeline.simulate.simulate_cohort`), with each figure's uncertainty:
+
+* per metric of :data:`SOURCE_COLUMNS`, the trial-by-trial Spearman rho between the twin's metric
+  (truth.json: the pipeline's definitions on the noise-free angle; the voltage rise read from the
+  simulated electrode envelope) and the source's, and the relative difference of their medians;
+* the trials the source completed that the twin does not (target never reached) and those where
+  the source's voltage rose and the twin's did not;
+* the median absolute difference of the within-leg correlation factors
+  (``souza2019_correlations.csv``) computed on the recorded angle logs.
+
+Each estimate carries a percentile bootstrap interval over trials (over pairs for the correlation
+factors): :data:`BOOTSTRAP_RESAMPLES` resamples, :data:`BOOTSTRAP_LEVEL` coverage, a fixed seed.
+``python -m pipeline.simulate.acceptance [--law LAW] [--seeds 0 1]`` writes the cohort of each
+seed in a temporary folder and prints the table (docs/simulation.md, "The twin against the source").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.stats import spearmanr
+
+__all__ = ["SOURCE_COLUMNS", "SPEARMAN_TARGET", "MEDIAN_TARGET", "CORRELATION_TARGET",
+           "GENERATION_TARGET_S", "BOOTSTRAP_RESAMPLES", "BOOTSTRAP_LEVEL", "EMD_ONSET_GRID_DEG",
+           "Criterion", "emd_onset_sensitivity",
+           "TwinAcceptance", "twin_metrics", "metric_agreement", "metric_criteria",
+           "correlation_diffs", "correlation_criterion", "twin_acceptance", "main"]
+
+#: truth.json metric -> column of ``souza2019_tests.csv`` it is compared with.
+SOURCE_COLUMNS = {"emd_s": "emd_s", "ppm_s": "ppm_s", "overshoot_first_peak_deg": "overshoot_deg",
+                  "settling_s": "settling_s", "delta_v_measured_vpp": "delta_v_V"}
+#: Issue 17's targets: the least trial-by-trial Spearman rho per metric ...
+SPEARMAN_TARGET = {"emd_s": 0.7, "ppm_s": 0.7, "settling_s": 0.7, "overshoot_first_peak_deg": 0.5,
+                   "delta_v_measured_vpp": 0.5}
+#: ... the largest |median_twin / median_source - 1| ...
+MEDIAN_TARGET = 0.2
+#: ... the largest median |r_twin - r_source| of the within-leg correlation factors ...
+CORRELATION_TARGET = 0.05
+#: ... and the longest generation of the cohort, s (on 2 cores).
+GENERATION_TARGET_S = 60.0
+#: Bootstrap resamples and two-sided coverage of every interval.
+BOOTSTRAP_RESAMPLES = 2000
+BOOTSTRAP_LEVEL = 0.95
+#: Movement-onset thresholds of :func:`emd_onset_sensitivity`, degrees (the source defines none,
+#: souza2019-methods.md 5.2; the analysis' default is max(0.5 deg, 3 sigma of the baseline)).
+EMD_ONSET_GRID_DEG = (0.5, 1.0, 1.5, 2.0, 3.0)
+
+
+@dataclass(frozen=True)
+class Criterion:
+    """One acceptance criterion of issue 17 on one cohort.
+
+    ``value`` is the figure (a Spearman rho, a relative median difference, a count of trials or
+    a median absolute difference), ``ci`` its bootstrap interval (None for counts), ``target`` the
+    issue's bound and ``met`` whether the figure is on its side of it; ``tests`` lists the source
+    tests a count holds.
+    """
+
+    name: str
+    metric: str
+    value: float
+    target: float
+    met: bool
+    ci: tuple[float, float] | None = None
+    n: int = 0
+    tests: tuple[int, ...] = ()
+
+
+@dataclass(frozen=True)
+class TwinAcceptance:
+    """Issue 17's acceptance criteria measured on one simulated souza2019 cohort."""
+
+    criteria: tuple[Criterion, ...]
+    seed: int | None = None
+    law: str | None = None
+    generation_s: float | None = None
+    level: float = BOOTSTRAP_LEVEL
+
+    @property
+    def n_met(self) -> int:
+        """Number of criteria met."""
+        return sum(c.met for c in self.criteria)
+
+    def criterion(self, name: str, metric: str = "") -> Criterion:
+        """Return the criterion ``name`` of ``metric`` (empty for the cohort-wide ones).
+
+        ``name`` is one of "spearman", "median", "missed", "falling", "correlation" and
+        "generation".
+        """
+        for c in self.criteria:
+            if c.name == name and c.metric == metric:
+                return c
+        raise KeyError(f"no criterion {name!r} for metric {metric!r}")
+
+    def to_dict(self) -> dict:
+        """JSON-ready dict."""
+        return {"seed": self.seed, "law": self.law, "generation_s": self.generation_s,
+                "level": self.level, "n_met": self.n_met,
+                "criteria": [asdict(c) for c in self.criteria]}
+
+    def to_markdown(self) -> str:
+        """Return the criteria as a Markdown table (value, interval, pairs, target, met)."""
+        rows = [f"| criterion | metric | value | {self.level:.0%} interval | n | target | met |",
+                "|---|---|---|---|---|---|---|"]
+        for c in self.criteria:
+            rows.append(f"| {c.name} | {c.metric or '-'} | {_fmt(c)} | {_fmt_ci(c)} | "
+                        f"{c.n or '-'} | {_fmt_target(c)} | {'yes' if c.met else 'no'} |")
+        return "\n".join(rows)
+
+
+def _fmt(c: Criterion) -> str:
+    if c.name in ("missed", "falling"):
+        return f"{int(c.value)} ({', '.join(map(str, c.tests)) or 'none'})"
+    if c.name == "median":
+        return f"{c.value:+.1%}"
+    if c.name == "generation":
+        return f"{c.value:.1f} s"
+    return f"{c.value:.3f}"
+
+
+def _fmt_ci(c: Criterion) -> str:
+    if c.ci is None:
+        return "-"
+    if c.name == "median":
+        return f"{c.ci[0]:+.1%} .. {c.ci[1]:+.1%}"
+    return f"{c.ci[0]:.3f} .. {c.ci[1]:.3f}"
+
+
+def _fmt_target(c: Criterion) -> str:
+    if c.name == "spearman":
+        return f">= {c.target}"
+    if c.name == "median":
+        return f"within {c.target:.0%}"
+    if c.name == "generation":
+        return f"< {c.target:.0f} s"
+    return f"<= {c.target:g}"
+
+
+def _source_rows() -> dict[int, dict]:
+    from pipeline.simulate.calibrate import _read_csv
+
+    return {int(r["test"]): r for r in _read_csv("souza2019_tests.csv")}
+
+
+def twin_metrics(root) -> dict[int, dict]:
+    """Source test -> the twin's metrics (truth.json) of a simulated souza2019 cohort folder.
+
+    ``delta_v_measured_vpp`` is the voltage rise read from the simulated electrode envelope
+    (truth.json's ``measured``). Raises ValueError naming the tests missing from the cohort.
+    """
+    sim = {}
+    for f in sorted(Path(root).glob("*/*/truth.json")):
+        for t in json.loads(f.read_text(encoding="utf-8"))["trials"]:
+            if t["kind"] == "closed_loop":
+                sim[t["source_test"]] = {**t["metrics"],
+                                         "delta_v_measured_vpp": t["measured"]["delta_v_vpp"]}
+    missing = sorted(set(_source_rows()) - set(sim))
+    if missing:
+        raise ValueError(f"{root}: not a souza2019 cohort: source tests {missing} have no "
+                         "truth.json trial (write one with `fes simulate --cohort souza2019`)")
+    return sim
+
+
+def _bootstrap(stat, n: int, rng, resamples: int, level: float) -> tuple[float, float]:
+    """Percentile interval of ``stat(index array)`` over resamples of ``range(n)``."""
+    vals = np.array([stat(rng.integers(0, n, n)) for _ in range(resamples)])
+    vals = vals[np.isfinite(vals)]
+    lo, hi = np.quantile(vals, [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
+
+
+def metric_agreement(twin, source, *, resamples: int = BOOTSTRAP_RESAMPLES,
+                     level: float = BOOTSTRAP_LEVEL, seed: int = 0) -> dict:
+    """Spearman rho and relative median difference of paired values, with bootstrap intervals.
+
+    Parameters
+    ----------
+    twin, source : array_like of float
+        The twin's and the source's values of one metric, trial by trial (NaN = undefined; a
+        pair counts where both are finite).
+    resamples, level : int, float
+        Bootstrap resamples (of the pairs, with replacement) and two-sided coverage.
+    seed : int
+        Seed of the resampling.
+
+    Returns
+    -------
+    dict
+        ``rho``, ``rho_ci``, ``median_rel`` (``median(twin) / median(source) - 1``),
+        ``median_rel_ci`` and ``n`` (pairs).
+    """
+    s, o = np.asarray(twin, float), np.asarray(source, float)
+    if s.shape != o.shape:
+        raise ValueError(f"twin and source differ in length: {s.shape} vs {o.shape}")
+    both = np.isfinite(s) & np.isfinite(o)
+    s, o = s[both], o[both]
+    if s.size < 3:
+        raise ValueError(f"need at least 3 pairs with both values finite, got {s.size}")
+    rng = np.random.default_rng(seed)
+
+    def rho(i):
+        if np.ptp(s[i]) == 0 or np.ptp(o[i]) == 0:
+            return math.nan  # a resample of ties only has no rank correlation
+        return spearmanr(s[i], o[i])[0]
+
+    def rel(i):
+        return np.median(s[i]) / np.median(o[i]) - 1.0
+
+    every = np.arange(s.size)
+    return {"rho": float(rho(every)), "rho_ci": _bootstrap(rho, s.size, rng, resamples, level),
+            "median_rel": float(rel(every)),
+            "median_rel_ci": _bootstrap(rel, s.size, rng, resamples, level), "n": int(s.size)}
+
+
+def correlation_diffs(root) -> np.ndarray:
+    """|r_twin - r_source| of each pair of ``souza2019_correlations.csv``, on the recorded logs."""
+    from pipeline.analysis.correlation import trial_correlation
+    from pipeline.session import discover_sessions
+    from pipeline.simulate.calibrate import recorded_series, source_pairs
+
+    series = {}
+    for f in discover_sessions(root):
+        series.update(recorded_series(f))
+    diffs = []
+    for a, b, r_source in source_pairs():
+        r = trial_correlation(*series[a], *series[b]).r
+        diffs.append(abs((math.nan if r is None else r) - r_source))
+    return np.array(diffs)
+
+
+def metric_criteria(source: dict[int, dict], twin: dict[int, dict], *,
+                    resamples: int = BOOTSTRAP_RESAMPLES,
+                    level: float = BOOTSTRAP_LEVEL) -> list[Criterion]:
+    """Measure the trial-by-trial criteria: Spearman and median per metric, misses, falling voltage.
+
+    Parameters
+    ----------
+    source : dict
+        Source test -> its row of ``souza2019_tests.csv`` (strings; "" = not recorded).
+    twin : dict
+        Source test -> the twin's metrics (:func:`twin_metrics`; None = undefined).
+    resamples, level
+        Bootstrap of the intervals (:func:`metric_agreement`).
+    """
+    tests = sorted(source)
+    if sorted(twin) != tests:
+        raise ValueError(f"the twin's tests {sorted(twin)} are not the source's {tests}")
+
+    def pair(name):
+        col = SOURCE_COLUMNS[name]
+        s = np.array([math.nan if twin[i][name] is None else float(twin[i][name]) for i in tests])
+        o = np.array([math.nan if source[i][col] == "" else float(source[i][col]) for i in tests])
+        return s, o
+
+    out = []
+    for k, name in enumerate(SOURCE_COLUMNS):
+        agree = metric_agreement(*pair(name), resamples=resamples, level=level, seed=k)
+        out.append(Criterion("spearman", name, agree["rho"], SPEARMAN_TARGET[name],
+                             agree["rho"] >= SPEARMAN_TARGET[name], agree["rho_ci"], agree["n"]))
+        out.append(Criterion("median", name, agree["median_rel"], MEDIAN_TARGET,
+                             abs(agree["median_rel"]) <= MEDIAN_TARGET, agree["median_rel_ci"],
+                             agree["n"]))
+    ppm, ppm_src = pair("ppm_s")
+    missed = tuple(i for i, a, b in zip(tests, ppm, ppm_src, strict=True)
+                   if np.isfinite(b) and not np.isfinite(a))
+    out.append(Criterion("missed", "", len(missed), 0, not missed,
+                         n=int(np.isfinite(ppm_src).sum()), tests=missed))
+    dv, dv_src = pair("delta_v_measured_vpp")
+    falling = tuple(i for i, a, b in zip(tests, dv, dv_src, strict=True) if b > 0 and not a > 0)
+    out.append(Criterion("falling", "", len(falling), 0, not falling,
+                         n=int((dv_src > 0).sum()), tests=falling))
+    return out
+
+
+def correlation_criterion(diffs, *, resamples: int = BOOTSTRAP_RESAMPLES,
+                          level: float = BOOTSTRAP_LEVEL) -> Criterion:
+    """Return the within-leg correlation criterion from the pairs' |r_twin - r_source|."""
+    diffs = np.asarray(diffs, float)
+    if diffs.size == 0 or not np.isfinite(diffs).all():
+        raise ValueError("a within-leg correlation factor is undefined on the twin: "
+                         f"|r_twin - r_source| = {np.round(diffs, 3).tolist()}")
+    med = float(np.median(diffs))
+    rng = np.random.default_rng(len(SOURCE_COLUMNS))
+    ci = _bootstrap(lambda i: np.median(diffs[i]), diffs.size, rng, resamples, level)
+    return Criterion("correlation", "", med, CORRELATION_TARGET, med <= CORRELATION_TARGET, ci,
+                     int(diffs.size))
+
+
+def twin_acceptance(root, *, seed: int | None = None, law: str | None = None,
+                    generation_s: float | None = None, resamples: int = BOOTSTRAP_RESAMPLES,
+                    level: float = BOOTSTRAP_LEVEL) -> TwinAcceptance:
+    """Measure issue 17's acceptance criteria on a simulated souza2019 cohort folder.
+
+    Parameters
+    ----------
+    root : path-like
+        Folder written by ``simulate_cohort("souza2019", root, seed=..., law=...)``.
+    seed, law : optional
+        Recorded in the result (the cohort's seed and control law).
+    generation_s : float, optional
+        Time the cohort took to write, s; adds the "generation" criterion.
+    resamples, level
+        Bootstrap resamples and coverage of the intervals (:func:`metric_agreement`).
+    """
+    criteria = metric_criteria(_source_rows(), twin_metrics(root), resamples=resamples,
+                               level=level)
+    criteria.append(correlation_criterion(correlation_diffs(root), resamples=resamples,
+                                          level=level))
+    if generation_s is not None:
+        criteria.append(Criterion("generation", "", float(generation_s), GENERATION_TARGET_S,
+                                  generation_s < GENERATION_TARGET_S))
+    return TwinAcceptance(tuple(criteria), seed=seed, law=law, generation_s=generation_s,
+                          level=level)
+
+
+def emd_onset_sensitivity(root, thresholds_deg=EMD_ONSET_GRID_DEG, *,
+                          resamples: int = BOOTSTRAP_RESAMPLES,
+                          level: float = BOOTSTRAP_LEVEL) -> list[dict]:
+    """Agreement of the twin's EMD with the source's at fixed movement-onset thresholds.
+
+    The source defines the EMD as the time "from the start of stimulation to the start of the
+    movement" without a threshold (values to 0.1 s, read off its plots). Here each twin EMD is
+    :func:`pipeline.analysis.metrics.response_metrics`' on the recorded controller log (the
+    smoothed recorded angle above its pre-stimulus baseline, held for ``emd_hold_s``) with the
+    threshold fixed at ``h`` (``emd_min_deg = h``, ``emd_sigma_mult = 0``), so the comparison
+    shows how much of the EMD criterion is the convention.
+
+    Parameters
+    ----------
+    root : path-like
+        A souza2019 cohort folder.
+    thresholds_deg : sequence of float
+        Onset thresholds, degrees above the baseline.
+    resamples, level
+        Bootstrap of the intervals (:func:`metric_agreement`).
+
+    Returns
+    -------
+    list of dict
+        Per threshold: ``threshold_deg``, ``median_twin_s``, ``median_source_s`` and the
+        :func:`metric_agreement` fields.
+    """
+    from pipeline.analysis.metrics import response_metrics
+    from pipeline.ingest.controller_log import read_controller_log
+    from pipeline.session import discover_sessions, read_manifest
+
+    logs = {}
+    for folder in discover_sessions(root):
+        manifest = read_manifest(folder)
+        truth = {t["id"]: t for t in
+                 json.loads((folder / "truth.json").read_text(encoding="utf-8"))["trials"]}
+        for trial in manifest.trials:
+            if trial.kind == "closed_loop":
+                log = read_controller_log(trial.log, manifest.log_format, manifest.goniometer)
+                logs[truth[trial.id]["source_test"]] = (log, truth[trial.id])
+    src = _source_rows()
+    tests = sorted(src)
+    source = np.array([float(src[i]["emd_s"]) if src[i]["emd_s"] != "" else math.nan
+                       for i in tests])
+    out = []
+    for h in thresholds_deg:
+        twin = []
+        for i in tests:
+            log, tr = logs[i]
+            m = response_metrics(log.t_s, log.angle_deg, log.command_vpp, None, tr["stim_on_s"],
+                                 tr["stim_off_s"], kind="open_loop", emd_min_deg=float(h),
+                                 emd_sigma_mult=0.0)
+            twin.append(math.nan if m.emd_s is None else m.emd_s)
+        twin = np.array(twin)
+        both = np.isfinite(twin) & np.isfinite(source)
+        out.append({"threshold_deg": float(h), "median_twin_s": float(np.median(twin[both])),
+                    "median_source_s": float(np.median(source[both])),
+                    **metric_agreement(twin, source, resamples=resamples, level=level)})
+    return out
+
+
+def main(argv=None) -> int:
+    """Command line: write the souza2019 cohort of each seed and print its acceptance table."""
+    from pipeline.simulate import simulate_cohort
+    from pipeline.simulate.stimulator import CONTROL_LAWS
+    from pipeline.simulate.twin import twin_default_law
+
+    ap = argparse.ArgumentParser(prog="python -m pipeline.simulate.acceptance",
+                                 description=__doc__.split("\n")[0])
+    ap.add_argument("--law", choices=CONTROL_LAWS, default=None,
+                    help="control law of the twin (default: the calibration's choice)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1],
+                    help="seeds of the cohorts to write and measure (default: 0 1)")
+    ap.add_argument("--root", type=Path, default=None,
+                    help="measure this already written souza2019 cohort instead (no generation)")
+    ap.add_argument("--emd-onset-deg", type=float, nargs="*", default=None, metavar="H",
+                    help="also the EMD agreement at these fixed onset thresholds, deg (no value: "
+                         f"{' '.join(map(str, EMD_ONSET_GRID_DEG))})")
+    ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    args = ap.parse_args(argv)
+    law = args.law or twin_default_law()
+    onset = (None if args.emd_onset_deg is None
+             else tuple(args.emd_onset_deg) or EMD_ONSET_GRID_DEG)
+    results = []
+    try:
+        if args.root is not None:
+            results.append(_measure(args.root, f"{args.root}", args.law, None, None, onset))
+        for seed in [] if args.root is not None else args.seeds:
+            with tempfile.TemporaryDirectory() as root:
+                t0 = time.process_time()
+                simulate_cohort("souza2019", root, seed=seed, law=law)
+                gen = time.process_time() - t0
+                results.append(_measure(root, f"souza2019 twin, law {law}, seed {seed}", law,
+                                        seed, gen, onset))
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.json is not None:
+        tmp = args.json.with_name(args.json.name + ".part")
+        tmp.write_text(json.dumps(results, indent=1), encoding="utf-8")
+        tmp.replace(args.json)
+    return 0
+
+
+def _measure(root, title: str, law, seed, generation_s, onset) -> dict:
+    """Measure one cohort folder, print its tables, return its JSON-ready results."""
+    res = twin_acceptance(root, seed=seed, law=law, generation_s=generation_s)
+    gen = "" if generation_s is None else f" (generation {generation_s:.1f} s CPU)"
+    print(f"## {title}: {res.n_met} of {len(res.criteria)} criteria met{gen}\n")
+    print(res.to_markdown() + "\n")
+    out = res.to_dict()
+    if onset is not None:
+        rows = emd_onset_sensitivity(root, onset)
+        print("EMD at fixed onset thresholds (recorded logs; the source defines none):\n")
+        print("| onset threshold | median twin | median source | median difference | "
+              "Spearman |\n|---|---|---|---|---|")
+        for r in rows:
+            lo, hi = r["median_rel_ci"]
+            rlo, rhi = r["rho_ci"]
+            print(f"| {r['threshold_deg']:g} deg | {r['median_twin_s']:.2f} s | "
+                  f"{r['median_source_s']:.2f} s | {r['median_rel']:+.1%} ({lo:+.1%} .. "
+                  f"{hi:+.1%}) | {r['rho']:.3f} ({rlo:.3f} .. {rhi:.3f}) |")
+        print()
+        out["emd_onset_sensitivity"] = rows
+    return out
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,151 @@
+"""Issue 17's acceptance measure (pipeline.simulate.acceptance) against known answers."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import spearmanr
+
+from pipeline.simulate.acceptance import (
+    CORRELATION_TARGET,
+    MEDIAN_TARGET,
+    SOURCE_COLUMNS,
+    SPEARMAN_TARGET,
+    Criterion,
+    TwinAcceptance,
+    correlation_criterion,
+    metric_agreement,
+    metric_criteria,
+    twin_metrics,
+)
+from pipeline.simulate.calibrate import _read_csv
+
+
+def _source():
+    return {int(r["test"]): r for r in _read_csv("souza2019_tests.csv")}
+
+
+def _twin_equal_to(source):
+    """A twin whose every metric is the source's own value (None where the source has none)."""
+    return {i: {m: (None if r[c] == "" else float(r[c])) for m, c in SOURCE_COLUMNS.items()}
+            for i, r in source.items()}
+
+
+def test_agreement_is_scipy_spearman_and_the_median_ratio():
+    rng = np.random.default_rng(3)
+    src = rng.lognormal(1.0, 0.5, 40)
+    twin = 0.8 * src * rng.lognormal(0.0, 0.4, 40)
+    twin[[2, 7]] = np.nan  # undefined on the twin: left out of the pairs
+    a = metric_agreement(twin, src, resamples=400)
+    ok = np.isfinite(twin)
+    assert a["n"] == 38
+    assert a["rho"] == pytest.approx(spearmanr(twin[ok], src[ok])[0], abs=1e-12)
+    assert a["median_rel"] == pytest.approx(np.median(twin[ok]) / np.median(src[ok]) - 1, abs=1e-12)
+    for key in ("rho", "median_rel"):
+        lo, hi = a[f"{key}_ci"]
+        assert lo < a[key] < hi
+    # more resamples, same seed: an interval that is a property of the data, not of the draw
+    b = metric_agreement(twin, src, resamples=4000)
+    assert b["rho_ci"] == pytest.approx(a["rho_ci"], abs=0.05)
+
+
+def test_agreement_of_identical_and_of_reversed_values():
+    x = np.arange(1.0, 21.0)
+    same = metric_agreement(x, x, resamples=200)
+    assert same["rho"] == pytest.approx(1.0) and same["median_rel"] == 0.0
+    assert same["rho_ci"] == pytest.approx((1.0, 1.0))
+    rev = metric_agreement(x[::-1], x, resamples=200)
+    assert rev["rho"] == pytest.approx(-1.0) and rev["median_rel"] == pytest.approx(0.0)
+
+
+def test_agreement_refuses_what_it_cannot_measure():
+    with pytest.raises(ValueError, match="differ in length"):
+        metric_agreement([1.0, 2.0, 3.0], [1.0, 2.0])
+    with pytest.raises(ValueError, match="at least 3 pairs"):
+        metric_agreement([1.0, np.nan, 3.0, 4.0], [1.0, 2.0, np.nan, 4.0])
+
+
+def test_a_twin_equal_to_the_source_meets_every_trial_criterion():
+    src = _source()
+    crits = metric_criteria(src, _twin_equal_to(src), resamples=50)
+    assert len(crits) == 2 * len(SOURCE_COLUMNS) + 2 and all(c.met for c in crits)
+    for c in crits:
+        if c.name == "spearman":
+            assert c.value == pytest.approx(1.0) and c.target == SPEARMAN_TARGET[c.metric]
+        elif c.name == "median":
+            assert c.value == 0.0 and c.target == MEDIAN_TARGET
+        else:
+            assert c.value == 0 and c.tests == ()
+    # the counts' denominators: all 46 source tests reached the target, 42 give a voltage rise
+    by = {c.name: c for c in crits if not c.metric}
+    assert by["missed"].n == 46 and by["falling"].n == 42
+
+
+def test_missed_targets_and_falling_voltage_are_named():
+    src = _source()
+    twin = _twin_equal_to(src)
+    twin[8]["ppm_s"] = None            # never reached (its voltage rise is then undefined too)
+    twin[8]["delta_v_measured_vpp"] = None
+    twin[12]["delta_v_measured_vpp"] = -22.0  # reached, voltage fell
+    twin[13]["delta_v_measured_vpp"] = 0.0    # no rise is not a rise
+    twin[28]["delta_v_measured_vpp"] = -50.0  # the source gives no voltage rise: not counted
+    crits = {(c.name, c.metric): c for c in metric_criteria(src, twin, resamples=50)}
+    assert crits[("missed", "")].tests == (8,) and not crits[("missed", "")].met
+    assert crits[("falling", "")].tests == (8, 12, 13) and crits[("falling", "")].value == 3
+    assert crits[("spearman", "ppm_s")].n == 45
+
+
+def test_metric_criteria_refuses_a_twin_of_other_tests():
+    src = _source()
+    twin = _twin_equal_to(src)
+    del twin[46]
+    with pytest.raises(ValueError, match="not the source's"):
+        metric_criteria(src, twin)
+
+
+def test_correlation_criterion_is_the_median_difference():
+    diffs = np.array([0.01, 0.02, 0.04, 0.06, 0.30])
+    c = correlation_criterion(diffs, resamples=300)
+    assert c.value == pytest.approx(0.04) and c.met and c.target == CORRELATION_TARGET
+    assert c.ci[0] <= 0.04 <= c.ci[1] and c.n == 5
+    with pytest.raises(ValueError, match="undefined on the twin"):
+        correlation_criterion([0.01, math.nan])
+
+
+def test_twin_metrics_names_what_a_folder_lacks(tmp_path):
+    with pytest.raises(ValueError, match=r"source tests \[1, 2, .*fes simulate --cohort souza2019"):
+        twin_metrics(tmp_path)
+    folder = tmp_path / "V01" / "s"
+    folder.mkdir(parents=True)
+    trials = [{"kind": "closed_loop", "source_test": i,
+               "metrics": {m: 1.0 for m in SOURCE_COLUMNS if m != "delta_v_measured_vpp"},
+               "measured": {"delta_v_vpp": 2.5}} for i in range(1, 46)]
+    (folder / "truth.json").write_text(json.dumps({"trials": trials}), encoding="utf-8")
+    with pytest.raises(ValueError, match=r"source tests \[46\]"):
+        twin_metrics(tmp_path)
+    trials.append({**trials[0], "source_test": 46})
+    (folder / "truth.json").write_text(json.dumps({"trials": trials}), encoding="utf-8")
+    sim = twin_metrics(tmp_path)
+    assert sim[46]["delta_v_measured_vpp"] == 2.5 and sim[1]["emd_s"] == 1.0
+
+
+def test_result_table_and_dict():
+    crits = (Criterion("spearman", "emd_s", 0.73, 0.7, True, (0.55, 0.83), 46),
+             Criterion("median", "emd_s", -0.301, 0.2, False, (-0.45, -0.14), 46),
+             Criterion("missed", "", 2, 0, False, n=46, tests=(8, 11)),
+             Criterion("generation", "", 12.0, 60.0, True))
+    res = TwinAcceptance(crits, seed=0, law="isa", generation_s=12.0)
+    assert res.n_met == 2
+    assert res.criterion("missed").tests == (8, 11)
+    with pytest.raises(KeyError):
+        res.criterion("spearman", "ppm_s")
+    table = res.to_markdown().splitlines()
+    assert table[0].startswith("| criterion |") and "95% interval" in table[0]
+    assert table[3] == "| median | emd_s | -30.1% | -45.0% .. -14.0% | 46 | within 20% | no |"
+    assert table[4] == "| missed | - | 2 (8, 11) | - | 46 | <= 0 | no |"
+    assert table[5] == "| generation | - | 12.0 s | - | - | < 60 s | yes |"
+    d = json.loads(json.dumps(res.to_dict()))
+    assert d["n_met"] == 2 and d["criteria"][2]["tests"] == [8, 11] and d["law"] == "isa"
