@@ -14,8 +14,14 @@ The souza2019 twin (:mod:`pipeline.simulate.twin`) is calibrated to the rows of
 
 Each estimate carries a percentile bootstrap interval over trials (over pairs for the correlation
 factors): :data:`BOOTSTRAP_RESAMPLES` resamples, :data:`BOOTSTRAP_LEVEL` coverage, a fixed seed.
-``python -m pipeline.simulate.acceptance [--law LAW] [--seeds 0 1]`` writes the cohort of each
-seed in a temporary folder and prints the table (docs/simulation.md, "The twin against the source").
+Two conventions the source leaves undefined are measured apart: the EMD at fixed movement-onset
+thresholds (:func:`emd_onset_sensitivity`) and the voltage rise under each reading of "from when
+the target is reached" (:func:`delta_v_reading_sensitivity`).
+
+``python -m pipeline.simulate.acceptance [--law LAW] [--seeds 0 1] [--root COHORT]
+[--emd-onset-deg [H ...]] [--delta-v-readings] [--json OUT]`` writes the cohort of each seed in a
+temporary folder (or measures a written one) and prints the tables (docs/simulation.md, "The
+twin against the source").
 """
 
 from __future__ import annotations
@@ -34,7 +40,7 @@ from scipy.stats import spearmanr
 
 __all__ = ["SOURCE_COLUMNS", "SPEARMAN_TARGET", "MEDIAN_TARGET", "CORRELATION_TARGET",
            "GENERATION_TARGET_S", "BOOTSTRAP_RESAMPLES", "BOOTSTRAP_LEVEL", "EMD_ONSET_GRID_DEG",
-           "Criterion", "emd_onset_sensitivity",
+           "DELTA_V_READINGS", "Criterion", "emd_onset_sensitivity", "delta_v_reading_sensitivity",
            "TwinAcceptance", "twin_metrics", "metric_agreement", "metric_criteria",
            "correlation_diffs", "correlation_criterion", "twin_acceptance", "main"]
 
@@ -56,6 +62,8 @@ BOOTSTRAP_LEVEL = 0.95
 #: Movement-onset thresholds of :func:`emd_onset_sensitivity`, degrees (the source defines none,
 #: souza2019-methods.md 5.2; the analysis' default is max(0.5 deg, 3 sigma of the baseline)).
 EMD_ONSET_GRID_DEG = (0.5, 1.0, 1.5, 2.0, 3.0)
+#: Readings of the source's voltage rise compared by :func:`delta_v_reading_sensitivity`.
+DELTA_V_READINGS = ("first_passage", "lowest_after_first_passage", "settled")
 
 
 @dataclass(frozen=True)
@@ -386,6 +394,88 @@ def emd_onset_sensitivity(root, thresholds_deg=EMD_ONSET_GRID_DEG, *,
     return out
 
 
+def _row_at(t_s: np.ndarray, t: float) -> int:
+    """Index of the log row whose command is held at time ``t`` (the last row at or before it)."""
+    return int(np.searchsorted(t_s, t, side="right")) - 1
+
+
+def delta_v_reading_sensitivity(root, readings=DELTA_V_READINGS, *,
+                                resamples: int = BOOTSTRAP_RESAMPLES,
+                                level: float = BOOTSTRAP_LEVEL) -> list[dict]:
+    """Agreement of the twin's voltage rise with the source's under each reading of its definition.
+
+    The source defines the rise as "the increase of the voltage, in volts, from when the target
+    extension is reached to the end of stimulation"; which voltage "when the target is reached"
+    means is not said (souza2019 methods note, section 5.2: its reading V(t_end) - V(t_PPM) is
+    marked as an interpretation). On a loop that overshoots, the voltage at the first passage
+    still carries the integral's excess, which then falls back. The readings
+    (:data:`DELTA_V_READINGS`):
+
+    * ``first_passage``: V(t_end) - V(t_PPM), the analysis' ``delta_v_measured_vpp``;
+    * ``lowest_after_first_passage``: V(t_end) - min V over [t_PPM, t_end], the rise the
+      voltage makes after the kick has fallen back;
+    * ``settled``: V(t_end) - V(t_TA), from the final entry into the settling band (trials that
+      settle only).
+
+    V is the recorded command (the controller log, Vpp) times the trial's quadriceps skin scale
+    (truth.json), the electrode voltage without the scope's burst sampling; ``first_passage`` on
+    it is close to the envelope's reading (truth.json ``measured``). t_PPM and t_TA are the
+    twin's own (truth.json).
+
+    Returns
+    -------
+    list of dict
+        Per reading: ``reading``, ``median_twin_v``, ``median_source_v``, ``falling`` (source
+        tests whose voltage rose and the twin's, under the reading, did not or is undefined) and
+        the :func:`metric_agreement` fields.
+    """
+    from pipeline.ingest.controller_log import read_controller_log
+    from pipeline.session import discover_sessions, read_manifest
+
+    unknown = sorted(set(readings) - set(DELTA_V_READINGS))
+    if unknown:
+        raise ValueError(f"unknown voltage-rise readings {unknown}; known: {DELTA_V_READINGS}")
+    rises: dict[str, dict[int, float]] = {r: {} for r in readings}
+    for folder in discover_sessions(root):
+        manifest = read_manifest(folder)
+        truth = {t["id"]: t for t in
+                 json.loads((folder / "truth.json").read_text(encoding="utf-8"))["trials"]}
+        for trial in manifest.trials:
+            if trial.kind != "closed_loop":
+                continue
+            tr = truth[trial.id]
+            log = read_controller_log(trial.log, manifest.log_format, manifest.goniometer)
+            v = log.command_vpp * tr["scope"]["skin_scale_quadriceps"]
+            on, off = tr["stim_on_s"], tr["stim_off_s"]
+            ppm, ta = tr["metrics"]["ppm_s"], tr["metrics"]["settling_s"]
+            last = int(np.searchsorted(log.t_s, off, side="left")) - 1
+
+            for r in readings:
+                if ppm is None or (r == "settled" and ta is None):
+                    rise = math.nan
+                elif r == "first_passage":
+                    rise = v[last] - v[_row_at(log.t_s, on + ppm)]
+                elif r == "lowest_after_first_passage":
+                    rise = v[last] - v[_row_at(log.t_s, on + ppm):last + 1].min()
+                else:
+                    rise = v[last] - v[_row_at(log.t_s, on + ta)]
+                rises[r][tr["source_test"]] = float(rise)
+    src = _source_rows()
+    tests = sorted(src)
+    source = np.array([float(src[i]["delta_v_V"]) if src[i]["delta_v_V"] != "" else math.nan
+                       for i in tests])
+    out = []
+    for r in readings:
+        twin = np.array([rises[r][i] for i in tests])
+        both = np.isfinite(twin) & np.isfinite(source)
+        falling = tuple(i for i, a, b in zip(tests, twin, source, strict=True)
+                        if b > 0 and not a > 0)
+        out.append({"reading": r, "median_twin_v": float(np.median(twin[both])),
+                    "median_source_v": float(np.median(source[both])), "falling": falling,
+                    **metric_agreement(twin, source, resamples=resamples, level=level)})
+    return out
+
+
 def main(argv=None) -> int:
     """Command line: write the souza2019 cohort of each seed and print its acceptance table."""
     from pipeline.simulate import simulate_cohort
@@ -403,6 +493,9 @@ def main(argv=None) -> int:
     ap.add_argument("--emd-onset-deg", type=float, nargs="*", default=None, metavar="H",
                     help="also the EMD agreement at these fixed onset thresholds, deg (no value: "
                          f"{' '.join(map(str, EMD_ONSET_GRID_DEG))})")
+    ap.add_argument("--delta-v-readings", action="store_true",
+                    help="also the voltage rise's agreement under each reading of the source's "
+                         "definition (delta_v_reading_sensitivity)")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = ap.parse_args(argv)
     law = args.law or twin_default_law()
@@ -411,14 +504,15 @@ def main(argv=None) -> int:
     results = []
     try:
         if args.root is not None:
-            results.append(_measure(args.root, f"{args.root}", args.law, None, None, onset))
+            results.append(_measure(args.root, f"{args.root}", args.law, None, None, onset,
+                                    args.delta_v_readings))
         for seed in [] if args.root is not None else args.seeds:
             with tempfile.TemporaryDirectory() as root:
                 t0 = time.process_time()
                 simulate_cohort("souza2019", root, seed=seed, law=law)
                 gen = time.process_time() - t0
                 results.append(_measure(root, f"souza2019 twin, law {law}, seed {seed}", law,
-                                        seed, gen, onset))
+                                        seed, gen, onset, args.delta_v_readings))
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -429,7 +523,7 @@ def main(argv=None) -> int:
     return 0
 
 
-def _measure(root, title: str, law, seed, generation_s, onset) -> dict:
+def _measure(root, title: str, law, seed, generation_s, onset, readings: bool) -> dict:
     """Measure one cohort folder, print its tables, return its JSON-ready results."""
     res = twin_acceptance(root, seed=seed, law=law, generation_s=generation_s)
     gen = "" if generation_s is None else f" (generation {generation_s:.1f} s CPU)"
@@ -449,6 +543,20 @@ def _measure(root, title: str, law, seed, generation_s, onset) -> dict:
                   f"{hi:+.1%}) | {r['rho']:.3f} ({rlo:.3f} .. {rhi:.3f}) |")
         print()
         out["emd_onset_sensitivity"] = rows
+    if readings:
+        rows = delta_v_reading_sensitivity(root)
+        print("Voltage rise under each reading of the source's definition (recorded command x "
+              "skin scale):\n")
+        print("| reading | median twin | median source | median difference | Spearman | "
+              "not rising |\n|---|---|---|---|---|---|")
+        for r in rows:
+            lo, hi = r["median_rel_ci"]
+            rlo, rhi = r["rho_ci"]
+            print(f"| {r['reading']} | {r['median_twin_v']:.1f} V | {r['median_source_v']:.1f} V | "
+                  f"{r['median_rel']:+.1%} ({lo:+.1%} .. {hi:+.1%}) | {r['rho']:.3f} "
+                  f"({rlo:.3f} .. {rhi:.3f}) | {len(r['falling'])} |")
+        print()
+        out["delta_v_reading_sensitivity"] = rows
     return out
 
 

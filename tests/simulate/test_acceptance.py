@@ -132,6 +132,13 @@ def test_twin_metrics_names_what_a_folder_lacks(tmp_path):
     assert sim[46]["delta_v_measured_vpp"] == 2.5 and sim[1]["emd_s"] == 1.0
 
 
+def test_sensitivities_refuse_unknown_readings(tmp_path):
+    from pipeline.simulate.acceptance import delta_v_reading_sensitivity
+
+    with pytest.raises(ValueError, match="unknown voltage-rise readings.*first_passage"):
+        delta_v_reading_sensitivity(tmp_path, ["at_peak"])
+
+
 def test_result_table_and_dict():
     crits = (Criterion("spearman", "emd_s", 0.73, 0.7, True, (0.55, 0.83), 46),
              Criterion("median", "emd_s", -0.301, 0.2, False, (-0.45, -0.14), 46),

@@ -414,7 +414,8 @@ def test_acceptance_command_measures_a_written_cohort(souza_root, tmp_path, caps
     from pipeline.simulate.acceptance import main
 
     out = tmp_path / "acceptance.json"
-    assert main(["--root", str(souza_root), "--json", str(out), "--emd-onset-deg", "0.5", "3"]) == 0
+    assert main(["--root", str(souza_root), "--json", str(out), "--emd-onset-deg", "0.5", "3",
+                 "--delta-v-readings"]) == 0
     table = capsys.readouterr().out
     assert "| spearman | emd_s |" in table and "| correlation | - |" in table
     assert "| 3 deg |" in table
@@ -428,6 +429,18 @@ def test_acceptance_command_measures_a_written_cohort(souza_root, tmp_path, caps
     # at 0.5 deg the recordings' own threshold (max(0.5, 3 sigma): 0.5-1.1 deg) is nearly matched
     emd = next(c for c in res["criteria"] if c["name"] == "median" and c["metric"] == "emd_s")
     assert low["median_rel"] == pytest.approx(emd["value"], abs=0.08)
+    # the voltage rise: the command x skin scale read at the first passage is the envelope's
+    # reading less the scope's burst sampling; the rise from the lowest voltage after the first
+    # passage is never below the rise from the first passage itself
+    first, lowest, settled = res["delta_v_reading_sensitivity"]
+    assert (first["reading"], lowest["reading"], settled["reading"]) == (
+        "first_passage", "lowest_after_first_passage", "settled")
+    dv = next(c for c in res["criteria"]
+              if c["name"] == "median" and c["metric"] == "delta_v_measured_vpp")
+    assert first["median_rel"] == pytest.approx(dv["value"], abs=0.1)
+    assert lowest["median_twin_v"] >= first["median_twin_v"]
+    assert set(lowest["falling"]) <= set(first["falling"])
+    assert settled["n"] < first["n"]  # only the trials that settle
     assert not list(tmp_path.glob("*.part"))
     assert main(["--root", str(tmp_path)]) == 2
     assert "not a souza2019 cohort" in capsys.readouterr().err
