@@ -496,8 +496,12 @@ def main(argv=None) -> int:
     ap.add_argument("--delta-v-readings", action="store_true",
                     help="also the voltage rise's agreement under each reading of the source's "
                          "definition (delta_v_reading_sensitivity)")
+    ap.add_argument("--resamples", type=int, default=BOOTSTRAP_RESAMPLES,
+                    help=f"bootstrap resamples of every interval (default {BOOTSTRAP_RESAMPLES})")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = ap.parse_args(argv)
+    if args.resamples < 1:
+        ap.error(f"--resamples must be at least 1, got {args.resamples}")
     law = args.law or twin_default_law()
     onset = (None if args.emd_onset_deg is None
              else tuple(args.emd_onset_deg) or EMD_ONSET_GRID_DEG)
@@ -505,14 +509,15 @@ def main(argv=None) -> int:
     try:
         if args.root is not None:
             results.append(_measure(args.root, f"{args.root}", args.law, None, None, onset,
-                                    args.delta_v_readings))
+                                    args.delta_v_readings, args.resamples))
         for seed in [] if args.root is not None else args.seeds:
             with tempfile.TemporaryDirectory() as root:
                 t0 = time.process_time()
                 simulate_cohort("souza2019", root, seed=seed, law=law)
                 gen = time.process_time() - t0
                 results.append(_measure(root, f"souza2019 twin, law {law}, seed {seed}", law,
-                                        seed, gen, onset, args.delta_v_readings))
+                                        seed, gen, onset, args.delta_v_readings,
+                                        args.resamples))
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -523,15 +528,17 @@ def main(argv=None) -> int:
     return 0
 
 
-def _measure(root, title: str, law, seed, generation_s, onset, readings: bool) -> dict:
+def _measure(root, title: str, law, seed, generation_s, onset, readings: bool,
+             resamples: int) -> dict:
     """Measure one cohort folder, print its tables, return its JSON-ready results."""
-    res = twin_acceptance(root, seed=seed, law=law, generation_s=generation_s)
+    res = twin_acceptance(root, seed=seed, law=law, generation_s=generation_s,
+                          resamples=resamples)
     gen = "" if generation_s is None else f" (generation {generation_s:.1f} s CPU)"
     print(f"## {title}: {res.n_met} of {len(res.criteria)} criteria met{gen}\n")
     print(res.to_markdown() + "\n")
     out = res.to_dict()
     if onset is not None:
-        rows = emd_onset_sensitivity(root, onset)
+        rows = emd_onset_sensitivity(root, onset, resamples=resamples)
         print("EMD at fixed onset thresholds (recorded logs; the source defines none):\n")
         print("| onset threshold | median twin | median source | median difference | "
               "Spearman |\n|---|---|---|---|---|")
@@ -544,7 +551,7 @@ def _measure(root, title: str, law, seed, generation_s, onset, readings: bool) -
         print()
         out["emd_onset_sensitivity"] = rows
     if readings:
-        rows = delta_v_reading_sensitivity(root)
+        rows = delta_v_reading_sensitivity(root, resamples=resamples)
         print("Voltage rise under each reading of the source's definition (recorded command x "
               "skin scale):\n")
         print("| reading | median twin | median source | median difference | Spearman | "

@@ -415,7 +415,7 @@ def test_acceptance_command_measures_a_written_cohort(souza_root, tmp_path, caps
 
     out = tmp_path / "acceptance.json"
     assert main(["--root", str(souza_root), "--json", str(out), "--emd-onset-deg", "0.5", "3",
-                 "--delta-v-readings"]) == 0
+                 "--delta-v-readings", "--resamples", "50"]) == 0
     table = capsys.readouterr().out
     assert "| spearman | emd_s |" in table and "| correlation | - |" in table
     assert "| 3 deg |" in table
