@@ -18,9 +18,10 @@ Two conventions the source leaves undefined are measured apart: the EMD at fixed
 thresholds (:func:`emd_onset_sensitivity`) and the voltage rise under each reading of "from when
 the target is reached" (:func:`delta_v_reading_sensitivity`).
 
-``python -m pipeline.simulate.acceptance [--law LAW] [--seeds 0 1] [--root COHORT]
-[--emd-onset-deg [H ...]] [--delta-v-readings] [--json OUT]`` writes the cohort of each seed in a
-temporary folder (or measures a written one) and prints the tables (docs/simulation.md, "The
+``python -m pipeline.simulate.acceptance [--law LAW] [--seeds 0 1] [--twin CANDIDATE.json | --root
+COHORT] [--emd-onset-deg [H ...]] [--delta-v-readings] [--resamples N] [--json OUT]`` writes the
+cohort of each seed in a temporary folder (with the package's legs, or a candidate twin's from
+``calibrate --out``), or measures a written one, and prints the tables (docs/simulation.md, "The
 twin against the source").
 """
 
@@ -479,6 +480,7 @@ def delta_v_reading_sensitivity(root, readings=DELTA_V_READINGS, *,
 def main(argv=None) -> int:
     """Command line: write the souza2019 cohort of each seed and print its acceptance table."""
     from pipeline.simulate import simulate_cohort
+    from pipeline.simulate.cohorts import souza2019_protocol, write_sessions
     from pipeline.simulate.stimulator import CONTROL_LAWS
     from pipeline.simulate.twin import twin_default_law
 
@@ -488,6 +490,8 @@ def main(argv=None) -> int:
                     help="control law of the twin (default: the calibration's choice)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1],
                     help="seeds of the cohorts to write and measure (default: 0 1)")
+    ap.add_argument("--twin", type=Path, default=None,
+                    help="a candidate twin JSON (calibrate --out) instead of the package's legs")
     ap.add_argument("--root", type=Path, default=None,
                     help="measure this already written souza2019 cohort instead (no generation)")
     ap.add_argument("--emd-onset-deg", type=float, nargs="*", default=None, metavar="H",
@@ -502,7 +506,14 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.resamples < 1:
         ap.error(f"--resamples must be at least 1, got {args.resamples}")
-    law = args.law or twin_default_law()
+    if args.twin is not None and args.root is not None:
+        ap.error("--twin writes cohorts, --root measures a written one: give one of them")
+    try:
+        legs = None if args.twin is None else _candidate_legs(args.twin, args.law)
+    except (OSError, ValueError, KeyError) as exc:
+        print(f"error: --twin {args.twin}: {exc!r}", file=sys.stderr)
+        return 2
+    law = args.law or (twin_default_law() if legs is None else legs[0])
     onset = (None if args.emd_onset_deg is None
              else tuple(args.emd_onset_deg) or EMD_ONSET_GRID_DEG)
     results = []
@@ -513,9 +524,14 @@ def main(argv=None) -> int:
         for seed in [] if args.root is not None else args.seeds:
             with tempfile.TemporaryDirectory() as root:
                 t0 = time.process_time()
-                simulate_cohort("souza2019", root, seed=seed, law=law)
+                if legs is None:
+                    simulate_cohort("souza2019", root, seed=seed, law=law)
+                else:
+                    write_sessions(souza2019_protocol(law=law, legs=legs[1]), root, seed=seed,
+                                   cohort="souza2019")
                 gen = time.process_time() - t0
-                results.append(_measure(root, f"souza2019 twin, law {law}, seed {seed}", law,
+                name = "souza2019 twin" if legs is None else f"{args.twin}"
+                results.append(_measure(root, f"{name}, law {law}, seed {seed}", law,
                                         seed, gen, onset, args.delta_v_readings,
                                         args.resamples))
     except ValueError as exc:
@@ -526,6 +542,18 @@ def main(argv=None) -> int:
         tmp.write_text(json.dumps(results, indent=1), encoding="utf-8")
         tmp.replace(args.json)
     return 0
+
+
+def _candidate_legs(path: Path, law: str | None) -> tuple[str, dict]:
+    """Return (law, leg key -> params) of a twin JSON written by ``calibrate --out``.
+
+    The law is the file's default unless ``law`` is given.
+    """
+    doc = json.loads(Path(path).read_text(encoding="utf-8"))
+    law = law or doc["selected_law"]
+    if law not in doc["laws"]:
+        raise ValueError(f"no legs for law {law!r}; the file has {sorted(doc['laws'])}")
+    return law, {k: v["params"] for k, v in doc["laws"][law]["legs"].items()}
 
 
 def _measure(root, title: str, law, seed, generation_s, onset, readings: bool,

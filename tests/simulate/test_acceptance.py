@@ -156,3 +156,24 @@ def test_result_table_and_dict():
     assert table[5] == "| generation | - | 12.0 s | - | - | < 60 s | yes |"
     d = json.loads(json.dumps(res.to_dict()))
     assert d["n_met"] == 2 and d["criteria"][2]["tests"] == [8, 11] and d["law"] == "isa"
+
+
+def test_candidate_twin_is_read_as_the_package_reads_its_own(tmp_path, capsys):
+    from importlib import resources
+
+    from pipeline.simulate.acceptance import _candidate_legs, main
+    from pipeline.simulate.twin import TWIN_DATA, twin_default_law, twin_legs
+
+    shipped = tmp_path / "twin.json"
+    shipped.write_text(resources.files("pipeline.simulate").joinpath(TWIN_DATA)
+                       .read_text(encoding="utf-8"), encoding="utf-8")
+    law, legs = _candidate_legs(shipped, None)
+    assert law == twin_default_law() and legs == twin_legs(law)
+    assert _candidate_legs(shipped, "pi")[1] == twin_legs("pi")
+    one_law = tmp_path / "one.json"
+    one_law.write_text(json.dumps({"selected_law": "isa", "laws": {"isa": {"legs": {}}}}))
+    assert main(["--twin", str(one_law), "--law", "pi"]) == 2
+    assert "no legs for law 'pi'" in capsys.readouterr().err
+    assert main(["--twin", str(tmp_path / "absent.json")]) == 2
+    with pytest.raises(SystemExit):
+        main(["--twin", str(shipped), "--root", str(tmp_path)])
