@@ -13,7 +13,10 @@ the truth marks first order): an error beyond its tolerance, or a metric measure
 only, must have a cause the data prove (``docs/ACCURACY.md``): a goniometer slip listed in
 truth.json, a crossing where the angle runs along the definition's edge within the baseline's
 level uncertainty, an EMD threshold that differs from the truth's, or a voltage rise that follows
-the first passage's held command. Anything else fails. The worst error per metric is printed (``-s``).
+the first passage's held command. The measured voltage rise (no issue tolerance; its 2 V review
+threshold) must have one too: a slip, or our own bursts that, put at the electrode's burst times,
+give the truth's rise (the capture's clock, or where the first passage falls among the bursts).
+Anything else fails. The worst error per metric is printed (``-s``).
 """
 
 from __future__ import annotations
@@ -80,8 +83,11 @@ def test_every_error_beyond_tolerance_has_a_proven_cause(comparison):
         if r.cause:
             print(f"  {r.metric} {r.trial}: truth {bench._fmt(r.truth)}, ours "
                   f"{bench._fmt(r.ours)}: {r.cause} ({r.detail})")
+    # The measured voltage rise has no issue tolerance, but its review threshold (2 V) is held
+    # to the same standard since its burst-timing causes are proven (capture clock, follows ppm).
     unexplained = [r for r in rows if r.cause == "unexplained" and r.metric in bench.TOLERANCES
-                   and bench.TOLERANCES[r.metric] is not None]
+                   and (bench.TOLERANCES[r.metric] is not None
+                        or r.metric == "delta_v_measured_vpp")]
     assert not unexplained, "\n".join(
         f"{r.trial} {r.metric}: truth {r.truth}, ours {r.ours} (ours None: {r.reason})"
         for r in unexplained)

@@ -85,6 +85,14 @@ UNITS = {"emd_s": "s", "ppm_s": "s", "overshoot_deg": "deg", "settling_s": "s",
          "overshoot_first_peak_deg": "deg", "settling_first_entry_s": "s",
          "delta_v_measured_vpp": "V", "late_oscillation_s": "s"}
 REPLAY_R_MIN = 0.95
+#: Largest clock error of a capture (our alignment offset minus the truth's, s) under which the
+#: ``capture clock`` cause of a measured voltage rise applies (:func:`_burst_timing_cause`). The
+#: alignment matches the burst envelope to the logged command, so it puts the capture on the
+#: command's clock: it cannot see the stimulator's latency from a command to its bursts (5-30 ms
+#: on the twin, recorded by neither file) and resolves the offset only to the plateau where the
+#: bursts fall in the same log rows (10 ms for 50 ms rows and 20 ms bursts). Two burst periods
+#: cover both; a larger error is a failed alignment, not this limit.
+CAPTURE_CLOCK_MAX_S = 0.04
 #: Our first-order keys -> the keys of ``truth.json``'s ``trials[i].physical``.
 PHYSICAL = {"kp_deg_per_v": "kp_deg_per_v", "tp_s": "tp_equivalent_s", "delay_s": "delay_s"}
 
@@ -209,8 +217,99 @@ def _edge_cause(c: Comparison, tj: _Trajectory, target: float) -> Comparison | N
     return None
 
 
+@dataclass(frozen=True)
+class _Capture:
+    """A trial's measured agonist bursts on our trial clock, and the electrode's true clock.
+
+    ``t_s``, ``vpp``: burst onsets (our trial clock) and amplitudes as the MCAP holds them;
+    ``end_s``: end of the capture (our clock); ``our_offset_s`` / ``true_offset_s``: our alignment
+    offset and truth.json's ``scope.alignment_offset_s``; ``first_burst_s``: the electrode's first
+    burst on the trial clock (``scope.first_burst_trial_s``); ``burst_hz``; ``silence_periods``:
+    the ``[metrics] envelope_silence_periods`` of the run.
+    """
+
+    t_s: np.ndarray
+    vpp: np.ndarray
+    end_s: float
+    our_offset_s: float
+    true_offset_s: float
+    first_burst_s: float
+    burst_hz: float
+    silence_periods: float
+
+
+def _burst_timing_cause(c: Comparison, cap: _Capture, ppm: Comparison, on_s: float,
+                        off_s: float) -> Comparison | None:
+    """The ``capture clock`` or ``follows ppm`` cause of a measured voltage rise, or None.
+
+    The measured rise reads one burst at the first passage and the last burst before the end
+    of stimulation. Our bursts carry our alignment's clock, which is the command's clock within
+    the alignment plateau, not the electrode's (:data:`CAPTURE_CLOCK_MAX_S`), and each onset is
+    the first capture sample of its burst (up to one sample early). Where the amplitude changes
+    within a burst period of a read time (the command swings at the first passage; bursts of
+    one command differ by the electrode's burst-to-burst variation), a few milliseconds of
+    clock, or the first-passage error, read another burst. Our own amplitudes are put at the
+    electrode's burst times (truth.json's first burst plus ``k / burst_hz``, each to the
+    nearest) and read as the analysis reads them (``held_envelope``, then the held
+    difference). ``capture clock``: read at our first passage they give the truth's rise
+    within tolerance, so the burst times alone make the difference. ``follows ppm``: they give
+    it only at the truth's first passage, so the rest is where our first passage falls among
+    the bursts. Neither when the alignment is further than :data:`CAPTURE_CLOCK_MAX_S` off (a
+    failed alignment) or the amplitudes themselves disagree.
+    """
+    from dataclasses import replace
+
+    from pipeline.analysis.metrics import _held_difference
+    from pipeline.ingest.envelope import held_envelope
+
+    clock_s = cap.our_offset_s - cap.true_offset_s
+    if c.truth is None or c.ours is None or ppm.truth is None or ppm.ours is None \
+            or abs(clock_s) > CAPTURE_CLOCK_MAX_S or cap.t_s.size == 0:
+        return None
+    k = np.rint((cap.t_s - clock_s - cap.first_burst_s) * cap.burst_hz)
+    if np.any(np.diff(k) <= 0):
+        return None  # two of our bursts on one electrode burst: not a clock shift
+    ht, hv = held_envelope(cap.first_burst_s + k / cap.burst_hz, cap.vpp, burst_hz=cap.burst_hz,
+                           end_s=cap.end_s - clock_s, silence_periods=cap.silence_periods)
+    ours_t, truth_t = (_held_difference(ht, hv, on_s + x, off_s, "envelope", {}, c.metric)
+                       for x in (ppm.ours, ppm.truth))
+    tol = _tolerance(c.metric) + 1e-12
+    read = (f"our bursts at the electrode's times read {ours_t:.3f} V at our first passage, "
+            f"{truth_t:.3f} V at the truth's" if None not in (ours_t, truth_t) else "")
+    clock = f"alignment {1e3 * clock_s:+.1f} ms off the electrode's clock"
+    if ours_t is not None and abs(ours_t - c.truth) <= tol:
+        return replace(c, cause="capture clock", detail=f"{clock}; {read}")
+    if truth_t is not None and abs(truth_t - c.truth) <= tol:
+        return replace(c, cause="follows ppm", detail=(
+            f"first-passage error {ppm.error:.3f} s; {read} ({clock})"))
+    return None
+
+
+def _delta_v_cause(c: Comparison, tj: _Trajectory, related: dict, capture, on_s: float,
+                   off_s: float) -> Comparison | None:
+    """The ``follows ppm`` and ``capture clock`` causes of a two-sided voltage rise, or None."""
+    from dataclasses import replace
+
+    ppm = related.get("ppm_s")
+    if ppm is None or ppm.truth is None or ppm.ours is None:
+        return None
+    if c.metric == "delta_v_measured_vpp":
+        cap = None if capture is None else capture()
+        return None if cap is None else _burst_timing_cause(c, cap, ppm, on_s, off_s)
+    held = [tj.u[max(int(np.searchsorted(tj.t, x, side="right")) - 1, 0)]
+            for x in (ppm.truth, ppm.ours)]
+    jump = abs(held[1] - held[0])
+    if abs(jump - c.error) <= 0.01 + 1e-6 * abs(c.truth):
+        why = ppm.cause or f"within tolerance ({ppm.error:.3f} s)"
+        return replace(c, cause="follows ppm", detail=(
+            f"first-passage error {ppm.error:.3f} s ({why}); the held command differs "
+            f"by {jump:.2f} V between the two times"))
+    return None
+
+
 def _classify(c: Comparison, tj: _Trajectory, m: dict, target: float | None, slips: list,
-              on_s: float, off_s: float, related: dict, truth_h: float = 0.5) -> Comparison:
+              on_s: float, off_s: float, related: dict, truth_h: float = 0.5,
+              capture=None) -> Comparison:
     """Attach the cause of an out-of-tolerance or one-sided comparison (None when fine).
 
     Causes: ``slip`` (a goniometer slip, listed in truth.json, falls inside what the metric
@@ -220,7 +319,10 @@ def _classify(c: Comparison, tj: _Trajectory, m: dict, target: float | None, sli
     threshold differs from ours, ``max(0.5, 3 sigma)`` of the recording: a truth.json without
     ``emd_threshold_deg`` used 0.5 deg, sigma being 0 on the noise-free angle; the error is the
     time our angle takes between the two levels); ``follows ppm`` (delta V reads the command held at the
-    first passage: within the first-passage error the command moves by the difference).
+    first passage: within the first-passage error the command moves by the difference);
+    ``capture clock`` (the measured delta V: our bursts at the electrode's burst times give the
+    truth's rise; at the truth's first passage only: ``follows ppm``, :func:`_burst_timing_cause`). ``capture`` is a callable returning the
+    trial's :class:`_Capture` (or None), called only for a measured delta V left unexplained.
     """
     from dataclasses import replace
 
@@ -260,18 +362,37 @@ def _classify(c: Comparison, tj: _Trajectory, m: dict, target: float | None, sli
                 and abs(float(window.max()) - 0.95 * target) <= tj.level_deg:
             return replace(c, cause="noise-limited", detail="peak within the level uncertainty "
                            "of the band's lower edge")
-    if c.metric == "delta_v_vpp" and not one_sided:
-        ppm = related.get("ppm_s")
-        if ppm is not None and ppm.truth is not None and ppm.ours is not None:
-            held = [tj.u[max(int(np.searchsorted(tj.t, x, side="right")) - 1, 0)]
-                    for x in (ppm.truth, ppm.ours)]
-            jump = abs(held[1] - held[0])
-            if abs(jump - c.error) <= 0.01 + 1e-6 * abs(c.truth):
-                why = ppm.cause or f"within tolerance ({ppm.error:.3f} s)"
-                return replace(c, cause="follows ppm", detail=(
-                    f"first-passage error {ppm.error:.3f} s ({why}); the held command differs "
-                    f"by {jump:.2f} V between the two times"))
+    if c.metric in ("delta_v_vpp", "delta_v_measured_vpp") and not one_sided:
+        found = _delta_v_cause(c, tj, related, capture, on_s, off_s)
+        if found is not None:
+            return found
     return replace(c, cause="unexplained")
+
+
+def _capture_reader(mcap: Path, tt: dict, mine: dict, metrics_params: dict):
+    """A callable reading the trial's :class:`_Capture` from its MCAP (None without one)."""
+
+    def read() -> _Capture | None:
+        from pipeline.analyze import _capture_end_s
+        from pipeline.store import read_session
+
+        scope = tt.get("scope") or {}
+        offset = (mine.get("alignment") or {}).get("offset_s")
+        if not mcap.exists() or offset is None or "first_burst_trial_s" not in scope:
+            return None
+        session = read_session(mcap, trials=[tt["id"]])
+        trial = session.trials[tt["id"]]
+        env = trial.envelope
+        rows = env[env["muscle"] == trial.agonist] if not env.empty else env
+        end = _capture_end_s(trial)
+        if rows.empty or end is None:
+            return None
+        return _Capture(rows["t_s"].to_numpy(float), rows["vpp"].to_numpy(float), float(end),
+                        float(offset), float(scope["alignment_offset_s"]),
+                        float(scope["first_burst_trial_s"]), session.stimulator("burst_hz"),
+                        float(metrics_params["envelope_silence_periods"]))
+
+    return read
 
 
 def compare_cohort(root: Path, out: Path) -> tuple[list[Comparison], list[dict]]:
@@ -306,11 +427,13 @@ def compare_cohort(root: Path, out: Path) -> tuple[list[Comparison], list[dict]]
             names = ("emd_s",) if kind == "open_loop" else (
                 *RESPONSE_METRICS, *(k for k in OPTIONAL_METRICS if k in truth_metrics))
             related: dict[str, Comparison] = {}
+            mcap = Path(out) / "mcap" / truth["volunteer"] / f"{truth_path.parent.name}.mcap"
+            capture = _capture_reader(mcap, tt, mine, doc["params"]["metrics"])
             for metric in names:
                 c = Comparison(name, kind, metric, truth_metrics.get(metric), m.get(metric),
                                reasons.get(metric))
                 c = _classify(c, tj, m, mine.get("target_deg"), slips, on_s, off_s, related,
-                              truth_h=truth_h)
+                              truth_h=truth_h, capture=capture)
                 related[metric] = c
                 rows.append(c)
             fo_truth = tt.get("first_order")
