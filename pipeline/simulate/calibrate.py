@@ -1143,10 +1143,57 @@ def main(argv=None) -> int:
                     help="why --default-law overrides the loss's choice")
     ap.add_argument("--legs", nargs="+", default=None, metavar="LEG",
                     help="search only these legs (e.g. V03_right); the others are --warm's")
+    ap.add_argument("--scale", action="append", default=[], metavar="NAME=VALUE",
+                    help="override a residual scale of the loss for this run (SCALES: "
+                         f"{', '.join(SCALES)}); recorded in the JSON's loss")
     ap.add_argument("--profile", type=Path, default=None, metavar="JSON",
                     help="only add every law's parameter profiles (parameter_profiles) to this "
                          "twin JSON, written to --out (default: in place)")
     args = ap.parse_args(argv)
+    try:
+        scales = _scale_overrides(args.scale)
+    except ValueError as exc:
+        ap.error(str(exc))
+    saved = dict(SCALES)
+    SCALES.update(scales)  # the loss reads the module's scales; restored below
+    try:
+        return _main(ap, args, argv)
+    finally:
+        SCALES.clear()
+        SCALES.update(saved)
+
+
+def _scale_overrides(items: list[str]) -> dict[str, float]:
+    """Parse ``--scale NAME=VALUE`` items into SCALES overrides (positive numbers, known names)."""
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or name not in SCALES:
+            raise ValueError(f"--scale {item!r}: expected NAME=VALUE with NAME one of "
+                             f"{', '.join(SCALES)}")
+        try:
+            out[name] = float(value)
+        except ValueError:
+            raise ValueError(f"--scale {item!r}: {value!r} is not a number") from None
+        if not out[name] > 0:
+            raise ValueError(f"--scale {item!r}: a scale must be positive")
+    return out
+
+
+def _merge_loss_mismatch(docs: dict[str, dict]) -> str | None:
+    """Name the first loss setting in which merged twin JSONs differ (None when they agree)."""
+    (first_name, first), *rest = docs.items()
+    for name, doc in rest:
+        for key in sorted(set(first["loss"]) | set(doc["loss"])):
+            if first["loss"].get(key) != doc["loss"].get(key):
+                return (f"{name} was scored under another loss than {first_name} (loss.{key}: "
+                        f"{doc['loss'].get(key)!r} against {first['loss'].get(key)!r}); "
+                        "re-score it with --select under one loss before merging")
+    return None
+
+
+def _main(ap, args, argv) -> int:
+    """:func:`main` once the loss's scales are set."""
     if (args.default_law is None) != (args.default_reason is None) or (
             args.default_law and not args.merge):
         ap.error("--default-law and --default-reason go together, with --merge")
@@ -1167,6 +1214,10 @@ def main(argv=None) -> int:
         return 0
     if args.merge:
         docs = [json.loads(f.read_text()) for f in args.merge]
+        mismatch = _merge_loss_mismatch({str(f): d for f, d in zip(args.merge, docs, strict=True)})
+        if mismatch:
+            print(f"error: {mismatch}", file=sys.stderr)
+            return 2
         doc = {**docs[0], "laws": {k: v for d in docs for k, v in d["laws"].items()},
                "provenance": [d["provenance"] for d in docs],
                "run_time_s": sum(d["run_time_s"] for d in docs)}

@@ -335,3 +335,34 @@ def test_calibrate_searches_only_the_legs_asked_for_within_the_floor():
     assert fit["legs"]["V09_right"]["params"]["m_max_nm"] >= floor * (1 - 1e-4)
     with pytest.raises(ValueError, match="unknown legs"):
         cal.calibrate("isa", generations=1, pop=4, legs=["V99_left"])
+
+
+def test_scale_overrides_are_validated():
+    assert cal._scale_overrides(["dv_abs_v=0.5", "dv_rel=0.025"]) == {"dv_abs_v": 0.5,
+                                                                      "dv_rel": 0.025}
+    for bad, match in [("dv_abs=0.5", "NAME one of"), ("dv_abs_v", "NAME=VALUE"),
+                       ("dv_abs_v=half", "not a number"), ("dv_abs_v=0", "positive")]:
+        with pytest.raises(ValueError, match=match):
+            cal._scale_overrides([bad])
+
+
+def _law_doc(law, loss, total):
+    return {"provenance": f"run {law}", "run_time_s": 1.0, "loss": loss, "selected_law": law,
+            "laws": {law: {"legs": {}, "total_loss_full_path": total}}}
+
+
+def test_merge_refuses_laws_scored_under_other_losses_and_scales_are_restored(tmp_path, capsys):
+    before = dict(cal.SCALES)
+    loss = {"scales": before, "miss_penalty": cal.MISS_PENALTY}
+    a, b, c = tmp_path / "a.json", tmp_path / "b.json", tmp_path / "c.json"
+    a.write_text(json.dumps(_law_doc("isa", loss, 10.0)))
+    b.write_text(json.dumps(_law_doc("pi", loss, 9.0)))
+    c.write_text(json.dumps(_law_doc("pi", {**loss, "scales": {**before, "dv_abs_v": 0.5}}, 8.0)))
+    out = tmp_path / "twin.json"
+    assert cal.main(["--merge", str(a), str(c), "--out", str(out)]) == 2
+    assert "loss.scales" in capsys.readouterr().err and not out.exists()
+    # a --scale of the run is in force while it runs and gone after it
+    assert cal.main(["--merge", str(a), str(b), "--out", str(out), "--scale", "dv_abs_v=0.5"]) == 0
+    assert cal.SCALES == before
+    doc = json.loads(out.read_text())
+    assert doc["law_by_loss"] == "pi" and doc["selected_law"] == "pi"
