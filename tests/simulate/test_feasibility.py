@@ -221,3 +221,175 @@ def test_cli_prints_the_table(capsys):
     assert "isa V11_right: infeasible" in out
     assert main(["--grid", "coarse", "--legs", "V99_left"]) == 2
     assert "unknown legs ['V99_left']" in capsys.readouterr().err
+
+
+# --- the shank family: (tau s, zeta, wn rad/s, dead time s, Ts s); light and heavy damping, the
+# twin's natural frequencies at 22 / 30 / 40 deg, whole and fractional delays
+SHANKS = [(1.3, 0.31, 4.99, 0.1675, 0.05), (0.4, 0.14, 5.34, 0.0, 0.05),
+          (4.0, 1.0, 4.51, 0.255, 0.1), (0.8, 3.3, 4.99, 0.35, 0.1)]
+SHANK_LOOPS = [(0.8, 1.3, 0.1675, 0.05, 0.31, 4.99, 3.99, 3.5, "isa"),
+               (0.3, 0.5, 0.0325, 0.05, 0.64, 5.34, 1.65, 8.8, "pi"),
+               (1.5, 4.0, 0.255, 0.1, 2.0, 4.51, 1.78, 2.74, "ip"),
+               (2.0, 2.0, 0.1, 0.1, 0.14, 4.99, 1.78, 2.74, "isa")]
+
+
+def _shank_ss(tau, zeta, wn):
+    return ct.ss(ct.tf([1.0], [tau, 1.0]) * ct.tf([wn * wn], [1.0, 2 * zeta * wn, wn * wn]))
+
+
+def _delayed_shank(gain, tau, zeta, wn, dead, ts):
+    """The ZOH shank leg K num(z) / (z^(d+1) den(z)) in python-control, from leg_zoh."""
+    num, den, d = feasibility.leg_zoh(tau, dead, ts, zeta, wn)
+    return ct.tf(gain * num, np.r_[den, np.zeros(int(d) + 1)], ts)
+
+
+@pytest.mark.parametrize(("tau", "zeta", "wn", "dead", "ts"), SHANKS)
+def test_shank_zoh_matches_a_fine_python_control_c2d(tau, zeta, wn, dead, ts):
+    # independent: the third-order state space c2d'd at Ts/m, the dead time as whole fine steps
+    m = 40
+    h = ts / m
+    fine = ct.c2d(_shank_ss(tau, zeta, wn), h, "zoh")
+    q = round(dead / h)
+    assert abs(q * h - dead) < 1e-12
+    n = 80
+    u = np.zeros(n * m)
+    u[q:q + m] = 1.0  # one held pulse
+    _, y_fine = ct.forced_response(fine, np.arange(n * m) * h, u)
+    pulse = np.zeros(n)
+    pulse[0] = 1.0
+    _, y = ct.forced_response(_delayed_shank(1.0, tau, zeta, wn, dead, ts), np.arange(n) * ts,
+                              pulse)
+    np.testing.assert_allclose(np.asarray(y).ravel(), np.asarray(y_fine)[::m], atol=1e-12)
+    num, den, _d = feasibility.leg_zoh(tau, dead, ts, zeta, wn)
+    assert num.sum() == pytest.approx(den.sum(), rel=1e-9)  # unit static gain
+
+
+@pytest.mark.parametrize("loop", SHANK_LOOPS)
+def test_shank_closed_loop_poles_and_step_match_python_control(loop):
+    gain, tau, dead, ts, zeta, wn, kc, tc, law = loop
+    ki, kp, _b = law_gains(kc, tc, law)
+    z = ct.tf([1.0, 0.0], [1.0], ts)
+    integ = ki * ts / 2 * (z + 1) / (z - 1)
+    plant = _delayed_shank(gain, tau, zeta, wn, dead, ts)
+    ref = ct.poles(ct.feedback((integ + kp) * plant, 1))
+    mine = closed_loop_poles(gain, tau, dead, ki, kp, ts, zeta, wn)
+    mine = mine[np.isfinite(mine)]
+    assert mine.size == ref.size == int(feasibility.leg_zoh(tau, dead, ts)[2]) + 5
+    assert max(np.min(np.abs(ref - p)) for p in mine) < 1e-9
+    assert slowest_decay_per_s(mine, ts) == pytest.approx(slowest_decay_per_s(ref, ts), rel=1e-9)
+    if law == "ip":
+        sys = ct.feedback(plant, integ + kp) * (integ + ki * ts / 2)
+    else:
+        sys = ct.feedback((integ + kp) * plant, 1)
+    n, r = 600, 30.0
+    _, y_ref = ct.forced_response(sys, np.arange(n) * ts, np.full(n, r))
+    y = step_response(gain, tau, dead, kc, tc, law, ts, r, n, zeta, wn)
+    np.testing.assert_allclose(y[:, 0], np.asarray(y_ref).ravel(), atol=1e-8 * r)
+
+
+def test_shank_modes_are_the_twin_linearisation():
+    from pipeline.simulate.calibrate import START
+    from pipeline.simulate.leg import linearise
+    from pipeline.simulate.twin import twin_leg
+
+    for target in (22.0, 30.0, 40.0):
+        lin = linearise(twin_leg(START), target)
+        wn, crit, _k = feasibility.shank_modes(target)
+        assert wn == pytest.approx(lin.wn_rad_s, rel=1e-12)
+        assert START["b_nms"] / crit == pytest.approx(lin.zeta, rel=1e-12)
+    assert feasibility.shank_modes(30.0)[0] == pytest.approx(4.99, abs=0.005)
+    zeta = parameter_grid("coarse", "shank")[3]
+    assert zeta[0] * feasibility.shank_modes(30.0)[1] == pytest.approx(0.5)
+    assert zeta[-1] * feasibility.shank_modes(30.0)[1] == pytest.approx(12.0)
+
+
+def test_trial_leg_is_linearise_on_a_q_plus_i_trial(monkeypatch):
+    from pipeline.simulate.calibrate import START
+    from pipeline.simulate.leg import linearise, recruitment_slope
+    from pipeline.simulate.twin import twin_leg
+
+    leg = twin_leg(START)
+    for trial in [t for t in source_trials() if t.ratio > 0][:3]:
+        lin = linearise(leg, trial.target_deg, ham_ratio=trial.ratio)
+        # the quadriceps' own gain at linearise's operating point, deg/Vpp
+        quad = math.degrees(leg.m_max_nm * float(recruitment_slope(
+            lin.v_eq_vpp, leg.v_th_vpp, leg.v_sat_vpp)) / feasibility.shank_modes(
+            trial.target_deg)[2])
+        monkeypatch.setattr(feasibility, "COCONTRACTION_VEQ_VPP", lin.v_eq_vpp)
+        zeta_ref = leg.b_nms / feasibility.shank_modes(feasibility.ZETA_REF_DEG)[1]
+        gain, zeta, wn = feasibility.trial_leg(trial, "shank", np.array([quad]),
+                                               np.array([zeta_ref]))
+        assert gain[0] == pytest.approx(lin.kp_deg_per_v, rel=1e-9)
+        assert zeta[0] == pytest.approx(lin.zeta, rel=1e-9)
+        assert wn[0] == pytest.approx(lin.wn_rad_s, rel=1e-12)
+        # the hamstrings' part: the gain drop and the extra damping ratio
+        assert 0.015 < quad - gain[0] < 0.05
+        assert lin.zeta - zeta_ref * feasibility.shank_modes(feasibility.ZETA_REF_DEG)[1] / (
+            feasibility.shank_modes(trial.target_deg)[1]) > 0.02
+
+
+@pytest.fixture(scope="module")
+def shank_coarse():
+    by_leg = {}
+    for t in source_trials():
+        by_leg.setdefault(t.leg, []).append(t)
+    return by_leg
+
+
+@pytest.mark.parametrize("leg", ["V07_left", "V09_right"])
+def test_pruning_keeps_every_feasible_point(shank_coarse, leg):
+    full = leg_feasibility(shank_coarse[leg], "isa", "coarse", "shank", prune=False)
+    pruned = leg_feasibility(shank_coarse[leg], "isa", "coarse", "shank")
+    assert pruned.pruned and not full.pruned and full.feasible
+    for name in ("feasible", "n_feasible", "gain_range", "tau_range", "delay_range",
+                 "zeta_range", "score", "best"):
+        assert getattr(pruned, name) == getattr(full, name), name
+
+
+def test_pruned_score_of_an_infeasible_leg_is_a_lower_bound(shank_coarse):
+    full = leg_feasibility(shank_coarse["V02_right"], "isa", "coarse", "shank", prune=False)
+    pruned = leg_feasibility(shank_coarse["V02_right"], "isa", "coarse", "shank")
+    assert not full.feasible and not pruned.feasible
+    assert 1.0 < pruned.score <= full.score
+
+
+def test_the_overdamped_shank_gives_the_first_order_verdict(monkeypatch, shank_coarse, coarse):
+    # zeta large: the shank cannot overshoot by itself and the leg acts as a first-order lag
+    # (time constant tau + 2 zeta / wn), so the verdict is the first-order one
+    monkeypatch.setitem(feasibility.GRIDS, "shank", {"coarse": (14, 7, 4, 1)})
+    monkeypatch.setattr(feasibility, "DAMPING_RANGE_NMS", (12.0, 12.0))
+    for leg in ("V07_left", "V09_right", "V02_right", "V11_right"):
+        res = leg_feasibility(shank_coarse[leg], "isa", "coarse", "shank")
+        assert res.zeta_range in (None, (pytest.approx(3.32, abs=0.01),) * 2)
+        assert res.feasible == coarse[leg, "isa"].feasible, leg
+
+
+def test_a_feasible_first_order_point_stays_feasible_with_a_stiff_shank(monkeypatch, coarse):
+    # the shank's second order far faster than the hold (wn 1000 rad/s, zeta 1): the shank leg
+    # is the first-order one within 2 ms of lag, and the first-order best point still passes
+    res = coarse["V07_left", "isa"]
+    trials = [t for t in source_trials() if t.leg == "V07_left"]
+    monkeypatch.setattr(feasibility, "shank_modes",
+                        lambda _t: (np.float64(1000.0), np.float64(1.0), np.float64(1e9)))
+    point = tuple(np.array([v]) for v in res.best) + (np.array([1.0]),)
+    for t in trials:
+        shank = feasibility._trial_miss(t, "isa", "shank", point)
+        first = feasibility._trial_miss(t, "isa", "fopdt", point[:3])
+        assert shank[0] <= 1.0
+        assert shank[0] == pytest.approx(first[0], abs=0.05)
+
+
+def test_family_is_validated():
+    with pytest.raises(ValueError, match="family must be one of"):
+        parameter_grid("coarse", "fourth")
+    with pytest.raises(ValueError, match="both zeta and wn_rad_s"):
+        feasibility.leg_zoh(1.0, 0.1, 0.05, zeta=0.5)
+
+
+def test_cli_runs_the_shank_family(capsys):
+    assert main(["--grid", "coarse", "--family", "shank", "--laws", "isa", "--legs",
+                 "V09_right", "V02_right"]) == 0
+    out = capsys.readouterr().out
+    assert "isa: 1/2 legs feasible" in out
+    assert "isa V09_right: feasible at" in out and "zeta" in out
+    assert "isa V02_right: infeasible, score >" in out
