@@ -79,20 +79,25 @@ def test_closed_loop_poles_match_python_control(loop):
 @pytest.mark.parametrize("loop", LOOPS)
 def test_step_response_matches_python_control(loop):
     gain, tau, dead, ts, kc, tc, law = loop
+    n, r = 600, 30.0
+    y_ref = _reference_step(_delayed_plant(gain, tau, dead, ts), kc, tc, law, ts, n, r)
+    y = step_response(gain, tau, dead, kc, tc, law, ts, r, n)
+    np.testing.assert_allclose(y[:, 0], y_ref, atol=1e-8 * r)
+
+
+def _reference_step(plant, kc, tc, law, ts, n, r):
+    """python-control's response of the law's loop around ``plant`` to a setpoint step ``r``."""
     ki, kp, _b = law_gains(kc, tc, law)
     z = ct.tf([1.0, 0.0], [1.0], ts)
     integ = ki * ts / 2 * (z + 1) / (z - 1)
-    plant = _delayed_plant(gain, tau, dead, ts)
     if law == "ip":
         # setpoint through the integrator only; the engine's first row (r[-1] = r) adds a
         # persistent ki Ts/2 r to u
         sys = ct.feedback(plant, integ + kp) * (integ + ki * ts / 2)
     else:
         sys = ct.feedback((integ + kp) * plant, 1)
-    n, r = 600, 30.0
     _, y_ref = ct.forced_response(sys, np.arange(n) * ts, np.full(n, r))
-    y = step_response(gain, tau, dead, kc, tc, law, ts, r, n)
-    np.testing.assert_allclose(y[:, 0], np.asarray(y_ref).ravel(), atol=1e-8 * r)
+    return np.asarray(y_ref).ravel()
 
 
 def test_step_response_broadcasts_one_column_per_leg():
@@ -277,14 +282,10 @@ def test_shank_closed_loop_poles_and_step_match_python_control(loop):
     assert mine.size == ref.size == int(feasibility.leg_zoh(tau, dead, ts)[2]) + 5
     assert max(np.min(np.abs(ref - p)) for p in mine) < 1e-9
     assert slowest_decay_per_s(mine, ts) == pytest.approx(slowest_decay_per_s(ref, ts), rel=1e-9)
-    if law == "ip":
-        sys = ct.feedback(plant, integ + kp) * (integ + ki * ts / 2)
-    else:
-        sys = ct.feedback((integ + kp) * plant, 1)
     n, r = 600, 30.0
-    _, y_ref = ct.forced_response(sys, np.arange(n) * ts, np.full(n, r))
     y = step_response(gain, tau, dead, kc, tc, law, ts, r, n, zeta, wn)
-    np.testing.assert_allclose(y[:, 0], np.asarray(y_ref).ravel(), atol=1e-8 * r)
+    np.testing.assert_allclose(y[:, 0], _reference_step(plant, kc, tc, law, ts, n, r),
+                               atol=1e-8 * r)
 
 
 def test_shank_modes_are_the_twin_linearisation():
