@@ -44,8 +44,15 @@ min(stimulated time - AEM, :data:`HORIZON_CAP_S`); the metrics are the twin surr
 (:func:`pipeline.simulate.calibrate.surrogate_metrics`). The shank grid is pruned trial by
 trial (:func:`leg_feasibility`): a point needs every trial.
 
+What it found on the fine grids (docs/simulation.md, "What no linear leg can do", has the
+table): V02 right, V03 right, V04 right and V06 left are infeasible under every law in both
+families; V11 right is so only as a first-order leg (the shank passes under PI, lightly damped)
+and V07 right only as the twin's shank (first order it passes under PI and ISA; with the
+twin's fixed 5 rad/s shank it does not). The verdict is about these two linear families on
+these grids, not about every linear leg.
+
 ``python -m pipeline.simulate.feasibility [--family fopdt|shank] [--laws ...]
-[--grid coarse|fine]`` prints the table (docs/simulation.md, "What no linear leg can do").
+[--grid coarse|fine]`` prints the table.
 """
 
 from __future__ import annotations
