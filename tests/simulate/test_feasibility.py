@@ -380,6 +380,16 @@ def test_a_feasible_first_order_point_stays_feasible_with_a_stiff_shank(monkeypa
         assert shank[0] == pytest.approx(first[0], abs=0.05)
 
 
+def test_the_family_changes_the_verdict_on_the_coarse_grid(shank_coarse, coarse):
+    # V07 right: a first-order leg passes under ISA, the twin's 5 rad/s shank cannot; V01 right
+    # under PI the other way round (docs/simulation.md, the fine-grid table)
+    v07 = leg_feasibility(shank_coarse["V07_right"], "isa", "coarse", "shank")
+    assert coarse["V07_right", "isa"].feasible and not v07.feasible
+    v01 = leg_feasibility(shank_coarse["V01_right"], "pi", "coarse", "shank")
+    assert not coarse["V01_right", "pi"].feasible and v01.feasible
+    assert v01.zeta_range is not None and v01.tau_range[0] >= 1.0
+
+
 def test_family_is_validated():
     with pytest.raises(ValueError, match="family must be one of"):
         parameter_grid("coarse", "fourth")
