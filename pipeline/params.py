@@ -117,9 +117,9 @@ class MetricsParams:
     """The capture's first burst may move it this many burst periods later (not more: missed bursts)."""
     envelope_silence_periods: float = param(2.5, gt=1)
     """A gap between the capture's bursts longer than this many burst periods is stimulation off:
-    the measured envelope is 0 Vpp from one period after the last burst
-    (:func:`pipeline.ingest.envelope.held_envelope`), not the last burst held. 2.5 lets one
-    undetected burst pass as the train going on."""
+    the measured envelope is 0 Vpp from this many periods after the last burst, where the
+    silence is known (:func:`pipeline.ingest.envelope.held_envelope`), not the last burst held.
+    2.5 lets one undetected burst pass as the train going on."""
 
 
 @dataclass(frozen=True)

@@ -222,7 +222,12 @@ def held_envelope(t_s, vpp, *, burst_hz: float = DEFAULT_BURST_HZ, end_s: float 
     amplitude while the stimulator emits nothing (a controller output clipped to 0 before the
     end of stimulation held a 15 V "envelope" to the end). Where the next burst comes more than
     ``silence_periods`` burst periods after one, and after the last burst where the capture
-    continues that long, a 0 Vpp sample is placed one burst period after the burst.
+    continues that long, a 0 Vpp sample is placed ``silence_periods`` burst periods after the
+    burst: only there is the silence known (a shorter gap is an undetected burst). Not one
+    period after it: a capture aligned to the command's clock, its onsets up to a capture
+    sample early, has its last burst up to a sample more than one period before the end of
+    stimulation, and a 0 there was read as the amplitude at the end (the measured rise read
+    ``-v`` at the first passage instead of the rise).
 
     Parameters
     ----------
@@ -234,8 +239,9 @@ def held_envelope(t_s, vpp, *, burst_hz: float = DEFAULT_BURST_HZ, end_s: float 
         End of the capture on the same clock (s); None where unknown, and then the last burst
         is held (nothing after it was observed).
     silence_periods : float
-        A gap longer than this many burst periods is a silence (> 1). The default 2.5 lets one
-        undetected burst (a gap of two periods) pass as the train going on.
+        A gap longer than this many burst periods is a silence (> 1), and the 0 Vpp sample
+        comes this many periods after the burst. The default 2.5 lets one undetected burst (a
+        gap of two periods) pass as the train going on.
 
     Returns
     -------
@@ -257,7 +263,7 @@ def held_envelope(t_s, vpp, *, burst_hz: float = DEFAULT_BURST_HZ, end_s: float 
     off = nxt - t > silence_periods * period
     if end_s is None:
         off[-1] = False
-    t_zero = t[off] + period
+    t_zero = t[off] + silence_periods * period
     out_t = np.concatenate([t, t_zero])
     out_v = np.concatenate([v, np.zeros(t_zero.size)])
     order = np.argsort(out_t, kind="stable")

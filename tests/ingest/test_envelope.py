@@ -302,7 +302,7 @@ def test_held_envelope_is_zero_where_the_bursts_stop():
     t = np.arange(10) * period  # a train of 10 bursts, then silence to the capture's end at 1 s
     v = np.linspace(20.0, 29.0, 10)
     ht, hv = held_envelope(t, v, burst_hz=50.0, end_s=1.0)
-    np.testing.assert_allclose(ht, np.r_[t, t[-1] + period])
+    np.testing.assert_allclose(ht, np.r_[t, t[-1] + 2.5 * period])
     np.testing.assert_allclose(hv, np.r_[v, 0.0])
     # end unknown: nothing after the last burst was observed, so it stays held
     ht, hv = held_envelope(t, v, burst_hz=50.0, end_s=None)
@@ -310,11 +310,11 @@ def test_held_envelope_is_zero_where_the_bursts_stop():
     # a capture that ends within the silence threshold of the last burst: no stop seen
     ht, _ = held_envelope(t, v, burst_hz=50.0, end_s=t[-1] + 2.0 * period)
     np.testing.assert_allclose(ht, t)
-    # a gap inside the train: 0 from one period after the burst before it; one missed burst
-    # (a gap of two periods) is the train going on
+    # a gap inside the train: 0 from silence_periods after the burst before it; one missed
+    # burst (a gap of two periods) is the train going on
     t2 = np.r_[t, 1.0 + t]
     ht, hv = held_envelope(t2, np.r_[v, v], burst_hz=50.0, end_s=None)
-    assert (ht[10], hv[10]) == (pytest.approx(t[-1] + period), 0.0)
+    assert (ht[10], hv[10]) == (pytest.approx(t[-1] + 2.5 * period), 0.0)
     assert ht.size == 21 and np.all(np.diff(ht) > 0)
     t3 = np.delete(t, 5)
     ht, _ = held_envelope(t3, np.delete(v, 5), burst_hz=50.0, end_s=None)
@@ -341,3 +341,26 @@ def test_measured_voltage_rise_reads_zero_after_the_stimulator_stops():
     held = response_metrics(t, angle, u, 30.0, 0.0, 15.0, envelope_t_s=bursts,
                             envelope_vpp=np.full(bursts.size, 48.0))
     assert held.delta_v_measured_vpp == pytest.approx(0.0)  # what the held tail said
+
+
+def test_measured_voltage_rise_reads_the_last_burst_of_a_capture_on_the_commands_clock():
+    """Bursts aligned to the command's clock with onsets one capture sample early (what the
+    alignment can give: docs/ACCURACY.md, "The measured ΔV, burst by burst"): the last burst
+    starts 21 ms before the end of stimulation. A 0 Vpp sample one period after it fell 1 ms
+    before the end, and the rise read -48 V instead of 12 V; the silence is only known once
+    the gap exceeds ``silence_periods``, so the 0 comes there."""
+    from pipeline.analysis.metrics import response_metrics
+    from pipeline.ingest.envelope import held_envelope
+
+    dt = 0.05
+    t = np.arange(0.0, 20.0, dt)
+    angle = np.clip(t - 1.0, 0.0, None) * 10.0  # crosses 30 deg at 4 s
+    u = np.where(t < 10.0, 50.0, 62.5)
+    sample_s = 0.001
+    bursts = np.arange(750) * 0.02 - sample_s  # 0 .. 14.98 s on the command's clock, 1 ms early
+    amp = np.where(bursts < 10.0, 48.0, 60.0)
+    et, ev = held_envelope(bursts, amp, burst_hz=50.0, end_s=16.0, silence_periods=2.5)
+    assert et[-1] == pytest.approx(bursts[-1] + 2.5 * 0.02) and ev[-1] == 0.0
+    m = response_metrics(t, angle, u, 30.0, 0.0, 15.0, envelope_t_s=et, envelope_vpp=ev)
+    assert m.delta_v_vpp == pytest.approx(12.5)
+    assert m.delta_v_measured_vpp == pytest.approx(12.0)
