@@ -337,7 +337,7 @@ def shank_coarse():
     return by_leg
 
 
-@pytest.mark.parametrize("leg", ["V07_left", "V09_right"])
+@pytest.mark.parametrize("leg", ["V05_left", "V05_right"])
 def test_pruning_keeps_every_feasible_point(shank_coarse, leg):
     full = leg_feasibility(shank_coarse[leg], "isa", "coarse", "shank", prune=False)
     pruned = leg_feasibility(shank_coarse[leg], "isa", "coarse", "shank")
