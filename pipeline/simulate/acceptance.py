@@ -556,6 +556,13 @@ def _candidate_legs(path: Path, law: str | None) -> tuple[str, dict]:
     return law, {k: v["params"] for k, v in doc["laws"][law]["legs"].items()}
 
 
+def _agreement_cells(r: dict) -> str:
+    """Return the median-difference and Spearman cells of a :func:`metric_agreement` row."""
+    (lo, hi), (rlo, rhi) = r["median_rel_ci"], r["rho_ci"]
+    return (f"{r['median_rel']:+.1%} ({lo:+.1%} .. {hi:+.1%}) | "
+            f"{r['rho']:.3f} ({rlo:.3f} .. {rhi:.3f})")
+
+
 def _measure(root, title: str, law, seed, generation_s, onset, readings: bool,
              resamples: int) -> dict:
     """Measure one cohort folder, print its tables, return its JSON-ready results."""
@@ -571,11 +578,8 @@ def _measure(root, title: str, law, seed, generation_s, onset, readings: bool,
         print("| onset threshold | median twin | median source | median difference | "
               "Spearman |\n|---|---|---|---|---|")
         for r in rows:
-            lo, hi = r["median_rel_ci"]
-            rlo, rhi = r["rho_ci"]
             print(f"| {r['threshold_deg']:g} deg | {r['median_twin_s']:.2f} s | "
-                  f"{r['median_source_s']:.2f} s | {r['median_rel']:+.1%} ({lo:+.1%} .. "
-                  f"{hi:+.1%}) | {r['rho']:.3f} ({rlo:.3f} .. {rhi:.3f}) |")
+                  f"{r['median_source_s']:.2f} s | {_agreement_cells(r)} |")
         print()
         out["emd_onset_sensitivity"] = rows
     if readings:
@@ -585,11 +589,8 @@ def _measure(root, title: str, law, seed, generation_s, onset, readings: bool,
         print("| reading | median twin | median source | median difference | Spearman | "
               "not rising |\n|---|---|---|---|---|---|")
         for r in rows:
-            lo, hi = r["median_rel_ci"]
-            rlo, rhi = r["rho_ci"]
             print(f"| {r['reading']} | {r['median_twin_v']:.1f} V | {r['median_source_v']:.1f} V | "
-                  f"{r['median_rel']:+.1%} ({lo:+.1%} .. {hi:+.1%}) | {r['rho']:.3f} "
-                  f"({rlo:.3f} .. {rhi:.3f}) | {len(r['falling'])} |")
+                  f"{_agreement_cells(r)} | {len(r['falling'])} |")
         print()
         out["delta_v_reading_sensitivity"] = rows
     return out
