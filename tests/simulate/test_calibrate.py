@@ -357,12 +357,14 @@ def test_merge_refuses_laws_scored_under_other_losses_and_scales_are_restored(tm
     a, b, c = tmp_path / "a.json", tmp_path / "b.json", tmp_path / "c.json"
     a.write_text(json.dumps(_law_doc("isa", loss, 10.0)))
     b.write_text(json.dumps(_law_doc("pi", loss, 9.0)))
-    c.write_text(json.dumps(_law_doc("pi", {**loss, "scales": {**before, "dv_abs_v": 0.5}}, 8.0)))
+    other = {**before, "dv_abs_v": 2 * before["dv_abs_v"]}
+    c.write_text(json.dumps(_law_doc("pi", {**loss, "scales": other}, 8.0)))
     out = tmp_path / "twin.json"
     assert cal.main(["--merge", str(a), str(c), "--out", str(out)]) == 2
     assert "loss.scales" in capsys.readouterr().err and not out.exists()
     # a --scale of the run is in force while it runs and gone after it
-    assert cal.main(["--merge", str(a), str(b), "--out", str(out), "--scale", "dv_abs_v=0.5"]) == 0
+    assert cal.main(["--merge", str(a), str(b), "--out", str(out),
+                     "--scale", f"dv_abs_v={3 * before['dv_abs_v']}"]) == 0
     assert cal.SCALES == before
     doc = json.loads(out.read_text())
     assert doc["law_by_loss"] == "pi" and doc["selected_law"] == "pi"
