@@ -82,9 +82,14 @@ EMD_H_DEG = 0.6
 EMD_HOLD_S = MetricsParams.emd_hold_s  # the analysis default
 SETTLING_BAND = MetricsParams.settling_band
 #: Residual scales of the loss: EMD s, log first passage, overshoot deg, log settling,
-#: voltage rise (V, plus a relative part), correlation factor.
+#: voltage rise (V, plus a relative part), correlation factor. The voltage rise's scale was
+#: 2 V + 10 % until the seventh round: the search traded the rise away (median -61 % against the
+#: source, the one shortfall the acceptance's intervals resolve); at a quarter of it the rise's
+#: median shortfall halves and its rank follows the source on held-out seeds 2 and 3 too, at a
+#: cost in first-passage and overshoot ranks (docs/simulation.md, "How much the loss's weights
+#: decide"); at an eighth the loops stop reaching their targets.
 SCALES = {"emd_s": 0.25, "ppm_log": 0.15, "overshoot_deg": 1.5, "settling_log": 0.25,
-          "dv_abs_v": 2.0, "dv_rel": 0.1, "r": 0.03}
+          "dv_abs_v": 0.5, "dv_rel": 0.025, "r": 0.03}
 #: Penalty (in loss units) for a trial the source completed that never reaches its target, and
 #: for a voltage that does not rise where the source's rose (both are acceptance criteria).
 MISS_PENALTY = 40.0
