@@ -208,16 +208,16 @@ def twin(request, tmp_path_factory, souza_root):
 # xfail(strict): reaching one turns the test red until the target is promoted; the floors guard
 # what it reaches against regressions.
 METRICS = ("emd_s", "ppm_s", "overshoot_first_peak_deg", "settling_s", "delta_v_measured_vpp")
-# The floors sit under the sixth-round twin's figures (docs/simulation.md, "The sixth round").
+# The floors sit under the seventh-round twin's figures (docs/simulation.md, "The seventh round").
 SPEARMAN_FLOOR = {"emd_s": 0.65, "ppm_s": 0.5, "settling_s": 0.6,
-                  "overshoot_first_peak_deg": 0.4, "delta_v_measured_vpp": 0.35}
-MEDIAN_FLOOR = {"emd_s": 0.4, "ppm_s": 0.1, "settling_s": 0.1, "overshoot_first_peak_deg": 0.45,
-                "delta_v_measured_vpp": 0.7}
+                  "overshoot_first_peak_deg": 0.4, "delta_v_measured_vpp": 0.45}
+MEDIAN_FLOOR = {"emd_s": 0.4, "ppm_s": 0.1, "settling_s": 0.2, "overshoot_first_peak_deg": 0.45,
+                "delta_v_measured_vpp": 0.45}
 #: (metric, criterion) pairs of the issue the twin does not meet, per seed.
-_UNMET_BOTH = {("ppm_s", "spearman"), ("delta_v_measured_vpp", "spearman"), ("emd_s", "median"),
-               ("overshoot_first_peak_deg", "median"), ("delta_v_measured_vpp", "median")}
+_UNMET_BOTH = {("ppm_s", "spearman"), ("emd_s", "median"), ("overshoot_first_peak_deg", "median"),
+               ("delta_v_measured_vpp", "median")}
 UNMET = {0: _UNMET_BOTH | {("overshoot_first_peak_deg", "spearman")},
-         1: _UNMET_BOTH | {("settling_s", "spearman")}}
+         1: _UNMET_BOTH}
 
 
 @pytest.mark.parametrize("name", METRICS)
