@@ -127,6 +127,7 @@ def test_open_loop_plants_and_replay(comparison):
         assert r.error <= bench.TOLERANCES[r.metric], r
     replay_r = np.array([e["replay_r"] for e in extras if e["kind"] == "closed_loop"], float)
     assert np.all(np.isfinite(replay_r))
-    # Regression floor, not issue 6's r > 0.95 per trial (13 of these 15 reach it on the
-    # sixth-round twin under its ISA law, median 0.990, min 0.933: docs/ACCURACY.md).
+    # Regression floor, not issue 6's r > 0.95 per trial (14 of these 15 reach it on the
+    # seventh-round twin under its ISA law, median 0.990, min 0.934; 13 on the sixth:
+    # docs/ACCURACY.md, "Identification").
     assert np.median(replay_r) > 0.95, replay_r
