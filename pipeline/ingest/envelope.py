@@ -154,7 +154,8 @@ def burst_envelope(t_s, vmin, vmax=None, *, burst_hz: float = DEFAULT_BURST_HZ, 
     gap_fraction : float, default 0.5
         Active timestamps further apart than ``gap_fraction / burst_hz`` seconds belong to
         different bursts (10 ms at 50 Hz: longer than the sub-millisecond rests between the
-        pulses of a burst, shorter than the rest between bursts).
+        pulses of a burst, shorter than the rest between bursts); adjacent timestamps (up to
+        1.5 sample intervals apart) never do, and runs of them are cut at one burst period.
 
     Returns
     -------
@@ -303,7 +304,11 @@ def _bursts(t, lo, hi, active, period_s, dt, gap_fraction):
     ta = t[active]
     new_run = np.empty(ta.size, dtype=bool)
     new_run[0] = True
-    new_run[1:] = np.diff(ta) > gap_fraction * period_s
+    # Adjacent samples always belong to one run: where the capture's interval reaches the gap
+    # (10 ms peak-detect bins against a 10 ms gap at 50 Hz) the rests between bursts are not
+    # sampled, and an interval a rounding error above the gap split one burst in two (a 98 s
+    # capture held 5289 bursts for 4900); the period windows below cut such runs instead.
+    new_run[1:] = np.diff(ta) > max(gap_fraction * period_s, 1.5 * dt)
     run_start = ta[new_run][np.cumsum(new_run) - 1]
     # Each onset is only known to within one sample, so the next burst's first active timestamp
     # can come up to a sample *before* one period after the run start: window edges sit 1.5

@@ -68,6 +68,20 @@ def test_peak_detect_capture(per_bin, pulse_train):
     np.testing.assert_allclose(env.vpp, RAMP, rtol=1e-12)
 
 
+def test_peak_detect_bins_as_long_as_the_gap_do_not_split_bursts(pulse_train):
+    # 10 ms bins at 50 Hz: each burst straddles two bins, every bin is active, and the bins'
+    # spacing is the 10 ms gap itself; a minute into the capture that spacing rounds to a hair
+    # above or below 10 ms (63.75 - 63.74 = 0.010000000000005), which split bursts at random
+    # (souza2019 seed 2, V05 right t27: 5289 bursts for 4900). One burst per period, each onset
+    # the start of the bin holding its first pulse.
+    onsets = ONSETS + 0.007
+    t, vmin, vmax = peak_detect(T, pulse_train(T, onsets, RAMP), 1000)
+    env = burst_envelope(t + 60.0, vmin, vmax)
+    assert env.n_bursts == onsets.size
+    assert np.all(env.t_s - 60.0 <= onsets + 1e-9) and np.all(env.t_s - 60.0 > onsets - 0.01)
+    np.testing.assert_allclose(env.vpp, RAMP, rtol=1e-12)
+
+
 def test_bursts_longer_than_half_the_period_are_cut_at_the_burst_period(pulse_train):
     # 15 pulses (about 15 ms) every 20 ms: the 5 ms rests between bursts are shorter than the
     # 10 ms gap, so the run is one long block cut into 20 ms windows from its first pulse.
