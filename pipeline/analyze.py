@@ -73,13 +73,6 @@ def _envelope(trial: Trial) -> tuple[np.ndarray | None, np.ndarray | None]:
     return rows["t_s"].to_numpy(float), rows["vpp"].to_numpy(float)
 
 
-def _capture_end_s(trial: Trial) -> float | None:
-    """End of the trial's scope capture on the trial clock (its channels share one time base)."""
-    ends = [tr.t0_s + tr.dt_s * (tr.samples.size // (2 if tr.peak_detect else 1))
-            for tr in trial.scope.values()]
-    return max(ends) if ends else None
-
-
 def _zoh(t_grid: np.ndarray, t: np.ndarray, v: np.ndarray, *, tol_s: float = 1e-6) -> np.ndarray:
     """Zero-order hold of samples ``(t, v)`` on ``t_grid`` (NaN before the first sample).
 
@@ -154,7 +147,7 @@ class _Prepared:
             # The bursts as a step function, 0 Vpp where they stop (the metrics and the
             # trajectory read it); the onset refinement below reads the bursts themselves.
             self.held_t, self.held_v = held_envelope(
-                self.env_t, self.env_v, burst_hz=burst_hz, end_s=_capture_end_s(trial),
+                self.env_t, self.env_v, burst_hz=burst_hz, end_s=trial.capture_end_s,
                 silence_periods=mp["envelope_silence_periods"])
         if self.env_t is not None and self.env_t.size:
             lo = self.stim_on - mp["onset_refine_early_periods"] * self.dt

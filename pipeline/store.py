@@ -58,6 +58,11 @@ class ScopeTrace:
     samples: np.ndarray
     peak_detect: bool = False
 
+    @property
+    def end_s(self) -> float:
+        """Trial-clock time one sample interval after the last timestamp: where the capture ends."""
+        return self.t0_s + self.dt_s * (self.samples.size // (2 if self.peak_detect else 1))
+
 
 @dataclass(frozen=True)
 class Trial:
@@ -136,6 +141,14 @@ class Trial:
         """The ``muscles`` code spelled out (``quadriceps + hamstrings``), or the code as is."""
         code = MUSCLE_CODES.get(self.muscles)
         return code.label if code else self.muscles
+
+    @property
+    def capture_end_s(self) -> float | None:
+        """End of the trial's scope capture on the trial clock, s (None without a capture).
+
+        Its channels share one time base; the latest end is taken.
+        """
+        return max((tr.end_s for tr in self.scope.values()), default=None)
 
     @property
     def log_period_s(self) -> float:

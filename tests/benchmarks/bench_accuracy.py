@@ -373,7 +373,6 @@ def _capture_reader(mcap: Path, tt: dict, mine: dict, metrics_params: dict):
     """A callable reading the trial's :class:`_Capture` from its MCAP (None without one)."""
 
     def read() -> _Capture | None:
-        from pipeline.analyze import _capture_end_s
         from pipeline.store import read_session
 
         scope = tt.get("scope") or {}
@@ -384,7 +383,7 @@ def _capture_reader(mcap: Path, tt: dict, mine: dict, metrics_params: dict):
         trial = session.trials[tt["id"]]
         env = trial.envelope
         rows = env[env["muscle"] == trial.agonist] if not env.empty else env
-        end = _capture_end_s(trial)
+        end = trial.capture_end_s
         if rows.empty or end is None:
             return None
         return _Capture(rows["t_s"].to_numpy(float), rows["vpp"].to_numpy(float), float(end),

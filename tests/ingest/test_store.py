@@ -176,6 +176,9 @@ def test_round_trip_equals_what_was_parsed(ingested):
             np.testing.assert_array_equal(trace.samples, channel.samples)
             assert trace.peak_detect and trace.dt_s == cap.dt_s and trace.unit == "V"
             assert trace.t0_s == pytest.approx(cap.t0_s + offset, abs=1e-12)
+            # one sample interval after the last (min, max) timestamp
+            assert trace.end_s == pytest.approx(cap.time_s()[-1] + cap.dt_s + offset, abs=1e-9)
+        assert trial.capture_end_s == max(tr.end_s for tr in trial.scope.values())
         env = burst_envelope(cap.time_s(), cap.channels[next(iter(cap.channels))].vmin,
                              cap.channels[next(iter(cap.channels))].vmax)
         quad = trial.envelope[trial.envelope["muscle"] == "quadriceps"]
