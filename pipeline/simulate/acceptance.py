@@ -39,6 +39,8 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import spearmanr
 
+from pipeline._io import atomic_write_text
+
 __all__ = ["SOURCE_COLUMNS", "SPEARMAN_TARGET", "MEDIAN_TARGET", "CORRELATION_TARGET",
            "GENERATION_TARGET_S", "BOOTSTRAP_RESAMPLES", "BOOTSTRAP_LEVEL", "EMD_ONSET_GRID_DEG",
            "DELTA_V_READINGS", "Criterion", "emd_onset_sensitivity", "delta_v_reading_sensitivity",
@@ -129,38 +131,61 @@ class TwinAcceptance:
         return "\n".join(rows)
 
 
+#: How the table prints a criterion's value, interval bounds and target, by criterion name
+#: (the rest: value and bounds to 3 decimals, target "<= x").
+_VALUE_FMT = {"median": "{:+.1%}", "generation": "{:.1f} s"}
+_TARGET_FMT = {"spearman": ">= {:g}", "median": "within {:.0%}", "generation": "< {:.0f} s"}
+
+
 def _fmt(c: Criterion) -> str:
     if c.name in ("missed", "falling"):
         return f"{int(c.value)} ({', '.join(map(str, c.tests)) or 'none'})"
-    if c.name == "median":
-        return f"{c.value:+.1%}"
-    if c.name == "generation":
-        return f"{c.value:.1f} s"
-    return f"{c.value:.3f}"
+    return _VALUE_FMT.get(c.name, "{:.3f}").format(c.value)
 
 
 def _fmt_ci(c: Criterion) -> str:
     if c.ci is None:
         return "-"
-    if c.name == "median":
-        return f"{c.ci[0]:+.1%} .. {c.ci[1]:+.1%}"
-    return f"{c.ci[0]:.3f} .. {c.ci[1]:.3f}"
+    bound = _VALUE_FMT.get(c.name, "{:.3f}")
+    return f"{bound.format(c.ci[0])} .. {bound.format(c.ci[1])}"
 
 
 def _fmt_target(c: Criterion) -> str:
-    if c.name == "spearman":
-        return f">= {c.target}"
-    if c.name == "median":
-        return f"within {c.target:.0%}"
-    if c.name == "generation":
-        return f"< {c.target:.0f} s"
-    return f"<= {c.target:g}"
+    return _TARGET_FMT.get(c.name, "<= {:g}").format(c.target)
 
 
 def _source_rows() -> dict[int, dict]:
     from pipeline.simulate.calibrate import _read_csv
 
     return {int(r["test"]): r for r in _read_csv("souza2019_tests.csv")}
+
+
+def _source_values(source: dict[int, dict], tests, column: str) -> np.ndarray:
+    """Return the source's ``column`` for ``tests``, NaN where it was not recorded."""
+    return np.array([math.nan if source[i][column] == "" else float(source[i][column])
+                     for i in tests])
+
+
+def _not_rising(tests, twin, source) -> tuple[int, ...]:
+    """Source tests whose voltage rose (> 0) and the twin's did not (<= 0 or undefined)."""
+    return tuple(i for i, a, b in zip(tests, twin, source, strict=True) if b > 0 and not a > 0)
+
+
+def _closed_loop_logs(root) -> dict[int, tuple]:
+    """Source test -> (controller log, truth.json trial) of every closed-loop trial of a cohort."""
+    from pipeline.ingest.controller_log import read_controller_log
+    from pipeline.session import discover_sessions, read_manifest
+
+    out = {}
+    for folder in discover_sessions(root):
+        manifest = read_manifest(folder)
+        truth = {t["id"]: t for t in
+                 json.loads((folder / "truth.json").read_text(encoding="utf-8"))["trials"]}
+        for trial in manifest.trials:
+            if trial.kind == "closed_loop":
+                log = read_controller_log(trial.log, manifest.log_format, manifest.goniometer)
+                out[truth[trial.id]["source_test"]] = (log, truth[trial.id])
+    return out
 
 
 def twin_metrics(root) -> dict[int, dict]:
@@ -270,8 +295,7 @@ def metric_criteria(source: dict[int, dict], twin: dict[int, dict], *,
     def pair(name):
         col = SOURCE_COLUMNS[name]
         s = np.array([math.nan if twin[i][name] is None else float(twin[i][name]) for i in tests])
-        o = np.array([math.nan if source[i][col] == "" else float(source[i][col]) for i in tests])
-        return s, o
+        return s, _source_values(source, tests, col)
 
     out = []
     for k, name in enumerate(SOURCE_COLUMNS):
@@ -287,7 +311,7 @@ def metric_criteria(source: dict[int, dict], twin: dict[int, dict], *,
     out.append(Criterion("missed", "", len(missed), 0, not missed,
                          n=int(np.isfinite(ppm_src).sum()), tests=missed))
     dv, dv_src = pair("delta_v_measured_vpp")
-    falling = tuple(i for i, a, b in zip(tests, dv, dv_src, strict=True) if b > 0 and not a > 0)
+    falling = _not_rising(tests, dv, dv_src)
     out.append(Criterion("falling", "", len(falling), 0, not falling,
                          n=int((dv_src > 0).sum()), tests=falling))
     return out
@@ -362,22 +386,11 @@ def emd_onset_sensitivity(root, thresholds_deg=EMD_ONSET_GRID_DEG, *,
         :func:`metric_agreement` fields.
     """
     from pipeline.analysis.metrics import response_metrics
-    from pipeline.ingest.controller_log import read_controller_log
-    from pipeline.session import discover_sessions, read_manifest
 
-    logs = {}
-    for folder in discover_sessions(root):
-        manifest = read_manifest(folder)
-        truth = {t["id"]: t for t in
-                 json.loads((folder / "truth.json").read_text(encoding="utf-8"))["trials"]}
-        for trial in manifest.trials:
-            if trial.kind == "closed_loop":
-                log = read_controller_log(trial.log, manifest.log_format, manifest.goniometer)
-                logs[truth[trial.id]["source_test"]] = (log, truth[trial.id])
+    logs = _closed_loop_logs(root)
     src = _source_rows()
     tests = sorted(src)
-    source = np.array([float(src[i]["emd_s"]) if src[i]["emd_s"] != "" else math.nan
-                       for i in tests])
+    source = _source_values(src, tests, "emd_s")
     out = []
     for h in thresholds_deg:
         twin = []
@@ -430,49 +443,35 @@ def delta_v_reading_sensitivity(root, readings=DELTA_V_READINGS, *,
         tests whose voltage rose and the twin's, under the reading, did not or is undefined) and
         the :func:`metric_agreement` fields.
     """
-    from pipeline.ingest.controller_log import read_controller_log
-    from pipeline.session import discover_sessions, read_manifest
-
     unknown = sorted(set(readings) - set(DELTA_V_READINGS))
     if unknown:
         raise ValueError(f"unknown voltage-rise readings {unknown}; known: {DELTA_V_READINGS}")
     rises: dict[str, dict[int, float]] = {r: {} for r in readings}
-    for folder in discover_sessions(root):
-        manifest = read_manifest(folder)
-        truth = {t["id"]: t for t in
-                 json.loads((folder / "truth.json").read_text(encoding="utf-8"))["trials"]}
-        for trial in manifest.trials:
-            if trial.kind != "closed_loop":
-                continue
-            tr = truth[trial.id]
-            log = read_controller_log(trial.log, manifest.log_format, manifest.goniometer)
-            v = log.command_vpp * tr["scope"]["skin_scale_quadriceps"]
-            on, off = tr["stim_on_s"], tr["stim_off_s"]
-            ppm, ta = tr["metrics"]["ppm_s"], tr["metrics"]["settling_s"]
-            last = int(np.searchsorted(log.t_s, off, side="left")) - 1
-
-            for r in readings:
-                if ppm is None or (r == "settled" and ta is None):
-                    rise = math.nan
-                elif r == "first_passage":
-                    rise = v[last] - v[_row_at(log.t_s, on + ppm)]
-                elif r == "lowest_after_first_passage":
-                    rise = v[last] - v[_row_at(log.t_s, on + ppm):last + 1].min()
-                else:
-                    rise = v[last] - v[_row_at(log.t_s, on + ta)]
-                rises[r][tr["source_test"]] = float(rise)
+    for test, (log, tr) in _closed_loop_logs(root).items():
+        v = log.command_vpp * tr["scope"]["skin_scale_quadriceps"]
+        on, off = tr["stim_on_s"], tr["stim_off_s"]
+        ppm, ta = tr["metrics"]["ppm_s"], tr["metrics"]["settling_s"]
+        last = int(np.searchsorted(log.t_s, off, side="left")) - 1
+        for r in readings:
+            if ppm is None or (r == "settled" and ta is None):
+                rise = math.nan
+            elif r == "first_passage":
+                rise = v[last] - v[_row_at(log.t_s, on + ppm)]
+            elif r == "lowest_after_first_passage":
+                rise = v[last] - v[_row_at(log.t_s, on + ppm):last + 1].min()
+            else:
+                rise = v[last] - v[_row_at(log.t_s, on + ta)]
+            rises[r][test] = float(rise)
     src = _source_rows()
     tests = sorted(src)
-    source = np.array([float(src[i]["delta_v_V"]) if src[i]["delta_v_V"] != "" else math.nan
-                       for i in tests])
+    source = _source_values(src, tests, "delta_v_V")
     out = []
     for r in readings:
         twin = np.array([rises[r][i] for i in tests])
         both = np.isfinite(twin) & np.isfinite(source)
-        falling = tuple(i for i, a, b in zip(tests, twin, source, strict=True)
-                        if b > 0 and not a > 0)
         out.append({"reading": r, "median_twin_v": float(np.median(twin[both])),
-                    "median_source_v": float(np.median(source[both])), "falling": falling,
+                    "median_source_v": float(np.median(source[both])),
+                    "falling": _not_rising(tests, twin, source),
                     **metric_agreement(twin, source, resamples=resamples, level=level)})
     return out
 
@@ -538,9 +537,7 @@ def main(argv=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if args.json is not None:
-        tmp = args.json.with_name(args.json.name + ".part")
-        tmp.write_text(json.dumps(results, indent=1), encoding="utf-8")
-        tmp.replace(args.json)
+        atomic_write_text(args.json, json.dumps(results, indent=1))
     return 0
 
 

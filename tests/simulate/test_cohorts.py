@@ -411,6 +411,7 @@ def test_ingest_alignment_finds_the_simulated_clock_offsets(example_root):
 
 
 def test_acceptance_command_measures_a_written_cohort(souza_root, tmp_path, capsys):
+    from pipeline._io import is_temp_name
     from pipeline.simulate.acceptance import main
 
     out = tmp_path / "acceptance.json"
@@ -441,6 +442,6 @@ def test_acceptance_command_measures_a_written_cohort(souza_root, tmp_path, caps
     assert lowest["median_twin_v"] >= first["median_twin_v"]
     assert set(lowest["falling"]) <= set(first["falling"])
     assert settled["n"] < first["n"]  # only the trials that settle
-    assert not list(tmp_path.glob("*.part"))
+    assert not [f for f in tmp_path.iterdir() if is_temp_name(f.name)]  # nothing half-written
     assert main(["--root", str(tmp_path)]) == 2
     assert "not a souza2019 cohort" in capsys.readouterr().err
