@@ -526,8 +526,8 @@ def main(argv=None) -> int:
                 if legs is None:
                     simulate_cohort("souza2019", root, seed=seed, law=law)
                 else:
-                    write_sessions(souza2019_protocol(law=law, legs=legs[1]), root, seed=seed,
-                                   cohort="souza2019")
+                    write_sessions(souza2019_protocol(law=law, legs=legs[1], ramp_s=legs[2]),
+                                   root, seed=seed, cohort="souza2019")
                 gen = time.process_time() - t0
                 name = "souza2019 twin" if legs is None else f"{args.twin}"
                 results.append(_measure(root, f"{name}, law {law}, seed {seed}", law,
@@ -541,16 +541,17 @@ def main(argv=None) -> int:
     return 0
 
 
-def _candidate_legs(path: Path, law: str | None) -> tuple[str, dict]:
-    """Return (law, leg key -> params) of a twin JSON written by ``calibrate --out``.
+def _candidate_legs(path: Path, law: str | None) -> tuple[str, dict, float]:
+    """Return (law, leg key -> params, start ramp s) of a twin JSON written by ``calibrate --out``.
 
-    The law is the file's default unless ``law`` is given.
+    The law is the file's default unless ``law`` is given; the legs run at the start ramp they
+    were calibrated at (the file's ``ramp_s``).
     """
     doc = json.loads(Path(path).read_text(encoding="utf-8"))
     law = law or doc["selected_law"]
     if law not in doc["laws"]:
         raise ValueError(f"no legs for law {law!r}; the file has {sorted(doc['laws'])}")
-    return law, {k: v["params"] for k, v in doc["laws"][law]["legs"].items()}
+    return law, {k: v["params"] for k, v in doc["laws"][law]["legs"].items()}, float(doc["ramp_s"])
 
 
 def _agreement_cells(r: dict) -> str:

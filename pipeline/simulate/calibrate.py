@@ -49,13 +49,13 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline._io import to_jsonable
+from pipeline._io import atomic_write_text, to_jsonable
 from pipeline.constants import DEFAULT_MAX_VPP
 from pipeline.params import MetricsParams
 from pipeline.simulate.instruments import Goniometer
 from pipeline.simulate.leg import rest_angle_rad, static_torque_nm
 from pipeline.simulate.stimulator import CONTROL_LAWS, law_gains
-from pipeline.simulate.twin import TWIN_FIXED, TWIN_PARAMS, TWIN_RAMP_S, leg_key, twin_leg
+from pipeline.simulate.twin import TWIN_FIXED, TWIN_PARAMS, leg_key, twin_leg, twin_ramp_s
 
 __all__ = ["SourceTrial", "source_trials", "source_pairs", "surrogate_run", "surrogate_metrics",
            "trial_loss", "pair_loss", "loop_decay_per_s", "loop_penalty", "calibrate",
@@ -265,7 +265,8 @@ def surrogate_gonio_noise(n_rows: int, test: int) -> np.ndarray:
 
 
 def surrogate_run(cols: dict, law: str, force_noise: np.ndarray | None = None,
-                  gonio_noise: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                  gonio_noise: np.ndarray | None = None,
+                  ramp_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Closed-loop trials, one per column, on their log rows from onset (no instrument noise).
 
     Parameters
@@ -284,6 +285,9 @@ def surrogate_run(cols: dict, law: str, force_noise: np.ndarray | None = None,
         (:func:`surrogate_gonio_noise`), column ``noise_id``; the reading is quantised to
         GONIO_STEP_DEG and taken relative to the onset row, as the full simulator's controller
         reads it. None: the controller reads the true angle.
+    ramp_s : float, optional
+        The pulse generator's start ramp, s: the amplitude is the held output times
+        ``min(t / ramp_s, 1)``; default the package twin's (:func:`pipeline.simulate.twin.twin_ramp_s`).
 
     Returns
     -------
@@ -291,6 +295,7 @@ def surrogate_run(cols: dict, law: str, force_noise: np.ndarray | None = None,
         Angle above rest at each row (row 0 = onset) and the stimulator output, Vpp; rows run to
         the longest ``n_stim`` plus the 2 s after stimulation.
     """
+    ramp = twin_ramp_s() if ramp_s is None else float(ramp_s)
     ts = float(cols["ts_s"][0])
     n_sub = int(round(ts / SUR_DT_S))
     dt = ts / n_sub
@@ -339,10 +344,10 @@ def surrogate_run(cols: dict, law: str, force_noise: np.ndarray | None = None,
         u = np.where(on, u, 0.0)
         y_prev = y
         held = np.clip(u, 0.0, MAX_VPP)
-        out[k] = held * min(k * ts / TWIN_RAMP_S, 1.0) * on
+        out[k] = held * min(k * ts / ramp, 1.0) * on
         for j in range(n_sub):
             t = k * ts + j * dt
-            amp = held * min(t / TWIN_RAMP_S, 1.0) * on
+            amp = held * min(t / ramp, 1.0) * on
             x = np.clip((amp - v_th) / span, 0.0, 1.0)
             fat = fmin + (f0 - fmin) * np.exp(-t / ftau)
             drive = m_max * fat * x * x * (3.0 - 2.0 * x)
@@ -618,11 +623,16 @@ def _prior(z: np.ndarray) -> np.ndarray:
 
 
 class _Problem:
-    """All legs' trials, the columns of a population batch and the loss per (leg, candidate)."""
+    """All legs' trials, the columns of a population batch and the loss per (leg, candidate).
 
-    def __init__(self, trials: list[SourceTrial], pairs, law: str):
+    ``ramp_s`` is the pulse generator's start ramp the trials run with (None: the package
+    twin's, :func:`pipeline.simulate.twin.twin_ramp_s`).
+    """
+
+    def __init__(self, trials: list[SourceTrial], pairs, law: str, ramp_s: float | None = None):
         self.trials = trials
         self.law = law
+        self.ramp_s = twin_ramp_s() if ramp_s is None else float(ramp_s)
         self.legs = sorted({t.leg for t in trials})
         self.by_test = {t.test: t for t in trials}
         self.pairs = [(a, b, r) for a, b, r in pairs if a in self.by_test and b in self.by_test]
@@ -701,7 +711,7 @@ class _Problem:
                               for i in rows], axis=1)
             gonio = np.stack([surrogate_gonio_noise(n_steps // n_sub, self.trials[i].test)
                               for i in rows], axis=1)
-            angle, out = surrogate_run(cols, self.law, noise, gonio)
+            angle, out = surrogate_run(cols, self.law, noise, gonio, ramp_s=self.ramp_s)
             m = surrogate_metrics(angle, out, cols)
             m["loop_decay_per_s"] = loop_decay_per_s(cols, self.law)
             for name in metrics:
@@ -736,7 +746,7 @@ def _explore(prob: _Problem, n: int, rng, chunk: int = 200) -> tuple[np.ndarray,
 
 def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
               elite: float = 0.25, warm: dict | None = None, sd0: float = 0.6,
-              explore: int = 0, legs=None, log=None) -> dict:
+              explore: int = 0, legs=None, ramp_s: float | None = None, log=None) -> dict:
     """Cross-entropy search of every leg's parameters under ``law``.
 
     Parameters
@@ -761,6 +771,8 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
     legs : sequence of str, optional
         Search only these legs (keys of :func:`pipeline.simulate.twin.leg_key`); default all.
         A leg's loss holds only its own trials and pairs, so the others are unaffected.
+    ramp_s : float, optional
+        The pulse generator's start ramp the trials run with, s (default the package twin's).
     log : callable, optional
         Called with one progress line per generation.
 
@@ -778,7 +790,7 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
             raise ValueError(f"unknown legs {unknown}; the source's are "
                              f"{sorted({t.leg for t in trials})}")
         trials = [t for t in trials if t.leg in set(legs)]
-    prob = _Problem(trials, source_pairs(), law)
+    prob = _Problem(trials, source_pairs(), law, ramp_s)
     n_legs, n_par = len(prob.legs), len(TWIN_PARAMS)
     mean = np.tile(prob.start, (n_legs, 1))
     for i, k in enumerate(prob.legs):
@@ -819,7 +831,8 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
                             for i, k in enumerate(prob.legs)}, prob)
 
 
-def score_legs(law: str, legs: dict, prob: _Problem | None = None) -> dict:
+def score_legs(law: str, legs: dict, prob: _Problem | None = None,
+               ramp_s: float | None = None) -> dict:
     """Loss of given legs on the surrogate, in :func:`calibrate`'s result layout.
 
     Parameters
@@ -829,9 +842,11 @@ def score_legs(law: str, legs: dict, prob: _Problem | None = None) -> dict:
     legs : dict
         Leg key -> parameters (:data:`TWIN_PARAMS`), every source leg.
     prob : optional
-        The problem to evaluate on (default: every source trial and pair).
+        The problem to evaluate on (default: every source trial and pair, at ``ramp_s``).
+    ramp_s : float, optional
+        Start ramp, s, of the default problem (default the package twin's).
     """
-    prob = prob or _Problem(source_trials(), source_pairs(), law)
+    prob = prob or _Problem(source_trials(), source_pairs(), law, ramp_s)
     logp = np.log([[legs[k][p] for p in TWIN_PARAMS] for k in prob.legs])
     final, detail = prob.evaluate(logp[:, None, :])
     out = {k: {"params": dict(legs[k]), "loss_surrogate": float(final[i, 0])}
@@ -897,7 +912,8 @@ def profile_interval(offsets, loss, tolerance: float) -> tuple[float, float, boo
 
 
 def parameter_profiles(law: str, legs: dict, *, points: int = PROFILE_POINTS,
-                       half_log: float = PROFILE_HALF_LOG, prob: _Problem | None = None) -> dict:
+                       half_log: float = PROFILE_HALF_LOG, prob: _Problem | None = None,
+                       ramp_s: float | None = None) -> dict:
     """How closely the source's table determines each fitted parameter of each leg.
 
     For every leg and every :data:`TWIN_PARAMS` entry, the leg's surrogate loss without the prior
@@ -923,7 +939,9 @@ def parameter_profiles(law: str, legs: dict, *, points: int = PROFILE_POINTS,
     half_log : float
         Half-width of the profile grid, natural-log units.
     prob : optional
-        The problem to evaluate on (default: every source trial and pair).
+        The problem to evaluate on (default: every source trial and pair, at ``ramp_s``).
+    ramp_s : float, optional
+        Start ramp, s, of the default problem (default the package twin's).
 
     Returns
     -------
@@ -937,7 +955,7 @@ def parameter_profiles(law: str, legs: dict, *, points: int = PROFILE_POINTS,
         raise ValueError(f"points must be an odd number >= 3, got {points}")
     if not half_log > 0:
         raise ValueError(f"half_log must be > 0, got {half_log}")
-    prob = prob or _Problem(source_trials(), source_pairs(), law)
+    prob = prob or _Problem(source_trials(), source_pairs(), law, ramp_s)
     n_par = len(TWIN_PARAMS)
     centre = np.log([[legs[k][p] for p in TWIN_PARAMS] for k in prob.legs])
     offsets = np.linspace(-half_log, half_log, points)
@@ -1015,8 +1033,10 @@ def _trial_cols(trials: list[SourceTrial], legs: dict, f0) -> dict:
     return cols
 
 
-def full_path_loss(law: str, legs: dict, *, seed: int = 0) -> dict:
+def full_path_loss(law: str, legs: dict, *, seed: int = 0, ramp_s: float | None = None) -> dict:
     """Score ``legs`` under ``law`` through the real simulator (the loss per leg).
+
+    ``ramp_s``: the pulse generator's start ramp, s (default the package twin's).
 
     Metrics from truth.json (the noise-free angle; the voltage rise measured on the electrode
     envelope), correlation factors from the recorded logs (:func:`recorded_series`).
@@ -1027,7 +1047,7 @@ def full_path_loss(law: str, legs: dict, *, seed: int = 0) -> dict:
     from pipeline.analysis.correlation import trial_correlation
     from pipeline.simulate.cohorts import souza2019_protocol, write_sessions
 
-    sessions = souza2019_protocol(law=law, legs=legs)
+    sessions = souza2019_protocol(law=law, legs=legs, ramp_s=ramp_s)
     sim, series = {}, {}
     with tempfile.TemporaryDirectory() as root:
         for f in write_sessions(sessions, root, seed=seed, cohort="souza2019"):
@@ -1057,7 +1077,7 @@ def full_path_loss(law: str, legs: dict, *, seed: int = 0) -> dict:
     return {"legs": out, "total": float(sum(out.values())), "metrics": metrics, "r": rs}
 
 
-def select_legs(law: str, candidates: dict, *, seeds=(2, 3)) -> dict:
+def select_legs(law: str, candidates: dict, *, seeds=(2, 3), ramp_s: float | None = None) -> dict:
     """Per leg, the candidate fit with the smallest full-path loss, averaged over ``seeds``.
 
     The legs are independent (a leg's loss holds only its own trials and pairs), so the best
@@ -1073,6 +1093,8 @@ def select_legs(law: str, candidates: dict, *, seeds=(2, 3)) -> dict:
         Name -> twin JSON document (the output of earlier runs) holding ``law``.
     seeds : sequence of int
         Seeds of the full-path runs that score the candidates.
+    ramp_s : float, optional
+        Start ramp, s, the candidates were calibrated at (default the package twin's).
 
     Returns
     -------
@@ -1082,7 +1104,7 @@ def select_legs(law: str, candidates: dict, *, seeds=(2, 3)) -> dict:
     """
     by_name = {n: {k: v["params"] for k, v in d["laws"][law]["legs"].items()}
                for n, d in candidates.items()}
-    scores = {n: [full_path_loss(law, legs, seed=s)["legs"] for s in seeds]
+    scores = {n: [full_path_loss(law, legs, seed=s, ramp_s=ramp_s)["legs"] for s in seeds]
               for n, legs in by_name.items()}
     mean = {n: {k: float(np.mean([sc[k] for sc in per])) for k in per[0]}
             for n, per in scores.items()}
@@ -1098,7 +1120,7 @@ def select_legs(law: str, candidates: dict, *, seeds=(2, 3)) -> dict:
                              f"{floor[k]:.3f} N m (HOLD_SHARE_MAX {HOLD_SHARE_MAX}); "
                              f"add a run calibrated with the floor")
     pick = {k: min(eligible[k], key=lambda n, k=k: mean[n][k]) for k in keys}
-    fit = score_legs(law, {k: by_name[pick[k]][k] for k in keys})
+    fit = score_legs(law, {k: by_name[pick[k]][k] for k in keys}, ramp_s=ramp_s)
     fit["selection"] = {"seeds": list(seeds), "picked": pick,
                         "candidates": {n: d.get("provenance") for n, d in candidates.items()},
                         "ineligible": {k: sorted(set(mean) - set(v)) for k, v in eligible.items()
@@ -1108,9 +1130,10 @@ def select_legs(law: str, candidates: dict, *, seeds=(2, 3)) -> dict:
     return fit
 
 
-def _add_full_path(law: str, fit: dict) -> None:
-    """Score ``fit``'s legs through the full path (seed 0) into ``fit``."""
-    full = full_path_loss(law, {k: v["params"] for k, v in fit["legs"].items()}, seed=0)
+def _add_full_path(law: str, fit: dict, ramp_s: float) -> None:
+    """Score ``fit``'s legs through the full path (seed 0, start ramp ``ramp_s``) into ``fit``."""
+    full = full_path_loss(law, {k: v["params"] for k, v in fit["legs"].items()}, seed=0,
+                          ramp_s=ramp_s)
     fit["full_path_r"] = {k: _json(v if v is not None else math.nan) for k, v in full["r"].items()}
     for k, v in fit["legs"].items():
         v["loss_full_path"] = round(full["legs"][k], 3)
@@ -1151,6 +1174,9 @@ def main(argv=None) -> int:
     ap.add_argument("--scale", action="append", default=[], metavar="NAME=VALUE",
                     help="override a residual scale of the loss for this run (SCALES: "
                          f"{', '.join(SCALES)}); recorded in the JSON's loss")
+    ap.add_argument("--ramp-s", type=float, default=None, metavar="S",
+                    help="the pulse generator's start ramp the trials run with, s (default: the "
+                         "package twin's; with --select, the candidates'); recorded in the JSON")
     ap.add_argument("--profile", type=Path, default=None, metavar="JSON",
                     help="only add every law's parameter profiles (parameter_profiles) to this "
                          "twin JSON, written to --out (default: in place)")
@@ -1185,10 +1211,41 @@ def _scale_overrides(items: list[str]) -> dict[str, float]:
     return out
 
 
+def _profile(path: Path, out: Path) -> int:
+    """``--profile``: add every law's parameter profiles to the twin JSON ``path``, write ``out``."""
+    doc = json.loads(path.read_text())
+    t0 = time.perf_counter()
+    for law, fit in doc["laws"].items():
+        legs = {k: v["params"] for k, v in fit["legs"].items()}
+        for k, prof in parameter_profiles(law, legs, ramp_s=doc["ramp_s"]).items():
+            fit["legs"][k]["profile"] = to_jsonable(prof, significant_digits=5)
+        print(f"{law}: profiles of {len(legs)} legs", file=sys.stderr, flush=True)
+    doc["profile"] = {"points": PROFILE_POINTS, "half_log": PROFILE_HALF_LOG,
+                      "min_rise": PROFILE_MIN_RISE,
+                      "run_time_s": round(time.perf_counter() - t0, 1)}
+    _write(out, doc)
+    print(f"wrote {out}", file=sys.stderr)
+    return 0
+
+
+def _candidates_ramp(candidates: dict[str, dict], ramp_s: float | None) -> float:
+    """Return the one start ramp ``--select``'s candidates were calibrated at (and ``--ramp-s``'s)."""
+    ramps = {n: d["ramp_s"] for n, d in candidates.items()}
+    if len(set(ramps.values())) > 1 or (ramp_s is not None and set(ramps.values()) != {ramp_s}):
+        raise ValueError(f"--select candidates were calibrated at other start ramps ({ramps}"
+                         + ("" if ramp_s is None else f", --ramp-s {ramp_s}")
+                         + "); select among runs of one ramp")
+    return float(next(iter(ramps.values())))
+
+
 def _merge_loss_mismatch(docs: dict[str, dict]) -> str | None:
-    """Name the first loss setting in which merged twin JSONs differ (None when they agree)."""
+    """Name the first loss setting or start ramp in which merged twin JSONs differ (None: agree)."""
     (first_name, first), *rest = docs.items()
     for name, doc in rest:
+        if doc["ramp_s"] != first["ramp_s"]:
+            return (f"{name} was calibrated at another start ramp than {first_name} "
+                    f"(ramp_s {doc['ramp_s']!r} against {first['ramp_s']!r}); merge runs of one "
+                    "ramp")
         for key in sorted(set(first["loss"]) | set(doc["loss"])):
             if first["loss"].get(key) != doc["loss"].get(key):
                 return (f"{name} was scored under another loss than {first_name} (loss.{key}: "
@@ -1203,20 +1260,12 @@ def _main(ap, args, argv) -> int:
             args.default_law and not args.merge):
         ap.error("--default-law and --default-reason go together, with --merge")
     out_path = args.out or Path(__file__).with_name("data") / "souza2019_twin.json"
+    if args.ramp_s is not None and (args.profile or args.merge):
+        ap.error("--ramp-s is for a search or --select; --profile and --merge use the files' own")
+    if args.ramp_s is not None and not args.ramp_s > 0:
+        ap.error(f"--ramp-s must be > 0 s, got {args.ramp_s}")
     if args.profile:
-        doc = json.loads(args.profile.read_text())
-        t0 = time.perf_counter()
-        for law, fit in doc["laws"].items():
-            legs = {k: v["params"] for k, v in fit["legs"].items()}
-            for k, prof in parameter_profiles(law, legs).items():
-                fit["legs"][k]["profile"] = to_jsonable(prof, significant_digits=5)
-            print(f"{law}: profiles of {len(legs)} legs", file=sys.stderr, flush=True)
-        doc["profile"] = {"points": PROFILE_POINTS, "half_log": PROFILE_HALF_LOG,
-                          "min_rise": PROFILE_MIN_RISE,
-                          "run_time_s": round(time.perf_counter() - t0, 1)}
-        _write(args.out or args.profile, doc)
-        print(f"wrote {args.out or args.profile}", file=sys.stderr)
-        return 0
+        return _profile(args.profile, args.out or args.profile)
     if args.merge:
         docs = [json.loads(f.read_text()) for f in args.merge]
         mismatch = _merge_loss_mismatch({str(f): d for f, d in zip(args.merge, docs, strict=True)})
@@ -1238,12 +1287,18 @@ def _main(ap, args, argv) -> int:
         return 0
     t_start = time.perf_counter()
     laws = {}
+    ramp = twin_ramp_s() if args.ramp_s is None else args.ramp_s
     if args.select:
+        candidates = {str(f): json.loads(f.read_text()) for f in args.select}
+        try:
+            ramp = _candidates_ramp(candidates, args.ramp_s)
+        except ValueError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
         for law in args.laws:
             t0 = time.perf_counter()
-            laws[law] = select_legs(law, {str(f): json.loads(f.read_text()) for f in args.select},
-                                    seeds=args.select_seeds)
-            _add_full_path(law, laws[law])
+            laws[law] = select_legs(law, candidates, seeds=args.select_seeds, ramp_s=ramp)
+            _add_full_path(law, laws[law], ramp)
             laws[law]["run_time_s"] = round(time.perf_counter() - t0, 1)
         args.laws = []
     warm_doc = json.loads(args.warm.read_text()) if args.warm else None
@@ -1256,10 +1311,11 @@ def _main(ap, args, argv) -> int:
             warm = {k: v["params"] for k, v in warm_doc["laws"][law]["legs"].items()}
         fit = calibrate(law, generations=args.generations, pop=args.pop, seed=args.seed,
                         warm=warm, sd0=args.sd0, explore=args.explore, legs=args.legs,
-                        log=lambda s: print(s, file=sys.stderr, flush=True))
+                        ramp_s=ramp, log=lambda s: print(s, file=sys.stderr, flush=True))
         if args.legs:  # the other legs as the warm start has them, re-scored
-            fit = score_legs(law, {**warm, **{k: v["params"] for k, v in fit["legs"].items()}})
-        _add_full_path(law, fit)
+            fit = score_legs(law, {**warm, **{k: v["params"] for k, v in fit["legs"].items()}},
+                             ramp_s=ramp)
+        _add_full_path(law, fit, ramp)
         fit["run_time_s"] = round(time.perf_counter() - t0, 1)
         laws[law] = fit
         print(f"{law}: loss surrogate {fit['total_loss_surrogate']:.1f}, full path (seed 0) "
@@ -1268,7 +1324,7 @@ def _main(ap, args, argv) -> int:
     selected = min(laws, key=lambda k: laws[k]["total_loss_full_path"])
     doc = {
         "provenance": "python -m pipeline.simulate.calibrate " + " ".join(argv or sys.argv[1:]),
-        "fitted": list(TWIN_PARAMS), "fixed": TWIN_FIXED, "ramp_s": TWIN_RAMP_S,
+        "fitted": list(TWIN_PARAMS), "fixed": TWIN_FIXED, "ramp_s": ramp,
         "loss": {"scales": SCALES, "miss_penalty": MISS_PENALTY, "fall_penalty": FALL_PENALTY,
                  "unsettled_penalty": UNSETTLED_PENALTY,
                  "loop": {"e_folds": LOOP_E_FOLDS, "penalty": LOOP_PENALTY,
@@ -1295,10 +1351,8 @@ def _main(ap, args, argv) -> int:
 
 
 def _write(path: Path, doc: dict) -> None:
-    """Write ``doc`` as JSON under a temporary name, then rename it into place."""
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
-    tmp.replace(path)
+    """Write ``doc`` as JSON, under a temporary name and then renamed into place."""
+    atomic_write_text(path, json.dumps(doc, indent=1) + "\n")
 
 
 if __name__ == "__main__":

@@ -53,7 +53,7 @@ from pipeline.simulate.truth import (
     open_loop_emd,
     trial_metrics,
 )
-from pipeline.simulate.twin import TWIN_RAMP_S, leg_key, twin_default_law, twin_leg, twin_legs
+from pipeline.simulate.twin import leg_key, twin_default_law, twin_leg, twin_legs, twin_ramp_s
 
 __all__ = ["simulate_cohort", "write_sessions", "COHORTS", "TrialDef", "SessionDef", "souza2019_protocol",
            "example_protocol", "elbow_protocol"]
@@ -181,7 +181,8 @@ def _souza_rows() -> list[dict]:
     return list(csv.DictReader(text.splitlines()))
 
 
-def souza2019_protocol(law: str | None = None, legs: dict | None = None) -> list[SessionDef]:
+def souza2019_protocol(law: str | None = None, legs: dict | None = None,
+                       ramp_s: float | None = None) -> list[SessionDef]:
     """Build the 46 trials of Souza (2019), grouped into sessions by volunteer, leg and date.
 
     Parameters
@@ -192,10 +193,17 @@ def souza2019_protocol(law: str | None = None, legs: dict | None = None) -> list
     legs : dict, optional
         Leg key -> fitted parameters (:func:`pipeline.simulate.twin.twin_leg`); default the
         legs calibrated under ``law`` (package data).
+    ramp_s : float, optional
+        The pulse generator's start ramp of every session, s; default the ramp the package's
+        legs were calibrated at (:func:`pipeline.simulate.twin.twin_ramp_s`). Legs calibrated at
+        another ramp (``calibrate --ramp-s``) need theirs.
     """
     law = twin_default_law() if law is None else law
     if legs is None:
         legs = twin_legs(law)
+    ramp_s = twin_ramp_s() if ramp_s is None else float(ramp_s)
+    if not ramp_s > 0:
+        raise ValueError(f"ramp_s must be > 0 s, got {ramp_s}")
     groups: dict[tuple, list[dict]] = {}
     for row in _souza_rows():
         v, side = int(row["volunteer"]), row["leg"]
@@ -222,7 +230,7 @@ def souza2019_protocol(law: str | None = None, legs: dict | None = None) -> list
             angle_unit="counts" if custom else "deg", columns=CUSTOM_COLUMNS if custom else None,
             declare_dialect=custom, comments=v in (1, 7),
             date_assigned=not rows[0]["date"], nominal=legs[leg_key(v, side)], law=law,
-            ramp_s=TWIN_RAMP_S, twin=True))
+            ramp_s=ramp_s, twin=True))
     return sessions
 
 

@@ -17,8 +17,8 @@ from importlib import resources
 
 from pipeline.simulate.leg import ShankParams
 
-__all__ = ["TWIN_PARAMS", "TWIN_FIXED", "TWIN_RAMP_S", "twin_leg", "twin_legs", "twin_default_law",
-           "leg_key", "TWIN_DATA"]
+__all__ = ["TWIN_PARAMS", "TWIN_FIXED", "twin_leg", "twin_legs", "twin_default_law",
+           "twin_ramp_s", "leg_key", "TWIN_DATA"]
 
 #: The fitted parameters: the gain (torque at full recruitment and the recruitment span, i.e.
 #: saturation minus threshold: together they set N m per V), activation time constant,
@@ -31,9 +31,6 @@ TWIN_PARAMS = ("m_max_nm", "v_span_vpp", "tau_act_s", "emd_s", "v_th_vpp", "b_nm
 TWIN_FIXED = {"recovery_tau_s": 650.0,
               "c_ham_nm_per_vpp": 0.08, "b_cc_s_per_rad": 0.6, "force_cv": 0.02,
               "force_tau_s": 1.0}
-#: Start ramp of the pulse generator, s: one stimulator and one firmware, so one ramp for every
-#: session of the twin (the source gives no duration; the example cohort draws 0.6-1.5 s).
-TWIN_RAMP_S = 1.0
 #: Package data file holding the fitted legs.
 TWIN_DATA = "data/souza2019_twin.json"
 
@@ -62,6 +59,18 @@ def _data() -> dict:
 def twin_default_law() -> str:
     """Return the control law the calibration found to explain the source best (the cohort default)."""
     return str(_data()["selected_law"])
+
+
+def twin_ramp_s() -> float:
+    """Return the pulse generator's start ramp of the calibrated twin, s (package data ``ramp_s``).
+
+    One stimulator and one firmware, so one ramp for every session of the twin. The source
+    says the DAC ramps up at the start of stimulation but gives no duration (the example cohort
+    draws 0.6-1.5 s); the legs are calibrated at this ramp (``calibrate --ramp-s``), and the
+    ramp changes what the fit makes of the legs (docs/simulation.md, "The stimulator's start
+    ramp").
+    """
+    return float(_data()["ramp_s"])
 
 
 def twin_legs(law: str) -> dict[str, dict]:

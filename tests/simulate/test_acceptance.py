@@ -162,13 +162,13 @@ def test_candidate_twin_is_read_as_the_package_reads_its_own(tmp_path, capsys):
     from importlib import resources
 
     from pipeline.simulate.acceptance import _candidate_legs, main
-    from pipeline.simulate.twin import TWIN_DATA, twin_default_law, twin_legs
+    from pipeline.simulate.twin import TWIN_DATA, twin_default_law, twin_legs, twin_ramp_s
 
     shipped = tmp_path / "twin.json"
     shipped.write_text(resources.files("pipeline.simulate").joinpath(TWIN_DATA)
                        .read_text(encoding="utf-8"), encoding="utf-8")
-    law, legs = _candidate_legs(shipped, None)
-    assert law == twin_default_law() and legs == twin_legs(law)
+    law, legs, ramp = _candidate_legs(shipped, None)
+    assert law == twin_default_law() and legs == twin_legs(law) and ramp == twin_ramp_s()
     assert _candidate_legs(shipped, "pi")[1] == twin_legs("pi")
     one_law = tmp_path / "one.json"
     one_law.write_text(json.dumps({"selected_law": "isa", "laws": {"isa": {"legs": {}}}}))

@@ -12,7 +12,7 @@ import pytest
 from pipeline.simulate import calibrate as cal
 from pipeline.simulate.cohorts import souza2019_protocol, write_sessions
 from pipeline.simulate.stimulator import CONTROL_LAWS, law_gains, law_increment, pi_increment
-from pipeline.simulate.twin import TWIN_PARAMS, twin_default_law, twin_leg, twin_legs
+from pipeline.simulate.twin import TWIN_PARAMS, twin_default_law, twin_leg, twin_legs, twin_ramp_s
 
 
 def _run(law, kc, tc, r, y, ts):
@@ -314,12 +314,12 @@ def test_select_legs_never_picks_a_leg_below_its_floor(monkeypatch):
     def doc(ls):
         return {"laws": {"isa": {"legs": {k: {"params": v} for k, v in ls.items()}}}}
 
-    def full_path(_law, ls, seed=0):  # the weak legs score better everywhere
-        assert seed == 2
+    def full_path(_law, ls, seed=0, ramp_s=None):  # the weak legs score better everywhere
+        assert seed == 2 and ramp_s is None
         return {"legs": {k: (1.0 if v["m_max_nm"] < floor[k] else 2.0) for k, v in ls.items()}}
 
     monkeypatch.setattr(cal, "full_path_loss", full_path)
-    monkeypatch.setattr(cal, "score_legs", lambda _law, ls: {"legs": ls})
+    monkeypatch.setattr(cal, "score_legs", lambda _law, ls, **_kw: {"legs": ls})
     fit = cal.select_legs("isa", {"weak": doc(weak), "ok": doc(ok)}, seeds=(2,))
     assert set(fit["selection"]["picked"].values()) == {"ok"}
     assert fit["selection"]["ineligible"]["V02_right"] == ["weak"]
@@ -346,9 +346,9 @@ def test_scale_overrides_are_validated():
             cal._scale_overrides([bad])
 
 
-def _law_doc(law, loss, total):
+def _law_doc(law, loss, total, ramp_s=1.0):
     return {"provenance": f"run {law}", "run_time_s": 1.0, "loss": loss, "selected_law": law,
-            "laws": {law: {"legs": {}, "total_loss_full_path": total}}}
+            "ramp_s": ramp_s, "laws": {law: {"legs": {}, "total_loss_full_path": total}}}
 
 
 def test_merge_refuses_laws_scored_under_other_losses_and_scales_are_restored(tmp_path, capsys):
@@ -368,3 +368,53 @@ def test_merge_refuses_laws_scored_under_other_losses_and_scales_are_restored(tm
     assert cal.SCALES == before
     doc = json.loads(out.read_text())
     assert doc["law_by_loss"] == "pi" and doc["selected_law"] == "pi"
+
+
+def test_surrogate_start_ramp_scales_the_held_output():
+    # A leg that never moves (threshold above every command): the controller's output is the
+    # y = 0 law, and the stimulator's output is that times min(t / ramp_s, 1), row by row.
+    law, ts, n_stim = "isa", 0.05, 200
+    cols = {k: np.array([v]) for k, v in {**cal.START, "v_th_vpp": 1e4, "v_span_vpp": 10.0}.items()}
+    cols.update(kc=np.array([1.5]), tc=np.array([4.0]), target_deg=np.array([30.0]),
+                ratio=np.array([0.0]), ts_s=np.array([ts]), n_stim=np.array([n_stim]),
+                f0=np.array([1.0]))
+    t = np.arange(n_stim) * ts
+    u = _run(law, 1.5, 4.0, np.full(n_stim, 30.0), np.zeros(n_stim), ts)
+    for ramp in (1.0, 4.0):
+        angle, out = cal.surrogate_run(cols, law, ramp_s=ramp)
+        assert np.all(angle == 0.0)
+        np.testing.assert_allclose(out[:n_stim, 0], u * np.minimum(t / ramp, 1.0), rtol=1e-12)
+    # the default is the ramp the package's legs were calibrated at
+    np.testing.assert_array_equal(cal.surrogate_run(cols, law)[1],
+                                  cal.surrogate_run(cols, law, ramp_s=twin_ramp_s())[1])
+
+
+def test_the_twin_runs_at_its_calibrated_ramp_and_a_candidate_at_its_own(tmp_path):
+    doc = json.loads(Path(cal.__file__).with_name("data").joinpath("souza2019_twin.json")
+                     .read_text(encoding="utf-8"))
+    assert twin_ramp_s() == doc["ramp_s"]
+    assert {s.ramp_s for s in souza2019_protocol()} == {doc["ramp_s"]}
+    first = souza2019_protocol(ramp_s=3.5)[:1]
+    assert first[0].ramp_s == 3.5
+    folder = write_sessions(first, tmp_path, seed=0, cohort="souza2019")[0]
+    assert json.loads((folder / "truth.json").read_text())["stimulator"]["ramp_s"] == 3.5
+    with pytest.raises(ValueError, match="ramp_s must be > 0"):
+        souza2019_protocol(ramp_s=0.0)
+
+
+def test_runs_at_other_ramps_are_neither_merged_nor_selected_together(tmp_path, capsys):
+    loss = {"scales": dict(cal.SCALES), "miss_penalty": cal.MISS_PENALTY}
+    a, b = tmp_path / "a.json", tmp_path / "b.json"
+    a.write_text(json.dumps(_law_doc("isa", loss, 10.0, ramp_s=1.0)))
+    b.write_text(json.dumps(_law_doc("pi", loss, 9.0, ramp_s=4.0)))
+    out = tmp_path / "twin.json"
+    assert cal.main(["--merge", str(a), str(b), "--out", str(out)]) == 2
+    assert "another start ramp" in capsys.readouterr().err and not out.exists()
+    assert cal.main(["--laws", "isa", "--select", str(a), str(b), "--out", str(out)]) == 2
+    assert "other start ramps" in capsys.readouterr().err and not out.exists()
+    assert cal.main(["--laws", "isa", "--select", str(a), "--ramp-s", "4", "--out", str(out)]) == 2
+    assert "other start ramps" in capsys.readouterr().err and not out.exists()
+    for bad in (["--merge", str(a), "--ramp-s", "2"], ["--laws", "isa", "--ramp-s", "0"]):
+        with pytest.raises(SystemExit):
+            cal.main([*bad, "--out", str(out)])
+    assert not out.exists()
