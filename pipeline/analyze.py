@@ -165,11 +165,14 @@ class _Prepared:
                                      baseline_window=base, **params["smoothing"])
 
 
-def _metrics(p: _Prepared, params: dict):
+def _metrics(p: _Prepared, params: dict, *, target_deg: float | None = None):
+    # ``target_deg`` replaces the trial's target: the accuracy benchmark re-measures the first
+    # passage with the target moved by the baseline's level uncertainty.
     mp = {k: v for k, v in params["metrics"].items() if k not in _PREPARE_METRICS}
     mp["rise_limits"] = tuple(mp["rise_limits"])
+    target = p.trial.target_deg if target_deg is None else target_deg
     return response_metrics(
-        p.t, p.angle, p.u, p.trial.target_deg, p.stim_on, p.stim_off,
+        p.t, p.angle, p.u, target, p.stim_on, p.stim_off,
         smoothed_deg=p.smoothed.angle, envelope_t_s=p.held_t, envelope_vpp=p.held_v,
         kind=p.trial.kind, **mp)
 

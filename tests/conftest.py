@@ -32,6 +32,22 @@ def example_dir() -> Path:
     return REPO / "datasets" / "example"
 
 
+@pytest.fixture(scope="session")
+def bench_accuracy():
+    """``tests/benchmarks/bench_accuracy.py`` as a module: its comparison and its classifiers."""
+    import importlib.util
+
+    if "bench_accuracy" in sys.modules:
+        return sys.modules["bench_accuracy"]
+    path = REPO / "tests" / "benchmarks" / "bench_accuracy.py"
+    spec = importlib.util.spec_from_file_location("bench_accuracy", path)
+    module = importlib.util.module_from_spec(spec)
+    # Registered before executing: its dataclasses resolve their module through sys.modules.
+    sys.modules["bench_accuracy"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
 @pytest.fixture()
 def small_example(example_dir, tmp_path) -> Path:
     """A cohort of one example session with its open-loop and first closed-loop trial.

@@ -7,23 +7,19 @@ a temporary folder, ingested to MCAP, read back and analysed (``analyze_session`
 trial is compared with ``truth.json`` by the benchmark's own comparison (one definition of the
 errors and of their causes).
 
-Asserted, per comparison, the issue tolerances (EMD 0.15 s, first passage 0.1 s, overshoot
-0.5 deg, settling 0.5 s, voltage rise 2 V; Kp 10 %, Tp 15 %, delay 0.15 s on the open-loop tests
-the truth marks first order): an error beyond its tolerance, or a metric measured on one side
-only, must have a cause the data prove (``docs/ACCURACY.md``): a goniometer slip listed in
-truth.json, a crossing where the angle runs along the definition's edge within the baseline's
-level uncertainty, an EMD threshold that differs from the truth's, or a voltage rise that follows
-the first passage's held command. The measured voltage rise (no issue tolerance; its 2 V review
-threshold) must have one too: a slip, or our own bursts that, put at the electrode's burst times,
-give the truth's rise (the capture's clock, or where the first passage falls among the bursts).
+Asserted, per comparison, the issue tolerances (EMD 0.15 s, first passage 0.1 s, overshoot 0.5 deg,
+settling 0.5 s, voltage rise 2 V; Kp 10 %, Tp 15 %, delay 0.15 s on the open-loop tests the truth
+marks first order): an error beyond its tolerance, or a metric measured on one side only, must have
+a cause the data prove (``docs/ACCURACY.md``): a goniometer slip listed in truth.json, a crossing
+whose re-measurement with the definition's edge moved by -+ the baseline's level uncertainty spans
+the truth, an EMD threshold that differs from the truth's, or a voltage rise that follows the first
+passage's held command. The measured voltage rise (no issue tolerance; its 2 V review threshold)
+must have one too: a slip, or our own bursts that, put at the electrode's burst times, give the
+truth's rise (the capture's clock, or where the first passage falls among the bursts).
 Anything else fails. The worst error per metric is printed (``-s``).
 """
 
 from __future__ import annotations
-
-import importlib.util
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -37,23 +33,11 @@ from pipeline.store import read_session
 
 SEED = 3
 SESSIONS = (("V01", "2019-05-03_right"), ("V01", "2019-05-31_left"), ("V02", "2019-05-23_right"))
-BENCH = Path(__file__).resolve().parent / "benchmarks" / "bench_accuracy.py"
-
-
-def _bench():
-    if "bench_accuracy" in sys.modules:
-        return sys.modules["bench_accuracy"]
-    spec = importlib.util.spec_from_file_location("bench_accuracy", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    # Registered before executing: its dataclasses resolve their module through sys.modules.
-    sys.modules["bench_accuracy"] = module
-    spec.loader.exec_module(module)
-    return module
 
 
 @pytest.fixture(scope="module")
-def comparison(tmp_path_factory):
-    bench = _bench()
+def comparison(tmp_path_factory, bench_accuracy):
+    bench = bench_accuracy
     tmp = tmp_path_factory.mktemp("accuracy")
     root, out = tmp / "cohort", tmp / "out"
     # The cohort's default law (the twin's calibrated ISA law, docs/simulation.md), which the

@@ -12,28 +12,13 @@ passage reproduces the truth (``follows ppm``).
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-BENCH = Path(__file__).resolve().parent / "benchmarks" / "bench_accuracy.py"
 HZ = 50.0
 ON_S, OFF_S = 1.0, 4.0
 FIRST_S = 1.02  # the electrode's first burst (20 ms latency)
 TRUE_OFFSET_S = 1.05
-
-
-def _bench():
-    if "bench_accuracy" in sys.modules:
-        return sys.modules["bench_accuracy"]
-    spec = importlib.util.spec_from_file_location("bench_accuracy", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_accuracy"] = module  # its dataclasses resolve their module through it
-    spec.loader.exec_module(module)
-    return module
 
 
 def _electrode():
@@ -74,8 +59,8 @@ def _classified(bench, cap, ppm_truth_s, ppm_ours_s, truth=20.0):
 T_PPM = _electrode()[0][50] - 0.002 - ON_S  # 2 ms before the step burst, from onset
 
 
-def test_a_capture_early_by_one_burst_phase_is_the_capture_clock():
-    bench = _bench()
+def test_a_capture_early_by_one_burst_phase_is_the_capture_clock(bench_accuracy):
+    bench = bench_accuracy
     cap = _capture(bench, -0.009)
     assert _ours(cap, ON_S + T_PPM) == pytest.approx(35.0)  # reads the 85 V burst
     r = _classified(bench, cap, T_PPM, T_PPM)
@@ -84,8 +69,8 @@ def test_a_capture_early_by_one_burst_phase_is_the_capture_clock():
     assert "-9.0 ms" in r.detail and "20.000 V at our first passage" in r.detail
 
 
-def test_amplitudes_that_are_not_the_electrodes_stay_unexplained():
-    bench = _bench()
+def test_amplitudes_that_are_not_the_electrodes_stay_unexplained(bench_accuracy):
+    bench = bench_accuracy
     _, vpp = _electrode()
     vpp = vpp.copy()
     vpp[49] = 95.0  # our burst 49 reads 5 V low: re-read on the electrode's clock gives 25 V
@@ -93,8 +78,8 @@ def test_amplitudes_that_are_not_the_electrodes_stay_unexplained():
     assert r.cause == "unexplained", r
 
 
-def test_an_alignment_beyond_the_limit_is_not_the_capture_clock():
-    bench = _bench()
+def test_an_alignment_beyond_the_limit_is_not_the_capture_clock(bench_accuracy):
+    bench = bench_accuracy
     clock = -(bench.CAPTURE_CLOCK_MAX_S + 0.005)
     cap = _capture(bench, clock)
     assert _ours(cap, ON_S + T_PPM) != pytest.approx(20.0)
@@ -104,8 +89,8 @@ def test_an_alignment_beyond_the_limit_is_not_the_capture_clock():
                        T_PPM).cause == "capture clock"
 
 
-def test_a_first_passage_two_bursts_late_follows_ppm():
-    bench = _bench()
+def test_a_first_passage_two_bursts_late_follows_ppm(bench_accuracy):
+    bench = bench_accuracy
     cap = _capture(bench, 0.0)
     r = _classified(bench, cap, T_PPM, T_PPM + 0.04)  # ours on burst 51 (85 V)
     assert r.ours == pytest.approx(35.0)
@@ -113,7 +98,7 @@ def test_a_first_passage_two_bursts_late_follows_ppm():
     assert "first-passage error 0.040 s" in r.detail
 
 
-def test_within_tolerance_is_not_classified():
-    bench = _bench()
+def test_within_tolerance_is_not_classified(bench_accuracy):
+    bench = bench_accuracy
     r = _classified(bench, _capture(bench, 0.0), T_PPM, T_PPM)
     assert r.error == pytest.approx(0.0) and r.cause is None

@@ -144,13 +144,6 @@ class _Trajectory:
         # relative angle of any estimator may sit from the truth's, whatever it does afterwards.
         self.level_deg = 2.0 * math.sqrt(r / n_pre)
 
-    def near_edge(self, a_s: float, b_s: float, edge) -> float:
-        """Smallest distance (deg) of theta to ``edge(theta)`` = 0 between times a and b."""
-        lo, hi = sorted((a_s, b_s))
-        i0 = max(int(np.searchsorted(self.t, lo)) - 1, 0)
-        i1 = int(np.searchsorted(self.t, hi, side="right")) + 1
-        return float(np.min(np.abs(edge(self.theta[i0:i1]))))
-
     def first_up(self, level: float) -> float | None:
         """First up-crossing of ``level`` after onset, interpolated (s)."""
         i = np.flatnonzero((self.t >= 0) & (self.theta >= level))
@@ -193,28 +186,63 @@ def _emd_cause(c: Comparison, tj: _Trajectory, m: dict, truth_h: float) -> Compa
     return None
 
 
-def _edge_cause(c: Comparison, tj: _Trajectory, target: float) -> Comparison | None:
-    """The noise-limited cause of a crossing-time metric (the angle near the edge), or None."""
+#: Crossing-time metrics whose ``noise-limited`` cause is decided by re-measuring with the
+#: definition's edge moved by the level uncertainty (:func:`_edge_cause`).
+EDGE_METRICS = ("ppm_s", "rise_time_s", "settling_s", "settling_first_entry_s")
+
+
+def _edge_bracket(metric: str, remeasure, level_deg: float, target: float):
+    """Our estimate with the definition's edge moved by -level and +level (s; None: undefined).
+
+    The edge: the target (first passage), the 10 % and 90 % levels (rise time: both moved so
+    the rise is shortest, then longest) or the settling band's half-width (final and first
+    entry: widened, then narrowed). Returns (edge moved to make the time earlier, later).
+    """
+    p = remeasure().params
+    if metric == "ppm_s":
+        return tuple(remeasure(target_deg=target + d).ppm_s for d in (-level_deg, level_deg))
+    if metric == "rise_time_s":
+        d = level_deg / target
+        lo, hi = p["rise_limits"]
+        short = (min(lo + d, hi), max(hi - d, lo + d))
+        long = (max(lo - d, 1e-6), min(hi + d, 1.0))
+        return tuple(remeasure(rise_limits=lim).rise_time_s for lim in (short, long))
+    band = p["settling_band"] * target
+    wide = min(band + level_deg, 0.999 * target) / target
+    narrow = max(band - level_deg, 1e-6 * target) / target
+    return tuple(getattr(remeasure(settling_band=b), metric) for b in (wide, narrow))
+
+
+def _edge_cause(c: Comparison, remeasure, level_deg: float, target: float) -> Comparison | None:
+    """The noise-limited cause of a crossing-time metric (:data:`EDGE_METRICS`), or None.
+
+    ``remeasure(target_deg=None, **metrics_params)`` computes our metrics again, as the
+    analysis does, with the trial's target or ``[metrics]`` parameters replaced. With the
+    definition's edge moved by -+ the baseline's level uncertainty our estimate spans a range
+    (:func:`_edge_bracket`; an estimate undefined at a moved edge leaves that side open): the
+    crossing is noise-limited when the truth lies within it, widened by the tolerance (as
+    ``tests/analysis/test_cohort_accuracy.py`` accepts it). None without ``remeasure`` or
+    when it does not reproduce our estimate. (It replaces "the angle within the level
+    uncertainty of the edge between the two times", which our own crossing of the edge, at
+    one of the two times, always met.)
+    """
     from dataclasses import replace
 
-    band = 0.05 * target
-    if c.metric == "ppm_s":
-        a, b, edge = c.truth, c.ours, (lambda th: th - target)
-    elif c.metric in ("settling_s", "settling_first_entry_s"):
-        a, b, edge = c.truth, c.ours, (lambda th: np.abs(th - target) - band)
-    else:
-        t10 = tj.first_up(0.1 * target) or 0.0
-        a, b, edge = t10 + c.truth, t10 + c.ours, (lambda th: th - 0.9 * target)
-    dist = tj.near_edge(a, b, edge)
-    if c.metric == "rise_time_s":
-        # The difference may sit at the 10 % end as well (truth's t10 is not recorded).
-        dist = min(dist, tj.near_edge(t10 - c.error, t10 + c.error,
-                                      lambda th: th - 0.1 * target))
-    if dist <= tj.level_deg:
-        return replace(c, cause="noise-limited", detail=(
-            f"angle within {dist:.3f} deg of the edge (level uncertainty "
-            f"{tj.level_deg:.3f} deg) between the two times"))
-    return None
+    again = None if remeasure is None else getattr(remeasure(), c.metric)
+    if again is None or not math.isclose(again, c.ours, rel_tol=0.0, abs_tol=1e-6):
+        return None
+    early, late = _edge_bracket(c.metric, remeasure, level_deg, target)
+    lo = -math.inf if early is None else early
+    hi = math.inf if late is None else late
+    lo, hi = min(lo, hi, c.ours), max(lo, hi, c.ours)
+    tol = _tolerance(c.metric)
+    if not lo - tol <= c.truth <= hi + tol:
+        return None
+    what = {"ppm_s": "target", "rise_time_s": "10 % and 90 % levels"}.get(c.metric, "band edge")
+    span = " .. ".join("undefined" if x is None else f"{x:.3f}" for x in (early, late))
+    return replace(c, cause="noise-limited", detail=(
+        f"truth within ours with the {what} moved by -+ the level uncertainty "
+        f"{level_deg:.3f} deg ({span} s)"))
 
 
 @dataclass(frozen=True)
@@ -309,20 +337,23 @@ def _delta_v_cause(c: Comparison, tj: _Trajectory, related: dict, capture, on_s:
 
 def _classify(c: Comparison, tj: _Trajectory, m: dict, target: float | None, slips: list,
               on_s: float, off_s: float, related: dict, truth_h: float = 0.5,
-              capture=None) -> Comparison:
+              capture=None, remeasure=None) -> Comparison:
     """Attach the cause of an out-of-tolerance or one-sided comparison (None when fine).
 
     Causes: ``slip`` (a goniometer slip, listed in truth.json, falls inside what the metric
-    reads: the recording is no longer the angle); ``noise-limited`` (between the two times the
-    smoothed angle stays within the baseline's level uncertainty of the definition's edge, so
-    the crossing time is not determined by the data); ``emd threshold`` (the truth's onset
+    reads: the recording is no longer the angle); ``noise-limited`` (a crossing time the data
+    do not fix: with the definition's edge moved by -+ the baseline's level uncertainty our
+    estimate spans the truth, :func:`_edge_cause`, which calls ``remeasure``; for EMD, the
+    truth within the times our angle takes to cross both thresholds -+ that uncertainty; a
+    one-sided comparison whose peak or end is within it of the edge); ``emd threshold`` (the truth's onset
     threshold differs from ours, ``max(0.5, 3 sigma)`` of the recording: a truth.json without
     ``emd_threshold_deg`` used 0.5 deg, sigma being 0 on the noise-free angle; the error is the
     time our angle takes between the two levels); ``follows ppm`` (delta V reads the command held at the
     first passage: within the first-passage error the command moves by the difference);
     ``capture clock`` (the measured delta V: our bursts at the electrode's burst times give the
     truth's rise; at the truth's first passage only: ``follows ppm``, :func:`_burst_timing_cause`). ``capture`` is a callable returning the
-    trial's :class:`_Capture` (or None), called only for a measured delta V left unexplained.
+    trial's :class:`_Capture` (or None), called only for a measured delta V left unexplained;
+    ``remeasure`` (:func:`_remeasurer`) only for a crossing time out of tolerance.
     """
     from dataclasses import replace
 
@@ -340,9 +371,8 @@ def _classify(c: Comparison, tj: _Trajectory, m: dict, target: float | None, sli
         found = _emd_cause(c, tj, m, truth_h)
         if found is not None:
             return found
-    if target is not None and not one_sided and c.metric in (
-            "ppm_s", "rise_time_s", "settling_s", "settling_first_entry_s"):
-        found = _edge_cause(c, tj, target)
+    if target is not None and not one_sided and c.metric in EDGE_METRICS:
+        found = _edge_cause(c, remeasure, tj.level_deg, target)
         if found is not None:
             return found
     if one_sided and target is not None:
@@ -394,6 +424,31 @@ def _capture_reader(mcap: Path, tt: dict, mine: dict, metrics_params: dict):
     return read
 
 
+def _remeasurer(mcap: Path, trial_id: str, params: dict):
+    """A callable re-measuring the trial's metrics as the analysis does (None without its MCAP).
+
+    ``remeasure(target_deg=None, **metrics_params)`` returns the
+    :class:`~pipeline.analysis.metrics.ResponseMetrics` of ``pipeline.analyze`` on the trial
+    read back from the run's MCAP, with the run's ``params`` and the given ``[metrics]``
+    parameters (or the target) replaced; the trial is prepared (onset, smoothing) once.
+    """
+    if not mcap.exists():
+        return None
+    prepared = []
+
+    def remeasure(target_deg: float | None = None, **metrics_params):
+        from pipeline.analyze import _metrics, _Prepared
+        from pipeline.store import read_session
+
+        if not prepared:
+            session = read_session(mcap, trials=[trial_id])
+            prepared.append(_Prepared(session.trials[trial_id], session, params))
+        moved = {**params, "metrics": {**params["metrics"], **metrics_params}}
+        return _metrics(prepared[0], moved, target_deg=target_deg)
+
+    return remeasure
+
+
 def compare_cohort(root: Path, out: Path) -> tuple[list[Comparison], list[dict]]:
     """Every compared metric, and one record per trial (replay r, ARX fit, slips).
 
@@ -428,11 +483,12 @@ def compare_cohort(root: Path, out: Path) -> tuple[list[Comparison], list[dict]]
             related: dict[str, Comparison] = {}
             mcap = Path(out) / "mcap" / truth["volunteer"] / f"{truth_path.parent.name}.mcap"
             capture = _capture_reader(mcap, tt, mine, doc["params"]["metrics"])
+            remeasure = _remeasurer(mcap, tt["id"], doc["params"])
             for metric in names:
                 c = Comparison(name, kind, metric, truth_metrics.get(metric), m.get(metric),
                                reasons.get(metric))
                 c = _classify(c, tj, m, mine.get("target_deg"), slips, on_s, off_s, related,
-                              truth_h=truth_h, capture=capture)
+                              truth_h=truth_h, capture=capture, remeasure=remeasure)
                 related[metric] = c
                 rows.append(c)
             fo_truth = tt.get("first_order")
