@@ -19,7 +19,10 @@ B = 0.27 N m s/rad gives a damping ratio near 0.08 at 30 deg, with which every r
 PI setting would oscillate; a strapped, harnessed leg with a goniometer on it is damped more, so
 volunteers draw B between about 2 and 4.5 N m s/rad. The activation time constant ranges up to
 about 5 s (Ferrarin & Pedotti: 0.951 s): the source's own tuning rule gives ``Tc <= Tp``, and its
-Tc reach 8.8-10 s, so the plants it identified were that slow.
+Tc reach 8.8-10 s, so the plants it identified were that slow. In the souza2019 twin, whose
+stimulator ramps its amplitude up over a start ramp the source does not give, the fitted
+activation constants of 5-8 s stand for the ramp and the muscle together: fitted at a ramp of
+2.5 s or more they fall to 0.2-4.4 s (docs/simulation.md, "The stimulator's start ramp").
 """
 
 from __future__ import annotations
