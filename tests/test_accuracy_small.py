@@ -11,8 +11,8 @@ Asserted, per comparison, the issue tolerances (EMD 0.15 s, first passage 0.1 s,
 settling 0.5 s, voltage rise 2 V; Kp 10 %, Tp 15 %, delay 0.15 s on the open-loop tests the truth
 marks first order): an error beyond its tolerance, or a metric measured on one side only, must have
 a cause the data prove (``docs/ACCURACY.md``): a goniometer slip listed in truth.json, a crossing
-whose re-measurement with the definition's edge moved by -+ the baseline's level uncertainty spans
-the truth, an EMD threshold that differs from the truth's, or a voltage rise that follows the first
+whose re-measurement with the definition's edge moved by -+ the level uncertainty of our relative
+angle (the baseline's error and the smoother's posterior SD at the crossing) spans the truth, an EMD threshold that differs from the truth's, or a voltage rise that follows the first
 passage's held command. The measured voltage rise (no issue tolerance; its 2 V review threshold)
 must have one too: a slip, or our own bursts that, put at the electrode's burst times, give the
 truth's rise (the capture's clock, or where the first passage falls among the bursts).

@@ -129,8 +129,56 @@ def _tolerance(metric: str) -> float:
     return REVIEW[metric] if tol is None else tol
 
 
+def _smoothed_sd_deg(q: float, r: float, dt_s: float, n_samples: int, model: str = "cv") -> float:
+    """Posterior SD of the smoothed angle in the middle of a regular record, degrees.
+
+    The Kalman/RTS smoother (``pipeline.analysis.smoothing``) is linear in the measurements for
+    a given ``q`` and ``R``, and its response at a sample to that sample's own measurement is
+    ``P_s / R`` (the diagonal of the hat matrix of a linear Gaussian smoother), so ``P_s`` is
+    ``R`` times its response to a unit impulse there. It is computed with the analysis' own
+    ``smooth_angle`` on ``n_samples`` samples ``dt_s`` apart (a trial's length and log period),
+    impulse in the middle: the steady state wherever the smoother's memory is shorter than half
+    the record (a few samples on the souza2019 trials), as at a crossing in mid-trial.
+
+    Parameters
+    ----------
+    q : float
+        Process-noise spectral density, deg^2/s^3 ("cv") or deg^2/s^5 ("ca").
+    r : float
+        Measurement-noise variance R, deg^2.
+    dt_s : float
+        Sampling period, seconds.
+    n_samples : int
+        Record length, samples (>= 5).
+    model : {"cv", "ca"}
+        The smoother's kinematic model.
+
+    Returns
+    -------
+    float
+        ``sqrt(P_s[0, 0])``, degrees.
+    """
+    from pipeline.analysis.smoothing import smooth_angle
+
+    mid = n_samples // 2
+    impulse = np.zeros(n_samples)
+    impulse[mid] = 1.0
+    w = smooth_angle(dt_s * np.arange(n_samples), impulse, model=model, q=q, r_deg2=r).angle
+    return math.sqrt(r * float(w[mid]))
+
+
 class _Trajectory:
-    """A trial's analysis.json trajectory (onset-relative grid) and the level uncertainty."""
+    """A trial's analysis.json trajectory (onset-relative grid) and the level uncertainty.
+
+    ``level_deg``: two standard errors of our relative angle (smoothed angle minus baseline) at
+    a crossing, ``2 sqrt(R / n_pre + P_s)``: the baseline, averaged over the ``n_pre``
+    pre-stimulus samples (``baseline_level_deg`` = ``2 sqrt(R / n_pre)`` alone), and the
+    smoothed angle at the crossing itself, ``P_s`` the smoother's posterior variance there
+    (:func:`_smoothed_sd_deg`, ``smoother_sd_deg``), with the trial's own ``R`` and ``q``. The
+    two are independent for a crossing more than the smoother's memory (a few samples) after
+    the baseline window; both come from the goniometer's white noise and quantisation (docs/
+    ACCURACY.md, "Causes").
+    """
 
     def __init__(self, trial_doc: dict, baseline_s: float):
         tj = trial_doc["trajectory"]
@@ -139,10 +187,17 @@ class _Trajectory:
         self.u = np.array(tj["command_vpp"], float)
         dt = float(trial_doc["log_period_s"])
         n_pre = max(1, int(round(baseline_s / dt)))
-        r = float((trial_doc.get("smoothing") or {}).get("r") or 0.0)
-        # Two standard errors of a baseline averaged over the pre-stimulus samples: how far the
-        # relative angle of any estimator may sit from the truth's, whatever it does afterwards.
-        self.level_deg = 2.0 * math.sqrt(r / n_pre)
+        sm = trial_doc["smoothing"]
+        r = float(sm["r"])
+        self.baseline_level_deg = 2.0 * math.sqrt(r / n_pre)
+        self.smoother_sd_deg = _smoothed_sd_deg(float(sm["q"]), r, dt, self.t.size,
+                                                sm["model"])
+        self.level_deg = 2.0 * math.sqrt(r / n_pre + self.smoother_sd_deg**2)
+
+    def parts_text(self) -> str:
+        """The two parts of ``level_deg`` (two standard errors each), for a cause's detail."""
+        return (f" (baseline {self.baseline_level_deg:.3f}, smoother "
+                f"{2.0 * self.smoother_sd_deg:.3f}, in quadrature)")
 
     def first_up(self, level: float) -> float | None:
         """First up-crossing of ``level`` after onset, interpolated (s)."""
@@ -182,7 +237,7 @@ def _emd_cause(c: Comparison, tj: _Trajectory, m: dict, truth_h: float) -> Compa
     if lo is not None and hi is not None and lo - tol <= c.truth <= hi + tol:
         return replace(c, cause="noise-limited", detail=(
             f"truth within the times our angle takes to cross both thresholds -+ the level "
-            f"uncertainty {tj.level_deg:.3f} deg ({lo:.3f}-{hi:.3f} s)"))
+            f"uncertainty {tj.level_deg:.3f} deg{tj.parts_text()} ({lo:.3f}-{hi:.3f} s)"))
     return None
 
 
@@ -213,12 +268,15 @@ def _edge_bracket(metric: str, remeasure, level_deg: float, target: float):
     return tuple(getattr(remeasure(settling_band=b), metric) for b in (wide, narrow))
 
 
-def _edge_cause(c: Comparison, remeasure, level_deg: float, target: float) -> Comparison | None:
+def _edge_cause(c: Comparison, remeasure, level_deg: float, target: float,
+                parts: str = "") -> Comparison | None:
     """The noise-limited cause of a crossing-time metric (:data:`EDGE_METRICS`), or None.
 
     ``remeasure(target_deg=None, **metrics_params)`` computes our metrics again, as the
     analysis does, with the trial's target or ``[metrics]`` parameters replaced. With the
-    definition's edge moved by -+ the baseline's level uncertainty our estimate spans a range
+    definition's edge moved by -+ the level uncertainty ``level_deg`` (:class:`_Trajectory`:
+    the baseline's and the smoothed angle's own error at the crossing; ``parts`` describes
+    it in the detail) our estimate spans a range
     (:func:`_edge_bracket`; an estimate undefined at a moved edge leaves that side open): the
     crossing is noise-limited when the truth lies within it, widened by the tolerance (as
     ``tests/analysis/test_cohort_accuracy.py`` accepts it). None without ``remeasure`` or
@@ -242,7 +300,7 @@ def _edge_cause(c: Comparison, remeasure, level_deg: float, target: float) -> Co
     span = " .. ".join("undefined" if x is None else f"{x:.3f}" for x in (early, late))
     return replace(c, cause="noise-limited", detail=(
         f"truth within ours with the {what} moved by -+ the level uncertainty "
-        f"{level_deg:.3f} deg ({span} s)"))
+        f"{level_deg:.3f} deg{parts} ({span} s)"))
 
 
 @dataclass(frozen=True)
@@ -342,7 +400,8 @@ def _classify(c: Comparison, tj: _Trajectory, m: dict, target: float | None, sli
 
     Causes: ``slip`` (a goniometer slip, listed in truth.json, falls inside what the metric
     reads: the recording is no longer the angle); ``noise-limited`` (a crossing time the data
-    do not fix: with the definition's edge moved by -+ the baseline's level uncertainty our
+    do not fix: with the definition's edge moved by -+ the level uncertainty of our relative
+    angle (``tj.level_deg``: the baseline's and the smoother's own error at the crossing) our
     estimate spans the truth, :func:`_edge_cause`, which calls ``remeasure``; for EMD, the
     truth within the times our angle takes to cross both thresholds -+ that uncertainty; a
     one-sided comparison whose peak or end is within it of the edge); ``emd threshold`` (the truth's onset
@@ -372,7 +431,7 @@ def _classify(c: Comparison, tj: _Trajectory, m: dict, target: float | None, sli
         if found is not None:
             return found
     if target is not None and not one_sided and c.metric in EDGE_METRICS:
-        found = _edge_cause(c, remeasure, tj.level_deg, target)
+        found = _edge_cause(c, remeasure, tj.level_deg, target, tj.parts_text())
         if found is not None:
             return found
     if one_sided and target is not None:
