@@ -167,7 +167,8 @@ class _Prepared:
 
 def _metrics(p: _Prepared, params: dict, *, target_deg: float | None = None):
     # ``target_deg`` replaces the trial's target: the accuracy benchmark re-measures the first
-    # passage with the target moved by the baseline's level uncertainty.
+    # passage with the target moved by its level uncertainty (the baseline's and the smoother's),
+    # to ask whether the data fix the crossing at all; the trial's own target stays the default.
     mp = {k: v for k, v in params["metrics"].items() if k not in _PREPARE_METRICS}
     mp["rise_limits"] = tuple(mp["rise_limits"])
     target = p.trial.target_deg if target_deg is None else target_deg

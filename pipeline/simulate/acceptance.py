@@ -508,11 +508,11 @@ def main(argv=None) -> int:
     if args.twin is not None and args.root is not None:
         ap.error("--twin writes cohorts, --root measures a written one: give one of them")
     try:
-        legs = None if args.twin is None else _candidate_legs(args.twin, args.law)
+        candidate = None if args.twin is None else _candidate_legs(args.twin, args.law)
     except (OSError, ValueError, KeyError) as exc:
         print(f"error: --twin {args.twin}: {exc!r}", file=sys.stderr)
         return 2
-    law = args.law or (twin_default_law() if legs is None else legs[0])
+    law = args.law or (twin_default_law() if candidate is None else candidate[0])
     onset = (None if args.emd_onset_deg is None
              else tuple(args.emd_onset_deg) or EMD_ONSET_GRID_DEG)
     results = []
@@ -523,13 +523,14 @@ def main(argv=None) -> int:
         for seed in [] if args.root is not None else args.seeds:
             with tempfile.TemporaryDirectory() as root:
                 t0 = time.process_time()
-                if legs is None:
+                if candidate is None:
                     simulate_cohort("souza2019", root, seed=seed, law=law)
                 else:
-                    write_sessions(souza2019_protocol(law=law, legs=legs[1], ramp_s=legs[2]),
+                    _law, legs, ramp_s = candidate
+                    write_sessions(souza2019_protocol(law=law, legs=legs, ramp_s=ramp_s),
                                    root, seed=seed, cohort="souza2019")
                 gen = time.process_time() - t0
-                name = "souza2019 twin" if legs is None else f"{args.twin}"
+                name = "souza2019 twin" if candidate is None else f"{args.twin}"
                 results.append(_measure(root, f"{name}, law {law}, seed {seed}", law,
                                         seed, gen, onset, args.delta_v_readings,
                                         args.resamples))

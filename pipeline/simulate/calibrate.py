@@ -1189,6 +1189,9 @@ def main(argv=None) -> int:
     SCALES.update(scales)  # the loss reads the module's scales; restored below
     try:
         return _main(ap, args, argv)
+    except ValueError as exc:  # an input file or option the run cannot use, named in exc
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     finally:
         SCALES.clear()
         SCALES.update(saved)
@@ -1217,7 +1220,7 @@ def _profile(path: Path, out: Path) -> int:
     t0 = time.perf_counter()
     for law, fit in doc["laws"].items():
         legs = {k: v["params"] for k, v in fit["legs"].items()}
-        for k, prof in parameter_profiles(law, legs, ramp_s=doc["ramp_s"]).items():
+        for k, prof in parameter_profiles(law, legs, ramp_s=_file_ramp(path, doc)).items():
             fit["legs"][k]["profile"] = to_jsonable(prof, significant_digits=5)
         print(f"{law}: profiles of {len(legs)} legs", file=sys.stderr, flush=True)
     doc["profile"] = {"points": PROFILE_POINTS, "half_log": PROFILE_HALF_LOG,
@@ -1228,9 +1231,17 @@ def _profile(path: Path, out: Path) -> int:
     return 0
 
 
+def _file_ramp(name, doc: dict) -> float:
+    """Return the start ramp a twin JSON was calibrated at, s; ValueError naming the file if absent."""
+    if "ramp_s" not in doc:
+        raise ValueError(f"{name}: no 'ramp_s' (the start ramp, s, that calibrate --out "
+                         "records); write it again with this version's calibrate")
+    return float(doc["ramp_s"])
+
+
 def _candidates_ramp(candidates: dict[str, dict], ramp_s: float | None) -> float:
     """Return the one start ramp ``--select``'s candidates were calibrated at (and ``--ramp-s``'s)."""
-    ramps = {n: d["ramp_s"] for n, d in candidates.items()}
+    ramps = {n: _file_ramp(n, d) for n, d in candidates.items()}
     if len(set(ramps.values())) > 1 or (ramp_s is not None and set(ramps.values()) != {ramp_s}):
         raise ValueError(f"--select candidates were calibrated at other start ramps ({ramps}"
                          + ("" if ramp_s is None else f", --ramp-s {ramp_s}")
@@ -1242,7 +1253,7 @@ def _merge_loss_mismatch(docs: dict[str, dict]) -> str | None:
     """Name the first loss setting or start ramp in which merged twin JSONs differ (None: agree)."""
     (first_name, first), *rest = docs.items()
     for name, doc in rest:
-        if doc["ramp_s"] != first["ramp_s"]:
+        if _file_ramp(name, doc) != _file_ramp(first_name, first):
             return (f"{name} was calibrated at another start ramp than {first_name} "
                     f"(ramp_s {doc['ramp_s']!r} against {first['ramp_s']!r}); merge runs of one "
                     "ramp")
@@ -1290,11 +1301,7 @@ def _main(ap, args, argv) -> int:
     ramp = twin_ramp_s() if args.ramp_s is None else args.ramp_s
     if args.select:
         candidates = {str(f): json.loads(f.read_text()) for f in args.select}
-        try:
-            ramp = _candidates_ramp(candidates, args.ramp_s)
-        except ValueError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            return 2
+        ramp = _candidates_ramp(candidates, args.ramp_s)
         for law in args.laws:
             t0 = time.perf_counter()
             laws[law] = select_legs(law, candidates, seeds=args.select_seeds, ramp_s=ramp)
@@ -1304,6 +1311,12 @@ def _main(ap, args, argv) -> int:
     warm_doc = json.loads(args.warm.read_text()) if args.warm else None
     if args.legs and warm_doc is None:
         ap.error("--legs needs --warm (the fit the other legs come from)")
+    warm_ramp = None if warm_doc is None else _file_ramp(args.warm, warm_doc)
+    if args.legs and warm_ramp != ramp:
+        # the legs not searched are --warm's, fitted at its ramp: one file, one ramp
+        raise ValueError(f"--legs keeps the other legs of {args.warm}, calibrated at a start "
+                         f"ramp of {warm_ramp} s, not {ramp} s; give --ramp-s {warm_ramp} or "
+                         "search every leg")
     for law in args.laws:
         t0 = time.perf_counter()
         warm = None
@@ -1341,6 +1354,7 @@ def _main(ap, args, argv) -> int:
                  "start": START, "bounds": BOUNDS},
         "search": {"generations": args.generations, "pop": args.pop, "seed": args.seed,
                    "explore": args.explore, "sd0": args.sd0, "legs": args.legs,
+                   "warm_ramp_s": warm_ramp,
                    "select": [str(f) for f in args.select or []]},
         "selected_law": selected, "run_time_s": round(time.perf_counter() - t_start, 1),
         "laws": laws,

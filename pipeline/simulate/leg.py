@@ -22,7 +22,8 @@ about 5 s (Ferrarin & Pedotti: 0.951 s): the source's own tuning rule gives ``Tc
 Tc reach 8.8-10 s, so the plants it identified were that slow. In the souza2019 twin, whose
 stimulator ramps its amplitude up over a start ramp the source does not give, the fitted
 activation constants of 5-8 s stand for the ramp and the muscle together: fitted at a ramp of
-2.5 s or more they fall to 0.2-4.4 s (docs/simulation.md, "The stimulator's start ramp").
+2.5 s or more, their median falls to 0.45-0.79 s (docs/simulation.md, "The stimulator's start
+ramp").
 """
 
 from __future__ import annotations

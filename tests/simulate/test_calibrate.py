@@ -314,13 +314,21 @@ def test_select_legs_never_picks_a_leg_below_its_floor(monkeypatch):
     def doc(ls):
         return {"laws": {"isa": {"legs": {k: {"params": v} for k, v in ls.items()}}}}
 
+    ramps = []
+
     def full_path(_law, ls, seed=0, ramp_s=None):  # the weak legs score better everywhere
-        assert seed == 2 and ramp_s is None
+        assert seed == 2
+        ramps.append(ramp_s)
         return {"legs": {k: (1.0 if v["m_max_nm"] < floor[k] else 2.0) for k, v in ls.items()}}
 
+    def score(_law, ls, ramp_s=None):
+        ramps.append(ramp_s)
+        return {"legs": ls}
+
     monkeypatch.setattr(cal, "full_path_loss", full_path)
-    monkeypatch.setattr(cal, "score_legs", lambda _law, ls, **_kw: {"legs": ls})
-    fit = cal.select_legs("isa", {"weak": doc(weak), "ok": doc(ok)}, seeds=(2,))
+    monkeypatch.setattr(cal, "score_legs", score)
+    fit = cal.select_legs("isa", {"weak": doc(weak), "ok": doc(ok)}, seeds=(2,), ramp_s=2.5)
+    assert ramps == [2.5, 2.5, 2.5]  # both candidates' full paths and the score, at the ramp
     assert set(fit["selection"]["picked"].values()) == {"ok"}
     assert fit["selection"]["ineligible"]["V02_right"] == ["weak"]
     with pytest.raises(ValueError, match="no candidate has V01_left with m_max_nm >= 8.654"):
@@ -418,3 +426,61 @@ def test_runs_at_other_ramps_are_neither_merged_nor_selected_together(tmp_path, 
         with pytest.raises(SystemExit):
             cal.main([*bad, "--out", str(out)])
     assert not out.exists()
+
+
+def _fake_full_path(ramps):
+    def full_path(_law, legs, **kw):
+        ramps.append(("full_path", kw["ramp_s"]))
+        return {"legs": dict.fromkeys(legs, 1.0), "total": float(len(legs)), "metrics": {},
+                "r": {}}
+    return full_path
+
+
+def test_a_searchs_ramp_reaches_the_search_the_full_path_and_the_file(tmp_path, monkeypatch):
+    ramps = []
+
+    def search(_law, **kw):
+        ramps.append(("search", kw["ramp_s"]))
+        return {"legs": {"V01_left": {"params": dict(cal.START)}}, "total_loss_surrogate": 1.0}
+
+    monkeypatch.setattr(cal, "calibrate", search)
+    monkeypatch.setattr(cal, "full_path_loss", _fake_full_path(ramps))
+    out = tmp_path / "run.json"
+    assert cal.main(["--laws", "isa", "--ramp-s", "2.5", "--out", str(out)]) == 0
+    assert ramps == [("search", 2.5), ("full_path", 2.5)]
+    doc = json.loads(out.read_text())
+    assert doc["ramp_s"] == 2.5 and doc["search"]["warm_ramp_s"] is None
+    # a candidate twin's ramp reaches the cohort the acceptance writes
+    from pipeline.simulate import acceptance, cohorts
+
+    seen = []
+
+    def protocol(**kw):
+        seen.append(kw["ramp_s"])
+        raise ValueError("stop after the protocol")
+
+    monkeypatch.setattr(cohorts, "souza2019_protocol", protocol)
+    assert acceptance.main(["--twin", str(out), "--seeds", "0"]) == 2
+    assert seen == [2.5]
+
+
+def test_files_without_a_ramp_or_of_another_ramp_are_named(tmp_path, capsys):
+    loss = {"scales": dict(cal.SCALES), "miss_penalty": cal.MISS_PENALTY}
+    old = _law_doc("isa", loss, 10.0)
+    del old["ramp_s"]
+    a, b = tmp_path / "old.json", tmp_path / "new.json"
+    a.write_text(json.dumps(old))
+    b.write_text(json.dumps(_law_doc("pi", loss, 9.0, ramp_s=1.0)))
+    out = tmp_path / "twin.json"
+    for argv in (["--merge", str(b), str(a)], ["--laws", "isa", "--select", str(a)],
+                 ["--profile", str(a)]):
+        assert cal.main([*argv, "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert f"{a}: no 'ramp_s'" in err and "Traceback" not in err, argv
+    assert not out.exists()
+    # --legs keeps the warm file's other legs: they must have been fitted at the run's ramp
+    warm = tmp_path / "warm.json"
+    warm.write_text(json.dumps(_law_doc("isa", loss, 10.0, ramp_s=4.0)))
+    assert cal.main(["--laws", "isa", "--warm", str(warm), "--legs", "V01_left",
+                     "--out", str(out)]) == 2
+    assert "calibrated at a start ramp of 4.0 s" in capsys.readouterr().err and not out.exists()
