@@ -8,7 +8,9 @@ reproduce the source's EMD, first passage, first-peak overshoot (its UM), final-
 (its TA) and measured voltage rise, and the
 within-leg correlation factors of ``souza2019_correlations.csv``. It writes
 ``pipeline/simulate/data/souza2019_twin.json`` (the parameters, the loss per law and per leg,
-the law with the smallest total loss as the cohort default).
+the cohort's default law: the one with the smallest full-path loss, or with ``--merge
+--law-by-acceptance`` the one whose twin meets the most of issue 17's acceptance criteria on seeds
+that serve nothing else, :data:`LAW_ACCEPTANCE_SEEDS`).
 
 Inside the optimiser the trials run on a cheap surrogate (:func:`surrogate_run`): the same leg
 equations and stimulator, without instrument noise and with one fixed realisation of the force
@@ -60,7 +62,8 @@ from pipeline.simulate.twin import TWIN_FIXED, TWIN_PARAMS, leg_key, twin_leg, t
 __all__ = ["SourceTrial", "source_trials", "source_pairs", "surrogate_run", "surrogate_metrics",
            "trial_loss", "pair_loss", "loop_decay_per_s", "loop_penalty", "calibrate",
            "full_path_loss", "parameter_profiles", "profile_interval", "hold_torque_nm",
-           "m_max_floor_nm", "SCALES", "BOUNDS", "main"]
+           "m_max_floor_nm", "acceptance_met", "law_by_acceptance", "LAW_ACCEPTANCE_SEEDS",
+           "SCALES", "BOUNDS", "main"]
 
 SUR_DT_S = 0.0125
 #: Seed of the surrogate's fixed force-fluctuation realisations (:func:`surrogate_force_noise`).
@@ -1130,6 +1133,39 @@ def select_legs(law: str, candidates: dict, *, seeds=(2, 3), ramp_s: float | Non
     return fit
 
 
+#: Seeds of the acceptance that chooses the law (``--merge --law-by-acceptance``, the default
+#: there): neither the seeds the legs are selected on (:func:`select_legs`, 2 and 3) nor those the
+#: acceptance is reported on (0 and 1), so that the law is not chosen on the figures that judge it.
+LAW_ACCEPTANCE_SEEDS = (4, 5)
+
+
+def acceptance_met(law: str, legs: dict, *, ramp_s: float, seeds=LAW_ACCEPTANCE_SEEDS) -> list[int]:
+    """Issue 17's criteria that the twin of ``legs`` under ``law`` meets, one count per seed.
+
+    Each seed's cohort is written by the real simulator and measured by
+    :func:`pipeline.simulate.acceptance.twin_acceptance` (the 13 criteria of the twin against
+    the source; the generation time, which is not the law's, is left out). The bootstrap
+    intervals do not enter a count, so one resample is drawn.
+    """
+    import tempfile
+
+    from pipeline.simulate.acceptance import twin_acceptance
+    from pipeline.simulate.cohorts import souza2019_protocol, write_sessions
+
+    met = []
+    for seed in seeds:
+        with tempfile.TemporaryDirectory() as root:
+            write_sessions(souza2019_protocol(law=law, legs=legs, ramp_s=ramp_s), root,
+                           seed=seed, cohort="souza2019")
+            met.append(twin_acceptance(root, seed=seed, law=law, resamples=1).n_met)
+    return met
+
+
+def law_by_acceptance(met: dict[str, list[int]], loss: dict[str, float]) -> str:
+    """Return the law whose twin meets the most criteria over the seeds (ties: the smaller loss)."""
+    return min(met, key=lambda law: (-sum(met[law]), loss[law]))
+
+
 def _add_full_path(law: str, fit: dict, ramp_s: float) -> None:
     """Score ``fit``'s legs through the full path (seed 0, start ramp ``ramp_s``) into ``fit``."""
     full = full_path_loss(law, {k: v["params"] for k, v in fit["legs"].items()}, seed=0,
@@ -1164,6 +1200,11 @@ def main(argv=None) -> int:
                     help="seeds of the full-path runs that choose among --select")
     ap.add_argument("--merge", type=Path, nargs="+", default=None, metavar="JSON",
                     help="only merge per-law outputs of earlier runs (one law each) into --out")
+    ap.add_argument("--law-by-acceptance", type=int, nargs="*", default=None, metavar="SEED",
+                    help="with --merge: choose the default law by issue 17's acceptance on these "
+                         "seeds (no value: "
+                         f"{' '.join(map(str, LAW_ACCEPTANCE_SEEDS))}), ties by the loss; "
+                         "without it, by the smallest full-path loss")
     ap.add_argument("--default-law", choices=CONTROL_LAWS, default=None,
                     help="with --merge: the cohort's default law, when it is not the law with "
                          "the smallest loss (needs --default-reason, recorded in the JSON)")
@@ -1212,6 +1253,44 @@ def _scale_overrides(items: list[str]) -> dict[str, float]:
         if not out[name] > 0:
             raise ValueError(f"--scale {item!r}: a scale must be positive")
     return out
+
+
+def _merge(args, out_path: Path) -> int:
+    """``--merge``: one twin JSON from per-law runs, with the default law chosen (and why)."""
+    docs = [json.loads(f.read_text()) for f in args.merge]
+    mismatch = _merge_loss_mismatch({str(f): d for f, d in zip(args.merge, docs, strict=True)})
+    if mismatch:
+        print(f"error: {mismatch}", file=sys.stderr)
+        return 2
+    doc = {**docs[0], "laws": {k: v for d in docs for k, v in d["laws"].items()},
+           "provenance": [d["provenance"] for d in docs],
+           "run_time_s": sum(d["run_time_s"] for d in docs)}
+    loss = {k: v["total_loss_full_path"] for k, v in doc["laws"].items()}
+    by_loss = min(loss, key=loss.get)
+    doc["law_by_loss"] = by_loss
+    loss_text = "the smallest full-path loss (seed 0): " + ", ".join(
+        f"{k} {v:.1f}" for k, v in loss.items())
+    chosen, reason = by_loss, loss_text
+    if args.law_by_acceptance is not None:
+        seeds = tuple(args.law_by_acceptance) or LAW_ACCEPTANCE_SEEDS
+        ramp = _file_ramp(args.merge[0], doc)
+        met = {k: acceptance_met(k, {leg: v["params"] for leg, v in fit["legs"].items()},
+                                 ramp_s=ramp, seeds=seeds)
+               for k, fit in doc["laws"].items()}
+        chosen = law_by_acceptance(met, loss)
+        doc["acceptance_by_law"] = {"seeds": list(seeds), "criteria_met": met}
+        doc["law_by_acceptance"] = chosen
+        reason = (f"the most criteria of issue 17's acceptance met on seeds "
+                  f"{', '.join(map(str, seeds))} (of 13 "
+                  "per seed; seeds that neither select the legs nor report the acceptance): "
+                  + ", ".join(f"{k} {' + '.join(map(str, m))}" for k, m in met.items())
+                  + f"; by {loss_text}")
+    doc["selected_law"] = args.default_law or chosen
+    doc["selected_law_reason"] = args.default_reason or reason
+    _write(out_path, doc)
+    print(f"selected law {doc['selected_law']} (by loss: {by_loss}); wrote {out_path}",
+          file=sys.stderr)
+    return 0
 
 
 def _profile(path: Path, out: Path) -> int:
@@ -1271,6 +1350,8 @@ def _main(ap, args, argv) -> int:
             args.default_law and not args.merge):
         ap.error("--default-law and --default-reason go together, with --merge")
     out_path = args.out or Path(__file__).with_name("data") / "souza2019_twin.json"
+    if args.law_by_acceptance is not None and not args.merge:
+        ap.error("--law-by-acceptance chooses the law of a --merge")
     if args.ramp_s is not None and (args.profile or args.merge):
         ap.error("--ramp-s is for a search or --select; --profile and --merge use the files' own")
     if args.ramp_s is not None and not args.ramp_s > 0:
@@ -1278,24 +1359,7 @@ def _main(ap, args, argv) -> int:
     if args.profile:
         return _profile(args.profile, args.out or args.profile)
     if args.merge:
-        docs = [json.loads(f.read_text()) for f in args.merge]
-        mismatch = _merge_loss_mismatch({str(f): d for f, d in zip(args.merge, docs, strict=True)})
-        if mismatch:
-            print(f"error: {mismatch}", file=sys.stderr)
-            return 2
-        doc = {**docs[0], "laws": {k: v for d in docs for k, v in d["laws"].items()},
-               "provenance": [d["provenance"] for d in docs],
-               "run_time_s": sum(d["run_time_s"] for d in docs)}
-        by_loss = min(doc["laws"], key=lambda k: doc["laws"][k]["total_loss_full_path"])
-        doc["law_by_loss"] = by_loss
-        doc["selected_law"] = args.default_law or by_loss
-        doc["selected_law_reason"] = args.default_reason or (
-            "the smallest full-path loss (seed 0): "
-            + ", ".join(f"{k} {doc['laws'][k]['total_loss_full_path']:.1f}" for k in doc["laws"]))
-        _write(out_path, doc)
-        print(f"selected law {doc['selected_law']} (by loss: {by_loss}); wrote {out_path}",
-              file=sys.stderr)
-        return 0
+        return _merge(args, out_path)
     t_start = time.perf_counter()
     laws = {}
     ramp = twin_ramp_s() if args.ramp_s is None else args.ramp_s

@@ -484,3 +484,58 @@ def test_files_without_a_ramp_or_of_another_ramp_are_named(tmp_path, capsys):
     assert cal.main(["--laws", "isa", "--warm", str(warm), "--legs", "V01_left",
                      "--out", str(out)]) == 2
     assert "calibrated at a start ramp of 4.0 s" in capsys.readouterr().err and not out.exists()
+
+
+def test_law_by_acceptance_counts_criteria_and_breaks_ties_by_the_loss():
+    loss = {"ip": 3.0, "pi": 2.0, "isa": 1.0}
+    assert cal.law_by_acceptance({"ip": [4, 4], "pi": [5, 3], "isa": [6, 8]}, loss) == "isa"
+    assert cal.law_by_acceptance({"ip": [9, 0], "pi": [5, 3], "isa": [6, 2]}, loss) == "ip"
+    assert cal.law_by_acceptance({"ip": [4, 4], "pi": [5, 3], "isa": [1, 1]}, loss) == "pi"
+
+
+def test_merge_chooses_the_law_by_the_acceptance_on_its_own_seeds(tmp_path, monkeypatch, capsys):
+    loss = {"scales": dict(cal.SCALES), "miss_penalty": cal.MISS_PENALTY}
+    a, b = tmp_path / "isa.json", tmp_path / "pi.json"
+    a.write_text(json.dumps(_law_doc("isa", loss, 10.0, ramp_s=2.0)))
+    b.write_text(json.dumps(_law_doc("pi", loss, 9.0, ramp_s=2.0)))  # pi has the smaller loss
+    calls = []
+
+    def met(law, _legs, *, ramp_s, seeds):
+        calls.append((law, ramp_s, tuple(seeds)))
+        return {"isa": [7, 8], "pi": [4, 4]}[law]
+
+    monkeypatch.setattr(cal, "acceptance_met", met)
+    out = tmp_path / "twin.json"
+    assert cal.main(["--merge", str(a), str(b), "--law-by-acceptance", "--out", str(out)]) == 0
+    assert calls == [("isa", 2.0, cal.LAW_ACCEPTANCE_SEEDS), ("pi", 2.0, cal.LAW_ACCEPTANCE_SEEDS)]
+    doc = json.loads(out.read_text())
+    assert doc["law_by_loss"] == "pi" and doc["law_by_acceptance"] == "isa"
+    assert doc["selected_law"] == "isa" and doc["acceptance_by_law"]["criteria_met"]["pi"] == [4, 4]
+    assert "isa 7 + 8, pi 4 + 4" in doc["selected_law_reason"]
+    assert "pi 9.0" in doc["selected_law_reason"]  # the loss's ranking is kept beside it
+    calls.clear()
+    assert cal.main(["--merge", str(a), str(b), "--law-by-acceptance", "6", "--out", str(out)]) == 0
+    assert {c[2] for c in calls} == {(6,)}
+    with pytest.raises(SystemExit):
+        cal.main(["--laws", "isa", "--law-by-acceptance", "--out", str(out)])
+    capsys.readouterr()
+
+
+def test_acceptance_met_counts_the_twins_criteria_without_the_generation(monkeypatch):
+    from pipeline.simulate import acceptance, cohorts
+    from pipeline.simulate.acceptance import Criterion, TwinAcceptance
+
+    seen = []
+
+    def protocol(**kw):
+        seen.append(("protocol", kw["law"], kw["ramp_s"]))
+        return []
+
+    monkeypatch.setattr(cohorts, "souza2019_protocol", protocol)
+    monkeypatch.setattr(cohorts, "write_sessions", lambda _sessions, _root, **kw: seen.append(
+        ("write", kw["seed"])))
+    crit = (Criterion("missed", "", 0, 0, True), Criterion("falling", "", 3, 0, False))
+    monkeypatch.setattr(acceptance, "twin_acceptance",
+                        lambda _root, **kw: TwinAcceptance(crit, seed=kw["seed"]))
+    assert cal.acceptance_met("pi", {}, ramp_s=2.5, seeds=(4, 5)) == [1, 1]
+    assert seen == [("protocol", "pi", 2.5), ("write", 4), ("protocol", "pi", 2.5), ("write", 5)]
