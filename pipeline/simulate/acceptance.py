@@ -173,18 +173,12 @@ def _not_rising(tests, twin, source) -> tuple[int, ...]:
 
 def _closed_loop_logs(root) -> dict[int, tuple]:
     """Source test -> (controller log, truth.json trial) of every closed-loop trial of a cohort."""
-    from pipeline.ingest.controller_log import read_controller_log
-    from pipeline.session import discover_sessions, read_manifest
+    from pipeline.session import discover_sessions
+    from pipeline.simulate.calibrate import closed_loop_logs
 
     out = {}
     for folder in discover_sessions(root):
-        manifest = read_manifest(folder)
-        truth = {t["id"]: t for t in
-                 json.loads((folder / "truth.json").read_text(encoding="utf-8"))["trials"]}
-        for trial in manifest.trials:
-            if trial.kind == "closed_loop":
-                log = read_controller_log(trial.log, manifest.log_format, manifest.goniometer)
-                out[truth[trial.id]["source_test"]] = (log, truth[trial.id])
+        out.update(closed_loop_logs(folder))
     return out
 
 
@@ -260,18 +254,11 @@ def metric_agreement(twin, source, *, resamples: int = BOOTSTRAP_RESAMPLES,
 
 def correlation_diffs(root) -> np.ndarray:
     """|r_twin - r_source| of each pair of ``souza2019_correlations.csv``, on the recorded logs."""
-    from pipeline.analysis.correlation import trial_correlation
-    from pipeline.session import discover_sessions
-    from pipeline.simulate.calibrate import recorded_series, source_pairs
+    from pipeline.simulate.calibrate import cohort_correlations, source_pairs
 
-    series = {}
-    for f in discover_sessions(root):
-        series.update(recorded_series(f))
-    diffs = []
-    for a, b, r_source in source_pairs():
-        r = trial_correlation(*series[a], *series[b]).r
-        diffs.append(abs((math.nan if r is None else r) - r_source))
-    return np.array(diffs)
+    r_twin = cohort_correlations(root)
+    return np.array([abs((math.nan if r_twin[a, b] is None else r_twin[a, b]) - r_source)
+                     for a, b, r_source in source_pairs()])
 
 
 def metric_criteria(source: dict[int, dict], twin: dict[int, dict], *,

@@ -61,7 +61,8 @@ from pipeline.simulate.twin import TWIN_FIXED, TWIN_PARAMS, leg_key, twin_leg, t
 
 __all__ = ["SourceTrial", "source_trials", "source_pairs", "surrogate_run", "surrogate_metrics",
            "trial_loss", "pair_loss", "loop_decay_per_s", "loop_penalty", "calibrate",
-           "full_path_loss", "parameter_profiles", "profile_interval", "hold_torque_nm",
+           "full_path_loss", "closed_loop_logs", "recorded_series", "cohort_correlations",
+           "parameter_profiles", "profile_interval", "hold_torque_nm",
            "m_max_floor_nm", "acceptance_met", "law_by_acceptance", "LAW_ACCEPTANCE_SEEDS",
            "SCALES", "BOUNDS", "main"]
 
@@ -1002,29 +1003,51 @@ def _json(v: float):
     return None if not math.isfinite(float(v)) else round(float(v), 4)
 
 
-def recorded_series(folder: Path) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-    """Source test -> (onset-relative times, recorded angle above baseline) of a session folder.
+def closed_loop_logs(folder: Path) -> dict[int, tuple]:
+    """Source test -> (controller log, truth.json trial) of a session folder's closed-loop trials.
 
-    The angle as the log holds it (noise, quantisation and slips included), read with the
-    project's own reader; baseline = median over the 0.5 s before onset, as
-    :func:`pipeline.analysis.metrics.response_metrics` takes it.
+    The log as the project's own reader reads it (:func:`pipeline.ingest.controller_log.read_controller_log`).
     """
     from pipeline.ingest.controller_log import read_controller_log
     from pipeline.session import read_manifest
 
     manifest = read_manifest(folder)
-    truth = {t["id"]: t for t in json.loads((folder / "truth.json").read_text())["trials"]}
+    truth = {t["id"]: t for t in
+             json.loads((Path(folder) / "truth.json").read_text(encoding="utf-8"))["trials"]}
+    return {truth[trial.id]["source_test"]:
+            (read_controller_log(trial.log, manifest.log_format, manifest.goniometer),
+             truth[trial.id])
+            for trial in manifest.trials if trial.kind == "closed_loop"}
+
+
+def recorded_series(folder: Path) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Source test -> (onset-relative times, recorded angle above baseline) of a session folder.
+
+    The angle as the log holds it (noise, quantisation and slips included); baseline = median
+    over the 0.5 s before onset, as :func:`pipeline.analysis.metrics.response_metrics` takes it.
+    """
     out = {}
-    for trial in manifest.trials:
-        if trial.kind != "closed_loop":
-            continue
-        log = read_controller_log(trial.log, manifest.log_format, manifest.goniometer)
-        t_on = truth[trial.id]["stim_on_s"]
+    for test, (log, tr) in closed_loop_logs(folder).items():
+        t_on = tr["stim_on_s"]
         pre = (log.t_s >= t_on - 0.5) & (log.t_s < t_on)
         keep = log.t_s >= t_on - 1e-9
-        out[truth[trial.id]["source_test"]] = (log.t_s[keep] - t_on,
-                                               log.angle_deg[keep] - np.median(log.angle_deg[pre]))
+        out[test] = (log.t_s[keep] - t_on, log.angle_deg[keep] - np.median(log.angle_deg[pre]))
     return out
+
+
+def cohort_correlations(root) -> dict[tuple[int, int], float | None]:
+    """(test_a, test_b) -> r of each pair of ``souza2019_correlations.csv`` on a cohort's logs.
+
+    :func:`pipeline.analysis.correlation.trial_correlation` of the two recorded series
+    (:func:`recorded_series`); None where it is undefined.
+    """
+    from pipeline.analysis.correlation import trial_correlation
+    from pipeline.session import discover_sessions
+
+    series = {}
+    for folder in discover_sessions(root):
+        series.update(recorded_series(folder))
+    return {(a, b): trial_correlation(*series[a], *series[b]).r for a, b, _r in source_pairs()}
 
 
 def _trial_cols(trials: list[SourceTrial], legs: dict, f0) -> dict:
@@ -1042,16 +1065,15 @@ def full_path_loss(law: str, legs: dict, *, seed: int = 0, ramp_s: float | None 
     ``ramp_s``: the pulse generator's start ramp, s (default the package twin's).
 
     Metrics from truth.json (the noise-free angle; the voltage rise measured on the electrode
-    envelope), correlation factors from the recorded logs (:func:`recorded_series`).
+    envelope), correlation factors from the recorded logs (:func:`cohort_correlations`).
     Returns ``{"legs": {key: loss}, "total": float, "metrics": {test: {...}}, "r": {...}}``.
     """
     import tempfile
 
-    from pipeline.analysis.correlation import trial_correlation
     from pipeline.simulate.cohorts import souza2019_protocol, write_sessions
 
     sessions = souza2019_protocol(law=law, legs=legs, ramp_s=ramp_s)
-    sim, series = {}, {}
+    sim = {}
     with tempfile.TemporaryDirectory() as root:
         for f in write_sessions(sessions, root, seed=seed, cohort="souza2019"):
             for t in json.loads((f / "truth.json").read_text())["trials"]:
@@ -1059,7 +1081,7 @@ def full_path_loss(law: str, legs: dict, *, seed: int = 0, ramp_s: float | None 
                     sim[t["source_test"]] = {**t["metrics"],
                                              "delta_v_measured_vpp": t["measured"]["delta_v_vpp"],
                                              "fatigue_start": t["fatigue_start"]}
-            series.update(recorded_series(f))
+        r_twin = cohort_correlations(root)
     trials = source_trials()
     out = dict.fromkeys(sorted({t.leg for t in trials}), 0.0)
     metrics, rs = {}, {}
@@ -1074,9 +1096,9 @@ def full_path_loss(law: str, legs: dict, *, seed: int = 0, ramp_s: float | None 
                                        {k: np.array(v) for k, v in t.source.items()}))
     by_test = {t.test: t for t in trials}
     for a, b, r in source_pairs():
-        c = trial_correlation(*series[a], *series[b])
-        rs[f"{a}-{b}"] = c.r
-        out[by_test[a].leg] += float(pair_loss(math.nan if c.r is None else c.r, r))
+        rs[f"{a}-{b}"] = r_twin[a, b]
+        out[by_test[a].leg] += float(pair_loss(math.nan if r_twin[a, b] is None else r_twin[a, b],
+                                               r))
     return {"legs": out, "total": float(sum(out.values())), "metrics": metrics, "r": rs}
 
 
