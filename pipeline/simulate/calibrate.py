@@ -1280,10 +1280,7 @@ def _scale_overrides(items: list[str]) -> dict[str, float]:
 def _merge(args, out_path: Path) -> int:
     """``--merge``: one twin JSON from per-law runs, with the default law chosen (and why)."""
     docs = [json.loads(f.read_text()) for f in args.merge]
-    mismatch = _merge_loss_mismatch({str(f): d for f, d in zip(args.merge, docs, strict=True)})
-    if mismatch:
-        print(f"error: {mismatch}", file=sys.stderr)
-        return 2
+    _check_mergeable({str(f): d for f, d in zip(args.merge, docs, strict=True)})
     doc = {**docs[0], "laws": {k: v for d in docs for k, v in d["laws"].items()},
            "provenance": [d["provenance"] for d in docs],
            "run_time_s": sum(d["run_time_s"] for d in docs)}
@@ -1350,20 +1347,20 @@ def _candidates_ramp(candidates: dict[str, dict], ramp_s: float | None) -> float
     return float(next(iter(ramps.values())))
 
 
-def _merge_loss_mismatch(docs: dict[str, dict]) -> str | None:
-    """Name the first loss setting or start ramp in which merged twin JSONs differ (None: agree)."""
+def _check_mergeable(docs: dict[str, dict]) -> None:
+    """Raise ValueError naming the first start ramp or loss setting in which twin JSONs differ."""
     (first_name, first), *rest = docs.items()
     for name, doc in rest:
         if _file_ramp(name, doc) != _file_ramp(first_name, first):
-            return (f"{name} was calibrated at another start ramp than {first_name} "
-                    f"(ramp_s {doc['ramp_s']!r} against {first['ramp_s']!r}); merge runs of one "
-                    "ramp")
+            raise ValueError(f"{name} was calibrated at another start ramp than {first_name} "
+                             f"(ramp_s {doc['ramp_s']!r} against {first['ramp_s']!r}); merge "
+                             "runs of one ramp")
         for key in sorted(set(first["loss"]) | set(doc["loss"])):
             if first["loss"].get(key) != doc["loss"].get(key):
-                return (f"{name} was scored under another loss than {first_name} (loss.{key}: "
-                        f"{doc['loss'].get(key)!r} against {first['loss'].get(key)!r}); "
-                        "re-score it with --select under one loss before merging")
-    return None
+                raise ValueError(
+                    f"{name} was scored under another loss than {first_name} (loss.{key}: "
+                    f"{doc['loss'].get(key)!r} against {first['loss'].get(key)!r}); re-score it "
+                    "with --select under one loss before merging")
 
 
 def _main(ap, args, argv) -> int:
