@@ -87,7 +87,7 @@ __all__ = ["GAIN_RANGE_DEG_PER_VPP", "TAU_RANGE_S", "DELAY_RANGE_S", "FAMILIES",
            "DAMPING_RANGE_NMS", "ZETA_REF_DEG", "COCONTRACTION_VEQ_VPP", "DECAY_E_FOLDS",
            "SETTLE_FACTOR", "SETTLE_ABS_S", "OVERSHOOT_ABS_DEG", "OVERSHOOT_REL",
            "OVERSHOOT_LOWER_BOUND_DEG", "HORIZON_CAP_S", "OSCILLATION_IMAG_TOL", "FIRST_PEAK_DROP",
-           "SETTLING_BAND", "parameter_grid", "shank_modes", "trial_leg", "leg_zoh", "fopdt_zoh",
+           "SETTLING_BAND", "parameter_grid", "shank_modes", "trial_leg", "leg_zoh",
            "closed_loop_poles",
            "slowest_decay_per_s", "step_response", "overshoot_settling", "trial_violations",
            "GainGap", "gain_gap", "LegFeasibility", "leg_feasibility", "cohort_feasibility", "main"]
@@ -294,30 +294,6 @@ def leg_zoh(tau_s, dead_time_s, ts_s: float, zeta=None, wn_rad_s=None):
         num[i], den[i], whole[i] = _zoh_leg(float(t), float(dd), float(ts_s), float(z), float(w))
     at = inverse.reshape(tau.shape)
     return num[at], den[at], whole[at]
-
-
-def fopdt_zoh(tau_s, dead_time_s, ts_s):
-    """Exact zero-order-hold discretisation of ``e^{-D s}/(tau s + 1)`` with a fractional delay.
-
-    :func:`leg_zoh`'s first-order leg in its own names: ``y[k+1] = phi y[k] + g0 u[k-d]
-    + g1 u[k-d-1]``.
-
-    Parameters
-    ----------
-    tau_s, dead_time_s : float or ndarray
-        Time constant and dead time D >= 0, s (broadcast together).
-    ts_s : float
-        Sampling (hold) period, s.
-
-    Returns
-    -------
-    phi, g0, g1 : ndarray
-        Pole and the two input weights of the unit-gain plant (``g0 + g1 = 1 - phi``).
-    d : ndarray of int
-        Whole periods of the dead time.
-    """
-    num, den, d = leg_zoh(tau_s, dead_time_s, ts_s)
-    return -den[..., 1], num[..., 0], num[..., 1], d
 
 
 def closed_loop_poles(gain, tau_s, dead_time_s, ki, kp, ts_s, zeta=None,

@@ -15,9 +15,9 @@ from pipeline.simulate.feasibility import (
     SETTLING_BAND,
     closed_loop_poles,
     cohort_feasibility,
-    fopdt_zoh,
     gain_gap,
     leg_feasibility,
+    leg_zoh,
     main,
     overshoot_settling,
     parameter_grid,
@@ -33,6 +33,12 @@ PLANTS = [(0.5, 0.0, 0.05), (2.0, 0.0325, 0.05), (8.0, 0.1675, 0.05), (1.2, 0.35
 LOOPS = [(0.8, 2.0, 0.0325, 0.05, 3.99, 3.5, "isa"), (0.3, 0.5, 0.1675, 0.05, 1.65, 8.8, "pi"),
          (1.5, 4.0, 0.255, 0.1, 1.78, 2.74, "ip"), (0.2, 1.2, 0.35, 0.1, 1.78, 2.74, "pi"),
          (2.0, 8.0, 0.1, 0.1, 3.99, 3.5, "isa")]
+
+
+def fopdt_zoh(tau, dead, ts):
+    """:func:`leg_zoh`'s first-order leg as ``y[k+1] = phi y[k] + g0 u[k-d] + g1 u[k-d-1]``."""
+    num, den, d = leg_zoh(tau, dead, ts)
+    return -den[..., 1], num[..., 0], num[..., 1], d
 
 
 def _delayed_plant(gain, tau, dead, ts):
