@@ -16,11 +16,12 @@ Each estimate carries a percentile bootstrap interval over trials (over pairs fo
 factors): :data:`BOOTSTRAP_RESAMPLES` resamples, :data:`BOOTSTRAP_LEVEL` coverage, a fixed seed.
 Two conventions the source leaves undefined are measured apart: the EMD at fixed movement-onset
 thresholds (:func:`emd_onset_sensitivity`) and the voltage rise under each reading of "from when
-the target is reached" (:func:`delta_v_reading_sensitivity`).
+the target is reached" (:func:`delta_v_reading_sensitivity`). How closely the twin follows itself
+between seeds (:func:`seed_agreement`) bounds what its own noise takes from those figures.
 
 ``python -m pipeline.simulate.acceptance [--law LAW] [--seeds 0 1] [--twin CANDIDATE.json | --root
-COHORT] [--emd-onset-deg [H ...]] [--delta-v-readings] [--resamples N] [--json OUT]`` writes the
-cohort of each seed in a temporary folder (with the package's legs, or a candidate twin's from
+COHORT] [--emd-onset-deg [H ...]] [--delta-v-readings] [--retest] [--resamples N] [--json OUT]``
+writes the cohort of each seed in a temporary folder (with the package's legs, or a candidate twin's from
 ``calibrate --out``), or measures a written one, and prints the tables (docs/simulation.md, "The
 twin against the source").
 """
@@ -45,7 +46,8 @@ __all__ = ["SOURCE_COLUMNS", "SPEARMAN_TARGET", "MEDIAN_TARGET", "CORRELATION_TA
            "GENERATION_TARGET_S", "BOOTSTRAP_RESAMPLES", "BOOTSTRAP_LEVEL", "EMD_ONSET_GRID_DEG",
            "DELTA_V_READINGS", "Criterion", "emd_onset_sensitivity", "delta_v_reading_sensitivity",
            "TwinAcceptance", "twin_metrics", "metric_agreement", "metric_criteria",
-           "correlation_diffs", "correlation_criterion", "twin_acceptance", "main"]
+           "correlation_diffs", "correlation_criterion", "twin_acceptance", "seed_agreement",
+           "main"]
 
 #: truth.json metric -> column of ``souza2019_tests.csv`` it is compared with.
 SOURCE_COLUMNS = {"emd_s": "emd_s", "ppm_s": "ppm_s", "overshoot_first_peak_deg": "overshoot_deg",
@@ -250,6 +252,48 @@ def metric_agreement(twin, source, *, resamples: int = BOOTSTRAP_RESAMPLES,
     return {"rho": float(rho(every)), "rho_ci": _bootstrap(rho, s.size, rng, resamples, level),
             "median_rel": float(rel(every)),
             "median_rel_ci": _bootstrap(rel, s.size, rng, resamples, level), "n": int(s.size)}
+
+
+def seed_agreement(metrics_by_seed: dict[int, dict[int, dict]],
+                   metrics=tuple(SOURCE_COLUMNS)) -> list[dict]:
+    """How closely the twin follows itself between seeds: the ceiling of its agreement with the source.
+
+    A seed changes the instruments, the stimulator latency and the force fluctuation, never the
+    legs, so the Spearman rho of a metric between two seeds of one twin bounds what noise alone
+    takes from the rho against the source (docs/simulation.md, "The twin's own noise").
+
+    Parameters
+    ----------
+    metrics_by_seed : dict
+        Seed -> :func:`twin_metrics` of that seed's cohort (at least two seeds).
+    metrics : sequence of str
+        The metrics to compare (default: those compared with the source).
+
+    Returns
+    -------
+    list of dict
+        Per metric: ``rho_min`` and ``rho_max`` over every pair of seeds (Spearman over the trials
+        defined in both), ``median_abs_diff`` (median |a - b| over those trials and pairs, in the
+        metric's unit) and ``pairs`` (how many pairs of seeds).
+    """
+    import itertools
+
+    seeds = sorted(metrics_by_seed)
+    if len(seeds) < 2:
+        raise ValueError(f"seed agreement needs at least 2 seeds, got {seeds}")
+    tests = sorted(metrics_by_seed[seeds[0]])
+    rows = []
+    for metric in metrics:
+        rhos, diffs = [], []
+        for a, b in itertools.combinations(seeds, 2):
+            x = np.array([metrics_by_seed[a][t][metric] for t in tests], dtype=float)
+            y = np.array([metrics_by_seed[b][t][metric] for t in tests], dtype=float)
+            both = np.isfinite(x) & np.isfinite(y)
+            rhos.append(float(spearmanr(x[both], y[both])[0]))
+            diffs.extend(np.abs(x[both] - y[both]))
+        rows.append({"metric": metric, "rho_min": min(rhos), "rho_max": max(rhos),
+                     "median_abs_diff": float(np.median(diffs)), "pairs": len(rhos)})
+    return rows
 
 
 def correlation_diffs(root) -> np.ndarray:
@@ -486,6 +530,9 @@ def main(argv=None) -> int:
     ap.add_argument("--delta-v-readings", action="store_true",
                     help="also the voltage rise's agreement under each reading of the source's "
                          "definition (delta_v_reading_sensitivity)")
+    ap.add_argument("--retest", action="store_true",
+                    help="also the twin against itself: each metric's Spearman between every two "
+                         "of --seeds (seed_agreement; at least two seeds, not with --root)")
     ap.add_argument("--resamples", type=int, default=BOOTSTRAP_RESAMPLES,
                     help=f"bootstrap resamples of every interval (default {BOOTSTRAP_RESAMPLES})")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
@@ -494,6 +541,8 @@ def main(argv=None) -> int:
         ap.error(f"--resamples must be at least 1, got {args.resamples}")
     if args.twin is not None and args.root is not None:
         ap.error("--twin writes cohorts, --root measures a written one: give one of them")
+    if args.retest and (args.root is not None or len(set(args.seeds)) < 2):
+        ap.error("--retest compares the cohorts of two or more --seeds; it cannot use --root")
     try:
         candidate = None if args.twin is None else _candidate_legs(args.twin, args.law)
     except (OSError, ValueError, KeyError) as exc:
@@ -502,7 +551,7 @@ def main(argv=None) -> int:
     law = args.law or (twin_default_law() if candidate is None else candidate[0])
     onset = (None if args.emd_onset_deg is None
              else tuple(args.emd_onset_deg) or EMD_ONSET_GRID_DEG)
-    results = []
+    results, by_seed = [], {}
     try:
         if args.root is not None:
             results.append(_measure(args.root, f"{args.root}", args.law, None, None, onset,
@@ -521,6 +570,10 @@ def main(argv=None) -> int:
                 results.append(_measure(root, f"{name}, law {law}, seed {seed}", law,
                                         seed, gen, onset, args.delta_v_readings,
                                         args.resamples))
+                if args.retest:
+                    by_seed[seed] = twin_metrics(root)
+        if args.retest:
+            results.append({"seed_agreement": _print_seed_agreement(by_seed)})
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -540,6 +593,18 @@ def _candidate_legs(path: Path, law: str | None) -> tuple[str, dict, float]:
     if law not in doc["laws"]:
         raise ValueError(f"no legs for law {law!r}; the file has {sorted(doc['laws'])}")
     return law, {k: v["params"] for k, v in doc["laws"][law]["legs"].items()}, float(doc["ramp_s"])
+
+
+def _print_seed_agreement(by_seed: dict) -> list[dict]:
+    """Print :func:`seed_agreement`'s table; return its rows."""
+    rows = seed_agreement(by_seed)
+    print(f"## The twin against itself, seeds {' '.join(map(str, sorted(by_seed)))}\n")
+    print("| metric | Spearman between seeds (min .. max) | median abs. difference |\n|---|---|---|")
+    for r in rows:
+        print(f"| {r['metric']} | {r['rho_min']:.3f} .. {r['rho_max']:.3f} | "
+              f"{r['median_abs_diff']:.3g} |")
+    print()
+    return rows
 
 
 def _agreement_cells(r: dict) -> str:

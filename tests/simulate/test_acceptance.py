@@ -177,3 +177,41 @@ def test_candidate_twin_is_read_as_the_package_reads_its_own(tmp_path, capsys):
     assert main(["--twin", str(tmp_path / "absent.json")]) == 2
     with pytest.raises(SystemExit):
         main(["--twin", str(shipped), "--root", str(tmp_path)])
+
+
+def test_seed_agreement_is_scipy_spearman_between_every_two_seeds():
+    from pipeline.simulate.acceptance import seed_agreement
+
+    rng = np.random.default_rng(3)
+    base = _twin_equal_to(_source())
+    tests = sorted(base)
+    noisy = {s: {t: {m: (None if v is None else v + rng.normal(0, 0.3))
+                     for m, v in base[t].items()} for t in tests} for s in (0, 1, 2)}
+    noisy[2][tests[0]]["emd_s"] = None  # undefined in one seed: that pair skips the trial
+    rows = {r["metric"]: r for r in seed_agreement(noisy)}
+    assert set(rows) == set(SOURCE_COLUMNS) and all(r["pairs"] == 3 for r in rows.values())
+
+    def pair(a, b, m):
+        x = np.array([noisy[a][t][m] for t in tests], float)
+        y = np.array([noisy[b][t][m] for t in tests], float)
+        ok = np.isfinite(x) & np.isfinite(y)
+        return spearmanr(x[ok], y[ok])[0], np.abs(x[ok] - y[ok])
+
+    for m, r in rows.items():
+        got = [pair(a, b, m) for a, b in ((0, 1), (0, 2), (1, 2))]
+        assert r["rho_min"] == pytest.approx(min(g[0] for g in got), abs=1e-12)
+        assert r["rho_max"] == pytest.approx(max(g[0] for g in got), abs=1e-12)
+        assert r["median_abs_diff"] == pytest.approx(np.median(np.concatenate([g[1] for g in got])))
+    same = seed_agreement({0: base, 1: base})
+    assert all(r["rho_min"] == pytest.approx(1.0) and r["median_abs_diff"] == 0 for r in same)
+    with pytest.raises(ValueError, match="at least 2 seeds"):
+        seed_agreement({0: base})
+
+
+def test_retest_needs_two_written_seeds():
+    from pipeline.simulate.acceptance import main
+
+    for argv in (["--retest", "--seeds", "0"], ["--retest", "--seeds", "3", "3"],
+                 ["--retest", "--root", "."]):
+        with pytest.raises(SystemExit):
+            main(argv)
