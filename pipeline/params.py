@@ -184,7 +184,12 @@ class SlipsParams:
     window_rows: int = param(8, ge=2)
     """Rows fitted on each side of a boundary."""
     z_min: float = param(10.0, gt=0)
-    """Minimum |step| / sd(step)."""
+    """Minimum |step| / sd(step) where the leg moves."""
+    z_min_still: float = param(6.0, gt=0)
+    """Minimum |step| / sd(step) where the leg is still (both side lines slower than
+    still_deg_s)."""
+    still_deg_s: float = param(3.0, ge=0)
+    """Speed of both side lines below which the leg counts as still, deg/s."""
     min_step_deg: float = param(0.5, ge=0)
     """Minimum |step|, degrees."""
     fit_rms_factor: float = param(2.6, gt=0)
@@ -193,6 +198,11 @@ class SlipsParams:
     """Lower bound on the measurement noise variance r, deg^2."""
     degree: int = param(1, ge=0, le=5)
     """Degree of the polynomial fitted on each side."""
+    noise_source: str = param("residual", choices=("residual", "smoother"))
+    """Where the measurement noise variance r comes from: residual (the median residual of the
+    record's own side fits) or smoother (the smoother's R, from the baseline rows)."""
+    noise_quantile: float = param(0.25, gt=0, lt=1)
+    """Quantile of the side fits' residual variances that noise_source residual reads."""
 
 
 @dataclass(frozen=True)
