@@ -199,8 +199,9 @@ class SlipsParams:
     degree: int = param(1, ge=0, le=5)
     """Degree of the polynomial fitted on each side."""
     noise_source: str = param("residual", choices=("residual", "smoother"))
-    """Where the measurement noise variance r comes from: residual (the median residual of the
-    record's own side fits) or smoother (the smoother's R, from the baseline rows)."""
+    """Where the measurement noise variance r comes from: residual (a low quantile,
+    noise_quantile, of the residual variances of the record's own side fits, scaled to the noise
+    variance) or smoother (the smoother's R, from the baseline rows)."""
     noise_quantile: float = param(0.25, gt=0, lt=1)
     """Quantile of the side fits' residual variances that noise_source residual reads."""
 

@@ -183,7 +183,7 @@ def detect_slips(t_s, angle_deg, *, smoothed=None, r_deg2: float | None = None,
         rise and the fall, where a line misses the change of acceleration).
     z_min_still : float
         Minimum ``|step| / sd(step)`` where the leg is still (default 6). There the score is
-        noise over its sd: one boundary in a million exceeds 4.9, and a residual ``r`` as low
+        noise over its sd: one boundary in a million exceeds 4.9, and a residual ``r`` as low,
         as the twin's lowest (0.65 of the true variance) raises a score by 1.24, to 6.1.
         Slip-free twin trials score at most 4.9 at still boundaries (seeds 0-5).
     still_deg_s : float
@@ -200,9 +200,13 @@ def detect_slips(t_s, angle_deg, *, smoothed=None, r_deg2: float | None = None,
         Degree of the polynomial fitted on each side (default 1, a line: on souza2019 a
         quadratic's larger extrapolation variance lost more slips than its smaller bias saved).
     noise_source : {"residual", "smoother"}
-        Where ``r`` comes from when ``r_deg2`` is None (default "residual": the median residual
-        of this record's windows, :func:`residual_noise`; "smoother": ``smoothed.r``, estimated
-        from the baseline rows).
+        Where ``r`` comes from when ``r_deg2`` is None (default "residual": the
+        ``noise_quantile`` quantile of this record's windows' residual variances, scaled to the
+        noise variance, :func:`residual_noise`; "smoother": ``smoothed.r``, estimated from the
+        baseline rows).
+    noise_quantile : float
+        Quantile of the windows' residual variances that "residual" reads (default 0.25: low,
+        so that the windows a movement curves raise it little: module docstring).
 
     Returns
     -------
