@@ -72,6 +72,8 @@ def test_short_record_and_bad_input():
     assert detect_slips(np.arange(10) * DT, np.zeros(10)) == ()
     with pytest.raises(ValueError, match="same length"):
         detect_slips(np.arange(10.0), np.zeros(9))
+    with pytest.raises(ValueError, match="more than degree"):  # 2 rows of residual left: 4 > 3
+        detect_slips(np.arange(40) * DT, np.zeros(40), window_rows=4, degree=3)
     with pytest.raises(ValueError, match="sign"):
         Slip(time_s=1.0, step_deg=1.0, score=-3.0)
     with pytest.raises(dataclasses.FrozenInstanceError):
@@ -177,6 +179,30 @@ def test_noise_source_is_chosen_not_fallen_back_to(rng):
     assert len(detect_slips(t, y)) == 1
     # An explicit r wins over the source: four times the noise variance halves the score.
     assert detect_slips(t, y, r_deg2=4 * NOISE_SD ** 2, noise_source="smoother") == ()
+
+
+def test_score_reads_r_from_the_chosen_source_and_quantile(rng):
+    """A found slip's score is its step over sqrt(r (|h_before|^2 + |h_after|^2)), with r the
+    ``noise_quantile`` residual estimate of the record's windows (6 dof for 8-row lines), or
+    the smoother's R with ``noise_source="smoother"``."""
+    from pipeline.analysis.slips import _fit_rms, _side_fit
+
+    t = np.arange(0.0, 12.0, DT)
+    y = _response(t) + rng.normal(0.0, NOISE_SD, t.size)
+    y[140:] += 1.5  # 15 sd in the slow part
+    h, basis = _side_fit(8, 1)
+    rms = _fit_rms(y, basis)
+
+    def implied_r(**kw):
+        (slip,) = detect_slips(t, y, **kw)
+        return (slip.step_deg / slip.score) ** 2 / (2 * np.sum(h ** 2))
+
+    for q in (0.25, 0.6):
+        assert implied_r(noise_quantile=q) == pytest.approx(residual_noise(rms, 6, q), rel=1e-9)
+    assert residual_noise(rms, 6, 0.6) > 1.1 * residual_noise(rms, 6, 0.25)  # the rise counts
+    smoothed = smooth_angle(t, y, baseline_window=(0.0, 1.0), quantisation_deg=0.0)
+    assert implied_r(noise_source="smoother", smoothed=smoothed) == pytest.approx(
+        max(smoothed.r, DEFAULT_SLIP_PARAMS["r_floor_deg2"]), rel=1e-9)
 
 
 def _example_trials(example_dir):
