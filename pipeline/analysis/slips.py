@@ -124,9 +124,19 @@ def residual_noise(rms: np.ndarray, dof: int, quantile: float = 0.25) -> float:
         every ``rms^2`` is ``r chi2_dof / dof``, so this is ``r``. Windows that a movement
         curves only raise their own ``rms``: with a share ``c < 1 - q`` of them curved the
         estimate is at most ``chi2_dof.ppf(q / (1 - c)) / chi2_dof.ppf(q)`` times ``r``.
+
+    Raises
+    ------
+    ValueError
+        No windows, ``dof`` below 1 or ``quantile`` outside (0, 1) (the scale would be NaN,
+        infinite or zero).
     """
     from scipy.stats import chi2
 
+    rms = np.asarray(rms, dtype=float)
+    if rms.size == 0 or dof < 1 or not 0.0 < quantile < 1.0:
+        raise ValueError(f"residual_noise needs windows, dof >= 1 and 0 < quantile < 1; got "
+                         f"{rms.size} windows, dof {dof}, quantile {quantile}")
     return float(np.quantile(rms ** 2, quantile) / (chi2.ppf(quantile, dof) / dof))
 
 

@@ -166,6 +166,10 @@ def test_residual_noise_against_the_chi_square_closed_form():
     assert expected == pytest.approx(0.0747, abs=0.001)
     assert residual_noise(_fit_rms(curving, basis), 6) == pytest.approx(expected, rel=0.12)
     assert residual_noise(_fit_rms(curving, basis), 6, 0.5) > 1.0
+    for rms, dof, q in ((np.ones(5), 0, 0.25), (np.ones(5), 6, 0.0), (np.ones(5), 6, 1.0),
+                        (np.ones(0), 6, 0.25)):
+        with pytest.raises(ValueError, match="residual_noise needs"):
+            residual_noise(rms, dof, q)
 
 
 def test_noise_source_is_chosen_not_fallen_back_to(rng):
