@@ -256,11 +256,15 @@ def metric_agreement(twin, source, *, resamples: int = BOOTSTRAP_RESAMPLES,
 
 def seed_agreement(metrics_by_seed: dict[int, dict[int, dict]],
                    metrics=tuple(SOURCE_COLUMNS)) -> list[dict]:
-    """How closely the twin follows itself between seeds: the ceiling of its agreement with the source.
+    """How closely the twin follows itself between seeds: its retest reliability, per metric.
 
-    A seed changes the instruments, the stimulator latency and the force fluctuation, never the
-    legs, so the Spearman rho of a metric between two seeds of one twin bounds what noise alone
-    takes from the rho against the source (docs/simulation.md, "The twin's own noise").
+    A seed changes the instruments (the goniometer's noise, mount and slips, the electrodes' skin
+    scale, the scope's noise), the stimulator latency and the force fluctuation, never the legs.
+    The Spearman rho of a metric between two seeds is its reliability ``rho_tt``; by Spearman's
+    attenuation the rho against the source is at most about ``sqrt(rho_tt rho_tt_source)``, so
+    the twin's own noise alone caps it at ``sqrt(rho_tt)`` (a noiseless source), and at
+    ``rho_tt`` if the source is as noisy as the twin (docs/simulation.md, "The twin's own
+    noise").
 
     Parameters
     ----------
@@ -273,8 +277,9 @@ def seed_agreement(metrics_by_seed: dict[int, dict[int, dict]],
     -------
     list of dict
         Per metric: ``rho_min`` and ``rho_max`` over every pair of seeds (Spearman over the trials
-        defined in both), ``median_abs_diff`` (median |a - b| over those trials and pairs, in the
-        metric's unit) and ``pairs`` (how many pairs of seeds).
+        defined in both; NaN when a pair's rho is undefined, fewer than two trials or no spread),
+        ``median_abs_diff`` (median |a - b| over those trials and pairs, in the metric's unit)
+        and ``pairs`` (how many pairs of seeds).
     """
     import itertools
 
@@ -291,7 +296,9 @@ def seed_agreement(metrics_by_seed: dict[int, dict[int, dict]],
             both = np.isfinite(x) & np.isfinite(y)
             rhos.append(float(spearmanr(x[both], y[both])[0]))
             diffs.extend(np.abs(x[both] - y[both]))
-        rows.append({"metric": metric, "rho_min": min(rhos), "rho_max": max(rhos),
+        # np.min, not min: a NaN rho must show, whatever the order of the pairs.
+        rows.append({"metric": metric, "rho_min": float(np.min(rhos)),
+                     "rho_max": float(np.max(rhos)),
                      "median_abs_diff": float(np.median(diffs)), "pairs": len(rhos)})
     return rows
 

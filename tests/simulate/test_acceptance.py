@@ -215,3 +215,52 @@ def test_retest_needs_two_written_seeds():
                  ["--retest", "--root", "."]):
         with pytest.raises(SystemExit):
             main(argv)
+
+
+@pytest.mark.filterwarnings("ignore::scipy.stats.ConstantInputWarning")
+def test_seed_agreement_shows_an_undefined_pair_whatever_its_order():
+    """A metric constant in one seed has no rho with it: rho_min and rho_max are NaN, not the
+    other pairs' (Python's min would return the first pair's rho when the NaN comes later)."""
+    from pipeline.simulate.acceptance import seed_agreement
+
+    rng = np.random.default_rng(5)
+    base = _twin_equal_to(_source())
+    noisy = {s: {t: {m: (None if v is None else v + rng.normal(0, 0.3))
+                     for m, v in row.items()} for t, row in base.items()} for s in (0, 1, 2)}
+    for row in noisy[2].values():
+        row["emd_s"] = 1.0
+    rows = {r["metric"]: r for r in seed_agreement(noisy)}
+    assert math.isnan(rows["emd_s"]["rho_min"]) and math.isnan(rows["emd_s"]["rho_max"])
+    assert all(math.isfinite(r["rho_min"]) for m, r in rows.items() if m != "emd_s")
+
+
+def test_retest_measures_every_written_seed(monkeypatch, tmp_path, capsys):
+    """main --retest hands seed_agreement each seed's twin_metrics and prints and writes its rows
+    (the cohorts' writing and measuring stubbed: only the wiring is under test)."""
+    import pipeline.simulate
+    from pipeline.simulate import acceptance
+
+    rng = np.random.default_rng(9)
+    base = _twin_equal_to(_source())
+    seen = []
+
+    def metrics(root):
+        seen.append(root)
+        return {t: {m: (None if v is None else v + rng.normal(0, 0.3)) for m, v in row.items()}
+                for t, row in base.items()}
+
+    def measure(_root, title, *_rest):
+        return {"title": title}
+
+    monkeypatch.setattr(pipeline.simulate, "simulate_cohort", lambda *_a, **_k: [])
+    monkeypatch.setattr(acceptance, "_measure", measure)
+    monkeypatch.setattr(acceptance, "twin_metrics", metrics)
+    out = tmp_path / "retest.json"
+    assert acceptance.main(["--seeds", "4", "7", "--retest", "--json", str(out)]) == 0
+    assert len(seen) == 2
+    (agreement,) = [r["seed_agreement"] for r in json.loads(out.read_text()) if "seed_agreement" in r]
+    assert [r["metric"] for r in agreement] == list(SOURCE_COLUMNS)
+    assert all(r["pairs"] == 1 and 0.5 < r["rho_min"] <= 1 for r in agreement)
+    printed = capsys.readouterr().out
+    assert "The twin against itself, seeds 4 7" in printed
+    assert all(f"| {m} |" in printed for m in SOURCE_COLUMNS)
