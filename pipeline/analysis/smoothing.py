@@ -363,13 +363,33 @@ def estimate_measurement_noise(
 ) -> tuple[float, str]:
     """Measurement-noise variance R of a goniometer angle, deg^2.
 
-    ``R = var(angle over baseline_window) + quantisation_deg**2 / 12`` (sample variance, ddof=1)
-    when the window ``(start_s, end_s)`` (half-open ``[start, end)``) holds at least 3 finite
-    samples. Otherwise the noise is estimated from the whole record by the robust
+    ``R = max(var(angle over baseline_window), quantisation_deg**2 / 12)`` (sample variance,
+    ddof=1) when the window ``(start_s, end_s)`` (half-open ``[start, end)``) holds at least 3
+    finite samples. Otherwise the noise is estimated from the whole record by the robust
     second-difference estimator ``(1.4826 MAD(diff(angle, 2)))**2 / 6`` (white noise of variance
-    s2 gives second differences of variance 6 s2; a smooth movement barely contributes), plus the
-    same quantisation term. The result is floored at ``r_min_deg2`` so that noise-free records
-    still give a proper filter.
+    s2 gives second differences of variance 6 s2; a smooth movement barely contributes), with the
+    same floor ``quantisation_deg**2 / 12``. The result is floored at ``r_min_deg2`` so that
+    noise-free records still give a proper filter.
+
+    Why a floor and not a sum: R is the variance of the recorded angle's error, quantised reading
+    minus true angle. Over a trial the true angle moves through the counts, and the error of
+    ``Q(theta + n)`` (``n`` white noise of SD ``sigma``) then has variance
+    ``sigma**2 + step**2 / 12`` whatever ``sigma`` (Widrow: with ``theta`` uniform over a count,
+    the rounding error is uniform and independent of the noise). A record whose noise dithers the
+    ADC (``sigma`` above ~0.3 count, the goniometers here 0.3-1 count) already holds the
+    quantisation in its sample variance: over a still baseline at one ``theta``,
+    ``E var = sigma**2 + step**2 / 12 - E[b(theta)**2]``, the last term (the rounding's mean
+    ``b`` at that offset, mean square ``sum_k step**2 exp(-4 pi**2 k**2 sigma**2 / step**2) /
+    (2 pi**2 k**2)``) 0.1 % of R at 0.38 count. Adding ``step**2 / 12`` again counted it twice.
+    Only where the noise does not dither (every sample on one count, variance 0) does the record
+    miss it, and then ``step**2 / 12`` is the error's variance. Monte-Carlo check (200 000 still
+    10-sample baselines, ``theta`` uniform over a count; tests/analysis/test_smoothing.py): the
+    mean of ``var + step**2 / 12`` overstated the true error variance by +49, +59, +47, +37, +20,
+    +8 and +1 % at ``sigma`` = 0.1, 0.2, 0.3, 0.38, 0.57, 1 and 3 counts, this floor by +22,
+    +18, +6, +1.8, +0.1, 0 and 0 % (at and below 0.3 count a baseline at one offset cannot tell
+    the noise from the rounding and the floor keeps the larger). The second differences of a
+    quantised record take values on the count lattice, so below ~1 count their MAD is coarse
+    (one or two counts) whichever rule; see docs/ACCURACY.md.
 
     Returns
     -------
@@ -379,17 +399,17 @@ def estimate_measurement_noise(
     """
     t = np.asarray(t_s, dtype=float)
     y = np.asarray(angle_deg, dtype=float)
-    quant = quantisation_deg**2 / 12.0
+    floor = max(quantisation_deg**2 / 12.0, r_min_deg2)
     if baseline_window is not None:
         lo, hi = baseline_window
         sel = (t >= lo) & (t < hi) & np.isfinite(y)
         if np.count_nonzero(sel) >= 3:
-            return max(float(np.var(y[sel], ddof=1)) + quant, r_min_deg2), "baseline"
+            return max(float(np.var(y[sel], ddof=1)), floor), "baseline"
     d2 = np.diff(y[np.isfinite(y)], 2)
     if d2.size == 0:
-        return max(quant, r_min_deg2), "second_difference"
+        return floor, "second_difference"
     mad = float(np.median(np.abs(d2 - np.median(d2))))
-    return max((1.4826 * mad) ** 2 / 6.0 + quant, r_min_deg2), "second_difference"
+    return max((1.4826 * mad) ** 2 / 6.0, floor), "second_difference"
 
 
 def _missing_runs(t: np.ndarray, measured: np.ndarray) -> tuple[tuple[float, float], ...]:
@@ -470,7 +490,9 @@ def smooth_angle(
         maximiser of the innovations log-likelihood, found by a bounded scalar search over
         ``log q`` (``scipy.optimize.minimize_scalar``, tolerance ``q_xatol`` in ``log q``).
     quantisation_deg : float
-        ADC quantisation step, degrees; adds ``step**2 / 12`` to the estimated R.
+        ADC quantisation step, degrees; the estimated R is at least ``step**2 / 12`` (the
+        rounding error's variance, which a record whose noise dithers the ADC already holds:
+        :func:`estimate_measurement_noise`).
     baseline_window : (float, float), optional
         Pre-stimulus window ``[start_s, end_s)`` whose variance estimates R.
     method : {"auto", "fast", "reference"}

@@ -142,14 +142,19 @@ def test_smoothing_reduces_noise_and_estimates_velocity():
     assert np.sqrt(np.mean((sm.velocity[core] - true_velocity[core]) ** 2)) < 1.5
 
 
-def test_measurement_noise_from_baseline_plus_quantisation():
+def test_measurement_noise_from_baseline_floored_at_quantisation():
     rng = np.random.default_rng(2)
     t = np.arange(400) * 0.1
     y = 5.0 + rng.normal(0, 0.3, 400)
     y[200:] += 20.0
     r, source = estimate_measurement_noise(t, y, baseline_window=(0.0, 20.0), quantisation_deg=0.35)
     assert source == "baseline"
-    assert r == pytest.approx(np.var(y[:200], ddof=1) + 0.35**2 / 12, rel=1e-12)
+    # 0.3 deg of noise against a 0.35 deg step: the variance is above step^2 / 12 and is R.
+    assert r == pytest.approx(np.var(y[:200], ddof=1), rel=1e-12)
+    # A baseline on one count (variance 0) gets the rounding's variance.
+    r1, _ = estimate_measurement_noise(t, np.full(400, 5.25), baseline_window=(0.0, 20.0),
+                                       quantisation_deg=0.35)
+    assert r1 == pytest.approx(0.35**2 / 12, rel=1e-12)
     # No window: robust second differences ignore the step and find the white-noise level.
     r2, source2 = estimate_measurement_noise(t, y)
     assert source2 == "second_difference"
@@ -161,6 +166,83 @@ def test_measurement_noise_from_baseline_plus_quantisation():
         1e-6,
         "second_difference",
     )
+
+
+def _still_baselines(sigma_counts, n_windows=20_000, n_samples=10, step=0.264, seed=0):
+    """Still, quantised baselines: each at its own true angle (uniform over a count) + noise.
+
+    Returns (true angles (n_windows, 1), quantised readings (n_windows, n_samples)), degrees;
+    10 samples as the analysis' 0.5 s baseline of a 50 ms log, the twin's 0.264 deg a count.
+    """
+    rng = np.random.default_rng(seed)
+    theta = 30.0 + rng.uniform(0.0, step, (n_windows, 1))
+    noise = rng.normal(0.0, sigma_counts * step, (n_windows, n_samples))
+    return theta, step * np.round((theta + noise) / step)
+
+
+def _baseline_estimates(readings, step):
+    t = 0.05 * np.arange(readings.shape[1])
+    return np.array([estimate_measurement_noise(t, y, baseline_window=(0.0, 1.0),
+                                                quantisation_deg=step)[0] for y in readings])
+
+
+@pytest.mark.parametrize("sigma_counts", [0.5, 0.57, 1.0, 3.0])
+def test_baseline_noise_is_the_quantised_error_variance_once_dithered(sigma_counts):
+    # The known answer: the variance of reading minus true angle, by Monte Carlo over the same
+    # draws, which is Widrow's sigma^2 + step^2 / 12 for a true angle uniform over a count.
+    # Counting the step twice (var + step^2 / 12, the rule before) overstated it by +25, +20,
+    # +7.7 and +0.9 %: beyond 4 standard errors (2.6 %) of the first three.
+    step = 0.264
+    theta, y = _still_baselines(sigma_counts, n_windows=10_000, step=step)
+    err2 = (y - theta) ** 2
+    truth = float(np.mean(err2))
+    widrow = (sigma_counts * step) ** 2 + step**2 / 12
+    assert truth == pytest.approx(widrow, abs=4 * np.std(err2) / np.sqrt(err2.size))
+    r = _baseline_estimates(y, step)
+    se = np.hypot(np.std(r) / np.sqrt(r.size), np.std(err2) / np.sqrt(err2.size))
+    assert abs(np.mean(r) - truth) < 4 * se
+
+
+def test_baseline_noise_at_a_third_of_a_count():
+    # 0.38 count (V06/2019-05-03_left's goniometer in seed 3, docs/ACCURACY.md): a still baseline at one offset holds the quantisation
+    # less the square of the rounding's mean there (0.07 % of R), and the floor at step^2 / 12
+    # lifts the windows that read low: +1.8 % in the mean (Monte Carlo, 200 000 windows), 0.31 %
+    # its standard error here. Counting the step twice gave +37 %.
+    step = 0.264
+    theta, y = _still_baselines(0.38, step=step, seed=1)
+    truth = float(np.mean((y - theta) ** 2))
+    bias = np.mean(_baseline_estimates(y, step)) / truth - 1.0
+    assert 0.0 < bias < 0.035
+
+
+def test_undithered_baseline_gets_the_rounding_variance():
+    # Noise far below a count: every sample on one count, variance 0. The record misses the
+    # quantisation, and step^2 / 12 is the error variance over a trial whose angle moves
+    # (Widrow at sigma -> 0). The variance alone would give 0 (floored at r_min_deg2).
+    step = 0.264
+    theta, y = _still_baselines(0.02, n_windows=50, step=step, seed=2)
+    on_one_count = np.ptp(y, axis=1) == 0
+    assert on_one_count.sum() >= 45
+    r = _baseline_estimates(y[on_one_count], step)
+    np.testing.assert_allclose(r, step**2 / 12, rtol=1e-12)
+
+
+def test_second_difference_noise_does_not_add_the_quantisation_again():
+    rng = np.random.default_rng(4)
+    t = 0.05 * np.arange(4000)
+    moving = 30.0 + 8.0 * np.sin(2 * np.pi * t / 10.0)
+    step = 0.264
+    # Dithered (1 count of noise): the second differences already hold the rounding, so the
+    # estimate is theirs alone, the same as without a quantisation step given.
+    y = step * np.round((moving + rng.normal(0.0, step, t.size)) / step)
+    r, source = estimate_measurement_noise(t, y, quantisation_deg=step)
+    assert source == "second_difference"
+    assert r == estimate_measurement_noise(t, y)[0] > step**2 / 12
+    # Not dithered: a moving angle read without noise has second differences of 0 (MAD 0)
+    # and gets the rounding's variance, the error variance of that record (to 2 %).
+    y0 = step * np.round(moving / step)
+    assert estimate_measurement_noise(t, y0, quantisation_deg=step)[0] == step**2 / 12
+    assert np.mean((y0 - moving) ** 2) == pytest.approx(step**2 / 12, rel=0.02)
 
 
 def test_nan_in_no_nan_out_and_gaps_reported():
