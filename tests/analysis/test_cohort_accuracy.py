@@ -8,9 +8,12 @@ Issue-4 tolerances: EMD 0.15 s, first passage 0.1 s, overshoot 0.5 deg, settling
 rise 2 V. Every error is printed against them (``pytest -s``). What the test asserts adds the
 error that no estimator can avoid because of how the metric is defined, computed per trial:
 
-- a level uncertainty ``2 sqrt(r / n_pre)`` (deg, r the noise variance, n_pre the pre-stimulus
-  samples) is the baseline's; divided by the smoothed angular velocity at a crossing it becomes
-  a time uncertainty (a near-tangent approach to the target or the band edge is ill-conditioned);
+- a level uncertainty ``2 sqrt(R / n_pre + P_s)`` (deg; R the noise variance, n_pre the 0.5 s
+  baseline's samples, P_s the smoother's posterior variance at a crossing), the accuracy
+  benchmark's own (``_Trajectory.level_deg`` of ``tests/benchmarks/bench_accuracy.py``, called,
+  not copied): the error of the baseline and of the smoothed angle itself; divided by the
+  smoothed angular velocity at a crossing it becomes a time uncertainty (a near-tangent approach
+  to the target or the band edge is ill-conditioned);
 - EMD's threshold is ``max(0.5, 3 sigma_baseline)``: on the noise-free truth it is 0.5 deg, on the
   recording larger; the difference over the velocity at onset is a definitional delay;
 - the voltage rise takes the command at the first-passage row, and the PI command jitters from
@@ -42,6 +45,8 @@ TOLERANCES = {
     "settling_s": 0.5,
     "delta_v_vpp": 2.0,
 }
+#: The metrics' baseline window before onset, seconds (``response_metrics``' default).
+BASELINE_S = 0.5
 
 
 def _truth_trials(truth: dict) -> dict[str, dict]:
@@ -60,8 +65,19 @@ def _truth_trials(truth: dict) -> dict[str, dict]:
     }
 
 
-def evaluate_cohort(root) -> list[dict]:
-    """One row per compared metric: measured, truth, issue tolerance, allowed interval."""
+def _level_deg(bench, t, u, sm) -> float:
+    """The benchmark's level uncertainty of a trial's relative angle, degrees."""
+    doc = {"trajectory": {"t_s": t, "smoothed_deg": sm.angle, "command_vpp": u},
+           "log_period_s": sm.params["dt_s"],
+           "smoothing": {"model": sm.params["model"], "q": sm.q, "r": sm.r}}
+    return bench._Trajectory(doc, BASELINE_S).level_deg
+
+
+def evaluate_cohort(root, bench) -> list[dict]:
+    """One row per compared metric: measured, truth, issue tolerance, allowed interval.
+
+    ``bench``: ``tests/benchmarks/bench_accuracy.py`` as a module (its level uncertainty).
+    """
     from pipeline.ingest.controller_log import read_controller_log
     from pipeline.session import discover_sessions, read_manifest
 
@@ -83,7 +99,7 @@ def evaluate_cohort(root) -> list[dict]:
             t, u = log.t_s, log.command_vpp
             on, off = stimulation_window(t, log.stim, u)
             sm = smooth_angle(
-                t, log.angle_deg, baseline_window=(on - 0.5, on), quantisation_deg=quant
+                t, log.angle_deg, baseline_window=(on - BASELINE_S, on), quantisation_deg=quant
             )
 
             metrics = functools.partial(
@@ -98,7 +114,7 @@ def evaluate_cohort(root) -> list[dict]:
                 kind=trial.kind,
             )
             m = metrics()
-            level = 2 * math.sqrt(sm.r / max(1, int(np.count_nonzero(t < on))))
+            level = _level_deg(bench, t, u, sm)
             # The same metric with the definition's edge moved by -level and +level.
             h = m.emd_threshold_deg
             bracket = {
@@ -191,10 +207,10 @@ def _report(rows):
             )
 
 
-def test_metrics_match_simulator_truth(example_dir):
+def test_metrics_match_simulator_truth(example_dir, bench_accuracy):
     if not example_dir.is_dir():
         pytest.fail(f"example cohort not generated yet ({example_dir} missing; `make example`)")
-    rows = evaluate_cohort(example_dir)
+    rows = evaluate_cohort(example_dir, bench_accuracy)
     if not rows:
         pytest.fail(f"no session under {example_dir} has a truth.json with per-trial metrics")
     _report(rows)
