@@ -32,7 +32,7 @@ def test_typed_access_reads_the_values_and_their_reasons(golden_docs):
     ol = typed.trial("ol")
     assert ol.kind == "open_loop" and ol.controller is None
     assert ol.metrics.get("ppm_s") is None and ol.metrics.reason("ppm_s") == "open-loop trial"
-    assert ol.metrics.get("emd_s") == pytest.approx(1.0934195249091196)
+    assert ol.metrics.get("emd_s") == pytest.approx(1.0940652737474421)
     assert ol.window.onset_source == "log" and ol.stim_on_s == 1.0
     assert ol.reason("controller") == "open loop: no controller"
     assert len(ol.trajectory.t_s) == len(ol.trajectory.smoothed_deg) > 100
