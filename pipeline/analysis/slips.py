@@ -16,8 +16,8 @@ per sample). The score is the step over its noise standard deviation
 every window's residual variance, scaled by the chi-square quantile (``noise_source
 "residual"``). It is read from hundreds of windows, where the smoother's ``R`` comes from the
 ten baseline rows: on the souza2019 twin (seeds 0-5, 372 trials) the smoother's ``R`` is
-0.41-2.17 times the true noise variance (5-95 % of trials, extremes 0.16 and 3.25), the
-residual estimate 0.85-1.42 (0.65 and 3.87). Windows that the leg's movement curves only raise
+0.31-1.94 times the true noise variance (5-95 % of trials, extremes 0.16 and 3.14; 0.41-2.17
+while it counted the quantisation twice), the residual estimate 0.85-1.42 (0.65 and 3.87). Windows that the leg's movement curves only raise
 their own residual: with a share ``c`` of them curved the estimate is at most
 ``chi2.ppf(0.25 / (1 - c)) / chi2.ppf(0.25)`` times the noise (1.55 at half, 2.3 at two thirds),
 where the median would follow the movement from half on.
@@ -28,7 +28,9 @@ A candidate is kept when
   leg is still: both side lines slower than ``still_deg_s``. Where the leg moves (the rise
   after onset, the fall after the stimulation stops) a change of acceleration inside the windows
   biases the two extrapolations apart, and slip-free twin trials score up to 9.5 there; where
-  it is still they score as noise does (at most 4.9 on seeds 0-5);
+  it is still they score as noise does (at most 4.9 on seeds 0-5). These are the boundaries
+  that are the largest ``|score|`` of their neighbourhood (the last rule): next to a larger,
+  rougher one a smooth-sided boundary reaches 10.4 moving and 5.1 still;
 - both sides are locally smooth: the RMS residual of each line is at most ``fit_rms_factor``
   sqrt(r) (a curving transient, which a line does not follow, is not a step);
 - it is the largest ``|score|`` within ``window_rows`` rows (one slip is one event).
@@ -189,13 +191,15 @@ def detect_slips(t_s, angle_deg, *, smoothed=None, r_deg2: float | None = None,
         short enough that the leg's angle is close to a line over it).
     z_min : float
         Minimum ``|step| / sd(step)`` where the leg moves (default 10: on the souza2019 twin,
-        seeds 0-5, slip-free trials score up to 9.5 at smooth-sided moving boundaries, in the
-        rise and the fall, where a line misses the change of acceleration).
+        seeds 0-5, slip-free trials score up to 9.5 at smooth-sided moving boundaries that are
+        the largest of their neighbourhood, in the rise and the fall, where a line misses the
+        change of acceleration).
     z_min_still : float
         Minimum ``|step| / sd(step)`` where the leg is still (default 6). There the score is
-        noise over its sd: one boundary in a million exceeds 4.9, and a residual ``r`` as low,
+        noise over its sd: one boundary in a million exceeds 4.9, and a residual ``r`` as low
         as the twin's lowest (0.65 of the true variance) raises a score by 1.24, to 6.1.
-        Slip-free twin trials score at most 4.9 at still boundaries (seeds 0-5).
+        Slip-free twin trials score at most 4.9 at still boundaries that are the largest of
+        their neighbourhood (seeds 0-5).
     still_deg_s : float
         Speed below which the leg counts as still: the slopes of both side lines, deg/s
         (default 3; the twin's holds drift at 0-2 deg/s, its rise moves at 10-45 deg/s).
