@@ -181,8 +181,9 @@ class DesignParams:
 class SlipsParams:
     """``[slips]``: suspected goniometer slips, flagged never corrected (pipeline/analysis/slips.py)."""
 
-    window_rows: int = param(8, ge=2)
-    """Rows fitted on each side of a boundary."""
+    window_rows: int = param(8, ge=3)
+    """Rows fitted on each side of a boundary (at least 3, and more than degree + 1: detect_slips
+    refuses fewer)."""
     z_min: float = param(10.0, gt=0)
     """Minimum |step| / sd(step) where the leg moves."""
     z_min_still: float = param(6.0, gt=0)

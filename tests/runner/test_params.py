@@ -22,6 +22,7 @@ from pipeline.run.stages import analyze_config
      ({"identify": {"arx_na": [1.5]}}, "identify.arx_na: expected a list of integers"),
      ({"identify": {"arx_na": 2}}, "identify.arx_na: expected a list of integers"),
      ({"slips": {"window_rows": True}}, "slips.window_rows: expected a finite integer"),
+     ({"slips": {"window_rows": 2}}, "slips.window_rows: expected a integer >= 3"),
      ({"replay": {"anti_windup": "yes"}}, "replay.anti_windup: expected true or false"),
      ({"replay": {"pi_form": "pid"}}, "replay.pi_form: expected one of 'ip', 'error', 'isa'"),
      ({"design": {"pi_form": "C(s) = Kc"}}, "design.pi_form: is a convention"),
@@ -30,6 +31,7 @@ from pipeline.run.stages import analyze_config
      ({"metric": {}}, "metric: unknown section; expected one of [metrics], [smoothing]"),
      ({"metrics": 3}, "metrics: expected a table")],
     ids=["text", "range", "nan", "order", "length", "list-item", "not-a-list", "bool-as-int",
+         "below-detector-minimum",
          "bool", "choice", "convention", "unknown-key", "unknown-section", "not-a-table"],
 )
 def test_a_bad_value_names_the_source_the_key_and_what_was_expected(overrides, message):
