@@ -64,7 +64,7 @@ __all__ = ["SourceTrial", "source_trials", "source_pairs", "surrogate_run", "sur
            "full_path_loss", "closed_loop_logs", "recorded_series", "cohort_correlations",
            "parameter_profiles", "profile_interval", "hold_torque_nm",
            "m_max_floor_nm", "acceptance_met", "law_by_acceptance", "LAW_ACCEPTANCE_SEEDS",
-           "SCALES", "BOUNDS", "main"]
+           "SELECT_BY", "SCALES", "PENALTIES", "BOUNDS", "main"]
 
 SUR_DT_S = 0.0125
 #: Seed of the surrogate's fixed force-fluctuation realisations (:func:`surrogate_force_noise`).
@@ -111,6 +111,10 @@ UNSETTLED_PENALTY = 10.0
 #: 2-8 deg for the whole trial where the source settled in 1-15 s.
 LOOP_E_FOLDS = 2.0
 LOOP_PENALTY = 40.0
+#: The fixed penalties by the name ``calibrate --penalty NAME=VALUE`` overrides for one run (the
+#: JSON's ``loss`` records the values the run used, and ``--merge`` refuses files that differ).
+PENALTIES = {"miss": "MISS_PENALTY", "fall": "FALL_PENALTY", "unsettled": "UNSETTLED_PENALTY",
+             "loop": "LOOP_PENALTY"}
 #: Search aid on the surrogate only (:func:`reach_shaping`, not part of the scored loss): loss
 #: units per degree by which a trial's peak stays below target + REACH_MARGIN_DEG, and per volt
 #: by which its voltage rise stays below RISE_MARGIN_VPP where the source's rose. The fixed
@@ -1102,10 +1106,16 @@ def full_path_loss(law: str, legs: dict, *, seed: int = 0, ramp_s: float | None 
     return {"legs": out, "total": float(sum(out.values())), "metrics": metrics, "r": rs}
 
 
-def select_legs(law: str, candidates: dict, *, seeds=(2, 3), ramp_s: float | None = None) -> dict:
-    """Per leg, the candidate fit with the smallest full-path loss, averaged over ``seeds``.
+#: What ``select_legs`` chooses the legs by: each leg's own full-path loss, or issue 17's
+#: acceptance of the whole twin (``calibrate --select ... --select-by acceptance``).
+SELECT_BY = ("loss", "acceptance")
 
-    The legs are independent (a leg's loss holds only its own trials and pairs), so the best
+
+def select_legs(law: str, candidates: dict, *, seeds=(2, 3), ramp_s: float | None = None,
+                by: str = "loss", starts: int = 0, start_seed: int = 0) -> dict:
+    """Per leg, the candidate fit chosen through the full path on ``seeds``.
+
+    The legs are independent (a leg's trials and correlation pairs are its own), so the best
     leg of several calibration runs can be chosen leg by leg. It is chosen through the full
     path, on seeds other than those the acceptance is measured on (0 and 1), so that the choice
     does not fit the seeds it is judged by.
@@ -1120,19 +1130,31 @@ def select_legs(law: str, candidates: dict, *, seeds=(2, 3), ramp_s: float | Non
         Seeds of the full-path runs that score the candidates.
     ramp_s : float, optional
         Start ramp, s, the candidates were calibrated at (default the package twin's).
+    by : {"loss", "acceptance"}
+        ``"loss"``: per leg, the smallest full-path loss averaged over ``seeds``. ``"acceptance"``:
+        the mix of legs whose twin meets the most of issue 17's criteria summed over ``seeds``
+        (:func:`pipeline.simulate.acceptance.metric_criteria` and ``correlation_criterion``
+        on the mix's full-path metrics, which are its legs' own), found by coordinate ascent
+        from the first candidate's legs (ties to the smaller mean loss).
+    starts, start_seed : int
+        With ``by="acceptance"``: further ascents from random mixes (``random.Random(start_seed)``);
+        the best of all is taken.
 
     Returns
     -------
     dict
-        :func:`score_legs`' layout, plus ``selection`` (the seeds, the candidate each leg comes
-        from and every candidate's mean loss per leg).
+        :func:`score_legs`' layout, plus ``selection`` (how, the seeds, the candidate each leg
+        comes from, every candidate's mean loss per leg; by acceptance the criteria met per
+        seed).
     """
+    if by not in SELECT_BY:
+        raise ValueError(f"select_legs: by must be one of {SELECT_BY}, got {by!r}")
     by_name = {n: {k: v["params"] for k, v in d["laws"][law]["legs"].items()}
                for n, d in candidates.items()}
-    scores = {n: [full_path_loss(law, legs, seed=s, ramp_s=ramp_s)["legs"] for s in seeds]
-              for n, legs in by_name.items()}
-    mean = {n: {k: float(np.mean([sc[k] for sc in per])) for k in per[0]}
-            for n, per in scores.items()}
+    runs = {n: [full_path_loss(law, legs, seed=s, ramp_s=ramp_s) for s in seeds]
+            for n, legs in by_name.items()}
+    mean = {n: {k: float(np.mean([run["legs"][k] for run in per])) for k in per[0]["legs"]}
+            for n, per in runs.items()}
     keys = sorted(next(iter(mean.values())))
     floor = m_max_floor_nm(source_trials())
     # a candidate leg below its m_max_nm floor (a run from before the floor) cannot be chosen;
@@ -1144,15 +1166,73 @@ def select_legs(law: str, candidates: dict, *, seeds=(2, 3), ramp_s: float | Non
             raise ValueError(f"select_legs: no candidate has {k} with m_max_nm >= "
                              f"{floor[k]:.3f} N m (HOLD_SHARE_MAX {HOLD_SHARE_MAX}); "
                              f"add a run calibrated with the floor")
-    pick = {k: min(eligible[k], key=lambda n, k=k: mean[n][k]) for k in keys}
+    extra = {}
+    if by == "loss":
+        pick = {k: min(eligible[k], key=lambda n, k=k: mean[n][k]) for k in keys}
+    else:
+        pick, extra["criteria_met"] = _pick_by_acceptance(runs, mean, eligible, starts,
+                                                          start_seed)
     fit = score_legs(law, {k: by_name[pick[k]][k] for k in keys}, ramp_s=ramp_s)
-    fit["selection"] = {"seeds": list(seeds), "picked": pick,
+    fit["selection"] = {"by": by, "seeds": list(seeds), "picked": pick,
                         "candidates": {n: d.get("provenance") for n, d in candidates.items()},
                         "ineligible": {k: sorted(set(mean) - set(v)) for k, v in eligible.items()
                                        if set(mean) - set(v)},
                         "mean_full_path_loss": {k: {n: round(mean[n][k], 3) for n in mean}
-                                                for k in keys}}
+                                                for k in keys}, **extra}
     return fit
+
+
+def _pick_by_acceptance(runs: dict, mean: dict, eligible: dict, starts: int,
+                        start_seed: int) -> tuple[dict, list[int]]:
+    """Coordinate ascent over mixes of the candidates' legs on the criteria met (select_legs)."""
+    import random
+
+    from pipeline.simulate.acceptance import _source_rows, correlation_criterion, metric_criteria
+
+    trials = source_trials()
+    tests_of: dict[str, list[int]] = {}
+    for t in trials:
+        tests_of.setdefault(t.leg, []).append(t.test)
+    leg_of = {t.test: t.leg for t in trials}
+    pairs = source_pairs()
+    source = _source_rows()
+    names = list(runs)
+
+    def met(pick):
+        counts = []
+        for i in range(len(runs[names[0]])):
+            twin = {t: {("delta_v_measured_vpp" if m == "delta_v_vpp" else m):
+                        (None if not np.isfinite(v) else float(v))
+                        for m, v in runs[pick[leg]][i]["metrics"][t].items() if m in METRICS}
+                    for leg, tests in tests_of.items() for t in tests}
+            diffs = np.array([abs(_num(runs[pick[leg_of[a]]][i]["r"][f"{a}-{b}"]) - r)
+                              for a, b, r in pairs])
+            crit = metric_criteria(source, twin, resamples=1)
+            counts.append(sum(c.met for c in crit)
+                          + correlation_criterion(diffs, resamples=1).met)
+        return counts
+
+    def key(pick):  # more criteria first, then the smaller loss
+        return (sum(met(pick)), -sum(mean[pick[k]][k] for k in pick))
+
+    def ascend(pick):
+        best = key(pick)
+        improved = True
+        while improved:
+            improved = False
+            for k in sorted(pick):
+                for n in eligible[k]:
+                    trial = {**pick, k: n}
+                    if n != pick[k] and (score := key(trial)) > best:
+                        best, pick, improved = score, trial, True
+        return best, pick
+
+    rng = random.Random(start_seed)
+    first = {k: names[0] if names[0] in eligible[k] else eligible[k][0] for k in eligible}
+    results = [ascend(first)] + [ascend({k: rng.choice(v) for k, v in eligible.items()})
+                                 for _ in range(starts)]
+    _, pick = max(results, key=lambda r: r[0])
+    return pick, met(pick)
 
 
 #: Seeds of the acceptance that chooses the law (``--merge --law-by-acceptance``, the default
@@ -1220,6 +1300,11 @@ def main(argv=None) -> int:
                          "the full path (select_legs)")
     ap.add_argument("--select-seeds", type=int, nargs="+", default=[2, 3],
                     help="seeds of the full-path runs that choose among --select")
+    ap.add_argument("--select-by", choices=SELECT_BY, default="loss",
+                    help="with --select: per leg by its loss (default), or the mix whose twin "
+                         "meets the most of issue 17's criteria on --select-seeds")
+    ap.add_argument("--select-starts", type=int, default=0, metavar="N",
+                    help="with --select-by acceptance: also ascend from N random mixes")
     ap.add_argument("--merge", type=Path, nargs="+", default=None, metavar="JSON",
                     help="only merge per-law outputs of earlier runs (one law each) into --out")
     ap.add_argument("--law-by-acceptance", type=int, nargs="*", default=None, metavar="SEED",
@@ -1237,6 +1322,9 @@ def main(argv=None) -> int:
     ap.add_argument("--scale", action="append", default=[], metavar="NAME=VALUE",
                     help="override a residual scale of the loss for this run (SCALES: "
                          f"{', '.join(SCALES)}); recorded in the JSON's loss")
+    ap.add_argument("--penalty", action="append", default=[], metavar="NAME=VALUE",
+                    help="override a fixed penalty of the loss for this run (PENALTIES: "
+                         f"{', '.join(PENALTIES)}); recorded in the JSON's loss")
     ap.add_argument("--ramp-s", type=float, default=None, metavar="S",
                     help="the pulse generator's start ramp the trials run with, s (default: the "
                          "package twin's; with --select, the candidates'); recorded in the JSON")
@@ -1246,10 +1334,14 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     try:
         scales = _scale_overrides(args.scale)
+        penalties = _penalty_overrides(args.penalty)
     except ValueError as exc:
         ap.error(str(exc))
     saved = dict(SCALES)
-    SCALES.update(scales)  # the loss reads the module's scales; restored below
+    saved_penalties = {name: globals()[const] for name, const in PENALTIES.items()}
+    # the loss reads the module's scales and penalties; both restored below
+    SCALES.update(scales)
+    globals().update({PENALTIES[name]: value for name, value in penalties.items()})
     try:
         return _main(ap, args, argv)
     except ValueError as exc:  # an input file or option the run cannot use, named in exc
@@ -1258,6 +1350,7 @@ def main(argv=None) -> int:
     finally:
         SCALES.clear()
         SCALES.update(saved)
+        globals().update({PENALTIES[name]: value for name, value in saved_penalties.items()})
 
 
 def _scale_overrides(items: list[str]) -> dict[str, float]:
@@ -1274,6 +1367,23 @@ def _scale_overrides(items: list[str]) -> dict[str, float]:
             raise ValueError(f"--scale {item!r}: {value!r} is not a number") from None
         if not out[name] > 0:
             raise ValueError(f"--scale {item!r}: a scale must be positive")
+    return out
+
+
+def _penalty_overrides(items: list[str]) -> dict[str, float]:
+    """Parse ``--penalty NAME=VALUE`` items (NAME of :data:`PENALTIES`, VALUE >= 0)."""
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or name not in PENALTIES:
+            raise ValueError(f"--penalty {item!r}: expected NAME=VALUE with NAME one of "
+                             f"{', '.join(PENALTIES)}")
+        try:
+            out[name] = float(value)
+        except ValueError:
+            raise ValueError(f"--penalty {item!r}: {value!r} is not a number") from None
+        if not out[name] >= 0:
+            raise ValueError(f"--penalty {item!r}: a penalty cannot be negative")
     return out
 
 
@@ -1371,6 +1481,10 @@ def _main(ap, args, argv) -> int:
     out_path = args.out or Path(__file__).with_name("data") / "souza2019_twin.json"
     if args.law_by_acceptance is not None and not args.merge:
         ap.error("--law-by-acceptance chooses the law of a --merge")
+    if (args.select_by != "loss" and not args.select) or args.select_starts < 0 or (
+            args.select_starts and args.select_by != "acceptance"):
+        ap.error("--select-by chooses how a --select picks; --select-starts N (N >= 0) goes "
+                 "with --select-by acceptance")
     if args.ramp_s is not None and (args.profile or args.merge):
         ap.error("--ramp-s is for a search or --select; --profile and --merge use the files' own")
     if args.ramp_s is not None and not args.ramp_s > 0:
@@ -1387,7 +1501,8 @@ def _main(ap, args, argv) -> int:
         ramp = _candidates_ramp(candidates, args.ramp_s)
         for law in args.laws:
             t0 = time.perf_counter()
-            laws[law] = select_legs(law, candidates, seeds=args.select_seeds, ramp_s=ramp)
+            laws[law] = select_legs(law, candidates, seeds=args.select_seeds, ramp_s=ramp,
+                                    by=args.select_by, starts=args.select_starts)
             _add_full_path(law, laws[law], ramp)
             laws[law]["run_time_s"] = round(time.perf_counter() - t0, 1)
         args.laws = []

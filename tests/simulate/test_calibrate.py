@@ -335,6 +335,49 @@ def test_select_legs_never_picks_a_leg_below_its_floor(monkeypatch):
         cal.select_legs("isa", {"weak": doc(weak)}, seeds=(2,))
 
 
+def test_select_legs_by_acceptance_takes_the_mix_that_meets_more_criteria(monkeypatch):
+    from pipeline.simulate.acceptance import _source_rows
+
+    cols = {"emd_s": "emd_s", "ppm_s": "ppm_s", "overshoot_first_peak_deg": "overshoot_deg",
+            "settling_s": "settling_s", "delta_v_vpp": "delta_v_V"}
+    source = _source_rows()
+    exact = {t: {m: float(source[t][c]) if source[t][c] != "" else np.nan
+                 for m, c in cols.items()} for t in source}
+    v02 = [t.test for t in cal.source_trials() if t.leg == "V02_right"]
+    # "near" is the source everywhere but on V02 right, whose trials miss and do not rise
+    near = {t: (dict(m, ppm_s=np.nan, delta_v_vpp=-1.0) if t in v02 else m) for t, m in exact.items()}
+    r = {f"{a}-{b}": rr for a, b, rr in cal.source_pairs()}
+    legs = twin_legs("isa")
+    loss = {"exact": 2.0, "near": 1.0}  # the loss prefers "near" on every leg
+
+    def full_path(_law, ls, **_kw):
+        name = ls["name"]
+        return {"legs": dict.fromkeys(legs, loss[name]),
+                "metrics": exact if name == "exact" else near, "r": r}
+
+    def doc(name):
+        return {"laws": {"isa": {"legs": {"name": {"params": name},
+                                          **{k: {"params": v} for k, v in legs.items()}}}}}
+
+    monkeypatch.setattr(cal, "full_path_loss", full_path)
+    monkeypatch.setattr(cal, "m_max_floor_nm", lambda _t: dict.fromkeys(legs, 0.0))
+    monkeypatch.setattr(cal, "score_legs", lambda _law, ls, **_kw: {"legs": ls})
+    cands = {"near": doc("near"), "exact": doc("exact")}
+    by_loss = cal.select_legs("isa", cands, seeds=(2,))
+    assert set(by_loss["selection"]["picked"].values()) == {"near"}
+    fit = cal.select_legs("isa", cands, seeds=(2,), by="acceptance")
+    picked = fit["selection"]["picked"]
+    # only the leg that costs criteria comes from "exact"; the rest, tied on the count, by loss
+    assert {k for k, n in picked.items() if n == "exact"} == {"V02_right"}
+    assert fit["selection"]["criteria_met"] == [13] and fit["selection"]["by"] == "acceptance"
+    with pytest.raises(ValueError, match="by must be one of"):
+        cal.select_legs("isa", cands, seeds=(2,), by="count")
+    for argv in (["--select-by", "acceptance"], ["--select", "a.json", "--select-starts", "3"],
+                 ["--select", "a.json", "--select-by", "acceptance", "--select-starts", "-1"]):
+        with pytest.raises(SystemExit):
+            cal.main(argv)
+
+
 def test_calibrate_searches_only_the_legs_asked_for_within_the_floor():
     fit = cal.calibrate("isa", generations=1, pop=4, legs=["V09_right"],
                         warm={"V09_right": {**twin_legs("isa")["V09_right"], "m_max_nm": 5.0}})
@@ -352,6 +395,36 @@ def test_scale_overrides_are_validated():
                        ("dv_abs_v=half", "not a number"), ("dv_abs_v=0", "positive")]:
         with pytest.raises(ValueError, match=match):
             cal._scale_overrides([bad])
+
+
+def test_penalty_overrides_are_validated_in_force_during_the_run_and_restored(monkeypatch):
+    assert cal._penalty_overrides(["miss=120", "loop=0"]) == {"miss": 120.0, "loop": 0.0}
+    for bad, match in [("misses=1", "NAME one of"), ("miss", "NAME=VALUE"),
+                       ("miss=lots", "not a number"), ("fall=-1", "negative")]:
+        with pytest.raises(ValueError, match=match):
+            cal._penalty_overrides([bad])
+    src = {"emd_s": np.array(1.0), "ppm_s": np.array(3.0), "overshoot_first_peak_deg": np.array(2.0),
+           "settling_s": np.array(6.0), "delta_v_vpp": np.array(10.0),
+           "loop_decay_per_s": np.array(-0.5)}  # unstable at the target
+    missed = dict(src, ppm_s=np.array(np.nan))
+    before = {name: getattr(cal, const) for name, const in cal.PENALTIES.items()}
+    base = float(cal.trial_loss(missed, src))
+    seen = {}
+
+    def run(*_args):  # stands in for the search: what the loss charges while it runs
+        seen["missed"] = float(cal.trial_loss(missed, src))
+        seen["loop"] = float(cal.loop_penalty(-0.5, 6.0))
+        return 0
+
+    monkeypatch.setattr(cal, "_main", run)
+    assert cal.main(["--penalty", "miss=120", "--penalty", "loop=100"]) == 0
+    # the trial misses and its loop is unstable where the source settled: it pays both
+    assert seen["missed"] == pytest.approx(base + (120 - before["miss"]) + (100 - before["loop"]))
+    assert seen["loop"] == pytest.approx(100.0)
+    assert {name: getattr(cal, const) for name, const in cal.PENALTIES.items()} == before
+    assert float(cal.trial_loss(missed, src)) == base
+    with pytest.raises(SystemExit):
+        cal.main(["--penalty", "miss=-3"])
 
 
 def _law_doc(law, loss, total, ramp_s=1.0):
