@@ -1355,35 +1355,34 @@ def main(argv=None) -> int:
 
 def _scale_overrides(items: list[str]) -> dict[str, float]:
     """Parse ``--scale NAME=VALUE`` items into SCALES overrides (positive numbers, known names)."""
-    out = {}
-    for item in items:
-        name, sep, value = item.partition("=")
-        if not sep or name not in SCALES:
-            raise ValueError(f"--scale {item!r}: expected NAME=VALUE with NAME one of "
-                             f"{', '.join(SCALES)}")
-        try:
-            out[name] = float(value)
-        except ValueError:
-            raise ValueError(f"--scale {item!r}: {value!r} is not a number") from None
-        if not out[name] > 0:
-            raise ValueError(f"--scale {item!r}: a scale must be positive")
-    return out
+    return _overrides("--scale", items, SCALES, least=0.0, strict=True)
 
 
 def _penalty_overrides(items: list[str]) -> dict[str, float]:
     """Parse ``--penalty NAME=VALUE`` items (NAME of :data:`PENALTIES`, VALUE >= 0)."""
+    return _overrides("--penalty", items, PENALTIES, least=0.0, strict=False)
+
+
+def _overrides(option: str, items: list[str], names, *, least: float,
+               strict: bool) -> dict[str, float]:
+    """Parse ``option NAME=VALUE`` items into a dict of overrides.
+
+    NAME is one of ``names``; VALUE a number above ``least`` (``strict``) or at least ``least``.
+    Raises ValueError naming the item otherwise.
+    """
     out = {}
     for item in items:
         name, sep, value = item.partition("=")
-        if not sep or name not in PENALTIES:
-            raise ValueError(f"--penalty {item!r}: expected NAME=VALUE with NAME one of "
-                             f"{', '.join(PENALTIES)}")
+        if not sep or name not in names:
+            raise ValueError(f"{option} {item!r}: expected NAME=VALUE with NAME one of "
+                             f"{', '.join(names)}")
         try:
             out[name] = float(value)
         except ValueError:
-            raise ValueError(f"--penalty {item!r}: {value!r} is not a number") from None
-        if not out[name] >= 0:
-            raise ValueError(f"--penalty {item!r}: a penalty cannot be negative")
+            raise ValueError(f"{option} {item!r}: {value!r} is not a number") from None
+        if not (out[name] > least if strict else out[name] >= least):
+            raise ValueError(f"{option} {item!r}: the value must be {'>' if strict else '>='} "
+                             f"{least:g}")
     return out
 
 

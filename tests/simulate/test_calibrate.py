@@ -392,7 +392,7 @@ def test_scale_overrides_are_validated():
     assert cal._scale_overrides(["dv_abs_v=0.5", "dv_rel=0.025"]) == {"dv_abs_v": 0.5,
                                                                       "dv_rel": 0.025}
     for bad, match in [("dv_abs=0.5", "NAME one of"), ("dv_abs_v", "NAME=VALUE"),
-                       ("dv_abs_v=half", "not a number"), ("dv_abs_v=0", "positive")]:
+                       ("dv_abs_v=half", "not a number"), ("dv_abs_v=0", "must be > 0")]:
         with pytest.raises(ValueError, match=match):
             cal._scale_overrides([bad])
 
@@ -400,7 +400,7 @@ def test_scale_overrides_are_validated():
 def test_penalty_overrides_are_validated_in_force_during_the_run_and_restored(monkeypatch):
     assert cal._penalty_overrides(["miss=120", "loop=0"]) == {"miss": 120.0, "loop": 0.0}
     for bad, match in [("misses=1", "NAME one of"), ("miss", "NAME=VALUE"),
-                       ("miss=lots", "not a number"), ("fall=-1", "negative")]:
+                       ("miss=lots", "not a number"), ("fall=-1", "must be >= 0")]:
         with pytest.raises(ValueError, match=match):
             cal._penalty_overrides([bad])
     src = {"emd_s": np.array(1.0), "ppm_s": np.array(3.0), "overshoot_first_peak_deg": np.array(2.0),
