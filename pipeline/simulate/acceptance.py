@@ -46,8 +46,8 @@ __all__ = ["SOURCE_COLUMNS", "SPEARMAN_TARGET", "MEDIAN_TARGET", "CORRELATION_TA
            "GENERATION_TARGET_S", "BOOTSTRAP_RESAMPLES", "BOOTSTRAP_LEVEL", "EMD_ONSET_GRID_DEG",
            "DELTA_V_READINGS", "Criterion", "emd_onset_sensitivity", "delta_v_reading_sensitivity",
            "TwinAcceptance", "twin_metrics", "metric_agreement", "metric_criteria",
-           "correlation_diffs", "correlation_criterion", "twin_acceptance", "seed_agreement",
-           "main"]
+           "correlation_diffs", "pair_diffs", "correlation_criterion", "twin_criteria",
+           "twin_acceptance", "seed_agreement", "main"]
 
 #: truth.json metric -> column of ``souza2019_tests.csv`` it is compared with.
 SOURCE_COLUMNS = {"emd_s": "emd_s", "ppm_s": "ppm_s", "overshoot_first_peak_deg": "overshoot_deg",
@@ -305,11 +305,34 @@ def seed_agreement(metrics_by_seed: dict[int, dict[int, dict]],
 
 def correlation_diffs(root) -> np.ndarray:
     """|r_twin - r_source| of each pair of ``souza2019_correlations.csv``, on the recorded logs."""
-    from pipeline.simulate.calibrate import cohort_correlations, source_pairs
+    from pipeline.simulate.calibrate import cohort_correlations
 
-    r_twin = cohort_correlations(root)
+    return pair_diffs(cohort_correlations(root))
+
+
+def pair_diffs(r_twin: dict[tuple[int, int], float | None]) -> np.ndarray:
+    """|r_twin - r_source| of each pair of ``souza2019_correlations.csv`` (NaN where r is None).
+
+    ``r_twin``: (test_a, test_b) -> the twin's correlation factor of that pair.
+    """
+    from pipeline.simulate.calibrate import source_pairs
+
     return np.array([abs((math.nan if r_twin[a, b] is None else r_twin[a, b]) - r_source)
                      for a, b, r_source in source_pairs()])
+
+
+def twin_criteria(twin: dict[int, dict], r_twin: dict[tuple[int, int], float | None], *,
+                  resamples: int = BOOTSTRAP_RESAMPLES,
+                  level: float = BOOTSTRAP_LEVEL) -> list[Criterion]:
+    """Issue 17's 13 criteria of a twin's metrics and correlation factors against the source.
+
+    ``twin``: source test -> metrics (:func:`twin_metrics`); ``r_twin``: as :func:`pair_diffs`
+    takes it. :func:`metric_criteria` and the correlation criterion; the generation time is
+    not the metrics' and is left to :func:`twin_acceptance`.
+    """
+    criteria = metric_criteria(_source_rows(), twin, resamples=resamples, level=level)
+    criteria.append(correlation_criterion(pair_diffs(r_twin), resamples=resamples, level=level))
+    return criteria
 
 
 def metric_criteria(source: dict[int, dict], twin: dict[int, dict], *,
@@ -385,10 +408,10 @@ def twin_acceptance(root, *, seed: int | None = None, law: str | None = None,
     resamples, level
         Bootstrap resamples and coverage of the intervals (:func:`metric_agreement`).
     """
-    criteria = metric_criteria(_source_rows(), twin_metrics(root), resamples=resamples,
-                               level=level)
-    criteria.append(correlation_criterion(correlation_diffs(root), resamples=resamples,
-                                          level=level))
+    from pipeline.simulate.calibrate import cohort_correlations
+
+    criteria = twin_criteria(twin_metrics(root), cohort_correlations(root), resamples=resamples,
+                             level=level)
     if generation_s is not None:
         criteria.append(Criterion("generation", "", float(generation_s), GENERATION_TARGET_S,
                                   generation_s < GENERATION_TARGET_S))

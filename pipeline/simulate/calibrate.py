@@ -1133,8 +1133,8 @@ def select_legs(law: str, candidates: dict, *, seeds=(2, 3), ramp_s: float | Non
     by : {"loss", "acceptance"}
         ``"loss"``: per leg, the smallest full-path loss averaged over ``seeds``. ``"acceptance"``:
         the mix of legs whose twin meets the most of issue 17's criteria summed over ``seeds``
-        (:func:`pipeline.simulate.acceptance.metric_criteria` and ``correlation_criterion``
-        on the mix's full-path metrics, which are its legs' own), found by coordinate ascent
+        (:func:`pipeline.simulate.acceptance.twin_criteria` of the mix's full-path metrics and
+        correlation factors, which are its legs' own), found by coordinate ascent
         from the first candidate's legs (ties to the smaller mean loss).
     starts, start_seed : int
         With ``by="acceptance"``: further ascents from random mixes (``random.Random(start_seed)``);
@@ -1187,29 +1187,25 @@ def _pick_by_acceptance(runs: dict, mean: dict, eligible: dict, starts: int,
     """Coordinate ascent over mixes of the candidates' legs on the criteria met (select_legs)."""
     import random
 
-    from pipeline.simulate.acceptance import _source_rows, correlation_criterion, metric_criteria
+    from pipeline.simulate.acceptance import twin_criteria
 
-    trials = source_trials()
     tests_of: dict[str, list[int]] = {}
-    for t in trials:
+    for t in source_trials():
         tests_of.setdefault(t.leg, []).append(t.test)
-    leg_of = {t.test: t.leg for t in trials}
-    pairs = source_pairs()
-    source = _source_rows()
+    leg_of = {test: leg for leg, tests in tests_of.items() for test in tests}
+    pairs = [(a, b) for a, b, _r in source_pairs()]
     names = list(runs)
 
-    def met(pick):
+    def met(pick):  # criteria met per seed by the mix ``pick`` (leg -> candidate)
         counts = []
         for i in range(len(runs[names[0]])):
+            # full_path_loss's metrics hold the measured voltage rise as METRICS' delta_v_vpp
             twin = {t: {("delta_v_measured_vpp" if m == "delta_v_vpp" else m):
                         (None if not np.isfinite(v) else float(v))
                         for m, v in runs[pick[leg]][i]["metrics"][t].items() if m in METRICS}
                     for leg, tests in tests_of.items() for t in tests}
-            diffs = np.array([abs(_num(runs[pick[leg_of[a]]][i]["r"][f"{a}-{b}"]) - r)
-                              for a, b, r in pairs])
-            crit = metric_criteria(source, twin, resamples=1)
-            counts.append(sum(c.met for c in crit)
-                          + correlation_criterion(diffs, resamples=1).met)
+            r_twin = {(a, b): runs[pick[leg_of[a]]][i]["r"][f"{a}-{b}"] for a, b in pairs}
+            counts.append(sum(c.met for c in twin_criteria(twin, r_twin, resamples=1)))
         return counts
 
     def key(pick):  # more criteria first, then the smaller loss
