@@ -53,7 +53,14 @@ from pipeline.simulate.truth import (
     open_loop_emd,
     trial_metrics,
 )
-from pipeline.simulate.twin import leg_key, twin_default_law, twin_leg, twin_legs, twin_ramp_s
+from pipeline.simulate.twin import (
+    leg_key,
+    trial_key,
+    twin_default_law,
+    twin_leg,
+    twin_legs,
+    twin_ramp_s,
+)
 
 __all__ = ["simulate_cohort", "write_sessions", "COHORTS", "TrialDef", "SessionDef", "souza2019_protocol",
            "example_protocol", "elbow_protocol"]
@@ -121,7 +128,11 @@ CUSTOM_COLUMNS = {"time": "tempo_s", "angle": "goniometro_adc", "command": "quad
 
 @dataclass(frozen=True)
 class TrialDef:
-    """One trial of the protocol (``kind`` open_loop trials use ``v_ol_vpp`` = None: chosen)."""
+    """One trial of the protocol (``kind`` open_loop trials use ``v_ol_vpp`` = None: chosen).
+
+    ``leg`` holds the twin parameters (:data:`pipeline.simulate.twin.TWIN_PARAMS`) of this
+    trial's own leg, on a twin session only; None: the trial runs the session's leg.
+    """
 
     id: str
     kind: str
@@ -133,6 +144,7 @@ class TrialDef:
     stim_s: float = 30.0
     source_test: int | None = None
     force_slip: bool | None = None
+    leg: dict | None = None
 
 
 @dataclass(frozen=True)
@@ -143,7 +155,8 @@ class SessionDef:
     (elbow, a key of :data:`pipeline.simulate.elbow.BARBOSA_PLANTS`). ``law`` is the control law
     the stimulator runs (:data:`pipeline.simulate.stimulator.CONTROL_LAWS`); ``ramp_s`` the
     pulse generator's start ramp (None: drawn per session). ``twin`` marks a calibrated leg
-    (``nominal`` holds its fitted parameters, used as they are: :func:`twin_leg`).
+    (``nominal`` holds its fitted parameters, used as they are: :func:`twin_leg`); only a twin
+    session's trials may have a leg of their own (``TrialDef.leg``).
     """
 
     volunteer: str
@@ -173,6 +186,10 @@ class SessionDef:
             raise ValueError(f"SessionDef.joint must be one of {sorted(MUSCLES)}, got {self.joint!r}")
         if self.law not in CONTROL_LAWS:
             raise ValueError(f"SessionDef.law must be one of {CONTROL_LAWS}, got {self.law!r}")
+        own = [t.id for t in self.trials if t.leg is not None]
+        if own and not self.twin:
+            raise ValueError(f"session {self.volunteer}/{self.name}: trials {own} have a leg of "
+                             "their own, which only a twin session (twin=True) can run")
 
 
 def _souza_rows() -> list[dict]:
@@ -192,7 +209,9 @@ def souza2019_protocol(law: str | None = None, legs: dict | None = None,
         default the calibrated one (:func:`pipeline.simulate.twin.twin_default_law`).
     legs : dict, optional
         Leg key -> fitted parameters (:func:`pipeline.simulate.twin.twin_leg`); default the
-        legs calibrated under ``law`` (package data).
+        legs calibrated under ``law`` (package data). Beside them, a trial key
+        (:func:`pipeline.simulate.twin.trial_key`, ``"V02_right#8"``) gives that source test its
+        own leg; the session's open-loop test and its trials without one run the leg key's.
     ramp_s : float, optional
         The pulse generator's start ramp of every session, s; default the ramp the package's
         legs were calibrated at (:func:`pipeline.simulate.twin.twin_ramp_s`). Legs calibrated at
@@ -209,6 +228,7 @@ def souza2019_protocol(law: str | None = None, legs: dict | None = None,
         v, side = int(row["volunteer"]), row["leg"]
         date = row["date"] or _ASSIGNED_DATES[(v, side)]
         groups.setdefault((v, side, date), []).append(row)
+    _check_trial_keys(legs, groups)
     sessions = []
     for n_session, ((v, side, date), rows) in enumerate(groups.items()):
         trials = [TrialDef(id="ol", kind="open_loop", stim_s=OL_STIM_S)]
@@ -219,7 +239,8 @@ def souza2019_protocol(law: str | None = None, legs: dict | None = None,
             trials.append(TrialDef(
                 id=f"t{test:02d}", kind="closed_loop", muscles=row["muscles"],
                 kc=float(row["Kc"]), tc=float(row["Tc"]), target_deg=target,
-                ratio=_ISQ.get(test, 0.0), stim_s=_DURATION_S.get(test, 30.0), source_test=test))
+                ratio=_ISQ.get(test, 0.0), stim_s=_DURATION_S.get(test, 30.0), source_test=test,
+                leg=legs.get(trial_key(leg_key(v, side), test))))
         custom = (v, side) == (3, "right")
         dotted = (v, side, date) == (6, "left", "2019-05-02")
         sessions.append(SessionDef(
@@ -232,6 +253,21 @@ def souza2019_protocol(law: str | None = None, legs: dict | None = None,
             date_assigned=not rows[0]["date"], nominal=legs[leg_key(v, side)], law=law,
             ramp_s=ramp_s, twin=True))
     return sessions
+
+
+def _check_trial_keys(legs: dict, groups: dict[tuple, list[dict]]) -> None:
+    """Refuse trial keys (``"#"``) that name no source test of their leg, or lack their leg key."""
+    known = {trial_key(leg_key(v, side), int(row["test"]))
+             for (v, side, _date), rows in groups.items() for row in rows}
+    own = [k for k in legs if "#" in k]
+    unknown = sorted(k for k in own if k not in known)
+    if unknown:
+        raise ValueError(f"legs: trial keys {unknown} name no source test of their leg "
+                         "(souza2019_tests.csv)")
+    orphans = sorted(k for k in own if k.rpartition("#")[0] not in legs)
+    if orphans:
+        raise ValueError(f"legs: trial keys {orphans} have no leg key "
+                         f"{sorted({k.rpartition('#')[0] for k in orphans})} beside them")
 
 
 def example_protocol() -> list[SessionDef]:
@@ -377,16 +413,19 @@ def _plan(sessions: list[SessionDef], seed: int):
             n_rows = k_on + n_stim + int(round(POST_STIM_S / ts))
             noise, slip, slips = goniometer_noise(gon, n_rows, (k_on, k_on + n_stim), trng,
                                                   force_slip=trial.force_slip)
-            f_end = float(fatigue_factor(trial.stim_s, fatigue, leg))
+            # a trial with a leg of its own fatigues and recovers as that leg does
+            trial_leg = leg if trial.leg is None else twin_leg(trial.leg)
+            f_end = float(fatigue_factor(trial.stim_s, fatigue, trial_leg))
             n_slots = int(math.ceil(n_rows * ts / SLOT_S)) + 1
-            force = force_fluctuation(n_slots, SLOT_S, sd=leg.force_cv, tau_s=leg.force_tau_s,
-                                      rng=trng)
+            force = force_fluctuation(n_slots, SLOT_S, sd=trial_leg.force_cv,
+                                      tau_s=trial_leg.force_tau_s, rng=trng)
             planned.append(_Planned(
-                session=si, trial=trial, law=s.law, rng=trng, leg=leg, gon=gon, ts_s=ts, n_rows=n_rows,
+                session=si, trial=trial, law=s.law, rng=trng, leg=trial_leg, gon=gon, ts_s=ts,
+                n_rows=n_rows,
                 k_on=k_on, n_stim=n_stim, v_ol=v_ol, ramp_s=draws["ramp_s"],
                 latency_s=float(trng.uniform(0.005, 0.03)), f0=fatigue, f_end=f_end,
                 start=clock, noise=noise, slip=slip, slips=slips, force=force))
-            fatigue = fatigue_after_rest(f_end, REST_S, leg)
+            fatigue = fatigue_after_rest(f_end, REST_S, trial_leg)
             clock = clock + dt.timedelta(seconds=round(n_rows * ts + REST_S))
     return planned, session_draws
 
@@ -449,6 +488,11 @@ def _scope_capture(p: _Planned, tb, amp, draws, *, n_times: int, div_s: float, p
     return t_trig, t0, dt_s, c1, c2, vq
 
 
+def _leg_truth(leg: ShankParams) -> dict:
+    """Return a knee leg as truth.json records it: its parameters and its rest angle, deg."""
+    return {**leg.to_dict(), "rest_angle_deg": math.degrees(rest_angle_rad(leg))}
+
+
 def _write_session(root: Path, s: SessionDef, trials: list[_Planned], result, cols: np.ndarray,
                    leg: ShankParams | ArmParams, gon: Goniometer, draws: dict, seed: int,
                    cohort: str) -> Path:
@@ -456,10 +500,10 @@ def _write_session(root: Path, s: SessionDef, trials: list[_Planned], result, co
     agonist, antagonist = MUSCLES[s.joint]
     elbow = s.joint == "elbow"
 
-    def plant_at(theta_deg, fatigue=1.0, ratio=0.0):
+    def plant_at(theta_deg, fatigue=1.0, ratio=0.0, limb=leg):
         if elbow:
-            return arm_linear_plant(theta_deg, leg, fatigue=fatigue, triceps_ratio=ratio)
-        return linearise(leg, theta_deg, fatigue=fatigue, ham_ratio=ratio).to_dict()
+            return arm_linear_plant(theta_deg, limb, fatigue=fatigue, triceps_ratio=ratio)
+        return linearise(limb, theta_deg, fatigue=fatigue, ham_ratio=ratio).to_dict()
 
     folder.mkdir(parents=True, exist_ok=True)
     names = {**writers.DEFAULT_COLUMNS, **(s.columns or {})}
@@ -494,9 +538,11 @@ def _write_session(root: Path, s: SessionDef, trials: list[_Planned], result, co
                  "start": p.start.isoformat(), "log_period_s": p.ts_s, "stim_on_s": t_on,
                  "stim_off_s": t_off, "stim_duration_s": tr.stim_s,
                  "fatigue_start": p.f0, "fatigue_end": p.f_end,
-                 "latency_s": p.latency_s, "total_delay_s": p.latency_s + leg.emd_s,
+                 "latency_s": p.latency_s, "total_delay_s": p.latency_s + p.leg.emd_s,
                  # The recording's onset threshold, which the EMD truth uses (emd_threshold).
                  "emd_threshold_deg": emd_threshold(t, angle_meas, t_on)}
+        if tr.leg is not None:  # the trial ran a leg of its own, not the session's "leg"
+            truth.update(own_leg=True, leg=_leg_truth(p.leg))
         if tr.kind == "closed_loop":
             entry.update(target_deg=tr.target_deg, antagonist_ratio=tr.ratio,
                          controller={"type": "pi", "kc": tr.kc, "tc": tr.tc})
@@ -523,9 +569,9 @@ def _write_session(root: Path, s: SessionDef, trials: list[_Planned], result, co
             truth["measured"] = {"delta_v_vpp": metrics.pop("delta_v_measured_vpp"),
                                  "source": "electrode envelope (burst amplitudes x skin scale)"}
             truth["metrics"] = metrics
-            truth["plant_at_target"] = plant_at(tr.target_deg, p.f0, tr.ratio)
+            truth["plant_at_target"] = plant_at(tr.target_deg, p.f0, tr.ratio, p.leg)
             if not elbow:
-                truth["physical"] = physical_truth(leg, tr.target_deg, latency_s=p.latency_s,
+                truth["physical"] = physical_truth(p.leg, tr.target_deg, latency_s=p.latency_s,
                                                    fatigue=p.f0, ham_ratio=tr.ratio)
         else:
             scope_name = f"{tr.id}_CH1.CSV"
@@ -548,13 +594,13 @@ def _write_session(root: Path, s: SessionDef, trials: list[_Planned], result, co
                                                          t_on, t_off, recorded_deg=angle_meas)}
             truth["first_order"] = fit_first_order_truth(t, out, rel)
             truth[f"plant_at_{OL_TARGET_DEG[s.joint]:.0f}deg"] = plant_at(OL_TARGET_DEG[s.joint],
-                                                                       p.f0)
+                                                                       p.f0, limb=p.leg)
             if not elbow:
                 # the operating point of the open-loop test: the angle its amplitude holds
-                theta_op = equilibrium_angle_deg(p.v_ol, leg, fatigue=p.f0)
+                theta_op = equilibrium_angle_deg(p.v_ol, p.leg, fatigue=p.f0)
                 if math.isnan(theta_op):  # held beyond the horizontal: no small-signal point
                     theta_op = OL_TARGET_DEG[s.joint]
-                truth["physical"] = physical_truth(leg, theta_op, latency_s=p.latency_s,
+                truth["physical"] = physical_truth(p.leg, theta_op, latency_s=p.latency_s,
                                                    fatigue=p.f0)
         entry["log"] = log_name
         entry["start"] = p.start
@@ -587,7 +633,7 @@ def _write_session(root: Path, s: SessionDef, trials: list[_Planned], result, co
         "session": s.name, "date_assigned": s.date_assigned,
         "integration": {"dt_s": 1e-3, "drive_update_s": 1e-2, "method": "semi-implicit Euler"},
         **({"arm": leg.to_dict(), "plant_fresh_at_45deg": plant_at(45.0)} if elbow else
-           {"leg": {**leg.to_dict(), "rest_angle_deg": math.degrees(rest_angle_rad(leg))},
+           {"leg": _leg_truth(leg),
             "plant_fresh_at_30deg": plant_at(30.0)}),
         "goniometer": {**gon.to_dict(), "quantisation_step_deg": gon.deg_per_count},
         "stimulator": {"max_vpp": MAX_VPP, "burst_hz": BURST_HZ, "pulse_us": PULSE_US,

@@ -18,7 +18,7 @@ from importlib import resources
 from pipeline.simulate.leg import ShankParams
 
 __all__ = ["TWIN_PARAMS", "TWIN_FIXED", "twin_leg", "twin_legs", "twin_default_law",
-           "twin_ramp_s", "leg_key", "TWIN_DATA"]
+           "twin_ramp_s", "leg_key", "trial_key", "TWIN_DATA"]
 
 #: The fitted parameters: the gain (torque at full recruitment and the recruitment span, i.e.
 #: saturation minus threshold: together they set N m per V), activation time constant,
@@ -38,6 +38,23 @@ TWIN_DATA = "data/souza2019_twin.json"
 def leg_key(volunteer_no: int, side: str) -> str:
     """Key of a source leg in the twin data, e.g. ``"V01_right"``."""
     return f"V{volunteer_no:02d}_{side}"
+
+
+def trial_key(leg: str, test: int) -> str:
+    """Key of a per-trial leg in a legs dict, beside the leg keys, e.g. ``"V02_right#8"``.
+
+    A legs dict (:func:`pipeline.simulate.cohorts.souza2019_protocol`) may hold, beside each leg
+    key (:func:`leg_key`), the parameters of one source test's own leg under this key: that
+    closed-loop trial then runs its own leg, the rest of its session the leg key's.
+
+    Parameters
+    ----------
+    leg : str
+        The source leg's key, e.g. ``"V02_right"``.
+    test : int
+        The source test's number (``souza2019_tests.csv``), e.g. 8.
+    """
+    return f"{leg}#{int(test)}"
 
 
 def twin_leg(params: dict) -> ShankParams:
