@@ -414,20 +414,27 @@ def _plan(sessions: list[SessionDef], seed: int):
             noise, slip, slips = goniometer_noise(gon, n_rows, (k_on, k_on + n_stim), trng,
                                                   force_slip=trial.force_slip)
             # a trial with a leg of its own fatigues and recovers as that leg does
-            trial_leg = leg if trial.leg is None else twin_leg(trial.leg)
+            trial_leg = leg if trial.leg is None else _own_leg(s, trial)
             f_end = float(fatigue_factor(trial.stim_s, fatigue, trial_leg))
             n_slots = int(math.ceil(n_rows * ts / SLOT_S)) + 1
             force = force_fluctuation(n_slots, SLOT_S, sd=trial_leg.force_cv,
                                       tau_s=trial_leg.force_tau_s, rng=trng)
             planned.append(_Planned(
                 session=si, trial=trial, law=s.law, rng=trng, leg=trial_leg, gon=gon, ts_s=ts,
-                n_rows=n_rows,
-                k_on=k_on, n_stim=n_stim, v_ol=v_ol, ramp_s=draws["ramp_s"],
+                n_rows=n_rows, k_on=k_on, n_stim=n_stim, v_ol=v_ol, ramp_s=draws["ramp_s"],
                 latency_s=float(trng.uniform(0.005, 0.03)), f0=fatigue, f_end=f_end,
                 start=clock, noise=noise, slip=slip, slips=slips, force=force))
             fatigue = fatigue_after_rest(f_end, REST_S, trial_leg)
             clock = clock + dt.timedelta(seconds=round(n_rows * ts + REST_S))
     return planned, session_draws
+
+
+def _own_leg(s: SessionDef, trial: TrialDef) -> ShankParams:
+    """Return the twin leg of a trial's own parameters (``TrialDef.leg``), naming it if refused."""
+    try:
+        return twin_leg(trial.leg)
+    except ValueError as exc:
+        raise ValueError(f"session {s.volunteer}/{s.name}, trial {trial.id}'s own leg: {exc}") from None
 
 
 def _batch(planned: list[_Planned]) -> BatchSpec:

@@ -155,6 +155,12 @@ def test_a_trial_key_without_its_leg_key_is_refused():
         souza2019_protocol(law=LAW, legs={**legs, KEY: OWN})
 
 
+def test_a_trial_leg_missing_parameters_is_named():
+    own = {k: v for k, v in OWN.items() if k != "b_nms"}
+    with pytest.raises(ValueError, match=r"V02/2019-05-23_right, trial t10's own leg: .*'b_nms'"):
+        _plan(_v02({**twin_legs(LAW), KEY: own}), 0)
+
+
 def test_only_a_twin_session_runs_a_trial_leg():
     s = example_protocol()[0]
     trials = (*s.trials[:1], dataclasses.replace(s.trials[1], leg=OWN), *s.trials[2:])
