@@ -45,7 +45,7 @@ import math
 import sys
 import time
 from collections import defaultdict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from importlib import resources
 from pathlib import Path
 
@@ -57,7 +57,8 @@ from pipeline.params import MetricsParams
 from pipeline.simulate.instruments import Goniometer
 from pipeline.simulate.leg import rest_angle_rad, static_torque_nm
 from pipeline.simulate.stimulator import CONTROL_LAWS, law_gains
-from pipeline.simulate.twin import TWIN_FIXED, TWIN_PARAMS, leg_key, twin_leg, twin_ramp_s
+from pipeline.simulate.twin import (TWIN_FIXED, TWIN_PARAMS, leg_key, trial_key, twin_leg,
+                                    twin_ramp_s)
 
 __all__ = ["SourceTrial", "source_trials", "source_pairs", "surrogate_run", "surrogate_metrics",
            "trial_loss", "pair_loss", "loop_decay_per_s", "loop_penalty", "calibrate",
@@ -236,6 +237,22 @@ def source_trials(sessions=None) -> list[SourceTrial]:
                 ts_s=s.log_period_s, f_index=fi,
                 source={m: _num(row[c]) for m, c in _SOURCE_COLUMNS.items()}))
     return out
+
+
+def with_own_legs(trials: list[SourceTrial]) -> list[SourceTrial]:
+    """The same trials, each its own leg: ``leg`` becomes :func:`pipeline.simulate.twin.trial_key`.
+
+    What :func:`calibrate` searches with ``per_trial=True``: every trial gets the eight
+    parameters of a leg to itself, so the fit measures what the model class can do trial by
+    trial, free of the compromise between a leg's trials.
+    """
+    return [replace(t, leg=trial_key(t.leg, t.test)) for t in trials]
+
+
+def param_key(trial: SourceTrial, legs: dict) -> str:
+    """Key of the parameters ``trial`` runs in ``legs``: its own (:func:`trial_key`) or its leg's."""
+    own = trial_key(trial.leg, trial.test)
+    return own if own in legs else trial.leg
 
 
 def source_pairs() -> list[tuple[int, int, float]]:
@@ -688,6 +705,11 @@ class _Problem:
         for i, tr in enumerate(self.trials):
             f_idx, f, last_s = prev.get(tr.session, (0, np.ones(ftau.shape[1]), OL_STIM_S))
             while f_idx < tr.f_index:
+                # the earlier stimulations fatigue this trial's own leg: per leg, the leg that
+                # ran them; per trial (calibrate per_trial), an approximation that keeps each
+                # trial's loss a function of its own parameters, as the search needs (the full
+                # simulator runs each stimulation on its own leg; after 20 min of rest the start
+                # fatigue differs by 0.16 of the difference in the end fatigue)
                 f_end = fmin[i] + (f - fmin[i]) * np.exp(-last_s / ftau[i])
                 f = 1.0 - (1.0 - f_end) * math.exp(-REST_S / rec)
                 f_idx += 1
@@ -754,7 +776,8 @@ def _explore(prob: _Problem, n: int, rng, chunk: int = 200) -> tuple[np.ndarray,
 
 def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
               elite: float = 0.25, warm: dict | None = None, sd0: float = 0.6,
-              explore: int = 0, legs=None, ramp_s: float | None = None, log=None) -> dict:
+              explore: int = 0, legs=None, ramp_s: float | None = None,
+              per_trial: bool = False, log=None) -> dict:
     """Cross-entropy search of every leg's parameters under ``law``.
 
     Parameters
@@ -781,6 +804,13 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
         A leg's loss holds only its own trials and pairs, so the others are unaffected.
     ramp_s : float, optional
         The pulse generator's start ramp the trials run with, s (default the package twin's).
+    per_trial : bool
+        Give every trial a leg of its own (:func:`with_own_legs`; keys
+        :func:`pipeline.simulate.twin.trial_key`), each starting from its leg in ``warm``: what the
+        model class can do trial by trial (docs/simulation.md, "What the leg class can do trial
+        by trial"). The correlation factors couple two trials' legs, so they are scored in the
+        result but not searched, and each trial's start fatigue is computed as if its own leg had
+        run the session's earlier stimulations (:meth:`_Problem._f0`).
     log : callable, optional
         Called with one progress line per generation.
 
@@ -788,7 +818,7 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
     -------
     dict
         ``{"legs": {key: {"params", "loss"}}, "total_loss", "surrogate": {...}}``, the searched
-        legs only.
+        legs (with ``per_trial``, trials) only.
     """
     rng = np.random.default_rng(seed)
     trials = source_trials()
@@ -798,12 +828,16 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
             raise ValueError(f"unknown legs {unknown}; the source's are "
                              f"{sorted({t.leg for t in trials})}")
         trials = [t for t in trials if t.leg in set(legs)]
-    prob = _Problem(trials, source_pairs(), law, ramp_s)
+    home = {trial_key(t.leg, t.test): t.leg for t in trials}  # a per-trial leg's own leg
+    if per_trial:
+        trials = with_own_legs(trials)
+    prob = _Problem(trials, [] if per_trial else source_pairs(), law, ramp_s)
     n_legs, n_par = len(prob.legs), len(TWIN_PARAMS)
     mean = np.tile(prob.start, (n_legs, 1))
     for i, k in enumerate(prob.legs):
-        if warm and k in warm:
-            mean[i] = np.log([warm[k].get(p, START[p]) for p in TWIN_PARAMS])
+        w = (warm or {}).get(k, (warm or {}).get(home.get(k)))
+        if w is not None:
+            mean[i] = np.log([w.get(p, START[p]) for p in TWIN_PARAMS])
     mean = np.clip(mean, prob.lo, prob.hi)
     if explore > 0:
         start_loss, start_detail = prob.evaluate(mean[:, None, :])
@@ -835,6 +869,8 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
         if log is not None:
             log(f"{law} generation {g + 1}/{generations}: total loss + aid {best_loss.sum():.1f}")
     params = np.exp(best)
+    if per_trial:  # scored with the correlation factors the search left out
+        prob = _Problem(trials, source_pairs(), law, ramp_s)
     return score_legs(law, {k: {p: float(round(params[i, j], 4)) for j, p in enumerate(TWIN_PARAMS)}
                             for i, k in enumerate(prob.legs)}, prob)
 
@@ -1055,8 +1091,11 @@ def cohort_correlations(root) -> dict[tuple[int, int], float | None]:
 
 
 def _trial_cols(trials: list[SourceTrial], legs: dict, f0) -> dict:
-    """:func:`loop_decay_per_s`' columns of ``trials`` on ``legs`` (key -> params), one per trial."""
-    cols = {k: np.array([float(legs[t.leg][k]) for t in trials]) for k in TWIN_PARAMS}
+    """:func:`loop_decay_per_s`' columns of ``trials`` on ``legs`` (key -> params), one per trial.
+
+    A trial runs its own parameters where ``legs`` has them (:func:`param_key`).
+    """
+    cols = {k: np.array([float(legs[param_key(t, legs)][k]) for t in trials]) for k in TWIN_PARAMS}
     for name in ("kc", "tc", "target_deg", "ratio", "ts_s"):
         cols[name] = np.array([float(getattr(t, name)) for t in trials])
     cols["f0"] = np.asarray(f0, float)
@@ -1070,7 +1109,9 @@ def full_path_loss(law: str, legs: dict, *, seed: int = 0, ramp_s: float | None 
 
     Metrics from truth.json (the noise-free angle; the voltage rise measured on the electrode
     envelope), correlation factors from the recorded logs (:func:`cohort_correlations`).
-    Returns ``{"legs": {key: loss}, "total": float, "metrics": {test: {...}}, "r": {...}}``.
+    Returns ``{"legs": {key: loss}, "total": float, "metrics": {test: {...}}, "r": {...}}``;
+    ``legs`` may hold per-trial legs beside the leg keys (:func:`param_key`), and a trial's loss
+    and the pairs it leads go to the key it ran.
     """
     import tempfile
 
@@ -1087,7 +1128,7 @@ def full_path_loss(law: str, legs: dict, *, seed: int = 0, ramp_s: float | None 
                                              "fatigue_start": t["fatigue_start"]}
         r_twin = cohort_correlations(root)
     trials = source_trials()
-    out = dict.fromkeys(sorted({t.leg for t in trials}), 0.0)
+    out = dict.fromkeys(sorted({param_key(t, legs) for t in trials} | {t.leg for t in trials}), 0.0)
     metrics, rs = {}, {}
     decay = loop_decay_per_s(_trial_cols(trials, legs, [sim[t.test]["fatigue_start"]
                                                           for t in trials]), law)
@@ -1096,12 +1137,12 @@ def full_path_loss(law: str, legs: dict, *, seed: int = 0, ramp_s: float | None 
              for k in METRICS}
         m["loop_decay_per_s"] = float(decay[i])
         metrics[t.test] = m
-        out[t.leg] += float(trial_loss({k: np.array(v) for k, v in m.items()},
+        out[param_key(t, legs)] += float(trial_loss({k: np.array(v) for k, v in m.items()},
                                        {k: np.array(v) for k, v in t.source.items()}))
     by_test = {t.test: t for t in trials}
     for a, b, r in source_pairs():
         rs[f"{a}-{b}"] = r_twin[a, b]
-        out[by_test[a].leg] += float(pair_loss(math.nan if r_twin[a, b] is None else r_twin[a, b],
+        out[param_key(by_test[a], legs)] += float(pair_loss(math.nan if r_twin[a, b] is None else r_twin[a, b],
                                                r))
     return {"legs": out, "total": float(sum(out.values())), "metrics": metrics, "r": rs}
 
@@ -1313,6 +1354,10 @@ def main(argv=None) -> int:
                          "the smallest loss (needs --default-reason, recorded in the JSON)")
     ap.add_argument("--default-reason", default=None, metavar="TEXT",
                     help="why --default-law overrides the loss's choice")
+    ap.add_argument("--per-trial", action="store_true",
+                    help="give every source trial a leg of its own, each starting from its leg "
+                         "in --warm (whose legs run the open-loop tests): what the leg class can "
+                         "do trial by trial")
     ap.add_argument("--legs", nargs="+", default=None, metavar="LEG",
                     help="search only these legs (e.g. V03_right); the others are --warm's")
     ap.add_argument("--scale", action="append", default=[], metavar="NAME=VALUE",
@@ -1480,6 +1525,8 @@ def _main(ap, args, argv) -> int:
             args.select_starts and args.select_by != "acceptance"):
         ap.error("--select-by chooses how a --select picks; --select-starts N (N >= 0) goes "
                  "with --select-by acceptance")
+    if args.per_trial and (args.warm is None or args.select or args.merge or args.profile):
+        ap.error("--per-trial is a search from --warm's legs (not --select, --merge, --profile)")
     if args.ramp_s is not None and (args.profile or args.merge):
         ap.error("--ramp-s is for a search or --select; --profile and --merge use the files' own")
     if args.ramp_s is not None and not args.ramp_s > 0:
@@ -1515,10 +1562,17 @@ def _main(ap, args, argv) -> int:
         warm = None
         if warm_doc and law in warm_doc["laws"]:
             warm = {k: v["params"] for k, v in warm_doc["laws"][law]["legs"].items()}
+        if args.per_trial and warm is None:
+            raise ValueError(f"--per-trial starts from the legs of {args.warm}, which has none "
+                             f"under {law}; its laws: {sorted(warm_doc['laws'])}")
         fit = calibrate(law, generations=args.generations, pop=args.pop, seed=args.seed,
                         warm=warm, sd0=args.sd0, explore=args.explore, legs=args.legs,
-                        ramp_s=ramp, log=lambda s: print(s, file=sys.stderr, flush=True))
-        if args.legs:  # the other legs as the warm start has them, re-scored
+                        ramp_s=ramp, per_trial=args.per_trial,
+                        log=lambda s: print(s, file=sys.stderr, flush=True))
+        if args.per_trial:  # the sessions run --warm's legs: the open-loop test, and any trial without a leg of its own
+            fit["legs"] = {**{k: {"params": warm[k], "session_leg": True} for k in sorted(warm)},
+                           **fit["legs"]}
+        elif args.legs:  # the other legs as the warm start has them, re-scored
             fit = score_legs(law, {**warm, **{k: v["params"] for k, v in fit["legs"].items()}},
                              ramp_s=ramp)
         _add_full_path(law, fit, ramp)
@@ -1547,6 +1601,7 @@ def _main(ap, args, argv) -> int:
                  "start": START, "bounds": BOUNDS},
         "search": {"generations": args.generations, "pop": args.pop, "seed": args.seed,
                    "explore": args.explore, "sd0": args.sd0, "legs": args.legs,
+                   "per_trial": args.per_trial,
                    "warm_ramp_s": warm_ramp,
                    "select": [str(f) for f in args.select or []]},
         "selected_law": selected, "run_time_s": round(time.perf_counter() - t_start, 1),

@@ -612,3 +612,82 @@ def test_acceptance_met_counts_the_twins_criteria_without_the_generation(monkeyp
                         lambda _root, **kw: TwinAcceptance(crit, seed=kw["seed"]))
     assert cal.acceptance_met("pi", {}, ramp_s=2.5, seeds=(4, 5)) == [1, 1]
     assert seen == [("protocol", "pi", 2.5), ("write", 4), ("protocol", "pi", 2.5), ("write", 5)]
+
+
+def test_a_trial_with_its_leg_as_its_own_scores_what_the_leg_scores():
+    # the relabelling alone changes nothing: each trial's loss is its leg's share, and the
+    # prior is paid once per parameter set (per trial, once per trial)
+    legs = twin_legs("isa")
+    trials = [t for t in cal.source_trials() if t.leg == "V08_right"]  # tests 41, 42 and a pair
+    own = cal.with_own_legs(trials)
+    assert [t.leg for t in own] == ["V08_right#41", "V08_right#42"]
+    leg = cal.score_legs("isa", legs, cal._Problem(trials, cal.source_pairs(), "isa"))
+    per = cal.score_legs("isa", {t.leg: legs["V08_right"] for t in own},
+                         cal._Problem(own, cal.source_pairs(), "isa"))
+    assert per["surrogate_metrics"] == leg["surrogate_metrics"]
+    prior = float(cal._prior(np.log([legs["V08_right"][p] for p in TWIN_PARAMS])
+                             - np.log([cal.START[p] for p in TWIN_PARAMS])))
+    assert per["total_loss_surrogate"] == pytest.approx(leg["total_loss_surrogate"] + prior, rel=1e-12)
+    assert cal.param_key(trials[0], {"V08_right#41": {}}) == "V08_right#41"
+    assert cal.param_key(trials[1], {"V08_right#41": {}}) == "V08_right"
+
+
+def test_per_trial_search_of_one_trial_legs_is_the_per_leg_search():
+    # V09 and V10 right have one trial each and no correlation pair: the two searches draw the
+    # same candidates and must find the same legs, under the trials' keys
+    warm = twin_legs("isa")
+    kw = dict(generations=2, pop=6, seed=5, legs=["V09_right", "V10_right"], warm=warm,
+              explore=12)
+    by_leg = cal.calibrate("isa", **kw)
+    by_trial = cal.calibrate("isa", per_trial=True, **kw)
+    assert set(by_trial["legs"]) == {"V09_right#43", "V10_right#44"}
+    for leg, test in (("V09_right", 43), ("V10_right", 44)):
+        assert by_trial["legs"][f"{leg}#{test}"]["params"] == by_leg["legs"][leg]["params"]
+    assert by_trial["total_loss_surrogate"] == pytest.approx(by_leg["total_loss_surrogate"])
+
+
+def test_per_trial_search_starts_each_trial_from_its_leg_and_leaves_out_the_pairs():
+    warm = twin_legs("isa")
+    fit = cal.calibrate("isa", per_trial=True, generations=1, pop=4, seed=1, legs=["V08_right"],
+                        warm=warm)
+    assert set(fit["legs"]) == {"V08_right#41", "V08_right#42"}
+    start = cal.score_legs("isa", {k: warm["V08_right"] for k in fit["legs"]},
+                           cal._Problem(cal.with_own_legs(
+                               [t for t in cal.source_trials() if t.leg == "V08_right"]), [], "isa"))
+    # elitism: the search's ranking (loss plus aid, no pairs) never loses its start
+    searched = cal.score_legs("isa", {k: v["params"] for k, v in fit["legs"].items()},
+                              cal._Problem(cal.with_own_legs(
+                                  [t for t in cal.source_trials() if t.leg == "V08_right"]), [],
+                                  "isa"))
+    assert (searched["total_loss_surrogate"] + searched["total_search_aid_surrogate"]
+            <= start["total_loss_surrogate"] + start["total_search_aid_surrogate"] + 1e-9)
+
+
+def test_per_trial_needs_a_warm_start_and_writes_the_session_legs(tmp_path, monkeypatch, capsys):
+    for extra in ([], ["--select", str(tmp_path / "a.json")]):
+        with pytest.raises(SystemExit) as exc:
+            cal.main(["--laws", "isa", "--per-trial", *extra])
+        assert exc.value.code == 2
+    assert "--per-trial is a search from --warm" in capsys.readouterr().err
+    warm = tmp_path / "warm.json"
+    warm.write_text(json.dumps({"ramp_s": twin_ramp_s(), "laws": {"isa": {"legs": {
+        k: {"params": v} for k, v in twin_legs("isa").items()}}}}))
+    seen = {}
+
+    def search(_law, **kw):
+        seen.update(kw)
+        return {"legs": {"V09_right#43": {"params": dict(cal.START)}}, "total_loss_surrogate": 1.0}
+
+    monkeypatch.setattr(cal, "calibrate", search)
+    monkeypatch.setattr(cal, "full_path_loss", lambda law, legs, **kw: {
+        "legs": dict.fromkeys(legs, 0.0), "total": 0.0, "metrics": {}, "r": {}})
+    out = tmp_path / "run.json"
+    assert cal.main(["--laws", "isa", "--per-trial", "--warm", str(warm), "--out", str(out)]) == 0
+    assert seen["per_trial"] is True
+    legs = json.loads(out.read_text())["laws"]["isa"]["legs"]
+    assert legs["V09_right#43"]["params"] == cal.START
+    assert set(legs) == set(twin_legs("isa")) | {"V09_right#43"}
+    assert all(legs[k]["session_leg"] and legs[k]["params"] == v
+               for k, v in twin_legs("isa").items())
+    assert cal.main(["--laws", "pi", "--per-trial", "--warm", str(warm), "--out", str(out)]) == 2
+    assert "has none under pi" in capsys.readouterr().err
