@@ -668,6 +668,10 @@ class _Problem:
         self.lo = lo
         self.hi = np.tile(np.log([BOUNDS[k][1] for k in TWIN_PARAMS]), (len(self.legs), 1))
         self.start = np.log([START[k] for k in TWIN_PARAMS])
+        #: test -> angle series of shape (n, 1), or None. Set (per-trial search), a pair's
+        #: correlation factor is charged to each of its trials against the other's reference
+        #: series, so that each trial's loss stays a function of its own parameters.
+        self.ref_series: dict | None = None
 
     def evaluate(self, logp: np.ndarray) -> tuple[np.ndarray, dict]:
         """Loss per leg and candidate, logp of shape (n_legs, pop, n_params)."""
@@ -690,8 +694,14 @@ class _Problem:
         for a, b, r in self.pairs:
             ya, yb = series[a], series[b]
             m = min(ya.shape[0], yb.shape[0])
-            pl = pair_loss(_pearson_cols(ya[:m], yb[:m]), r)
-            loss[leg_i[self.by_test[a].leg]] += pl
+            if self.ref_series is None:
+                pl = pair_loss(_pearson_cols(ya[:m], yb[:m]), r)
+                loss[leg_i[self.by_test[a].leg]] += pl
+            else:
+                ra, rb = self.ref_series[a], self.ref_series[b]
+                pl = pair_loss(_pearson_cols(ya[:m], rb[:m]), r)
+                loss[leg_i[self.by_test[a].leg]] += pl
+                loss[leg_i[self.by_test[b].leg]] += pair_loss(_pearson_cols(ra[:m], yb[:m]), r)
             per_pair.append(pl)
         loss += _prior(logp - self.start)
         return loss, {"metrics": metrics, "series": series, "trial_loss": per_trial,
@@ -808,9 +818,10 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
         Give every trial a leg of its own (:func:`with_own_legs`; keys
         :func:`pipeline.simulate.twin.trial_key`), each starting from its leg in ``warm``: what the
         model class can do trial by trial (docs/simulation.md, "What the leg class can do trial
-        by trial"). The correlation factors couple two trials' legs, so they are scored in the
-        result but not searched, and each trial's start fatigue is computed as if its own leg had
-        run the session's earlier stimulations (:meth:`_Problem._f0`).
+        by trial"). A correlation factor couples two trials' legs: the search charges it to
+        each trial against the other's best so far (``_Problem.ref_series``), and each trial's
+        start fatigue is computed as if its own leg had run the session's earlier stimulations
+        (``_Problem._f0``), so that each trial's loss is a function of its own parameters.
     log : callable, optional
         Called with one progress line per generation.
 
@@ -831,7 +842,7 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
     home = {trial_key(t.leg, t.test): t.leg for t in trials}  # a per-trial leg's own leg
     if per_trial:
         trials = with_own_legs(trials)
-    prob = _Problem(trials, [] if per_trial else source_pairs(), law, ramp_s)
+    prob = _Problem(trials, source_pairs(), law, ramp_s)
     n_legs, n_par = len(prob.legs), len(TWIN_PARAMS)
     mean = np.tile(prob.start, (n_legs, 1))
     for i, k in enumerate(prob.legs):
@@ -839,6 +850,8 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
         if w is not None:
             mean[i] = np.log([w.get(p, START[p]) for p in TWIN_PARAMS])
     mean = np.clip(mean, prob.lo, prob.hi)
+    if per_trial:  # each trial's pairs against its partner's start; below, its best so far
+        prob.ref_series = prob.evaluate(mean[:, None, :])[1]["series"]
     if explore > 0:
         start_loss, start_detail = prob.evaluate(mean[:, None, :])
         start_loss = start_loss[:, 0] + start_detail["shaping"][:, 0]
@@ -858,6 +871,8 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
         z = np.clip(z, prob.lo[:, None, :], prob.hi[:, None, :])
         loss, detail = prob.evaluate(z)
         loss = loss + detail["shaping"]  # the search ranks by loss plus its aid
+        if per_trial:  # the best's loss moves with its partners' references
+            best_loss = np.where(np.isfinite(best_loss), loss[:, 0], best_loss)
         order = np.argsort(loss, axis=1)
         top = np.take_along_axis(z, order[:, :n_elite, None], axis=1)
         mean = 0.3 * mean + 0.7 * top.mean(axis=1)
@@ -866,11 +881,13 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
         better = gbest < best_loss
         best[better] = z[np.arange(n_legs), order[:, 0]][better]
         best_loss = np.minimum(best_loss, gbest)
+        if per_trial and prob.pairs:
+            prob.ref_series = prob.evaluate(best[:, None, :])[1]["series"]
         if log is not None:
             log(f"{law} generation {g + 1}/{generations}: total loss + aid {best_loss.sum():.1f}")
     params = np.exp(best)
-    if per_trial:  # scored with the correlation factors the search left out
-        prob = _Problem(trials, source_pairs(), law, ramp_s)
+    if per_trial:  # scored as every twin is: each pair on both trials' own legs
+        prob.ref_series = None
     return score_legs(law, {k: {p: float(round(params[i, j], 4)) for j, p in enumerate(TWIN_PARAMS)}
                             for i, k in enumerate(prob.legs)}, prob)
 

@@ -646,21 +646,27 @@ def test_per_trial_search_of_one_trial_legs_is_the_per_leg_search():
     assert by_trial["total_loss_surrogate"] == pytest.approx(by_leg["total_loss_surrogate"])
 
 
-def test_per_trial_search_starts_each_trial_from_its_leg_and_leaves_out_the_pairs():
-    warm = twin_legs("isa")
+def test_per_trial_search_charges_a_pair_to_each_trial_against_the_others_reference():
+    legs = twin_legs("isa")
+    own = cal.with_own_legs([t for t in cal.source_trials() if t.leg == "V08_right"])
+    prob = cal._Problem(own, cal.source_pairs(), "isa")
+    assert [(a, b) for a, b, _ in prob.pairs] == [(41, 42)]
+    logp = np.log([[legs["V08_right"][p] for p in TWIN_PARAMS]] * 2)[:, None, :]
+    plain, detail = prob.evaluate(logp)
+    pair = detail["pair_loss"][0]
+    assert pair[0] > 0
+    prob.ref_series = detail["series"]
+    charged, _ = prob.evaluate(logp)
+    # against references equal to their own series, both trials pay the pair once each
+    assert charged[0, 0] == pytest.approx(plain[0, 0])
+    assert charged[1, 0] == pytest.approx(plain[1, 0] + pair[0])
     fit = cal.calibrate("isa", per_trial=True, generations=1, pop=4, seed=1, legs=["V08_right"],
-                        warm=warm)
+                        warm=legs)
     assert set(fit["legs"]) == {"V08_right#41", "V08_right#42"}
-    start = cal.score_legs("isa", {k: warm["V08_right"] for k in fit["legs"]},
-                           cal._Problem(cal.with_own_legs(
-                               [t for t in cal.source_trials() if t.leg == "V08_right"]), [], "isa"))
-    # elitism: the search's ranking (loss plus aid, no pairs) never loses its start
-    searched = cal.score_legs("isa", {k: v["params"] for k, v in fit["legs"].items()},
-                              cal._Problem(cal.with_own_legs(
-                                  [t for t in cal.source_trials() if t.leg == "V08_right"]), [],
-                                  "isa"))
-    assert (searched["total_loss_surrogate"] + searched["total_search_aid_surrogate"]
-            <= start["total_loss_surrogate"] + start["total_search_aid_surrogate"] + 1e-9)
+    # the result is scored as every twin is: the pair charged once, to its first trial
+    again = cal.score_legs("isa", {k: v["params"] for k, v in fit["legs"].items()},
+                           cal._Problem(own, cal.source_pairs(), "isa"))
+    assert again["total_loss_surrogate"] == pytest.approx(fit["total_loss_surrogate"])
 
 
 def test_per_trial_needs_a_warm_start_and_writes_the_session_legs(tmp_path, monkeypatch, capsys):
