@@ -46,6 +46,7 @@ import sys
 import time
 from collections import defaultdict
 from dataclasses import dataclass, replace
+from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 
@@ -130,6 +131,10 @@ RISE_MARGIN_VPP = 1.0
 #: SETTLE_TAIL_S of stimulation where the source settled (at most UNSETTLED_PENALTY).
 SETTLE_SLOPE_PER_DEG = 2.0
 SETTLE_TAIL_S = 5.0
+#: ... and this where the angle passes the straight knee (:func:`straight_knee_deg`): the shank
+#: model has no joint stop, and a per-trial search found an oscillating leg (test 6, no settling
+#: in the source to hold it) whose shank swung 480 deg round, a log the writer then refuses.
+HYPEREXTENSION_PENALTY = 40.0
 #: Drop below the running maximum that ends the first peak, as a fraction of the target (the
 #: analysis' ``first_peak_drop`` default, :func:`pipeline.analysis.metrics.response_metrics`).
 FIRST_PEAK_DROP = MetricsParams.first_peak_drop
@@ -187,6 +192,16 @@ class SourceTrial:
     ts_s: float
     f_index: int
     source: dict
+
+
+@lru_cache(maxsize=1)
+def straight_knee_deg() -> float:
+    """Angle above rest at which the twin's knee is straight (shank at theta_v = pi/2), degrees.
+
+    The same for every twin leg: the anthropometry and elasticity that set the rest angle are
+    fixed (:data:`pipeline.simulate.twin.TWIN_FIXED`); 81.4 deg.
+    """
+    return math.degrees(math.pi / 2 - rest_angle_rad(twin_leg(START)))
 
 
 def hold_torque_nm(target_deg) -> np.ndarray:
@@ -261,31 +276,35 @@ def source_pairs() -> list[tuple[int, int, float]]:
             for r in _read_csv("souza2019_correlations.csv")]
 
 
-def surrogate_force_noise(n_steps: int, dt_s: float, test: int) -> np.ndarray:
+def surrogate_force_noise(n_steps: int, dt_s: float, test: int,
+                          realisation: int = 0) -> np.ndarray:
     """One fixed realisation of the twin's force fluctuation for a source test, shape (n_steps,).
 
     The full simulator's Ornstein-Uhlenbeck fluctuation (:data:`TWIN_FIXED` ``force_cv``,
     ``force_tau_s``) at the surrogate's step, drawn from a seed of the test number: every
     candidate of a test meets the same realisation (common random numbers), so candidates are
     compared on the same disturbance, and a leg whose settling or voltage rise only holds
-    without it is seen as the full path sees it.
+    without it is seen as the full path sees it. ``realisation`` > 0 draws further fixed
+    realisations (``_Problem(realisations=...)``); 0 is the one every calibration has used.
     """
     from pipeline.simulate.instruments import force_fluctuation
 
-    rng = np.random.default_rng([FORCE_NOISE_SEED, int(test)])
+    key = [FORCE_NOISE_SEED, int(test)] + ([0, int(realisation)] if realisation else [])
+    rng = np.random.default_rng(key)
     return force_fluctuation(n_steps, dt_s, sd=TWIN_FIXED["force_cv"],
                              tau_s=TWIN_FIXED["force_tau_s"], rng=rng)
 
 
-def surrogate_gonio_noise(n_rows: int, test: int) -> np.ndarray:
+def surrogate_gonio_noise(n_rows: int, test: int, realisation: int = 0) -> np.ndarray:
     """One fixed realisation of what the controller's goniometer adds, degrees, shape (n_rows,).
 
     The mount offset within a count (uniform over one count) plus white noise of
     GONIO_NOISE_SD_DEG (the middle of the cohort's 0.08-0.25 deg), from a seed of the test
     number; :func:`surrogate_run` quantises the sum to GONIO_STEP_DEG as the full simulator's
-    controller reads it.
+    controller reads it. ``realisation`` as :func:`surrogate_force_noise`'s.
     """
-    rng = np.random.default_rng([FORCE_NOISE_SEED, int(test), 1])
+    key = [FORCE_NOISE_SEED, int(test), 1] + ([int(realisation)] if realisation else [])
+    rng = np.random.default_rng(key)
     return rng.uniform(0.0, GONIO_STEP_DEG) + rng.normal(0.0, GONIO_NOISE_SD_DEG, n_rows)
 
 
@@ -614,8 +633,9 @@ def reach_shaping(sim: dict, src: dict, target_deg) -> np.ndarray:
     ``target_deg + REACH_MARGIN_DEG`` where the source reached its target, and
     ``RISE_SLOPE_PER_V`` per volt by which the rise stays below ``RISE_MARGIN_VPP`` (at most
     ``FALL_PENALTY``) where the source's voltage rose, and ``SETTLE_SLOPE_PER_DEG`` per degree of
-    ``sim["stray_deg"]`` (at most ``UNSETTLED_PENALTY``) where the source settled. Zero for a trial
-    that clears the margins and settles;
+    ``sim["stray_deg"]`` (at most ``UNSETTLED_PENALTY``) where the source settled, and
+    ``HYPEREXTENSION_PENALTY`` where the peak passes the straight knee. Zero for a trial
+    that clears the margins, settles and keeps its knee bent;
     not part of :func:`trial_loss`, so the surrogate's and the full path's losses stay one measure.
     """
     short = np.maximum(np.asarray(target_deg, float) + REACH_MARGIN_DEG - sim["peak_deg"], 0.0)
@@ -626,7 +646,8 @@ def reach_shaping(sim: dict, src: dict, target_deg) -> np.ndarray:
     stray = np.clip(SETTLE_SLOPE_PER_DEG * np.nan_to_num(sim["stray_deg"], nan=0.0), 0.0,
                     UNSETTLED_PENALTY)
     settle = np.where(np.isfinite(src["settling_s"]), stray, 0.0)
-    return reach + rise + settle
+    bent_back = np.where(sim["peak_deg"] > straight_knee_deg(), HYPEREXTENSION_PENALTY, 0.0)
+    return reach + rise + settle + bent_back
 
 
 def pair_loss(r_sim, r_src) -> np.ndarray:
@@ -654,7 +675,11 @@ class _Problem:
     twin's, :func:`pipeline.simulate.twin.twin_ramp_s`).
     """
 
-    def __init__(self, trials: list[SourceTrial], pairs, law: str, ramp_s: float | None = None):
+    def __init__(self, trials: list[SourceTrial], pairs, law: str, ramp_s: float | None = None,
+                 realisations: int = 1):
+        if realisations < 1:
+            raise ValueError(f"realisations must be >= 1, got {realisations}")
+        self.realisations = int(realisations)
         self.trials = trials
         self.law = law
         self.ramp_s = twin_ramp_s() if ramp_s is None else float(ramp_s)
@@ -668,13 +693,20 @@ class _Problem:
         self.lo = lo
         self.hi = np.tile(np.log([BOUNDS[k][1] for k in TWIN_PARAMS]), (len(self.legs), 1))
         self.start = np.log([START[k] for k in TWIN_PARAMS])
-        #: test -> angle series of shape (n, 1), or None. Set (per-trial search), a pair's
-        #: correlation factor is charged to each of its trials against the other's reference
-        #: series, so that each trial's loss stays a function of its own parameters.
-        self.ref_series: dict | None = None
+        #: Per realisation, test -> angle series of shape (n, 1); or None. Set (per-trial
+        #: search), a pair's correlation factor is charged to each of its trials against the
+        #: other's reference series, so that each trial's loss stays a function of its own
+        #: parameters.
+        self.ref_series: list[dict] | None = None
 
     def evaluate(self, logp: np.ndarray) -> tuple[np.ndarray, dict]:
-        """Loss per leg and candidate, logp of shape (n_legs, pop, n_params)."""
+        """Loss per leg and candidate, logp of shape (n_legs, pop, n_params).
+
+        With ``realisations`` > 1 the trials run under that many realisations of the surrogate's
+        force fluctuation and goniometer noise, and the loss and search aid are their means;
+        ``metrics``, ``series``, ``trial_loss`` and ``pair_loss`` are realisation 0's (the one
+        a single-realisation problem runs), ``series_by_realisation`` every realisation's.
+        """
         pop = logp.shape[1]
         params = np.exp(logp)
         leg_i = {k: i for i, k in enumerate(self.legs)}
@@ -682,30 +714,38 @@ class _Problem:
         p = params[li]  # (n_trials, pop, n_params)
         f0 = self._f0(p[..., TWIN_PARAMS.index("fatigue_tau_s")],
                       p[..., TWIN_PARAMS.index("fatigue_min")])
-        series, metrics = self._simulate(p, f0)
-        loss = np.zeros((len(self.legs), pop))
         src = {m: np.array([t.source[m] for t in self.trials])[:, None] for m in METRICS}
-        per_trial = trial_loss(metrics, src)
-        np.add.at(loss, li, per_trial)
         target = np.array([t.target_deg for t in self.trials])[:, None]
+        loss = np.zeros((len(self.legs), pop))
         shaping = np.zeros_like(loss)
-        np.add.at(shaping, li, reach_shaping(metrics, src, target))
-        per_pair = []
-        for a, b, r in self.pairs:
-            ya, yb = series[a], series[b]
-            m = min(ya.shape[0], yb.shape[0])
-            if self.ref_series is None:
-                pl = pair_loss(_pearson_cols(ya[:m], yb[:m]), r)
-                loss[leg_i[self.by_test[a].leg]] += pl
-            else:
-                ra, rb = self.ref_series[a], self.ref_series[b]
-                pl = pair_loss(_pearson_cols(ya[:m], rb[:m]), r)
-                loss[leg_i[self.by_test[a].leg]] += pl
-                loss[leg_i[self.by_test[b].leg]] += pair_loss(_pearson_cols(ra[:m], yb[:m]), r)
-            per_pair.append(pl)
+        every = []
+        for real in range(self.realisations):
+            series, metrics = self._simulate(p, f0, real)
+            per_trial = trial_loss(metrics, src)
+            np.add.at(loss, li, per_trial)
+            np.add.at(shaping, li, reach_shaping(metrics, src, target))
+            per_pair = []
+            for a, b, r in self.pairs:
+                ya, yb = series[a], series[b]
+                m = min(ya.shape[0], yb.shape[0])
+                if self.ref_series is None:
+                    pl = pair_loss(_pearson_cols(ya[:m], yb[:m]), r)
+                    loss[leg_i[self.by_test[a].leg]] += pl
+                else:
+                    ra, rb = self.ref_series[real][a], self.ref_series[real][b]
+                    pl = pair_loss(_pearson_cols(ya[:m], rb[:m]), r)
+                    loss[leg_i[self.by_test[a].leg]] += pl
+                    loss[leg_i[self.by_test[b].leg]] += pair_loss(
+                        _pearson_cols(ra[:m], yb[:m]), r)
+                per_pair.append(pl)
+            every.append(series)
+            if real == 0:
+                first = {"metrics": metrics, "series": series, "trial_loss": per_trial,
+                         "pair_loss": per_pair}
+        loss /= self.realisations
+        shaping /= self.realisations
         loss += _prior(logp - self.start)
-        return loss, {"metrics": metrics, "series": series, "trial_loss": per_trial,
-                      "pair_loss": per_pair, "shaping": shaping}
+        return loss, {**first, "shaping": shaping, "series_by_realisation": every}
 
     def _f0(self, ftau: np.ndarray, fmin: np.ndarray) -> np.ndarray:
         """Fatigue at the start of each trial, shape (n_trials, pop)."""
@@ -727,7 +767,7 @@ class _Problem:
             prev[tr.session] = (f_idx, f, tr.stim_s)
         return out
 
-    def _simulate(self, p: np.ndarray, f0: np.ndarray):
+    def _simulate(self, p: np.ndarray, f0: np.ndarray, realisation: int = 0):
         """Run every (trial, candidate) column, grouped by log period and duration class."""
         n_tr, pop, _ = p.shape
         groups: dict[tuple, list[int]] = {}
@@ -747,10 +787,10 @@ class _Problem:
             cols["noise_id"] = np.repeat(np.arange(sel.size), pop)
             n_sub = int(round(ts / SUR_DT_S))
             n_steps = (int(cols["n_stim"].max()) + round(POST_STIM_S / ts)) * n_sub
-            noise = np.stack([surrogate_force_noise(n_steps, ts / n_sub, self.trials[i].test)
-                              for i in rows], axis=1)
-            gonio = np.stack([surrogate_gonio_noise(n_steps // n_sub, self.trials[i].test)
-                              for i in rows], axis=1)
+            noise = np.stack([surrogate_force_noise(n_steps, ts / n_sub, self.trials[i].test,
+                                                    realisation) for i in rows], axis=1)
+            gonio = np.stack([surrogate_gonio_noise(n_steps // n_sub, self.trials[i].test,
+                                                    realisation) for i in rows], axis=1)
             angle, out = surrogate_run(cols, self.law, noise, gonio, ramp_s=self.ramp_s)
             m = surrogate_metrics(angle, out, cols)
             m["loop_decay_per_s"] = loop_decay_per_s(cols, self.law)
@@ -787,7 +827,7 @@ def _explore(prob: _Problem, n: int, rng, chunk: int = 200) -> tuple[np.ndarray,
 def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
               elite: float = 0.25, warm: dict | None = None, sd0: float = 0.6,
               explore: int = 0, legs=None, ramp_s: float | None = None,
-              per_trial: bool = False, log=None) -> dict:
+              per_trial: bool = False, realisations: int = 1, log=None) -> dict:
     """Cross-entropy search of every leg's parameters under ``law``.
 
     Parameters
@@ -822,6 +862,11 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
         each trial against the other's best so far (``_Problem.ref_series``), and each trial's
         start fatigue is computed as if its own leg had run the session's earlier stimulations
         (``_Problem._f0``), so that each trial's loss is a function of its own parameters.
+    realisations : int
+        Realisations of the surrogate's force fluctuation and goniometer noise each candidate
+        runs under, the loss their mean (:func:`surrogate_force_noise`): 1, the calibration's
+        one, or more for a fit that must not rest on one draw of the noise (a leg per trial
+        fitted to one draw loses half its criteria on the next: docs/simulation.md).
     log : callable, optional
         Called with one progress line per generation.
 
@@ -842,7 +887,7 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
     home = {trial_key(t.leg, t.test): t.leg for t in trials}  # a per-trial leg's own leg
     if per_trial:
         trials = with_own_legs(trials)
-    prob = _Problem(trials, source_pairs(), law, ramp_s)
+    prob = _Problem(trials, source_pairs(), law, ramp_s, realisations)
     n_legs, n_par = len(prob.legs), len(TWIN_PARAMS)
     mean = np.tile(prob.start, (n_legs, 1))
     for i, k in enumerate(prob.legs):
@@ -851,7 +896,7 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
             mean[i] = np.log([w.get(p, START[p]) for p in TWIN_PARAMS])
     mean = np.clip(mean, prob.lo, prob.hi)
     if per_trial:  # each trial's pairs against its partner's start; below, its best so far
-        prob.ref_series = prob.evaluate(mean[:, None, :])[1]["series"]
+        prob.ref_series = prob.evaluate(mean[:, None, :])[1]["series_by_realisation"]
     if explore > 0:
         start_loss, start_detail = prob.evaluate(mean[:, None, :])
         start_loss = start_loss[:, 0] + start_detail["shaping"][:, 0]
@@ -882,7 +927,7 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
         best[better] = z[np.arange(n_legs), order[:, 0]][better]
         best_loss = np.minimum(best_loss, gbest)
         if per_trial and prob.pairs:
-            prob.ref_series = prob.evaluate(best[:, None, :])[1]["series"]
+            prob.ref_series = prob.evaluate(best[:, None, :])[1]["series_by_realisation"]
         if log is not None:
             log(f"{law} generation {g + 1}/{generations}: total loss + aid {best_loss.sum():.1f}")
     params = np.exp(best)
@@ -1375,6 +1420,9 @@ def main(argv=None) -> int:
                     help="give every source trial a leg of its own, each starting from its leg "
                          "in --warm (whose legs run the open-loop tests): what the leg class can "
                          "do trial by trial")
+    ap.add_argument("--realisations", type=int, default=1, metavar="K",
+                    help="run every candidate under K realisations of the surrogate's noise, "
+                         "the loss their mean (default 1)")
     ap.add_argument("--legs", nargs="+", default=None, metavar="LEG",
                     help="search only these legs (e.g. V03_right); the others are --warm's")
     ap.add_argument("--scale", action="append", default=[], metavar="NAME=VALUE",
@@ -1542,6 +1590,8 @@ def _main(ap, args, argv) -> int:
             args.select_starts and args.select_by != "acceptance"):
         ap.error("--select-by chooses how a --select picks; --select-starts N (N >= 0) goes "
                  "with --select-by acceptance")
+    if args.realisations < 1:
+        ap.error(f"--realisations must be >= 1, got {args.realisations}")
     if args.per_trial and (args.warm is None or args.select or args.merge or args.profile):
         ap.error("--per-trial is a search from --warm's legs (not --select, --merge, --profile)")
     if args.ramp_s is not None and (args.profile or args.merge):
@@ -1584,7 +1634,7 @@ def _main(ap, args, argv) -> int:
                              f"under {law}; its laws: {sorted(warm_doc['laws'])}")
         fit = calibrate(law, generations=args.generations, pop=args.pop, seed=args.seed,
                         warm=warm, sd0=args.sd0, explore=args.explore, legs=args.legs,
-                        ramp_s=ramp, per_trial=args.per_trial,
+                        ramp_s=ramp, per_trial=args.per_trial, realisations=args.realisations,
                         log=lambda s: print(s, file=sys.stderr, flush=True))
         if args.per_trial:  # the sessions run --warm's legs: the open-loop test, and any trial without a leg of its own
             fit["legs"] = {**{k: {"params": warm[k], "session_leg": True} for k in sorted(warm)},
@@ -1610,7 +1660,8 @@ def _main(ap, args, argv) -> int:
                                 "reach_margin_deg": REACH_MARGIN_DEG,
                                 "rise_per_v": RISE_SLOPE_PER_V, "rise_margin_vpp": RISE_MARGIN_VPP,
                                 "settle_per_deg": SETTLE_SLOPE_PER_DEG,
-                                "settle_tail_s": SETTLE_TAIL_S},
+                                "settle_tail_s": SETTLE_TAIL_S,
+                                "hyperextension_penalty": HYPEREXTENSION_PENALTY},
                  "first_peak_drop": FIRST_PEAK_DROP,
                  "force_noise_seed": FORCE_NOISE_SEED,
                  "prior_log_sd": PRIOR_SD,
@@ -1618,7 +1669,7 @@ def _main(ap, args, argv) -> int:
                  "start": START, "bounds": BOUNDS},
         "search": {"generations": args.generations, "pop": args.pop, "seed": args.seed,
                    "explore": args.explore, "sd0": args.sd0, "legs": args.legs,
-                   "per_trial": args.per_trial,
+                   "per_trial": args.per_trial, "realisations": args.realisations,
                    "warm_ramp_s": warm_ramp,
                    "select": [str(f) for f in args.select or []]},
         "selected_law": selected, "run_time_s": round(time.perf_counter() - t_start, 1),

@@ -655,7 +655,7 @@ def test_per_trial_search_charges_a_pair_to_each_trial_against_the_others_refere
     plain, detail = prob.evaluate(logp)
     pair = detail["pair_loss"][0]
     assert pair[0] > 0
-    prob.ref_series = detail["series"]
+    prob.ref_series = detail["series_by_realisation"]
     charged, _ = prob.evaluate(logp)
     # against references equal to their own series, both trials pay the pair once each
     assert charged[0, 0] == pytest.approx(plain[0, 0])
@@ -697,3 +697,32 @@ def test_per_trial_needs_a_warm_start_and_writes_the_session_legs(tmp_path, monk
                for k, v in twin_legs("isa").items())
     assert cal.main(["--laws", "pi", "--per-trial", "--warm", str(warm), "--out", str(out)]) == 2
     assert "has none under pi" in capsys.readouterr().err
+
+
+def test_search_aid_charges_a_knee_bent_past_straight():
+    assert cal.straight_knee_deg() == pytest.approx(90 - np.degrees(cal.rest_angle_rad(twin_leg(cal.START))))
+    assert 75 < cal.straight_knee_deg() < 90
+    src = {"ppm_s": np.array([np.nan]), "delta_v_vpp": np.array([np.nan]),
+           "settling_s": np.array([np.nan])}
+    sim = {"delta_v_vpp": np.array([5.0]), "stray_deg": np.array([0.0])}
+    limit = cal.straight_knee_deg()
+    bent = cal.reach_shaping({**sim, "peak_deg": np.array([limit - 0.1])}, src, 30.0)
+    straight = cal.reach_shaping({**sim, "peak_deg": np.array([limit + 0.1])}, src, 30.0)
+    assert bent[0] == 0.0 and straight[0] == cal.HYPEREXTENSION_PENALTY
+
+
+def test_more_realisations_average_the_loss_and_keep_the_first():
+    legs = twin_legs("isa")
+    trials = [t for t in cal.source_trials() if t.leg == "V08_right"]
+    logp = np.log([[legs["V08_right"][p] for p in TWIN_PARAMS]])[:, None, :]
+    one, d1 = cal._Problem(trials, cal.source_pairs(), "isa").evaluate(logp)
+    three, d3 = cal._Problem(trials, cal.source_pairs(), "isa", realisations=3).evaluate(logp)
+    assert d3["metrics"]["emd_s"].tolist() == d1["metrics"]["emd_s"].tolist()
+    assert len(d3["series_by_realisation"]) == 3
+    # each further realisation is another draw: the mean is not realisation 0's loss
+    assert three[0, 0] != pytest.approx(one[0, 0], rel=1e-9)
+    a = cal.surrogate_force_noise(100, 0.0125, 41)
+    assert np.array_equal(a, cal.surrogate_force_noise(100, 0.0125, 41, 0))
+    assert not np.allclose(a, cal.surrogate_force_noise(100, 0.0125, 41, 1))
+    with pytest.raises(ValueError, match="realisations"):
+        cal._Problem(trials, [], "isa", realisations=0)
