@@ -202,9 +202,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("simulate", parents=[_quiet_only("print nothing on success")],
                        help="write a simulated cohort")
-    p.add_argument("--cohort", choices=("souza2019", "example", "elbow"), required=True,
+    p.add_argument("--cohort", choices=("souza2019", "souza2019-trials", "example", "elbow"),
+                   required=True,
                    help="which cohort: souza2019 (the source's protocol, 16 sessions of 11 "
-                        "volunteers), example (the "
+                        "volunteers, each leg calibrated to its trials), souza2019-trials (the "
+                        "same, every trial on a leg of its own), example (the "
                         "2 sessions in datasets/example), elbow")
     p.add_argument("--out", metavar="DIR", type=Path, required=True,
                    help="folder to write the session folders into (created; must not be a file)")
@@ -377,8 +379,8 @@ def _cmd_simulate(args) -> int:
         raise _Usage(f"--out {args.out}: is a file; --out is the folder to write the cohort into")
     from pipeline.simulate import simulate_cohort
 
-    if args.law is not None and args.cohort != "souza2019":
-        raise _Usage("--law applies to --cohort souza2019 only")
+    if args.law is not None and args.cohort not in ("souza2019", "souza2019-trials"):
+        raise _Usage("--law applies to --cohort souza2019 and souza2019-trials only")
     kwargs = {} if args.law is None else {"law": args.law}
     simulate_cohort(args.cohort, args.out, seed=args.seed, **kwargs)
     if not args.quiet:

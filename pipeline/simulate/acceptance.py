@@ -540,7 +540,7 @@ def delta_v_reading_sensitivity(root, readings=DELTA_V_READINGS, *,
 def main(argv=None) -> int:
     """Command line: write the souza2019 cohort of each seed and print its acceptance table."""
     from pipeline.simulate import simulate_cohort
-    from pipeline.simulate.cohorts import souza2019_protocol, write_sessions
+    from pipeline.simulate.cohorts import SOUZA2019_COHORTS, souza2019_protocol, write_sessions
     from pipeline.simulate.stimulator import CONTROL_LAWS
     from pipeline.simulate.twin import twin_default_law
 
@@ -550,6 +550,8 @@ def main(argv=None) -> int:
                     help="control law of the twin (default: the calibration's choice)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1],
                     help="seeds of the cohorts to write and measure (default: 0 1)")
+    ap.add_argument("--cohort", choices=SOUZA2019_COHORTS, default="souza2019",
+                    help="the package twin to measure: legs per leg (default) or a leg per trial")
     ap.add_argument("--twin", type=Path, default=None,
                     help="a candidate twin JSON (calibrate --out) instead of the package's legs")
     ap.add_argument("--root", type=Path, default=None,
@@ -578,7 +580,8 @@ def main(argv=None) -> int:
     except (OSError, ValueError, KeyError) as exc:
         print(f"error: --twin {args.twin}: {exc!r}", file=sys.stderr)
         return 2
-    law = args.law or (twin_default_law() if candidate is None else candidate[0])
+    per_trial = args.cohort == "souza2019-trials"
+    law = args.law or (twin_default_law(per_trial) if candidate is None else candidate[0])
     onset = (None if args.emd_onset_deg is None
              else tuple(args.emd_onset_deg) or EMD_ONSET_GRID_DEG)
     results, by_seed = [], {}
@@ -590,13 +593,14 @@ def main(argv=None) -> int:
             with tempfile.TemporaryDirectory() as root:
                 t0 = time.process_time()
                 if candidate is None:
-                    simulate_cohort("souza2019", root, seed=seed, law=law)
+                    simulate_cohort(args.cohort, root, seed=seed, law=law)
                 else:
                     _law, legs, ramp_s = candidate
                     write_sessions(souza2019_protocol(law=law, legs=legs, ramp_s=ramp_s),
                                    root, seed=seed, cohort="souza2019")
                 gen = time.process_time() - t0
-                name = "souza2019 twin" if candidate is None else f"{args.twin}"
+                name = (("souza2019 twin, a leg per trial" if per_trial else "souza2019 twin")
+                        if candidate is None else f"{args.twin}")
                 results.append(_measure(root, f"{name}, law {law}, seed {seed}", law,
                                         seed, gen, onset, args.delta_v_readings,
                                         args.resamples))

@@ -65,7 +65,10 @@ from pipeline.simulate.twin import (
 __all__ = ["simulate_cohort", "write_sessions", "COHORTS", "TrialDef", "SessionDef", "souza2019_protocol",
            "example_protocol", "elbow_protocol"]
 
-COHORTS = ("souza2019", "example", "elbow")
+COHORTS = ("souza2019", "souza2019-trials", "example", "elbow")
+#: The cohorts of the source's protocol: the twin with its legs calibrated per leg, and with a
+#: leg per trial (:data:`pipeline.simulate.twin.TWIN_TRIALS_DATA`).
+SOUZA2019_COHORTS = ("souza2019", "souza2019-trials")
 MAX_VPP = DEFAULT_MAX_VPP
 BURST_HZ = DEFAULT_BURST_HZ
 PULSE_US = DEFAULT_PULSE_US
@@ -660,9 +663,11 @@ def simulate_cohort(cohort: str, out_dir, *, seed: int = 0, law: str | None = No
 
     Parameters
     ----------
-    cohort : {"souza2019", "example", "elbow"}
+    cohort : {"souza2019", "souza2019-trials", "example", "elbow"}
         ``souza2019``: the 46 trials of Souza (2019), 11 volunteers, each session opening with
-        its open-loop test; ``example``: 2 volunteers, one session each (open-loop test and two
+        its open-loop test, each leg calibrated to its trials; ``souza2019-trials``: the same
+        protocol with every trial on a leg of its own, calibrated to that trial
+        (docs/simulation.md, "A leg per trial"); ``example``: 2 volunteers, one session each (open-loop test and two
         closed-loop trials); ``elbow``: 2 volunteers, one arm session each (biceps open-loop
         step, PI trials with the biceps and with biceps + triceps; :func:`elbow_protocol`).
     out_dir : path-like
@@ -671,9 +676,9 @@ def simulate_cohort(cohort: str, out_dir, *, seed: int = 0, law: str | None = No
         Seed of every random draw (identical seeds give byte-identical files).
     law : {"ip", "pi", "isa"}, optional
         Control law of the stimulator (:data:`pipeline.simulate.stimulator.CONTROL_LAWS`), for
-        ``souza2019`` only: its legs are the ones calibrated under that law. Default: the law
-        the calibration selected (:func:`pipeline.simulate.twin.twin_default_law`); the other
-        cohorts run the printed I-P law.
+        the souza2019 cohorts only: their legs are the ones calibrated under that law. Default:
+        the law the calibration selected (:func:`pipeline.simulate.twin.twin_default_law`); the
+        other cohorts run the printed I-P law.
 
     Returns
     -------
@@ -682,12 +687,15 @@ def simulate_cohort(cohort: str, out_dir, *, seed: int = 0, law: str | None = No
     """
     if cohort not in COHORTS:
         raise ValueError(f"cohort must be one of {COHORTS}, got {cohort!r}")
-    if law is not None and cohort != "souza2019":
-        raise ValueError(f"law applies to the souza2019 cohort only, got cohort {cohort!r}")
+    if law is not None and cohort not in SOUZA2019_COHORTS:
+        raise ValueError(f"law applies to the souza2019 cohorts only, got cohort {cohort!r}")
     if law is not None and law not in CONTROL_LAWS:
         raise ValueError(f"law must be one of {CONTROL_LAWS}, got {law!r}")
-    if cohort == "souza2019":
-        sessions = souza2019_protocol(law=law)
+    if cohort in SOUZA2019_COHORTS:
+        per_trial = cohort == "souza2019-trials"
+        law = twin_default_law(per_trial) if law is None else law
+        sessions = souza2019_protocol(law=law, legs=twin_legs(law, per_trial),
+                                      ramp_s=twin_ramp_s(per_trial))
     else:
         sessions = {"example": example_protocol, "elbow": elbow_protocol}[cohort]()
     return write_sessions(sessions, out_dir, seed=seed, cohort=cohort)

@@ -17,7 +17,7 @@ from importlib import resources
 
 from pipeline.simulate.leg import ShankParams
 
-__all__ = ["TWIN_PARAMS", "TWIN_FIXED", "twin_leg", "twin_legs", "twin_default_law",
+__all__ = ["TWIN_PARAMS", "TWIN_FIXED", "twin_leg", "twin_legs", "twin_default_law", "TWIN_TRIALS_DATA",
            "twin_ramp_s", "leg_key", "trial_key", "TWIN_DATA"]
 
 #: The fitted parameters: the gain (torque at full recruitment and the recruitment span, i.e.
@@ -33,6 +33,10 @@ TWIN_FIXED = {"recovery_tau_s": 650.0,
               "force_tau_s": 1.0}
 #: Package data file holding the fitted legs.
 TWIN_DATA = "data/souza2019_twin.json"
+#: Package data file of the per-trial twin (the ``souza2019-trials`` cohort): every source trial
+#: on a leg of its own (:func:`trial_key`), beside the session legs its open-loop tests run
+#: (``calibrate --per-trial``; docs/simulation.md, "A leg per trial").
+TWIN_TRIALS_DATA = "data/souza2019_twin_trials.json"
 
 
 def leg_key(volunteer_no: int, side: str) -> str:
@@ -67,32 +71,40 @@ def twin_leg(params: dict) -> ShankParams:
                        v_sat_vpp=float(params["v_th_vpp"]) + float(params["v_span_vpp"]))
 
 
-@lru_cache(maxsize=1)
-def _data() -> dict:
-    text = resources.files("pipeline.simulate").joinpath(TWIN_DATA).read_text(encoding="utf-8")
+@lru_cache(maxsize=2)
+def _data(per_trial: bool = False) -> dict:
+    name = TWIN_TRIALS_DATA if per_trial else TWIN_DATA
+    text = resources.files("pipeline.simulate").joinpath(name).read_text(encoding="utf-8")
     return json.loads(text)
 
 
-def twin_default_law() -> str:
-    """Return the control law the calibration found to explain the source best (the cohort default)."""
-    return str(_data()["selected_law"])
+def twin_default_law(per_trial: bool = False) -> str:
+    """Return the control law the calibration found to explain the source best (the cohort default).
+
+    ``per_trial``: of the per-trial twin (:data:`TWIN_TRIALS_DATA`) instead of the per-leg one.
+    """
+    return str(_data(per_trial)["selected_law"])
 
 
-def twin_ramp_s() -> float:
+def twin_ramp_s(per_trial: bool = False) -> float:
     """Return the pulse generator's start ramp of the calibrated twin, s (package data ``ramp_s``).
 
     One stimulator and one firmware, so one ramp for every session of the twin. The source
     says the DAC ramps up at the start of stimulation but gives no duration (the example cohort
     draws 0.6-1.5 s); the legs are calibrated at this ramp (``calibrate --ramp-s``), and the
     ramp changes what the fit makes of the legs (docs/simulation.md, "The stimulator's start
-    ramp").
+    ramp"). ``per_trial``: the per-trial twin's.
     """
-    return float(_data()["ramp_s"])
+    return float(_data(per_trial)["ramp_s"])
 
 
-def twin_legs(law: str) -> dict[str, dict]:
-    """Fitted parameters per leg key under ``law`` (``{"V01_right": {...}, ...}``)."""
-    laws = _data()["laws"]
+def twin_legs(law: str, per_trial: bool = False) -> dict[str, dict]:
+    """Fitted parameters per leg key under ``law`` (``{"V01_right": {...}, ...}``).
+
+    ``per_trial``: the per-trial twin's, whose dict also holds one key per source trial
+    (:func:`trial_key`).
+    """
+    laws = _data(per_trial)["laws"]
     if law not in laws:
         raise ValueError(f"no calibrated twin legs for law {law!r}; calibrated: {sorted(laws)}")
     return {k: v["params"] for k, v in laws[law]["legs"].items()}

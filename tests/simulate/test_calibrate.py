@@ -76,6 +76,27 @@ def test_twin_legs_of_every_law_keep_their_torque_headroom():
             assert params["m_max_nm"] >= floor[key] * (1 - 1e-4), (law, key, params["m_max_nm"])
 
 
+def test_per_trial_twin_data_has_every_trial_and_session_leg_under_every_law():
+    # the souza2019-trials cohort's legs: the 15 session legs (run by the open-loop tests) and a
+    # leg of its own for each of the 46 source trials, within the bounds and each keeping the
+    # torque headroom for its own target (the floor the per-trial search applies)
+    trials = cal.source_trials()
+    own = cal.with_own_legs(trials)
+    floor = cal.m_max_floor_nm(own)
+    assert twin_ramp_s(per_trial=True) == 2.5
+    for law in CONTROL_LAWS:
+        legs = twin_legs(law, per_trial=True)
+        assert set(legs) == set(twin_legs(law)) | {t.leg for t in own}
+        for t in own:
+            params = legs[t.leg]
+            for name in TWIN_PARAMS:
+                lo, hi = cal.BOUNDS[name]
+                assert lo <= params[name] <= hi, (law, t.leg, name)
+            assert params["m_max_nm"] >= floor[t.leg] * (1 - 1e-4), (law, t.leg)
+            twin_leg(params)
+    assert twin_default_law(per_trial=True) in CONTROL_LAWS
+
+
 def test_loss_is_zero_at_the_source_and_robust():
     src = {"emd_s": np.array(1.0), "ppm_s": np.array(3.0), "overshoot_first_peak_deg": np.array(2.0),
            "settling_s": np.array(6.0), "delta_v_vpp": np.array(10.0),

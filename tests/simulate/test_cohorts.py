@@ -188,18 +188,24 @@ def _package_csv(name):
     return list(csv.DictReader(line for line in text.splitlines() if not line.startswith("#")))
 
 
-@pytest.fixture(scope="module", params=[0, 1], ids=["seed0", "seed1"])
+#: The twins measured: per leg (the souza2019 cohort) and a leg per trial (souza2019-trials),
+#: each on seeds 0 and 1.
+TWINS = [("souza2019", 0), ("souza2019", 1), ("souza2019-trials", 0), ("souza2019-trials", 1)]
+
+
+@pytest.fixture(scope="module", params=TWINS, ids=["seed0", "seed1", "trials-seed0", "trials-seed1"])
 def twin(request, tmp_path_factory, souza_root):
-    """Issue 17's acceptance of the souza2019 cohort (its default, calibrated law), seeds 0 and 1."""
+    """Issue 17's acceptance of a souza2019 cohort (its default, calibrated law), seeds 0 and 1."""
     from pipeline.simulate.acceptance import twin_acceptance
 
-    if request.param == 0:
+    cohort, seed = request.param
+    if (cohort, seed) == ("souza2019", 0):
         root = souza_root
     else:
-        root = tmp_path_factory.mktemp("souza-seed1")
-        simulate_cohort("souza2019", root, seed=request.param)
+        root = tmp_path_factory.mktemp(f"{cohort}-seed{seed}")
+        simulate_cohort(cohort, root, seed=seed)
     # few resamples: the intervals are not asserted here (tests/simulate/test_acceptance.py is)
-    return twin_acceptance(root, seed=request.param, resamples=20)
+    return twin_acceptance(root, seed=seed, resamples=20)
 
 
 # What the calibrated twin reaches of issue 17's acceptance (pipeline.simulate.acceptance holds the
@@ -208,29 +214,49 @@ def twin(request, tmp_path_factory, souza_root):
 # xfail(strict): reaching one turns the test red until the target is promoted; the floors guard
 # what it reaches against regressions.
 METRICS = ("emd_s", "ppm_s", "overshoot_first_peak_deg", "settling_s", "delta_v_measured_vpp")
-# The floors sit under the seventh-round twin's figures (docs/simulation.md, "The seventh round").
-SPEARMAN_FLOOR = {"emd_s": 0.65, "ppm_s": 0.5, "settling_s": 0.6,
-                  "overshoot_first_peak_deg": 0.4, "delta_v_measured_vpp": 0.45}
-MEDIAN_FLOOR = {"emd_s": 0.4, "ppm_s": 0.1, "settling_s": 0.2, "overshoot_first_peak_deg": 0.45,
-                "delta_v_measured_vpp": 0.45}
-#: (metric, criterion) pairs of the issue the twin does not meet, per seed.
+# The per-trial twin (souza2019-trials, measured 2026-12-18: 10 / 12 of 14 on seeds 0 / 1):
+# floors under its figures, the criteria it misses (settling's ranks on both seeds, the voltage
+# rise's median and test 20's target on seed 0, voltages that do not rise on both).
+TRIALS_SPEARMAN_FLOOR = {"emd_s": 0.7, "ppm_s": 0.8, "settling_s": 0.45,
+                         "overshoot_first_peak_deg": 0.8, "delta_v_measured_vpp": 0.8}
+TRIALS_MEDIAN_FLOOR = {"emd_s": 0.2, "ppm_s": 0.1, "settling_s": 0.2,
+                       "overshoot_first_peak_deg": 0.15, "delta_v_measured_vpp": 0.3}
+TRIALS_UNMET = {("souza2019-trials", 0): {("settling_s", "spearman"),
+                                          ("delta_v_measured_vpp", "median")},
+                ("souza2019-trials", 1): {("settling_s", "spearman")}}
+TRIALS_MISSED_FLOOR = {("souza2019-trials", 0): 1, ("souza2019-trials", 1): 0}
+TRIALS_FALLING_FLOOR = {("souza2019-trials", 0): 2, ("souza2019-trials", 1): 2}
+TRIALS_MET = {("souza2019-trials", 0): {"missed": False, "falling": False, "correlation": True},
+              ("souza2019-trials", 1): {"missed": True, "falling": False, "correlation": True}}
+# The floors sit under the seventh-round twin's figures (docs/simulation.md, "The seventh round")
+# and under the per-trial twin's ("A leg per trial").
+SPEARMAN_FLOOR = {
+    "souza2019": {"emd_s": 0.65, "ppm_s": 0.5, "settling_s": 0.6,
+                  "overshoot_first_peak_deg": 0.4, "delta_v_measured_vpp": 0.45},
+    "souza2019-trials": TRIALS_SPEARMAN_FLOOR}
+MEDIAN_FLOOR = {
+    "souza2019": {"emd_s": 0.4, "ppm_s": 0.1, "settling_s": 0.2,
+                  "overshoot_first_peak_deg": 0.45, "delta_v_measured_vpp": 0.45},
+    "souza2019-trials": TRIALS_MEDIAN_FLOOR}
+#: (metric, criterion) pairs of the issue the twin does not meet, per twin and seed.
 _UNMET_BOTH = {("ppm_s", "spearman"), ("emd_s", "median"), ("overshoot_first_peak_deg", "median"),
                ("delta_v_measured_vpp", "median")}
-UNMET = {0: _UNMET_BOTH | {("overshoot_first_peak_deg", "spearman")},
-         1: _UNMET_BOTH}
+UNMET = {("souza2019", 0): _UNMET_BOTH | {("overshoot_first_peak_deg", "spearman")},
+         ("souza2019", 1): _UNMET_BOTH, **TRIALS_UNMET}
 
 
 @pytest.mark.parametrize("name", METRICS)
-def test_twin_follows_the_source_trial_by_trial_floor(twin, name):
+def test_twin_follows_the_source_trial_by_trial_floor(twin, name, request):
+    cohort = _twin(request)[0]
     rho, rel = twin.criterion("spearman", name).value, twin.criterion("median", name).value
-    assert rho >= SPEARMAN_FLOOR[name], (name, rho)
-    assert abs(rel) <= MEDIAN_FLOOR[name], (name, rel)
+    assert rho >= SPEARMAN_FLOOR[cohort][name], (name, rho)
+    assert abs(rel) <= MEDIAN_FLOOR[cohort][name], (name, rel)
 
 
 @pytest.mark.parametrize("crit", ["spearman", "median"])
 @pytest.mark.parametrize("name", METRICS)
 def test_twin_follows_the_source_trial_by_trial_target(twin, name, crit, request):
-    if (name, crit) in UNMET[_seed(request)]:
+    if (name, crit) in UNMET[_twin(request)]:
         request.applymarker(pytest.mark.xfail(strict=True, reason="not reached: docs/simulation.md"))
     c = twin.criterion(crit, name)
     assert c.met, (name, crit, c.value, c.target)
@@ -238,27 +264,28 @@ def test_twin_follows_the_source_trial_by_trial_target(twin, name, crit, request
 
 #: Trials allowed to miss their target / to show no voltage rise, per seed (floors against
 #: regressions; the issue's target is none: test_twin_reaches_every_target..., below).
-MISSED_FLOOR = {0: 7, 1: 7}
-FALLING_FLOOR = {0: 14, 1: 14}
+MISSED_FLOOR = {("souza2019", 0): 7, ("souza2019", 1): 7, **TRIALS_MISSED_FLOOR}
+FALLING_FLOOR = {("souza2019", 0): 14, ("souza2019", 1): 14, **TRIALS_FALLING_FLOOR}
 #: The issue's targets the twin meets on a seed (the others are xfail(strict)).
-MET = {0: {"missed": False, "falling": False, "correlation": True},
-       1: {"missed": False, "falling": False, "correlation": True}}
+MET = {("souza2019", 0): {"missed": False, "falling": False, "correlation": True},
+       ("souza2019", 1): {"missed": False, "falling": False, "correlation": True}, **TRIALS_MET}
 CORRELATION_FLOOR = 0.08
 
 
-def _seed(request):
-    return int(request.node.callspec.id.split("seed")[1].split("-")[0])
+def _twin(request):
+    """(cohort, seed) of the ``twin`` fixture's parameter this test runs with."""
+    return request.node.callspec.params["twin"]
 
 
 def _expect(request, criterion):
-    if not MET[_seed(request)][criterion]:
+    if not MET[_twin(request)][criterion]:
         request.applymarker(pytest.mark.xfail(strict=True, reason="not reached: docs/simulation.md"))
 
 
 def test_twin_reaches_most_targets_and_its_voltage_mostly_rises(twin, request):
     missed, falling = twin.criterion("missed"), twin.criterion("falling")
-    assert missed.value <= MISSED_FLOOR[_seed(request)], missed.tests
-    assert falling.value <= FALLING_FLOOR[_seed(request)], falling.tests
+    assert missed.value <= MISSED_FLOOR[_twin(request)], missed.tests
+    assert falling.value <= FALLING_FLOOR[_twin(request)], falling.tests
 
 
 def test_twin_reaches_every_target_the_source_reached(twin, request):
@@ -344,7 +371,7 @@ def test_law_is_selectable_and_recorded(tmp_path):
     from pipeline.simulate.twin import twin_default_law
 
     assert twin_default_law() in ("ip", "pi", "isa")
-    with pytest.raises(ValueError, match="souza2019 cohort only"):
+    with pytest.raises(ValueError, match="souza2019 cohorts only"):
         simulate_cohort("example", tmp_path, law="isa")
     with pytest.raises(ValueError, match="law must be one of"):
         simulate_cohort("souza2019", tmp_path, law="isa-ish")
@@ -445,3 +472,28 @@ def test_acceptance_command_measures_a_written_cohort(souza_root, tmp_path, caps
     assert not [f for f in tmp_path.iterdir() if is_temp_name(f.name)]  # nothing half-written
     assert main(["--root", str(tmp_path)]) == 2
     assert "not a souza2019 cohort" in capsys.readouterr().err
+
+
+def test_per_trial_cohort_runs_every_trial_on_its_own_leg(monkeypatch, tmp_path):
+    # souza2019-trials: the per-trial twin's law, legs and ramp reach the protocol; every
+    # closed-loop trial carries its own leg, the open-loop tests the session's
+    from pipeline.simulate import cohorts
+    from pipeline.simulate.twin import trial_key, twin_default_law, twin_legs, twin_ramp_s
+
+    seen = {}
+
+    def write(sessions, out_dir, *, seed, cohort):
+        seen.update(sessions=sessions, cohort=cohort)
+        return []
+
+    monkeypatch.setattr(cohorts, "write_sessions", write)
+    cohorts.simulate_cohort("souza2019-trials", tmp_path, seed=3)
+    law = twin_default_law(per_trial=True)
+    legs = twin_legs(law, per_trial=True)
+    assert seen["cohort"] == "souza2019-trials"
+    for s in seen["sessions"]:
+        assert s.law == law and s.ramp_s == twin_ramp_s(per_trial=True)
+        key = f"V{s.volunteer_no:02d}_{s.side}"
+        assert s.nominal == legs[key]
+        for t in s.trials:
+            assert t.leg == (None if t.kind == "open_loop" else legs[trial_key(key, t.source_test)])
