@@ -58,8 +58,14 @@ from pipeline.params import MetricsParams
 from pipeline.simulate.instruments import Goniometer
 from pipeline.simulate.leg import rest_angle_rad, static_torque_nm
 from pipeline.simulate.stimulator import CONTROL_LAWS, law_gains
-from pipeline.simulate.twin import (TWIN_FIXED, TWIN_PARAMS, leg_key, trial_key, twin_leg,
-                                    twin_ramp_s)
+from pipeline.simulate.twin import (
+    TWIN_FIXED,
+    TWIN_PARAMS,
+    leg_key,
+    trial_key,
+    twin_leg,
+    twin_ramp_s,
+)
 
 __all__ = ["SourceTrial", "source_trials", "source_pairs", "surrogate_run", "surrogate_metrics",
            "trial_loss", "pair_loss", "loop_decay_per_s", "loop_penalty", "calibrate",
@@ -255,7 +261,7 @@ def source_trials(sessions=None) -> list[SourceTrial]:
 
 
 def with_own_legs(trials: list[SourceTrial]) -> list[SourceTrial]:
-    """The same trials, each its own leg: ``leg`` becomes :func:`pipeline.simulate.twin.trial_key`.
+    """Return the same trials, each on a leg of its own (``leg`` := :func:`trial_key`).
 
     What :func:`calibrate` searches with ``per_trial=True``: every trial gets the eight
     parameters of a leg to itself, so the fit measures what the model class can do trial by
@@ -1626,22 +1632,7 @@ def _main(ap, args, argv) -> int:
                          "search every leg")
     for law in args.laws:
         t0 = time.perf_counter()
-        warm = None
-        if warm_doc and law in warm_doc["laws"]:
-            warm = {k: v["params"] for k, v in warm_doc["laws"][law]["legs"].items()}
-        if args.per_trial and warm is None:
-            raise ValueError(f"--per-trial starts from the legs of {args.warm}, which has none "
-                             f"under {law}; its laws: {sorted(warm_doc['laws'])}")
-        fit = calibrate(law, generations=args.generations, pop=args.pop, seed=args.seed,
-                        warm=warm, sd0=args.sd0, explore=args.explore, legs=args.legs,
-                        ramp_s=ramp, per_trial=args.per_trial, realisations=args.realisations,
-                        log=lambda s: print(s, file=sys.stderr, flush=True))
-        if args.per_trial:  # the sessions run --warm's legs: the open-loop test, and any trial without a leg of its own
-            fit["legs"] = {**{k: {"params": warm[k], "session_leg": True} for k in sorted(warm)},
-                           **fit["legs"]}
-        elif args.legs:  # the other legs as the warm start has them, re-scored
-            fit = score_legs(law, {**warm, **{k: v["params"] for k, v in fit["legs"].items()}},
-                             ramp_s=ramp)
+        fit = _search(args, law, warm_doc, ramp)
         _add_full_path(law, fit, ramp)
         fit["run_time_s"] = round(time.perf_counter() - t0, 1)
         laws[law] = fit
@@ -1678,6 +1669,28 @@ def _main(ap, args, argv) -> int:
     _write(out_path, doc)
     print(f"selected law {selected}; wrote {out_path}", file=sys.stderr)
     return 0
+
+
+def _search(args, law: str, warm_doc: dict | None, ramp: float) -> dict:
+    """One law's search as the command line asks it (every leg, ``--legs``, or ``--per-trial``)."""
+    warm = None
+    if warm_doc and law in warm_doc["laws"]:
+        warm = {k: v["params"] for k, v in warm_doc["laws"][law]["legs"].items()}
+    if args.per_trial and warm is None:
+        raise ValueError(f"--per-trial starts from the legs of {args.warm}, which has none "
+                         f"under {law}; its laws: {sorted(warm_doc['laws'])}")
+    fit = calibrate(law, generations=args.generations, pop=args.pop, seed=args.seed,
+                    warm=warm, sd0=args.sd0, explore=args.explore, legs=args.legs,
+                    ramp_s=ramp, per_trial=args.per_trial, realisations=args.realisations,
+                    log=lambda s: print(s, file=sys.stderr, flush=True))
+    if args.per_trial:  # the sessions run --warm's legs: the open-loop tests, any other trial
+        sessions = sorted({t.leg for t in source_trials()} & set(warm))
+        return {**fit, "legs": {**{k: {"params": warm[k], "session_leg": True} for k in sessions},
+                                **fit["legs"]}}
+    if args.legs:  # the other legs as the warm start has them, re-scored
+        return score_legs(law, {**warm, **{k: v["params"] for k, v in fit["legs"].items()}},
+                          ramp_s=ramp)
+    return fit
 
 
 def _write(path: Path, doc: dict) -> None:

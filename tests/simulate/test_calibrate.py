@@ -706,7 +706,7 @@ def test_per_trial_needs_a_warm_start_and_writes_the_session_legs(tmp_path, monk
         return {"legs": {"V09_right#43": {"params": dict(cal.START)}}, "total_loss_surrogate": 1.0}
 
     monkeypatch.setattr(cal, "calibrate", search)
-    monkeypatch.setattr(cal, "full_path_loss", lambda law, legs, **kw: {
+    monkeypatch.setattr(cal, "full_path_loss", lambda _law, legs, **_kw: {
         "legs": dict.fromkeys(legs, 0.0), "total": 0.0, "metrics": {}, "r": {}})
     out = tmp_path / "run.json"
     assert cal.main(["--laws", "isa", "--per-trial", "--warm", str(warm), "--out", str(out)]) == 0

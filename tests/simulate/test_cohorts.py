@@ -482,7 +482,7 @@ def test_per_trial_cohort_runs_every_trial_on_its_own_leg(monkeypatch, tmp_path)
 
     seen = {}
 
-    def write(sessions, out_dir, *, seed, cohort):
+    def write(sessions, *_args, cohort, **_kw):
         seen.update(sessions=sessions, cohort=cohort)
         return []
 
