@@ -754,23 +754,34 @@ class _Problem:
         return loss, {**first, "shaping": shaping, "series_by_realisation": every}
 
     def _f0(self, ftau: np.ndarray, fmin: np.ndarray) -> np.ndarray:
-        """Fatigue at the start of each trial, shape (n_trials, pop)."""
+        """Fatigue at the start of each trial, shape (n_trials, pop).
+
+        Every earlier stimulation of the trial's session (the open-loop test's OL_STIM_S, then
+        each earlier trial's ``stim_s``) fatigues the trial's own leg, and the rest recovers it.
+        A leg's trials carry the fatigue on from one to the next; a trial on a leg of its own
+        (``calibrate(per_trial=True)``) runs the session's earlier stimulations afresh on its
+        own parameters, so that its loss is a function of them alone: an approximation (the
+        full simulator runs each stimulation on the leg of the trial it belongs to; after 20 min
+        of rest the start fatigue differs by 0.16 of the difference in the end fatigue).
+        """
         out = np.empty_like(ftau)
         rec = TWIN_FIXED["recovery_tau_s"]
-        prev: dict[int, tuple[int, np.ndarray, float]] = {}
+        stim_s = defaultdict(lambda: {0: OL_STIM_S})  # session -> f_index -> stimulated s
+        for tr in self.trials:
+            stim_s[tr.session][tr.f_index] = tr.stim_s
+        # keyed by leg too: a trial carries on only from an earlier trial of its own leg (one
+        # keyed by the session alone made a per-trial candidate's start fatigue depend on the
+        # candidate of the same population column of the session's previous trial)
+        prev: dict[tuple[int, str], tuple[int, np.ndarray]] = {}
         for i, tr in enumerate(self.trials):
-            f_idx, f, last_s = prev.get(tr.session, (0, np.ones(ftau.shape[1]), OL_STIM_S))
+            f_idx, f = prev.get((tr.session, tr.leg), (0, np.ones(ftau.shape[1])))
             while f_idx < tr.f_index:
-                # the earlier stimulations fatigue this trial's own leg: per leg, the leg that
-                # ran them; per trial (calibrate per_trial), an approximation that keeps each
-                # trial's loss a function of its own parameters, as the search needs (the full
-                # simulator runs each stimulation on its own leg; after 20 min of rest the start
-                # fatigue differs by 0.16 of the difference in the end fatigue)
+                last_s = stim_s[tr.session][f_idx]
                 f_end = fmin[i] + (f - fmin[i]) * np.exp(-last_s / ftau[i])
                 f = 1.0 - (1.0 - f_end) * math.exp(-REST_S / rec)
                 f_idx += 1
             out[i] = f
-            prev[tr.session] = (f_idx, f, tr.stim_s)
+            prev[tr.session, tr.leg] = (f_idx, f)
         return out
 
     def _simulate(self, p: np.ndarray, f0: np.ndarray, realisation: int = 0):
