@@ -709,8 +709,10 @@ def test_per_trial_needs_a_warm_start_and_writes_the_session_legs(tmp_path, monk
     monkeypatch.setattr(cal, "full_path_loss", lambda _law, legs, **_kw: {
         "legs": dict.fromkeys(legs, 0.0), "total": 0.0, "metrics": {}, "r": {}})
     out = tmp_path / "run.json"
-    assert cal.main(["--laws", "isa", "--per-trial", "--warm", str(warm), "--out", str(out)]) == 0
-    assert seen["per_trial"] is True
+    assert cal.main(["--laws", "isa", "--per-trial", "--warm", str(warm), "--realisations", "3",
+                     "--out", str(out)]) == 0
+    assert seen["per_trial"] is True and seen["realisations"] == 3
+    assert json.loads(out.read_text())["search"]["realisations"] == 3
     legs = json.loads(out.read_text())["laws"]["isa"]["legs"]
     assert legs["V09_right#43"]["params"] == cal.START
     assert set(legs) == set(twin_legs("isa")) | {"V09_right#43"}
@@ -742,8 +744,81 @@ def test_more_realisations_average_the_loss_and_keep_the_first():
     assert len(d3["series_by_realisation"]) == 3
     # each further realisation is another draw: the mean is not realisation 0's loss
     assert three[0, 0] != pytest.approx(one[0, 0], rel=1e-9)
+
+    class Only(cal._Problem):  # one problem that runs realisation ``r`` alone
+        def __init__(self, r):
+            super().__init__(trials, cal.source_pairs(), "isa")
+            self.r = r
+
+        def _simulate(self, p, f0, realisation=0):
+            return super()._simulate(p, f0, self.r)
+
+    # the loss and the search aid are the means over the realisations, the prior paid once
+    prior = float(cal._prior(logp[0, 0] - cal._Problem(trials, [], "isa").start))
+    each = [Only(r).evaluate(logp) for r in range(3)]
+    assert each[0][0][0, 0] == one[0, 0]
+    assert len({float(e[0][0, 0]) for e in each}) == 3
+    assert three[0, 0] == pytest.approx(np.mean([e[0][0, 0] - prior for e in each]) + prior,
+                                        rel=1e-12)
+    assert d3["shaping"][0, 0] == pytest.approx(np.mean([e[1]["shaping"][0, 0] for e in each]),
+                                                rel=1e-12, abs=1e-12)
+    for r, e in enumerate(each):
+        assert np.array_equal(d3["series_by_realisation"][r][41], e[1]["series"][41])
     a = cal.surrogate_force_noise(100, 0.0125, 41)
     assert np.array_equal(a, cal.surrogate_force_noise(100, 0.0125, 41, 0))
     assert not np.allclose(a, cal.surrogate_force_noise(100, 0.0125, 41, 1))
     with pytest.raises(ValueError, match="realisations"):
         cal._Problem(trials, [], "isa", realisations=0)
+
+
+def test_per_trial_generations_score_against_the_partners_best_so_far(monkeypatch):
+    # the per-trial search's elitism: every generation scores its candidates (the best so far
+    # among them, column 0) against the references of the partners' best after the generation
+    # before, and the best's loss is its loss under those references, not a stale one
+    calls = []
+
+    class Recording(cal._Problem):
+        def evaluate(self, logp):
+            loss, detail = super().evaluate(logp)
+            calls.append({"ref": self.ref_series, "logp": logp.copy(),
+                          "total": loss + detail["shaping"],
+                          "series": detail["series_by_realisation"]})
+            return loss, detail
+
+    monkeypatch.setattr(cal, "_Problem", Recording)
+    logged = []
+    cal.calibrate("isa", per_trial=True, generations=4, pop=6, seed=3, legs=["V08_right"],
+                  warm=twin_legs("isa"), log=logged.append)
+    start, *gens, score = calls
+    assert start["ref"] is None and score["ref"] is None and len(gens) == 2 * 4
+    ref, best = start["series"], start["logp"][:, 0]
+    for g in range(4):
+        pop, new_best = gens[2 * g], gens[2 * g + 1]
+        assert pop["ref"] is ref and new_best["ref"] is ref
+        assert np.array_equal(pop["logp"][:, 0], best)  # the best so far re-evaluated
+        total = float(logged[g].rpartition(" ")[2])
+        # (on this seed the 3rd total rises, 93.3 -> 95.9, as trial 41's best moves trial 42's pair)
+        assert total == pytest.approx(new_best["total"][:, 0].sum(), abs=0.05)
+        ref, best = new_best["series"], new_best["logp"][:, 0]
+    assert [len(r) for r in (start["series"], ref)] == [1, 1]  # one per realisation
+
+
+def test_per_trial_start_fatigue_is_a_function_of_the_trials_own_parameters():
+    # V08_right: test 41 (the session's first closed-loop trial) and 42 after it. On legs of
+    # their own, 42's start fatigue runs the open-loop test and test 41 on 42's parameters: it
+    # does not move with 41's candidate in the same population column, and it is what the
+    # per-leg bookkeeping gives a leg with 42's parameters
+    trials = [t for t in cal.source_trials() if t.leg == "V08_right"]
+    assert [(t.test, t.f_index) for t in trials] == [(41, 1), (42, 2)]
+    own = cal._Problem(cal.with_own_legs(trials), [], "isa")
+    ftau = np.array([[40.0, 40.0, 300.0], [60.0, 60.0, 60.0]])  # (trials, pop)
+    fmin = np.array([[0.3, 0.9, 0.5], [0.4, 0.4, 0.4]])
+    f0 = own._f0(ftau, fmin)
+    assert f0[1, 0] == f0[1, 1] == f0[1, 2]
+    by_leg = cal._Problem(trials, [], "isa")._f0(np.full((2, 1), 60.0), np.full((2, 1), 0.4))
+    assert f0[1, 0] == by_leg[1, 0] < by_leg[0, 0] < 1.0
+    rec = np.exp(-cal.REST_S / cal.TWIN_FIXED["recovery_tau_s"])
+    f = 1.0
+    for stim_s in (cal.OL_STIM_S, trials[0].stim_s):  # the open-loop test, then test 41
+        f = 1.0 - (1.0 - (0.4 + (f - 0.4) * np.exp(-stim_s / 60.0))) * rec
+    assert f0[1, 0] == pytest.approx(f, rel=1e-12)
