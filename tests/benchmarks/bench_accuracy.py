@@ -1,7 +1,8 @@
 """Accuracy of the whole pipeline against the simulator's ground truth (souza2019 cohort).
 
 Generates the ``souza2019`` cohort (16 sessions, 46 closed-loop trials plus one open-loop test
-per session) with a fixed seed into a temporary folder, runs ``fes run`` on it in a subprocess
+per session; ``--cohort souza2019-trials``: the same protocol with every trial on a leg of its
+own, ``docs/ACCURACY.md``, "On the per-trial twin") with a fixed seed into a temporary folder, runs ``fes run`` on it in a subprocess
 (timed), and compares every trial of ``OUT/analysis/<volunteer>/<session>.json`` with the
 session's ``truth.json``:
 
@@ -26,9 +27,12 @@ disagreement on measurability), the median, 95th percentile and worst absolute e
 trial, and the fraction within the issue tolerance (issues 4, 5, 6). No assertion: the numbers
 are the result (``docs/ACCURACY.md``). Run with ``make bench`` or::
 
-    python tests/benchmarks/bench_accuracy.py [--seed 3] [--root DIR --out DIR] [--jobs N]
+    python tests/benchmarks/bench_accuracy.py [--seed 3] [--cohort souza2019] [--jobs N]
+    python tests/benchmarks/bench_accuracy.py --root DIR --out DIR
 
-``--root`` / ``--out`` reuse an existing cohort and run (no generation, no run).
+``--cohort`` picks the twin ``simulate_cohort`` writes (``souza2019``, the default, or
+``souza2019-trials``). ``--root`` / ``--out`` reuse an existing cohort and run (no generation,
+no run); the cohort and seed printed are then truth.json's, whatever ``--cohort`` says.
 """
 
 from __future__ import annotations
@@ -48,6 +52,8 @@ from pathlib import Path
 import numpy as np
 
 SEED = 3
+#: The cohorts ``--cohort`` may generate: the per-leg twin (default) and the per-trial twin.
+COHORTS = ("souza2019", "souza2019-trials")
 
 # Issue tolerances. Kp and Tp are relative (fraction of the truth), the rest absolute.
 TOLERANCES = {
@@ -794,14 +800,14 @@ def run_fes(root: Path, out: Path, *, jobs: int | None = None) -> float:
 
 
 def measure(root: Path | None = None, out: Path | None = None, *, seed: int = SEED,
-            jobs: int | None = None) -> dict:
+            jobs: int | None = None, cohort: str = "souza2019") -> dict:
     """Generate (unless ``root``), run (unless ``out``), compare; returns everything printed."""
     timings = {}
     with tempfile.TemporaryDirectory(prefix="bench_accuracy_") as tmp:
         if root is None:
             root = Path(tmp) / "cohort"
             t0 = time.perf_counter()
-            generate(root, seed=seed)
+            generate(root, seed=seed, cohort=cohort)
             timings["simulate_s"] = time.perf_counter() - t0
         if out is None:
             out = Path(tmp) / "out"
@@ -872,12 +878,14 @@ def test_bench_accuracy_souza2019():
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=SEED)
+    ap.add_argument("--cohort", choices=COHORTS, default=COHORTS[0],
+                    help="the twin to generate (default %(default)s; ignored with --root)")
     ap.add_argument("--root", type=Path, help="existing cohort (skip generation)")
     ap.add_argument("--out", type=Path, help="existing fes run output (skip the run)")
     ap.add_argument("--jobs", type=int)
     ap.add_argument("--json", type=Path, help="also write the per-trial comparison here")
     args = ap.parse_args(argv)
-    res = measure(args.root, args.out, seed=args.seed, jobs=args.jobs)
+    res = measure(args.root, args.out, seed=args.seed, jobs=args.jobs, cohort=args.cohort)
     print_result(res)
     if args.json:
         args.json.write_text(json.dumps(
