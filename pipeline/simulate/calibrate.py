@@ -920,6 +920,8 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
         found, found_loss = _explore(prob, explore, rng)
         better = found_loss < start_loss
         mean[better] = found[better]
+        if per_trial and prob.pairs:  # the partners' references: their starts after the restarts
+            prob.ref_series = prob.evaluate(mean[:, None, :])[1]["series_by_realisation"]
         if log is not None:
             log(f"{law} explore {explore} per leg: {int(better.sum())} of {n_legs} legs restart "
                 f"({start_loss.sum():.1f} -> {np.minimum(start_loss, found_loss).sum():.1f})")
@@ -1698,9 +1700,9 @@ def _search(args, law: str, warm_doc: dict | None, ramp: float) -> dict:
         sessions = sorted({t.leg for t in source_trials()} & set(warm))
         return {**fit, "legs": {**{k: {"params": warm[k], "session_leg": True} for k in sessions},
                                 **fit["legs"]}}
-    if args.legs:  # the other legs as the warm start has them, re-scored
+    if args.legs:  # the other legs as the warm start has them, re-scored as the search scored
         return score_legs(law, {**warm, **{k: v["params"] for k, v in fit["legs"].items()}},
-                          ramp_s=ramp)
+                          _Problem(source_trials(), source_pairs(), law, ramp, args.realisations))
     return fit
 
 

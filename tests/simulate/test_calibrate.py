@@ -681,6 +681,19 @@ def test_per_trial_search_charges_a_pair_to_each_trial_against_the_others_refere
     # against references equal to their own series, both trials pay the pair once each
     assert charged[0, 0] == pytest.approx(plain[0, 0])
     assert charged[1, 0] == pytest.approx(plain[1, 0] + pair[0])
+    # against other references, each trial's series against the other's reference
+    stronger = logp.copy()
+    stronger[:, :, TWIN_PARAMS.index("m_max_nm")] += np.log(1.5)
+    prob.ref_series = None
+    ref = prob.evaluate(stronger)[1]["series_by_realisation"]
+    prob.ref_series = ref
+    charged, _ = prob.evaluate(logp)
+    y, r, m = detail["series"], prob.pairs[0][2], min(len(detail["series"][41]), len(ref[0][42]))
+    to_41 = cal.pair_loss(cal._pearson_cols(y[41][:m], ref[0][42][:m]), r)
+    to_42 = cal.pair_loss(cal._pearson_cols(ref[0][41][:m], y[42][:m]), r)
+    assert len({float(to_41[0]), float(to_42[0]), float(pair[0])}) == 3
+    assert charged[0, 0] == pytest.approx(plain[0, 0] - pair[0] + to_41[0])
+    assert charged[1, 0] == pytest.approx(plain[1, 0] + to_42[0])
     fit = cal.calibrate("isa", per_trial=True, generations=1, pop=4, seed=1, legs=["V08_right"],
                         warm=legs)
     assert set(fit["legs"]) == {"V08_right#41", "V08_right#42"}
@@ -750,7 +763,7 @@ def test_more_realisations_average_the_loss_and_keep_the_first():
             super().__init__(trials, cal.source_pairs(), "isa")
             self.r = r
 
-        def _simulate(self, p, f0, realisation=0):
+        def _simulate(self, p, f0, _realisation=0):
             return super()._simulate(p, f0, self.r)
 
     # the loss and the search aid are the means over the realisations, the prior paid once
@@ -767,14 +780,30 @@ def test_more_realisations_average_the_loss_and_keep_the_first():
     a = cal.surrogate_force_noise(100, 0.0125, 41)
     assert np.array_equal(a, cal.surrogate_force_noise(100, 0.0125, 41, 0))
     assert not np.allclose(a, cal.surrogate_force_noise(100, 0.0125, 41, 1))
+    # realisation 0 is the draw every calibration has used (its seeds as they were), and every
+    # further realisation draws the goniometer's noise afresh too
+    from pipeline.simulate.instruments import force_fluctuation
+
+    assert np.array_equal(a, force_fluctuation(
+        100, 0.0125, sd=cal.TWIN_FIXED["force_cv"], tau_s=cal.TWIN_FIXED["force_tau_s"],
+        rng=np.random.default_rng([cal.FORCE_NOISE_SEED, 41])))
+    g = cal.surrogate_gonio_noise(50, 41)
+    rng = np.random.default_rng([cal.FORCE_NOISE_SEED, 41, 1])
+    assert np.array_equal(g, rng.uniform(0.0, cal.GONIO_STEP_DEG)
+                          + rng.normal(0.0, cal.GONIO_NOISE_SD_DEG, 50))
+    assert np.array_equal(g, cal.surrogate_gonio_noise(50, 41, 0))
+    assert not np.allclose(g, cal.surrogate_gonio_noise(50, 41, 1))
+    assert not np.allclose(cal.surrogate_gonio_noise(50, 41, 1), cal.surrogate_gonio_noise(50, 41, 2))
     with pytest.raises(ValueError, match="realisations"):
         cal._Problem(trials, [], "isa", realisations=0)
 
 
-def test_per_trial_generations_score_against_the_partners_best_so_far(monkeypatch):
+@pytest.mark.parametrize("explore", [0, 12])
+def test_per_trial_generations_score_against_the_partners_best_so_far(monkeypatch, explore):
     # the per-trial search's elitism: every generation scores its candidates (the best so far
     # among them, column 0) against the references of the partners' best after the generation
-    # before, and the best's loss is its loss under those references, not a stale one
+    # before (the first: of the starts, after any restarts of --explore), and the best's loss is
+    # its loss under those references, not a stale one
     calls = []
 
     class Recording(cal._Problem):
@@ -788,16 +817,21 @@ def test_per_trial_generations_score_against_the_partners_best_so_far(monkeypatc
     monkeypatch.setattr(cal, "_Problem", Recording)
     logged = []
     cal.calibrate("isa", per_trial=True, generations=4, pop=6, seed=3, legs=["V08_right"],
-                  warm=twin_legs("isa"), log=logged.append)
-    start, *gens, score = calls
-    assert start["ref"] is None and score["ref"] is None and len(gens) == 2 * 4
+                  warm=twin_legs("isa"), explore=explore, log=logged.append)
+    logged = [line for line in logged if "generation" in line]
+    before = calls[:-(2 * 4 + 1)]  # the starts (and with explore the restarts' evaluations)
+    first, start = before[0], before[-1]
+    gens, score = calls[-(2 * 4 + 1):-1], calls[-1]
+    assert first["ref"] is None and score["ref"] is None
+    assert (start is first) == (explore == 0)
     ref, best = start["series"], start["logp"][:, 0]
     for g in range(4):
         pop, new_best = gens[2 * g], gens[2 * g + 1]
         assert pop["ref"] is ref and new_best["ref"] is ref
         assert np.array_equal(pop["logp"][:, 0], best)  # the best so far re-evaluated
         total = float(logged[g].rpartition(" ")[2])
-        # (on this seed the 3rd total rises, 93.3 -> 95.9, as trial 41's best moves trial 42's pair)
+        # (without explore the 3rd total rises, 93.3 -> 95.9, as test 41's best moves the pair
+        # test 42 pays)
         assert total == pytest.approx(new_best["total"][:, 0].sum(), abs=0.05)
         ref, best = new_best["series"], new_best["logp"][:, 0]
     assert [len(r) for r in (start["series"], ref)] == [1, 1]  # one per realisation
@@ -822,3 +856,58 @@ def test_per_trial_start_fatigue_is_a_function_of_the_trials_own_parameters():
     for stim_s in (cal.OL_STIM_S, trials[0].stim_s):  # the open-loop test, then test 41
         f = 1.0 - (1.0 - (0.4 + (f - 0.4) * np.exp(-stim_s / 60.0))) * rec
     assert f0[1, 0] == pytest.approx(f, rel=1e-12)
+
+
+def test_full_path_loss_runs_and_charges_a_trial_on_its_own_leg_to_its_key(monkeypatch):
+    # V08_right alone (its session through the full simulator): test 42 on a stronger leg of
+    # its own. Its loss goes to its key, its loop columns are its own leg's; test 41 and the
+    # 41-42 pair it leads stay with the leg key
+    from pipeline.simulate import cohorts
+
+    v08 = [t for t in cal.source_trials() if t.leg == "V08_right"]
+    pairs = [p for p in cal.source_pairs() if p[:2] == (41, 42)]
+    protocol = cohorts.souza2019_protocol
+    monkeypatch.setattr(cohorts, "souza2019_protocol",
+                        lambda **kw: [s for s in protocol(**kw) if s.volunteer == "V08"])
+    monkeypatch.setattr(cal, "source_trials", lambda: v08)
+    monkeypatch.setattr(cal, "source_pairs", lambda: pairs)
+    legs = twin_legs("isa")
+    own = {**legs["V08_right"], "m_max_nm": 1.5 * legs["V08_right"]["m_max_nm"]}
+    base = cal.full_path_loss("isa", legs)
+    mine = cal.full_path_loss("isa", {**legs, "V08_right#42": own})
+    assert set(base["legs"]) == {"V08_right"}
+    assert set(mine["legs"]) == {"V08_right", "V08_right#42"}
+    src = {t.test: {k: np.array(v) for k, v in t.source.items()} for t in v08}
+
+    def loss_of(run, test):
+        return float(cal.trial_loss({k: np.array(v) for k, v in run["metrics"][test].items()},
+                                    src[test]))
+
+    pair = float(cal.pair_loss(mine["r"]["41-42"], pairs[0][2]))
+    assert mine["legs"]["V08_right#42"] == pytest.approx(loss_of(mine, 42)) != 0.0
+    assert mine["legs"]["V08_right"] == pytest.approx(loss_of(mine, 41) + pair)
+    assert mine["metrics"][41] == pytest.approx(base["metrics"][41], nan_ok=True)
+    assert mine["metrics"][42]["loop_decay_per_s"] != base["metrics"][42]["loop_decay_per_s"]
+
+
+def test_a_search_of_some_legs_rescores_the_twin_under_its_realisations(tmp_path, monkeypatch):
+    # --legs re-scores the searched legs with the warm file's others: on the problem the search
+    # ran (its ramp and its --realisations), so the file's surrogate loss is the search's measure
+    warm = tmp_path / "warm.json"
+    warm.write_text(json.dumps({"ramp_s": twin_ramp_s(), "laws": {"isa": {"legs": {
+        k: {"params": v} for k, v in twin_legs("isa").items()}}}}))
+    seen = {}
+    monkeypatch.setattr(cal, "calibrate", lambda _law, **kw: seen.update(search=kw) or {
+        "legs": {"V09_right": {"params": dict(cal.START)}}, "total_loss_surrogate": 1.0})
+
+    def score(_law, legs, prob=None, **_kw):
+        seen.update(legs=legs, realisations=prob.realisations, ramp=prob.ramp_s)
+        return {"legs": {k: {"params": v} for k, v in legs.items()}, "total_loss_surrogate": 1.0}
+
+    monkeypatch.setattr(cal, "score_legs", score)
+    monkeypatch.setattr(cal, "full_path_loss", _fake_full_path([]))
+    assert cal.main(["--laws", "isa", "--warm", str(warm), "--legs", "V09_right",
+                     "--realisations", "2", "--out", str(tmp_path / "run.json")]) == 0
+    assert seen["search"]["realisations"] == 2 and seen["search"]["legs"] == ["V09_right"]
+    assert (seen["realisations"], seen["ramp"]) == (2, twin_ramp_s())
+    assert seen["legs"] == {**twin_legs("isa"), "V09_right": cal.START}
