@@ -550,8 +550,9 @@ def main(argv=None) -> int:
                     help="control law of the twin (default: the calibration's choice)")
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1],
                     help="seeds of the cohorts to write and measure (default: 0 1)")
-    ap.add_argument("--cohort", choices=SOUZA2019_COHORTS, default="souza2019",
-                    help="the package twin to measure: legs per leg (default) or a leg per trial")
+    ap.add_argument("--cohort", choices=SOUZA2019_COHORTS, default=None,
+                    help="the package twin to write and measure: its legs per leg (souza2019, "
+                         "the default) or a leg per trial (not with --twin or --root)")
     ap.add_argument("--twin", type=Path, default=None,
                     help="a candidate twin JSON (calibrate --out) instead of the package's legs")
     ap.add_argument("--root", type=Path, default=None,
@@ -573,6 +574,10 @@ def main(argv=None) -> int:
         ap.error(f"--resamples must be at least 1, got {args.resamples}")
     if args.twin is not None and args.root is not None:
         ap.error("--twin writes cohorts, --root measures a written one: give one of them")
+    if args.cohort is not None and (args.twin is not None or args.root is not None):
+        ap.error(f"--cohort {args.cohort} chooses the package twin to write; --twin and --root "
+                 "give the legs or the cohort themselves: drop --cohort")
+    cohort = args.cohort or "souza2019"
     if args.retest and (args.root is not None or len(set(args.seeds)) < 2):
         ap.error("--retest compares the cohorts of two or more --seeds; it cannot use --root")
     try:
@@ -580,7 +585,7 @@ def main(argv=None) -> int:
     except (OSError, ValueError, KeyError) as exc:
         print(f"error: --twin {args.twin}: {exc!r}", file=sys.stderr)
         return 2
-    per_trial = args.cohort == "souza2019-trials"
+    per_trial = cohort == "souza2019-trials"
     law = args.law or (twin_default_law(per_trial) if candidate is None else candidate[0])
     onset = (None if args.emd_onset_deg is None
              else tuple(args.emd_onset_deg) or EMD_ONSET_GRID_DEG)
@@ -593,7 +598,7 @@ def main(argv=None) -> int:
             with tempfile.TemporaryDirectory() as root:
                 t0 = time.process_time()
                 if candidate is None:
-                    simulate_cohort(args.cohort, root, seed=seed, law=law)
+                    simulate_cohort(cohort, root, seed=seed, law=law)
                 else:
                     _law, legs, ramp_s = candidate
                     write_sessions(souza2019_protocol(law=law, legs=legs, ramp_s=ramp_s),

@@ -212,3 +212,28 @@ def test_a_candidate_twin_with_trial_keys_reaches_the_protocol(tmp_path, capsys)
     bad = candidate({**twin_legs(LAW), "V02_right#99": OWN})
     assert main(["--twin", str(bad), "--seeds", "0"]) == 2
     assert "['V02_right#99'] name no source test" in capsys.readouterr().err
+
+
+def test_acceptance_command_writes_the_per_trial_twin_it_is_asked_for(monkeypatch, tmp_path,
+                                                                      capsys):
+    # acceptance --cohort souza2019-trials writes that cohort under its own default law; with
+    # --twin or --root, which give the legs or the cohort themselves, --cohort is refused
+    import pipeline.simulate
+    from pipeline.simulate import acceptance
+
+    seen = []
+    monkeypatch.setattr(pipeline.simulate, "simulate_cohort",
+                        lambda cohort, _root, *, seed, law: seen.append((cohort, seed, law)))
+    monkeypatch.setattr(acceptance, "_measure", lambda _root, title, *_a: seen.append(title) or {})
+    assert acceptance.main(["--cohort", "souza2019-trials", "--seeds", "3"]) == 0
+    law = twin_default_law(per_trial=True)
+    assert seen == [("souza2019-trials", 3, law),
+                    f"souza2019 twin, a leg per trial, law {law}, seed 3"]
+    seen.clear()
+    assert acceptance.main(["--seeds", "3", "--law", "pi"]) == 0
+    assert seen[0] == ("souza2019", 3, "pi")
+    for other in (["--twin", str(tmp_path / "t.json")], ["--root", str(tmp_path)]):
+        with pytest.raises(SystemExit) as exc:
+            acceptance.main(["--cohort", "souza2019-trials", *other])
+        assert exc.value.code == 2
+        assert "--cohort souza2019-trials chooses the package twin" in capsys.readouterr().err
