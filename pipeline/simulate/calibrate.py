@@ -1549,6 +1549,7 @@ def _merge(args, out_path: Path) -> int:
 def _profile(path: Path, out: Path) -> int:
     """``--profile``: add every law's parameter profiles to the twin JSON ``path``, write ``out``."""
     doc = json.loads(path.read_text())
+    _refuse_trial_keys(f"--profile {path}", doc, "profiles the legs of a per-leg twin")
     t0 = time.perf_counter()
     for law, fit in doc["laws"].items():
         legs = {k: v["params"] for k, v in fit["legs"].items()}
@@ -1563,12 +1564,33 @@ def _profile(path: Path, out: Path) -> int:
     return 0
 
 
+def _trial_keys(doc: dict) -> list[str]:
+    """Return the per-trial keys (:func:`pipeline.simulate.twin.trial_key`) of a twin JSON, sorted."""
+    return sorted({k for fit in doc["laws"].values() for k in fit["legs"] if "#" in k})
+
+
+def _refuse_trial_keys(what: str, doc: dict, does: str) -> None:
+    """Raise ValueError naming ``what`` if its twin JSON holds per-trial legs: ``does`` says why."""
+    own = _trial_keys(doc)
+    if own:
+        raise ValueError(f"{what}: holds per-trial legs ({own[0]} and {len(own) - 1} more, "
+                         f"calibrate --per-trial); {what.split()[0]} {does}")
+
+
 def _file_ramp(name, doc: dict) -> float:
     """Return the start ramp a twin JSON was calibrated at, s; ValueError naming the file if absent."""
     if "ramp_s" not in doc:
         raise ValueError(f"{name}: no 'ramp_s' (the start ramp, s, that calibrate --out "
                          "records); write it again with this version's calibrate")
     return float(doc["ramp_s"])
+
+
+def _select_candidates(paths: list[Path]) -> dict[str, dict]:
+    """Read ``--select``'s twin JSONs (name -> document), refusing per-trial ones by name."""
+    candidates = {str(f): json.loads(f.read_text()) for f in paths}
+    for name, doc in candidates.items():
+        _refuse_trial_keys(f"--select {name}", doc, "picks among the legs of per-leg runs")
+    return candidates
 
 
 def _candidates_ramp(candidates: dict[str, dict], ramp_s: float | None) -> float:
@@ -1585,6 +1607,10 @@ def _check_mergeable(docs: dict[str, dict]) -> None:
     """Raise ValueError naming the first start ramp or loss setting in which twin JSONs differ."""
     (first_name, first), *rest = docs.items()
     for name, doc in rest:
+        if bool(_trial_keys(doc)) != bool(_trial_keys(first)):
+            per_trial, per_leg = (name, first_name) if _trial_keys(doc) else (first_name, name)
+            raise ValueError(f"{per_trial} holds per-trial legs (calibrate --per-trial), "
+                             f"{per_leg} none; merge runs of one kind")
         if _file_ramp(name, doc) != _file_ramp(first_name, first):
             raise ValueError(f"{name} was calibrated at another start ramp than {first_name} "
                              f"(ramp_s {doc['ramp_s']!r} against {first['ramp_s']!r}); merge "
@@ -1625,7 +1651,7 @@ def _main(ap, args, argv) -> int:
     laws = {}
     ramp = twin_ramp_s() if args.ramp_s is None else args.ramp_s
     if args.select:
-        candidates = {str(f): json.loads(f.read_text()) for f in args.select}
+        candidates = _select_candidates(args.select)
         ramp = _candidates_ramp(candidates, args.ramp_s)
         for law in args.laws:
             t0 = time.perf_counter()

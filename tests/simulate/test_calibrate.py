@@ -911,3 +911,36 @@ def test_a_search_of_some_legs_rescores_the_twin_under_its_realisations(tmp_path
     assert seen["search"]["realisations"] == 2 and seen["search"]["legs"] == ["V09_right"]
     assert (seen["realisations"], seen["ramp"]) == (2, twin_ramp_s())
     assert seen["legs"] == {**twin_legs("isa"), "V09_right": cal.START}
+
+
+def test_per_trial_files_are_refused_where_legs_are_per_leg_and_merge_with_their_kind(tmp_path,
+                                                                                      capsys):
+    # --profile and --select work on a leg's trials together, so a per-trial twin (trial keys)
+    # is refused naming the file and a key, before any run; --merge joins runs of one kind
+    loss = {"scales": dict(cal.SCALES), "miss_penalty": cal.MISS_PENALTY}
+    docs = {name: _law_doc(law, loss, 10.0) for name, law in (("leg", "isa"), ("trial", "pi"),
+                                                             ("trial2", "ip"))}
+    for name in ("trial", "trial2"):
+        law = docs[name]["selected_law"]
+        docs[name]["laws"][law]["legs"] = {k: {"params": dict(cal.START)}
+                                           for k in ("V08_right", "V08_right#41", "V08_right#42")}
+    path = {}
+    for name, doc in docs.items():
+        path[name] = tmp_path / f"{name}.json"
+        path[name].write_text(json.dumps(doc))
+    out = tmp_path / "out.json"
+    merge = "holds per-trial legs (calibrate --per-trial), {} none; merge runs of one kind"
+    for argv, said in (
+            (["--profile", str(path["trial"])],
+             "holds per-trial legs (V08_right#41 and 1 more, calibrate --per-trial); "
+             "--profile profiles the legs of a per-leg twin"),
+            (["--laws", "pi", "--select", str(path["leg"]), str(path["trial"])],
+             "(V08_right#41 and 1 more, calibrate --per-trial); --select picks among the legs"),
+            (["--merge", str(path["leg"]), str(path["trial"])], merge.format(path["leg"])),
+            (["--merge", str(path["trial"]), str(path["leg"])], merge.format(path["leg"]))):
+        assert cal.main([*argv, "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert said in err and str(path["trial"]) in err, argv
+        assert "Traceback" not in err and not out.exists(), argv
+    assert cal.main(["--merge", str(path["trial"]), str(path["trial2"]), "--out", str(out)]) == 0
+    assert set(json.loads(out.read_text())["laws"]) == {"pi", "ip"}
