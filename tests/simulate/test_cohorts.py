@@ -214,19 +214,18 @@ def twin(request, tmp_path_factory, souza_root):
 # xfail(strict): reaching one turns the test red until the target is promoted; the floors guard
 # what it reaches against regressions.
 METRICS = ("emd_s", "ppm_s", "overshoot_first_peak_deg", "settling_s", "delta_v_measured_vpp")
-# The per-trial twin (souza2019-trials, measured 2026-12-18: 10 / 12 of 14 on seeds 0 / 1):
-# floors under its figures, the criteria it misses (settling's ranks on both seeds, the voltage
-# rise's median and test 20's target on seed 0, voltages that do not rise on both).
-TRIALS_SPEARMAN_FLOOR = {"emd_s": 0.7, "ppm_s": 0.8, "settling_s": 0.45,
-                         "overshoot_first_peak_deg": 0.8, "delta_v_measured_vpp": 0.8}
+# The per-trial twin (souza2019-trials, measured 2026-12-18: 13 / 12 of 14 on seeds 0 / 1):
+# floors under its figures, the criteria it misses (settling's ranks on both seeds, test 41's
+# voltage rise on seed 1).
+TRIALS_SPEARMAN_FLOOR = {"emd_s": 0.75, "ppm_s": 0.85, "settling_s": 0.45,
+                         "overshoot_first_peak_deg": 0.8, "delta_v_measured_vpp": 0.75}
 TRIALS_MEDIAN_FLOOR = {"emd_s": 0.2, "ppm_s": 0.1, "settling_s": 0.2,
-                       "overshoot_first_peak_deg": 0.15, "delta_v_measured_vpp": 0.3}
-TRIALS_UNMET = {("souza2019-trials", 0): {("settling_s", "spearman"),
-                                          ("delta_v_measured_vpp", "median")},
+                       "overshoot_first_peak_deg": 0.15, "delta_v_measured_vpp": 0.25}
+TRIALS_UNMET = {("souza2019-trials", 0): {("settling_s", "spearman")},
                 ("souza2019-trials", 1): {("settling_s", "spearman")}}
-TRIALS_MISSED_FLOOR = {("souza2019-trials", 0): 1, ("souza2019-trials", 1): 0}
-TRIALS_FALLING_FLOOR = {("souza2019-trials", 0): 2, ("souza2019-trials", 1): 2}
-TRIALS_MET = {("souza2019-trials", 0): {"missed": False, "falling": False, "correlation": True},
+TRIALS_MISSED_FLOOR = {("souza2019-trials", 0): 0, ("souza2019-trials", 1): 0}
+TRIALS_FALLING_FLOOR = {("souza2019-trials", 0): 0, ("souza2019-trials", 1): 1}
+TRIALS_MET = {("souza2019-trials", 0): {"missed": True, "falling": True, "correlation": True},
               ("souza2019-trials", 1): {"missed": True, "falling": False, "correlation": True}}
 # The floors sit under the seventh-round twin's figures (docs/simulation.md, "The seventh round")
 # and under the per-trial twin's ("A leg per trial").
