@@ -106,5 +106,7 @@ def twin_legs(law: str, per_trial: bool = False) -> dict[str, dict]:
     """
     laws = _data(per_trial)["laws"]
     if law not in laws:
-        raise ValueError(f"no calibrated twin legs for law {law!r}; calibrated: {sorted(laws)}")
+        raise ValueError(f"no calibrated twin legs for law {law!r} in "
+                         f"{TWIN_TRIALS_DATA if per_trial else TWIN_DATA}; calibrated: "
+                         f"{sorted(laws)}")
     return {k: v["params"] for k, v in laws[law]["legs"].items()}

@@ -496,3 +496,11 @@ def test_per_trial_cohort_runs_every_trial_on_its_own_leg(monkeypatch, tmp_path)
         assert s.nominal == legs[key]
         for t in s.trials:
             assert t.leg == (None if t.kind == "open_loop" else legs[trial_key(key, t.source_test)])
+    # the per-trial twin's own default law, not the per-leg twin's (today both are ISA)
+    monkeypatch.setattr(cohorts, "twin_default_law",
+                        lambda per_trial=False: "pi" if per_trial else "ip")
+    cohorts.simulate_cohort("souza2019-trials", tmp_path, seed=3)
+    assert {s.law for s in seen["sessions"]} == {"pi"}
+    first = seen["sessions"][0]
+    key = trial_key(f"V{first.volunteer_no:02d}_{first.side}", first.trials[1].source_test)
+    assert first.trials[1].leg == twin_legs("pi", per_trial=True)[key]

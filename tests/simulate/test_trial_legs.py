@@ -237,3 +237,19 @@ def test_acceptance_command_writes_the_per_trial_twin_it_is_asked_for(monkeypatc
             acceptance.main(["--cohort", "souza2019-trials", *other])
         assert exc.value.code == 2
         assert "--cohort souza2019-trials chooses the package twin" in capsys.readouterr().err
+
+
+def test_fes_simulate_writes_the_per_trial_cohort_under_a_chosen_law(monkeypatch, tmp_path):
+    import pipeline.simulate
+    from pipeline.cli import main
+
+    seen = []
+    monkeypatch.setattr(pipeline.simulate, "simulate_cohort",
+                        lambda cohort, _out, *, seed, **kw: seen.append((cohort, seed, kw)))
+    assert main(["simulate", "--cohort", "souza2019-trials", "--law", "pi", "--seed", "4",
+                 "--out", str(tmp_path / "c"), "-q"]) == 0
+    assert seen == [("souza2019-trials", 4, {"law": "pi"})]
+    with pytest.raises(ValueError, match=r"law 'sine' in data/souza2019_twin_trials\.json"):
+        twin_legs("sine", per_trial=True)
+    with pytest.raises(ValueError, match=r"law 'sine' in data/souza2019_twin\.json"):
+        twin_legs("sine")
