@@ -873,9 +873,10 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
         The pulse generator's start ramp the trials run with, s (default the package twin's).
     per_trial : bool
         Give every trial a leg of its own (:func:`with_own_legs`; keys
-        :func:`pipeline.simulate.twin.trial_key`), each starting from its leg in ``warm``: what the
-        model class can do trial by trial (docs/simulation.md, "What the leg class can do trial
-        by trial"). A correlation factor couples two trials' legs: the search charges it to
+        :func:`pipeline.simulate.twin.trial_key`), each starting from its own key in ``warm``
+        where ``warm`` has one (a per-trial twin), else from its leg's: what the model class can
+        do trial by trial (docs/simulation.md, "A leg per trial"). A correlation factor couples
+        two trials' legs: the search charges it to
         each trial against the other's best so far (``_Problem.ref_series``), and each trial's
         start fatigue is computed as if its own leg had run the session's earlier stimulations
         (``_Problem._f0``), so that each trial's loss is a function of its own parameters.
@@ -890,8 +891,8 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
     Returns
     -------
     dict
-        ``{"legs": {key: {"params", "loss"}}, "total_loss", "surrogate": {...}}``, the searched
-        legs (with ``per_trial``, trials) only.
+        :func:`score_legs`' layout (``{"legs": {key: {"params", "loss_surrogate"}},
+        "total_loss_surrogate", ...}``), the searched legs (with ``per_trial``, trials) only.
     """
     rng = np.random.default_rng(seed)
     trials = source_trials()
@@ -1436,9 +1437,9 @@ def main(argv=None) -> int:
     ap.add_argument("--default-reason", default=None, metavar="TEXT",
                     help="why --default-law overrides the loss's choice")
     ap.add_argument("--per-trial", action="store_true",
-                    help="give every source trial a leg of its own, each starting from its leg "
-                         "in --warm (whose legs run the open-loop tests): what the leg class can "
-                         "do trial by trial")
+                    help="give every source trial a leg of its own, each starting from its own "
+                         "key in --warm if it has one, else from its leg there (--warm's legs "
+                         "run the open-loop tests): what the leg class can do trial by trial")
     ap.add_argument("--realisations", type=int, default=1, metavar="K",
                     help="run every candidate under K realisations of the surrogate's noise, "
                          "the loss their mean (default 1)")

@@ -944,3 +944,13 @@ def test_per_trial_files_are_refused_where_legs_are_per_leg_and_merge_with_their
         assert "Traceback" not in err and not out.exists(), argv
     assert cal.main(["--merge", str(path["trial"]), str(path["trial2"]), "--out", str(out)]) == 0
     assert set(json.loads(out.read_text())["laws"]) == {"pi", "ip"}
+
+
+def test_per_trial_search_starts_from_a_trials_own_key_in_warm_else_from_its_legs():
+    # no generation: the result is the start, rounded as the search's results are
+    own = twin_legs("isa", per_trial=True)["V08_right#42"]
+    fit = cal.calibrate("isa", per_trial=True, generations=0, legs=["V08_right"],
+                        warm={**twin_legs("isa"), "V08_right#42": own})
+    assert fit["legs"]["V08_right#42"]["params"] == pytest.approx(own, rel=1e-4)
+    assert fit["legs"]["V08_right#41"]["params"] == pytest.approx(twin_legs("isa")["V08_right"],
+                                                                  rel=1e-4)
