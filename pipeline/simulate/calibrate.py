@@ -1516,7 +1516,10 @@ def _merge(args, out_path: Path) -> int:
     """``--merge``: one twin JSON from per-law runs, with the default law chosen (and why)."""
     docs = [json.loads(f.read_text()) for f in args.merge]
     _check_mergeable({str(f): d for f, d in zip(args.merge, docs, strict=True)})
-    doc = {**docs[0], "laws": {k: v for d in docs for k, v in d["laws"].items()},
+    # each law keeps the search settings of the run it comes from (the top level's "search" is
+    # the first run's: runs of other --realisations or generations merge)
+    doc = {**docs[0], "laws": {k: {**v, "search": d.get("search")} for d in docs
+                               for k, v in d["laws"].items()},
            "provenance": [d["provenance"] for d in docs],
            "run_time_s": sum(d["run_time_s"] for d in docs)}
     loss = {k: v["total_loss_full_path"] for k, v in doc["laws"].items()}

@@ -920,7 +920,8 @@ def test_per_trial_files_are_refused_where_legs_are_per_leg_and_merge_with_their
     loss = {"scales": dict(cal.SCALES), "miss_penalty": cal.MISS_PENALTY}
     docs = {name: _law_doc(law, loss, 10.0) for name, law in (("leg", "isa"), ("trial", "pi"),
                                                              ("trial2", "ip"))}
-    for name in ("trial", "trial2"):
+    for name, k in (("trial", 3), ("trial2", 5)):
+        docs[name]["search"] = {"per_trial": True, "realisations": k}
         law = docs[name]["selected_law"]
         docs[name]["laws"][law]["legs"] = {k: {"params": dict(cal.START)}
                                            for k in ("V08_right", "V08_right#41", "V08_right#42")}
@@ -943,7 +944,11 @@ def test_per_trial_files_are_refused_where_legs_are_per_leg_and_merge_with_their
         assert said in err and str(path["trial"]) in err, argv
         assert "Traceback" not in err and not out.exists(), argv
     assert cal.main(["--merge", str(path["trial"]), str(path["trial2"]), "--out", str(out)]) == 0
-    assert set(json.loads(out.read_text())["laws"]) == {"pi", "ip"}
+    merged = json.loads(out.read_text())
+    assert set(merged["laws"]) == {"pi", "ip"}
+    # each law keeps its own run's search settings, the top level the first run's
+    assert [merged["laws"][law]["search"]["realisations"] for law in ("pi", "ip")] == [3, 5]
+    assert merged["search"]["realisations"] == 3
 
 
 def test_per_trial_search_starts_from_a_trials_own_key_in_warm_else_from_its_legs():
