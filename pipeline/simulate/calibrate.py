@@ -1193,7 +1193,8 @@ def full_path_loss(law: str, legs: dict, *, seed: int = 0, ramp_s: float | None 
     envelope), correlation factors from the recorded logs (:func:`cohort_correlations`).
     Returns ``{"legs": {key: loss}, "total": float, "metrics": {test: {...}}, "r": {...}}``;
     ``legs`` may hold per-trial legs beside the leg keys (:func:`param_key`), and a trial's loss
-    and the pairs it leads go to the key it ran.
+    and the pairs it leads go to the key it ran; the result's ``legs`` holds the keys that ran
+    a closed-loop trial.
     """
     import tempfile
 
@@ -1210,7 +1211,8 @@ def full_path_loss(law: str, legs: dict, *, seed: int = 0, ramp_s: float | None 
                                              "fatigue_start": t["fatigue_start"]}
         r_twin = cohort_correlations(root)
     trials = source_trials()
-    out = dict.fromkeys(sorted({param_key(t, legs) for t in trials} | {t.leg for t in trials}), 0.0)
+    # the keys that ran a scored trial: a per-trial twin's session legs run only open-loop tests
+    out = dict.fromkeys(sorted({param_key(t, legs) for t in trials}), 0.0)
     metrics, rs = {}, {}
     decay = loop_decay_per_s(_trial_cols(trials, legs, [sim[t.test]["fatigue_start"]
                                                           for t in trials]), law)
@@ -1392,8 +1394,8 @@ def _add_full_path(law: str, fit: dict, ramp_s: float) -> None:
     full = full_path_loss(law, {k: v["params"] for k, v in fit["legs"].items()}, seed=0,
                           ramp_s=ramp_s)
     fit["full_path_r"] = {k: _json(v if v is not None else math.nan) for k, v in full["r"].items()}
-    for k, v in fit["legs"].items():
-        v["loss_full_path"] = round(full["legs"][k], 3)
+    for k, v in fit["legs"].items():  # None: the leg ran no scored trial (a session leg)
+        v["loss_full_path"] = round(full["legs"][k], 3) if k in full["legs"] else None
     fit["total_loss_full_path"] = round(full["total"], 3)
     fit["full_path_metrics"] = {str(k): {m: _json(x) for m, x in v.items()}
                                 for k, v in full["metrics"].items()}

@@ -719,8 +719,9 @@ def test_per_trial_needs_a_warm_start_and_writes_the_session_legs(tmp_path, monk
         return {"legs": {"V09_right#43": {"params": dict(cal.START)}}, "total_loss_surrogate": 1.0}
 
     monkeypatch.setattr(cal, "calibrate", search)
+    # as if V09_right ran only its open-loop test, test 43 on its own leg
     monkeypatch.setattr(cal, "full_path_loss", lambda _law, legs, **_kw: {
-        "legs": dict.fromkeys(legs, 0.0), "total": 0.0, "metrics": {}, "r": {}})
+        "legs": {k: 1.5 for k in legs if k != "V09_right"}, "total": 0.0, "metrics": {}, "r": {}})
     out = tmp_path / "run.json"
     assert cal.main(["--laws", "isa", "--per-trial", "--warm", str(warm), "--realisations", "3",
                      "--out", str(out)]) == 0
@@ -731,6 +732,8 @@ def test_per_trial_needs_a_warm_start_and_writes_the_session_legs(tmp_path, monk
     assert set(legs) == set(twin_legs("isa")) | {"V09_right#43"}
     assert all(legs[k]["session_leg"] and legs[k]["params"] == v
                for k, v in twin_legs("isa").items())
+    assert legs["V09_right"]["loss_full_path"] is None  # no scored trial: no loss, not 0
+    assert legs["V09_right#43"]["loss_full_path"] == legs["V08_right"]["loss_full_path"] == 1.5
     assert cal.main(["--laws", "pi", "--per-trial", "--warm", str(warm), "--out", str(out)]) == 2
     assert "has none under pi" in capsys.readouterr().err
 
@@ -877,6 +880,10 @@ def test_full_path_loss_runs_and_charges_a_trial_on_its_own_leg_to_its_key(monke
     mine = cal.full_path_loss("isa", {**legs, "V08_right#42": own})
     assert set(base["legs"]) == {"V08_right"}
     assert set(mine["legs"]) == {"V08_right", "V08_right#42"}
+    # both trials on legs of their own: V08_right runs only the open-loop test, so it has no
+    # loss (not a loss of 0)
+    both = {"V08_right#41": legs["V08_right"], "V08_right#42": own}
+    assert set(cal.full_path_loss("isa", {**legs, **both})["legs"]) == set(both)
     src = {t.test: {k: np.array(v) for k, v in t.source.items()} for t in v08}
 
     def loss_of(run, test):
