@@ -16,6 +16,8 @@ import logging
 import sys
 from pathlib import Path
 
+from pipeline.constants import COHORTS, SOUZA2019_COHORTS
+
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 
 # The seed datasets/example was generated with (Makefile: make example).
@@ -202,8 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("simulate", parents=[_quiet_only("print nothing on success")],
                        help="write a simulated cohort")
-    p.add_argument("--cohort", choices=("souza2019", "souza2019-trials", "example", "elbow"),
-                   required=True,
+    p.add_argument("--cohort", choices=COHORTS, required=True,
                    help="which cohort: souza2019 (the source's protocol, 16 sessions of 11 "
                         "volunteers, each leg calibrated to its trials), souza2019-trials (the "
                         "same, every trial on a leg of its own), example (the "
@@ -379,7 +380,7 @@ def _cmd_simulate(args) -> int:
         raise _Usage(f"--out {args.out}: is a file; --out is the folder to write the cohort into")
     from pipeline.simulate import simulate_cohort
 
-    if args.law is not None and args.cohort not in ("souza2019", "souza2019-trials"):
+    if args.law is not None and args.cohort not in SOUZA2019_COHORTS:
         raise _Usage("--law applies to --cohort souza2019 and souza2019-trials only")
     kwargs = {} if args.law is None else {"law": args.law}
     simulate_cohort(args.cohort, args.out, seed=args.seed, **kwargs)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 __all__ = [
     "ANGLE_LIMIT_DEG",
+    "COHORTS",
     "DEFAULT_BURST_HZ",
     "DEFAULT_COLUMNS",
     "DEFAULT_MAX_VPP",
@@ -24,6 +25,7 @@ __all__ = [
     "MUSCLE_CODES",
     "SESSION_RECORD",
     "SESSION_STRING_KEYS",
+    "SOUZA2019_COHORTS",
     "STIMULATED",
     "TOPIC_ANGLE",
     "TOPIC_COMMAND",
@@ -43,6 +45,14 @@ __all__ = [
     "topic_part",
     "trial_record",
 ]
+
+# ----------------------------------------------------------------------------- simulated cohorts
+#: The cohorts ``fes simulate --cohort`` writes (:func:`pipeline.simulate.simulate_cohort`); here,
+#: not in the simulator, so that the command line names them without importing it.
+COHORTS = ("souza2019", "souza2019-trials", "example", "elbow")
+#: The cohorts of the source's protocol, which take a control law (``--law``): the twin with its
+#: legs calibrated per leg, and with a leg per trial (docs/simulation.md, "A leg per trial").
+SOUZA2019_COHORTS = ("souza2019", "souza2019-trials")
 
 # ----------------------------------------------------------------------------- logs
 #: Log column names used when ``[log_format].columns`` omits a key (the simulator writes these).

@@ -539,8 +539,9 @@ def delta_v_reading_sensitivity(root, readings=DELTA_V_READINGS, *,
 
 def main(argv=None) -> int:
     """Command line: write the souza2019 cohort of each seed and print its acceptance table."""
+    from pipeline.constants import SOUZA2019_COHORTS
     from pipeline.simulate import simulate_cohort
-    from pipeline.simulate.cohorts import SOUZA2019_COHORTS, souza2019_protocol, write_sessions
+    from pipeline.simulate.cohorts import souza2019_protocol, write_sessions
     from pipeline.simulate.stimulator import CONTROL_LAWS
     from pipeline.simulate.twin import twin_default_law
 

@@ -22,7 +22,13 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.analysis.metrics import stimulation_window
-from pipeline.constants import DEFAULT_BURST_HZ, DEFAULT_MAX_VPP, DEFAULT_PULSE_US
+from pipeline.constants import (
+    COHORTS,
+    DEFAULT_BURST_HZ,
+    DEFAULT_MAX_VPP,
+    DEFAULT_PULSE_US,
+    SOUZA2019_COHORTS,
+)
 from pipeline.simulate import writers
 from pipeline.simulate.arm import ArmParams, arm_equilibrium_vpp, arm_linear_plant
 from pipeline.simulate.elbow import ElbowBatch, ElbowParams
@@ -65,10 +71,6 @@ from pipeline.simulate.twin import (
 __all__ = ["simulate_cohort", "write_sessions", "COHORTS", "TrialDef", "SessionDef", "souza2019_protocol",
            "example_protocol", "elbow_protocol"]
 
-COHORTS = ("souza2019", "souza2019-trials", "example", "elbow")
-#: The cohorts of the source's protocol: the twin with its legs calibrated per leg, and with a
-#: leg per trial (:data:`pipeline.simulate.twin.TWIN_TRIALS_DATA`).
-SOUZA2019_COHORTS = ("souza2019", "souza2019-trials")
 MAX_VPP = DEFAULT_MAX_VPP
 BURST_HZ = DEFAULT_BURST_HZ
 PULSE_US = DEFAULT_PULSE_US
