@@ -63,6 +63,7 @@ from pipeline.simulate.twin import (
     TWIN_PARAMS,
     leg_key,
     trial_key,
+    trial_key_leg,
     twin_leg,
     twin_ramp_s,
 )
@@ -1572,7 +1573,8 @@ def _profile(path: Path, out: Path) -> int:
 
 def _trial_keys(doc: dict) -> list[str]:
     """Return the per-trial keys (:func:`pipeline.simulate.twin.trial_key`) of a twin JSON, sorted."""
-    return sorted({k for fit in doc["laws"].values() for k in fit["legs"] if "#" in k})
+    return sorted({k for fit in doc["laws"].values() for k in fit["legs"]
+                   if trial_key_leg(k) is not None})
 
 
 def _refuse_trial_keys(what: str, doc: dict, does: str) -> None:

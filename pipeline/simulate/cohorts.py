@@ -62,6 +62,7 @@ from pipeline.simulate.truth import (
 from pipeline.simulate.twin import (
     leg_key,
     trial_key,
+    trial_key_leg,
     twin_default_law,
     twin_leg,
     twin_legs,
@@ -261,18 +262,18 @@ def souza2019_protocol(law: str | None = None, legs: dict | None = None,
 
 
 def _check_trial_keys(legs: dict, groups: dict[tuple, list[dict]]) -> None:
-    """Refuse trial keys (``"#"``) that name no source test of their leg, or lack their leg key."""
+    """Refuse trial keys (:func:`trial_key`) that name no source test of their leg, or lack their leg key."""
     known = {trial_key(leg_key(v, side), int(row["test"]))
              for (v, side, _date), rows in groups.items() for row in rows}
-    own = [k for k in legs if "#" in k]
+    own = {k: trial_key_leg(k) for k in legs if trial_key_leg(k) is not None}
     unknown = sorted(k for k in own if k not in known)
     if unknown:
         raise ValueError(f"legs: trial keys {unknown} name no source test of their leg "
                          "(souza2019_tests.csv)")
-    orphans = sorted(k for k in own if k.rpartition("#")[0] not in legs)
+    orphans = sorted(k for k, leg in own.items() if leg not in legs)
     if orphans:
         raise ValueError(f"legs: trial keys {orphans} have no leg key "
-                         f"{sorted({k.rpartition('#')[0] for k in orphans})} beside them")
+                         f"{sorted({own[k] for k in orphans})} beside them")
 
 
 def example_protocol() -> list[SessionDef]:

@@ -18,7 +18,7 @@ from importlib import resources
 from pipeline.simulate.leg import ShankParams
 
 __all__ = ["TWIN_PARAMS", "TWIN_FIXED", "twin_leg", "twin_legs", "twin_default_law", "TWIN_TRIALS_DATA",
-           "twin_ramp_s", "leg_key", "trial_key", "TWIN_DATA"]
+           "twin_ramp_s", "leg_key", "trial_key", "trial_key_leg", "TWIN_DATA"]
 
 #: The fitted parameters: the gain (torque at full recruitment and the recruitment span, i.e.
 #: saturation minus threshold: together they set N m per V), activation time constant,
@@ -59,6 +59,15 @@ def trial_key(leg: str, test: int) -> str:
         The source test's number (``souza2019_tests.csv``), e.g. 8.
     """
     return f"{leg}#{int(test)}"
+
+
+def trial_key_leg(key: str) -> str | None:
+    """Return the leg key of a trial key (:func:`trial_key`), or None for any other key.
+
+    The one reader of the trial-key format, beside its one writer, :func:`trial_key`.
+    """
+    leg, sep, _test = key.rpartition("#")
+    return leg if sep else None
 
 
 def twin_leg(params: dict) -> ShankParams:
