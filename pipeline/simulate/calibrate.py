@@ -51,6 +51,7 @@ from importlib import resources
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import spearmanr
 
 from pipeline._io import atomic_write_text, to_jsonable
 from pipeline.constants import DEFAULT_MAX_VPP
@@ -73,7 +74,8 @@ __all__ = ["SourceTrial", "source_trials", "source_pairs", "surrogate_run", "sur
            "full_path_loss", "closed_loop_logs", "recorded_series", "cohort_correlations",
            "parameter_profiles", "profile_interval", "hold_torque_nm",
            "m_max_floor_nm", "acceptance_met", "law_by_acceptance", "LAW_ACCEPTANCE_SEEDS",
-           "SELECT_BY", "SCALES", "PENALTIES", "BOUNDS", "main"]
+           "SELECT_BY", "SCALES", "PENALTIES", "BOUNDS", "held_out_check", "HELD_OUT_FIRST",
+           "HELD_OUT_REALISATIONS", "main"]
 
 SUR_DT_S = 0.0125
 #: Seed of the surrogate's fixed force-fluctuation realisations (:func:`surrogate_force_noise`).
@@ -679,14 +681,20 @@ class _Problem:
     """All legs' trials, the columns of a population batch and the loss per (leg, candidate).
 
     ``ramp_s`` is the pulse generator's start ramp the trials run with (None: the package
-    twin's, :func:`pipeline.simulate.twin.twin_ramp_s`).
+    twin's, :func:`pipeline.simulate.twin.twin_ramp_s`). The candidates run under the
+    ``realisations`` draws of the surrogate's noise numbered from ``first_realisation``
+    (:func:`surrogate_force_noise`; a search uses 0 onwards, :func:`held_out_check` draws no
+    search has seen).
     """
 
     def __init__(self, trials: list[SourceTrial], pairs, law: str, ramp_s: float | None = None,
-                 realisations: int = 1):
+                 realisations: int = 1, first_realisation: int = 0):
         if realisations < 1:
             raise ValueError(f"realisations must be >= 1, got {realisations}")
+        if first_realisation < 0:
+            raise ValueError(f"first_realisation must be >= 0, got {first_realisation}")
         self.realisations = int(realisations)
+        self.first_realisation = int(first_realisation)
         self.trials = trials
         self.law = law
         self.ramp_s = twin_ramp_s() if ramp_s is None else float(ramp_s)
@@ -711,8 +719,9 @@ class _Problem:
 
         With ``realisations`` > 1 the trials run under that many realisations of the surrogate's
         force fluctuation and goniometer noise, and the loss and search aid are their means;
-        ``metrics``, ``series``, ``trial_loss`` and ``pair_loss`` are realisation 0's (the one
-        a single-realisation problem runs), ``series_by_realisation`` every realisation's.
+        ``metrics``, ``series``, ``trial_loss`` and ``pair_loss`` are the first realisation's
+        (``first_realisation``: 0, the one a single-realisation search runs),
+        ``series_by_realisation`` every realisation's.
         """
         pop = logp.shape[1]
         params = np.exp(logp)
@@ -726,8 +735,8 @@ class _Problem:
         loss = np.zeros((len(self.legs), pop))
         shaping = np.zeros_like(loss)
         every = []
-        for real in range(self.realisations):
-            series, metrics = self._simulate(p, f0, real)
+        for n_real in range(self.realisations):
+            series, metrics = self._simulate(p, f0, self.first_realisation + n_real)
             per_trial = trial_loss(metrics, src)
             np.add.at(loss, li, per_trial)
             np.add.at(shaping, li, reach_shaping(metrics, src, target))
@@ -739,14 +748,14 @@ class _Problem:
                     pl = pair_loss(_pearson_cols(ya[:m], yb[:m]), r)
                     loss[leg_i[self.by_test[a].leg]] += pl
                 else:
-                    ra, rb = self.ref_series[real][a], self.ref_series[real][b]
+                    ra, rb = self.ref_series[n_real][a], self.ref_series[n_real][b]
                     pl = pair_loss(_pearson_cols(ya[:m], rb[:m]), r)
                     loss[leg_i[self.by_test[a].leg]] += pl
                     loss[leg_i[self.by_test[b].leg]] += pair_loss(
                         _pearson_cols(ra[:m], yb[:m]), r)
                 per_pair.append(pl)
             every.append(series)
-            if real == 0:
+            if n_real == 0:
                 first = {"metrics": metrics, "series": series, "trial_loss": per_trial,
                          "pair_loss": per_pair}
         loss /= self.realisations
@@ -983,6 +992,74 @@ def score_legs(law: str, legs: dict, prob: _Problem | None = None,
             "surrogate_metrics": {str(t.test): {m: _json(detail["metrics"][m][i, 0])
                                                 for m in METRICS}
                                   for i, t in enumerate(prob.trials)}}
+
+
+#: The surrogate's noise draws a fit is checked on after its search (:func:`held_out_check`):
+#: HELD_OUT_REALISATIONS of them from HELD_OUT_FIRST on, which no search of fewer draws has seen.
+HELD_OUT_FIRST = 1000
+HELD_OUT_REALISATIONS = 20
+
+
+def held_out_check(law: str, legs: dict, *, fitted: int = 1,
+                   held_out: int = HELD_OUT_REALISATIONS, ramp_s: float | None = None) -> dict:
+    """How a fit does on draws of the surrogate's noise it was searched on, and on others.
+
+    A search that runs each candidate under ``fitted`` fixed draws of the force fluctuation and
+    goniometer noise (``calibrate(realisations=...)``) can find legs that settle, or rise, on
+    those draws only: the per-trial ISA legs fitted on 5 draws settle with a Spearman of 0.72
+    against the source on them and of 0.64 on 20 others (docs/simulation.md). This measures that
+    gap on the surrogate, before the full path's seeds do.
+
+    Parameters
+    ----------
+    law : str
+        Control law.
+    legs : dict
+        Leg key -> parameters, every source leg; a trial's own key (:func:`param_key`) runs that
+        trial (a per-trial twin).
+    fitted : int
+        Draws the search ran (realisations 0 .. fitted - 1).
+    held_out : int
+        Draws to check on, from :data:`HELD_OUT_FIRST` (which must lie beyond ``fitted``).
+    ramp_s : float, optional
+        Start ramp, s (default the package twin's).
+
+    Returns
+    -------
+    dict
+        ``{"fitted": part, "held_out": part}``, each part ``{"realisations": [first, last],
+        "loss": mean total loss (without the prior), "loss_sd": its standard deviation over the
+        draws, "spearman": {metric: mean Spearman against the source over the draws},
+        "spearman_min": {metric: the smallest}}``.
+    """
+    if fitted < 1 or held_out < 1:
+        raise ValueError(f"fitted and held_out must be >= 1, got {fitted} and {held_out}")
+    if fitted > HELD_OUT_FIRST:
+        raise ValueError(f"a search of {fitted} draws has seen the held-out draws from "
+                         f"{HELD_OUT_FIRST} on; check it with fewer than {HELD_OUT_FIRST}")
+    trials = [replace(t, leg=param_key(t, legs)) for t in source_trials()]
+    src = {m: np.array([t.source[m] for t in trials]) for m in METRICS}
+    missing = sorted({t.leg for t in trials} - set(legs))
+    if missing:
+        raise ValueError(f"no parameters for {missing}")
+
+    def part(first: int, n: int) -> dict:
+        losses, rhos = [], {m: [] for m in METRICS}
+        for real in range(first, first + n):
+            prob = _Problem(trials, source_pairs(), law, ramp_s, 1, real)
+            logp = np.log([[legs[k][p] for p in TWIN_PARAMS] for k in prob.legs])[:, None, :]
+            loss, detail = prob.evaluate(logp)
+            losses.append(float((loss[:, 0] - _prior(logp[:, 0] - prob.start)).sum()))
+            for m in METRICS:
+                sim = detail["metrics"][m][:, 0]
+                ok = np.isfinite(sim) & np.isfinite(src[m])
+                rhos[m].append(float(spearmanr(sim[ok], src[m][ok])[0]))
+        return {"realisations": [first, first + n - 1], "loss": round(float(np.mean(losses)), 2),
+                "loss_sd": round(float(np.std(losses)), 2),
+                "spearman": {m: round(float(np.mean(v)), 3) for m, v in rhos.items()},
+                "spearman_min": {m: round(float(np.min(v)), 3) for m, v in rhos.items()}}
+
+    return {"fitted": part(0, fitted), "held_out": part(HELD_OUT_FIRST, held_out)}
 
 
 #: Conditional profiles of the fitted parameters (:func:`parameter_profiles`): grid points per
@@ -1457,6 +1534,13 @@ def main(argv=None) -> int:
     ap.add_argument("--ramp-s", type=float, default=None, metavar="S",
                     help="the pulse generator's start ramp the trials run with, s (default: the "
                          "package twin's; with --select, the candidates'); recorded in the JSON")
+    ap.add_argument("--held-out", type=int, default=HELD_OUT_REALISATIONS, metavar="N",
+                    help="after a search, check its legs on N draws of the surrogate's noise it "
+                         f"never ran (held_out_check; default {HELD_OUT_REALISATIONS}, 0: no "
+                         "check); recorded in the JSON")
+    ap.add_argument("--check-held-out", type=Path, default=None, metavar="JSON",
+                    help="only print the held-out check of every law of this twin JSON (the "
+                         "draws its search ran read from its record); writes nothing")
     ap.add_argument("--profile", type=Path, default=None, metavar="JSON",
                     help="only add every law's parameter profiles (parameter_profiles) to this "
                          "twin JSON, written to --out (default: in place)")
@@ -1553,6 +1637,32 @@ def _merge(args, out_path: Path) -> int:
     return 0
 
 
+def _held_out_text(law: str, check: dict) -> str:
+    """Return :func:`held_out_check`'s result as a markdown table headed by the law."""
+    fit, out = check["fitted"], check["held_out"]
+    lines = [f"{law}: the search's {fit['realisations'][1] + 1} draw(s) of the surrogate's noise "
+             f"against {out['realisations'][1] - out['realisations'][0] + 1} held out "
+             f"(from {out['realisations'][0]}):", "",
+             "| | search's draws | held-out draws (mean, smallest) |", "|---|---|---|",
+             f"| loss | {fit['loss']:.1f} | {out['loss']:.1f} (sd {out['loss_sd']:.1f}) |"]
+    lines += [f"| Spearman {m} | {fit['spearman'][m]:.3f} | {out['spearman'][m]:.3f} "
+              f"({out['spearman_min'][m]:.3f}) |" for m in METRICS]
+    return "\n".join(lines)
+
+
+def _check_held_out(path: Path, held_out: int) -> int:
+    """``--check-held-out``: print every law's :func:`held_out_check` of the twin JSON ``path``."""
+    doc = json.loads(path.read_text())
+    ramp = _file_ramp(path, doc)
+    for law, fit in doc["laws"].items():
+        search = fit.get("search") or doc.get("search") or {}
+        fitted = int(search.get("realisations", 1))
+        check = held_out_check(law, {k: v["params"] for k, v in fit["legs"].items()},
+                               fitted=fitted, held_out=held_out, ramp_s=ramp)
+        print(_held_out_text(law, check) + "\n")
+    return 0
+
+
 def _profile(path: Path, out: Path) -> int:
     """``--profile``: add every law's parameter profiles to the twin JSON ``path``, write ``out``."""
     doc = json.loads(path.read_text())
@@ -1631,12 +1741,11 @@ def _check_mergeable(docs: dict[str, dict]) -> None:
                     "with --select under one loss before merging")
 
 
-def _main(ap, args, argv) -> int:
-    """:func:`main` once the loss's scales are set."""
+def _refuse_option_mixes(ap, args) -> None:
+    """Exit through ``ap.error`` on options that do not go together or out of their range."""
     if (args.default_law is None) != (args.default_reason is None) or (
             args.default_law and not args.merge):
         ap.error("--default-law and --default-reason go together, with --merge")
-    out_path = args.out or Path(__file__).with_name("data") / "souza2019_twin.json"
     if args.law_by_acceptance is not None and not args.merge:
         ap.error("--law-by-acceptance chooses the law of a --merge")
     if (args.select_by != "loss" and not args.select) or args.select_starts < 0 or (
@@ -1651,6 +1760,16 @@ def _main(ap, args, argv) -> int:
         ap.error("--ramp-s is for a search or --select; --profile and --merge use the files' own")
     if args.ramp_s is not None and not args.ramp_s > 0:
         ap.error(f"--ramp-s must be > 0 s, got {args.ramp_s}")
+    if args.held_out < 0:
+        ap.error(f"--held-out must be >= 0, got {args.held_out}")
+
+
+def _main(ap, args, argv) -> int:
+    """:func:`main` once the loss's scales are set."""
+    _refuse_option_mixes(ap, args)
+    out_path = args.out or Path(__file__).with_name("data") / "souza2019_twin.json"
+    if args.check_held_out:
+        return _check_held_out(args.check_held_out, args.held_out or HELD_OUT_REALISATIONS)
     if args.profile:
         return _profile(args.profile, args.out or args.profile)
     if args.merge:
@@ -1681,6 +1800,11 @@ def _main(ap, args, argv) -> int:
         t0 = time.perf_counter()
         fit = _search(args, law, warm_doc, ramp)
         _add_full_path(law, fit, ramp)
+        if args.held_out:
+            fit["held_out_check"] = held_out_check(
+                law, {k: v["params"] for k, v in fit["legs"].items()},
+                fitted=args.realisations, held_out=args.held_out, ramp_s=ramp)
+            print(_held_out_text(law, fit["held_out_check"]), file=sys.stderr, flush=True)
         fit["run_time_s"] = round(time.perf_counter() - t0, 1)
         laws[law] = fit
         print(f"{law}: loss surrogate {fit['total_loss_surrogate']:.1f}, full path (seed 0) "

@@ -537,12 +537,21 @@ def test_a_searchs_ramp_reaches_the_search_the_full_path_and_the_file(tmp_path, 
         ramps.append(("search", kw["ramp_s"]))
         return {"legs": {"V01_left": {"params": dict(cal.START)}}, "total_loss_surrogate": 1.0}
 
+    def held_out(_law, _legs, **kw):
+        ramps.append(("held_out", kw["ramp_s"]))
+        part = {"realisations": [0, 0], "loss": 1.0, "loss_sd": 0.0,
+                "spearman": dict.fromkeys(cal.METRICS, 0.5),
+                "spearman_min": dict.fromkeys(cal.METRICS, 0.4)}
+        return {"fitted": part, "held_out": {**part, "realisations": [1000, 1019]}}
+
     monkeypatch.setattr(cal, "calibrate", search)
     monkeypatch.setattr(cal, "full_path_loss", _fake_full_path(ramps))
+    monkeypatch.setattr(cal, "held_out_check", held_out)
     out = tmp_path / "run.json"
     assert cal.main(["--laws", "isa", "--ramp-s", "2.5", "--out", str(out)]) == 0
-    assert ramps == [("search", 2.5), ("full_path", 2.5)]
+    assert ramps == [("search", 2.5), ("full_path", 2.5), ("held_out", 2.5)]
     doc = json.loads(out.read_text())
+    assert doc["laws"]["isa"]["held_out_check"]["held_out"]["realisations"] == [1000, 1019]
     assert doc["ramp_s"] == 2.5 and doc["search"]["warm_ramp_s"] is None
     # a candidate twin's ramp reaches the cohort the acceptance writes
     from pipeline.simulate import acceptance, cohorts
@@ -724,7 +733,7 @@ def test_per_trial_needs_a_warm_start_and_writes_the_session_legs(tmp_path, monk
         "legs": {k: 1.5 for k in legs if k != "V09_right"}, "total": 0.0, "metrics": {}, "r": {}})
     out = tmp_path / "run.json"
     assert cal.main(["--laws", "isa", "--per-trial", "--warm", str(warm), "--realisations", "3",
-                     "--out", str(out)]) == 0
+                     "--held-out", "0", "--out", str(out)]) == 0
     assert seen["per_trial"] is True and seen["realisations"] == 3
     assert json.loads(out.read_text())["search"]["realisations"] == 3
     legs = json.loads(out.read_text())["laws"]["isa"]["legs"]
@@ -914,7 +923,8 @@ def test_a_search_of_some_legs_rescores_the_twin_under_its_realisations(tmp_path
     monkeypatch.setattr(cal, "score_legs", score)
     monkeypatch.setattr(cal, "full_path_loss", _fake_full_path([]))
     assert cal.main(["--laws", "isa", "--warm", str(warm), "--legs", "V09_right",
-                     "--realisations", "2", "--out", str(tmp_path / "run.json")]) == 0
+                     "--realisations", "2", "--held-out", "0",
+                     "--out", str(tmp_path / "run.json")]) == 0
     assert seen["search"]["realisations"] == 2 and seen["search"]["legs"] == ["V09_right"]
     assert (seen["realisations"], seen["ramp"]) == (2, twin_ramp_s())
     assert seen["legs"] == {**twin_legs("isa"), "V09_right": cal.START}
@@ -966,3 +976,74 @@ def test_per_trial_search_starts_from_a_trials_own_key_in_warm_else_from_its_leg
     assert fit["legs"]["V08_right#42"]["params"] == pytest.approx(own, rel=1e-4)
     assert fit["legs"]["V08_right#41"]["params"] == pytest.approx(twin_legs("isa")["V08_right"],
                                                                   rel=1e-4)
+
+
+def test_a_problem_can_start_at_a_later_draw_of_the_noise():
+    legs = twin_legs("isa")
+    trials = [t for t in cal.source_trials() if t.leg == "V08_right"]
+    logp = np.log([[legs["V08_right"][p] for p in TWIN_PARAMS]])[:, None, :]
+    three = cal._Problem(trials, cal.source_pairs(), "isa", realisations=3).evaluate(logp)[1]
+    late = cal._Problem(trials, cal.source_pairs(), "isa", realisations=2, first_realisation=1)
+    _loss, detail = late.evaluate(logp)
+    # its draws are the 3-draw problem's second and third, and its "first" is its own first
+    for n in range(2):
+        assert np.array_equal(detail["series_by_realisation"][n][41],
+                              three["series_by_realisation"][n + 1][41])
+    assert np.array_equal(detail["series"][41], three["series_by_realisation"][1][41])
+    with pytest.raises(ValueError, match="first_realisation"):
+        cal._Problem(trials, [], "isa", first_realisation=-1)
+
+
+def test_held_out_check_scores_the_searchs_draws_and_others_apart():
+    from scipy.stats import spearmanr
+
+    legs = twin_legs("isa")
+    check = cal.held_out_check("isa", legs, fitted=2, held_out=2)
+    fit, out = check["fitted"], check["held_out"]
+    assert fit["realisations"] == [0, 1]
+    assert out["realisations"] == [cal.HELD_OUT_FIRST, cal.HELD_OUT_FIRST + 1]
+    # the search's part is the loss the search ranked by (its two draws' mean, without the prior)
+    prob = cal._Problem(cal.source_trials(), cal.source_pairs(), "isa", realisations=2)
+    logp = np.log([[legs[k][p] for p in TWIN_PARAMS] for k in prob.legs])[:, None, :]
+    loss = prob.evaluate(logp)[0][:, 0] - cal._prior(logp[:, 0] - prob.start)
+    assert fit["loss"] == pytest.approx(loss.sum(), abs=0.006)
+    # other draws, another loss; every Spearman within [-1, 1] and the mean above the smallest
+    assert out["loss"] != fit["loss"] and out["loss_sd"] > 0
+    assert all(-1 <= out["spearman_min"][m] <= out["spearman"][m] <= 1 for m in cal.METRICS)
+    # one draw: its Spearman is the one score_legs' metrics give against the source
+    one = cal.held_out_check("isa", legs, fitted=1, held_out=1)["fitted"]
+    sim = cal.score_legs("isa", legs)["surrogate_metrics"]
+    trials = cal.source_trials()
+    a = np.array([np.nan if sim[str(t.test)]["emd_s"] is None else sim[str(t.test)]["emd_s"]
+                  for t in trials])
+    b = np.array([t.source["emd_s"] for t in trials])
+    ok = np.isfinite(a) & np.isfinite(b)
+    assert one["spearman"]["emd_s"] == pytest.approx(spearmanr(a[ok], b[ok])[0], abs=6e-4)
+    assert one["loss_sd"] == 0.0
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"fitted": 0}, "must be >= 1"), ({"held_out": 0}, "must be >= 1"),
+    ({"fitted": cal.HELD_OUT_FIRST + 1}, "has seen the held-out draws"),
+])
+def test_held_out_check_refuses_draws_it_cannot_hold_out(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        cal.held_out_check("isa", twin_legs("isa"), **kwargs)
+    legs = dict(twin_legs("isa"))
+    del legs["V03_left"]
+    with pytest.raises(ValueError, match="no parameters for .'V03_left'."):
+        cal.held_out_check("isa", legs)
+
+
+def test_check_held_out_prints_every_law_of_a_file_with_its_own_draws(tmp_path, capsys):
+    path = tmp_path / "twin.json"
+    path.write_text(json.dumps({"ramp_s": twin_ramp_s(), "search": {"realisations": 1},
+                                "laws": {"isa": {"search": {"realisations": 2}, "legs": {
+                                    k: {"params": v} for k, v in twin_legs("isa").items()}}}}))
+    assert cal.main(["--check-held-out", str(path), "--held-out", "1"]) == 0
+    text = capsys.readouterr().out
+    assert "isa: the search's 2 draw(s) of the surrogate's noise against 1 held out (from 1000)" \
+        in text
+    assert "| Spearman settling_s |" in text and "| loss |" in text
+    with pytest.raises(SystemExit):
+        cal.main(["--check-held-out", str(path), "--held-out", "-1"])
