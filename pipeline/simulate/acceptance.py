@@ -16,11 +16,14 @@ Each estimate carries a percentile bootstrap interval over trials (over pairs fo
 factors): :data:`BOOTSTRAP_RESAMPLES` resamples, :data:`BOOTSTRAP_LEVEL` coverage, a fixed seed.
 Two conventions the source leaves undefined are measured apart: the EMD at fixed movement-onset
 thresholds (:func:`emd_onset_sensitivity`) and the voltage rise under each reading of "from when
-the target is reached" (:func:`delta_v_reading_sensitivity`). How closely the twin follows itself
-between seeds (:func:`seed_agreement`) bounds what its own noise takes from those figures.
+the target is reached" (:func:`delta_v_reading_sensitivity`). Whether the twin's metrics depend on
+Kc and Tc as the source's do, each given the other, is :func:`mechanism`. How closely the twin
+follows itself between seeds (:func:`seed_agreement`) bounds what its own noise takes from those
+figures.
 
 ``python -m pipeline.simulate.acceptance [--law LAW] [--seeds 0 1] [--twin CANDIDATE.json | --root
-COHORT] [--emd-onset-deg [H ...]] [--delta-v-readings] [--retest] [--resamples N] [--json OUT]``
+COHORT] [--emd-onset-deg [H ...]] [--delta-v-readings] [--mechanism] [--retest] [--resamples N]
+[--json OUT]``
 writes the cohort of each seed in a temporary folder (with the package's legs, or a candidate twin's from
 ``calibrate --out``), or measures a written one, and prints the tables (docs/simulation.md, "The
 twin against the source").
@@ -47,7 +50,8 @@ __all__ = ["SOURCE_COLUMNS", "SPEARMAN_TARGET", "MEDIAN_TARGET", "CORRELATION_TA
            "DELTA_V_READINGS", "Criterion", "emd_onset_sensitivity", "delta_v_reading_sensitivity",
            "TwinAcceptance", "twin_metrics", "metric_agreement", "metric_criteria",
            "correlation_diffs", "pair_diffs", "correlation_criterion", "twin_criteria",
-           "twin_acceptance", "seed_agreement", "main"]
+           "twin_acceptance", "seed_agreement", "MECHANISM_METRICS", "MECHANISM_SETTINGS",
+           "partial_spearman", "mechanism", "main"]
 
 #: truth.json metric -> column of ``souza2019_tests.csv`` it is compared with.
 SOURCE_COLUMNS = {"emd_s": "emd_s", "ppm_s": "ppm_s", "overshoot_first_peak_deg": "overshoot_deg",
@@ -207,6 +211,8 @@ def _bootstrap(stat, n: int, rng, resamples: int, level: float) -> tuple[float, 
     """Percentile interval of ``stat(index array)`` over resamples of ``range(n)``."""
     vals = np.array([stat(rng.integers(0, n, n)) for _ in range(resamples)])
     vals = vals[np.isfinite(vals)]
+    if vals.size == 0:  # no resample has an estimate (e.g. a partial that z explains away)
+        return math.nan, math.nan
     lo, hi = np.quantile(vals, [(1 - level) / 2, (1 + level) / 2])
     return float(lo), float(hi)
 
@@ -300,6 +306,94 @@ def seed_agreement(metrics_by_seed: dict[int, dict[int, dict]],
         rows.append({"metric": metric, "rho_min": float(np.min(rhos)),
                      "rho_max": float(np.max(rhos)),
                      "median_abs_diff": float(np.median(diffs)), "pairs": len(rhos)})
+    return rows
+
+
+#: Metrics whose dependence on each controller setting, the other held, :func:`mechanism`
+#: compares (issue 17: "in the simulation first passage is driven by Tc, in the source by Kc").
+MECHANISM_METRICS = ("emd_s", "ppm_s", "settling_s")
+#: The controller settings of ``souza2019_tests.csv``, each measured given the other.
+MECHANISM_SETTINGS = ("Kc", "Tc")
+
+
+def partial_spearman(y, x, z) -> float:
+    """Spearman partial correlation of ``y`` and ``x`` given ``z``.
+
+    The Pearson correlation of the residuals of the ranks of ``y`` and of ``x`` (average ranks
+    for ties) after a least-squares line on the ranks of ``z``; equal to the first-order partial
+    of the Spearman matrix, ``(r_yx - r_yz r_xz) / sqrt((1 - r_yz^2)(1 - r_xz^2))``. Pairs with a
+    NaN in any of the three are dropped. NaN when fewer than four remain, or when ``z`` explains
+    the ranks of ``y`` or ``x`` entirely (a residual of rounding only).
+    """
+    from scipy.stats import rankdata
+
+    y, x, z = (np.asarray(v, float) for v in (y, x, z))
+    ok = np.isfinite(y) & np.isfinite(x) & np.isfinite(z)
+    if ok.sum() < 4:
+        return math.nan
+    ry, rx, rz = (rankdata(v[ok]) for v in (y, x, z))
+    design = np.column_stack([np.ones(rz.size), rz])
+
+    def resid(v):
+        return v - design @ np.linalg.lstsq(design, v, rcond=None)[0]
+
+    a, b = resid(ry), resid(rx)
+    # a variable that z's ranks explain leaves a residual of rounding only: no estimate
+    if any(float(r @ r) <= 1e-18 * float((v - v.mean()) @ (v - v.mean()))
+           for r, v in ((a, ry), (b, rx))):
+        return math.nan
+    return float(a @ b) / math.sqrt(float(a @ a) * float(b @ b))
+
+
+def mechanism(twin: dict[int, dict], source: dict[int, dict] | None = None, *,
+              metrics=MECHANISM_METRICS, resamples: int = BOOTSTRAP_RESAMPLES,
+              level: float = BOOTSTRAP_LEVEL, seed: int = 0) -> list[dict]:
+    """How each metric depends on Kc given Tc, and on Tc given Kc, in the twin and in the source.
+
+    The twin runs the source's Kc and Tc, so a twin whose metrics follow the source's through
+    another mechanism (a first passage driven by Tc where the source's is driven by Kc) shows
+    here, where a trial-by-trial Spearman may not.
+
+    Parameters
+    ----------
+    twin : dict
+        Source test -> the twin's metrics (:func:`twin_metrics`).
+    source : dict, optional
+        Source test -> the row of ``souza2019_tests.csv`` (default: the package's).
+    metrics : sequence of str
+        Keys of :data:`SOURCE_COLUMNS`.
+    resamples, level, seed : int, float, int
+        Bootstrap over trials (each interval its own resampling of the trials).
+
+    Returns
+    -------
+    list of dict
+        Per metric and setting: ``metric``, ``setting`` (Kc or Tc), ``given`` (the other),
+        ``twin`` and ``source`` (:func:`partial_spearman`), ``twin_ci`` and ``source_ci``
+        (percentile intervals), ``n_twin`` and ``n_source`` (trials with every value).
+    """
+    source = source if source is not None else _source_rows()
+    tests = sorted(source)
+    settings = {k: np.array([float(source[t][k]) for t in tests]) for k in MECHANISM_SETTINGS}
+    rng = np.random.default_rng(seed)
+    rows = []
+    for metric in metrics:
+        ys = {"twin": np.array([np.nan if twin[t].get(metric) is None else twin[t][metric]
+                                for t in tests], float),
+              "source": _source_values(source, tests, SOURCE_COLUMNS[metric])}
+        for setting, given in (MECHANISM_SETTINGS, MECHANISM_SETTINGS[::-1]):
+            x, z = settings[setting], settings[given]
+            row = {"metric": metric, "setting": setting, "given": given}
+            for who, y in ys.items():
+                ok = np.flatnonzero(np.isfinite(y))
+
+                def stat(i, y=y, x=x, z=z, ok=ok):
+                    return partial_spearman(y[ok[i]], x[ok[i]], z[ok[i]])
+
+                row[who] = stat(np.arange(ok.size))
+                row[f"{who}_ci"] = _bootstrap(stat, ok.size, rng, resamples, level)
+                row[f"n_{who}"] = int(ok.size)
+            rows.append(row)
     return rows
 
 
@@ -564,6 +658,9 @@ def main(argv=None) -> int:
     ap.add_argument("--delta-v-readings", action="store_true",
                     help="also the voltage rise's agreement under each reading of the source's "
                          "definition (delta_v_reading_sensitivity)")
+    ap.add_argument("--mechanism", action="store_true",
+                    help="also each metric's partial Spearman on Kc given Tc and on Tc given Kc, "
+                         "twin beside source (mechanism)")
     ap.add_argument("--retest", action="store_true",
                     help="also the twin against itself: each metric's Spearman between every two "
                          "of --seeds (seed_agreement; at least two seeds, not with --root)")
@@ -594,7 +691,7 @@ def main(argv=None) -> int:
     try:
         if args.root is not None:
             results.append(_measure(args.root, f"{args.root}", args.law, None, None, onset,
-                                    args.delta_v_readings, args.resamples))
+                                    args.delta_v_readings, args.resamples, args.mechanism))
         for seed in [] if args.root is not None else args.seeds:
             with tempfile.TemporaryDirectory() as root:
                 t0 = time.process_time()
@@ -609,7 +706,7 @@ def main(argv=None) -> int:
                         if candidate is None else f"{args.twin}")
                 results.append(_measure(root, f"{name}, law {law}, seed {seed}", law,
                                         seed, gen, onset, args.delta_v_readings,
-                                        args.resamples))
+                                        args.resamples, args.mechanism))
                 if args.retest:
                     by_seed[seed] = twin_metrics(root)
         if args.retest:
@@ -655,7 +752,7 @@ def _agreement_cells(r: dict) -> str:
 
 
 def _measure(root, title: str, law, seed, generation_s, onset, readings: bool,
-             resamples: int) -> dict:
+             resamples: int, mechanism_table: bool = False) -> dict:
     """Measure one cohort folder, print its tables, return its JSON-ready results."""
     res = twin_acceptance(root, seed=seed, law=law, generation_s=generation_s,
                           resamples=resamples)
@@ -684,6 +781,17 @@ def _measure(root, title: str, law, seed, generation_s, onset, readings: bool,
                   f"{_agreement_cells(r)} | {len(r['falling'])} |")
         print()
         out["delta_v_reading_sensitivity"] = rows
+    if mechanism_table:
+        rows = mechanism(twin_metrics(root), resamples=resamples)
+        print("Each metric on one controller setting, the other held (partial Spearman over "
+              "trials):\n")
+        print("| metric | setting | given | twin | source |\n|---|---|---|---|---|")
+        for r in rows:
+            print(f"| {r['metric']} | {r['setting']} | {r['given']} | "
+                  + " | ".join(f"{r[w]:+.2f} ({r[w + '_ci'][0]:+.2f} .. {r[w + '_ci'][1]:+.2f}; "
+                               f"n {r['n_' + w]})" for w in ("twin", "source")) + " |")
+        print()
+        out["mechanism"] = rows
     return out
 
 

@@ -264,3 +264,59 @@ def test_retest_measures_every_written_seed(monkeypatch, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "The twin against itself, seeds 4 7" in printed
     assert all(f"| {m} |" in printed for m in SOURCE_COLUMNS)
+
+
+def test_partial_spearman_is_the_first_order_partial_of_the_spearman_matrix():
+    from pipeline.simulate.acceptance import partial_spearman
+
+    rng = np.random.default_rng(3)
+    z = rng.integers(0, 6, 60).astype(float)  # ties, as the source's repeated Tc values
+    x = z + rng.normal(0, 2, 60)
+    y = 0.5 * x - z + rng.normal(0, 1, 60)
+    r = spearmanr(np.column_stack([y, x, z]))[0]
+    want = (r[0, 1] - r[0, 2] * r[1, 2]) / math.sqrt((1 - r[0, 2] ** 2) * (1 - r[1, 2] ** 2))
+    assert partial_spearman(y, x, z) == pytest.approx(want, rel=1e-12)
+    # y a monotone function of z alone: z explains its ranks, and there is no estimate
+    assert math.isnan(partial_spearman(np.exp(z), x, z))
+    # a NaN drops its trial; fewer than four trials are no estimate
+    y3 = y.copy()
+    y3[:5] = np.nan
+    assert partial_spearman(y3, x, z) == pytest.approx(partial_spearman(y[5:], x[5:], z[5:]))
+    assert math.isnan(partial_spearman(y[:3], x[:3], z[:3]))
+
+
+def test_mechanism_of_the_source_is_the_issues_first_passage_on_kc():
+    from pipeline.simulate.acceptance import MECHANISM_METRICS, mechanism
+
+    source = _source()
+    rows = mechanism(_twin_equal_to(source), source, resamples=200)
+    assert [(r["metric"], r["setting"], r["given"]) for r in rows] == [
+        (m, s, g) for m in MECHANISM_METRICS for s, g in (("Kc", "Tc"), ("Tc", "Kc"))]
+    by = {(r["metric"], r["setting"]): r for r in rows}
+    # issue 17: "in the source [first passage is driven] by Kc (partial rho -0.65 given Tc)"
+    assert round(by["ppm_s", "Kc"]["source"], 2) == -0.65
+    assert round(by["ppm_s", "Tc"]["source"], 2) == 0.35
+    # a twin equal to the source has the source's figures, on the trials either defines
+    assert all(r["twin"] == r["source"] and r["n_twin"] == r["n_source"] for r in rows)
+    assert by["settling_s", "Kc"]["n_source"] == 42 and by["ppm_s", "Kc"]["n_source"] == 46
+    lo, hi = by["ppm_s", "Kc"]["source_ci"]
+    assert lo < -0.65 < hi < 0
+    # a twin whose first passage is Tc itself shows the other mechanism: all of it Tc's, and
+    # nothing left for Kc once Tc is held (no estimate, and no interval)
+    tc_driven = {t: {**m, "ppm_s": float(source[t]["Tc"])} for t, m in _twin_equal_to(source).items()}
+    by2 = {(r["metric"], r["setting"]): r for r in mechanism(tc_driven, source, resamples=50)}
+    assert by2["ppm_s", "Tc"]["twin"] > 0.99
+    assert math.isnan(by2["ppm_s", "Kc"]["twin"]) and all(map(math.isnan, by2["ppm_s", "Kc"]["twin_ci"]))
+
+
+def test_mechanism_table_is_printed_and_written(monkeypatch, tmp_path, capsys):
+    from pipeline.simulate import acceptance
+
+    monkeypatch.setattr(acceptance, "twin_metrics", lambda _root: _twin_equal_to(_source()))
+    monkeypatch.setattr(acceptance, "twin_acceptance", lambda *_a, **_k: TwinAcceptance(()))
+    out = tmp_path / "m.json"
+    assert acceptance.main(["--root", str(tmp_path), "--mechanism", "--resamples", "50",
+                            "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "| ppm_s | Kc | Tc | -0.65 (" in printed
+    assert len(json.loads(out.read_text())[0]["mechanism"]) == 6
