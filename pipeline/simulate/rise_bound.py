@@ -56,6 +56,49 @@ __all__ = ["UNDERSHOOT_READINGS", "settled_rise_bound_vpp", "band_needed", "Rise
 UNDERSHOOT_READINGS = ("target", "overshoot")
 
 
+def _refuse(bad, message) -> None:
+    """Raise ValueError(``message(i)``) if any of ``bad``, ``i`` the first such index (None: a scalar).
+
+    The message names that one element, so that an array's refusal stays one line.
+    """
+    bad = np.asarray(bad)
+    if bad.any():
+        at = np.unravel_index(np.argmax(bad), bad.shape) if bad.ndim else None
+        raise ValueError(message(None if at is None else tuple(int(j) for j in at)))
+
+
+def _bound_terms(kc, tc, law: str, target_deg, ppm_s, settling_s, stim_s, undershoot_deg):
+    """Return the bound's inputs checked and broadcast: ``ki, kp, target, under, ppm, t_in, end``."""
+    if law not in CONTROL_LAWS:
+        raise ValueError(f"law must be one of {CONTROL_LAWS}, got {law!r}")
+    under = target_deg if undershoot_deg is None else undershoot_deg
+    kc, tc, target, ppm, ta, end, under = np.broadcast_arrays(*(
+        np.asarray(v, float) for v in (kc, tc, target_deg, ppm_s, settling_s, stim_s, under)))
+
+    def at(i):
+        return "" if i is None else f" at index {i[0] if len(i) == 1 else i}"
+
+    def value(a, i):
+        return f"{(a if i is None else a[i]):g}"
+
+    # a NaN passes (a trial with no first passage or settling time has no bound: NaN)
+    _refuse(kc <= 0, lambda i: f"kc must be > 0, got {value(kc, i)}{at(i)}")
+    _refuse(tc <= 0, lambda i: f"tc must be > 0, got {value(tc, i)}{at(i)}")
+    _refuse(target <= 0, lambda i: f"target_deg must be > 0, got {value(target, i)}{at(i)}")
+    _refuse(end < ppm, lambda i: f"stim_s {value(end, i)} ends before the first passage "
+                                 f"{value(ppm, i)}{at(i)}")
+    # settled after the end, the trial is not in the band at the end: the kp term's bound fails
+    _refuse(ta > end, lambda i: f"settling_s {value(ta, i)} settles after the end of "
+                                f"stimulation {value(end, i)}{at(i)}")
+    _refuse(under < 0, lambda i: f"undershoot_deg must be >= 0, got {value(under, i)}{at(i)}")
+    ki, kp, _b = law_gains(kc, tc, law)
+    return ki, kp, target, under, ppm, np.maximum(ta, ppm), end
+
+
+def _scalar_or_array(out):
+    return float(out) if np.ndim(out) == 0 else out
+
+
 def settled_rise_bound_vpp(kc, tc, law: str, target_deg, ppm_s, settling_s, stim_s, *,
                            undershoot_deg=None, band: float = SETTLING_BAND):
     """Largest command rise from the first passage to the end of a trial that stays settled, Vpp.
@@ -63,15 +106,16 @@ def settled_rise_bound_vpp(kc, tc, law: str, target_deg, ppm_s, settling_s, stim
     Parameters
     ----------
     kc, tc : float or ndarray
-        The source's controller settings (Kc Vpp/deg, Tc s), read by ``law``
+        The source's controller settings (Kc Vpp/deg, Tc s, both > 0), read by ``law``
         (:func:`pipeline.simulate.stimulator.law_gains`).
     law : {"ip", "pi", "isa"}
         Control law.
     target_deg : float or ndarray
         Target above rest, degrees (> 0).
     ppm_s, settling_s, stim_s : float or ndarray
-        First passage, settling time (final entry into the band) and stimulated duration, s from
-        onset; ``settling_s`` may be before ``ppm_s`` (the band entered from below).
+        First passage, settling time (final entry into the band, no later than ``stim_s``) and
+        stimulated duration, s from onset; ``settling_s`` may be before ``ppm_s`` (the band
+        entered from below).
     undershoot_deg : float or ndarray, optional
         How far below the target the angle may fall between PPM and the settling time, degrees
         (>= 0); default the target (down to rest).
@@ -82,41 +126,30 @@ def settled_rise_bound_vpp(kc, tc, law: str, target_deg, ppm_s, settling_s, stim
     -------
     float or ndarray
         ``ki * (undershoot * (t_in - PPM) + band * target * (end - t_in)) + kp * band * target``
-        with ``t_in = max(TA, PPM)`` (module docstring).
+        with ``t_in = max(TA, PPM)`` (module docstring); NaN where ``ppm_s`` or ``settling_s``
+        is (a trial that never settled has no such bound). Inputs broadcast; a refusal names
+        the first element at fault.
     """
-    if law not in CONTROL_LAWS:
-        raise ValueError(f"law must be one of {CONTROL_LAWS}, got {law!r}")
     if not band > 0:
         raise ValueError(f"band must be > 0, got {band}")
-    target = np.asarray(target_deg, float)
-    if np.any(target <= 0):
-        raise ValueError(f"target_deg must be > 0, got {target_deg}")
-    ppm, ta, end = (np.asarray(v, float) for v in (ppm_s, settling_s, stim_s))
-    if np.any(end < ppm):
-        raise ValueError(f"stim_s {stim_s} ends before the first passage {ppm_s}")
-    under = target if undershoot_deg is None else np.asarray(undershoot_deg, float)
-    if np.any(under < 0):
-        raise ValueError(f"undershoot_deg must be >= 0, got {undershoot_deg}")
-    ki, kp, _b = law_gains(np.asarray(kc, float), np.asarray(tc, float), law)
+    ki, kp, target, under, ppm, t_in, end = _bound_terms(
+        kc, tc, law, target_deg, ppm_s, settling_s, stim_s, undershoot_deg)
     half = band * target
-    t_in = np.minimum(np.maximum(ta, ppm), end)
-    out = ki * (under * (t_in - ppm) + half * (end - t_in)) + kp * half
-    return float(out) if np.ndim(out) == 0 else out
+    return _scalar_or_array(ki * (under * (t_in - ppm) + half * (end - t_in)) + kp * half)
 
 
 def band_needed(rise_vpp, kc, tc, law: str, target_deg, ppm_s, settling_s, stim_s, *,
-                undershoot_deg=None) -> float:
+                undershoot_deg=None):
     """Smallest band (fraction of the target) at which ``rise_vpp`` is consistent with settling.
 
     Solves :func:`settled_rise_bound_vpp` = ``rise_vpp`` for the band, the undershoot held
-    fixed (default the target); 0 when the undershoot alone allows the rise.
+    fixed (default the target); 0 when the undershoot alone allows the rise. Takes, refuses
+    and broadcasts the inputs as :func:`settled_rise_bound_vpp` does.
     """
-    ki, kp, _b = law_gains(float(kc), float(tc), law)
-    ppm, end = float(ppm_s), float(stim_s)
-    t_in = min(max(float(settling_s), ppm), end)
-    under = float(target_deg) if undershoot_deg is None else float(undershoot_deg)
-    rest = float(rise_vpp) - ki * under * (t_in - ppm)
-    return max(rest / (float(target_deg) * (ki * (end - t_in) + kp)), 0.0)
+    ki, kp, target, under, ppm, t_in, end = _bound_terms(
+        kc, tc, law, target_deg, ppm_s, settling_s, stim_s, undershoot_deg)
+    rest = np.asarray(rise_vpp, float) - ki * under * (t_in - ppm)
+    return _scalar_or_array(np.maximum(rest / (target * (ki * (end - t_in) + kp)), 0.0))
 
 
 @dataclass(frozen=True)

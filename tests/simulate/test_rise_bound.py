@@ -128,3 +128,63 @@ def test_command_line_prints_the_table(capsys):
     assert "| isa | 42 | 3 | 20: 10.0 / 5.0 (9.9%); 21: 9.0 / 5.6 (8.0%); 22: 17.0 / 12.1" in out
     assert rb.main(["--skin", "0"]) == 2
     assert "skin must be > 0" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"kc": 0.0}, "kc must be > 0"),
+    ({"tc": -1.0}, "tc must be > 0"),
+    ({"settling_s": 31.0}, "settles after the end of stimulation"),
+])
+def test_refusals_of_what_the_bound_does_not_cover(kwargs, match):
+    # the sum is bounded above only for gains >= 0, and the kp term by the band only if the
+    # trial is in it at the end: a settling time after stim_s would make the bound too tight
+    base = {"kc": 2.0, "tc": 3.0, "law": "isa", "target_deg": 30.0, "ppm_s": 3.0,
+            "settling_s": 5.0, "stim_s": 30.0}
+    base.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        rb.settled_rise_bound_vpp(**base)
+    with pytest.raises(ValueError, match=match):
+        rb.band_needed(5.0, **base)
+
+
+def test_band_needed_refuses_as_the_bound_does_and_floors_at_zero():
+    with pytest.raises(ValueError, match="ends before the first passage"):
+        rb.band_needed(5.0, 2.0, 3.0, "isa", 30.0, 40.0, 5.0, 30.0)
+    with pytest.raises(ValueError, match="target_deg must be > 0"):
+        rb.band_needed(5.0, 2.0, 3.0, "isa", 0.0, 3.0, 5.0, 30.0)
+    # the undershoot window alone allows the rise: 0.5 * 30 * 6 = 90 Vpp > 5
+    assert rb.band_needed(5.0, 2.0, 4.0, "isa", 30.0, 3.0, 9.0, 30.0) == 0.0
+
+
+def test_the_bound_and_the_band_needed_broadcast_over_arrays():
+    ppm = np.array([3.0, 4.0, 5.0])
+    settle = np.array([9.0, np.nan, 2.0])
+    got = rb.settled_rise_bound_vpp(2.0, 4.0, "isa", 30.0, ppm, settle, 30.0, undershoot_deg=2.0)
+    want = [rb.settled_rise_bound_vpp(2.0, 4.0, "isa", 30.0, p, s, 30.0, undershoot_deg=2.0)
+            for p, s in zip(ppm, settle, strict=True)]
+    np.testing.assert_array_equal(got, want)
+    assert np.isnan(got[1])  # never settled: no settled bound
+    need = rb.band_needed(np.array([10.0, 20.0, 30.0]), 2.0, 4.0, "isa", 30.0, ppm, settle, 30.0,
+                          undershoot_deg=2.0)
+    np.testing.assert_allclose(
+        need, [rb.band_needed(r, 2.0, 4.0, "isa", 30.0, p, s, 30.0, undershoot_deg=2.0)
+               for r, p, s in zip([10.0, 20.0, 30.0], ppm, settle, strict=True)])
+
+
+def test_an_array_refusal_is_one_line_naming_the_element():
+    target = np.full(50, 30.0)
+    target[7] = 0.0
+    with pytest.raises(ValueError, match=r"target_deg must be > 0, got 0 at index 7$") as err:
+        rb.settled_rise_bound_vpp(2.0, 3.0, "isa", target, 3.0, 5.0, 30.0)
+    assert "\n" not in str(err.value)
+    ppm = np.full(50, 3.0)
+    ppm[12] = 31.0
+    with pytest.raises(ValueError, match=r"stim_s 30 ends before the first passage 31 at index 12$"):
+        rb.settled_rise_bound_vpp(2.0, 3.0, "isa", 30.0, ppm, 5.0, np.full(50, 30.0))
+
+
+def test_rise_consistency_refuses_an_unknown_reading():
+    with pytest.raises(ValueError, match="undershoot must be one of"):
+        rb.rise_consistency(undershoot="rest")
+    with pytest.raises(ValueError, match="skin must be > 0"):
+        rb.rise_consistency(skin=-1.0)
