@@ -1007,7 +1007,7 @@ def held_out_check(law: str, legs: dict, *, fitted: int = 1,
     A search that runs each candidate under ``fitted`` fixed draws of the force fluctuation and
     goniometer noise (``calibrate(realisations=...)``) can find legs that settle, or rise, on
     those draws only: the per-trial ISA legs fitted on 5 draws settle with a Spearman of 0.72
-    against the source on them and of 0.64 on 20 others (docs/simulation.md). This measures that
+    against the source on them and of 0.69 on 20 others (docs/simulation.md). This measures that
     gap on the surrogate, before the full path's seeds do.
 
     Parameters
@@ -1036,7 +1036,7 @@ def held_out_check(law: str, legs: dict, *, fitted: int = 1,
         raise ValueError(f"fitted and held_out must be >= 1, got {fitted} and {held_out}")
     if fitted > HELD_OUT_FIRST:
         raise ValueError(f"a search of {fitted} draws has seen the held-out draws from "
-                         f"{HELD_OUT_FIRST} on; check it with fewer than {HELD_OUT_FIRST}")
+                         f"{HELD_OUT_FIRST} on; check a search of at most {HELD_OUT_FIRST} draws")
     trials = [replace(t, leg=param_key(t, legs)) for t in source_trials()]
     src = {m: np.array([t.source[m] for t in trials]) for m in METRICS}
     missing = sorted({t.leg for t in trials} - set(legs))
@@ -1537,7 +1537,7 @@ def main(argv=None) -> int:
     ap.add_argument("--held-out", type=int, default=HELD_OUT_REALISATIONS, metavar="N",
                     help="after a search, check its legs on N draws of the surrogate's noise it "
                          f"never ran (held_out_check; default {HELD_OUT_REALISATIONS}, 0: no "
-                         "check); recorded in the JSON")
+                         "check); recorded in the JSON; with --check-held-out, N >= 1 draws")
     ap.add_argument("--check-held-out", type=Path, default=None, metavar="JSON",
                     help="only print the held-out check of every law of this twin JSON (the "
                          "draws its search ran read from its record); writes nothing")
@@ -1756,12 +1756,34 @@ def _refuse_option_mixes(ap, args) -> None:
         ap.error(f"--realisations must be >= 1, got {args.realisations}")
     if args.per_trial and (args.warm is None or args.select or args.merge or args.profile):
         ap.error("--per-trial is a search from --warm's legs (not --select, --merge, --profile)")
-    if args.ramp_s is not None and (args.profile or args.merge):
-        ap.error("--ramp-s is for a search or --select; --profile and --merge use the files' own")
+    if args.ramp_s is not None and (args.profile or args.merge or args.check_held_out):
+        ap.error("--ramp-s is for a search or --select; --profile, --merge and --check-held-out "
+                 "use the files' own")
     if args.ramp_s is not None and not args.ramp_s > 0:
         ap.error(f"--ramp-s must be > 0 s, got {args.ramp_s}")
     if args.held_out < 0:
         ap.error(f"--held-out must be >= 0, got {args.held_out}")
+    _refuse_held_out_mixes(ap, args)
+
+
+def _refuse_held_out_mixes(ap, args) -> None:
+    """Exit through ``ap.error`` on held-out options that would be ignored or fail after a search."""
+    if args.check_held_out:
+        # each of these would be silently ignored (the check reads everything from the file)
+        if args.profile or args.merge or args.select:
+            ap.error("--check-held-out only prints the check of a written twin (not with "
+                     "--profile, --merge or --select)")
+        if args.held_out == 0:
+            ap.error("--check-held-out checks on --held-out N >= 1 draws, got 0")
+        if args.realisations != 1:
+            ap.error("--check-held-out reads the draws a twin's search ran from its file, not "
+                     f"from --realisations {args.realisations}")
+    elif (args.held_out and args.realisations > HELD_OUT_FIRST
+          and not (args.profile or args.merge or args.select)):
+        # held_out_check would refuse it only after the search, losing the search
+        ap.error(f"--realisations {args.realisations} runs the held-out draws (from "
+                 f"{HELD_OUT_FIRST} on): search at most {HELD_OUT_FIRST} draws, or give "
+                 "--held-out 0")
 
 
 def _main(ap, args, argv) -> int:
@@ -1769,7 +1791,7 @@ def _main(ap, args, argv) -> int:
     _refuse_option_mixes(ap, args)
     out_path = args.out or Path(__file__).with_name("data") / "souza2019_twin.json"
     if args.check_held_out:
-        return _check_held_out(args.check_held_out, args.held_out or HELD_OUT_REALISATIONS)
+        return _check_held_out(args.check_held_out, args.held_out)
     if args.profile:
         return _profile(args.profile, args.out or args.profile)
     if args.merge:

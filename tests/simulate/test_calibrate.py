@@ -1047,3 +1047,90 @@ def test_check_held_out_prints_every_law_of_a_file_with_its_own_draws(tmp_path, 
     assert "| Spearman settling_s |" in text and "| loss |" in text
     with pytest.raises(SystemExit):
         cal.main(["--check-held-out", str(path), "--held-out", "-1"])
+
+
+def test_held_out_check_runs_a_trial_on_its_own_key():
+    from dataclasses import replace
+
+    from pipeline.simulate.twin import trial_key
+
+    legs = dict(twin_legs("isa"))
+    own = {**legs["V08_right"], "m_max_nm": 1.3 * legs["V08_right"]["m_max_nm"]}
+    legs["V08_right#41"] = own  # a per-trial twin's key: test 41 runs it, test 42 its leg's
+    got = cal.held_out_check("isa", legs, fitted=1, held_out=1)["fitted"]["loss"]
+    trials = [replace(t, leg=trial_key(t.leg, t.test)) if t.test == 41 else t
+              for t in cal.source_trials()]
+    prob = cal._Problem(trials, cal.source_pairs(), "isa")
+    logp = np.log([[legs[k][p] for p in TWIN_PARAMS] for k in prob.legs])[:, None, :]
+    want = (prob.evaluate(logp)[0][:, 0] - cal._prior(logp[:, 0] - prob.start)).sum()
+    assert "V08_right#41" in prob.legs
+    assert got == pytest.approx(want, abs=0.006)
+    base = cal.held_out_check("isa", twin_legs("isa"), fitted=1, held_out=1)["fitted"]["loss"]
+    assert abs(got - base) > 0.1  # the own key's parameters ran, not the leg's
+
+
+def test_held_out_check_takes_a_search_of_as_many_draws_as_it_holds_out_from(monkeypatch):
+    monkeypatch.setattr(cal, "HELD_OUT_FIRST", 2)
+    check = cal.held_out_check("isa", twin_legs("isa"), fitted=2, held_out=1)
+    assert check["fitted"]["realisations"] == [0, 1] and check["held_out"]["realisations"] == [2, 2]
+    with pytest.raises(ValueError, match="at most 2 draws"):
+        cal.held_out_check("isa", twin_legs("isa"), fitted=3, held_out=1)
+
+
+def _fake_held_out(seen):
+    def held_out(law, legs, **kw):
+        seen.append((law, sorted(legs), kw))
+        part = {"realisations": [0, kw["fitted"] - 1], "loss": 1.0, "loss_sd": 0.0,
+                "spearman": dict.fromkeys(cal.METRICS, 0.5),
+                "spearman_min": dict.fromkeys(cal.METRICS, 0.4)}
+        return {"fitted": part, "held_out": {**part, "realisations": [1000, 1000]}}
+    return held_out
+
+
+def test_a_search_checks_its_legs_on_its_own_draws_count(tmp_path, monkeypatch):
+    seen = []
+    monkeypatch.setattr(cal, "calibrate", lambda _law, **_kw: {
+        "legs": {"V01_left": {"params": dict(cal.START)}}, "total_loss_surrogate": 1.0})
+    monkeypatch.setattr(cal, "full_path_loss", _fake_full_path([]))
+    monkeypatch.setattr(cal, "held_out_check", _fake_held_out(seen))
+    assert cal.main(["--laws", "isa", "--realisations", "3", "--held-out", "4",
+                     "--out", str(tmp_path / "run.json")]) == 0
+    assert seen == [("isa", ["V01_left"], {"fitted": 3, "held_out": 4, "ramp_s": twin_ramp_s()})]
+
+
+def test_check_held_out_runs_at_the_files_ramp(tmp_path, monkeypatch, capsys):
+    seen = []
+    monkeypatch.setattr(cal, "held_out_check", _fake_held_out(seen))
+    path = tmp_path / "twin.json"
+    path.write_text(json.dumps({"ramp_s": 1.75, "laws": {
+        "isa": {"legs": {"V01_left": {"params": dict(cal.START)}}}}}))
+    assert cal.main(["--check-held-out", str(path)]) == 0
+    # no search record: a search of one draw (the calibrations before --realisations)
+    assert seen == [("isa", ["V01_left"], {"fitted": 1, "held_out": cal.HELD_OUT_REALISATIONS,
+                                          "ramp_s": 1.75})]
+    assert "isa: the search's 1 draw(s)" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("extra, match", [
+    (["--held-out", "0"], "--check-held-out checks on --held-out N >= 1 draws"),
+    (["--ramp-s", "2.0"], "--ramp-s is for a search or --select"),
+    (["--realisations", "3"], "--check-held-out reads the draws"),
+    (["--profile", "x.json"], "--check-held-out only prints"),
+    (["--merge", "x.json"], "--check-held-out only prints"),
+    (["--select", "x.json"], "--check-held-out only prints"),
+])
+def test_check_held_out_refuses_what_it_would_ignore(tmp_path, monkeypatch, capsys, extra, match):
+    monkeypatch.setattr(cal, "held_out_check", _fake_held_out([]))
+    path = tmp_path / "twin.json"
+    path.write_text(json.dumps({"ramp_s": 2.5, "laws": {}}))
+    with pytest.raises(SystemExit):
+        cal.main(["--check-held-out", str(path), *extra])
+    assert match in capsys.readouterr().err
+
+
+def test_a_search_of_more_draws_than_it_can_hold_out_is_refused_before_it_runs(monkeypatch,
+                                                                               capsys):
+    monkeypatch.setattr(cal, "calibrate", lambda *_a, **_k: pytest.fail("the search ran"))
+    with pytest.raises(SystemExit):
+        cal.main(["--laws", "isa", "--realisations", str(cal.HELD_OUT_FIRST + 1)])
+    assert "--held-out 0" in capsys.readouterr().err
