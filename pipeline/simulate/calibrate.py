@@ -1030,7 +1030,9 @@ def held_out_check(law: str, legs: dict, *, fitted: int = 1,
         ``{"fitted": part, "held_out": part}``, each part ``{"realisations": [first, last],
         "loss": mean total loss (without the prior), "loss_sd": its standard deviation over the
         draws, "spearman": {metric: mean Spearman against the source over the draws},
-        "spearman_min": {metric: the smallest}}``.
+        "spearman_min": {metric: the smallest}}``; a metric's Spearman is None where it is
+        undefined on some draw (fewer than three trials with the metric simulated and in the
+        source, or tied ranks).
     """
     if fitted < 1 or held_out < 1:
         raise ValueError(f"fitted and held_out must be >= 1, got {fitted} and {held_out}")
@@ -1053,11 +1055,17 @@ def held_out_check(law: str, legs: dict, *, fitted: int = 1,
             for m in METRICS:
                 sim = detail["metrics"][m][:, 0]
                 ok = np.isfinite(sim) & np.isfinite(src[m])
-                rhos[m].append(float(spearmanr(sim[ok], src[m][ok])[0]))
+                rhos[m].append(float(spearmanr(sim[ok], src[m][ok])[0]) if ok.sum() > 2
+                               else math.nan)
+        # a Spearman undefined on a draw (too few trials with the metric, or tied ranks) is
+        # None: the JSON a search writes holds null, not NaN
+        defined = {m: all(math.isfinite(r) for r in v) for m, v in rhos.items()}
         return {"realisations": [first, first + n - 1], "loss": round(float(np.mean(losses)), 2),
                 "loss_sd": round(float(np.std(losses)), 2),
-                "spearman": {m: round(float(np.mean(v)), 3) for m, v in rhos.items()},
-                "spearman_min": {m: round(float(np.min(v)), 3) for m, v in rhos.items()}}
+                "spearman": {m: round(float(np.mean(v)), 3) if defined[m] else None
+                             for m, v in rhos.items()},
+                "spearman_min": {m: round(float(np.min(v)), 3) if defined[m] else None
+                                 for m, v in rhos.items()}}
 
     return {"fitted": part(0, fitted), "held_out": part(HELD_OUT_FIRST, held_out)}
 
@@ -1645,8 +1653,11 @@ def _held_out_text(law: str, check: dict) -> str:
              f"(from {out['realisations'][0]}):", "",
              "| | search's draws | held-out draws (mean, smallest) |", "|---|---|---|",
              f"| loss | {fit['loss']:.1f} | {out['loss']:.1f} (sd {out['loss_sd']:.1f}) |"]
-    lines += [f"| Spearman {m} | {fit['spearman'][m]:.3f} | {out['spearman'][m]:.3f} "
-              f"({out['spearman_min'][m]:.3f}) |" for m in METRICS]
+    def rho(v):
+        return "-" if v is None else f"{v:.3f}"
+
+    lines += [f"| Spearman {m} | {rho(fit['spearman'][m])} | {rho(out['spearman'][m])} "
+              f"({rho(out['spearman_min'][m])}) |" for m in METRICS]
     return "\n".join(lines)
 
 

@@ -1134,3 +1134,16 @@ def test_a_search_of_more_draws_than_it_can_hold_out_is_refused_before_it_runs(m
     with pytest.raises(SystemExit):
         cal.main(["--laws", "isa", "--realisations", str(cal.HELD_OUT_FIRST + 1)])
     assert "--held-out 0" in capsys.readouterr().err
+
+
+def test_held_out_check_leaves_a_spearman_no_draw_defines_empty():
+    # legs too weak to reach any target: no first passage, so no rank correlation to report;
+    # the JSON a search writes holds null there, not NaN (which strict JSON readers refuse)
+    legs = {k: {**v, "m_max_nm": 0.05 * v["m_max_nm"]} for k, v in twin_legs("isa").items()}
+    check = cal.held_out_check("isa", legs, fitted=1, held_out=1)
+    for part in check.values():
+        assert part["spearman"]["ppm_s"] is None and part["spearman_min"]["ppm_s"] is None
+        assert -1 <= part["spearman"]["emd_s"] <= 1  # the onset is still there to rank
+    json.dumps(check, allow_nan=False)
+    text = cal._held_out_text("isa", check)
+    assert "| Spearman ppm_s | - | - (-) |" in text
