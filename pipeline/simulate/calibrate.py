@@ -73,7 +73,9 @@ __all__ = ["SourceTrial", "source_trials", "source_pairs", "surrogate_run", "sur
            "trial_loss", "pair_loss", "loop_decay_per_s", "loop_penalty", "calibrate",
            "full_path_loss", "closed_loop_logs", "recorded_series", "cohort_correlations",
            "parameter_profiles", "profile_interval", "hold_torque_nm",
-           "m_max_floor_nm", "acceptance_met", "law_by_acceptance", "LAW_ACCEPTANCE_SEEDS",
+           "m_max_floor_nm", "reachable_torque_nm", "keeps_headroom", "acceptance_met",
+           "law_by_acceptance",
+           "LAW_ACCEPTANCE_SEEDS",
            "SELECT_BY", "SCALES", "PENALTIES", "BOUNDS", "held_out_check", "HELD_OUT_FIRST",
            "HELD_OUT_REALISATIONS", "main"]
 
@@ -155,13 +157,17 @@ BOUNDS = {"m_max_nm": (4.0, 80.0), "v_span_vpp": (15.0, 300.0), "tau_act_s": (0.
 START = {"m_max_nm": 20.0, "v_span_vpp": 120.0, "tau_act_s": 2.0, "emd_s": 0.12, "v_th_vpp": 40.0, "b_nms": 3.5,
          "fatigue_tau_s": 150.0, "fatigue_min": 0.35}
 PRIOR_SD = 1.5
-#: Largest fraction of a leg's full quadriceps torque (``m_max_nm``) that may hold the leg's
-#: largest target on a fresh leg: a per-leg floor on ``m_max_nm`` (:func:`m_max_floor_nm`).
+#: Largest fraction of the quadriceps torque the stimulator can reach on a fresh leg (the
+#: recruitment curve at its clip, :func:`reachable_torque_nm`) that may hold the leg's largest
+#: target: a per-leg floor on ``m_max_nm`` (:func:`m_max_floor_nm`), raised for a candidate whose
+#: recruitment span or threshold leaves the clip short of ``m_max_nm`` (:meth:`_Problem.project`).
 #: Without it the search made four ISA legs (V03 right, V06 left, V08 right, V11 right, the
 #: source's healthy volunteer among them) hold 30 deg with 91-100 % of their full torque, on the
 #: flat top of the recruitment curve where the loop gain is small (docs/simulation.md): a
 #: quadriceps that FES can only just make hold 30 deg is not a volunteer's. 0.7 leaves every
-#: other fitted leg of the fifth round (shares 0.07-0.65) where it was.
+#: other fitted leg of the fifth round (shares 0.07-0.65) where it was. Until 2026-12-18 the
+#: share was of ``m_max_nm`` alone, and the search went round it through the span: V08 right held
+#: its 30 deg with 96 % of the torque its clip reaches (m_max 9.15 N m, span 286 Vpp).
 HOLD_SHARE_MAX = 0.7
 #: The source's metrics, in the pipeline's names (the source's UM is the first-peak overshoot,
 #: its TA the final entry into the band: docs/simulation.md, "Which overshoot and settling").
@@ -224,8 +230,34 @@ def hold_torque_nm(target_deg) -> np.ndarray:
     return static_torque_nm(th, leg)
 
 
+def reachable_torque_nm(m_max_nm, v_th_vpp, v_span_vpp, max_vpp: float = MAX_VPP):
+    """Quadriceps torque of a fresh leg at the stimulator's clip, N m (broadcasts).
+
+    The twin's recruitment (:func:`pipeline.simulate.leg.recruitment`, a cubic smoothstep from
+    ``v_th_vpp`` over ``v_span_vpp``) at ``max_vpp``, times ``m_max_nm``: the most the
+    stimulator can make the leg give, which is ``m_max_nm`` only when the clip lies past the
+    recruitment span.
+    """
+    x = np.clip((max_vpp - np.asarray(v_th_vpp, float)) / np.asarray(v_span_vpp, float), 0.0, 1.0)
+    return np.asarray(m_max_nm, float) * x * x * (3.0 - 2.0 * x)
+
+
+def keeps_headroom(params: dict, floor_nm: float) -> bool:
+    """Whether a leg's torque at the clip (:func:`reachable_torque_nm`) reaches ``floor_nm``.
+
+    ``floor_nm`` is the leg's :func:`m_max_floor_nm`; the calibration rounds parameters to 4
+    decimals, hence a relative tolerance of 1e-4.
+    """
+    got = reachable_torque_nm(params["m_max_nm"], params["v_th_vpp"], params["v_span_vpp"])
+    return bool(got >= floor_nm * (1 - 1e-4))
+
+
 def m_max_floor_nm(trials: list[SourceTrial]) -> dict[str, float]:
-    """Leg key -> smallest ``m_max_nm`` the calibration allows (:data:`HOLD_SHARE_MAX`)."""
+    """Leg key -> smallest ``m_max_nm`` the calibration allows (:data:`HOLD_SHARE_MAX`).
+
+    The floor of a leg whose clip lies past its recruitment span; a candidate whose clip does
+    not has its floor raised by :meth:`_Problem.project`.
+    """
     top: dict[str, float] = {}
     for t in trials:
         top[t.leg] = max(top.get(t.leg, 0.0), t.target_deg)
@@ -714,6 +746,24 @@ class _Problem:
         #: parameters.
         self.ref_series: list[dict] | None = None
 
+    def project(self, logp: np.ndarray) -> np.ndarray:
+        """Return candidates (n_legs, ..., n_params) with ``m_max_nm`` raised to the headroom.
+
+        Each leg's largest target may take at most :data:`HOLD_SHARE_MAX` of the torque the
+        stimulator can reach (:func:`reachable_torque_nm`): ``m_max_nm`` is raised to
+        ``floor / recruitment(clip)`` where that is above it (at most its upper bound; a leg
+        whose threshold lies past the clip keeps the bound and cannot hold its target).
+        """
+        out = np.array(logp, float)
+        j_m, j_th, j_sp = (TWIN_PARAMS.index(k) for k in ("m_max_nm", "v_th_vpp", "v_span_vpp"))
+        share = reachable_torque_nm(1.0, np.exp(out[..., j_th]), np.exp(out[..., j_sp]))
+        lo = self.lo[:, j_m].reshape((-1,) + (1,) * (out.ndim - 2))
+        with np.errstate(divide="ignore"):
+            need = lo - np.log(share)
+        out[..., j_m] = np.minimum(np.maximum(out[..., j_m], need),
+                                   self.hi[:, j_m].reshape(lo.shape))
+        return out
+
     def evaluate(self, logp: np.ndarray) -> tuple[np.ndarray, dict]:
         """Loss per leg and candidate, logp of shape (n_legs, pop, n_params).
 
@@ -840,7 +890,7 @@ def _explore(prob: _Problem, n: int, rng, chunk: int = 200) -> tuple[np.ndarray,
     for start in range(0, n, chunk):
         m = min(chunk, n - start)
         lo, hi = prob.lo[:, None, :], prob.hi[:, None, :]
-        z = lo + (hi - lo) * rng.random((n_legs, m, n_par))
+        z = prob.project(lo + (hi - lo) * rng.random((n_legs, m, n_par)))
         loss, detail = prob.evaluate(z)
         loss = loss + detail["shaping"]
         j = np.argmin(loss, axis=1)
@@ -922,7 +972,7 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
         w = (warm or {}).get(k, (warm or {}).get(home.get(k)))
         if w is not None:
             mean[i] = np.log([w.get(p, START[p]) for p in TWIN_PARAMS])
-    mean = np.clip(mean, prob.lo, prob.hi)
+    mean = prob.project(np.clip(mean, prob.lo, prob.hi)[:, None, :])[:, 0, :]
     if per_trial:  # each trial's pairs against its partner's start; below, its best so far
         prob.ref_series = prob.evaluate(mean[:, None, :])[1]["series_by_realisation"]
     if explore > 0:
@@ -943,7 +993,7 @@ def calibrate(law: str, *, generations: int = 30, pop: int = 24, seed: int = 0,
     for g in range(generations):
         z = mean[:, None, :] + sd[:, None, :] * rng.standard_normal((n_legs, pop, n_par))
         z[:, 0] = best  # elitism: the best so far is always re-evaluated
-        z = np.clip(z, prob.lo[:, None, :], prob.hi[:, None, :])
+        z = prob.project(np.clip(z, prob.lo[:, None, :], prob.hi[:, None, :]))
         loss, detail = prob.evaluate(z)
         loss = loss + detail["shaping"]  # the search ranks by loss plus its aid
         if per_trial:  # the best's loss moves with its partners' references
@@ -1368,14 +1418,13 @@ def select_legs(law: str, candidates: dict, *, seeds=(2, 3), ramp_s: float | Non
             for n, per in runs.items()}
     keys = sorted(next(iter(mean.values())))
     floor = m_max_floor_nm(source_trials())
-    # a candidate leg below its m_max_nm floor (a run from before the floor) cannot be chosen;
-    # the calibration rounds parameters to 4 decimals, hence the tolerance
-    eligible = {k: [n for n in mean if by_name[n][k]["m_max_nm"] >= floor[k] * (1 - 1e-4)]
-                for k in keys}
+    # a candidate leg short of its headroom (a run from before the floor, or before the floor
+    # was of the torque at the clip) cannot be chosen
+    eligible = {k: [n for n in mean if keeps_headroom(by_name[n][k], floor[k])] for k in keys}
     for k, names in eligible.items():
         if not names:
-            raise ValueError(f"select_legs: no candidate has {k} with m_max_nm >= "
-                             f"{floor[k]:.3f} N m (HOLD_SHARE_MAX {HOLD_SHARE_MAX}); "
+            raise ValueError(f"select_legs: no candidate has {k} reaching {floor[k]:.3f} N m at "
+                             f"the stimulator's clip (HOLD_SHARE_MAX {HOLD_SHARE_MAX}); "
                              f"add a run calibrated with the floor")
     extra = {}
     if by == "loss":
@@ -1889,8 +1938,17 @@ def _search(args, law: str, warm_doc: dict | None, ramp: float) -> dict:
                     log=lambda s: print(s, file=sys.stderr, flush=True))
     if args.per_trial:  # the sessions run --warm's legs: the open-loop tests, any other trial
         sessions = sorted({t.leg for t in source_trials()} & set(warm))
-        return {**fit, "legs": {**{k: {"params": warm[k], "session_leg": True} for k in sessions},
-                                **fit["legs"]}}
+        # with --legs, the trials not searched keep --warm's own legs where it has them
+        kept = {k: {"params": v} for k, v in warm.items() if trial_key_leg(k) is not None}
+        legs = {**{k: {"params": warm[k], "session_leg": True} for k in sessions}, **kept,
+                **fit["legs"]}
+        if args.legs:  # the whole twin re-scored as the search scored its part
+            params = {k: v["params"] for k, v in legs.items()}
+            trials = [replace(t, leg=param_key(t, params)) for t in source_trials()]
+            fit = score_legs(law, params, _Problem(trials, source_pairs(), law, ramp,
+                                                   args.realisations))
+            legs = {k: {**v, **fit["legs"].get(k, {})} for k, v in legs.items()}
+        return {**fit, "legs": legs}
     if args.legs:  # the other legs as the warm start has them, re-scored as the search scored
         return score_legs(law, {**warm, **{k: v["params"] for k, v in fit["legs"].items()}},
                           _Problem(source_trials(), source_pairs(), law, ramp, args.realisations))

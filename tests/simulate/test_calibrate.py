@@ -70,10 +70,41 @@ def test_twin_data_has_every_leg_under_every_law():
 
 
 def test_twin_legs_of_every_law_keep_their_torque_headroom():
+    # of the torque the stimulator's clip reaches, not of m_max_nm alone (a wide span kept V08
+    # right's clip at 6.3 N m, 96 % of its hold, with m_max_nm above the floor)
     floor = cal.m_max_floor_nm(cal.source_trials())
     for law in CONTROL_LAWS:
         for key, params in twin_legs(law).items():
-            assert params["m_max_nm"] >= floor[key] * (1 - 1e-4), (law, key, params["m_max_nm"])
+            assert cal.keeps_headroom(params, floor[key]), (law, key, params)
+
+
+def test_reachable_torque_is_the_recruitment_at_the_clip_and_the_search_projects_onto_it():
+    from pipeline.simulate.leg import recruitment
+
+    assert cal.reachable_torque_nm(20.0, 40.0, 120.0) == 20.0  # the clip past the span
+    want = 9.15 * float(recruitment(cal.MAX_VPP, 62.0, 62.0 + 286.0))
+    assert cal.reachable_torque_nm(9.15, 62.0, 286.0) == pytest.approx(want, rel=1e-12)
+    assert cal.reachable_torque_nm(30.0, cal.MAX_VPP + 1, 50.0) == 0.0
+    trials = [t for t in cal.source_trials() if t.leg == "V08_right"]
+    prob = cal._Problem(trials, [], "isa")
+    floor = cal.m_max_floor_nm(trials)["V08_right"]
+    base = {**twin_legs("isa")["V08_right"], "m_max_nm": floor, "v_th_vpp": 62.0}
+    z = np.log([[[{**base, "v_span_vpp": span}[p] for p in TWIN_PARAMS]
+                 for span in (100.0, 286.0, 300.0)]])
+    got = np.exp(prob.project(z))[0]
+    m = TWIN_PARAMS.index("m_max_nm")
+    assert got[0, m] == pytest.approx(floor)  # the clip past the span: untouched
+    for row in got[1:]:  # raised until the clip reaches the floor, exactly
+        p = dict(zip(TWIN_PARAMS, row, strict=True))
+        assert cal.reachable_torque_nm(p["m_max_nm"], 62.0, p["v_span_vpp"]) == pytest.approx(floor)
+        assert p["m_max_nm"] > floor
+    # a candidate above the floor already keeps its m_max_nm; none passes the upper bound
+    high = z.copy()
+    high[..., m] = np.log(60.0)
+    assert np.array_equal(prob.project(high), high)
+    rng = np.random.default_rng(1)
+    anywhere = prob.lo[:, None, :] + (prob.hi - prob.lo)[:, None, :] * rng.random((1, 200, 8))
+    assert np.all(prob.project(anywhere) <= prob.hi[:, None, :] + 1e-12)
 
 
 def test_per_trial_twin_data_has_every_trial_and_session_leg_under_every_law():
@@ -92,7 +123,7 @@ def test_per_trial_twin_data_has_every_trial_and_session_leg_under_every_law():
             for name in TWIN_PARAMS:
                 lo, hi = cal.BOUNDS[name]
                 assert lo <= params[name] <= hi, (law, t.leg, name)
-            assert params["m_max_nm"] >= floor[t.leg] * (1 - 1e-4), (law, t.leg)
+            assert cal.keeps_headroom(params, floor[t.leg]), (law, t.leg, params)
             twin_leg(params)
     assert twin_default_law(per_trial=True) in CONTROL_LAWS
 
@@ -329,7 +360,8 @@ def test_m_max_floor_is_the_holding_torque_over_the_largest_share():
 def test_select_legs_never_picks_a_leg_below_its_floor(monkeypatch):
     floor = cal.m_max_floor_nm(cal.source_trials())
     legs = twin_legs("isa")
-    ok = {k: {**v, "m_max_nm": max(v["m_max_nm"], floor[k])} for k, v in legs.items()}
+    share = {k: cal.reachable_torque_nm(1.0, v["v_th_vpp"], v["v_span_vpp"]) for k, v in legs.items()}
+    ok = {k: {**v, "m_max_nm": max(v["m_max_nm"], floor[k] / share[k])} for k, v in legs.items()}
     weak = {k: {**v, "m_max_nm": 0.9 * floor[k]} for k, v in legs.items()}
 
     def doc(ls):
@@ -352,7 +384,7 @@ def test_select_legs_never_picks_a_leg_below_its_floor(monkeypatch):
     assert ramps == [2.5, 2.5, 2.5]  # both candidates' full paths and the score, at the ramp
     assert set(fit["selection"]["picked"].values()) == {"ok"}
     assert fit["selection"]["ineligible"]["V02_right"] == ["weak"]
-    with pytest.raises(ValueError, match="no candidate has V01_left with m_max_nm >= 8.654"):
+    with pytest.raises(ValueError, match="no candidate has V01_left reaching 8.654 N m at the"):
         cal.select_legs("isa", {"weak": doc(weak)}, seeds=(2,))
 
 
@@ -404,7 +436,7 @@ def test_calibrate_searches_only_the_legs_asked_for_within_the_floor():
                         warm={"V09_right": {**twin_legs("isa")["V09_right"], "m_max_nm": 5.0}})
     assert set(fit["legs"]) == {"V09_right"}
     floor = cal.m_max_floor_nm(cal.source_trials())["V09_right"]
-    assert fit["legs"]["V09_right"]["params"]["m_max_nm"] >= floor * (1 - 1e-4)
+    assert cal.keeps_headroom(fit["legs"]["V09_right"]["params"], floor)
     with pytest.raises(ValueError, match="unknown legs"):
         cal.calibrate("isa", generations=1, pop=4, legs=["V99_left"])
 
@@ -1147,3 +1179,35 @@ def test_held_out_check_leaves_a_spearman_no_draw_defines_empty():
     json.dumps(check, allow_nan=False)
     text = cal._held_out_text("isa", check)
     assert "| Spearman ppm_s | - | - (-) |" in text
+def test_a_per_trial_search_of_some_legs_keeps_the_other_trials_legs(tmp_path, monkeypatch):
+    # --per-trial --legs V08_right searches tests 41 and 42; the file still holds every other
+    # trial's own leg from --warm, and the whole twin is re-scored as the search scored its part
+    warm_legs = twin_legs("isa", per_trial=True)
+    warm = tmp_path / "warm.json"
+    warm.write_text(json.dumps({"ramp_s": 2.5, "laws": {"isa": {"legs": {
+        k: {"params": v} for k, v in warm_legs.items()}}}}))
+    new = {k: {"params": {**warm_legs[k], "b_nms": 5.0}} for k in ("V08_right#41", "V08_right#42")}
+    seen = {}
+    monkeypatch.setattr(cal, "calibrate", lambda _law, **kw: seen.update(search=kw) or {
+        "legs": new, "total_loss_surrogate": 1.0})
+
+    def score(_law, legs, prob=None, **_kw):
+        seen.update(keys={t.leg for t in prob.trials}, realisations=prob.realisations)
+        return {"legs": {k: {"params": legs[k], "loss_surrogate": 2.0} for k in prob.legs},
+                "total_loss_surrogate": 92.0}
+
+    monkeypatch.setattr(cal, "score_legs", score)
+    monkeypatch.setattr(cal, "full_path_loss", _fake_full_path([]))
+    out = tmp_path / "run.json"
+    assert cal.main(["--laws", "isa", "--per-trial", "--warm", str(warm), "--legs", "V08_right",
+                     "--ramp-s", "2.5", "--realisations", "2", "--held-out", "0",
+                     "--out", str(out)]) == 0
+    assert seen["search"]["legs"] == ["V08_right"] and seen["search"]["per_trial"] is True
+    legs = json.loads(out.read_text())["laws"]["isa"]["legs"]
+    assert set(legs) == set(warm_legs)
+    assert legs["V08_right#41"]["params"]["b_nms"] == 5.0
+    assert legs["V02_right#8"]["params"] == warm_legs["V02_right#8"]
+    assert legs["V02_right"]["session_leg"] is True
+    # scored on every trial, each on its own leg, under the search's draws
+    assert seen["keys"] == {k for k in warm_legs if "#" in k} and seen["realisations"] == 2
+    assert json.loads(out.read_text())["laws"]["isa"]["total_loss_surrogate"] == 92.0
