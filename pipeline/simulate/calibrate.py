@@ -1664,7 +1664,9 @@ def _merge(args, out_path: Path) -> int:
     # the first run's: runs of other --realisations or generations merge)
     doc = {**docs[0], "laws": {k: {**v, "search": d.get("search")} for d in docs
                                for k, v in d["laws"].items()},
-           "provenance": [d["provenance"] for d in docs],
+           # a merged file's own provenance is a list: its searches join the others
+           "provenance": [p for d in docs for p in (d["provenance"] if isinstance(
+               d["provenance"], list) else [d["provenance"]])],
            "run_time_s": sum(d["run_time_s"] for d in docs)}
     loss = {k: v["total_loss_full_path"] for k, v in doc["laws"].items()}
     by_loss = min(loss, key=loss.get)

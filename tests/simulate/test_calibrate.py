@@ -648,9 +648,14 @@ def test_merge_chooses_the_law_by_the_acceptance_on_its_own_seeds(tmp_path, monk
     assert doc["selected_law"] == "isa" and doc["acceptance_by_law"]["criteria_met"]["pi"] == [4, 4]
     assert "isa 7 + 8, pi 4 + 4" in doc["selected_law_reason"]
     assert "pi 9.0" in doc["selected_law_reason"]  # the loss's ranking is kept beside it
+    assert doc["provenance"] == ["run isa", "run pi"]
     calls.clear()
-    assert cal.main(["--merge", str(a), str(b), "--law-by-acceptance", "6", "--out", str(out)]) == 0
+    # a merged file merges again: its searches join the other runs' in one flat list
+    assert cal.main(["--merge", str(out), str(b), "--law-by-acceptance", "6", "--out",
+                     str(tmp_path / "again.json")]) == 0
     assert {c[2] for c in calls} == {(6,)}
+    assert json.loads((tmp_path / "again.json").read_text())["provenance"] == [
+        "run isa", "run pi", "run pi"]
     with pytest.raises(SystemExit):
         cal.main(["--laws", "isa", "--law-by-acceptance", "--out", str(out)])
     capsys.readouterr()

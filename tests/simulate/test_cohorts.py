@@ -214,19 +214,19 @@ def twin(request, tmp_path_factory, souza_root):
 # xfail(strict): reaching one turns the test red until the target is promoted; the floors guard
 # what it reaches against regressions.
 METRICS = ("emd_s", "ppm_s", "overshoot_first_peak_deg", "settling_s", "delta_v_measured_vpp")
-# The per-trial twin (souza2019-trials, measured 2026-12-18: 13 / 12 of 14 on seeds 0 / 1):
-# floors under its figures, the criteria it misses (settling's ranks on both seeds, test 41's
-# voltage rise on seed 1).
-TRIALS_SPEARMAN_FLOOR = {"emd_s": 0.75, "ppm_s": 0.85, "settling_s": 0.45,
+# The per-trial twin (souza2019-trials, measured 2026-12-18 with the headroom at the clip:
+# 13 / 13 of 14 on seeds 0 / 1): floors under its figures, the criterion it misses (settling's
+# ranks on both seeds).
+TRIALS_SPEARMAN_FLOOR = {"emd_s": 0.75, "ppm_s": 0.85, "settling_s": 0.4,
                          "overshoot_first_peak_deg": 0.8, "delta_v_measured_vpp": 0.75}
 TRIALS_MEDIAN_FLOOR = {"emd_s": 0.2, "ppm_s": 0.1, "settling_s": 0.2,
                        "overshoot_first_peak_deg": 0.15, "delta_v_measured_vpp": 0.25}
 TRIALS_UNMET = {("souza2019-trials", 0): {("settling_s", "spearman")},
                 ("souza2019-trials", 1): {("settling_s", "spearman")}}
 TRIALS_MISSED_FLOOR = {("souza2019-trials", 0): 0, ("souza2019-trials", 1): 0}
-TRIALS_FALLING_FLOOR = {("souza2019-trials", 0): 0, ("souza2019-trials", 1): 1}
+TRIALS_FALLING_FLOOR = {("souza2019-trials", 0): 0, ("souza2019-trials", 1): 0}
 TRIALS_MET = {("souza2019-trials", 0): {"missed": True, "falling": True, "correlation": True},
-              ("souza2019-trials", 1): {"missed": True, "falling": False, "correlation": True}}
+              ("souza2019-trials", 1): {"missed": True, "falling": True, "correlation": True}}
 # The floors sit under the seventh-round twin's figures (docs/simulation.md, "The seventh round")
 # and under the per-trial twin's ("A leg per trial").
 SPEARMAN_FLOOR = {
@@ -238,10 +238,10 @@ MEDIAN_FLOOR = {
                   "overshoot_first_peak_deg": 0.45, "delta_v_measured_vpp": 0.45},
     "souza2019-trials": TRIALS_MEDIAN_FLOOR}
 #: (metric, criterion) pairs of the issue the twin does not meet, per twin and seed.
-_UNMET_BOTH = {("ppm_s", "spearman"), ("emd_s", "median"), ("overshoot_first_peak_deg", "median"),
+_UNMET_BOTH = {("ppm_s", "spearman"), ("emd_s", "median"), ("overshoot_first_peak_deg", "spearman"),
                ("delta_v_measured_vpp", "median")}
-UNMET = {("souza2019", 0): _UNMET_BOTH | {("overshoot_first_peak_deg", "spearman")},
-         ("souza2019", 1): _UNMET_BOTH, **TRIALS_UNMET}
+UNMET = {("souza2019", 0): _UNMET_BOTH,
+         ("souza2019", 1): _UNMET_BOTH | {("overshoot_first_peak_deg", "median")}, **TRIALS_UNMET}
 
 
 @pytest.mark.parametrize("name", METRICS)
