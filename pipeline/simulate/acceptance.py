@@ -680,8 +680,9 @@ def main(argv=None) -> int:
         ap.error("--retest compares the cohorts of two or more --seeds; it cannot use --root")
     try:
         candidate = None if args.twin is None else _candidate_legs(args.twin, args.law)
-    except (OSError, ValueError, KeyError) as exc:
-        print(f"error: --twin {args.twin}: {exc!r}", file=sys.stderr)
+    except ValueError as exc:  # read_twin's errors name the option and the file
+        text = str(exc) if str(exc).startswith("--twin") else f"--twin {args.twin}: {exc}"
+        print(f"error: {text}", file=sys.stderr)
         return 2
     per_trial = cohort == "souza2019-trials"
     law = args.law or (twin_default_law(per_trial) if candidate is None else candidate[0])
@@ -725,11 +726,16 @@ def _candidate_legs(path: Path, law: str | None) -> tuple[str, dict, float]:
     The law is the file's default unless ``law`` is given; the legs run at the start ramp they
     were calibrated at (the file's ``ramp_s``).
     """
-    doc = json.loads(Path(path).read_text(encoding="utf-8"))
-    law = law or doc["selected_law"]
+    from pipeline.simulate.calibrate import _file_ramp, read_twin
+
+    doc = read_twin(path, "--twin")
+    law = law or doc.get("selected_law")
+    if law is None:
+        raise ValueError("the file names no selected_law; give --law")
     if law not in doc["laws"]:
         raise ValueError(f"no legs for law {law!r}; the file has {sorted(doc['laws'])}")
-    return law, {k: v["params"] for k, v in doc["laws"][law]["legs"].items()}, float(doc["ramp_s"])
+    return (law, {k: v["params"] for k, v in doc["laws"][law]["legs"].items()},
+            _file_ramp(f"--twin {path}", doc))
 
 
 def _print_seed_agreement(by_seed: dict) -> list[dict]:

@@ -75,7 +75,7 @@ __all__ = ["SourceTrial", "source_trials", "source_pairs", "surrogate_run", "sur
            "parameter_profiles", "profile_interval", "hold_torque_nm",
            "m_max_floor_nm", "reachable_torque_nm", "keeps_headroom", "acceptance_met",
            "law_by_acceptance",
-           "LAW_ACCEPTANCE_SEEDS",
+           "LAW_ACCEPTANCE_SEEDS", "read_twin",
            "SELECT_BY", "SCALES", "PENALTIES", "BOUNDS", "held_out_check", "HELD_OUT_FIRST",
            "HELD_OUT_REALISATIONS", "main"]
 
@@ -263,6 +263,38 @@ def m_max_floor_nm(trials: list[SourceTrial]) -> dict[str, float]:
         top[t.leg] = max(top.get(t.leg, 0.0), t.target_deg)
     return {k: max(BOUNDS["m_max_nm"][0], float(hold_torque_nm(r)) / HOLD_SHARE_MAX)
             for k, r in top.items()}
+
+
+def read_twin(path, option: str) -> dict:
+    """Read a twin JSON (``calibrate --out``) given on the command line as ``option PATH``.
+
+    Raises ValueError, in one line naming the option, the file and what was expected, when the
+    file cannot be read, is not JSON, or lacks ``laws`` -> law -> ``legs`` -> leg ->
+    ``params``.
+    """
+    where = f"{option} {path}"
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ValueError(f"{where}: cannot read it ({exc.strerror or exc}); give a twin JSON "
+                         "written by `python -m pipeline.simulate.calibrate --out`") from None
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{where}: not JSON (line {exc.lineno}, column {exc.colno}: "
+                         f"{exc.msg})") from None
+    laws = doc.get("laws") if isinstance(doc, dict) else None
+    if not isinstance(laws, dict) or not laws:
+        raise ValueError(f"{where}: no \"laws\" object; a twin JSON holds laws -> legs -> "
+                         "params (`calibrate --out`)")
+    for law, fit in laws.items():
+        legs = fit.get("legs") if isinstance(fit, dict) else None
+        if not isinstance(legs, dict):
+            raise ValueError(f"{where}: law {law!r} has no \"legs\" object")
+        for key, leg in legs.items():
+            if not isinstance(leg, dict) or not isinstance(leg.get("params"), dict):
+                raise ValueError(f"{where}: leg {key!r} of law {law!r} has no \"params\" object")
+    return doc
 
 
 def _read_csv(name: str) -> list[dict]:
@@ -1658,7 +1690,7 @@ def _overrides(option: str, items: list[str], names, *, least: float,
 
 def _merge(args, out_path: Path) -> int:
     """``--merge``: one twin JSON from per-law runs, with the default law chosen (and why)."""
-    docs = [json.loads(f.read_text()) for f in args.merge]
+    docs = [read_twin(f, "--merge") for f in args.merge]
     _check_mergeable({str(f): d for f, d in zip(args.merge, docs, strict=True)})
     # each law keeps the search settings of the run it comes from (the top level's "search" is
     # the first run's: runs of other --realisations or generations merge)
@@ -1714,7 +1746,7 @@ def _held_out_text(law: str, check: dict) -> str:
 
 def _check_held_out(path: Path, held_out: int) -> int:
     """``--check-held-out``: print every law's :func:`held_out_check` of the twin JSON ``path``."""
-    doc = json.loads(path.read_text())
+    doc = read_twin(path, "--check-held-out")
     ramp = _file_ramp(path, doc)
     for law, fit in doc["laws"].items():
         search = fit.get("search") or doc.get("search") or {}
@@ -1727,7 +1759,7 @@ def _check_held_out(path: Path, held_out: int) -> int:
 
 def _profile(path: Path, out: Path) -> int:
     """``--profile``: add every law's parameter profiles to the twin JSON ``path``, write ``out``."""
-    doc = json.loads(path.read_text())
+    doc = read_twin(path, "--profile")
     _refuse_trial_keys(f"--profile {path}", doc, "profiles the legs of a per-leg twin")
     t0 = time.perf_counter()
     for law, fit in doc["laws"].items():
@@ -1767,7 +1799,7 @@ def _file_ramp(name, doc: dict) -> float:
 
 def _select_candidates(paths: list[Path]) -> dict[str, dict]:
     """Read ``--select``'s twin JSONs (name -> document), refusing per-trial ones by name."""
-    candidates = {str(f): json.loads(f.read_text()) for f in paths}
+    candidates = {str(f): read_twin(f, "--select") for f in paths}
     for name, doc in candidates.items():
         _refuse_trial_keys(f"--select {name}", doc, "picks among the legs of per-leg runs")
     return candidates
@@ -1871,7 +1903,7 @@ def _main(ap, args, argv) -> int:
             _add_full_path(law, laws[law], ramp)
             laws[law]["run_time_s"] = round(time.perf_counter() - t0, 1)
         args.laws = []
-    warm_doc = json.loads(args.warm.read_text()) if args.warm else None
+    warm_doc = read_twin(args.warm, "--warm") if args.warm else None
     if args.legs and warm_doc is None:
         ap.error("--legs needs --warm (the fit the other legs come from)")
     warm_ramp = None if warm_doc is None else _file_ramp(args.warm, warm_doc)

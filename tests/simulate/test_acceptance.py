@@ -320,3 +320,20 @@ def test_mechanism_table_is_printed_and_written(monkeypatch, tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "| ppm_s | Kc | Tc | -0.65 (" in printed
     assert len(json.loads(out.read_text())[0]["mechanism"]) == 6
+
+
+@pytest.mark.parametrize("content, match", [
+    (None, "cannot read it"), ("{", "not JSON"),
+    ('{"selected_law": "isa", "laws": {"isa": {"legs": {}}}}', "no 'ramp_s'"),
+    ('{"ramp_s": 1.0, "laws": {"isa": {"legs": {}}}}', "names no selected_law; give --law"),
+])
+def test_a_candidate_twin_that_cannot_be_read_is_named_in_one_line(tmp_path, capsys, content,
+                                                                   match):
+    from pipeline.simulate import acceptance
+
+    path = tmp_path / "cand.json"
+    if content is not None:
+        path.write_text(content)
+    assert acceptance.main(["--twin", str(path), "--seeds", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: --twin {path}: ") and match in err[0]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import control as ct
@@ -1216,3 +1217,30 @@ def test_a_per_trial_search_of_some_legs_keeps_the_other_trials_legs(tmp_path, m
     # scored on every trial, each on its own leg, under the search's draws
     assert seen["keys"] == {k for k in warm_legs if "#" in k} and seen["realisations"] == 2
     assert json.loads(out.read_text())["laws"]["isa"]["total_loss_surrogate"] == 92.0
+
+
+@pytest.mark.parametrize("content, match", [
+    (None, "cannot read it"),
+    ("{not json", r"not JSON \(line 1, column 2"),
+    ("[1, 2]", 'no "laws" object'),
+    ('{"laws": {"isa": {"legs": 3}}}', "law 'isa' has no \"legs\" object"),
+    ('{"laws": {"isa": {"legs": {"V01_left": {"m_max_nm": 1}}}}}',
+     "leg 'V01_left' of law 'isa' has no \"params\" object"),
+])
+@pytest.mark.parametrize("option", ["--warm", "--select", "--merge", "--profile",
+                                    "--check-held-out"])
+def test_every_file_option_names_the_file_and_what_it_lacks(tmp_path, capsys, option, content,
+                                                            match):
+    path = tmp_path / "twin.json"
+    if content is not None:
+        path.write_text(content)
+    argv = {"--warm": ["--laws", "isa", "--warm", str(path)],
+            "--select": ["--laws", "isa", "--select", str(path)],
+            "--merge": ["--merge", str(path)],
+            "--profile": ["--profile", str(path)],
+            "--check-held-out": ["--check-held-out", str(path)]}[option]
+    assert cal.main([*argv, "--out", str(tmp_path / "out.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: {option} {path}: ")
+    assert re.search(match, err[0])
+    assert not (tmp_path / "out.json").exists()
