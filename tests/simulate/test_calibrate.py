@@ -126,6 +126,8 @@ def test_per_trial_twin_data_has_every_trial_and_session_leg_under_every_law():
                 assert lo <= params[name] <= hi, (law, t.leg, name)
             assert cal.keeps_headroom(params, floor[t.leg]), (law, t.leg, params)
             twin_leg(params)
+        # the session legs (the open-loop tests) are the per-leg twin's, headroom and all
+        assert {k: legs[k] for k in twin_legs(law)} == twin_legs(law), law
     assert twin_default_law(per_trial=True) in CONTROL_LAWS
 
 
