@@ -57,7 +57,7 @@ from pipeline._io import atomic_write_text, to_jsonable
 from pipeline.constants import DEFAULT_MAX_VPP
 from pipeline.params import MetricsParams
 from pipeline.simulate.instruments import Goniometer
-from pipeline.simulate.leg import rest_angle_rad, static_torque_nm
+from pipeline.simulate.leg import recruitment, rest_angle_rad, static_torque_nm
 from pipeline.simulate.stimulator import CONTROL_LAWS, law_gains
 from pipeline.simulate.twin import (
     TWIN_FIXED,
@@ -238,8 +238,9 @@ def reachable_torque_nm(m_max_nm, v_th_vpp, v_span_vpp, max_vpp: float = MAX_VPP
     stimulator can make the leg give, which is ``m_max_nm`` only when the clip lies past the
     recruitment span.
     """
-    x = np.clip((max_vpp - np.asarray(v_th_vpp, float)) / np.asarray(v_span_vpp, float), 0.0, 1.0)
-    return np.asarray(m_max_nm, float) * x * x * (3.0 - 2.0 * x)
+    v_th = np.asarray(v_th_vpp, float)
+    v_sat = v_th + np.asarray(v_span_vpp, float)
+    return np.asarray(m_max_nm, float) * recruitment(max_vpp, v_th, v_sat)
 
 
 def keeps_headroom(params: dict, floor_nm: float) -> bool:
@@ -341,6 +342,11 @@ def param_key(trial: SourceTrial, legs: dict) -> str:
     """Key of the parameters ``trial`` runs in ``legs``: its own (:func:`trial_key`) or its leg's."""
     own = trial_key(trial.leg, trial.test)
     return own if own in legs else trial.leg
+
+
+def on_param_keys(trials: list[SourceTrial], legs: dict) -> list[SourceTrial]:
+    """Return the same trials, each on the key whose parameters it runs in ``legs`` (:func:`param_key`)."""
+    return [replace(t, leg=param_key(t, legs)) for t in trials]
 
 
 def source_pairs() -> list[tuple[int, int, float]]:
@@ -1121,7 +1127,7 @@ def held_out_check(law: str, legs: dict, *, fitted: int = 1,
     if fitted > HELD_OUT_FIRST:
         raise ValueError(f"a search of {fitted} draws has seen the held-out draws from "
                          f"{HELD_OUT_FIRST} on; check a search of at most {HELD_OUT_FIRST} draws")
-    trials = [replace(t, leg=param_key(t, legs)) for t in source_trials()]
+    trials = on_param_keys(source_trials(), legs)
     src = {m: np.array([t.source[m] for t in trials]) for m in METRICS}
     missing = sorted({t.leg for t in trials} - set(legs))
     if missing:
@@ -1978,9 +1984,8 @@ def _search(args, law: str, warm_doc: dict | None, ramp: float) -> dict:
                 **fit["legs"]}
         if args.legs:  # the whole twin re-scored as the search scored its part
             params = {k: v["params"] for k, v in legs.items()}
-            trials = [replace(t, leg=param_key(t, params)) for t in source_trials()]
-            fit = score_legs(law, params, _Problem(trials, source_pairs(), law, ramp,
-                                                   args.realisations))
+            fit = score_legs(law, params, _Problem(on_param_keys(source_trials(), params),
+                                                   source_pairs(), law, ramp, args.realisations))
             legs = {k: {**v, **fit["legs"].get(k, {})} for k, v in legs.items()}
         return {**fit, "legs": legs}
     if args.legs:  # the other legs as the warm start has them, re-scored as the search scored
