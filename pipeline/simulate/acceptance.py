@@ -680,9 +680,8 @@ def main(argv=None) -> int:
         ap.error("--retest compares the cohorts of two or more --seeds; it cannot use --root")
     try:
         candidate = None if args.twin is None else _candidate_legs(args.twin, args.law)
-    except ValueError as exc:  # read_twin's errors name the option and the file
-        text = str(exc) if str(exc).startswith("--twin") else f"--twin {args.twin}: {exc}"
-        print(f"error: {text}", file=sys.stderr)
+    except ValueError as exc:  # _candidate_legs' errors name the option and the file
+        print(f"error: {exc}", file=sys.stderr)
         return 2
     per_trial = cohort == "souza2019-trials"
     law = args.law or (twin_default_law(per_trial) if candidate is None else candidate[0])
@@ -731,9 +730,10 @@ def _candidate_legs(path: Path, law: str | None) -> tuple[str, dict, float]:
     doc = read_twin(path, "--twin")
     law = law or doc.get("selected_law")
     if law is None:
-        raise ValueError("the file names no selected_law; give --law")
+        raise ValueError(f"--twin {path}: the file names no selected_law; give --law")
     if law not in doc["laws"]:
-        raise ValueError(f"no legs for law {law!r}; the file has {sorted(doc['laws'])}")
+        raise ValueError(f"--twin {path}: no legs for law {law!r}; the file has "
+                         f"{sorted(doc['laws'])}")
     return (law, {k: v["params"] for k, v in doc["laws"][law]["legs"].items()},
             _file_ramp(f"--twin {path}", doc))
 
