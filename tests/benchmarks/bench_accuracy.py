@@ -51,9 +51,9 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.constants import SOUZA2019_COHORTS
+
 SEED = 3
-#: The cohorts ``--cohort`` may generate: the per-leg twin (default) and the per-trial twin.
-COHORTS = ("souza2019", "souza2019-trials")
 
 # Issue tolerances. Kp and Tp are relative (fraction of the truth), the rest absolute.
 TOLERANCES = {
@@ -878,7 +878,7 @@ def test_bench_accuracy_souza2019():
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=SEED)
-    ap.add_argument("--cohort", choices=COHORTS, default=COHORTS[0],
+    ap.add_argument("--cohort", choices=SOUZA2019_COHORTS, default=SOUZA2019_COHORTS[0],
                     help="the twin to generate (default %(default)s; ignored with --root)")
     ap.add_argument("--root", type=Path, help="existing cohort (skip generation)")
     ap.add_argument("--out", type=Path, help="existing fes run output (skip the run)")
