@@ -107,6 +107,11 @@ def test_the_source_rows_isa_rules_out(skin, undershoot):
     assert all(c.band_needed <= SETTLING_BAND + 1e-12 for c in checks if c.consistent)
 
 
+#: One trial's arguments of the bound, which the refusal tests vary one at a time.
+_TRIAL = {"kc": 2.0, "tc": 3.0, "law": "isa", "target_deg": 30.0, "ppm_s": 3.0,
+          "settling_s": 5.0, "stim_s": 30.0}
+
+
 @pytest.mark.parametrize("kwargs, match", [
     ({"law": "pid"}, "law must be one of"),
     ({"band": 0.0}, "band must be > 0"),
@@ -115,9 +120,7 @@ def test_the_source_rows_isa_rules_out(skin, undershoot):
     ({"stim_s": 2.0}, "ends before the first passage"),
 ])
 def test_refusals(kwargs, match):
-    base = {"kc": 2.0, "tc": 3.0, "law": "isa", "target_deg": 30.0, "ppm_s": 3.0,
-            "settling_s": 5.0, "stim_s": 30.0}
-    base.update(kwargs)
+    base = {**_TRIAL, **kwargs}
     with pytest.raises(ValueError, match=match):
         rb.settled_rise_bound_vpp(**base)
 
@@ -138,9 +141,7 @@ def test_command_line_prints_the_table(capsys):
 def test_refusals_of_what_the_bound_does_not_cover(kwargs, match):
     # the sum is bounded above only for gains >= 0, and the kp term by the band only if the
     # trial is in it at the end: a settling time after stim_s would make the bound too tight
-    base = {"kc": 2.0, "tc": 3.0, "law": "isa", "target_deg": 30.0, "ppm_s": 3.0,
-            "settling_s": 5.0, "stim_s": 30.0}
-    base.update(kwargs)
+    base = {**_TRIAL, **kwargs}
     with pytest.raises(ValueError, match=match):
         rb.settled_rise_bound_vpp(**base)
     with pytest.raises(ValueError, match=match):
