@@ -240,8 +240,9 @@ COLUMNS: tuple[Column, ...] = (
            "Largest excess over the target after PPM (a late oscillation counts; not the "
            "source's UM, which is overshoot_first_peak_deg).",
            **metric("overshoot_deg", contract=True, shown=1)),
-    Column("settling_s", "settling, final entry (TA)", "s", 3,
-           "Start of the final stay within the settling band of the target (the source's TA).",
+    Column("settling_s", "settling, final entry", "s", 3,
+           "Start of the final stay within the settling band of the target, to t_off (not the "
+           "source's TA where the angle oscillates late: settling_held_s).",
            **metric("settling_s", contract=True, shown=2)),
     Column("delta_v_vpp", "ΔV commanded", "Vpp", 3,
            "Commanded agonist amplitude at t_off minus that at PPM.",
@@ -307,6 +308,10 @@ COLUMNS: tuple[Column, ...] = (
            kind="text"),
     Column("controller_type", "controller", None, None, "Recorded control law.",
            _controller_type, kind="text"),
+    Column("settling_held_s", "settling, held entry (TA)", "s", 3,
+           "Start of the first stay within the settling band that lasts settled_hold_s (the "
+           "source's TA).",
+           **metric("settling_held_s", shown=2)),
     Column("settling_first_entry_s", "settling, first entry", "s", 3,
            "First entry into the settling band of the target.",
            **metric("settling_first_entry_s", shown=2)),
@@ -394,7 +399,7 @@ COLUMNS: tuple[Column, ...] = (
 #: The report's trials table shows these first, in this order (the source's Tabelas 4, 6, 7),
 #: then any other column with ``shown`` set, in ``COLUMNS`` order.
 REPORT_ORDER = ("kc", "tc", "target_deg", "emd_s", "overshoot_first_peak_deg", "overshoot_deg",
-                "overshoot_pct", "ppm_s", "settling_s", "settling_first_entry_s",
+                "overshoot_pct", "ppm_s", "settling_held_s", "settling_s", "settling_first_entry_s",
                 "late_oscillation_s", "delta_v_measured_vpp", "delta_v_vpp", "rise_time_s",
                 "steady_error_deg")
 

@@ -109,8 +109,10 @@ class MetricsParams:
     first_peak_drop: float = param(0.05, gt=0, lt=1)
     """First-peak overshoot (the source's UM): a peak ends once the angle falls this fraction of
     the target below it."""
-    settled_hold_s: float = param(2.0, gt=0)
-    """Late oscillation: a stay in the settling band this long counts as settled, seconds."""
+    settled_hold_s: float = param(5.0, gt=0)
+    """A stay in the settling band this long counts as settled, seconds: its start is the held
+    settling (the source's TA), a later exit a late oscillation. 5 s is shorter than every stay
+    the source calls settled before a late oscillation (7-16 s: tests 2, 3, 4, 40)."""
     onset_refine_early_periods: float = param(1.0, ge=0)
     """The capture's first burst may move the log's onset this many log periods earlier."""
     onset_refine_late_bursts: float = param(1.0, ge=0)

@@ -45,6 +45,7 @@ METRIC_NAMES = (
     "overshoot_pct",
     "overshoot_first_peak_deg",
     "settling_s",
+    "settling_held_s",
     "settling_first_entry_s",
     "late_oscillation_s",
     "delta_v_vpp",
@@ -75,9 +76,13 @@ class ResponseMetrics:
         theta from ppm until theta has fallen ``first_peak_drop * target`` below it (or, if it
         never falls that far before t_off, the maximum over [ppm, t_off]).
     settling_s : float or None
-        Settling, final entry (the source's TA as its tables imply): start of the final
-        interval (lasting to t_off) with abs(theta - target) <= settling_band * target, seconds
-        after t_on.
+        Settling, final entry: start of the final interval (lasting to t_off) with
+        abs(theta - target) <= settling_band * target, seconds after t_on.
+    settling_held_s : float or None
+        Settling, held entry (the source's TA): start of the first stay in the same band that
+        lasts ``settled_hold_s``, seconds after t_on. It differs from ``settling_s`` where the
+        angle leaves the band again later (a late oscillation, ``late_oscillation_s``): the
+        source reports a TA for trials it says oscillated late (docs/metrics.md).
     settling_first_entry_s : float or None
         Settling, first entry: first entry into the same band, seconds after t_on (the source's
         TA was read off plots; this brackets it from below).
@@ -118,6 +123,7 @@ class ResponseMetrics:
     sigma_baseline_deg: float
     emd_threshold_deg: float
     settling_first_entry_s: float | None = None
+    settling_held_s: float | None = None
     overshoot_first_peak_deg: float | None = None
     late_oscillation_s: float | None = None
     delta_v_source: str = "commanded"
@@ -256,7 +262,7 @@ def response_metrics(
     baseline_s: float = 0.5,
     steady_window_s: float = 2.0,
     first_peak_drop: float = 0.05,
-    settled_hold_s: float = 2.0,
+    settled_hold_s: float = 5.0,
     kind: str = "closed_loop",
     angle_signal: str = "smoothed",
     baseline_signal: str = "smoothed",
@@ -299,8 +305,9 @@ def response_metrics(
         Fall from the running maximum, as a fraction of the target, that ends the first peak
         (``overshoot_first_peak_deg``; 0.05 = the settling band's half-width, 1.5 deg at 30 deg).
     settled_hold_s : float
-        Time the angle must stay in the settling band to count as settled before a later exit
-        is a late oscillation (``late_oscillation_s``), seconds.
+        Time the angle must stay in the settling band to count as settled: the start of that
+        stay is ``settling_held_s`` and a later exit a late oscillation
+        (``late_oscillation_s``), seconds.
     kind : {"closed_loop", "open_loop"}
         For open-loop trials only ``emd_s`` is computed.
     angle_signal : {"smoothed", "raw"}
@@ -533,13 +540,13 @@ def _first_peak(theta, target, drop):
 
 
 def _settling(win_t, win, half, t_on, hold_s, values, reasons, band_text):
-    """Store the final entry, first entry and late exit of the band ``abs(win) <= half``."""
+    """Store the final entry, first entry, held entry and late exit of the band ``abs(win) <= half``."""
     inside = np.abs(win) <= half
     never = f"never settles within {band_text} of target"
     if not np.any(inside):
         reasons["settling_s"] = never
-        reasons["settling_first_entry_s"] = f"never enters the {band_text} band"
-        reasons["late_oscillation_s"] = f"never enters the {band_text} band"
+        for name in ("settling_held_s", "settling_first_entry_s", "late_oscillation_s"):
+            reasons[name] = f"never enters the {band_text} band"
         return
     first = int(np.flatnonzero(inside)[0])
     values["settling_first_entry_s"] = _band_entry(win_t, win, first, half) - t_on
@@ -557,6 +564,7 @@ def _settling(win_t, win, half, t_on, hold_s, values, reasons, band_text):
         t_out = float(win_t[-1]) if e == inside.size else _band_exit(win_t, win, int(e), half)
         if t_out - t_in < hold_s - 1e-9:
             continue
+        values["settling_held_s"] = t_in - t_on
         if e == inside.size:
             reasons["late_oscillation_s"] = (
                 f"stays within the {band_text} band from its first settling "
@@ -564,7 +572,9 @@ def _settling(win_t, win, half, t_on, hold_s, values, reasons, band_text):
         else:
             values["late_oscillation_s"] = t_out - t_on
         return
-    reasons["late_oscillation_s"] = f"never stays within the {band_text} band for {hold_s:g} s"
+    held = f"never stays within the {band_text} band for {hold_s:g} s"
+    reasons["settling_held_s"] = held
+    reasons["late_oscillation_s"] = held
 
 
 def _band_exit(t, err, i, half):

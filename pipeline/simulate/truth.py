@@ -14,10 +14,12 @@ __all__ = ["trial_metrics", "open_loop_emd", "emd_threshold", "fit_first_order_t
            "METRIC_NAMES"]
 
 #: Written into truth.json's ``metrics``. Beside the maximum overshoot and the final-entry
-#: settling, the first-peak overshoot (the source's UM) and the first entry into the band: the
-#: twin is compared with the source's table in the source's own definitions (docs/simulation.md).
+#: settling, the first-peak overshoot (the source's UM), the held-entry settling (the source's
+#: TA) and the first entry into the band: the twin is compared with the source's table in the
+#: source's own definitions (docs/simulation.md).
 METRIC_NAMES = ("emd_s", "ppm_s", "overshoot_deg", "settling_s", "delta_v_vpp", "rise_time_s",
-                "steady_error_deg", "overshoot_first_peak_deg", "settling_first_entry_s")
+                "steady_error_deg", "overshoot_first_peak_deg", "settling_first_entry_s",
+                "settling_held_s")
 
 
 def emd_threshold(t_s, recorded_deg, stim_on_s, *, baseline_s: float = 0.5,

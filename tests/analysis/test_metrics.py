@@ -420,6 +420,10 @@ def test_late_oscillation_is_the_first_band_exit_after_settling_closed_form():
     step = _metrics(t, _second_order(t, 30.0, zeta, wn), 30.0, 30.5)
     assert m.settling_first_entry_s == pytest.approx(step.settling_first_entry_s)
     assert m.settling_first_entry_s < m.ppm_s
+    # Held entry (the source's TA): the stay that ends at the late oscillation began where the
+    # step response alone settles for good.
+    assert m.settling_held_s == pytest.approx(step.settling_s, abs=1e-9)
+    assert m.settling_held_s < m.late_oscillation_s
 
 
 def test_no_late_oscillation_has_a_reason_and_first_peak_equals_maximum():
@@ -434,6 +438,8 @@ def test_no_late_oscillation_has_a_reason_and_first_peak_equals_maximum():
     assert m.reasons["late_oscillation_s"].startswith("stays within the 5 % band from its first")
     # Final entry: the 1.5 deg envelope crossing bounds it; first entry is the 95 % crossing.
     assert m.settling_first_entry_s < m.ppm_s < m.settling_s
+    # Settled to the end: the held entry is the final one.
+    assert m.settling_held_s == m.settling_s
 
 
 def test_first_peak_ignores_dips_smaller_than_the_drop():
@@ -449,14 +455,32 @@ def test_first_peak_ignores_dips_smaller_than_the_drop():
 
 
 def test_a_short_stay_in_the_band_is_not_settling_for_the_late_oscillation():
-    # In the band from 2 to 3 s only (shorter than settled_hold_s = 2 s), then out for good.
+    # In the band from 1.9 to 3.25 s only (shorter than settled_hold_s = 5 s), then out for good.
     t = _grid(0.01, 20.0)
     y = np.interp(t, [-1.0, 0.0, 2.0, 3.0, 4.0, 20.0], [0.0, 0.0, 30.0, 30.0, 36.0, 36.0])
     m = _metrics(t, y, 30.0, 20.0)
-    assert m.late_oscillation_s is None
-    assert m.reasons["late_oscillation_s"] == "never stays within the 5 % band for 2 s"
-    assert _metrics(t, y, 30.0, 20.0, settled_hold_s=0.5).late_oscillation_s == pytest.approx(
-        3.0 + 1.5 / 6.0, abs=1e-6)
+    for name in ("late_oscillation_s", "settling_held_s"):
+        assert getattr(m, name) is None
+        assert m.reasons[name] == "never stays within the 5 % band for 5 s"
+    short = _metrics(t, y, 30.0, 20.0, settled_hold_s=0.5)
+    assert short.late_oscillation_s == pytest.approx(3.0 + 1.5 / 6.0, abs=1e-6)
+    # Entered on the ramp 0 -> 30 deg over 0-2 s at 28.5 deg.
+    assert short.settling_held_s == pytest.approx(28.5 / 15.0, abs=1e-6)
+
+
+def test_held_settling_skips_a_pass_shorter_than_the_hold_and_takes_the_stay():
+    # Up to 30 deg at 2 s, in the band until 3.25 s (out to 36 deg at 4 s), back down through
+    # 31.5 deg at 6.75 s and held at 30 deg: a 1.35 s pass, then a stay to the end.
+    t = _grid(0.01, 20.0)
+    y = np.interp(t, [-1.0, 0.0, 2.0, 3.0, 4.0, 6.0, 8.0, 20.0],
+                  [0.0, 0.0, 30.0, 30.0, 36.0, 36.0, 30.0, 30.0])
+    m = _metrics(t, y, 30.0, 20.0)
+    assert m.settling_held_s == pytest.approx(6.0 + 4.5 / 3.0, abs=1e-6)
+    assert m.settling_held_s == pytest.approx(m.settling_s, abs=1e-9)
+    assert m.settling_first_entry_s == pytest.approx(1.9, abs=1e-6)
+    # With a hold shorter than the pass, the pass is the settling.
+    assert _metrics(t, y, 30.0, 20.0, settled_hold_s=1.0).settling_held_s == pytest.approx(
+        1.9, abs=1e-6)
 
 
 def test_new_metrics_are_none_with_reasons_on_open_loop_and_unreached_targets():
@@ -467,6 +491,8 @@ def test_new_metrics_are_none_with_reasons_on_open_loop_and_unreached_targets():
     assert m.reasons["overshoot_first_peak_deg"] == "target never reached"
     assert m.reasons["late_oscillation_s"] == "never enters the 5 % band"
     ol = _metrics(t, y, None, 10.0, kind="open_loop")
-    for name in ("overshoot_first_peak_deg", "late_oscillation_s", "settling_first_entry_s"):
+    assert m.reasons["settling_held_s"] == "never enters the 5 % band"
+    for name in ("overshoot_first_peak_deg", "late_oscillation_s", "settling_first_entry_s",
+                 "settling_held_s"):
         assert getattr(ol, name) is None and ol.reasons[name] == "open-loop trial"
     assert set(METRIC_NAMES) <= set(m.as_dict())

@@ -70,6 +70,7 @@ TOLERANCES = {
     # Compared only where truth.json has them (OPTIONAL_METRICS).
     "overshoot_first_peak_deg": 0.5,
     "settling_first_entry_s": 0.5,
+    "settling_held_s": 0.5,
     "delta_v_measured_vpp": None,
     "late_oscillation_s": None,
 }
@@ -81,15 +82,16 @@ RELATIVE = ("kp_deg_per_v", "tp_s")
 RESPONSE_METRICS = ("emd_s", "ppm_s", "overshoot_deg", "settling_s", "delta_v_vpp",
                     "rise_time_s", "steady_error_deg")
 #: Metrics scored only where truth.json's ``trials[i].metrics`` has them (the source's UM, the
-#: first settling, the measured ΔV the source compares, the late oscillation).
-OPTIONAL_METRICS = ("overshoot_first_peak_deg", "settling_first_entry_s", "delta_v_measured_vpp",
-                    "late_oscillation_s")
+#: first settling, the held settling (the source's TA), the measured ΔV the source compares, the
+#: late oscillation).
+OPTIONAL_METRICS = ("overshoot_first_peak_deg", "settling_first_entry_s", "settling_held_s",
+                    "delta_v_measured_vpp", "late_oscillation_s")
 FIT_METRICS = ("kp_deg_per_v", "tp_s", "delay_s")
 UNITS = {"emd_s": "s", "ppm_s": "s", "overshoot_deg": "deg", "settling_s": "s",
          "delta_v_vpp": "V", "rise_time_s": "s", "steady_error_deg": "deg",
          "kp_deg_per_v": "rel", "tp_s": "rel", "delay_s": "s",
          "overshoot_first_peak_deg": "deg", "settling_first_entry_s": "s",
-         "delta_v_measured_vpp": "V", "late_oscillation_s": "s"}
+         "settling_held_s": "s", "delta_v_measured_vpp": "V", "late_oscillation_s": "s"}
 REPLAY_R_MIN = 0.95
 #: Largest clock error of a capture (our alignment offset minus the truth's, s) under which the
 #: ``capture clock`` cause of a measured voltage rise applies (:func:`_burst_timing_cause`). The
@@ -249,15 +251,16 @@ def _emd_cause(c: Comparison, tj: _Trajectory, m: dict, truth_h: float) -> Compa
 
 #: Crossing-time metrics whose ``noise-limited`` cause is decided by re-measuring with the
 #: definition's edge moved by the level uncertainty (:func:`_edge_cause`).
-EDGE_METRICS = ("ppm_s", "rise_time_s", "settling_s", "settling_first_entry_s")
+EDGE_METRICS = ("ppm_s", "rise_time_s", "settling_s", "settling_first_entry_s",
+                "settling_held_s")
 
 
 def _edge_bracket(metric: str, remeasure, level_deg: float, target: float):
     """Our estimate with the definition's edge moved by -level and +level (s; None: undefined).
 
     The edge: the target (first passage), the 10 % and 90 % levels (rise time: both moved so
-    the rise is shortest, then longest) or the settling band's half-width (final and first
-    entry: widened, then narrowed). Returns (edge moved to make the time earlier, later).
+    the rise is shortest, then longest) or the settling band's half-width (final, first and
+    held entry: widened, then narrowed). Returns (edge moved to make the time earlier, later).
     """
     p = remeasure().params
     if metric == "ppm_s":
