@@ -61,7 +61,7 @@ DEFAULT_METRICS = (
     "emd_s",
     "ppm_s",
     "overshoot_first_peak_deg",
-    "settling_s",
+    "settling_held_s",
     "delta_v_measured_vpp",
     "delta_v_vpp",
 )
@@ -555,7 +555,7 @@ def souza2019_trials() -> pd.DataFrame:
     DataFrame
         ``test``, ``volunteer`` (``"V01"`` ..), ``side``, ``muscles``, ``kc``, ``tc``,
         ``emd_s`` (AEM), ``ppm_s`` (PPM), ``overshoot_first_peak_deg`` (UM, the first peak;
-        test 28's ">20" is missing), ``settling_s`` (TA, final entry) and
+        test 28's ">20" is missing), ``settling_held_s`` (TA, the held entry) and
         ``delta_v_measured_vpp`` (the source's ΔV, measured on the electrodes with an
         oscilloscope; the thesis writes V and does not say whether peak-to-peak).
     """
@@ -574,7 +574,7 @@ def souza2019_trials() -> pd.DataFrame:
         "emd_s": pd.to_numeric(raw["emd_s"], errors="coerce"),
         "ppm_s": pd.to_numeric(raw["ppm_s"], errors="coerce"),
         "overshoot_first_peak_deg": pd.to_numeric(raw["overshoot_deg"], errors="coerce"),
-        "settling_s": pd.to_numeric(raw["settling_s"], errors="coerce"),
+        "settling_held_s": pd.to_numeric(raw["settling_s"], errors="coerce"),
         "delta_v_measured_vpp": pd.to_numeric(raw["delta_v_V"], errors="coerce"),
     })
 

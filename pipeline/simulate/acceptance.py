@@ -47,7 +47,7 @@ from pipeline._io import atomic_write_text
 
 __all__ = ["SOURCE_COLUMNS", "SPEARMAN_TARGET", "MEDIAN_TARGET", "CORRELATION_TARGET",
            "GENERATION_TARGET_S", "BOOTSTRAP_RESAMPLES", "BOOTSTRAP_LEVEL", "EMD_ONSET_GRID_DEG",
-           "DELTA_V_READINGS", "Criterion", "emd_onset_sensitivity", "delta_v_reading_sensitivity",
+           "DELTA_V_READINGS", "SETTLING_READINGS", "settling_reading_sensitivity", "Criterion", "emd_onset_sensitivity", "delta_v_reading_sensitivity",
            "TwinAcceptance", "twin_metrics", "metric_agreement", "metric_criteria",
            "correlation_diffs", "pair_diffs", "correlation_criterion", "twin_criteria",
            "twin_acceptance", "seed_agreement", "MECHANISM_METRICS", "MECHANISM_SETTINGS",
@@ -55,9 +55,9 @@ __all__ = ["SOURCE_COLUMNS", "SPEARMAN_TARGET", "MEDIAN_TARGET", "CORRELATION_TA
 
 #: truth.json metric -> column of ``souza2019_tests.csv`` it is compared with.
 SOURCE_COLUMNS = {"emd_s": "emd_s", "ppm_s": "ppm_s", "overshoot_first_peak_deg": "overshoot_deg",
-                  "settling_s": "settling_s", "delta_v_measured_vpp": "delta_v_V"}
+                  "settling_held_s": "settling_s", "delta_v_measured_vpp": "delta_v_V"}
 #: Issue 17's targets: the least trial-by-trial Spearman rho per metric ...
-SPEARMAN_TARGET = {"emd_s": 0.7, "ppm_s": 0.7, "settling_s": 0.7, "overshoot_first_peak_deg": 0.5,
+SPEARMAN_TARGET = {"emd_s": 0.7, "ppm_s": 0.7, "settling_held_s": 0.7, "overshoot_first_peak_deg": 0.5,
                    "delta_v_measured_vpp": 0.5}
 #: ... the largest |median_twin / median_source - 1| ...
 MEDIAN_TARGET = 0.2
@@ -71,6 +71,10 @@ BOOTSTRAP_LEVEL = 0.95
 #: Movement-onset thresholds of :func:`emd_onset_sensitivity`, degrees (the source defines none,
 #: souza2019-methods.md 5.2; the analysis' default is max(0.5 deg, 3 sigma of the baseline)).
 EMD_ONSET_GRID_DEG = (0.5, 1.0, 1.5, 2.0, 3.0)
+#: Readings of the source's settling time TA compared by :func:`settling_reading_sensitivity`:
+#: the held entry (the start of the first stay of ``settled_hold_s`` in the band, the reading
+#: the acceptance uses), the final entry (to the end of stimulation) and the first entry.
+SETTLING_READINGS = ("settling_held_s", "settling_s", "settling_first_entry_s")
 #: Readings of the source's voltage rise compared by :func:`delta_v_reading_sensitivity`.
 DELTA_V_READINGS = ("first_passage", "lowest_after_first_passage", "settled")
 
@@ -261,7 +265,7 @@ def metric_agreement(twin, source, *, resamples: int = BOOTSTRAP_RESAMPLES,
 
 
 def seed_agreement(metrics_by_seed: dict[int, dict[int, dict]],
-                   metrics=tuple(SOURCE_COLUMNS)) -> list[dict]:
+                   metrics=(*SOURCE_COLUMNS, "settling_s")) -> list[dict]:
     """How closely the twin follows itself between seeds: its retest reliability, per metric.
 
     A seed changes the instruments (the goniometer's noise, mount and slips, the electrodes' skin
@@ -277,7 +281,8 @@ def seed_agreement(metrics_by_seed: dict[int, dict[int, dict]],
     metrics_by_seed : dict
         Seed -> :func:`twin_metrics` of that seed's cohort (at least two seeds).
     metrics : sequence of str
-        The metrics to compare (default: those compared with the source).
+        The metrics to compare (default: those compared with the source, and the final-entry
+        settling beside the held one the source is compared on).
 
     Returns
     -------
@@ -311,7 +316,7 @@ def seed_agreement(metrics_by_seed: dict[int, dict[int, dict]],
 
 #: Metrics whose dependence on each controller setting, the other held, :func:`mechanism`
 #: compares (issue 17: "in the simulation first passage is driven by Tc, in the source by Kc").
-MECHANISM_METRICS = ("emd_s", "ppm_s", "settling_s")
+MECHANISM_METRICS = ("emd_s", "ppm_s", "settling_held_s")
 #: The controller settings of ``souza2019_tests.csv``, each measured given the other.
 MECHANISM_SETTINGS = ("Kc", "Tc")
 
@@ -563,6 +568,53 @@ def emd_onset_sensitivity(root, thresholds_deg=EMD_ONSET_GRID_DEG, *,
     return out
 
 
+def settling_reading_sensitivity(metrics: dict[int, dict], readings=SETTLING_READINGS, *,
+                                 resamples: int = BOOTSTRAP_RESAMPLES,
+                                 level: float = BOOTSTRAP_LEVEL) -> list[dict]:
+    """Agreement of the twin's settling with the source's TA under each reading of TA.
+
+    The source defines TA as the time "until the extension reaches 5 % of the target" and reads
+    it off plots (souza2019 methods note, section 5.2). It gives a TA for trials it says
+    oscillated late (tests 2, 3, 4 and 40: out of the band after stays of 7-16 s), so its TA is
+    the start of a stay in the band, not the final entry to the end of stimulation
+    (docs/simulation.md, "Which overshoot and settling"). The readings
+    (:data:`SETTLING_READINGS`) are truth.json metrics of the twin's trials.
+
+    Parameters
+    ----------
+    metrics : dict
+        :func:`twin_metrics` of one cohort.
+    readings : sequence of str
+        The twin's settling metrics to compare with the source's TA.
+    resamples, level : int, float
+        :func:`metric_agreement`'s bootstrap.
+
+    Returns
+    -------
+    list of dict
+        Per reading: ``reading``, ``median_twin_s``, ``median_source_s``, ``unsettled`` (source
+        tests with a TA where the twin's reading is undefined) and the :func:`metric_agreement`
+        fields.
+    """
+    unknown = sorted(set(readings) - set(SETTLING_READINGS))
+    if unknown:
+        raise ValueError(f"unknown settling readings {unknown}; known: {SETTLING_READINGS}")
+    src = _source_rows()
+    tests = sorted(src)
+    source = _source_values(src, tests, "settling_s")
+    out = []
+    for r in readings:
+        twin = np.array([math.nan if (v := metrics[i].get(r)) is None else float(v)
+                         for i in tests])
+        both = np.isfinite(twin) & np.isfinite(source)
+        out.append({"reading": r, "median_twin_s": float(np.median(twin[both])),
+                    "median_source_s": float(np.median(source[both])),
+                    "unsettled": [i for i, a, b in zip(tests, twin, source, strict=True)
+                                  if math.isfinite(b) and not math.isfinite(a)],
+                    **metric_agreement(twin, source, resamples=resamples, level=level)})
+    return out
+
+
 def _row_at(t_s: np.ndarray, t: float) -> int:
     """Index of the log row whose command is held at time ``t`` (the last row at or before it)."""
     return int(np.searchsorted(t_s, t, side="right")) - 1
@@ -583,8 +635,8 @@ def delta_v_reading_sensitivity(root, readings=DELTA_V_READINGS, *,
     * ``first_passage``: V(t_end) - V(t_PPM), the analysis' ``delta_v_measured_vpp``;
     * ``lowest_after_first_passage``: V(t_end) - min V over [t_PPM, t_end], the rise the
       voltage makes after the kick has fallen back;
-    * ``settled``: V(t_end) - V(t_TA), from the final entry into the settling band (trials that
-      settle only).
+    * ``settled``: V(t_end) - V(t_TA), from the held entry into the settling band, the source's
+      TA (trials that settle only).
 
     V is the recorded command (the controller log, Vpp) times the trial's quadriceps skin scale
     (truth.json), the electrode voltage without the scope's burst sampling; ``first_passage`` on
@@ -605,7 +657,7 @@ def delta_v_reading_sensitivity(root, readings=DELTA_V_READINGS, *,
     for test, (log, tr) in _closed_loop_logs(root).items():
         v = log.command_vpp * tr["scope"]["skin_scale_quadriceps"]
         on, off = tr["stim_on_s"], tr["stim_off_s"]
-        ppm, ta = tr["metrics"]["ppm_s"], tr["metrics"]["settling_s"]
+        ppm, ta = tr["metrics"]["ppm_s"], tr["metrics"]["settling_held_s"]
         last = int(np.searchsorted(log.t_s, off, side="left")) - 1
         for r in readings:
             if ppm is None or (r == "settled" and ta is None):
@@ -658,6 +710,9 @@ def main(argv=None) -> int:
     ap.add_argument("--delta-v-readings", action="store_true",
                     help="also the voltage rise's agreement under each reading of the source's "
                          "definition (delta_v_reading_sensitivity)")
+    ap.add_argument("--settling-readings", action="store_true",
+                    help="also the settling's agreement with the source's TA under each reading "
+                         "of it: held, final and first entry (settling_reading_sensitivity)")
     ap.add_argument("--mechanism", action="store_true",
                     help="also each metric's partial Spearman on Kc given Tc and on Tc given Kc, "
                          "twin beside source (mechanism)")
@@ -691,7 +746,8 @@ def main(argv=None) -> int:
     try:
         if args.root is not None:
             results.append(_measure(args.root, f"{args.root}", args.law, None, None, onset,
-                                    args.delta_v_readings, args.resamples, args.mechanism))
+                                    args.delta_v_readings, args.resamples, args.mechanism,
+                                    args.settling_readings))
         for seed in [] if args.root is not None else args.seeds:
             with tempfile.TemporaryDirectory() as root:
                 t0 = time.process_time()
@@ -706,7 +762,8 @@ def main(argv=None) -> int:
                         if candidate is None else f"{args.twin}")
                 results.append(_measure(root, f"{name}, law {law}, seed {seed}", law,
                                         seed, gen, onset, args.delta_v_readings,
-                                        args.resamples, args.mechanism))
+                                        args.resamples, args.mechanism,
+                                        args.settling_readings))
                 if args.retest:
                     by_seed[seed] = twin_metrics(root)
         if args.retest:
@@ -758,7 +815,7 @@ def _agreement_cells(r: dict) -> str:
 
 
 def _measure(root, title: str, law, seed, generation_s, onset, readings: bool,
-             resamples: int, mechanism_table: bool = False) -> dict:
+             resamples: int, mechanism_table: bool = False, settling_table: bool = False) -> dict:
     """Measure one cohort folder, print its tables, return its JSON-ready results."""
     res = twin_acceptance(root, seed=seed, law=law, generation_s=generation_s,
                           resamples=resamples)
@@ -787,6 +844,16 @@ def _measure(root, title: str, law, seed, generation_s, onset, readings: bool,
                   f"{_agreement_cells(r)} | {len(r['falling'])} |")
         print()
         out["delta_v_reading_sensitivity"] = rows
+    if settling_table:
+        rows = settling_reading_sensitivity(twin_metrics(root), resamples=resamples)
+        print("Settling under each reading of the source's TA (truth.json):\n")
+        print("| reading | median twin | median source | median difference | Spearman | "
+              "unsettled |\n|---|---|---|---|---|---|")
+        for r in rows:
+            print(f"| {r['reading']} | {r['median_twin_s']:.2f} s | {r['median_source_s']:.2f} s | "
+                  f"{_agreement_cells(r)} | {len(r['unsettled'])} |")
+        print()
+        out["settling_reading_sensitivity"] = rows
     if mechanism_table:
         rows = mechanism(twin_metrics(root), resamples=resamples)
         print("Each metric on one controller setting, the other held (partial Spearman over "

@@ -98,6 +98,7 @@ LATENCY_MEAN_S = 0.0175
 EMD_H_DEG = 0.6
 EMD_HOLD_S = MetricsParams.emd_hold_s  # the analysis default
 SETTLING_BAND = MetricsParams.settling_band
+SETTLED_HOLD_S = MetricsParams.settled_hold_s
 #: Residual scales of the loss: EMD s, log first passage, overshoot deg, log settling,
 #: voltage rise (V, plus a relative part), correlation factor. The voltage rise's scale was
 #: 2 V + 10 % until the seventh round: the search traded the rise away (median -61 % against the
@@ -170,10 +171,10 @@ PRIOR_SD = 1.5
 #: its 30 deg with 96 % of the torque its clip reaches (m_max 9.15 N m, span 286 Vpp).
 HOLD_SHARE_MAX = 0.7
 #: The source's metrics, in the pipeline's names (the source's UM is the first-peak overshoot,
-#: its TA the final entry into the band: docs/simulation.md, "Which overshoot and settling").
-METRICS = ("emd_s", "ppm_s", "overshoot_first_peak_deg", "settling_s", "delta_v_vpp")
+#: its TA the held entry into the band: docs/simulation.md, "Which overshoot and settling").
+METRICS = ("emd_s", "ppm_s", "overshoot_first_peak_deg", "settling_held_s", "delta_v_vpp")
 _SOURCE_COLUMNS = {"emd_s": "emd_s", "ppm_s": "ppm_s", "overshoot_first_peak_deg": "overshoot_deg",
-                   "settling_s": "settling_s", "delta_v_vpp": "delta_v_V"}
+                   "settling_held_s": "settling_s", "delta_v_vpp": "delta_v_V"}
 
 
 @dataclass(frozen=True)
@@ -590,8 +591,9 @@ def surrogate_metrics(angle: np.ndarray, out: np.ndarray, cols: dict) -> dict:
 
     Definitions of :func:`pipeline.analysis.metrics.response_metrics` on the row grid: EMD at
     EMD_H_DEG held EMD_HOLD_S, first passage, first-peak overshoot after it (FIRST_PEAK_DROP),
-    last entry into the 5 % band
-    (NaN when outside at the end of stimulation), and the measured rise of the electrode voltage
+    held entry into the 5 % band (the start of its first stay of SETTLED_HOLD_S; NaN when it never
+    stays that long) and the final entry, ``settling_s`` (NaN when outside at the end of
+    stimulation; not scored), and the measured rise of the electrode voltage
     (SKIN_MEAN times the output) from the row held at the first passage to the last stimulated row;
     also ``peak_deg``, the largest angle within stimulation, and ``stray_deg``, how far the angle
     strays beyond the settling band over the last SETTLE_TAIL_S of it (:func:`reach_shaping`).
@@ -628,27 +630,40 @@ def surrogate_metrics(angle: np.ndarray, out: np.ndarray, cols: dict) -> dict:
     peak = np.where(valid, angle, -np.inf).max(axis=0)
     tail = valid & (np.arange(n_rows)[:, None] >= (n_stim - round(SETTLE_TAIL_S / ts))[None, :])
     stray = np.where(tail, np.abs(angle - target[None, :]), 0.0).max(axis=0) - SETTLING_BAND * target
-    # settling: last entry into the band, if inside at the last stimulated row
+    # settling, held entry (the source's TA): the first row that starts SETTLED_HOLD_S of rows
+    # in the band (a run lasting to the end of stimulation counts only if that long, as in
+    # pipeline.analysis.metrics), with the entry interpolated from the row before
     half = SETTLING_BAND * target
     err = angle - target[None, :]
     inside = (np.abs(err) <= half[None, :]) & valid
     last = n_stim - 1
-    inside_end = inside[last, ci]
+    n_hold = max(int(math.ceil(SETTLED_HOLD_S / ts - 1e-9)), 1)
+    run = np.cumsum(inside, axis=0, dtype=np.int32)
+    window = run[n_hold - 1:] - np.r_[np.zeros((1, n), np.int32), run[:-n_hold]]
+    full = window >= n_hold  # rows [i, i + n_hold) all in the band
+    found = full.any(axis=0)
+    entry = np.argmax(full, axis=0)
+    e1 = err[entry, ci]
+    e0 = err[np.maximum(entry - 1, 0), ci]
+    edge = np.where(e0 > half, half, -half)
+    frac = np.clip((edge - e0) / np.where(e1 != e0, e1 - e0, 1.0), 0.0, 1.0)
+    settle = np.where(entry == 0, 0.0, t[np.maximum(entry - 1, 0)] + frac * ts)
+    settle = np.where(found, settle, np.nan)
+    # settling, final entry: the last entry into the band, if inside at the last stimulated row
     outside = ~inside & valid
     lo = np.where(outside.any(axis=0), n_rows - 1 - np.argmax(outside[::-1], axis=0), -1)
-    entry = lo + 1
-    e1 = err[np.minimum(entry, n_rows - 1), ci]
+    e1 = err[np.minimum(lo + 1, n_rows - 1), ci]
     e0 = err[np.maximum(lo, 0), ci]
     edge = np.where(e0 > half, half, -half)
     frac = np.clip((edge - e0) / np.where(e1 != e0, e1 - e0, 1.0), 0.0, 1.0)
-    settle = np.where(lo < 0, 0.0, t[np.maximum(lo, 0)] + frac * ts)
-    settle = np.where(inside_end, settle, np.nan)
+    final = np.where(lo < 0, 0.0, t[np.maximum(lo, 0)] + frac * ts)
+    final = np.where(inside[last, ci], final, np.nan)
     # measured voltage rise
     k_ppm = np.clip(np.floor(np.nan_to_num(ppm, nan=0.0) / ts + 1e-9).astype(np.int64), 0, n_rows - 1)
     dv = SKIN_MEAN * (out[last, ci] - out[k_ppm, ci])
     dv = np.where(np.isfinite(ppm), dv, np.nan)
-    return {"emd_s": emd, "ppm_s": ppm, "overshoot_first_peak_deg": over, "settling_s": settle,
-            "delta_v_vpp": dv, "peak_deg": peak, "stray_deg": stray}
+    return {"emd_s": emd, "ppm_s": ppm, "overshoot_first_peak_deg": over, "settling_held_s": settle,
+            "settling_s": final, "delta_v_vpp": dv, "peak_deg": peak, "stray_deg": stray}
 
 
 def _rho(z):
@@ -670,8 +685,8 @@ def trial_loss(sim: dict, src: dict) -> np.ndarray:
         / SCALES["ppm_log"],
         "overshoot_first_peak_deg": (sim["overshoot_first_peak_deg"]
                                      - src["overshoot_first_peak_deg"]) / SCALES["overshoot_deg"],
-        "settling_s": (np.log(np.maximum(sim["settling_s"], 0.3))
-                       - np.log(np.maximum(src["settling_s"], 0.3))) / SCALES["settling_log"],
+        "settling_held_s": (np.log(np.maximum(sim["settling_held_s"], 0.3))
+                       - np.log(np.maximum(src["settling_held_s"], 0.3))) / SCALES["settling_log"],
         "delta_v_vpp": (sim["delta_v_vpp"] - src["delta_v_vpp"])
         / (SCALES["dv_abs_v"] + SCALES["dv_rel"] * np.abs(src["delta_v_vpp"])),
     }
@@ -681,11 +696,11 @@ def trial_loss(sim: dict, src: dict) -> np.ndarray:
         total = total + np.where(known, np.where(np.isfinite(z), _rho(z), _rho(3.0)), 0.0)
     missed = np.isfinite(src["ppm_s"]) & ~np.isfinite(sim["ppm_s"])
     falls = (src["delta_v_vpp"] > 0) & np.isfinite(sim["delta_v_vpp"]) & ~(sim["delta_v_vpp"] > 0)
-    unsettled = (np.isfinite(src["settling_s"]) & np.isfinite(sim["ppm_s"])
-                 & ~np.isfinite(sim["settling_s"]))
+    unsettled = (np.isfinite(src["settling_held_s"]) & np.isfinite(sim["ppm_s"])
+                 & ~np.isfinite(sim["settling_held_s"]))
     return (total + np.where(missed, MISS_PENALTY, 0.0) + np.where(falls, FALL_PENALTY, 0.0)
             + np.where(unsettled, UNSETTLED_PENALTY, 0.0)
-            + loop_penalty(sim["loop_decay_per_s"], src["settling_s"]))
+            + loop_penalty(sim["loop_decay_per_s"], src["settling_held_s"]))
 
 
 def loop_penalty(decay_per_s, source_settling_s) -> np.ndarray:
@@ -724,7 +739,7 @@ def reach_shaping(sim: dict, src: dict, target_deg) -> np.ndarray:
     rise = np.where(src["delta_v_vpp"] > 0, RISE_SLOPE_PER_V * low, 0.0)
     stray = np.clip(SETTLE_SLOPE_PER_DEG * np.nan_to_num(sim["stray_deg"], nan=0.0), 0.0,
                     UNSETTLED_PENALTY)
-    settle = np.where(np.isfinite(src["settling_s"]), stray, 0.0)
+    settle = np.where(np.isfinite(src["settling_held_s"]), stray, 0.0)
     bent_back = np.where(sim["peak_deg"] > straight_knee_deg(), HYPEREXTENSION_PENALTY, 0.0)
     return reach + rise + settle + bent_back
 

@@ -442,12 +442,13 @@ def step_response(gain, tau_s, dead_time_s, kc, tc, law: str, ts_s: float, targe
 
 
 def overshoot_settling(angle_deg, target_deg, ts_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """First-peak overshoot (deg) and final entry into the settling band (s) of step responses.
+    """First-peak overshoot (deg) and held entry into the settling band (s) of step responses.
 
     The twin surrogate's definitions (:func:`pipeline.simulate.calibrate.surrogate_metrics`:
     the running maximum after the first passage until it falls FIRST_PEAK_DROP x target below
-    it; the interpolated last entry into the SETTLING_BAND band, NaN when outside at the last
-    row). A response that never reaches the setpoint has no first peak above it: overshoot 0.
+    it; the interpolated start of the first stay of SETTLED_HOLD_S in the SETTLING_BAND band,
+    NaN when it never stays that long: the source's TA). A response that never reaches the
+    setpoint has no first peak above it: overshoot 0.
 
     Parameters
     ----------
@@ -465,7 +466,7 @@ def overshoot_settling(angle_deg, target_deg, ts_s: float) -> tuple[np.ndarray, 
     with np.errstate(over="ignore", invalid="ignore"):  # diverged (unstable) responses
         m = surrogate_metrics(angle, np.zeros_like(angle), cols)
     over = np.where(np.isfinite(m["ppm_s"]), m["overshoot_first_peak_deg"], 0.0)
-    return over, m["settling_s"]
+    return over, m["settling_held_s"]
 
 
 def trial_violations(trial: SourceTrial, overshoot_deg, settling_s, decay_per_s) -> dict:
@@ -487,7 +488,7 @@ def trial_violations(trial: SourceTrial, overshoot_deg, settling_s, decay_per_s)
         undefined metric.
     """
     src = trial.source
-    ta, aem, um = src["settling_s"], src["emd_s"], src["overshoot_first_peak_deg"]
+    ta, aem, um = src["settling_held_s"], src["emd_s"], src["overshoot_first_peak_deg"]
     out = {}
     with np.errstate(divide="ignore", invalid="ignore"):
         if np.isfinite(ta):

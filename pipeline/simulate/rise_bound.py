@@ -6,10 +6,13 @@ set-point constant after the step, ``e = r - y`` and ``y(PPM) = r``:
 
     u(end) - u(PPM) = ki * integral_{PPM}^{end} e dt + kp * e(end)        (trapezoidal integral)
 
-(the set-point weight b drops out: it only acts on the step). A trial that the source calls
-settled at TA stays within the band, ``|e| <= band = SETTLING_BAND * target``, from
-``max(TA, PPM)`` to the end; between PPM and TA (where TA > PPM: an overshoot that leaves the
-band first) its error is at most ``undershoot_deg``, the depth below the target it may reach.
+(the set-point weight b drops out: it only acts on the step). A trial that stays settled from the
+source's TA on stays within the band, ``|e| <= band = SETTLING_BAND * target``, from
+``max(TA, PPM)`` to the end (the source's TA is the start of a stay in the band, which a late
+oscillation may end, docs/simulation.md "Which overshoot and settling"; the rows the bound rules
+out, tests 20-22, have no late oscillation in the source's notes); between PPM and TA (where
+TA > PPM: an overshoot that leaves the band first) its error is at most ``undershoot_deg``, the
+depth below the target it may reach.
 So its command can rise by at most
 
     rise_max = ki * (undershoot_deg * (max(TA, PPM) - PPM) + band * (end - max(TA, PPM)))
@@ -221,10 +224,10 @@ def rise_consistency(trials: list[SourceTrial] | None = None, laws=CONTROL_LAWS,
     for law in laws:
         for t in rows:
             s = t.source
-            if not (math.isfinite(s["settling_s"]) and math.isfinite(s["delta_v_vpp"])):
+            if not (math.isfinite(s["settling_held_s"]) and math.isfinite(s["delta_v_vpp"])):
                 continue
             under = _undershoot(t, undershoot, band)
-            args = (t.kc, t.tc, law, t.target_deg, s["ppm_s"], s["settling_s"], t.stim_s)
+            args = (t.kc, t.tc, law, t.target_deg, s["ppm_s"], s["settling_held_s"], t.stim_s)
             rise = s["delta_v_vpp"] / skin
             out.append(RiseCheck(t.test, law, rise,
                                  settled_rise_bound_vpp(*args, undershoot_deg=under, band=band),

@@ -33,7 +33,7 @@ from pipeline.analysis.cohort import (
     spearman,
 )
 
-SOURCE_METRICS = ("emd_s", "ppm_s", "overshoot_first_peak_deg", "settling_s",
+SOURCE_METRICS = ("emd_s", "ppm_s", "overshoot_first_peak_deg", "settling_held_s",
                   "delta_v_measured_vpp")
 
 # (metric, predictor, method): (estimate, ci_low, ci_high, p, p_holm); None = not checked.
@@ -53,9 +53,9 @@ EXPECTED = {
     ("ppm_s", "kc", "partial_within"): (-0.695971, None, None, 3e-06, 3.5e-05),
     ("ppm_s", "tc", "partial_within"): (-0.032994, None, None, 0.850755, 1.0),
     ("ppm_s", "tc", "spearman_within"): (0.554074, None, None, 0.000455, 0.003184),
-    ("settling_s", "tc", "mixedlm"): (1.976373, 1.178245, 2.774501, 1e-06, 1.2e-05),
-    ("settling_s", "kc", "spearman_within"): (-0.404521, None, None, 0.021652, 0.064956),
-    ("settling_s", "tc", "partial_within"): (0.449055, None, None, 0.011274, 0.10147),
+    ("settling_held_s", "tc", "mixedlm"): (1.976373, 1.178245, 2.774501, 1e-06, 1.2e-05),
+    ("settling_held_s", "kc", "spearman_within"): (-0.404521, None, None, 0.021652, 0.064956),
+    ("settling_held_s", "tc", "partial_within"): (0.449055, None, None, 0.011274, 0.10147),
     ("emd_s", "kc", "mixedlm"): (-0.303844, -0.549791, -0.057898, 0.015463, 0.092777),
     ("emd_s", "kc", "spearman_pooled"): (-0.408149, None, None, 0.004866, 0.03406),
     ("delta_v_measured_vpp", "kc", "spearman_within"): (0.529831, None, None, 0.001816,

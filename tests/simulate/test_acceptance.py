@@ -29,9 +29,15 @@ def _source():
 
 
 def _twin_equal_to(source):
-    """A twin whose every metric is the source's own value (None where the source has none)."""
-    return {i: {m: (None if r[c] == "" else float(r[c])) for m, c in SOURCE_COLUMNS.items()}
+    """A twin whose every metric is the source's own value (None where the source has none).
+
+    Its final-entry settling is its held one (a twin that never leaves the band again).
+    """
+    twin = {i: {m: (None if r[c] == "" else float(r[c])) for m, c in SOURCE_COLUMNS.items()}
             for i, r in source.items()}
+    for m in twin.values():
+        m["settling_s"] = m["settling_first_entry_s"] = m["settling_held_s"]
+    return twin
 
 
 def test_agreement_is_scipy_spearman_and_the_median_ratio():
@@ -189,7 +195,8 @@ def test_seed_agreement_is_scipy_spearman_between_every_two_seeds():
                      for m, v in base[t].items()} for t in tests} for s in (0, 1, 2)}
     noisy[2][tests[0]]["emd_s"] = None  # undefined in one seed: that pair skips the trial
     rows = {r["metric"]: r for r in seed_agreement(noisy)}
-    assert set(rows) == set(SOURCE_COLUMNS) and all(r["pairs"] == 3 for r in rows.values())
+    assert set(rows) == {*SOURCE_COLUMNS, "settling_s"} and all(r["pairs"] == 3
+                                                                for r in rows.values())
 
     def pair(a, b, m):
         x = np.array([noisy[a][t][m] for t in tests], float)
@@ -206,6 +213,30 @@ def test_seed_agreement_is_scipy_spearman_between_every_two_seeds():
     assert all(r["rho_min"] == pytest.approx(1.0) and r["median_abs_diff"] == 0 for r in same)
     with pytest.raises(ValueError, match="at least 2 seeds"):
         seed_agreement({0: base})
+
+
+def test_settling_readings_score_each_against_the_sources_ta():
+    from pipeline.simulate.acceptance import SETTLING_READINGS, settling_reading_sensitivity
+
+    src = _source()
+    twin = _twin_equal_to(src)
+    ta = {i: float(r["settling_s"]) for i, r in src.items() if r["settling_s"] != ""}
+    late = sorted(ta)[:5]
+    for i in late:  # a late exit: no final entry; the first entry 1 s before the held one
+        twin[i]["settling_s"] = None
+    for i in ta:
+        twin[i]["settling_first_entry_s"] = max(ta[i] - 1.0, 0.0)
+    rows = {r["reading"]: r for r in settling_reading_sensitivity(twin, resamples=50)}
+    assert list(rows) == list(SETTLING_READINGS)
+    held, final = rows["settling_held_s"], rows["settling_s"]
+    assert held["rho"] == pytest.approx(1.0) and held["median_rel"] == 0 and held["unsettled"] == []
+    assert held["n"] == len(ta) == 42
+    assert final["unsettled"] == late and final["n"] == len(ta) - len(late)
+    first = rows["settling_first_entry_s"]
+    vals = np.array(sorted(ta.values()))
+    assert first["median_twin_s"] == pytest.approx(np.median(np.maximum(vals - 1.0, 0.0)))
+    with pytest.raises(ValueError, match="unknown settling readings"):
+        settling_reading_sensitivity(twin, ["settling_last_s"])
 
 
 def test_retest_needs_two_written_seeds():
@@ -259,7 +290,7 @@ def test_retest_measures_every_written_seed(monkeypatch, tmp_path, capsys):
     assert acceptance.main(["--seeds", "4", "7", "--retest", "--json", str(out)]) == 0
     assert len(seen) == 2
     (agreement,) = [r["seed_agreement"] for r in json.loads(out.read_text()) if "seed_agreement" in r]
-    assert [r["metric"] for r in agreement] == list(SOURCE_COLUMNS)
+    assert [r["metric"] for r in agreement] == [*SOURCE_COLUMNS, "settling_s"]
     assert all(r["pairs"] == 1 and 0.5 < r["rho_min"] <= 1 for r in agreement)
     printed = capsys.readouterr().out
     assert "The twin against itself, seeds 4 7" in printed
@@ -298,7 +329,7 @@ def test_mechanism_of_the_source_is_the_issues_first_passage_on_kc():
     assert round(by["ppm_s", "Tc"]["source"], 2) == 0.35
     # a twin equal to the source has the source's figures, on the trials either defines
     assert all(r["twin"] == r["source"] and r["n_twin"] == r["n_source"] for r in rows)
-    assert by["settling_s", "Kc"]["n_source"] == 42 and by["ppm_s", "Kc"]["n_source"] == 46
+    assert by["settling_held_s", "Kc"]["n_source"] == 42 and by["ppm_s", "Kc"]["n_source"] == 46
     lo, hi = by["ppm_s", "Kc"]["source_ci"]
     assert lo < -0.65 < hi < 0
     # a twin whose first passage is Tc itself shows the other mechanism: all of it Tc's, and

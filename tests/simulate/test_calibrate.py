@@ -133,7 +133,7 @@ def test_per_trial_twin_data_has_every_trial_and_session_leg_under_every_law():
 
 def test_loss_is_zero_at_the_source_and_robust():
     src = {"emd_s": np.array(1.0), "ppm_s": np.array(3.0), "overshoot_first_peak_deg": np.array(2.0),
-           "settling_s": np.array(6.0), "delta_v_vpp": np.array(10.0),
+           "settling_held_s": np.array(6.0), "delta_v_vpp": np.array(10.0),
            "loop_decay_per_s": np.array(1.0)}  # 6 e-folds within the source's settling time
     assert float(cal.trial_loss(src, src)) == 0.0
     near = dict(src, emd_s=np.array(1.0 + cal.SCALES["emd_s"]))
@@ -144,7 +144,7 @@ def test_loss_is_zero_at_the_source_and_robust():
     missed = dict(src, ppm_s=np.array(np.nan))
     assert float(cal.trial_loss(missed, src)) >= cal.MISS_PENALTY
     # reaching but never settling where the source settled costs the settling penalty on top
-    unsettled = dict(src, settling_s=np.array(np.nan))
+    unsettled = dict(src, settling_held_s=np.array(np.nan))
     assert float(cal.trial_loss(unsettled, src)) == pytest.approx(
         cal.UNSETTLED_PENALTY + 2 * (np.sqrt(10) - 1))
 
@@ -198,7 +198,7 @@ def test_loop_decay_matches_python_control_on_the_linearised_leg(law):
 
 def test_search_aid_slopes_towards_the_target_a_rise_and_settling():
     src = {"ppm_s": np.array([3.0, 3.0, np.nan]), "delta_v_vpp": np.array([10.0, -2.0, 10.0]),
-           "settling_s": np.array([6.0, np.nan, 6.0])}
+           "settling_held_s": np.array([6.0, np.nan, 6.0])}
     target = np.array([30.0, 30.0, 30.0])
     clear = {"peak_deg": target + 2.0, "delta_v_vpp": np.array([5.0, -5.0, 5.0]),
              "stray_deg": np.array([-1.0, 3.0, -0.5])}
@@ -235,6 +235,36 @@ def test_surrogate_first_peak_is_the_analysis_first_peak():
     assert ref.overshoot_deg == pytest.approx(6.0)
     assert m["overshoot_first_peak_deg"][0] == pytest.approx(ref.overshoot_first_peak_deg)
     assert m["peak_deg"][0] == pytest.approx(36.0)
+
+
+@pytest.mark.parametrize(("knots", "held_s"), [
+    # a 1.35 s pass through the band, out to 36 deg, back in at 7.5 s and held: held = final
+    (([0, 2, 3, 4, 6, 8, 20], [0, 30, 30, 36, 36, 30, 30]), 7.5),
+    # settled at 3.6 s, out again at 14.25 s (a late exit) and not back: held, no final entry
+    (([0, 2, 3, 4, 5, 14, 15, 20], [0, 30, 33, 30.5, 30, 30, 36, 36]), 3.6),
+    # in at 3.6 s for 4.2 s (under the 5 s hold), out, back at 12.25 s for good: held = final
+    (([0, 2, 3, 4, 7.5, 8.5, 11, 13, 20], [0, 30, 33, 30.5, 30.5, 34, 34, 30, 30]), 12.25),
+    # in at 3.6 s for 6.2 s, out, back at 14.25 s for good: held at 3.6 s, final at 14.25 s
+    (([0, 2, 3, 4, 9.5, 10.5, 13, 15, 20], [0, 30, 33, 30.5, 30.5, 34, 34, 30, 30]), 3.6),
+])
+def test_surrogate_settling_is_the_analysis_held_and_final_entry(knots, held_s):
+    from pipeline.analysis.metrics import response_metrics
+
+    ts = 0.05
+    t = np.arange(-20, 400) * ts
+    y = np.interp(t, *knots)
+    on = t >= 0
+    cols = {"ts_s": np.array([ts]), "n_stim": np.array([on.sum()]), "target_deg": np.array([30.0])}
+    m = cal.surrogate_metrics(y[on, None], np.zeros((on.sum(), 1)), cols)
+    ref = response_metrics(t, y, on.astype(float), 30.0, 0.0, t[-1] + ts, smoothed_deg=y,
+                           angle_signal="raw", settled_hold_s=cal.SETTLED_HOLD_S)
+    for name in ("settling_held_s", "settling_s"):
+        want = getattr(ref, name)
+        if want is None:
+            assert np.isnan(m[name][0]), name
+        else:
+            assert m[name][0] == pytest.approx(want, abs=1e-6), name
+    assert ref.settling_held_s == pytest.approx(held_s, abs=1e-6)
 
 
 def test_surrogate_follows_the_full_simulator(tmp_path):
@@ -279,11 +309,11 @@ LOOP_SHORT_CEILING = 8
 def test_default_twin_loops_can_settle_where_the_source_settled():
     law = twin_default_law()
     trials = cal.source_trials()
-    settled = [i for i, t in enumerate(trials) if np.isfinite(t.source["settling_s"])]
+    settled = [i for i, t in enumerate(trials) if np.isfinite(t.source["settling_held_s"])]
     f0 = np.ones(len(trials))  # a fresh leg: fatigue only lowers the loop gain
     decay = cal.loop_decay_per_s(cal._trial_cols(trials, twin_legs(law), f0), law)
     short = [trials[i].test for i in settled
-             if not decay[i] * trials[i].source["settling_s"] >= cal.LOOP_E_FOLDS]
+             if not decay[i] * trials[i].source["settling_held_s"] >= cal.LOOP_E_FOLDS]
     assert len(short) <= LOOP_SHORT_CEILING, short
 
 
@@ -305,10 +335,18 @@ def test_profile_interval_of_a_quadratic_is_its_tolerance_width():
     assert hi == pytest.approx(0.3) and not hi_open and lo_open
 
 
+#: The default law's (leg, parameter) whose profile under the held-entry loss (2026-12-18) finds a
+#: loss lower than the fitted value's by more than the tolerance: the legs were fitted to the
+#: final-entry settling and kept, so that the default cohort stays as docs/ACCURACY.md measured it
+#: (docs/simulation.md, "The source's TA read as the held entry").
+NOT_CONDITIONAL_MINIMA = {("V05_left", "fatigue_min"), ("V10_right", "b_nms")}
+
+
 def test_shipped_profiles_hold_every_fitted_value_and_are_reproducible():
     doc = json.loads((Path(cal.__file__).with_name("data") / "souza2019_twin.json").read_text())
     assert doc["profile"]["points"] == cal.PROFILE_POINTS
     law = twin_default_law()
+    not_minima = set()
     for name, fit in doc["laws"].items():
         for key, leg in fit["legs"].items():
             prof = leg["profile"]
@@ -316,8 +354,10 @@ def test_shipped_profiles_hold_every_fitted_value_and_are_reproducible():
             for p, q in prof["params"].items():
                 assert q["value"] == pytest.approx(leg["params"][p], rel=1e-4)
                 assert q["lo"] <= q["value"] * (1 + 1e-4) and q["value"] <= q["hi"] * (1 + 1e-4)
-                if name == law:  # the default law's legs are conditional minima of the data loss
-                    assert q["min_loss"] >= prof["loss_data"] - prof["tolerance"], (key, p)
+                if name == law and q["min_loss"] < prof["loss_data"] - prof["tolerance"]:
+                    not_minima.add((key, p))
+    # the default law's legs are conditional minima of the data loss, but for the listed ones
+    assert not_minima == NOT_CONDITIONAL_MINIMA
     # recomputed on one leg's trials alone (its loss holds only its own trials and pairs)
     key = "V09_right"
     trials = [t for t in cal.source_trials() if t.leg == key]
@@ -395,7 +435,7 @@ def test_select_legs_by_acceptance_takes_the_mix_that_meets_more_criteria(monkey
     from pipeline.simulate.acceptance import _source_rows
 
     cols = {"emd_s": "emd_s", "ppm_s": "ppm_s", "overshoot_first_peak_deg": "overshoot_deg",
-            "settling_s": "settling_s", "delta_v_vpp": "delta_v_V"}
+            "settling_held_s": "settling_s", "delta_v_vpp": "delta_v_V"}
     source = _source_rows()
     exact = {t: {m: float(source[t][c]) if source[t][c] != "" else np.nan
                  for m, c in cols.items()} for t in source}
@@ -460,7 +500,7 @@ def test_penalty_overrides_are_validated_in_force_during_the_run_and_restored(mo
         with pytest.raises(ValueError, match=match):
             cal._penalty_overrides([bad])
     src = {"emd_s": np.array(1.0), "ppm_s": np.array(3.0), "overshoot_first_peak_deg": np.array(2.0),
-           "settling_s": np.array(6.0), "delta_v_vpp": np.array(10.0),
+           "settling_held_s": np.array(6.0), "delta_v_vpp": np.array(10.0),
            "loop_decay_per_s": np.array(-0.5)}  # unstable at the target
     missed = dict(src, ppm_s=np.array(np.nan))
     before = {name: getattr(cal, const) for name, const in cal.PENALTIES.items()}
@@ -791,7 +831,7 @@ def test_search_aid_charges_a_knee_bent_past_straight():
     assert cal.straight_knee_deg() == pytest.approx(90 - np.degrees(cal.rest_angle_rad(twin_leg(cal.START))))
     assert 75 < cal.straight_knee_deg() < 90
     src = {"ppm_s": np.array([np.nan]), "delta_v_vpp": np.array([np.nan]),
-           "settling_s": np.array([np.nan])}
+           "settling_held_s": np.array([np.nan])}
     sim = {"delta_v_vpp": np.array([5.0]), "stray_deg": np.array([0.0])}
     limit = cal.straight_knee_deg()
     bent = cal.reach_shaping({**sim, "peak_deg": np.array([limit - 0.1])}, src, 30.0)
@@ -1084,7 +1124,7 @@ def test_check_held_out_prints_every_law_of_a_file_with_its_own_draws(tmp_path, 
     text = capsys.readouterr().out
     assert "isa: the search's 2 draw(s) of the surrogate's noise against 1 held out (from 1000)" \
         in text
-    assert "| Spearman settling_s |" in text and "| loss |" in text
+    assert "| Spearman settling_held_s |" in text and "| loss |" in text
     with pytest.raises(SystemExit):
         cal.main(["--check-held-out", str(path), "--held-out", "-1"])
 

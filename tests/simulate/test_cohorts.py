@@ -156,7 +156,7 @@ def test_truth_metrics_are_the_pipeline_metrics_of_the_noise_free_angle(example_
         m = t["metrics"]
         assert m["emd_s"] is not None and 0 < m["emd_s"] < m["ppm_s"]
         assert m["overshoot_deg"] >= m["overshoot_first_peak_deg"] >= 0
-        assert m["settling_first_entry_s"] <= m["settling_s"]
+        assert m["settling_first_entry_s"] <= m["settling_held_s"] <= m["settling_s"]
     assert truth["noise"]["quantisation_step_deg"] == pytest.approx(270 / 1024)
 
 
@@ -213,33 +213,35 @@ def twin(request, tmp_path_factory, souza_root):
 # and why the targets it misses are missed). The targets the twin does not reach are
 # xfail(strict): reaching one turns the test red until the target is promoted; the floors guard
 # what it reaches against regressions.
-METRICS = ("emd_s", "ppm_s", "overshoot_first_peak_deg", "settling_s", "delta_v_measured_vpp")
-# The per-trial twin (souza2019-trials, measured 2026-12-18 with the headroom at the clip:
-# 13 / 13 of 14 on seeds 0 / 1): floors under its figures, the criterion it misses (settling's
-# ranks on both seeds).
-TRIALS_SPEARMAN_FLOOR = {"emd_s": 0.75, "ppm_s": 0.85, "settling_s": 0.4,
-                         "overshoot_first_peak_deg": 0.8, "delta_v_measured_vpp": 0.75}
-TRIALS_MEDIAN_FLOOR = {"emd_s": 0.2, "ppm_s": 0.1, "settling_s": 0.2,
-                       "overshoot_first_peak_deg": 0.15, "delta_v_measured_vpp": 0.25}
-TRIALS_UNMET = {("souza2019-trials", 0): {("settling_s", "spearman")},
-                ("souza2019-trials", 1): {("settling_s", "spearman")}}
+METRICS = ("emd_s", "ppm_s", "overshoot_first_peak_deg", "settling_held_s", "delta_v_measured_vpp")
+# The per-trial twin (souza2019-trials, refitted 2026-12-18 to the held-entry settling: 13 / 11 of
+# 14 on seeds 0 / 1): floors under its figures, the criteria it misses (settling's ranks on both
+# seeds; on seed 1 the voltage rise's median, -21 %, and test 41's rise).
+TRIALS_SPEARMAN_FLOOR = {"emd_s": 0.75, "ppm_s": 0.85, "settling_held_s": 0.5,
+                         "overshoot_first_peak_deg": 0.75, "delta_v_measured_vpp": 0.75}
+TRIALS_MEDIAN_FLOOR = {"emd_s": 0.2, "ppm_s": 0.1, "settling_held_s": 0.2,
+                       "overshoot_first_peak_deg": 0.2, "delta_v_measured_vpp": 0.25}
+TRIALS_UNMET = {("souza2019-trials", 0): {("settling_held_s", "spearman")},
+                ("souza2019-trials", 1): {("settling_held_s", "spearman"),
+                                          ("delta_v_measured_vpp", "median")}}
 TRIALS_MISSED_FLOOR = {("souza2019-trials", 0): 0, ("souza2019-trials", 1): 0}
-TRIALS_FALLING_FLOOR = {("souza2019-trials", 0): 0, ("souza2019-trials", 1): 0}
+TRIALS_FALLING_FLOOR = {("souza2019-trials", 0): 0, ("souza2019-trials", 1): 1}
 TRIALS_MET = {("souza2019-trials", 0): {"missed": True, "falling": True, "correlation": True},
-              ("souza2019-trials", 1): {"missed": True, "falling": True, "correlation": True}}
+              ("souza2019-trials", 1): {"missed": True, "falling": False, "correlation": True}}
 # The floors sit under the seventh-round twin's figures (docs/simulation.md, "The seventh round")
 # and under the per-trial twin's ("A leg per trial").
 SPEARMAN_FLOOR = {
-    "souza2019": {"emd_s": 0.65, "ppm_s": 0.5, "settling_s": 0.6,
+    "souza2019": {"emd_s": 0.65, "ppm_s": 0.5, "settling_held_s": 0.6,
                   "overshoot_first_peak_deg": 0.4, "delta_v_measured_vpp": 0.45},
     "souza2019-trials": TRIALS_SPEARMAN_FLOOR}
 MEDIAN_FLOOR = {
-    "souza2019": {"emd_s": 0.4, "ppm_s": 0.1, "settling_s": 0.2,
+    "souza2019": {"emd_s": 0.4, "ppm_s": 0.1, "settling_held_s": 0.35,
                   "overshoot_first_peak_deg": 0.45, "delta_v_measured_vpp": 0.45},
     "souza2019-trials": TRIALS_MEDIAN_FLOOR}
 #: (metric, criterion) pairs of the issue the twin does not meet, per twin and seed.
 _UNMET_BOTH = {("ppm_s", "spearman"), ("emd_s", "median"), ("overshoot_first_peak_deg", "spearman"),
-               ("delta_v_measured_vpp", "median")}
+               ("delta_v_measured_vpp", "median"), ("settling_held_s", "spearman"),
+               ("settling_held_s", "median")}
 UNMET = {("souza2019", 0): _UNMET_BOTH,
          ("souza2019", 1): _UNMET_BOTH | {("overshoot_first_peak_deg", "median")}, **TRIALS_UNMET}
 
@@ -414,7 +416,7 @@ def test_souza2019_settling_grows_with_tc(souza_root):
     src, sim = _cohort(souza_root)
     tests = sorted(sim)
     tc = np.array([float(src[i]["Tc"]) for i in tests])
-    y = np.array([math.nan if (v := sim[i]["settling_s"]) is None else v for i in tests])
+    y = np.array([math.nan if (v := sim[i]["settling_held_s"]) is None else v for i in tests])
     ok = np.isfinite(y)
     assert spearmanr(tc[ok], y[ok])[0] > 0.2  # the source's trend (souza2019-methods.md 6.1)
 

@@ -48,7 +48,7 @@ def test_the_law_telescopes_to_its_integral_and_end_error(law):
 def test_no_settled_loop_rises_beyond_its_bound(law):
     cols, angle, out, m = _loops(law, n=96)
     ts, last = 0.05, 599
-    ppm, settle = m["ppm_s"], m["settling_s"]
+    ppm, settle = m["ppm_s"], m["settling_s"]  # settled to the end: the final entry
     ok = np.isfinite(ppm) & np.isfinite(settle) & (ppm > 0.5)
     assert ok.sum() >= 20
     k_ppm = np.floor(np.nan_to_num(ppm) / ts + 1e-9).astype(int)
