@@ -630,25 +630,12 @@ def surrogate_metrics(angle: np.ndarray, out: np.ndarray, cols: dict) -> dict:
     peak = np.where(valid, angle, -np.inf).max(axis=0)
     tail = valid & (np.arange(n_rows)[:, None] >= (n_stim - round(SETTLE_TAIL_S / ts))[None, :])
     stray = np.where(tail, np.abs(angle - target[None, :]), 0.0).max(axis=0) - SETTLING_BAND * target
-    # settling, held entry (the source's TA): the first row that starts SETTLED_HOLD_S of rows
-    # in the band (a run lasting to the end of stimulation counts only if that long, as in
-    # pipeline.analysis.metrics), with the entry interpolated from the row before
+    # settling, held entry (the source's TA)
     half = SETTLING_BAND * target
     err = angle - target[None, :]
     inside = (np.abs(err) <= half[None, :]) & valid
     last = n_stim - 1
-    n_hold = max(int(math.ceil(SETTLED_HOLD_S / ts - 1e-9)), 1)
-    run = np.cumsum(inside, axis=0, dtype=np.int32)
-    window = run[n_hold - 1:] - np.r_[np.zeros((1, n), np.int32), run[:-n_hold]]
-    full = window >= n_hold  # rows [i, i + n_hold) all in the band
-    found = full.any(axis=0)
-    entry = np.argmax(full, axis=0)
-    e1 = err[entry, ci]
-    e0 = err[np.maximum(entry - 1, 0), ci]
-    edge = np.where(e0 > half, half, -half)
-    frac = np.clip((edge - e0) / np.where(e1 != e0, e1 - e0, 1.0), 0.0, 1.0)
-    settle = np.where(entry == 0, 0.0, t[np.maximum(entry - 1, 0)] + frac * ts)
-    settle = np.where(found, settle, np.nan)
+    settle = _held_entry(t, ts, err, inside, half, n_stim)
     # settling, final entry: the last entry into the band, if inside at the last stimulated row
     outside = ~inside & valid
     lo = np.where(outside.any(axis=0), n_rows - 1 - np.argmax(outside[::-1], axis=0), -1)
@@ -664,6 +651,37 @@ def surrogate_metrics(angle: np.ndarray, out: np.ndarray, cols: dict) -> dict:
     dv = np.where(np.isfinite(ppm), dv, np.nan)
     return {"emd_s": emd, "ppm_s": ppm, "overshoot_first_peak_deg": over, "settling_held_s": settle,
             "settling_s": final, "delta_v_vpp": dv, "peak_deg": peak, "stray_deg": stray}
+
+
+def _held_entry(t, ts, err, inside, half, n_stim) -> np.ndarray:
+    """Start of each column's first stay in the band lasting SETTLED_HOLD_S, s (NaN: none).
+
+    :func:`pipeline.analysis.metrics.response_metrics`' ``settling_held_s`` on the row grid: a
+    stay runs from its interpolated entry to its interpolated exit, or to the last stimulated row
+    where it lasts to the end of stimulation, and counts if that is at least SETTLED_HOLD_S (a
+    count of rows in the band would admit a stay up to one row shorter). ``inside`` is False
+    from each column's ``n_stim`` on.
+    """
+    n_rows, n = inside.shape
+    before = np.zeros_like(inside)
+    before[1:] = inside[:-1]
+    after = np.zeros_like(inside)
+    after[:-1] = inside[1:]
+    # the runs of in-band rows, column by column in row order: first and last rows pair up
+    col, s = np.nonzero((inside & ~before).T)
+    _, e = np.nonzero((inside & ~after).T)
+    h = half[col]
+    e0, e1 = err[np.maximum(s - 1, 0), col], err[s, col]
+    frac = np.clip((np.where(e0 > h, h, -h) - e0) / np.where(e1 != e0, e1 - e0, 1.0), 0.0, 1.0)
+    t_in = np.where(s == 0, t[0], t[np.maximum(s - 1, 0)] + frac * ts)
+    x0, x1 = err[e, col], err[np.minimum(e + 1, n_rows - 1), col]
+    frac = np.clip((np.where(x1 > h, h, -h) - x0) / np.where(x1 != x0, x1 - x0, 1.0), 0.0, 1.0)
+    t_out = np.where(e >= n_stim[col] - 1, t[e], t[e] + frac * ts)
+    held = t_out - t_in >= SETTLED_HOLD_S - 1e-9
+    settle = np.full(n, np.nan)
+    first_col, first = np.unique(col[held], return_index=True)
+    settle[first_col] = t_in[held][first]
+    return settle
 
 
 def _rho(z):

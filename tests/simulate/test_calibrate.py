@@ -267,6 +267,47 @@ def test_surrogate_settling_is_the_analysis_held_and_final_entry(knots, held_s):
     assert ref.settling_held_s == pytest.approx(held_s, abs=1e-6)
 
 
+
+def test_surrogate_held_entry_times_the_stay_as_the_analysis_does():
+    # One call, columns of different n_stim (rows n_stim.. are after the stimulation), ts 0.05 s;
+    # knots in rows. Entry between rows 59 and 60, 28 -> 29 deg: 2.975 s.
+    from pipeline.analysis.metrics import response_metrics
+
+    ts, n_rows = 0.05, 400
+    rows = np.arange(n_rows)
+    up = ([0, 59, 60, 65], [0, 28.0, 29.0, 30.0])
+    cases = [  # (knot rows, knot degrees, n_stim, held entry, final entry; None: undefined)
+        # a stay of exactly the 5 s hold: out between rows 159 and 160 (31 -> 32 deg) at 7.975 s
+        ([*up[0], 159, 160, 170], [*up[1], 31.0, 32.0, 34.0], 400, 2.975, None),
+        # 4.995 s (in at 2.96 s, out at 7.955 s): short of the hold, though 100 rows are in band
+        ([0, 59, 60, 65, 159, 160, 170], [0, 28.3, 29.3, 30, 31.4, 32.4, 34], 400, None, None),
+        # in to the last stimulated row: 4.975 s to row 159 (not held), 5.025 s to row 160
+        ([*up[0], 399], [*up[1], 30.0], 160, None, 2.975),
+        ([*up[0], 399], [*up[1], 30.0], 161, 2.975, 2.975),
+        # in the band from row 0: 99 rows (4.95 s) to the end, then 100
+        ([0, 399], [30.0, 30.0], 100, None, 0.0),
+        ([0, 399], [30.0, 30.0], 101, 0.0, 0.0),
+        # never enters
+        ([0, 399], [20.0, 20.0], 300, None, None),
+    ]
+    angle = np.stack([np.interp(rows, k, v) for k, v, *_ in cases], axis=1)
+    n_stim = np.array([c[2] for c in cases])
+    cols = {"ts_s": np.full(len(cases), ts), "n_stim": n_stim,
+            "target_deg": np.full(len(cases), 30.0)}
+    m = cal.surrogate_metrics(angle, np.zeros_like(angle), cols)
+    for j, (*_, n, held, final) in enumerate(cases):
+        t = np.arange(-20, n) * ts
+        y = np.r_[np.zeros(20), angle[:n, j]]
+        ref = response_metrics(t, y, (t >= 0).astype(float), 30.0, 0.0, t[-1] + ts,
+                               smoothed_deg=y, angle_signal="raw",
+                               settled_hold_s=cal.SETTLED_HOLD_S)
+        for name, want in (("settling_held_s", held), ("settling_s", final)):
+            assert getattr(ref, name) == (None if want is None else pytest.approx(want, abs=1e-9))
+            if want is None:
+                assert np.isnan(m[name][j]), (j, name)
+            else:
+                assert m[name][j] == pytest.approx(want, abs=1e-9), (j, name)
+
 def test_surrogate_follows_the_full_simulator(tmp_path):
     # The optimiser's cheap surrogate (12.5 ms steps, mean skin scale and latency, fixed force
     # and goniometer realisations) against the real simulator's truth.json on one session.
