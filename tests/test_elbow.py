@@ -29,7 +29,8 @@ DELAY_BOUNDS_S = [0.0, 6.0]
 # Pipeline (noisy log, smoothed) vs truth (noise-free angle, same definitions): per metric.
 TOLERANCE = {"emd_s": 0.25, "ppm_s": 0.5, "overshoot_deg": 0.5, "settling_s": 1.5,
              "delta_v_vpp": 3.0, "rise_time_s": 0.5, "steady_error_deg": 0.5,
-             "overshoot_first_peak_deg": 0.5, "settling_first_entry_s": 1.5}
+             "overshoot_first_peak_deg": 0.5, "settling_first_entry_s": 1.5,
+             "settling_held_s": 1.5}
 KNEE_WORDS = re.compile(r"knee|quadri|hamstring|\bleg\b|\bq\+i\b", re.IGNORECASE)
 
 
