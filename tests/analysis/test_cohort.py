@@ -22,6 +22,7 @@ import pandas as pd
 import pytest
 
 from pipeline.analysis.cohort import (
+    DEFAULT_METRICS,
     GROUP_COLUMNS,
     TREND_COLUMNS,
     cohort_trends,
@@ -35,6 +36,14 @@ from pipeline.analysis.cohort import (
 
 SOURCE_METRICS = ("emd_s", "ppm_s", "overshoot_first_peak_deg", "settling_held_s",
                   "delta_v_measured_vpp")
+
+
+def test_default_metrics_are_the_sources_columns_and_the_commanded_voltage_rise():
+    # The cohort statistics compare with the source's table in its own readings (TA the held
+    # entry): every one of its metric columns is a default; the commanded rise is the other.
+    src = souza2019_trials()
+    assert [m for m in DEFAULT_METRICS if m not in src.columns] == ["delta_v_vpp"]
+    assert set(SOURCE_METRICS) < set(DEFAULT_METRICS)
 
 # (metric, predictor, method): (estimate, ci_low, ci_high, p, p_holm); None = not checked.
 EXPECTED = {

@@ -235,8 +235,58 @@ def test_settling_readings_score_each_against_the_sources_ta():
     first = rows["settling_first_entry_s"]
     vals = np.array(sorted(ta.values()))
     assert first["median_twin_s"] == pytest.approx(np.median(np.maximum(vals - 1.0, 0.0)))
+    # only the readings asked for, in their order
+    (one,) = settling_reading_sensitivity(twin, ["settling_s"], resamples=50)
+    assert one["reading"] == "settling_s" and one["n"] == final["n"]
+    assert one["unsettled"] == late and one["rho"] == pytest.approx(final["rho"])
     with pytest.raises(ValueError, match="unknown settling readings"):
         settling_reading_sensitivity(twin, ["settling_last_s"])
+
+
+def test_settling_readings_table_is_printed_and_written(monkeypatch, tmp_path, capsys):
+    from pipeline.simulate import acceptance
+
+    monkeypatch.setattr(acceptance, "twin_metrics", lambda _root: _twin_equal_to(_source()))
+    monkeypatch.setattr(acceptance, "twin_acceptance", lambda *_a, **_k: TwinAcceptance(()))
+    out = tmp_path / "s.json"
+    assert acceptance.main(["--root", str(tmp_path), "--settling-readings", "--resamples", "50",
+                            "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "Settling under each reading of the source's TA" in printed
+    assert "| settling_held_s | " in printed
+    rows = json.loads(out.read_text())[0]["settling_reading_sensitivity"]
+    assert [r["reading"] for r in rows] == ["settling_held_s", "settling_s",
+                                            "settling_first_entry_s"]
+    assert all(r["n"] == 42 and r["rho"] == pytest.approx(1.0) for r in rows)
+
+
+def test_voltage_rise_settled_reading_starts_at_the_held_entry(monkeypatch, tmp_path):
+    # Every source test with a command rising 2 Vpp/s (skin scale 1.5) on 0.05 s rows, stimulated
+    # from 1 s to 31.01 s (last row 31 s), first passage 3.02 s; the twin's held entry at 5.02-11.02
+    # s, its final entry later or none (a late exit): the settled reading is V(31 s) minus V on
+    # the row held at the held entry (0.02 s before it).
+    from types import SimpleNamespace
+
+    from pipeline.simulate import acceptance
+
+    t = np.arange(0, 40, 0.05)
+    log = SimpleNamespace(t_s=t, command_vpp=100.0 + 2.0 * t)
+    src = _source()
+    held = {i: 5.02 + i % 7 for i in src}
+    logs = {i: (log, {"scope": {"skin_scale_quadriceps": 1.5}, "stim_on_s": 1.0,
+                      "stim_off_s": 31.01,
+                      "metrics": {"ppm_s": 3.02, "settling_held_s": held[i],
+                                  "settling_s": None if i % 3 == 0 else held[i] + 10.0}})
+            for i in src}
+    monkeypatch.setattr(acceptance, "_closed_loop_logs", lambda _root: logs)
+    rows = {r["reading"]: r for r in acceptance.delta_v_reading_sensitivity(
+        tmp_path, ["first_passage", "settled"], resamples=50)}
+    rise = {i: 1.5 * 2.0 * (31.0 - (1.0 + held[i] - 0.02)) for i in src}
+    dv = {i: float(r["delta_v_V"]) for i, r in src.items() if r["delta_v_V"] != ""}
+    settled = rows["settled"]
+    assert settled["n"] == len(dv)
+    assert settled["median_twin_v"] == pytest.approx(np.median([rise[i] for i in dv]))
+    assert rows["first_passage"]["median_twin_v"] == pytest.approx(1.5 * 2.0 * (31.0 - 4.0))
 
 
 def test_retest_needs_two_written_seeds():

@@ -148,6 +148,17 @@ def test_unsettled_response_has_no_settling_time():
     assert np.isnan(settle[0])
 
 
+
+def test_settling_is_the_held_entry_of_a_response_that_oscillates_late():
+    # First order (T = 2 s) to the target, in the band from T ln 20 = 5.99 s, held to 20 s, then
+    # an oscillation of 20 % that never settles: the source's TA is the start of that stay (the
+    # held entry); a final entry there is none.
+    ts, r, T = 0.05, 30.0, 2.0
+    t = np.arange(int(40.0 / ts)) * ts
+    y = r * (1.0 - np.exp(-t / T)) + np.where(t > 20.0, 0.2 * r * np.sin(2.0 * (t - 20.0)), 0.0)
+    _, settle = overshoot_settling(y[:, None], r, ts)
+    assert settle[0] == pytest.approx(T * math.log(1 / SETTLING_BAND), abs=2e-3)
+
 def test_slowest_decay_counts_oscillating_and_unstable_modes_only():
     ts = 0.1
     ring = 0.9 * np.exp(1j * np.array([0.3, -0.3]))
