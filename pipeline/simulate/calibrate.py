@@ -4,8 +4,8 @@
 fits, per source leg (volunteer x side) and per control law of
 :data:`pipeline.simulate.stimulator.CONTROL_LAWS`, the eight :data:`pipeline.simulate.twin.TWIN_PARAMS`
 so that the leg's simulated trials, run with the source's Kc, Tc, target, muscles and durations,
-reproduce the source's EMD, first passage, first-peak overshoot (its UM), final-entry settling
-(its TA) and measured voltage rise, and the
+reproduce the source's EMD, first passage, first-peak overshoot (its UM), held-entry settling
+(its TA; the final entry until 2026-12-18) and measured voltage rise, and the
 within-leg correlation factors of ``souza2019_correlations.csv``. It writes
 ``pipeline/simulate/data/souza2019_twin.json`` (the parameters, the loss per law and per leg,
 the cohort's default law: the one with the smallest full-path loss, or with ``--merge

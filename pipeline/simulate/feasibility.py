@@ -16,10 +16,11 @@ incremental Tustin PI at the source's Kc, Tc and log period Ts, meets all three 
 * **decay**: the discrete closed loop's slowest oscillating or unstable mode
   (:func:`slowest_decay_per_s`) decays by :data:`DECAY_E_FOLDS` e-folds within the source's
   settling time TA (where the source gives one);
-* **settling**: the final entry into the settling band (:data:`SETTLING_BAND`) of the step
-  response from rest lies within a factor :data:`SETTLE_FACTOR` or :data:`SETTLE_ABS_S` of
-  TA - AEM (the source's settling time less its electromechanical delay: the linear leg's
-  delay already holds the physiological part of the source's onset);
+* **settling**: the held entry into the settling band (:data:`SETTLING_BAND`; the start of
+  the first stay of SETTLED_HOLD_S in it, the source's TA; the final entry until 2026-12-18) of
+  the step response from rest lies within a factor :data:`SETTLE_FACTOR` or
+  :data:`SETTLE_ABS_S` of TA - AEM (the source's settling time less its electromechanical
+  delay: the linear leg's delay already holds the physiological part of the source's onset);
 * **overshoot**: the first-peak overshoot (:data:`FIRST_PEAK_DROP`) lies within
   :data:`OVERSHOOT_ABS_DEG` + :data:`OVERSHOOT_REL` x UM of the source's UM (where the source
   only gives a lower bound, :data:`OVERSHOOT_LOWER_BOUND_DEG`, at least that bound less
@@ -477,7 +478,7 @@ def trial_violations(trial: SourceTrial, overshoot_deg, settling_s, decay_per_s)
     trial : SourceTrial
         The source trial (its TA, AEM and UM).
     overshoot_deg, settling_s, decay_per_s : ndarray
-        The linear loop's first-peak overshoot, final entry and slowest-mode decay
+        The linear loop's first-peak overshoot, held entry and slowest-mode decay
         (:func:`overshoot_settling`, :func:`slowest_decay_per_s`), same shape.
 
     Returns

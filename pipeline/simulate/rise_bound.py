@@ -116,9 +116,9 @@ def settled_rise_bound_vpp(kc, tc, law: str, target_deg, ppm_s, settling_s, stim
     target_deg : float or ndarray
         Target above rest, degrees (> 0).
     ppm_s, settling_s, stim_s : float or ndarray
-        First passage, settling time (final entry into the band, no later than ``stim_s``) and
-        stimulated duration, s from onset; ``settling_s`` may be before ``ppm_s`` (the band
-        entered from below).
+        First passage, settling time (the start of a stay in the band that lasts to ``stim_s``,
+        the source's TA read as such) and stimulated duration, s from onset; ``settling_s`` may
+        be before ``ppm_s`` (the band entered from below).
     undershoot_deg : float or ndarray, optional
         How far below the target the angle may fall between PPM and the settling time, degrees
         (>= 0); default the target (down to rest).

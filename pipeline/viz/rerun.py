@@ -17,7 +17,8 @@ trials follow each other as they were recorded. Entities:
 ``/analysis/angle_from_baseline/{measured,smoothed,target,replay_recorded,replay_recommended}``
     The onset-aligned analysis trajectories (deg relative to the pre-stimulus baseline).
 ``/analysis/angle_from_baseline/markers/{stim_onset,movement_onset,first_passage,settling}``
-    Event markers (points on the smoothed curve): onset, onset + EMD, onset + PPM, onset + TA.
+    Event markers (points on the smoothed curve): onset, onset + EMD, onset + PPM, onset + the
+    final-entry settling ``settling_s`` (not the source's TA, the held entry ``settling_held_s``).
 ``/stim/command/{agonist,antagonist}``, ``/stim/measured/<muscle>``
     Commanded and measured (per burst, from the scope) amplitudes, Vpp.
 ``/scope/<channel>``

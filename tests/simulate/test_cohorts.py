@@ -174,7 +174,7 @@ def test_souza2019_protocol_and_files(souza_root):
     assert counts and read_manifest(counts[0]).log_format["columns"]
 
 
-# The source's UM is its first-peak overshoot, its TA the final entry (docs/simulation.md).
+# The source's UM is its first-peak overshoot, its TA the held entry (docs/simulation.md).
 def _cohort(root):
     """(source rows, twin metrics) of a souza2019 cohort, by source test."""
     from pipeline.simulate.acceptance import twin_metrics
