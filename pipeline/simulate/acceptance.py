@@ -22,8 +22,8 @@ follows itself between seeds (:func:`seed_agreement`) bounds what its own noise 
 figures.
 
 ``python -m pipeline.simulate.acceptance [--law LAW] [--seeds 0 1] [--twin CANDIDATE.json | --root
-COHORT] [--emd-onset-deg [H ...]] [--delta-v-readings] [--mechanism] [--retest] [--resamples N]
-[--json OUT]``
+COHORT] [--emd-onset-deg [H ...]] [--delta-v-readings] [--settling-readings] [--mechanism]
+[--retest] [--resamples N] [--json OUT]``
 writes the cohort of each seed in a temporary folder (with the package's legs, or a candidate twin's from
 ``calibrate --out``), or measures a written one, and prints the tables (docs/simulation.md, "The
 twin against the source").
