@@ -196,12 +196,21 @@ def twin_metrics(root) -> dict[int, dict]:
     """Source test -> the twin's metrics (truth.json) of a simulated souza2019 cohort folder.
 
     ``delta_v_measured_vpp`` is the voltage rise read from the simulated electrode envelope
-    (truth.json's ``measured``). Raises ValueError naming the tests missing from the cohort.
+    (truth.json's ``measured``). Raises ValueError naming the tests missing from the cohort, or
+    the file and metric of a trial that lacks one the source is compared on (a cohort written
+    before the metric existed, e.g. ``settling_held_s`` before 2026-12-18).
     """
     sim = {}
     for f in sorted(Path(root).glob("*/*/truth.json")):
         for t in json.loads(f.read_text(encoding="utf-8"))["trials"]:
             if t["kind"] == "closed_loop":
+                lacking = [m for m in SOURCE_COLUMNS
+                           if m != "delta_v_measured_vpp" and m not in t["metrics"]]
+                if lacking:
+                    raise ValueError(
+                        f"{f}: source test {t['source_test']} has no {', '.join(lacking)} in "
+                        "its metrics (written before the metric existed; write the cohort again "
+                        "with `fes simulate --cohort souza2019`)")
                 sim[t["source_test"]] = {**t["metrics"],
                                          "delta_v_measured_vpp": t["measured"]["delta_v_vpp"]}
     missing = sorted(set(_source_rows()) - set(sim))

@@ -136,6 +136,13 @@ def test_twin_metrics_names_what_a_folder_lacks(tmp_path):
     (folder / "truth.json").write_text(json.dumps({"trials": trials}), encoding="utf-8")
     sim = twin_metrics(tmp_path)
     assert sim[46]["delta_v_measured_vpp"] == 2.5 and sim[1]["emd_s"] == 1.0
+    # a cohort written before the held-entry settling existed is named, not a KeyError later
+    old = {m: v for m, v in trials[3]["metrics"].items() if m != "settling_held_s"}
+    trials[3] = {**trials[3], "metrics": old}
+    (folder / "truth.json").write_text(json.dumps({"trials": trials}), encoding="utf-8")
+    with pytest.raises(ValueError, match=r"truth.json: source test 4 has no settling_held_s in "
+                                         r"its metrics \(written before"):
+        twin_metrics(tmp_path)
 
 
 def test_sensitivities_refuse_unknown_readings(tmp_path):
