@@ -112,7 +112,8 @@ class MetricsParams:
     settled_hold_s: float = param(5.0, gt=0)
     """A stay in the settling band this long counts as settled, seconds: its start is the held
     settling (the source's TA), a later exit a late oscillation. 5 s is shorter than every stay
-    the source calls settled before a late oscillation (7-16 s: tests 2, 3, 4, 40)."""
+    the source calls settled before a late oscillation (7-16 s: tests 2, 3, 4, 40 by Tabelas 26
+    and 32; sec. 6.5's "extension held for 4 s" in test 40 would be shorter: docs/metrics.md)."""
     onset_refine_early_periods: float = param(1.0, ge=0)
     """The capture's first burst may move the log's onset this many log periods earlier."""
     onset_refine_late_bursts: float = param(1.0, ge=0)

@@ -214,16 +214,14 @@ def twin(request, tmp_path_factory, souza_root):
 # xfail(strict): reaching one turns the test red until the target is promoted; the floors guard
 # what it reaches against regressions.
 METRICS = ("emd_s", "ppm_s", "overshoot_first_peak_deg", "settling_held_s", "delta_v_measured_vpp")
-# The per-trial twin (souza2019-trials, refitted 2026-12-18 to the held-entry settling: 13 / 11 of
-# 14 on seeds 0 / 1): floors under its figures, the criteria it misses (settling's ranks on both
-# seeds; on seed 1 the voltage rise's median, -21 %, and test 41's rise).
-TRIALS_SPEARMAN_FLOOR = {"emd_s": 0.75, "ppm_s": 0.85, "settling_held_s": 0.5,
+# The per-trial twin (souza2019-trials, refitted 2026-12-18 to the held-entry settling: 14 / 13 of
+# 14 on seeds 0 / 1, docs/simulation.md "The source's TA read as the held entry"): floors under its
+# figures; the criterion it misses is test 41's rise on seed 1.
+TRIALS_SPEARMAN_FLOOR = {"emd_s": 0.75, "ppm_s": 0.85, "settling_held_s": 0.65,
                          "overshoot_first_peak_deg": 0.75, "delta_v_measured_vpp": 0.75}
 TRIALS_MEDIAN_FLOOR = {"emd_s": 0.2, "ppm_s": 0.1, "settling_held_s": 0.2,
-                       "overshoot_first_peak_deg": 0.2, "delta_v_measured_vpp": 0.25}
-TRIALS_UNMET = {("souza2019-trials", 0): {("settling_held_s", "spearman")},
-                ("souza2019-trials", 1): {("settling_held_s", "spearman"),
-                                          ("delta_v_measured_vpp", "median")}}
+                       "overshoot_first_peak_deg": 0.2, "delta_v_measured_vpp": 0.2}
+TRIALS_UNMET = {("souza2019-trials", 0): set(), ("souza2019-trials", 1): set()}
 TRIALS_MISSED_FLOOR = {("souza2019-trials", 0): 0, ("souza2019-trials", 1): 0}
 TRIALS_FALLING_FLOOR = {("souza2019-trials", 0): 0, ("souza2019-trials", 1): 1}
 TRIALS_MET = {("souza2019-trials", 0): {"missed": True, "falling": True, "correlation": True},
