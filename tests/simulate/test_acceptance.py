@@ -250,18 +250,24 @@ def test_settling_readings_score_each_against_the_sources_ta():
         settling_reading_sensitivity(twin, ["settling_last_s"])
 
 
-def test_settling_readings_table_is_printed_and_written(monkeypatch, tmp_path, capsys):
+def _main_on_the_source(monkeypatch, tmp_path, capsys, option: str) -> tuple[str, dict]:
+    """Run acceptance.main --root with ``option`` on a twin equal to the source (the criteria
+    stubbed); return what it printed and the first result it wrote."""
     from pipeline.simulate import acceptance
 
     monkeypatch.setattr(acceptance, "twin_metrics", lambda _root: _twin_equal_to(_source()))
     monkeypatch.setattr(acceptance, "twin_acceptance", lambda *_a, **_k: TwinAcceptance(()))
-    out = tmp_path / "s.json"
-    assert acceptance.main(["--root", str(tmp_path), "--settling-readings", "--resamples", "50",
+    out = tmp_path / "out.json"
+    assert acceptance.main(["--root", str(tmp_path), option, "--resamples", "50",
                             "--json", str(out)]) == 0
-    printed = capsys.readouterr().out
+    return capsys.readouterr().out, json.loads(out.read_text())[0]
+
+
+def test_settling_readings_table_is_printed_and_written(monkeypatch, tmp_path, capsys):
+    printed, doc = _main_on_the_source(monkeypatch, tmp_path, capsys, "--settling-readings")
     assert "Settling under each reading of the source's TA" in printed
     assert "| settling_held_s | " in printed
-    rows = json.loads(out.read_text())[0]["settling_reading_sensitivity"]
+    rows = doc["settling_reading_sensitivity"]
     assert [r["reading"] for r in rows] == ["settling_held_s", "settling_s",
                                             "settling_first_entry_s"]
     assert all(r["n"] == 42 and r["rho"] == pytest.approx(1.0) for r in rows)
@@ -398,16 +404,9 @@ def test_mechanism_of_the_source_is_the_issues_first_passage_on_kc():
 
 
 def test_mechanism_table_is_printed_and_written(monkeypatch, tmp_path, capsys):
-    from pipeline.simulate import acceptance
-
-    monkeypatch.setattr(acceptance, "twin_metrics", lambda _root: _twin_equal_to(_source()))
-    monkeypatch.setattr(acceptance, "twin_acceptance", lambda *_a, **_k: TwinAcceptance(()))
-    out = tmp_path / "m.json"
-    assert acceptance.main(["--root", str(tmp_path), "--mechanism", "--resamples", "50",
-                            "--json", str(out)]) == 0
-    printed = capsys.readouterr().out
+    printed, doc = _main_on_the_source(monkeypatch, tmp_path, capsys, "--mechanism")
     assert "| ppm_s | Kc | Tc | -0.65 (" in printed
-    assert len(json.loads(out.read_text())[0]["mechanism"]) == 6
+    assert len(doc["mechanism"]) == 6
 
 
 @pytest.mark.parametrize("content, match", [
