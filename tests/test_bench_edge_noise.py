@@ -203,3 +203,46 @@ def test_a_first_peak_beyond_the_baseline_level_within_the_smoothers_is_noise_li
     # a peak 0.25 deg above the level is out of the bracket
     assert _classified(bench_accuracy, _peaked(27.25), "rise_time_s", truth)[0].cause \
         == "unexplained"
+
+
+def test_a_held_entry_only_the_truth_has_is_noise_limited_when_the_level_lengthens_the_stay(
+        bench_accuracy):
+    # 0.1 deg of rise over 23 s to the band's edge at 26 s: in the band for 4 s, under the 5 s
+    # hold; with the band widened by the level (0.17 deg) the stay starts on the first rise, 2.99 s
+    theta = np.interp(T, [-1.0, 0.0, 3.0, 26.0, 30.0, 31.0], [0.0, 0.0, 28.4, 28.5, 28.9, 28.9])
+    r, _alone = _classified(bench_accuracy, theta, "settling_held_s", 21.4)
+    assert r.ours is None and r.cause == "noise-limited", r
+    assert "2.9" in r.detail and "undefined s)" in r.detail
+
+
+def test_a_held_entry_only_the_truth_has_on_a_steep_short_stay_is_unexplained(bench_accuracy):
+    # a clear step into the band at 26.75 s: 3.25 s in it, and no edge within the level gives 5 s
+    theta = np.interp(T, [-1.0, 0.0, 2.0, 26.0, 27.0, 31.0], [0.0, 0.0, 27.0, 27.0, 29.0, 29.0])
+    r, _alone = _classified(bench_accuracy, theta, "settling_held_s", 20.0)
+    assert r.ours is None and r.cause == "unexplained", r
+
+
+def _held_only_ours(bench, theta: np.ndarray):
+    """The benchmark's cause for our held entry of ``theta`` where the truth has none."""
+
+    def remeasure(**metrics_params):
+        return response_metrics(T, theta, np.zeros_like(T), TARGET, 0.0, OFF_S,
+                                smoothed_deg=theta, **metrics_params)
+
+    c = bench.Comparison("V/s/t01", "closed_loop", "settling_held_s", None,
+                         remeasure().settling_held_s)
+    return bench._classify(c, _trajectory(bench, theta), {}, TARGET, [], 0.0, OFF_S, {},
+                           remeasure=remeasure)
+
+
+def test_a_held_entry_only_we_have_is_noise_limited_when_the_level_shortens_the_stay(
+        bench_accuracy):
+    # in the band from 24.75 s (2 deg per s through 28.5) to the end: 5.25 s; narrowed by the
+    # level the edge is crossed later, on the 0.1 deg-per-s creep, and the stay falls under 5 s
+    creep = np.interp(T, [-1.0, 0.0, 2.0, 24.0, 24.75, 31.0], [0.0, 0.0, 27.0, 27.0, 28.5, 29.1])
+    r = _held_only_ours(bench_accuracy, creep)
+    assert r.ours == pytest.approx(24.75, abs=1e-6) and r.cause == "noise-limited", r
+    # the same stay entered on a steep rise all the way: no edge within the level undoes it
+    steep = np.interp(T, [-1.0, 0.0, 2.0, 24.0, 24.75, 31.0], [0.0, 0.0, 27.0, 27.0, 30.0, 30.0])
+    r = _held_only_ours(bench_accuracy, steep)
+    assert r.ours == pytest.approx(24.375, abs=1e-6) and r.cause == "unexplained", r

@@ -312,6 +312,41 @@ def _edge_cause(c: Comparison, remeasure, level_deg: float, target: float,
         f"{level_deg:.3f} deg{parts} ({span} s)"))
 
 
+def _one_sided_held_cause(c: Comparison, remeasure, level_deg: float, target: float,
+                          parts: str = "") -> Comparison | None:
+    """The noise-limited cause of a held entry only one side measures, or None.
+
+    The held entry is undefined where the angle never stays ``settled_hold_s`` in the band: a
+    stay that the band's edge, moved by -+ the level uncertainty, lengthens past the hold or
+    shortens below it. Undefined counts as later than any time (not settled within the record),
+    so our estimates with the edge moved span [earliest defined, +inf) when one of them, or
+    ours, is undefined: the comparison is noise-limited when the side that is undefined on one
+    side is defined at a moved edge (ours None: some moved estimate brackets the truth from
+    below, within the tolerance) or the side that is defined becomes undefined (truth None).
+    """
+    from dataclasses import replace
+
+    if remeasure is None:
+        return None
+    again = remeasure().settling_held_s
+    if (again is None) != (c.ours is None) or (
+            again is not None and not math.isclose(again, c.ours, rel_tol=0.0, abs_tol=1e-6)):
+        return None
+    early, late = _edge_bracket(c.metric, remeasure, level_deg, target)
+    moved = [x for x in (early, late) if x is not None]
+    if c.ours is None:
+        ok = bool(moved) and min(moved) - _tolerance(c.metric) <= c.truth
+    else:
+        ok = len(moved) < 2
+    if not ok:
+        return None
+    span = " .. ".join("undefined" if x is None else f"{x:.3f}" for x in (early, late))
+    return replace(c, cause="noise-limited", detail=(
+        f"held entry {'undefined' if c.ours is None else 'defined'} on our side, "
+        f"{'defined' if c.ours is None else 'undefined'} with the band edge moved by -+ the level "
+        f"uncertainty {level_deg:.3f} deg{parts} ({span} s)"))
+
+
 @dataclass(frozen=True)
 class _Capture:
     """A trial's measured agonist bursts on our trial clock, and the electrode's true clock.
@@ -439,8 +474,10 @@ def _classify(c: Comparison, tj: _Trajectory, m: dict, target: float | None, sli
         found = _emd_cause(c, tj, m, truth_h)
         if found is not None:
             return found
-    if target is not None and not one_sided and c.metric in EDGE_METRICS:
-        found = _edge_cause(c, remeasure, tj.level_deg, target, tj.parts_text())
+    if target is not None and c.metric in EDGE_METRICS and (
+            not one_sided or c.metric == "settling_held_s"):
+        rule = _one_sided_held_cause if one_sided else _edge_cause
+        found = rule(c, remeasure, tj.level_deg, target, tj.parts_text())
         if found is not None:
             return found
     if one_sided and target is not None:
