@@ -47,7 +47,8 @@ from pipeline._io import atomic_write_text
 
 __all__ = ["SOURCE_COLUMNS", "SPEARMAN_TARGET", "MEDIAN_TARGET", "CORRELATION_TARGET",
            "GENERATION_TARGET_S", "BOOTSTRAP_RESAMPLES", "BOOTSTRAP_LEVEL", "EMD_ONSET_GRID_DEG",
-           "DELTA_V_READINGS", "SETTLING_READINGS", "settling_reading_sensitivity", "Criterion", "emd_onset_sensitivity", "delta_v_reading_sensitivity",
+           "DELTA_V_READINGS", "SETTLING_READINGS", "Criterion", "emd_onset_sensitivity",
+           "delta_v_reading_sensitivity", "settling_reading_sensitivity",
            "TwinAcceptance", "twin_metrics", "metric_agreement", "metric_criteria",
            "correlation_diffs", "pair_diffs", "correlation_criterion", "twin_criteria",
            "twin_acceptance", "seed_agreement", "MECHANISM_METRICS", "MECHANISM_SETTINGS",
@@ -502,7 +503,8 @@ def correlation_criterion(diffs, *, resamples: int = BOOTSTRAP_RESAMPLES,
 
 def twin_acceptance(root, *, seed: int | None = None, law: str | None = None,
                     generation_s: float | None = None, resamples: int = BOOTSTRAP_RESAMPLES,
-                    level: float = BOOTSTRAP_LEVEL) -> TwinAcceptance:
+                    level: float = BOOTSTRAP_LEVEL,
+                    metrics: dict[int, dict] | None = None) -> TwinAcceptance:
     """Measure issue 17's acceptance criteria on a simulated souza2019 cohort folder.
 
     Parameters
@@ -515,11 +517,13 @@ def twin_acceptance(root, *, seed: int | None = None, law: str | None = None,
         Time the cohort took to write, s; adds the "generation" criterion.
     resamples, level
         Bootstrap resamples and coverage of the intervals (:func:`metric_agreement`).
+    metrics : dict, optional
+        :func:`twin_metrics` of ``root`` when the caller has read it already.
     """
     from pipeline.simulate.calibrate import cohort_correlations
 
-    criteria = twin_criteria(twin_metrics(root), cohort_correlations(root), resamples=resamples,
-                             level=level)
+    twin = twin_metrics(root) if metrics is None else metrics
+    criteria = twin_criteria(twin, cohort_correlations(root), resamples=resamples, level=level)
     if generation_s is not None:
         criteria.append(Criterion("generation", "", float(generation_s), GENERATION_TARGET_S,
                                   generation_s < GENERATION_TARGET_S))
@@ -570,9 +574,9 @@ def emd_onset_sensitivity(root, thresholds_deg=EMD_ONSET_GRID_DEG, *,
                                  emd_sigma_mult=0.0)
             twin.append(math.nan if m.emd_s is None else m.emd_s)
         twin = np.array(twin)
-        both = np.isfinite(twin) & np.isfinite(source)
-        out.append({"threshold_deg": float(h), "median_twin_s": float(np.median(twin[both])),
-                    "median_source_s": float(np.median(source[both])),
+        med_twin, med_source = _paired_medians(twin, source)
+        out.append({"threshold_deg": float(h), "median_twin_s": med_twin,
+                    "median_source_s": med_source,
                     **metric_agreement(twin, source, resamples=resamples, level=level)})
     return out
 
@@ -615,13 +619,18 @@ def settling_reading_sensitivity(metrics: dict[int, dict], readings=SETTLING_REA
     for r in readings:
         twin = np.array([math.nan if (v := metrics[i].get(r)) is None else float(v)
                          for i in tests])
-        both = np.isfinite(twin) & np.isfinite(source)
-        out.append({"reading": r, "median_twin_s": float(np.median(twin[both])),
-                    "median_source_s": float(np.median(source[both])),
+        med_twin, med_source = _paired_medians(twin, source)
+        out.append({"reading": r, "median_twin_s": med_twin, "median_source_s": med_source,
                     "unsettled": [i for i, a, b in zip(tests, twin, source, strict=True)
                                   if math.isfinite(b) and not math.isfinite(a)],
                     **metric_agreement(twin, source, resamples=resamples, level=level)})
     return out
+
+
+def _paired_medians(twin: np.ndarray, source: np.ndarray) -> tuple[float, float]:
+    """Medians of the twin's and the source's values over the trials where both are finite."""
+    both = np.isfinite(twin) & np.isfinite(source)
+    return float(np.median(twin[both])), float(np.median(source[both]))
 
 
 def _row_at(t_s: np.ndarray, t: float) -> int:
@@ -684,9 +693,8 @@ def delta_v_reading_sensitivity(root, readings=DELTA_V_READINGS, *,
     out = []
     for r in readings:
         twin = np.array([rises[r][i] for i in tests])
-        both = np.isfinite(twin) & np.isfinite(source)
-        out.append({"reading": r, "median_twin_v": float(np.median(twin[both])),
-                    "median_source_v": float(np.median(source[both])),
+        med_twin, med_source = _paired_medians(twin, source)
+        out.append({"reading": r, "median_twin_v": med_twin, "median_source_v": med_source,
                     "falling": _not_rising(tests, twin, source),
                     **metric_agreement(twin, source, resamples=resamples, level=level)})
     return out
@@ -823,56 +831,60 @@ def _agreement_cells(r: dict) -> str:
             f"{r['rho']:.3f} ({rlo:.3f} .. {rhi:.3f})")
 
 
+def _print_table(title: str, header: str, lines) -> None:
+    """Print a titled Markdown table: its header cells, then one row per string of ``lines``."""
+    cells = header.split(" | ")
+    print(f"{title}\n")
+    print(f"| {header} |\n|" + "---|" * len(cells))
+    for line in lines:
+        print(f"| {line} |")
+    print()
+
+
 def _measure(root, title: str, law, seed, generation_s, onset, readings: bool,
              resamples: int, mechanism_table: bool = False, settling_table: bool = False) -> dict:
     """Measure one cohort folder, print its tables, return its JSON-ready results."""
+    metrics = twin_metrics(root)
     res = twin_acceptance(root, seed=seed, law=law, generation_s=generation_s,
-                          resamples=resamples)
+                          resamples=resamples, metrics=metrics)
     gen = "" if generation_s is None else f" (generation {generation_s:.1f} s CPU)"
     print(f"## {title}: {res.n_met} of {len(res.criteria)} criteria met{gen}\n")
     print(res.to_markdown() + "\n")
     out = res.to_dict()
     if onset is not None:
         rows = emd_onset_sensitivity(root, onset, resamples=resamples)
-        print("EMD at fixed onset thresholds (recorded logs; the source defines none):\n")
-        print("| onset threshold | median twin | median source | median difference | "
-              "Spearman |\n|---|---|---|---|---|")
-        for r in rows:
-            print(f"| {r['threshold_deg']:g} deg | {r['median_twin_s']:.2f} s | "
-                  f"{r['median_source_s']:.2f} s | {_agreement_cells(r)} |")
-        print()
+        _print_table("EMD at fixed onset thresholds (recorded logs; the source defines none):",
+                     "onset threshold | median twin | median source | median difference | "
+                     "Spearman",
+                     (f"{r['threshold_deg']:g} deg | {r['median_twin_s']:.2f} s | "
+                      f"{r['median_source_s']:.2f} s | {_agreement_cells(r)}" for r in rows))
         out["emd_onset_sensitivity"] = rows
     if readings:
         rows = delta_v_reading_sensitivity(root, resamples=resamples)
-        print("Voltage rise under each reading of the source's definition (recorded command x "
-              "skin scale):\n")
-        print("| reading | median twin | median source | median difference | Spearman | "
-              "not rising |\n|---|---|---|---|---|---|")
-        for r in rows:
-            print(f"| {r['reading']} | {r['median_twin_v']:.1f} V | {r['median_source_v']:.1f} V | "
-                  f"{_agreement_cells(r)} | {len(r['falling'])} |")
-        print()
+        _print_table("Voltage rise under each reading of the source's definition (recorded "
+                     "command x skin scale):",
+                     "reading | median twin | median source | median difference | Spearman | "
+                     "not rising",
+                     (f"{r['reading']} | {r['median_twin_v']:.1f} V | {r['median_source_v']:.1f} V"
+                      f" | {_agreement_cells(r)} | {len(r['falling'])}" for r in rows))
         out["delta_v_reading_sensitivity"] = rows
     if settling_table:
-        rows = settling_reading_sensitivity(twin_metrics(root), resamples=resamples)
-        print("Settling under each reading of the source's TA (truth.json):\n")
-        print("| reading | median twin | median source | median difference | Spearman | "
-              "unsettled |\n|---|---|---|---|---|---|")
-        for r in rows:
-            print(f"| {r['reading']} | {r['median_twin_s']:.2f} s | {r['median_source_s']:.2f} s | "
-                  f"{_agreement_cells(r)} | {len(r['unsettled'])} |")
-        print()
+        rows = settling_reading_sensitivity(metrics, resamples=resamples)
+        _print_table("Settling under each reading of the source's TA (truth.json):",
+                     "reading | median twin | median source | median difference | Spearman | "
+                     "unsettled",
+                     (f"{r['reading']} | {r['median_twin_s']:.2f} s | {r['median_source_s']:.2f} s"
+                      f" | {_agreement_cells(r)} | {len(r['unsettled'])}" for r in rows))
         out["settling_reading_sensitivity"] = rows
     if mechanism_table:
-        rows = mechanism(twin_metrics(root), resamples=resamples)
-        print("Each metric on one controller setting, the other held (partial Spearman over "
-              "trials):\n")
-        print("| metric | setting | given | twin | source |\n|---|---|---|---|---|")
-        for r in rows:
-            print(f"| {r['metric']} | {r['setting']} | {r['given']} | "
-                  + " | ".join(f"{r[w]:+.2f} ({r[w + '_ci'][0]:+.2f} .. {r[w + '_ci'][1]:+.2f}; "
-                               f"n {r['n_' + w]})" for w in ("twin", "source")) + " |")
-        print()
+        rows = mechanism(metrics, resamples=resamples)
+        _print_table("Each metric on one controller setting, the other held (partial Spearman "
+                     "over trials):",
+                     "metric | setting | given | twin | source",
+                     (f"{r['metric']} | {r['setting']} | {r['given']} | "
+                      + " | ".join(f"{r[w]:+.2f} ({r[w + '_ci'][0]:+.2f} .. "
+                                   f"{r[w + '_ci'][1]:+.2f}; n {r['n_' + w]})"
+                                   for w in ("twin", "source")) for r in rows))
         out["mechanism"] = rows
     return out
 
