@@ -800,6 +800,7 @@ def _candidate_legs(path: Path, law: str | None) -> tuple[str, dict, float]:
     were calibrated at (the file's ``ramp_s``).
     """
     from pipeline.simulate.calibrate import _file_ramp, read_twin
+    from pipeline.simulate.twin import leg_params
 
     doc = read_twin(path, "--twin")
     law = law or doc.get("selected_law")
@@ -808,8 +809,7 @@ def _candidate_legs(path: Path, law: str | None) -> tuple[str, dict, float]:
     if law not in doc["laws"]:
         raise ValueError(f"--twin {path}: no legs for law {law!r}; the file has "
                          f"{sorted(doc['laws'])}")
-    return (law, {k: v["params"] for k, v in doc["laws"][law]["legs"].items()},
-            _file_ramp(f"--twin {path}", doc))
+    return law, leg_params(doc["laws"][law]), _file_ramp(f"--twin {path}", doc)
 
 
 def _print_seed_agreement(by_seed: dict) -> list[dict]:

@@ -63,6 +63,7 @@ from pipeline.simulate.twin import (
     TWIN_FIXED,
     TWIN_PARAMS,
     leg_key,
+    leg_params,
     trial_key,
     trial_key_leg,
     twin_leg,
@@ -639,10 +640,8 @@ def surrogate_metrics(angle: np.ndarray, out: np.ndarray, cols: dict) -> dict:
     # settling, final entry: the last entry into the band, if inside at the last stimulated row
     outside = ~inside & valid
     lo = np.where(outside.any(axis=0), n_rows - 1 - np.argmax(outside[::-1], axis=0), -1)
-    e1 = err[np.minimum(lo + 1, n_rows - 1), ci]
     e0 = err[np.maximum(lo, 0), ci]
-    edge = np.where(e0 > half, half, -half)
-    frac = np.clip((edge - e0) / np.where(e1 != e0, e1 - e0, 1.0), 0.0, 1.0)
+    frac = _edge_fraction(e0, err[np.minimum(lo + 1, n_rows - 1), ci], half, e0)
     final = np.where(lo < 0, 0.0, t[np.maximum(lo, 0)] + frac * ts)
     final = np.where(inside[last, ci], final, np.nan)
     # measured voltage rise
@@ -651,6 +650,16 @@ def surrogate_metrics(angle: np.ndarray, out: np.ndarray, cols: dict) -> dict:
     dv = np.where(np.isfinite(ppm), dv, np.nan)
     return {"emd_s": emd, "ppm_s": ppm, "overshoot_first_peak_deg": over, "settling_held_s": settle,
             "settling_s": final, "delta_v_vpp": dv, "peak_deg": peak, "stray_deg": stray}
+
+
+def _edge_fraction(a, b, half, outside) -> np.ndarray:
+    """Fraction of the row step from error ``a`` to ``b`` at which it crosses the band's edge.
+
+    The edge is +half or -half on the side of ``outside``, the step's value outside the band
+    (``a`` for an entry, ``b`` for an exit); clipped to [0, 1], 1 on a flat step.
+    """
+    edge = np.where(outside > half, half, -half)
+    return np.clip((edge - a) / np.where(b != a, b - a, 1.0), 0.0, 1.0)
 
 
 def _held_entry(t, ts, err, inside, half, n_stim) -> np.ndarray:
@@ -671,12 +680,12 @@ def _held_entry(t, ts, err, inside, half, n_stim) -> np.ndarray:
     col, s = np.nonzero((inside & ~before).T)
     _, e = np.nonzero((inside & ~after).T)
     h = half[col]
-    e0, e1 = err[np.maximum(s - 1, 0), col], err[s, col]
-    frac = np.clip((np.where(e0 > h, h, -h) - e0) / np.where(e1 != e0, e1 - e0, 1.0), 0.0, 1.0)
-    t_in = np.where(s == 0, t[0], t[np.maximum(s - 1, 0)] + frac * ts)
-    x0, x1 = err[e, col], err[np.minimum(e + 1, n_rows - 1), col]
-    frac = np.clip((np.where(x1 > h, h, -h) - x0) / np.where(x1 != x0, x1 - x0, 1.0), 0.0, 1.0)
-    t_out = np.where(e >= n_stim[col] - 1, t[e], t[e] + frac * ts)
+    e0 = err[np.maximum(s - 1, 0), col]
+    t_in = np.where(s == 0, t[0],
+                    t[np.maximum(s - 1, 0)] + _edge_fraction(e0, err[s, col], h, e0) * ts)
+    x1 = err[np.minimum(e + 1, n_rows - 1), col]
+    t_out = np.where(e >= n_stim[col] - 1, t[e],
+                     t[e] + _edge_fraction(err[e, col], x1, h, x1) * ts)
     held = t_out - t_in >= SETTLED_HOLD_S - 1e-9
     settle = np.full(n, np.nan)
     first_col, first = np.unique(col[held], return_index=True)
@@ -1481,7 +1490,7 @@ def select_legs(law: str, candidates: dict, *, seeds=(2, 3), ramp_s: float | Non
     """
     if by not in SELECT_BY:
         raise ValueError(f"select_legs: by must be one of {SELECT_BY}, got {by!r}")
-    by_name = {n: {k: v["params"] for k, v in d["laws"][law]["legs"].items()}
+    by_name = {n: leg_params(d["laws"][law])
                for n, d in candidates.items()}
     runs = {n: [full_path_loss(law, legs, seed=s, ramp_s=ramp_s) for s in seeds]
             for n, legs in by_name.items()}
@@ -1597,7 +1606,7 @@ def law_by_acceptance(met: dict[str, list[int]], loss: dict[str, float]) -> str:
 
 def _add_full_path(law: str, fit: dict, ramp_s: float) -> None:
     """Score ``fit``'s legs through the full path (seed 0, start ramp ``ramp_s``) into ``fit``."""
-    full = full_path_loss(law, {k: v["params"] for k, v in fit["legs"].items()}, seed=0,
+    full = full_path_loss(law, leg_params(fit), seed=0,
                           ramp_s=ramp_s)
     fit["full_path_r"] = {k: _json(v if v is not None else math.nan) for k, v in full["r"].items()}
     for k, v in fit["legs"].items():  # None: the leg ran no scored trial (a session leg)
@@ -1790,7 +1799,7 @@ def _check_held_out(path: Path, held_out: int) -> int:
     for law, fit in doc["laws"].items():
         search = fit.get("search") or doc.get("search") or {}
         fitted = int(search.get("realisations", 1))
-        check = held_out_check(law, {k: v["params"] for k, v in fit["legs"].items()},
+        check = held_out_check(law, leg_params(fit),
                                fitted=fitted, held_out=held_out, ramp_s=ramp)
         print(_held_out_text(law, check) + "\n")
     return 0
@@ -1802,7 +1811,7 @@ def _profile(path: Path, out: Path) -> int:
     _refuse_trial_keys(f"--profile {path}", doc, "profiles the legs of a per-leg twin")
     t0 = time.perf_counter()
     for law, fit in doc["laws"].items():
-        legs = {k: v["params"] for k, v in fit["legs"].items()}
+        legs = leg_params(fit)
         for k, prof in parameter_profiles(law, legs, ramp_s=_file_ramp(path, doc)).items():
             fit["legs"][k]["profile"] = to_jsonable(prof, significant_digits=5)
         print(f"{law}: profiles of {len(legs)} legs", file=sys.stderr, flush=True)
@@ -1957,7 +1966,7 @@ def _main(ap, args, argv) -> int:
         _add_full_path(law, fit, ramp)
         if args.held_out:
             fit["held_out_check"] = held_out_check(
-                law, {k: v["params"] for k, v in fit["legs"].items()},
+                law, leg_params(fit),
                 fitted=args.realisations, held_out=args.held_out, ramp_s=ramp)
             print(_held_out_text(law, fit["held_out_check"]), file=sys.stderr, flush=True)
         fit["run_time_s"] = round(time.perf_counter() - t0, 1)
@@ -2001,7 +2010,7 @@ def _search(args, law: str, warm_doc: dict | None, ramp: float) -> dict:
     """One law's search as the command line asks it (every leg, ``--legs``, or ``--per-trial``)."""
     warm = None
     if warm_doc and law in warm_doc["laws"]:
-        warm = {k: v["params"] for k, v in warm_doc["laws"][law]["legs"].items()}
+        warm = leg_params(warm_doc["laws"][law])
     if args.per_trial and warm is None:
         raise ValueError(f"--per-trial starts from the legs of {args.warm}, which has none "
                          f"under {law}; its laws: {sorted(warm_doc['laws'])}")
@@ -2022,7 +2031,7 @@ def _search(args, law: str, warm_doc: dict | None, ramp: float) -> dict:
             legs = {k: {**v, **fit["legs"].get(k, {})} for k, v in legs.items()}
         return {**fit, "legs": legs}
     if args.legs:  # the other legs as the warm start has them, re-scored as the search scored
-        return score_legs(law, {**warm, **{k: v["params"] for k, v in fit["legs"].items()}},
+        return score_legs(law, {**warm, **leg_params(fit)},
                           _Problem(source_trials(), source_pairs(), law, ramp, args.realisations))
     return fit
 

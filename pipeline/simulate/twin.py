@@ -18,7 +18,7 @@ from importlib import resources
 from pipeline.simulate.leg import ShankParams
 
 __all__ = ["TWIN_PARAMS", "TWIN_FIXED", "twin_leg", "twin_legs", "twin_default_law", "TWIN_TRIALS_DATA",
-           "twin_ramp_s", "leg_key", "trial_key", "trial_key_leg", "TWIN_DATA"]
+           "twin_ramp_s", "leg_key", "trial_key", "trial_key_leg", "leg_params", "TWIN_DATA"]
 
 #: The fitted parameters: the gain (torque at full recruitment and the recruitment span, i.e.
 #: saturation minus threshold: together they set N m per V), activation time constant,
@@ -118,4 +118,12 @@ def twin_legs(law: str, per_trial: bool = False) -> dict[str, dict]:
         raise ValueError(f"no calibrated twin legs for law {law!r} in "
                          f"{TWIN_TRIALS_DATA if per_trial else TWIN_DATA}; calibrated: "
                          f"{sorted(laws)}")
-    return {k: v["params"] for k, v in laws[law]["legs"].items()}
+    return leg_params(laws[law])
+
+
+def leg_params(fit: dict) -> dict[str, dict]:
+    """Leg key -> parameters of one law's fit in a twin JSON (``doc["laws"][law]``).
+
+    The fit holds ``legs`` -> leg key -> ``{"params": {...}, ...}`` (scores, profiles beside).
+    """
+    return {k: v["params"] for k, v in fit["legs"].items()}
