@@ -68,8 +68,10 @@ def _classified(bench, theta: np.ndarray, metric: str, truth: float):
     tj = _trajectory(bench, theta)
     c = bench.Comparison("V/s/t01", "closed_loop", metric, truth, ours)
     found = bench._classify(c, tj, {}, TARGET, [], 0.0, OFF_S, {}, remeasure=remeasure)
-    # the same comparison with the level of the baseline alone (the rule before 2026-12-17)
-    alone = bench._edge_cause(c, remeasure, tj.baseline_level_deg, TARGET)
+    # the same comparison with the level of the baseline alone (the rule before 2026-12-17;
+    # None where only one side measures it, which that rule never classified)
+    alone = (None if truth is None or ours is None
+             else bench._edge_cause(c, remeasure, tj.baseline_level_deg, TARGET))
     return found, alone
 
 
@@ -222,27 +224,14 @@ def test_a_held_entry_only_the_truth_has_on_a_steep_short_stay_is_unexplained(be
     assert r.ours is None and r.cause == "unexplained", r
 
 
-def _held_only_ours(bench, theta: np.ndarray):
-    """The benchmark's cause for our held entry of ``theta`` where the truth has none."""
-
-    def remeasure(**metrics_params):
-        return response_metrics(T, theta, np.zeros_like(T), TARGET, 0.0, OFF_S,
-                                smoothed_deg=theta, **metrics_params)
-
-    c = bench.Comparison("V/s/t01", "closed_loop", "settling_held_s", None,
-                         remeasure().settling_held_s)
-    return bench._classify(c, _trajectory(bench, theta), {}, TARGET, [], 0.0, OFF_S, {},
-                           remeasure=remeasure)
-
-
 def test_a_held_entry_only_we_have_is_noise_limited_when_the_level_shortens_the_stay(
         bench_accuracy):
     # in the band from 24.75 s (2 deg per s through 28.5) to the end: 5.25 s; narrowed by the
     # level the edge is crossed later, on the 0.1 deg-per-s creep, and the stay falls under 5 s
     creep = np.interp(T, [-1.0, 0.0, 2.0, 24.0, 24.75, 31.0], [0.0, 0.0, 27.0, 27.0, 28.5, 29.1])
-    r = _held_only_ours(bench_accuracy, creep)
+    r, _alone = _classified(bench_accuracy, creep, "settling_held_s", None)
     assert r.ours == pytest.approx(24.75, abs=1e-6) and r.cause == "noise-limited", r
     # the same stay entered on a steep rise all the way: no edge within the level undoes it
     steep = np.interp(T, [-1.0, 0.0, 2.0, 24.0, 24.75, 31.0], [0.0, 0.0, 27.0, 27.0, 30.0, 30.0])
-    r = _held_only_ours(bench_accuracy, steep)
+    r, _alone = _classified(bench_accuracy, steep, "settling_held_s", None)
     assert r.ours == pytest.approx(24.375, abs=1e-6) and r.cause == "unexplained", r

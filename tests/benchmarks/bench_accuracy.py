@@ -295,8 +295,7 @@ def _edge_cause(c: Comparison, remeasure, level_deg: float, target: float,
     """
     from dataclasses import replace
 
-    again = None if remeasure is None else getattr(remeasure(), c.metric)
-    if again is None or not math.isclose(again, c.ours, rel_tol=0.0, abs_tol=1e-6):
+    if c.ours is None or not _reproduces(c, remeasure):
         return None
     early, late = _edge_bracket(c.metric, remeasure, level_deg, target)
     lo = -math.inf if early is None else early
@@ -306,10 +305,24 @@ def _edge_cause(c: Comparison, remeasure, level_deg: float, target: float,
     if not lo - tol <= c.truth <= hi + tol:
         return None
     what = {"ppm_s": "target", "rise_time_s": "10 % and 90 % levels"}.get(c.metric, "band edge")
-    span = " .. ".join("undefined" if x is None else f"{x:.3f}" for x in (early, late))
     return replace(c, cause="noise-limited", detail=(
         f"truth within ours with the {what} moved by -+ the level uncertainty "
-        f"{level_deg:.3f} deg{parts} ({span} s)"))
+        f"{level_deg:.3f} deg{parts} ({_span_text(early, late)} s)"))
+
+
+def _reproduces(c: Comparison, remeasure) -> bool:
+    """Whether ``remeasure()`` gives our estimate back (both undefined, or equal to 1e-6)."""
+    if remeasure is None:
+        return False
+    again = getattr(remeasure(), c.metric)
+    if again is None or c.ours is None:
+        return again is None and c.ours is None
+    return math.isclose(again, c.ours, rel_tol=0.0, abs_tol=1e-6)
+
+
+def _span_text(early, late) -> str:
+    """The bracket of :func:`_edge_bracket` as text, an undefined side as "undefined"."""
+    return " .. ".join("undefined" if x is None else f"{x:.3f}" for x in (early, late))
 
 
 def _one_sided_held_cause(c: Comparison, remeasure, level_deg: float, target: float,
@@ -326,11 +339,7 @@ def _one_sided_held_cause(c: Comparison, remeasure, level_deg: float, target: fl
     """
     from dataclasses import replace
 
-    if remeasure is None:
-        return None
-    again = remeasure().settling_held_s
-    if (again is None) != (c.ours is None) or (
-            again is not None and not math.isclose(again, c.ours, rel_tol=0.0, abs_tol=1e-6)):
+    if not _reproduces(c, remeasure):
         return None
     early, late = _edge_bracket(c.metric, remeasure, level_deg, target)
     moved = [x for x in (early, late) if x is not None]
@@ -340,11 +349,10 @@ def _one_sided_held_cause(c: Comparison, remeasure, level_deg: float, target: fl
         ok = len(moved) < 2
     if not ok:
         return None
-    span = " .. ".join("undefined" if x is None else f"{x:.3f}" for x in (early, late))
     return replace(c, cause="noise-limited", detail=(
         f"held entry {'undefined' if c.ours is None else 'defined'} on our side, "
         f"{'defined' if c.ours is None else 'undefined'} with the band edge moved by -+ the level "
-        f"uncertainty {level_deg:.3f} deg{parts} ({span} s)"))
+        f"uncertainty {level_deg:.3f} deg{parts} ({_span_text(early, late)} s)"))
 
 
 @dataclass(frozen=True)
