@@ -16,16 +16,22 @@ trials follow each other as they were recorded. Entities:
     trial's pre-stimulus ``baseline_deg``.
 ``/analysis/angle_from_baseline/{measured,smoothed,target,replay_recorded,replay_recommended}``
     The onset-aligned analysis trajectories (deg relative to the pre-stimulus baseline).
-``/analysis/angle_from_baseline/markers/{stim_onset,movement_onset,first_passage,settling}``
-    Event markers (points on the smoothed curve): onset, onset + EMD, onset + PPM, onset + the
-    final-entry settling ``settling_s`` (not the source's TA, the held entry ``settling_held_s``).
+``/analysis/angle_from_baseline/markers/{stim_onset,movement_onset,first_passage,settling_held,settling}``
+    Event markers (points on the smoothed curve): onset, onset + EMD, onset + PPM, and the two
+    settling times. ``settling_held`` is onset + ``settling_held_s``, the held entry (the
+    source's TA): the start of the first stay in the settling band that lasts
+    ``settled_hold_s``. ``settling`` is onset + ``settling_s``, the final entry: the start of
+    the stay that lasts to the end of stimulation. They coincide unless the angle leaves the
+    band again after it settled (a late oscillation); each is absent when its metric is empty.
 ``/stim/command/{agonist,antagonist}``, ``/stim/measured/<muscle>``
     Commanded and measured (per burst, from the scope) amplitudes, Vpp.
 ``/scope/<channel>``
     The raw capture, values exactly as in the file; peak-detect captures as two series
     (min, max) per timestamp.
 ``/events``
-    ``/events`` of the MCAP (trial start/end, stimulation on/off, parser warnings) and the markers.
+    ``/events`` of the MCAP (trial start/end, stimulation on/off, parser warnings) and one line
+    per marker naming it and its metric by the column label, e.g. ``t01: settling held
+    (settling, held entry (TA) = 8.15 s)`` and ``t01: settling (settling, final entry = 21.3 s)``.
 """
 
 from __future__ import annotations
@@ -48,8 +54,9 @@ TIMELINE = "session_time"
 
 _REL = "/analysis/angle_from_baseline"
 _LEVELS = {0: "INFO", 1: "DEBUG", 2: "INFO", 3: "WARN", 4: "ERROR", 5: "CRITICAL"}
+#: (marker entity, metric key): each marker sits at onset + the metric (stim_onset at the onset).
 _MARKERS = (("stim_onset", None), ("movement_onset", "emd_s"), ("first_passage", "ppm_s"),
-            ("settling", "settling_s"))
+            ("settling_held", "settling_held_s"), ("settling", "settling_s"))
 _STYLE = {
     "/joint/angle/raw": ([120, 120, 120], "angle (raw log)"),
     "/joint/angle/smoothed": ([31, 119, 180], "angle (smoothed)"),

@@ -61,5 +61,7 @@ def test_entities_and_samples_per_series(recordings):
         assert rows[f"{REL}/replay_recorded"] == sum(
             len(t["trajectory"]["replay_deg"]) for t in closed if t["trajectory"].get("replay_deg"))
         assert rows[f"{REL}/markers/stim_onset"] == len(doc["trials"])
-        assert rows[f"{REL}/markers/first_passage"] == sum(
-            t["metrics"]["ppm_s"] is not None for t in doc["trials"])
+        for name, key in (("first_passage", "ppm_s"), ("settling_held", "settling_held_s"),
+                          ("settling", "settling_s")):
+            assert rows.get(f"{REL}/markers/{name}", 0) == sum(
+                t["metrics"][key] is not None for t in doc["trials"]), name

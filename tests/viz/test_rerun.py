@@ -108,7 +108,8 @@ def test_entities_and_samples_per_series(recording, session, doc):
         "/events": (1 + 3 + 2) + (1 + 2 + 3),
     }
     assert rows == expected
-    assert f"{REL}/markers/settling" not in rows  # settling_s is null in both trials
+    # settling_s and settling_held_s are null in both trials: no settling marker
+    assert f"{REL}/markers/settling" not in rows and f"{REL}/markers/settling_held" not in rows
     assert {"/session", "/joint/angle/raw", "/scope/CH2"} <= static
 
 
@@ -130,6 +131,56 @@ def test_values_and_session_timeline(recording, session):
     markers = _column(chunks[f"{REL}/markers/first_passage"], TIMELINE)
     # first passage of t01: 75 s offset + stim onset 1.0 s + ppm 2.9 s
     assert np.array(markers, dtype="timedelta64[ns]").astype(np.int64)[0] / 1e9 == pytest.approx(78.9)
+
+
+def _late_oscillation(doc):
+    """``doc`` with t01 replaced by a piecewise-linear response that settles, then oscillates.
+
+    From onset the angle (relative to baseline) ramps at 15 deg/s to the 30 deg target (t = 2 s),
+    holds it to 8 s, rises to 34 deg at 9 s and falls back to 30 deg at 10 s, where it stays to
+    the end of stimulation (12 s). The 5 % band is 30 +/- 1.5 deg, so in closed form: held entry
+    (the first stay of at least 5 s in the band) 28.5 / 15 = 1.9 s, late exit 8 + 1.5 / 4 =
+    8.375 s, final entry 10 - 1.5 / 4 = 9.625 s. The knots lie on the 0.1 s grid, so linear
+    interpolation of the samples finds these crossings exactly.
+    """
+    t = np.asarray(doc["trials"][1]["trajectory"]["t_s"])
+    y = np.interp(t, [0.0, 2.0, 8.0, 9.0, 10.0], [0.0, 30.0, 30.0, 34.0, 30.0])
+    traj = doc["trials"][1]["trajectory"]
+    for key in ("angle_deg", "smoothed_deg", "replay_deg", "recommended_deg"):
+        traj[key] = y.tolist()
+    doc["trials"][1]["metrics"] = {"emd_s": 0.1, "ppm_s": 2.0, "settling_held_s": 1.9,
+                                   "settling_s": 9.625, "late_oscillation_s": 8.375,
+                                   "reasons": {}}
+    return doc, t, y
+
+
+def test_late_oscillation_closed_form_is_what_the_metric_gives(doc):
+    """The trial of the marker test is one where the held and the final entry differ."""
+    from pipeline.analysis.metrics import response_metrics
+
+    doc, t, y = _late_oscillation(doc)
+    m = response_metrics(t, y, np.where(t >= 0, 50.0, 0.0), 30.0, 0.0, 12.0, smoothed_deg=y,
+                         settling_band=0.05, settled_hold_s=5.0)
+    want = doc["trials"][1]["metrics"]
+    for key in ("settling_held_s", "settling_s", "late_oscillation_s"):
+        assert getattr(m, key) == pytest.approx(want[key], abs=1e-9), key
+
+
+def test_settling_markers_held_and_final_entry(session, doc, tmp_path):
+    """settling_held sits at onset + settling_held_s (the TA), settling at onset + settling_s."""
+    doc, _, _ = _late_oscillation(doc)
+    *_, rows, _, chunks = _read_back(write_session_recording(session, doc, tmp_path / "s.rrd"))
+    offset = 75.0 + 1.0  # t01's start on the session timeline + its stimulation onset
+    for name, at_s, value_deg in (("settling_held", 1.9, 28.5), ("settling", 9.625, 31.5)):
+        entity = f"{REL}/markers/{name}"
+        assert rows.get(entity) == 1, name  # t01 only: the open-loop trial has neither
+        times = np.array(_column(chunks[entity], TIMELINE), dtype="timedelta64[ns]")
+        assert times.astype(np.int64)[0] / 1e9 == pytest.approx(offset + at_s, abs=1e-6), name
+        # on the smoothed curve: the lower band edge coming in, the upper one going back in
+        assert _column(chunks[entity], "Scalars:scalars")[0] == pytest.approx([value_deg]), name
+    texts = [text for (text,) in _column(chunks["/events"], "TextLog:text")]
+    assert "t01: settling held (settling, held entry (TA) = 1.9 s)" in texts
+    assert "t01: settling (settling, final entry = 9.62 s)" in texts
 
 
 def test_without_analysis_doc(session, tmp_path):

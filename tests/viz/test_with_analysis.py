@@ -35,7 +35,8 @@ def test_recording_from_analyze_document(session, analysed, tmp_path):
     assert rows[f"{REL}/smoothed"] == n_traj
     # analyze gives baseline_deg, so the smoothed angle is also on the logged (absolute) scale
     assert rows["/joint/angle/smoothed"] == n_traj
-    for name, key in (("movement_onset", "emd_s"), ("first_passage", "ppm_s"), ("settling", "settling_s")):
+    for name, key in (("movement_onset", "emd_s"), ("first_passage", "ppm_s"),
+                      ("settling_held", "settling_held_s"), ("settling", "settling_s")):
         expected = sum(t["metrics"].get(key) is not None for t in analysed["trials"])
         assert rows.get(f"{REL}/markers/{name}", 0) == expected, name
 
