@@ -536,7 +536,7 @@ def build_recommended(view: SessionView) -> dict:
     headers = [f"Kc ({KC_UNIT})", "Tc (s)", "phase margin, delayed plant (deg)",
                "gain margin, delayed plant (dB)", "ωc, delayed plant (rad/s)", "ωc·Tp", "criterion",
                "predicted first passage (s)", "predicted overshoot (deg)",
-               "predicted settling (s)", "candidates replayed"]
+               "predicted settling, final entry (s)", "candidates replayed"]
     return {"table": table(headers, rows, notes, row_classes=["recommended"]), "reason": None}
 
 
@@ -625,15 +625,52 @@ def _smoothing_table(view: SessionView) -> dict:
                  rows, notes)
 
 
+def _metrics_param(params, key: str) -> float | None:
+    """``params.metrics.<key>`` of analysis.json as a number, None when it is not recorded."""
+    value = section(params, "metrics").get(key)
+    ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+    return float(value) if ok else None
+
+
+def _settling_convention(params) -> str:
+    """Define the two settling times with the band and the hold the analysis used (``params``).
+
+    Parameters
+    ----------
+    params : mapping
+        analysis.json's ``params`` (``metrics.settling_band``, fraction of the target, and
+        ``metrics.settled_hold_s``, s); a value it does not record is named as not recorded.
+
+    Returns
+    -------
+    str
+        One sentence each for the held entry (``settling_held_s``, the source's TA) and the
+        final entry (``settling_s``).
+    """
+    band = _metrics_param(params, "settling_band")
+    hold = _metrics_param(params, "settled_hold_s")
+    band_text = ("the settling band (metrics.settling_band: not recorded in analysis.json)"
+                 if band is None else
+                 f"the settling band, ±{100 * band:g} % of the target (metrics.settling_band "
+                 f"= {band:g})")
+    hold_text = ("metrics.settled_hold_s (not recorded in analysis.json)" if hold is None else
+                 f"{hold:g} s (metrics.settled_hold_s)")
+    return (f"Settling, held entry (TA, as the source reads it; settling_held_s): onset to the "
+            f"start of the first stay of at least {hold_text} within {band_text}. Settling, "
+            f"final entry (settling_s): onset to the start of the stay in that band that lasts "
+            f"to the end of stimulation. The two differ when the angle leaves the band again "
+            f"after it settled (late oscillation: the time it leaves).")
+
+
 def build_conventions(view: SessionView) -> dict:
     """Conventions, every parameter of the analysis and the smoothing of each trial."""
     out = [
         "Time is measured from the stimulation onset of each trial (trajectory.t_s = 0).",
         "Angles are relative to the pre-stimulus baseline, in degrees.",
         "EMD: onset to start of movement; first passage (PPM): onset to the first crossing of "
-        "the target; settling (TA): onset until the angle stays in the settling band around the "
-        "target; ΔV: stimulation amplitude at the end of stimulation minus the amplitude when "
-        "the target was first reached (Vpp; negative when the controller lowered it).",
+        "the target; ΔV: stimulation amplitude at the end of stimulation minus the amplitude "
+        "when the target was first reached (Vpp; negative when the controller lowered it).",
+        _settling_convention(view.typed.params),
         f"Kc, Tc: PI controller C(s) = Kc (Tc s + 1) / s as entered in the controller "
         f"(Kc in {KC_UNIT}, Tc in s).",
         "Measured-vs-model curves are simulated from the trial's commanded amplitude with the "

@@ -136,7 +136,7 @@ def _add_slip(trial):
 def _params():
     return {
         "metrics": {"settling_band": 0.05, "rise_limits": [0.1, 0.9], "emd_hold_s": 0.2,
-                    "emd_threshold_deg": 1.0},
+                    "emd_threshold_deg": 1.0, "settled_hold_s": 5.0},
         "smoothing": {"model": "cv", "q": 1.0, "r": 0.01},
         "identify": {"criterion": "aic", "na": [1, 4], "nb": [1, 4], "nk": [1, 10]},
         "design": {"pm_deg": [45, 90, 5], "wc_tp": [1.5, 4.0, 0.5], "kc_max": 4.0},

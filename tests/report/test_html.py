@@ -84,10 +84,34 @@ def test_volunteer_report_content(rendered):
                 assert re.search(rf"<td class=\"text\">{trial['trial']}</td>", page)
         # every threshold of params, and the ARX delay convention
         assert "metrics.settling_band" in text and "0.05" in text
+        # both settling times, with the band and the hold from params
+        assert ("Settling, held entry (TA, as the source reads it; settling_held_s): onset to the "
+                "start of the first stay of at least 5 s (metrics.settled_hold_s) within the "
+                "settling band, ±5 % of the target (metrics.settling_band = 0.05).") in text
+        assert "Settling, final entry (settling_s): onset to the start of the stay" in text
         assert "nk = total input delay in samples (MATLAB)" in text
         # provenance at the end: tool version and input hashes from run.json
         tail = page[page.index("<footer>"):]
         assert "Tool version 0.1.0" in tail and "sha256:" in tail
+
+
+@pytest.mark.parametrize("metrics, held, band", [
+    ({"settling_band": 0.1, "settled_hold_s": 3.5}, "3.5 s (metrics.settled_hold_s)",
+     "the settling band, ±10 % of the target (metrics.settling_band = 0.1)"),
+    ({}, "metrics.settled_hold_s (not recorded in analysis.json)",
+     "the settling band (metrics.settling_band: not recorded in analysis.json)"),
+])
+def test_settling_convention_prints_the_params_of_the_document(docs, metrics, held, band):
+    """The held entry's hold and the band are read from analysis.json, never assumed."""
+    from pipeline.report.session_view import SessionView, build_conventions
+
+    doc = {**docs[0], "params": {**docs[0]["params"], "metrics": metrics}}
+    out = build_conventions(SessionView(doc, 0, pd.DataFrame(), {}))["conventions"]
+    settling = [c for c in out if c.startswith("Settling, held entry")]
+    assert len(settling) == 1 and "(TA" not in " ".join(c for c in out if c not in settling)
+    assert f"first stay of at least {held} within {band}." in settling[0]
+    assert "Settling, final entry (settling_s)" in settling[0]
+    assert not re.search(r"(?<![\d.])5 s\b", settling[0])  # the default hold is not hard-coded
 
 
 def test_volunteer_report_figures(rendered):

@@ -48,7 +48,8 @@ def test_reports_from_analyze_document(analysed):
     for trial in analysed["trials"]:
         assert f">{trial['trial']}<" in page
     # analyze's own reasons reach the footnotes
-    shown = ("emd_s", "ppm_s", "overshoot_deg", "overshoot_pct", "settling_s", "delta_v_vpp",
+    shown = ("emd_s", "ppm_s", "overshoot_deg", "overshoot_pct", "settling_s", "settling_held_s",
+             "delta_v_vpp",
              "delta_v_measured_vpp", "rise_time_s", "steady_error_deg")
     for reason in {r for t in analysed["trials"] for k, r in t["metrics"]["reasons"].items()
                    if k in shown}:
