@@ -655,11 +655,11 @@ def _settling_convention(params) -> str:
                  f"= {band:g})")
     hold_text = ("metrics.settled_hold_s (not recorded in analysis.json)" if hold is None else
                  f"{hold:g} s (metrics.settled_hold_s)")
-    return (f"Settling, held entry (TA, as the source reads it; settling_held_s): onset to the "
+    return ("Settling, held entry (TA, as the source reads it; settling_held_s): onset to the "
             f"start of the first stay of at least {hold_text} within {band_text}. Settling, "
-            f"final entry (settling_s): onset to the start of the stay in that band that lasts "
-            f"to the end of stimulation. The two differ when the angle leaves the band again "
-            f"after it settled (late oscillation: the time it leaves).")
+            "final entry (settling_s): onset to the start of the stay in that band that lasts "
+            "to the end of stimulation. The two differ when the angle leaves the band again "
+            "after it settled (a late oscillation, dated by late_oscillation_s).")
 
 
 def build_conventions(view: SessionView) -> dict:
