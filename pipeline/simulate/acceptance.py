@@ -324,6 +324,57 @@ def seed_agreement(metrics_by_seed: dict[int, dict[int, dict]],
     return rows
 
 
+def criteria_over_seeds(results) -> list[dict]:
+    """How often each criterion is met over several seeds of one twin.
+
+    A seed draws the instruments and the force fluctuation anew, never the legs, so a criterion
+    near its bound is met on some seeds and not on others; its share of seeds met says how
+    firmly the twin meets it (one seed's table does not).
+
+    Parameters
+    ----------
+    results : sequence of TwinAcceptance
+        One per seed, all of the same twin (the criteria in the same order).
+
+    Returns
+    -------
+    list of dict
+        Per criterion, in the tables' order: ``name``, ``metric``, ``met_seeds`` and
+        ``unmet_seeds`` (the seeds, sorted), ``value_median``, ``value_min`` and ``value_max`` over
+        the seeds, and for the counts ("missed", "falling") ``tests``: source test -> number of
+        seeds it is counted on. Last, the row ``name`` "all": the seeds on which every criterion
+        is met.
+    """
+    results = list(results)
+    if not results:
+        raise ValueError("criteria over seeds needs at least one seed's results")
+    keys = [(c.name, c.metric) for c in results[0].criteria]
+    for r in results[1:]:
+        if [(c.name, c.metric) for c in r.criteria] != keys:
+            raise ValueError(f"seed {r.seed}: its criteria differ from seed {results[0].seed}'s")
+    rows = []
+    for i, (name, metric) in enumerate(keys):
+        cs = [r.criteria[i] for r in results]
+        values = np.array([c.value for c in cs], dtype=float)
+        row = {"name": name, "metric": metric,
+               "met_seeds": sorted(r.seed for r, c in zip(results, cs, strict=True) if c.met),
+               "unmet_seeds": sorted(r.seed for r, c in zip(results, cs, strict=True) if not c.met),
+               "value_median": float(np.median(values)), "value_min": float(np.min(values)),
+               "value_max": float(np.max(values))}
+        if name in ("missed", "falling"):
+            counted: dict[int, int] = {}
+            for c in cs:
+                for t in c.tests:
+                    counted[t] = counted.get(t, 0) + 1
+            row["tests"] = dict(sorted(counted.items()))
+        rows.append(row)
+    every = [all(c.met for c in r.criteria) for r in results]
+    rows.append({"name": "all", "metric": "",
+                 "met_seeds": sorted(r.seed for r, ok in zip(results, every, strict=True) if ok),
+                 "unmet_seeds": sorted(r.seed for r, ok in zip(results, every, strict=True) if not ok)})
+    return rows
+
+
 #: Metrics whose dependence on each controller setting, the other held, :func:`mechanism`
 #: compares (issue 17: "in the simulation first passage is driven by Tc, in the source by Kc").
 MECHANISM_METRICS = ("emd_s", "ppm_s", "settling_held_s")
@@ -759,7 +810,7 @@ def main(argv=None) -> int:
     law = args.law or (twin_default_law(per_trial) if candidate is None else candidate[0])
     onset = (None if args.emd_onset_deg is None
              else tuple(args.emd_onset_deg) or EMD_ONSET_GRID_DEG)
-    results, by_seed = [], {}
+    results, by_seed, accepted = [], {}, []
     try:
         if args.root is not None:
             results.append(_measure(args.root, f"{args.root}", args.law, None, None, onset,
@@ -780,9 +831,11 @@ def main(argv=None) -> int:
                 results.append(_measure(root, f"{name}, law {law}, seed {seed}", law,
                                         seed, gen, onset, args.delta_v_readings,
                                         args.resamples, args.mechanism,
-                                        args.settling_readings))
+                                        args.settling_readings, accepted))
                 if args.retest:
                     by_seed[seed] = twin_metrics(root)
+        if len(accepted) >= 2:
+            results.append({"criteria_over_seeds": _print_over_seeds(accepted)})
         if args.retest:
             results.append({"seed_agreement": _print_seed_agreement(by_seed)})
     except ValueError as exc:
@@ -824,6 +877,32 @@ def _print_seed_agreement(by_seed: dict) -> list[dict]:
     return rows
 
 
+def _print_over_seeds(results) -> list[dict]:
+    """Print :func:`criteria_over_seeds`' table; return its rows."""
+    rows = criteria_over_seeds(results)
+    seeds = " ".join(str(r.seed) for r in results)
+
+    def value(row, key):
+        counts = row["name"] in ("missed", "falling")
+        return ("{:g}" if counts else _VALUE_FMT.get(row["name"], "{:.3f}")).format(row[key])
+
+    def cells(row):
+        if row["name"] == "all":
+            return f"all | - | {len(row['met_seeds'])} of {len(results)} | - | - | " \
+                   f"{' '.join(map(str, row['unmet_seeds'])) or '-'}"
+        counted = row.get("tests", {})
+        where = "; ".join(f"test {t} on {k}" for t, k in counted.items())
+        unmet = " ".join(map(str, row["unmet_seeds"])) or "-"
+        return (f"{row['name']} | {row['metric'] or '-'} | {len(row['met_seeds'])} of "
+                f"{len(results)} | {value(row, 'value_median')} | {value(row, 'value_min')} .. "
+                f"{value(row, 'value_max')} | {unmet + (f' ({where})' if where else '')}")
+
+    _print_table(f"## Each criterion over seeds {seeds}",
+                 "criterion | metric | seeds met | median value | range | seeds unmet",
+                 (cells(r) for r in rows))
+    return rows
+
+
 def _agreement_cells(r: dict) -> str:
     """Return the median-difference and Spearman cells of a :func:`metric_agreement` row."""
     (lo, hi), (rlo, rhi) = r["median_rel_ci"], r["rho_ci"]
@@ -842,11 +921,17 @@ def _print_table(title: str, header: str, lines) -> None:
 
 
 def _measure(root, title: str, law, seed, generation_s, onset, readings: bool,
-             resamples: int, mechanism_table: bool = False, settling_table: bool = False) -> dict:
-    """Measure one cohort folder, print its tables, return its JSON-ready results."""
+             resamples: int, mechanism_table: bool = False, settling_table: bool = False,
+             accepted: list | None = None) -> dict:
+    """Measure one cohort folder, print its tables, return its JSON-ready results.
+
+    The :class:`TwinAcceptance` is appended to ``accepted`` when given.
+    """
     metrics = twin_metrics(root)
     res = twin_acceptance(root, seed=seed, law=law, generation_s=generation_s,
                           resamples=resamples, metrics=metrics)
+    if accepted is not None:
+        accepted.append(res)
     gen = "" if generation_s is None else f" (generation {generation_s:.1f} s CPU)"
     print(f"## {title}: {res.n_met} of {len(res.criteria)} criteria met{gen}\n")
     print(res.to_markdown() + "\n")

@@ -148,6 +148,12 @@ SETTLE_TAIL_S = 5.0
 #: model has no joint stop, and a per-trial search found an oscillating leg (test 6, no settling
 #: in the source to hold it) whose shank swung 480 deg round, a log the writer then refuses.
 HYPEREXTENSION_PENALTY = 40.0
+#: The search aid's slopes and margins by the name ``calibrate --aid NAME=VALUE`` overrides for
+#: one search (the names of the JSON's ``loss.search_aid``, which records the values used). The
+#: aid is not in the scored loss, so a run searched under other values re-scores alike.
+AIDS = {"reach_per_deg": "REACH_SLOPE_PER_DEG", "reach_margin_deg": "REACH_MARGIN_DEG",
+        "rise_per_v": "RISE_SLOPE_PER_V", "rise_margin_vpp": "RISE_MARGIN_VPP",
+        "settle_per_deg": "SETTLE_SLOPE_PER_DEG"}
 #: Drop below the running maximum that ends the first peak, as a fraction of the target (the
 #: analysis' ``first_peak_drop`` default, :func:`pipeline.analysis.metrics.response_metrics`).
 FIRST_PEAK_DROP = MetricsParams.first_peak_drop
@@ -1668,6 +1674,10 @@ def main(argv=None) -> int:
     ap.add_argument("--penalty", action="append", default=[], metavar="NAME=VALUE",
                     help="override a fixed penalty of the loss for this run (PENALTIES: "
                          f"{', '.join(PENALTIES)}); recorded in the JSON's loss")
+    ap.add_argument("--aid", action="append", default=[], metavar="NAME=VALUE",
+                    help="override a slope or margin of the surrogate's search aid for this run "
+                         f"(AIDS: {', '.join(AIDS)}; not in the scored loss); recorded in the "
+                         "JSON's loss.search_aid")
     ap.add_argument("--ramp-s", type=float, default=None, metavar="S",
                     help="the pulse generator's start ramp the trials run with, s (default: the "
                          "package twin's; with --select, the candidates'); recorded in the JSON")
@@ -1685,13 +1695,15 @@ def main(argv=None) -> int:
     try:
         scales = _scale_overrides(args.scale)
         penalties = _penalty_overrides(args.penalty)
+        aids = _overrides("--aid", args.aid, AIDS, least=0.0, strict=False)
     except ValueError as exc:
         ap.error(str(exc))
     saved = dict(SCALES)
-    saved_penalties = {name: globals()[const] for name, const in PENALTIES.items()}
-    # the loss reads the module's scales and penalties; both restored below
+    constants = {**PENALTIES, **AIDS}
+    saved_penalties = {name: globals()[const] for name, const in constants.items()}
+    # the loss and the aid read the module's scales, penalties and aid; all restored below
     SCALES.update(scales)
-    globals().update({PENALTIES[name]: value for name, value in penalties.items()})
+    globals().update({constants[name]: value for name, value in {**penalties, **aids}.items()})
     try:
         return _main(ap, args, argv)
     except ValueError as exc:  # an input file or option the run cannot use, named in exc
@@ -1700,7 +1712,7 @@ def main(argv=None) -> int:
     finally:
         SCALES.clear()
         SCALES.update(saved)
-        globals().update({PENALTIES[name]: value for name, value in saved_penalties.items()})
+        globals().update({constants[name]: value for name, value in saved_penalties.items()})
 
 
 def _scale_overrides(items: list[str]) -> dict[str, float]:

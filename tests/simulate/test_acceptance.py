@@ -424,3 +424,67 @@ def test_a_candidate_twin_that_cannot_be_read_is_named_in_one_line(tmp_path, cap
     assert acceptance.main(["--twin", str(path), "--seeds", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"error: --twin {path}: ") and match in err[0]
+
+
+def _seed_result(seed, rho, falling_tests):
+    """A TwinAcceptance of one seed: the EMD Spearman at ``rho``, the named tests not rising."""
+    return TwinAcceptance((
+        Criterion("spearman", "emd_s", rho, 0.7, rho >= 0.7, n=46),
+        Criterion("falling", "", len(falling_tests), 0, not falling_tests, n=42,
+                  tests=tuple(falling_tests)),
+        Criterion("correlation", "", 0.014, CORRELATION_TARGET, True, n=28)), seed=seed)
+
+
+def test_criteria_over_seeds_counts_the_seeds_each_criterion_is_met_on():
+    from pipeline.simulate.acceptance import criteria_over_seeds
+
+    results = [_seed_result(0, 0.80, ()), _seed_result(1, 0.65, (41,)),
+               _seed_result(5, 0.75, (8, 41))]
+    rows = {r["name"]: r for r in criteria_over_seeds(results)}
+    assert list(rows) == ["spearman", "falling", "correlation", "all"]
+    emd = rows["spearman"]
+    assert (emd["met_seeds"], emd["unmet_seeds"]) == ([0, 5], [1])
+    assert (emd["value_median"], emd["value_min"], emd["value_max"]) == (0.75, 0.65, 0.80)
+    assert rows["falling"]["tests"] == {8: 1, 41: 2}
+    assert rows["falling"]["unmet_seeds"] == [1, 5] and rows["falling"]["value_median"] == 1
+    assert "tests" not in emd and rows["correlation"]["met_seeds"] == [0, 1, 5]
+    # every criterion met: seed 0 only (seed 5 meets the Spearman but not the rise)
+    assert (rows["all"]["met_seeds"], rows["all"]["unmet_seeds"]) == ([0], [1, 5])
+
+
+def test_criteria_over_seeds_refuses_results_it_cannot_line_up():
+    from pipeline.simulate.acceptance import criteria_over_seeds
+
+    with pytest.raises(ValueError, match="at least one"):
+        criteria_over_seeds([])
+    other = TwinAcceptance(_seed_result(1, 0.8, ()).criteria[:2], seed=1)
+    with pytest.raises(ValueError, match="seed 1: its criteria differ from seed 0"):
+        criteria_over_seeds([_seed_result(0, 0.8, ()), other])
+
+
+def test_several_seeds_print_and_write_each_criterion_over_them(monkeypatch, tmp_path, capsys):
+    """main hands criteria_over_seeds every written seed's acceptance (cohorts stubbed)."""
+    import pipeline.simulate
+    from pipeline.simulate import acceptance
+
+    by_seed = {3: _seed_result(3, 0.72, ()), 4: _seed_result(4, 0.69, (41,))}
+
+    def measure(_root, title, _law, seed, *_rest):
+        _rest[-1].append(by_seed[seed])
+        return {"title": title}
+
+    monkeypatch.setattr(pipeline.simulate, "simulate_cohort", lambda *_a, **_k: [])
+    monkeypatch.setattr(acceptance, "_measure", measure)
+    out = tmp_path / "seeds.json"
+    assert acceptance.main(["--seeds", "3", "4", "--json", str(out)]) == 0
+    (rows,) = [r["criteria_over_seeds"] for r in json.loads(out.read_text())
+               if "criteria_over_seeds" in r]
+    assert [r["name"] for r in rows] == ["spearman", "falling", "correlation", "all"]
+    printed = capsys.readouterr().out
+    assert "## Each criterion over seeds 3 4" in printed
+    assert "| spearman | emd_s | 1 of 2 | 0.705 | 0.690 .. 0.720 | 4 |" in printed
+    assert "| falling | - | 1 of 2 | 0.5 | 0 .. 1 | 4 (test 41 on 1) |" in printed
+    assert "| all | - | 1 of 2 | - | - | 4 |" in printed
+    # one seed: no table
+    assert acceptance.main(["--seeds", "3"]) == 0
+    assert "Each criterion over seeds" not in capsys.readouterr().out

@@ -564,6 +564,35 @@ def test_penalty_overrides_are_validated_in_force_during_the_run_and_restored(mo
         cal.main(["--penalty", "miss=-3"])
 
 
+def test_aid_overrides_shape_the_search_only_while_it_runs(monkeypatch):
+    """--aid RISE_MARGIN: a rise of 1 V under a 3 V margin pays the slope on 2 V, in the run only."""
+    src = {"ppm_s": np.array(3.0), "delta_v_vpp": np.array(1.0), "settling_held_s": np.array(np.nan)}
+    sim = {"peak_deg": np.array(40.0), "delta_v_vpp": np.array(1.0), "stray_deg": np.array(0.0)}
+    before = {name: getattr(cal, const) for name, const in cal.AIDS.items()}
+    assert float(cal.reach_shaping(sim, src, 30.0)) == 0.0  # clears the 1 V default margin
+    seen = {}
+
+    def run(*_args):
+        seen["aid"] = float(cal.reach_shaping(sim, src, 30.0))
+        seen["loss"] = float(cal.trial_loss(sim | {"emd_s": np.array(1.0), "ppm_s": np.array(3.0),
+                                                    "overshoot_first_peak_deg": np.array(2.0),
+                                                    "settling_held_s": np.array(np.nan),
+                                                    "loop_decay_per_s": np.array(1.0)},
+                                              src | {"emd_s": np.array(1.0),
+                                                     "overshoot_first_peak_deg": np.array(2.0),
+                                                     "loop_decay_per_s": np.array(1.0)}))
+        return 0
+
+    monkeypatch.setattr(cal, "_main", run)
+    assert cal.main(["--aid", "rise_margin_vpp=3", "--aid", "rise_per_v=1.5"]) == 0
+    assert seen["aid"] == pytest.approx(1.5 * (3.0 - 1.0))
+    assert seen["loss"] == pytest.approx(0.0)  # the scored loss does not see the aid
+    assert {name: getattr(cal, const) for name, const in cal.AIDS.items()} == before
+    for bad in ("rise_margin=3", "rise_margin_vpp=-1"):
+        with pytest.raises(SystemExit):
+            cal.main(["--aid", bad])
+
+
 def _law_doc(law, loss, total, ramp_s=1.0):
     return {"provenance": f"run {law}", "run_time_s": 1.0, "loss": loss, "selected_law": law,
             "ramp_s": ramp_s, "laws": {law: {"legs": {}, "total_loss_full_path": total}}}
