@@ -1715,6 +1715,20 @@ def main(argv=None) -> int:
         globals().update({constants[name]: value for name, value in saved_penalties.items()})
 
 
+def warm_chain(path, warm_doc: dict, law: str) -> dict:
+    """Return where a search under ``law`` started: ``--warm``'s file, its provenance and its own.
+
+    ``{"file": name, "provenance": ..., "warm_from": {...}}``, nested back to the first search
+    that recorded one, so a twin JSON names every command its legs come from (``--merge`` keeps
+    each law's).
+    """
+    fit = warm_doc.get("laws", {}).get(law, {})
+    out = {"file": Path(path).name, "provenance": warm_doc.get("provenance")}
+    if "warm_from" in fit:
+        out["warm_from"] = fit["warm_from"]
+    return out
+
+
 def _scale_overrides(items: list[str]) -> dict[str, float]:
     """Parse ``--scale NAME=VALUE`` items into SCALES overrides (positive numbers, known names)."""
     return _overrides("--scale", items, SCALES, least=0.0, strict=True)
@@ -1982,6 +1996,8 @@ def _main(ap, args, argv) -> int:
                 fitted=args.realisations, held_out=args.held_out, ramp_s=ramp)
             print(_held_out_text(law, fit["held_out_check"]), file=sys.stderr, flush=True)
         fit["run_time_s"] = round(time.perf_counter() - t0, 1)
+        if warm_doc is not None:
+            fit["warm_from"] = warm_chain(args.warm, warm_doc, law)
         laws[law] = fit
         print(f"{law}: loss surrogate {fit['total_loss_surrogate']:.1f}, full path (seed 0) "
               f"{fit['total_loss_full_path']:.1f}, {fit['run_time_s']} s", file=sys.stderr,

@@ -1302,8 +1302,10 @@ def test_a_per_trial_search_of_some_legs_keeps_the_other_trials_legs(tmp_path, m
     # trial's own leg from --warm, and the whole twin is re-scored as the search scored its part
     warm_legs = twin_legs("isa", per_trial=True)
     warm = tmp_path / "warm.json"
-    warm.write_text(json.dumps({"ramp_s": 2.5, "laws": {"isa": {"legs": {
-        k: {"params": v} for k, v in warm_legs.items()}}}}))
+    earlier = {"file": "first.json", "provenance": "python -m pipeline.simulate.calibrate A"}
+    warm.write_text(json.dumps({"ramp_s": 2.5, "provenance": ["merge B", "merge C"],
+                                "laws": {"isa": {"warm_from": earlier, "legs": {
+                                    k: {"params": v} for k, v in warm_legs.items()}}}}))
     new = {k: {"params": {**warm_legs[k], "b_nms": 5.0}} for k in ("V08_right#41", "V08_right#42")}
     seen = {}
     monkeypatch.setattr(cal, "calibrate", lambda _law, **kw: seen.update(search=kw) or {
@@ -1329,6 +1331,9 @@ def test_a_per_trial_search_of_some_legs_keeps_the_other_trials_legs(tmp_path, m
     # scored on every trial, each on its own leg, under the search's draws
     assert seen["keys"] == {k for k in warm_legs if "#" in k} and seen["realisations"] == 2
     assert json.loads(out.read_text())["laws"]["isa"]["total_loss_surrogate"] == 92.0
+    # the file names the commands its legs come from, back to the first search that recorded one
+    assert json.loads(out.read_text())["laws"]["isa"]["warm_from"] == {
+        "file": "warm.json", "provenance": ["merge B", "merge C"], "warm_from": earlier}
 
 
 @pytest.mark.parametrize("content, match", [
