@@ -214,9 +214,10 @@ def twin(request, tmp_path_factory, souza_root):
 # xfail(strict): reaching one turns the test red until the target is promoted; the floors guard
 # what it reaches against regressions.
 METRICS = ("emd_s", "ppm_s", "overshoot_first_peak_deg", "settling_held_s", "delta_v_measured_vpp")
-# The per-trial twin (souza2019-trials, refitted 2026-12-18 to the held-entry settling: 14 / 13 of
-# 14 on seeds 0 / 1, docs/simulation.md "The source's TA read as the held entry"): floors under its
-# figures; the criterion it misses is test 41's rise on seed 1.
+# The per-trial twin (souza2019-trials, refitted 2026-12-18 to the held-entry settling, then its
+# legs V01 right, V02 right and V03 left for the voltage rise and the reach over the seeds: 14 / 13
+# of 14 on seeds 0 / 1, all 14 on 13 of seeds 0-19, docs/simulation.md "How firmly each twin meets
+# each criterion"): floors under its figures; the criterion it misses is test 41's rise on seed 1.
 TRIALS_SPEARMAN_FLOOR = {"emd_s": 0.75, "ppm_s": 0.85, "settling_held_s": 0.65,
                          "overshoot_first_peak_deg": 0.75, "delta_v_measured_vpp": 0.75}
 TRIALS_MEDIAN_FLOOR = {"emd_s": 0.2, "ppm_s": 0.1, "settling_held_s": 0.2,
