@@ -145,11 +145,13 @@ class TwinAcceptance:
 #: How the table prints a criterion's value, interval bounds and target, by criterion name
 #: (the rest: value and bounds to 3 decimals, target "<= x").
 _VALUE_FMT = {"median": "{:+.1%}", "generation": "{:.1f} s"}
+#: The criteria whose value counts source tests (listed in ``Criterion.tests``).
+COUNT_CRITERIA = ("missed", "falling")
 _TARGET_FMT = {"spearman": ">= {:g}", "median": "within {:.0%}", "generation": "< {:.0f} s"}
 
 
 def _fmt(c: Criterion) -> str:
-    if c.name in ("missed", "falling"):
+    if c.name in COUNT_CRITERIA:
         return f"{int(c.value)} ({', '.join(map(str, c.tests)) or 'none'})"
     return _VALUE_FMT.get(c.name, "{:.3f}").format(c.value)
 
@@ -341,7 +343,7 @@ def criteria_over_seeds(results) -> list[dict]:
     list of dict
         Per criterion, in the tables' order: ``name``, ``metric``, ``met_seeds`` and
         ``unmet_seeds`` (the seeds, sorted), ``value_median``, ``value_min`` and ``value_max`` over
-        the seeds, and for the counts ("missed", "falling") ``tests``: source test -> number of
+        the seeds, and for the counts (:data:`COUNT_CRITERIA`) ``tests``: source test -> number of
         seeds it is counted on. Last, the row ``name`` "all": the seeds on which every criterion
         is met.
     """
@@ -361,7 +363,7 @@ def criteria_over_seeds(results) -> list[dict]:
                "unmet_seeds": sorted(r.seed for r, c in zip(results, cs, strict=True) if not c.met),
                "value_median": float(np.median(values)), "value_min": float(np.min(values)),
                "value_max": float(np.max(values))}
-        if name in ("missed", "falling"):
+        if name in COUNT_CRITERIA:
             counted: dict[int, int] = {}
             for c in cs:
                 for t in c.tests:
@@ -883,19 +885,18 @@ def _print_over_seeds(results) -> list[dict]:
     seeds = " ".join(str(r.seed) for r in results)
 
     def value(row, key):
-        counts = row["name"] in ("missed", "falling")
-        return ("{:g}" if counts else _VALUE_FMT.get(row["name"], "{:.3f}")).format(row[key])
+        fmt = "{:g}" if row["name"] in COUNT_CRITERIA else _VALUE_FMT.get(row["name"], "{:.3f}")
+        return fmt.format(row[key])
 
     def cells(row):
-        if row["name"] == "all":
-            return f"all | - | {len(row['met_seeds'])} of {len(results)} | - | - | " \
-                   f"{' '.join(map(str, row['unmet_seeds'])) or '-'}"
-        counted = row.get("tests", {})
-        where = "; ".join(f"test {t} on {k}" for t, k in counted.items())
+        met = f"{len(row['met_seeds'])} of {len(results)}"
         unmet = " ".join(map(str, row["unmet_seeds"])) or "-"
-        return (f"{row['name']} | {row['metric'] or '-'} | {len(row['met_seeds'])} of "
-                f"{len(results)} | {value(row, 'value_median')} | {value(row, 'value_min')} .. "
-                f"{value(row, 'value_max')} | {unmet + (f' ({where})' if where else '')}")
+        if row["name"] == "all":
+            return f"all | - | {met} | - | - | {unmet}"
+        where = "; ".join(f"test {t} on {k}" for t, k in row.get("tests", {}).items())
+        return (f"{row['name']} | {row['metric'] or '-'} | {met} | {value(row, 'value_median')} | "
+                f"{value(row, 'value_min')} .. {value(row, 'value_max')} | "
+                f"{unmet}{f' ({where})' if where else ''}")
 
     _print_table(f"## Each criterion over seeds {seeds}",
                  "criterion | metric | seeds met | median value | range | seeds unmet",
