@@ -438,7 +438,7 @@ def _delta_v_cause(c: Comparison, tj: _Trajectory, related: dict, capture, on_s:
             for x in (ppm.truth, ppm.ours)]
     jump = abs(held[1] - held[0])
     if abs(jump - c.error) <= 0.01 + 1e-6 * abs(c.truth):
-        why = ppm.cause or f"within tolerance ({ppm.error:.3f} s)"
+        why = ppm.cause or "within tolerance"
         return replace(c, cause="follows ppm", detail=(
             f"first-passage error {ppm.error:.3f} s ({why}); the held command differs "
             f"by {jump:.2f} V between the two times"))
