@@ -189,11 +189,14 @@ def _package_csv(name):
 
 
 #: The twins measured: per leg (the souza2019 cohort) and a leg per trial (souza2019-trials),
-#: each on seeds 0 and 1.
-TWINS = [("souza2019", 0), ("souza2019", 1), ("souza2019-trials", 0), ("souza2019-trials", 1)]
+#: each on seeds 0 and 1, and the per-trial twin on seed 2 too: issue 17's acceptance is "seed 0
+#: and one other seed", and seed 1 is the one of seeds 0-3 on which it misses a criterion
+#: (docs/simulation.md, "How firmly each twin meets each criterion", gives seeds 0-19).
+TWINS = [("souza2019", 0), ("souza2019", 1), ("souza2019-trials", 0), ("souza2019-trials", 1),
+         ("souza2019-trials", 2)]
 
 
-@pytest.fixture(scope="module", params=TWINS, ids=["seed0", "seed1", "trials-seed0", "trials-seed1"])
+@pytest.fixture(scope="module", params=TWINS, ids=["seed0", "seed1", "trials-seed0", "trials-seed1", "trials-seed2"])
 def twin(request, tmp_path_factory, souza_root):
     """Issue 17's acceptance of a souza2019 cohort (its default, calibrated law), seeds 0 and 1."""
     from pipeline.simulate.acceptance import twin_acceptance
@@ -222,11 +225,15 @@ TRIALS_SPEARMAN_FLOOR = {"emd_s": 0.75, "ppm_s": 0.85, "settling_held_s": 0.65,
                          "overshoot_first_peak_deg": 0.75, "delta_v_measured_vpp": 0.75}
 TRIALS_MEDIAN_FLOOR = {"emd_s": 0.2, "ppm_s": 0.1, "settling_held_s": 0.2,
                        "overshoot_first_peak_deg": 0.2, "delta_v_measured_vpp": 0.2}
-TRIALS_UNMET = {("souza2019-trials", 0): set(), ("souza2019-trials", 1): set()}
-TRIALS_MISSED_FLOOR = {("souza2019-trials", 0): 0, ("souza2019-trials", 1): 0}
-TRIALS_FALLING_FLOOR = {("souza2019-trials", 0): 0, ("souza2019-trials", 1): 1}
+TRIALS_UNMET = {("souza2019-trials", 0): set(), ("souza2019-trials", 1): set(),
+                ("souza2019-trials", 2): set()}
+TRIALS_MISSED_FLOOR = {("souza2019-trials", 0): 0, ("souza2019-trials", 1): 0,
+                       ("souza2019-trials", 2): 0}
+TRIALS_FALLING_FLOOR = {("souza2019-trials", 0): 0, ("souza2019-trials", 1): 1,
+                        ("souza2019-trials", 2): 0}
 TRIALS_MET = {("souza2019-trials", 0): {"missed": True, "falling": True, "correlation": True},
-              ("souza2019-trials", 1): {"missed": True, "falling": False, "correlation": True}}
+              ("souza2019-trials", 1): {"missed": True, "falling": False, "correlation": True},
+              ("souza2019-trials", 2): {"missed": True, "falling": True, "correlation": True}}
 # The floors sit under the seventh-round twin's figures (docs/simulation.md, "The seventh round")
 # and under the per-trial twin's ("A leg per trial").
 SPEARMAN_FLOOR = {
