@@ -41,7 +41,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import spearmanr
+from scipy.stats import binomtest, spearmanr
 
 from pipeline._io import atomic_write_text
 
@@ -345,7 +345,9 @@ def criteria_over_seeds(results) -> list[dict]:
         ``unmet_seeds`` (the seeds, sorted), ``value_median``, ``value_min`` and ``value_max`` over
         the seeds, and for the counts (:data:`COUNT_CRITERIA`) ``tests``: source test -> number of
         seeds it is counted on. Last, the row ``name`` "all": the seeds on which every criterion
-        is met.
+        is met. Every row has ``met_share_ci``, the Wilson interval (:data:`BOOTSTRAP_LEVEL`) of
+        the share of seeds a criterion is met on: the seeds are draws of the twin's noise, and
+        20 of them bound that share only loosely.
     """
     results = list(results)
     if not results:
@@ -374,6 +376,10 @@ def criteria_over_seeds(results) -> list[dict]:
     rows.append({"name": "all", "metric": "",
                  "met_seeds": sorted(r.seed for r, ok in zip(results, every, strict=True) if ok),
                  "unmet_seeds": sorted(r.seed for r, ok in zip(results, every, strict=True) if not ok)})
+    for row in rows:
+        ci = binomtest(len(row["met_seeds"]), len(results)).proportion_ci(
+            confidence_level=BOOTSTRAP_LEVEL, method="wilson")
+        row["met_share_ci"] = (float(ci.low), float(ci.high))
     return rows
 
 
@@ -889,7 +895,8 @@ def _print_over_seeds(results) -> list[dict]:
         return fmt.format(row[key])
 
     def cells(row):
-        met = f"{len(row['met_seeds'])} of {len(results)}"
+        lo, hi = row["met_share_ci"]
+        met = f"{len(row['met_seeds'])} of {len(results)} ({lo:.0%} .. {hi:.0%})"
         unmet = " ".join(map(str, row["unmet_seeds"])) or "-"
         if row["name"] == "all":
             return f"all | - | {met} | - | - | {unmet}"
@@ -899,7 +906,8 @@ def _print_over_seeds(results) -> list[dict]:
                 f"{unmet}{f' ({where})' if where else ''}")
 
     _print_table(f"## Each criterion over seeds {seeds}",
-                 "criterion | metric | seeds met | median value | range | seeds unmet",
+                 f"criterion | metric | seeds met (share, {BOOTSTRAP_LEVEL:.0%} Wilson interval) | "
+                 "median value | range | seeds unmet",
                  (cells(r) for r in rows))
     return rows
 

@@ -450,6 +450,12 @@ def test_criteria_over_seeds_counts_the_seeds_each_criterion_is_met_on():
     assert "tests" not in emd and rows["correlation"]["met_seeds"] == [0, 1, 5]
     # every criterion met: seed 0 only (seed 5 meets the Spearman but not the rise)
     assert (rows["all"]["met_seeds"], rows["all"]["unmet_seeds"]) == ([0], [1, 5])
+    # the share of seeds met, with its Wilson interval (statsmodels' proportion_confint)
+    from statsmodels.stats.proportion import proportion_confint
+
+    for name, k in (("spearman", 2), ("falling", 1), ("correlation", 3), ("all", 1)):
+        expected = proportion_confint(k, 3, alpha=0.05, method="wilson")
+        np.testing.assert_allclose(rows[name]["met_share_ci"], expected, rtol=1e-12)
 
 
 def test_criteria_over_seeds_refuses_results_it_cannot_line_up():
@@ -482,9 +488,10 @@ def test_several_seeds_print_and_write_each_criterion_over_them(monkeypatch, tmp
     assert [r["name"] for r in rows] == ["spearman", "falling", "correlation", "all"]
     printed = capsys.readouterr().out
     assert "## Each criterion over seeds 3 4" in printed
-    assert "| spearman | emd_s | 1 of 2 | 0.705 | 0.690 .. 0.720 | 4 |" in printed
-    assert "| falling | - | 1 of 2 | 0.5 | 0 .. 1 | 4 (test 41 on 1) |" in printed
-    assert "| all | - | 1 of 2 | - | - | 4 |" in printed
+    assert "seeds met (share, 95% Wilson interval)" in printed
+    assert "| spearman | emd_s | 1 of 2 (9% .. 91%) | 0.705 | 0.690 .. 0.720 | 4 |" in printed
+    assert "| falling | - | 1 of 2 (9% .. 91%) | 0.5 | 0 .. 1 | 4 (test 41 on 1) |" in printed
+    assert "| all | - | 1 of 2 (9% .. 91%) | - | - | 4 |" in printed
     # one seed: no table
     assert acceptance.main(["--seeds", "3"]) == 0
     assert "Each criterion over seeds" not in capsys.readouterr().out
