@@ -929,6 +929,22 @@ def _print_table(title: str, header: str, lines) -> None:
     print()
 
 
+def _print_readings(title: str, rows: list[dict], unit: str, digits: str, count: str,
+                    count_label: str) -> None:
+    """Print a reading-sensitivity table (settling, voltage rise), one row per reading.
+
+    Each row: the reading, its medians ``median_twin_<unit>`` and ``median_source_<unit>`` (to
+    ``digits``, "v" shown as V), its agreement and how many tests it lists under ``count``
+    (headed ``count_label``).
+    """
+    shown = unit.upper() if unit == "v" else unit
+    _print_table(title, "reading | median twin | median source | median difference | Spearman | "
+                        + count_label,
+                 (f"{r['reading']} | {r['median_twin_' + unit]:{digits}} {shown} | "
+                  f"{r['median_source_' + unit]:{digits}} {shown} | {_agreement_cells(r)} | "
+                  f"{len(r[count])}" for r in rows))
+
+
 def _measure(root, title: str, law, seed, generation_s, onset, readings: bool,
              resamples: int, mechanism_table: bool = False, settling_table: bool = False,
              accepted: list | None = None) -> dict:
@@ -955,20 +971,13 @@ def _measure(root, title: str, law, seed, generation_s, onset, readings: bool,
         out["emd_onset_sensitivity"] = rows
     if readings:
         rows = delta_v_reading_sensitivity(root, resamples=resamples)
-        _print_table("Voltage rise under each reading of the source's definition (recorded "
-                     "command x skin scale):",
-                     "reading | median twin | median source | median difference | Spearman | "
-                     "not rising",
-                     (f"{r['reading']} | {r['median_twin_v']:.1f} V | {r['median_source_v']:.1f} V"
-                      f" | {_agreement_cells(r)} | {len(r['falling'])}" for r in rows))
+        _print_readings("Voltage rise under each reading of the source's definition (recorded "
+                        "command x skin scale):", rows, "v", ".1f", "falling", "not rising")
         out["delta_v_reading_sensitivity"] = rows
     if settling_table:
         rows = settling_reading_sensitivity(metrics, resamples=resamples)
-        _print_table("Settling under each reading of the source's TA (truth.json):",
-                     "reading | median twin | median source | median difference | Spearman | "
-                     "unsettled",
-                     (f"{r['reading']} | {r['median_twin_s']:.2f} s | {r['median_source_s']:.2f} s"
-                      f" | {_agreement_cells(r)} | {len(r['unsettled'])}" for r in rows))
+        _print_readings("Settling under each reading of the source's TA (truth.json):", rows,
+                        "s", ".2f", "unsettled", "unsettled")
         out["settling_reading_sensitivity"] = rows
     if mechanism_table:
         rows = mechanism(metrics, resamples=resamples)

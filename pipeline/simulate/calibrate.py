@@ -719,7 +719,8 @@ def trial_loss(sim: dict, src: dict) -> np.ndarray:
         "overshoot_first_peak_deg": (sim["overshoot_first_peak_deg"]
                                      - src["overshoot_first_peak_deg"]) / SCALES["overshoot_deg"],
         "settling_held_s": (np.log(np.maximum(sim["settling_held_s"], 0.3))
-                       - np.log(np.maximum(src["settling_held_s"], 0.3))) / SCALES["settling_log"],
+                            - np.log(np.maximum(src["settling_held_s"], 0.3)))
+        / SCALES["settling_log"],
         "delta_v_vpp": (sim["delta_v_vpp"] - src["delta_v_vpp"])
         / (SCALES["dv_abs_v"] + SCALES["dv_rel"] * np.abs(src["delta_v_vpp"])),
     }
@@ -1496,8 +1497,7 @@ def select_legs(law: str, candidates: dict, *, seeds=(2, 3), ramp_s: float | Non
     """
     if by not in SELECT_BY:
         raise ValueError(f"select_legs: by must be one of {SELECT_BY}, got {by!r}")
-    by_name = {n: leg_params(d["laws"][law])
-               for n, d in candidates.items()}
+    by_name = {n: leg_params(d["laws"][law]) for n, d in candidates.items()}
     runs = {n: [full_path_loss(law, legs, seed=s, ramp_s=ramp_s) for s in seeds]
             for n, legs in by_name.items()}
     mean = {n: {k: float(np.mean([run["legs"][k] for run in per])) for k in per[0]["legs"]}
@@ -1612,8 +1612,7 @@ def law_by_acceptance(met: dict[str, list[int]], loss: dict[str, float]) -> str:
 
 def _add_full_path(law: str, fit: dict, ramp_s: float) -> None:
     """Score ``fit``'s legs through the full path (seed 0, start ramp ``ramp_s``) into ``fit``."""
-    full = full_path_loss(law, leg_params(fit), seed=0,
-                          ramp_s=ramp_s)
+    full = full_path_loss(law, leg_params(fit), seed=0, ramp_s=ramp_s)
     fit["full_path_r"] = {k: _json(v if v is not None else math.nan) for k, v in full["r"].items()}
     for k, v in fit["legs"].items():  # None: the leg ran no scored trial (a session leg)
         v["loss_full_path"] = round(full["legs"][k], 3) if k in full["legs"] else None
@@ -1700,7 +1699,7 @@ def main(argv=None) -> int:
         ap.error(str(exc))
     saved = dict(SCALES)
     constants = {**PENALTIES, **AIDS}
-    saved_penalties = {name: globals()[const] for name, const in constants.items()}
+    saved_constants = {name: globals()[const] for name, const in constants.items()}
     # the loss and the aid read the module's scales, penalties and aid; all restored below
     SCALES.update(scales)
     globals().update({constants[name]: value for name, value in {**penalties, **aids}.items()})
@@ -1712,7 +1711,7 @@ def main(argv=None) -> int:
     finally:
         SCALES.clear()
         SCALES.update(saved)
-        globals().update({constants[name]: value for name, value in saved_penalties.items()})
+        globals().update({constants[name]: value for name, value in saved_constants.items()})
 
 
 def warm_chain(path, warm_doc: dict, law: str) -> dict:
