@@ -191,6 +191,40 @@ def _plant_reason(session: SessionAnalysis, _trial: TrialAnalysis) -> str | None
     return session.reason("session_plant") if sp is None else sp.reason("model")
 
 
+def _representation_row(session: SessionAnalysis,
+                        trial: TrialAnalysis) -> tuple[dict | None, str | None]:
+    """Return the trial's row of the session plant's ``representation`` (or None) and why not."""
+    sp = session.session_plant
+    if sp is None or sp.get("model") is None:
+        return None, _plant_reason(session, trial) or "no session plant"
+    rep = sp.get("representation")
+    if rep is None:  # a document written before the verdict existed
+        return None, "no representation verdict in analysis.json (written before it existed)"
+    for row in rep.get("by_trial") or ():
+        if row.get("trial") == trial.trial:
+            return row, None
+    return None, "trial not among the session plant's trials (failed or not identifiable)"
+
+
+def _represent(key: str) -> Getter:
+    """Return a getter of the trial's ``heldout_fit_pct`` or ``represents`` (as 1 / 0)."""
+    def get(session: SessionAnalysis, trial: TrialAnalysis):
+        row, _ = _representation_row(session, trial)
+        value = None if row is None else row.get(key)
+        return int(value) if isinstance(value, bool) else value
+    get.__name__ = f"session_plant.representation.{key}"
+    return get
+
+
+def _represent_reason(key: str) -> Getter:
+    def why(session: SessionAnalysis, trial: TrialAnalysis) -> str | None:
+        row, reason = _representation_row(session, trial)
+        if row is None:
+            return reason
+        return None if row.get(key) is not None else (row.get("reasons") or {}).get(key)
+    return why
+
+
 def _drift(key: str) -> Getter:
     def get(session: SessionAnalysis, _trial: TrialAnalysis):
         return None if session.drift is None else session.drift.get(key)
@@ -352,6 +386,15 @@ COLUMNS: tuple[Column, ...] = (
            _plant("model"), _plant_reason, kind="text"),
     Column("session_cv_fit_pct", "session plant CV fit", "%", 2,
            "Mean held-back simulation fit of the chosen class.", _plant("cv_fit_pct")),
+    Column("session_plant_heldout_fit_pct", "session plant held-back fit", "%", 2,
+           "Simulation fit of this trial by the session plant's class fitted on the session's "
+           "other trials (leave one trial out); empty for a session of one trial.",
+           _represent("heldout_fit_pct"), _represent_reason("heldout_fit_pct")),
+    Column("session_plant_represents", "session plant represents", None, None,
+           "1 when that held-back fit is at least identify.represent_min_fit_pct (the session "
+           "plant represents the trial), 0 when below it: the trial's replay on the session "
+           "plant and the design on it say little about that trial.",
+           _represent("represents"), _represent_reason("represents"), kind="int"),
     Column("session_kp_deg_per_v", "session Kp", "deg/Vpp", 5,
            "Static gain of the session plant (DC gain of an ARX; per Vpp above the threshold "
            "of a Hammerstein).", _plant("kp_deg_per_v"), _plant_reason),

@@ -162,6 +162,11 @@ class IdentifyParams:
     """Clock of the session's gain trend: trial (each trial's own stimulation time: fatigue
     during a trial, recovered in the rests between trials) or session (the session's
     accumulated stimulation time, recovery not modelled)."""
+    represent_min_fit_pct: float = param(50.0, lt=100)
+    """A trial whose held-back simulation fit of the session plant's class (fitted on the other
+    trials) is below this many percent is not represented by the session plant: its replay on
+    it and the design on it say little about that trial (docs/identification.md, "Does the
+    session plant represent each trial?", for how the default was chosen)."""
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,16 @@ than the margin. The Hammerstein candidate's linear part is whichever of first, 
 order scored best. The chosen class is then refitted on every trial: that is the session plant design and
 replay use. A session with one trial has nothing to hold back: first order, with the reason.
 
+**Does the session plant represent each trial?** One plant cannot stand for a session whose
+trials run legs several times apart in gain and delay, and a replay or design on it says nothing
+of such a trial. Each trial's verdict is the chosen class's held-back fit of that trial (the
+class fitted on the other trials, simulated from rest on it: the ``by_trial`` entry of its
+table row) against ``represent_min_fit_pct``: below it the session plant does not represent the
+trial. The held-back fit, not the fit of the session plant itself, because the session plant has
+seen the trial and fits an odd trial better than it predicts it. The replay's r is not the
+criterion: it is what the verdict is meant to predict (docs/identification.md gives the measured
+confusion tables). A session with one trial has nothing held back: no verdict, with the reason.
+
 Inside a fold the ARX orders are chosen on the training trials' simulation fit (the held-back
 trial is never seen), the delay by the scan of :mod:`pipeline.identify.delay_arx`.
 
@@ -47,7 +57,7 @@ from .pooled import (
 )
 from .validation import fit_percent
 
-__all__ = ["CLASSES", "DriftResult", "SessionIdentification", "SessionPlant", "fit_drift",
+__all__ = ["CLASSES", "REPRESENT_MIN_FIT_PCT", "DriftResult", "SessionIdentification", "SessionPlant", "fit_drift",
            "identify_session", "select_session_plant"]
 
 #: Candidate classes, simplest first (the order ties are broken in).
@@ -55,6 +65,12 @@ CLASSES = ("first_order", "second_order", "third_order", "arx", "hammerstein", "
 #: The continuous linear classes, simplest first (a Hammerstein candidate's linear part).
 _LINEAR = ("first_order", "second_order", "third_order")
 Z95 = 1.959963984540054
+#: Default of ``represent_min_fit_pct``: a trial whose held-back simulation fit of the session's
+#: class is below this many percent is not represented by the session plant (chosen on the
+#: souza2019 twins at seed 3, checked at seed 0: docs/identification.md).
+REPRESENT_MIN_FIT_PCT = 50.0
+#: Why a session with one trial has no verdict.
+_SINGLE_TRIAL = "a single trial: nothing held back to judge the session plant by"
 
 
 @dataclass(frozen=True)
@@ -77,6 +93,11 @@ class SessionPlant:
     reasons : dict
     warnings : tuple of str
     params : dict
+    representation : tuple of dict
+        One row per trial, in session order: ``trial``, ``heldout_fit_pct`` (the chosen class's
+        held-back simulation fit of the trial, %), ``represents`` (``heldout_fit_pct >=
+        params["represent_min_fit_pct"]``), and ``reasons`` (why either is None: a single
+        trial has nothing held back).
     """
 
     model: str
@@ -87,6 +108,20 @@ class SessionPlant:
     reasons: dict = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
     params: dict = field(default_factory=dict)
+    representation: tuple = ()
+
+    @property
+    def not_represented(self) -> tuple[str, ...]:
+        """Labels of the trials the session plant does not represent, in session order."""
+        return tuple(r["trial"] for r in self.representation if r["represents"] is False)
+
+    def represents(self, label: str) -> bool | None:
+        """Return whether the session plant represents trial ``label`` (None: no verdict)."""
+        rows = {r["trial"]: r for r in self.representation}
+        if label not in rows:
+            raise KeyError(f"no trial {label!r} in the session plant's fit; known: "
+                           f"{', '.join(rows)}")
+        return rows[label]["represents"]
 
     def to_dict(self) -> dict:
         """Plain-JSON form (the ``session_plant`` object of ``analysis.json``)."""
@@ -97,7 +132,14 @@ class SessionPlant:
                              f"{self.params.get('margin_pct')} points of the best",
                 "table": [dict(r) for r in self.table],
                 "hammerstein_linear": self.hammerstein_linear, "reasons": dict(self.reasons),
-                "warnings": list(self.warnings)}
+                "warnings": list(self.warnings),
+                "representation": {
+                    "min_fit_pct": self.params.get("represent_min_fit_pct"),
+                    "criterion": "the chosen class's held-back simulation fit of the trial "
+                                 "(fitted on the other trials) >= min_fit_pct",
+                    "by_trial": [{**r, "reasons": dict(r["reasons"])}
+                                 for r in self.representation],
+                    "not_represented": list(self.not_represented)}}
 
 
 def _fit_summary(fit) -> dict:
@@ -147,8 +189,38 @@ def _cv_row(model, exps, fit_kw, arx_kw, linear):
             "reason": None}
 
 
+def _representation(exps, row: dict | None, min_fit_pct: float) -> tuple[dict, ...]:
+    """Each trial's verdict from the chosen class's held-back fits (``row``; None: one trial)."""
+    out = []
+    for e in exps:
+        fit = None if row is None else row["by_trial"].get(e.label)
+        if row is None:
+            why = _SINGLE_TRIAL
+        elif fit is None:  # not reached for a chosen class (every fold scored); kept explicit
+            why = "the held-back simulation of this trial diverged"
+        else:
+            why = None
+        reasons = {} if why is None else {"heldout_fit_pct": why, "represents": why}
+        fit = None if fit is None else float(fit)
+        out.append({"trial": e.label, "heldout_fit_pct": fit,
+                    "represents": None if fit is None else bool(fit >= min_fit_pct),
+                    "reasons": reasons})
+    return tuple(out)
+
+
+def _check_min_fit(represent_min_fit_pct) -> float:
+    v = represent_min_fit_pct
+    # a fit percent is at most 100 (a perfect simulation) and has no finite bound below
+    if (isinstance(v, bool) or not isinstance(v, int | float | np.floating | np.integer)
+            or not (math.isfinite(v) and v < 100.0)):
+        raise ValueError(f"represent_min_fit_pct must be a finite number below 100 (a fit "
+                         f"percent), got {represent_min_fit_pct!r}")
+    return float(v)
+
+
 def select_session_plant(experiments, *, classes=CLASSES, margin_pct: float = 1.0,
-                         fit_kw: dict | None = None, arx_kw: dict | None = None) -> SessionPlant:
+                         fit_kw: dict | None = None, arx_kw: dict | None = None,
+                         represent_min_fit_pct: float = REPRESENT_MIN_FIT_PCT) -> SessionPlant:
     """Choose the session's model class by held-back trials and fit it on every trial.
 
     Parameters
@@ -163,11 +235,16 @@ def select_session_plant(experiments, *, classes=CLASSES, margin_pct: float = 1.
         Keywords of :func:`pipeline.identify.pooled.fit_pooled` (bounds, saturation).
     arx_kw : dict, optional
         Keywords of :func:`pipeline.identify.delay_arx.select_arx_delay_first`.
+    represent_min_fit_pct : float, default :data:`REPRESENT_MIN_FIT_PCT`
+        A trial whose held-back simulation fit of the chosen class is below this many percent
+        is not represented by the session plant (:attr:`SessionPlant.representation`). Finite,
+        below 100.
 
     Returns
     -------
     SessionPlant
     """
+    min_fit = _check_min_fit(represent_min_fit_pct)
     exps = as_experiments(experiments)
     asked = set(classes)
     if not asked or asked - set(CLASSES):
@@ -175,7 +252,8 @@ def select_session_plant(experiments, *, classes=CLASSES, margin_pct: float = 1.
     classes = [c for c in CLASSES if c in asked]
     fit_kw, arx_kw = dict(fit_kw or {}), dict(arx_kw or {})
     params = {"classes": classes, "margin_pct": margin_pct, "fit": fit_kw, "arx": arx_kw,
-              "score": "mean held-back simulation fit percent (leave one trial out)"}
+              "score": "mean held-back simulation fit percent (leave one trial out)",
+              "represent_min_fit_pct": min_fit}
     if len({round(e.dt_s, 12) for e in exps}) > 1 and "arx" in classes:
         classes.remove("arx")
         params["arx_excluded"] = "trials at different sample periods: one ARX cannot hold all"
@@ -183,7 +261,7 @@ def select_session_plant(experiments, *, classes=CLASSES, margin_pct: float = 1.
         plant, fit = _fit_class("first_order", exps, fit_kw, arx_kw, "first_order")
         why = "a single trial: no trial to hold back, first order by default"
         return SessionPlant("first_order", plant, fit, (), reasons={"model": why},
-                            params=params)
+                            params=params, representation=_representation(exps, None, min_fit))
     rows = {}
     for c in (*_LINEAR, "arx"):
         if c in classes:
@@ -201,12 +279,13 @@ def select_session_plant(experiments, *, classes=CLASSES, margin_pct: float = 1.
     if not scored:
         raise ValueError("no model class could be fitted and validated on this session")
     best = max(r["cv_fit_pct"] for r in scored)
-    chosen = next(r["model"] for r in scored if r["cv_fit_pct"] >= best - margin_pct)
-    plant, fit = _fit_class(chosen, exps, fit_kw, arx_kw, linear)
-    return SessionPlant(chosen, plant, fit, table,
+    chosen = next(r for r in scored if r["cv_fit_pct"] >= best - margin_pct)
+    plant, fit = _fit_class(chosen["model"], exps, fit_kw, arx_kw, linear)
+    return SessionPlant(chosen["model"], plant, fit, table,
                         hammerstein_linear=(linear if {"hammerstein", "recruitment"} & set(classes)
                                             else None),
-                        warnings=tuple(getattr(fit, "warnings", ())), params=params)
+                        warnings=tuple(getattr(fit, "warnings", ())), params=params,
+                        representation=_representation(exps, chosen, min_fit))
 
 
 @dataclass(frozen=True)
@@ -473,6 +552,10 @@ class SessionIdentification:
             return plant.stepper(dt_s), plant.kind
         return plant.to_tf(dt_s), plant.kind
 
+    def represents(self, label: str) -> bool | None:
+        """Whether the session plant represents trial ``label`` (:meth:`SessionPlant.represents`)."""
+        return self.session.represents(label)
+
     def drift_row(self, label: str) -> dict | None:
         """Return the trial's own gain and delay (the drift table's row), or None."""
         rows = {} if self.drift is None else {r["trial"]: r for r in self.drift.per_trial}
@@ -483,7 +566,9 @@ class SessionIdentification:
 def identify_session(experiments, *, classes=CLASSES, margin_pct: float = 1.0,
                      fit_kw: dict | None = None, arx_kw: dict | None = None,
                      first_order_delays: dict | None = None,
-                     drift_clock: str = "trial") -> SessionIdentification:
+                     drift_clock: str = "trial",
+                     represent_min_fit_pct: float = REPRESENT_MIN_FIT_PCT
+                     ) -> SessionIdentification:
     """Session plant, drift and per-trial delay-true ARX of one session's trials.
 
     Parameters
@@ -499,6 +584,8 @@ def identify_session(experiments, *, classes=CLASSES, margin_pct: float = 1.0,
         Trial label -> that trial's first-order delay, s (the ARX delay's cross-check).
     drift_clock : {"trial", "session"}, default "trial"
         The gain trend's clock (:func:`fit_drift`).
+    represent_min_fit_pct : float, default :data:`REPRESENT_MIN_FIT_PCT`
+        As in :func:`select_session_plant`.
 
     Returns
     -------
@@ -508,7 +595,7 @@ def identify_session(experiments, *, classes=CLASSES, margin_pct: float = 1.0,
     fit_kw, arx_kw = dict(fit_kw or {}), dict(arx_kw or {})
     reasons = {}
     session = select_session_plant(exps, classes=classes, margin_pct=margin_pct, fit_kw=fit_kw,
-                                   arx_kw=arx_kw)
+                                   arx_kw=arx_kw, represent_min_fit_pct=represent_min_fit_pct)
     drift = None
     if session.plant is None:
         reasons["drift"] = "no session plant"

@@ -574,10 +574,60 @@ def build_robust(view: SessionView) -> dict:
 # replay
 
 
+def _fmt_pct(value) -> str:
+    return "no value" if cells.is_missing(value) else f"{value:.1f} %"
+
+
+def representation_line(doc: Mapping) -> dict | None:
+    """One line on the trials the session plant does not represent, or None without a verdict.
+
+    Parameters
+    ----------
+    doc : mapping
+        The session's analysis document: its ``session_plant.representation`` (per trial
+        the chosen class's held-back fit and verdict, and ``min_fit_pct``, the value of
+        ``identify.represent_min_fit_pct`` the verdict used).
+
+    Returns
+    -------
+    dict or None
+        ``{"text": str, "warning": bool}``: a warning naming the trials below the threshold
+        with their held-back fits and what that means for their replays and the design; a
+        plain line when every trial is represented or when there is no verdict (a single
+        trial); None when the document holds no verdict at all (no session plant, or written
+        before the verdict existed).
+    """
+    sp = section(doc, "session_plant")
+    rep = sp.get("representation")
+    if not isinstance(rep, Mapping):
+        return None
+    thr = rep.get("min_fit_pct")  # the value the verdict used (schema: always a number)
+    param = f"identify.represent_min_fit_pct = {thr:g}"  # as the conventions print parameters
+    rows = [r for r in rep.get("by_trial") or () if isinstance(r, Mapping)]
+    missing = [r for r in rows if r.get("represents") is None]
+    if rows and len(missing) == len(rows):
+        why = "; ".join(sorted({str((r.get("reasons") or {}).get("represents") or NO_REASON)
+                                for r in missing}))
+        return {"text": f"Whether the session plant represents each trial: no verdict ({why}).",
+                "warning": False}
+    odd = [r for r in rows if r.get("represents") is False]
+    if not odd:
+        return {"text": "The session plant represents every trial: fitted on the other trials, "
+                        f"its class simulates each at a fit of at least {thr:g} % ({param}).",
+                "warning": False}
+    named = ", ".join(f"{r.get('trial')} ({_fmt_pct(r.get('heldout_fit_pct'))})" for r in odd)
+    return {"text": f"The session plant does not represent {named}: fitted on the session's "
+                    f"other trials, its class simulates these below {thr:g} % ({param}). Their "
+                    "replays on it test a plant their leg does not follow, and the PI design "
+                    "on it may not hold for them.",
+            "warning": True}
+
+
 def build_replay(view: SessionView) -> dict:
     """Show the recorded controller replayed on the session plant and on the trial's own fit."""
     notes = Notes()
     rows = []
+    fit_col = column("session_plant_heldout_fit_pct")
     for trial in view.typed_closed:
         rep, own = trial.replay, trial.replay_own
 
@@ -595,12 +645,15 @@ def build_replay(view: SessionView) -> dict:
                                 typed_reason(trial, "replay_own", "rmse_deg")),
                      notes.cell(None if saturated is None else 100.0 * saturated,
                                 "not reported", 1),
+                     notes.cell(fit_col.value(view.typed, trial),
+                                fit_col.reason(view.typed, trial) or NO_REASON, 1),
                      text(member(rep, "message"))])
     headers = ["Test", "plant", "plant identified on", "r, session plant",
                "RMSE, session plant (deg)", "r, own fit", "RMSE, own fit (deg)",
-               "saturated on session plant (% of samples)", "replay message"]
+               "saturated on session plant (% of samples)",
+               "held-back fit of the session plant's class (%)", "replay message"]
     return {"table": table(headers, rows, notes), "figure": view.figures.get("replay"),
-            "inclusion": view.closed_inclusion}
+            "inclusion": view.closed_inclusion, "representation": representation_line(view.doc)}
 
 
 # ---------------------------------------------------------------------------------------------
