@@ -162,11 +162,12 @@ class IdentifyParams:
     """Clock of the session's gain trend: trial (each trial's own stimulation time: fatigue
     during a trial, recovered in the rests between trials) or session (the session's
     accumulated stimulation time, recovery not modelled)."""
-    represent_min_fit_pct: float = param(50.0, lt=100)
+    represent_min_fit_pct: float = param(67.9, lt=100)
     """A trial whose held-back simulation fit of the session plant's class (fitted on the other
     trials) is below this many percent is not represented by the session plant: its replay on
-    it and the design on it say little about that trial (docs/identification.md, "Does the
-    session plant represent each trial?", for how the default was chosen)."""
+    it and the design on it say little about that trial. 67.9 best separated replay r >= 0.95
+    from r < 0.95 on the souza2019 twins at seed 3 (docs/identification.md, "Does the session
+    plant represent each trial?")."""
 
 
 @dataclass(frozen=True)

@@ -66,9 +66,10 @@ CLASSES = ("first_order", "second_order", "third_order", "arx", "hammerstein", "
 _LINEAR = ("first_order", "second_order", "third_order")
 Z95 = 1.959963984540054
 #: Default of ``represent_min_fit_pct``: a trial whose held-back simulation fit of the session's
-#: class is below this many percent is not represented by the session plant (chosen on the
-#: souza2019 twins at seed 3, checked at seed 0: docs/identification.md).
-REPRESENT_MIN_FIT_PCT = 50.0
+#: class is below this many percent is not represented by the session plant. The threshold that
+#: best separated replay r >= 0.95 from r < 0.95 (largest TPR + TNR - 1) over the 92 closed-loop
+#: trials of both souza2019 twins at seed 3; checked at seed 0 (docs/identification.md).
+REPRESENT_MIN_FIT_PCT = 67.9
 #: Why a session with one trial has no verdict.
 _SINGLE_TRIAL = "a single trial: nothing held back to judge the session plant by"
 

@@ -592,7 +592,8 @@ def representation_line(doc: Mapping) -> dict | None:
     -------
     dict or None
         ``{"text": str, "warning": bool}``: a warning naming the trials below the threshold
-        with their held-back fits and what that means for their replays and the design; a
+        with their held-back fits and what that means for the replays of the closed-loop ones
+        and for the design; a
         plain line when every trial is represented or when there is no verdict (a single
         trial); None when the document holds no verdict at all (no session plant, or written
         before the verdict existed).
@@ -616,10 +617,17 @@ def representation_line(doc: Mapping) -> dict | None:
                         f"its class simulates each at a fit of at least {thr:g} % ({param}).",
                 "warning": False}
     named = ", ".join(f"{r.get('trial')} ({_fmt_pct(r.get('heldout_fit_pct'))})" for r in odd)
+    kinds = {t.get("trial"): t.get("kind") for t in doc.get("trials") or ()
+             if isinstance(t, Mapping)}
+    # only closed-loop trials are replayed; an open-loop test still bears on the design
+    replayed = [r.get("trial") for r in odd if kinds.get(r.get("trial")) == "closed_loop"]
+    replays = ("" if not replayed else
+               f"The replays of {', '.join(replayed)} on it may not stand for their leg, and ")
+    design = "the PI design on it may not hold for them." if replayed else \
+        "The PI design on it may not hold for them."
     return {"text": f"The session plant does not represent {named}: fitted on the session's "
-                    f"other trials, its class simulates these below {thr:g} % ({param}). Their "
-                    "replays on it test a plant their leg does not follow, and the PI design "
-                    "on it may not hold for them.",
+                    f"other trials, its class simulates these below {thr:g} % ({param}). "
+                    f"{replays}{design}",
             "warning": True}
 
 

@@ -29,10 +29,16 @@ def _odd_session(seed: int = 3):
     return [s[0][1], s[0][2], replace(s[1][1], label="odd")]
 
 
-@pytest.mark.parametrize("classes", [("first_order",), None], ids=["first_order", "all"])
-def test_the_odd_trial_is_flagged_and_the_two_others_are_not(classes):
+# With every class the recruitment model is chosen and holds the two LEG trials at held-back
+# fits of 75-81 % (seeds 0-2), the default threshold passes them. With the first order alone a
+# LEG trial's fold is fitted on the other LEG trial and the ODD one, which pulls its gain up:
+# 42-46 %, so the default flags all three and only a lower threshold (30 %) separates them.
+@pytest.mark.parametrize(("classes", "threshold"), [(("first_order",), 30.0),
+                                                    (None, REPRESENT_MIN_FIT_PCT)],
+                         ids=["first_order at 30 %", "every class at the default"])
+def test_the_odd_trial_is_flagged_and_the_two_others_are_not(classes, threshold):
     kw = {} if classes is None else {"classes": classes}
-    sp = select_session_plant(_odd_session(), represent_min_fit_pct=30.0, **kw)
+    sp = select_session_plant(_odd_session(), represent_min_fit_pct=threshold, **kw)
     rows = {r["trial"]: r for r in sp.representation}
     assert list(rows) == ["cl1", "cl2", "odd"]
     assert sp.not_represented == ("odd",)
@@ -41,13 +47,19 @@ def test_the_odd_trial_is_flagged_and_the_two_others_are_not(classes):
     chosen = next(r for r in sp.table if r["model"] == sp.model)
     for label, row in rows.items():  # the verdict is the chosen class's held-back fit
         assert row["heldout_fit_pct"] == pytest.approx(chosen["by_trial"][label])
-        assert row["represents"] == (row["heldout_fit_pct"] >= 30.0) and not row["reasons"]
+        assert row["represents"] == (row["heldout_fit_pct"] >= threshold) and not row["reasons"]
     assert rows["odd"]["heldout_fit_pct"] < 0.0 < rows["cl1"]["heldout_fit_pct"]
     d = sp.to_dict()["representation"]
-    assert d["min_fit_pct"] == 30.0 and d["not_represented"] == ["odd"]
+    assert d["min_fit_pct"] == threshold and d["not_represented"] == ["odd"]
     assert [r["represents"] for r in d["by_trial"]] == [True, True, False]
     with pytest.raises(KeyError, match="no trial 'nope'"):
         sp.represents("nope")
+
+
+def test_the_default_flags_every_trial_of_the_first_order_session():
+    """The limit above: leave one out cannot tell the odd trial from its victims here."""
+    sp = select_session_plant(_odd_session(), classes=("first_order",))
+    assert sp.not_represented == ("cl1", "cl2", "odd")
 
 
 def test_the_threshold_moves_the_verdict_and_nothing_else():

@@ -77,7 +77,8 @@ def test_the_replay_section_names_the_trials_it_does_not_represent(odd_doc):
     line = html.unescape(line)
     assert line.startswith("The session plant does not represent t02 (-37.2 %), t03 (49.9 %):")
     assert "identify.represent_min_fit_pct = 50" in line
-    assert "replays on it" in line and "PI design" in line
+    assert "The replays of t02, t03 on it may not stand for their leg" in line
+    assert "PI design on it may not hold" in line
     assert "t01 (" not in line and "ol (" not in line
     assert "held-back fit of the session plant&#39;s class (%)" in part  # the table's column
     assert re.search(r'<td class="num">-37\.2</td>', part)
@@ -96,3 +97,12 @@ def test_every_trial_represented_and_a_single_trial_are_plain_lines():
     assert '<p class="representation">The session plant represents every trial' in \
         _replay_section(page)
     assert "warnings representation" not in page
+
+
+def test_an_open_loop_test_below_the_threshold_is_named_without_a_replay():
+    doc = _with_verdict(make_docs()[0], {"ol": 61.05, "t01": 92.5, "t02": 80.0, "t03": 70.0},
+                        min_fit_pct=67.9)
+    line = representation_line(doc)
+    assert line["warning"] and line["text"].startswith(
+        "The session plant does not represent ol (61.0 %):")
+    assert "replays" not in line["text"] and "The PI design on it may not hold" in line["text"]
