@@ -30,7 +30,7 @@ def _odd_session(seed: int = 3):
 
 
 # With every class the recruitment model is chosen and holds the two LEG trials at held-back
-# fits of 75-81 % (seeds 0-2), the default threshold passes them. With the first order alone a
+# fits of 75-81 % (seeds 0-3), the default threshold passes them. With the first order alone a
 # LEG trial's fold is fitted on the other LEG trial and the ODD one, which pulls its gain up:
 # 42-46 %, so the default flags all three and only a lower threshold (30 %) separates them.
 @pytest.mark.parametrize(("classes", "threshold"), [(("first_order",), 30.0),
