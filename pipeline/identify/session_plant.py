@@ -12,14 +12,16 @@ order scored best. The chosen class is then refitted on every trial: that is the
 replay use. A session with one trial has nothing to hold back: first order, with the reason.
 
 **Does the session plant represent each trial?** One plant cannot stand for a session whose
-trials run legs several times apart in gain and delay, and a replay or design on it says nothing
-of such a trial. Each trial's verdict is the chosen class's held-back fit of that trial (the
+trials run legs several times apart in gain and delay, and a replay or design on it may say
+little of such a trial. Each trial's verdict is the chosen class's held-back fit of that trial (the
 class fitted on the other trials, simulated from rest on it: the ``by_trial`` entry of its
 table row) against ``represent_min_fit_pct``: below it the session plant does not represent the
 trial. The held-back fit, not the fit of the session plant itself, because the session plant has
 seen the trial and fits an odd trial better than it predicts it. The replay's r is not the
-criterion: it is what the verdict is meant to predict (docs/identification.md gives the measured
-confusion tables). A session with one trial has nothing held back: no verdict, with the reason.
+criterion: it is what the verdict is meant to predict. Measured on the souza2019 twins
+(docs/identification.md): a represented trial replays at r >= 0.95 in 70 of 71, but about half
+the flagged trials replay well too, so a flag asks for a look rather than condemning the replay.
+A session with one trial has nothing held back: no verdict, with the reason.
 
 Inside a fold the ARX orders are chosen on the training trials' simulation fit (the held-back
 trial is never seen), the delay by the scan of :mod:`pipeline.identify.delay_arx`.
@@ -57,8 +59,8 @@ from .pooled import (
 )
 from .validation import fit_percent
 
-__all__ = ["CLASSES", "REPRESENT_MIN_FIT_PCT", "DriftResult", "SessionIdentification", "SessionPlant", "fit_drift",
-           "identify_session", "select_session_plant"]
+__all__ = ["CLASSES", "REPRESENT_MIN_FIT_PCT", "DriftResult", "SessionIdentification",
+           "SessionPlant", "fit_drift", "identify_session", "select_session_plant"]
 
 #: Candidate classes, simplest first (the order ties are broken in).
 CLASSES = ("first_order", "second_order", "third_order", "arx", "hammerstein", "recruitment")
