@@ -207,7 +207,9 @@ def _identify(prepared: list[_Prepared], metrics: dict, fits: dict, params: dict
             arx_kw={"na": ip["arx_na"], "nb": ip["arx_nb"], "nk": ip["arx_nk"],
                     "parsimony_pct": ip["arx_parsimony_pct"]},
             first_order_delays={tid: f.delay for tid, f in fits.items()},
-            drift_clock=ip["drift_clock"], represent_min_fit_pct=ip["represent_min_fit_pct"])
+            drift_clock=ip["drift_clock"], represent_min_fit_pct=ip["represent_min_fit_pct"],
+            judged=[p.trial.id for p in prepared
+                    if p.trial.kind == "closed_loop" and p.trial.id not in skipped])
     except ValueError as exc:
         return None, dict(skipped, session=str(exc))
     return ident, skipped

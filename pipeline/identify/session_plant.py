@@ -74,6 +74,9 @@ Z95 = 1.959963984540054
 REPRESENT_MIN_FIT_PCT = 67.9
 #: Why a session with one trial has no verdict.
 _SINGLE_TRIAL = "a single trial: nothing held back to judge the session plant by"
+#: Why a trial outside ``judged`` (an open-loop test, in ``fes run``) has no verdict.
+_NOT_JUDGED = ("not judged: the threshold was chosen on closed-loop trials, the ones replayed; "
+               "an open-loop test is predicted from closed-loop trials alone")
 
 
 @dataclass(frozen=True)
@@ -139,7 +142,8 @@ class SessionPlant:
                 "representation": {
                     "min_fit_pct": self.params.get("represent_min_fit_pct"),
                     "criterion": "the chosen class's held-back simulation fit of the trial "
-                                 "(fitted on the other trials) >= min_fit_pct",
+                                 "(fitted on the other trials) >= min_fit_pct; trials not "
+                                 "judged (fes run: open-loop tests) have no verdict",
                     "by_trial": [{**r, "reasons": dict(r["reasons"])}
                                  for r in self.representation],
                     "not_represented": list(self.not_represented)}}
@@ -192,8 +196,13 @@ def _cv_row(model, exps, fit_kw, arx_kw, linear):
             "reason": None}
 
 
-def _representation(exps, row: dict | None, min_fit_pct: float) -> tuple[dict, ...]:
-    """Each trial's verdict from the chosen class's held-back fits (``row``; None: one trial)."""
+def _representation(exps, row: dict | None, min_fit_pct: float,
+                    judged: frozenset | None) -> tuple[dict, ...]:
+    """Each trial's verdict from the chosen class's held-back fits (``row``; None: one trial).
+
+    Only the trials in ``judged`` (None: all) get a verdict; the others keep their held-back
+    fit, with the reason.
+    """
     out = []
     for e in exps:
         fit = None if row is None else row["by_trial"].get(e.label)
@@ -205,8 +214,10 @@ def _representation(exps, row: dict | None, min_fit_pct: float) -> tuple[dict, .
             why = None
         reasons = {} if why is None else {"heldout_fit_pct": why, "represents": why}
         fit = None if fit is None else float(fit)
-        out.append({"trial": e.label, "heldout_fit_pct": fit,
-                    "represents": None if fit is None else bool(fit >= min_fit_pct),
+        verdict = None if fit is None else bool(fit >= min_fit_pct)
+        if verdict is not None and judged is not None and e.label not in judged:
+            verdict, reasons = None, {"represents": _NOT_JUDGED}
+        out.append({"trial": e.label, "heldout_fit_pct": fit, "represents": verdict,
                     "reasons": reasons})
     return tuple(out)
 
@@ -223,7 +234,8 @@ def _check_min_fit(represent_min_fit_pct) -> float:
 
 def select_session_plant(experiments, *, classes=CLASSES, margin_pct: float = 1.0,
                          fit_kw: dict | None = None, arx_kw: dict | None = None,
-                         represent_min_fit_pct: float = REPRESENT_MIN_FIT_PCT) -> SessionPlant:
+                         represent_min_fit_pct: float = REPRESENT_MIN_FIT_PCT,
+                         judged=None) -> SessionPlant:
     """Choose the session's model class by held-back trials and fit it on every trial.
 
     Parameters
@@ -242,6 +254,10 @@ def select_session_plant(experiments, *, classes=CLASSES, margin_pct: float = 1.
         A trial whose held-back simulation fit of the chosen class is below this many percent
         is not represented by the session plant (:attr:`SessionPlant.representation`). Finite,
         below 100.
+    judged : iterable of str, optional
+        Labels of the trials to give a verdict (default: every trial). ``fes run`` passes its
+        closed-loop trials: the default threshold was chosen on them, and only they are
+        replayed; the others keep their held-back fit, with the reason for no verdict.
 
     Returns
     -------
@@ -249,6 +265,12 @@ def select_session_plant(experiments, *, classes=CLASSES, margin_pct: float = 1.
     """
     min_fit = _check_min_fit(represent_min_fit_pct)
     exps = as_experiments(experiments)
+    if judged is not None:
+        judged = frozenset(judged)
+        unknown = judged - {e.label for e in exps}
+        if unknown:
+            raise ValueError(f"judged names trials the session does not hold: "
+                             f"{', '.join(sorted(unknown))}")
     asked = set(classes)
     if not asked or asked - set(CLASSES):
         raise ValueError(f"classes must be a non-empty subset of {CLASSES}, got {sorted(asked)}")
@@ -264,7 +286,7 @@ def select_session_plant(experiments, *, classes=CLASSES, margin_pct: float = 1.
         plant, fit = _fit_class("first_order", exps, fit_kw, arx_kw, "first_order")
         why = "a single trial: no trial to hold back, first order by default"
         return SessionPlant("first_order", plant, fit, (), reasons={"model": why},
-                            params=params, representation=_representation(exps, None, min_fit))
+                            params=params, representation=_representation(exps, None, min_fit, judged))
     rows = {}
     for c in (*_LINEAR, "arx"):
         if c in classes:
@@ -288,7 +310,7 @@ def select_session_plant(experiments, *, classes=CLASSES, margin_pct: float = 1.
                         hammerstein_linear=(linear if {"hammerstein", "recruitment"} & set(classes)
                                             else None),
                         warnings=tuple(getattr(fit, "warnings", ())), params=params,
-                        representation=_representation(exps, chosen, min_fit))
+                        representation=_representation(exps, chosen, min_fit, judged))
 
 
 @dataclass(frozen=True)
@@ -570,8 +592,8 @@ def identify_session(experiments, *, classes=CLASSES, margin_pct: float = 1.0,
                      fit_kw: dict | None = None, arx_kw: dict | None = None,
                      first_order_delays: dict | None = None,
                      drift_clock: str = "trial",
-                     represent_min_fit_pct: float = REPRESENT_MIN_FIT_PCT
-                     ) -> SessionIdentification:
+                     represent_min_fit_pct: float = REPRESENT_MIN_FIT_PCT,
+                     judged=None) -> SessionIdentification:
     """Session plant, drift and per-trial delay-true ARX of one session's trials.
 
     Parameters
@@ -589,6 +611,8 @@ def identify_session(experiments, *, classes=CLASSES, margin_pct: float = 1.0,
         The gain trend's clock (:func:`fit_drift`).
     represent_min_fit_pct : float, default :data:`REPRESENT_MIN_FIT_PCT`
         As in :func:`select_session_plant`.
+    judged : iterable of str, optional
+        As in :func:`select_session_plant`.
 
     Returns
     -------
@@ -598,7 +622,8 @@ def identify_session(experiments, *, classes=CLASSES, margin_pct: float = 1.0,
     fit_kw, arx_kw = dict(fit_kw or {}), dict(arx_kw or {})
     reasons = {}
     session = select_session_plant(exps, classes=classes, margin_pct=margin_pct, fit_kw=fit_kw,
-                                   arx_kw=arx_kw, represent_min_fit_pct=represent_min_fit_pct)
+                                   arx_kw=arx_kw, represent_min_fit_pct=represent_min_fit_pct,
+                                   judged=judged)
     drift = None
     if session.plant is None:
         reasons["drift"] = "no session plant"

@@ -593,10 +593,10 @@ def representation_line(doc: Mapping) -> dict | None:
     dict or None
         ``{"text": str, "warning": bool}``: a warning naming the trials below the threshold
         with their held-back fits and what that means for the replays of the closed-loop ones
-        and for the design; a
-        plain line when every trial is represented or when there is no verdict (a single
-        trial); None when the document holds no verdict at all (no session plant, or written
-        before the verdict existed).
+        and for the design; a plain line when every trial judged is represented or when no
+        trial has a verdict (a single trial). Either names the trials without a verdict and
+        why (``fes run`` judges only closed-loop trials). None when the document holds no
+        verdict at all (no session plant, or written before the verdict existed).
     """
     sp = section(doc, "session_plant")
     rep = sp.get("representation")
@@ -612,22 +612,30 @@ def representation_line(doc: Mapping) -> dict | None:
         return {"text": f"Whether the session plant represents each trial: no verdict ({why}).",
                 "warning": False}
     odd = [r for r in rows if r.get("represents") is False]
+    judged = [r for r in rows if r.get("represents") is not None]
+    unjudged = ""
+    if missing:
+        why = "; ".join(sorted({str((r.get("reasons") or {}).get("represents") or NO_REASON)
+                                for r in missing}))
+        unjudged = f" No verdict for {', '.join(str(r.get('trial')) for r in missing)} ({why})."
     if not odd:
-        return {"text": "The session plant represents every trial: fitted on the other trials, "
-                        f"its class simulates each at a fit of at least {thr:g} % ({param}).",
+        return {"text": f"The session plant represents each of the {len(judged)} trials judged: "
+                        "fitted on the session's other trials, its class simulates each at a "
+                        f"fit of at least {thr:g} % ({param}).{unjudged}",
                 "warning": False}
     named = ", ".join(f"{r.get('trial')} ({_fmt_pct(r.get('heldout_fit_pct'))})" for r in odd)
     kinds = {t.get("trial"): t.get("kind") for t in doc.get("trials") or ()
              if isinstance(t, Mapping)}
     # only closed-loop trials are replayed; an open-loop test still bears on the design
     replayed = [r.get("trial") for r in odd if kinds.get(r.get("trial")) == "closed_loop"]
-    replays = ("" if not replayed else
-               f"The replays of {', '.join(replayed)} on it may not stand for their leg, and ")
-    design = "the PI design on it may not hold for them." if replayed else \
-        "The PI design on it may not hold for them."
-    return {"text": f"The session plant does not represent {named}: fitted on the session's "
-                    f"other trials, its class simulates these below {thr:g} % ({param}). "
-                    f"{replays}{design}",
+    what = ("their replays on it and the PI design on it" if replayed else
+            "the PI design on it")
+    # measured on the souza2019 twins (docs/identification.md): a flag is not a failed replay
+    return {"text": f"The session plant is not shown to represent {named}: fitted on the "
+                    f"session's other trials, its class simulates these below {thr:g} % "
+                    f"({param}), so {what} may not hold for them. On the simulated cohorts "
+                    "about half of such trials still replayed at r >= 0.95: a reason to look, "
+                    f"not a finding that the replay is wrong.{unjudged}",
             "warning": True}
 
 

@@ -81,6 +81,22 @@ def test_identify_session_carries_the_verdict():
     assert rep["not_represented"] == ["odd"]
 
 
+def test_only_the_trials_judged_get_a_verdict():
+    """``fes run`` passes its closed-loop trials: the others keep the fit, not the verdict."""
+    exps = _odd_session()
+    every = select_session_plant(exps, classes=("first_order",), represent_min_fit_pct=30.0)
+    some = select_session_plant(exps, classes=("first_order",), represent_min_fit_pct=30.0,
+                                judged=["cl1", "cl2"])
+    assert some.not_represented == () and some.represents("odd") is None
+    odd = next(r for r in some.representation if r["trial"] == "odd")
+    assert odd["heldout_fit_pct"] == pytest.approx(
+        next(r for r in every.representation if r["trial"] == "odd")["heldout_fit_pct"])
+    assert odd["reasons"]["represents"].startswith("not judged")
+    assert some.represents("cl1") is every.represents("cl1") is True
+    with pytest.raises(ValueError, match="judged names trials the session does not hold: t9"):
+        select_session_plant(exps, classes=("first_order",), judged=["cl1", "t9"])
+
+
 def test_a_single_trial_has_no_verdict_with_its_reason():
     sp = select_session_plant(_odd_session()[:1])
     (row,) = sp.representation

@@ -75,10 +75,12 @@ def test_the_replay_section_names_the_trials_it_does_not_represent(odd_doc):
     part = _replay_section(page)
     (line,) = re.findall(r'<ul class="warnings representation"><li>(.*?)</li></ul>', part)
     line = html.unescape(line)
-    assert line.startswith("The session plant does not represent t02 (-37.2 %), t03 (49.9 %):")
+    assert line.startswith("The session plant is not shown to represent t02 (-37.2 %), "
+                           "t03 (49.9 %):")
     assert "identify.represent_min_fit_pct = 50" in line
-    assert "The replays of t02, t03 on it may not stand for their leg" in line
-    assert "PI design on it may not hold" in line
+    assert "so their replays on it and the PI design on it may not hold for them" in line
+    assert "a reason to look, not a finding that the replay is wrong" in line
+    assert "No verdict" not in line
     assert "t01 (" not in line and "ol (" not in line
     assert "held-back fit of the session plant&#39;s class (%)" in part  # the table's column
     assert re.search(r'<td class="num">-37\.2</td>', part)
@@ -88,13 +90,13 @@ def test_every_trial_represented_and_a_single_trial_are_plain_lines():
     fine = _with_verdict(make_docs()[0], {"ol": 80.0, "t01": 92.5, "t02": 60.0, "t03": 70.0},
                          min_fit_pct=55.5)
     line = representation_line(fine)
-    assert not line["warning"] and "represents every trial" in line["text"]
+    assert not line["warning"] and "represents each of the 4 trials judged" in line["text"]
     assert "identify.represent_min_fit_pct = 55.5" in line["text"]
     single = representation_line(_with_verdict(make_docs()[0], {"ol": None}))
     assert not single["warning"] and single["text"].endswith(f"no verdict ({SINGLE}).")
     assert representation_line(make_docs()[0]) is None  # a document without a verdict
     page = build_reports([fine], figures=_stub_figures([fine]))["V01.html"]
-    assert '<p class="representation">The session plant represents every trial' in \
+    assert '<p class="representation">The session plant represents each of the 4' in \
         _replay_section(page)
     assert "warnings representation" not in page
 
@@ -104,5 +106,18 @@ def test_an_open_loop_test_below_the_threshold_is_named_without_a_replay():
                         min_fit_pct=67.9)
     line = representation_line(doc)
     assert line["warning"] and line["text"].startswith(
-        "The session plant does not represent ol (61.0 %):")
-    assert "replays" not in line["text"] and "The PI design on it may not hold" in line["text"]
+        "The session plant is not shown to represent ol (61.0 %):")
+    assert "replays on it" not in line["text"] and "so the PI design on it may not hold" in \
+        line["text"]
+
+
+def test_trials_without_a_verdict_are_named_with_their_reason():
+    """``fes run`` judges closed-loop trials only: the open-loop test is named, not judged."""
+    why = "not judged: an open-loop test"
+    doc = _with_verdict(make_docs()[0], {"ol": 61.05, "t01": 92.5, "t02": 80.0, "t03": 70.0},
+                        min_fit_pct=67.9)
+    ol = doc["session_plant"]["representation"]["by_trial"][0]
+    ol.update(represents=None, reasons={"represents": why})
+    line = representation_line(doc)
+    assert not line["warning"] and "represents each of the 3 trials judged" in line["text"]
+    assert line["text"].endswith(f"No verdict for ol ({why}).")
