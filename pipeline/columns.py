@@ -392,8 +392,9 @@ COLUMNS: tuple[Column, ...] = (
            _represent("heldout_fit_pct"), _represent_reason("heldout_fit_pct")),
     Column("session_plant_represents", "session plant represents", None, None,
            "1 when that held-back fit is at least identify.represent_min_fit_pct (the session "
-           "plant represents the trial), 0 when below it: the trial's replay on the session "
-           "plant and the design on it say little about that trial.",
+           "plant represents the trial), 0 when below it (not shown to represent it: its replay "
+           "on the session plant and the design on it may not hold for it); empty for an "
+           "open-loop test (fes run judges closed-loop trials only) and a session of one trial.",
            _represent("represents"), _represent_reason("represents"), kind="int"),
     Column("session_kp_deg_per_v", "session Kp", "deg/Vpp", 5,
            "Static gain of the session plant (DC gain of an ARX; per Vpp above the threshold "
