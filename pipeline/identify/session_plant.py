@@ -45,6 +45,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy import optimize
 
+from pipeline.params import IdentifyParams
+
 from .arx import _ONE_BLAS_THREAD
 from .delay_arx import ArxDelaySelection, _ls, arx_design, select_arx_delay_first
 from .lsq import least_squares
@@ -67,11 +69,9 @@ CLASSES = ("first_order", "second_order", "third_order", "arx", "hammerstein", "
 #: The continuous linear classes, simplest first (a Hammerstein candidate's linear part).
 _LINEAR = ("first_order", "second_order", "third_order")
 Z95 = 1.959963984540054
-#: Default of ``represent_min_fit_pct``: a trial whose held-back simulation fit of the session's
-#: class is below this many percent is not represented by the session plant. The threshold that
-#: best separated replay r >= 0.95 from r < 0.95 (largest TPR + TNR - 1) over the 92 closed-loop
-#: trials of both souza2019 twins at seed 3; checked at seed 0 (docs/identification.md).
-REPRESENT_MIN_FIT_PCT = 67.9
+#: Default of ``represent_min_fit_pct``, the parameter's own (``[identify]
+#: represent_min_fit_pct``, where its docstring says how it was chosen).
+REPRESENT_MIN_FIT_PCT = IdentifyParams.represent_min_fit_pct
 #: Why a session with one trial has no verdict.
 _SINGLE_TRIAL = "a single trial: nothing held back to judge the session plant by"
 #: Why a trial outside ``judged`` (an open-loop test, in ``fes run``) has no verdict.

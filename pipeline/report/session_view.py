@@ -606,20 +606,17 @@ def representation_line(doc: Mapping) -> dict | None:
     param = f"identify.represent_min_fit_pct = {thr:g}"  # as the conventions print parameters
     rows = [r for r in rep.get("by_trial") or () if isinstance(r, Mapping)]
     missing = [r for r in rows if r.get("represents") is None]
+    why = "; ".join(sorted({str((r.get("reasons") or {}).get("represents") or NO_REASON)
+                            for r in missing}))
     if rows and len(missing) == len(rows):
-        why = "; ".join(sorted({str((r.get("reasons") or {}).get("represents") or NO_REASON)
-                                for r in missing}))
         return {"text": f"Whether the session plant represents each trial: no verdict ({why}).",
                 "warning": False}
     odd = [r for r in rows if r.get("represents") is False]
-    judged = [r for r in rows if r.get("represents") is not None]
-    unjudged = ""
-    if missing:
-        why = "; ".join(sorted({str((r.get("reasons") or {}).get("represents") or NO_REASON)
-                                for r in missing}))
-        unjudged = f" No verdict for {', '.join(str(r.get('trial')) for r in missing)} ({why})."
+    unjudged = (f" No verdict for {', '.join(str(r.get('trial')) for r in missing)} ({why})."
+                if missing else "")
     if not odd:
-        return {"text": f"The session plant represents each of the {len(judged)} trials judged: "
+        return {"text": f"The session plant represents each of the {len(rows) - len(missing)} "
+                        "trials judged: "
                         "fitted on the session's other trials, its class simulates each at a "
                         f"fit of at least {thr:g} % ({param}).{unjudged}",
                 "warning": False}

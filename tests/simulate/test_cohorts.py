@@ -196,7 +196,8 @@ TWINS = [("souza2019", 0), ("souza2019", 1), ("souza2019-trials", 0), ("souza201
          ("souza2019-trials", 2)]
 
 
-@pytest.fixture(scope="module", params=TWINS, ids=["seed0", "seed1", "trials-seed0", "trials-seed1", "trials-seed2"])
+@pytest.fixture(scope="module", params=TWINS,
+                ids=[f"{'trials-' if c == 'souza2019-trials' else ''}seed{s}" for c, s in TWINS])
 def twin(request, tmp_path_factory, souza_root):
     """Issue 17's acceptance of a souza2019 cohort (its default, calibrated law), seeds 0 and 1."""
     from pipeline.simulate.acceptance import twin_acceptance
